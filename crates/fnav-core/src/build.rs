@@ -1,0 +1,523 @@
+//! `build-shards`: read every source, check every frame, plan samples, write MCAP shards in
+//! parallel on a local thread pool, then the index, then the manifest. Ids, shard boundaries
+//! and file contents depend only on the inputs and options, never on the thread count.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use crate::episode::{action_name, Episode, Skipped, Trajectory};
+use crate::error::{FnavError, InputProblem, IoContext, Location, Result};
+use crate::image::{self, FrameInfo};
+use crate::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
+use crate::manifest::{self, BuildRecord, Counts, FileRecord, Manifest, ShardRecord, SourceRecord};
+use crate::planner::{self, PlannedStep};
+use crate::readers;
+use crate::shard::{self, EpisodeMessage, SampleMessage, ShardItem, Turn, WrittenShard};
+use crate::source::{OnError, SourceSpec};
+
+pub const DEFAULT_SHARD_BYTES: u64 = 1 << 30;
+
+#[derive(Debug, Clone)]
+pub struct BuildOptions {
+    pub sources: Vec<SourceSpec>,
+    pub out: PathBuf,
+    /// Threads for checking frames and writing shards; 0 means one per core.
+    pub workers: usize,
+    /// Target shard size; a shard closes after the trajectory that reaches it.
+    pub shard_bytes: u64,
+    pub max_history: usize,
+    pub on_error: OnError,
+    pub overwrite: bool,
+    pub prompt: String,
+}
+
+impl BuildOptions {
+    pub fn new(sources: Vec<SourceSpec>, out: impl Into<PathBuf>) -> Self {
+        BuildOptions {
+            sources,
+            out: out.into(),
+            workers: 0,
+            shard_bytes: DEFAULT_SHARD_BYTES,
+            max_history: planner::DEFAULT_MAX_HISTORY,
+            on_error: OnError::Fail,
+            overwrite: false,
+            prompt: planner::DEFAULT_PROMPT.to_string(),
+        }
+    }
+}
+
+/// Progress of a long build, reported per stage. Implementations must be cheap: `advance`
+/// is called from worker threads once per frame.
+pub trait Progress: Sync {
+    fn stage(&self, name: &str, total: u64);
+    fn advance(&self, done: u64);
+}
+
+pub struct NoProgress;
+
+impl Progress for NoProgress {
+    fn stage(&self, _: &str, _: u64) {}
+    fn advance(&self, _: u64) {}
+}
+
+/// An episode placed in the dataset.
+struct Placed<'a> {
+    source: u32,
+    episode: &'a Episode,
+    index: u32,
+    first_sample: u32,
+    steps: Vec<PlannedStep>,
+}
+
+/// A trajectory placed in a shard, with its first frame id.
+struct PlacedTrajectory<'a> {
+    trajectory: &'a Trajectory,
+    first_frame: u32,
+    episodes: Vec<Placed<'a>>,
+}
+
+struct ShardPlan<'a> {
+    trajectories: Vec<PlacedTrajectory<'a>>,
+}
+
+pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
+    check_output(&opts.out, opts.overwrite)?;
+    if opts.sources.is_empty() {
+        return Err(FnavError::InvalidOption("no --source given".into()));
+    }
+    if opts.max_history > 255 {
+        return Err(FnavError::InvalidOption("--max-history must be at most 255".into()));
+    }
+    check_source_names(&opts.sources)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.workers)
+        .thread_name(|i| format!("fnav-build-{i}"))
+        .build()
+        .map_err(|e| FnavError::InvalidOption(format!("cannot start {} workers: {e}", opts.workers)))?;
+
+    // 1. Read every source.
+    progress.stage("reading sources", opts.sources.len() as u64);
+    let mut read = Vec::with_capacity(opts.sources.len());
+    for spec in &opts.sources {
+        read.push(readers::read_source(spec, opts.on_error)?);
+        progress.advance(1);
+    }
+    let mut skipped: Vec<Skipped> = read.iter().flat_map(|r| r.skipped.iter().cloned()).collect();
+    let mut skipped_per_source: Vec<u64> = read.iter().map(|r| r.skipped.len() as u64).collect();
+
+    // 2. Episode ids are unique across the whole dataset.
+    let mut keep: Vec<Vec<bool>> = read.iter().map(|r| vec![true; r.episodes.len()]).collect();
+    let mut seen: HashMap<&str, usize> = HashMap::new();
+    for (s, source) in read.iter().enumerate() {
+        for (e, episode) in source.episodes.iter().enumerate() {
+            if let Some(&first) = seen.get(episode.id.as_str()) {
+                let err = FnavError::input(
+                    InputProblem::DuplicateEpisode,
+                    Location::file(&opts.sources[s].path).record(&episode.id),
+                    format!(
+                        "episode id `{}` also comes from source `{}`; give one of them a prefix= (e.g. prefix={}/)",
+                        episode.id, opts.sources[first].name, opts.sources[s].name
+                    ),
+                );
+                skip_or_fail(opts, &mut skipped, &mut skipped_per_source, s, &episode.id, err)?;
+                keep[s][e] = false;
+            } else {
+                seen.insert(&episode.id, s);
+            }
+        }
+    }
+
+    // 3. Check every frame that a kept episode uses, in parallel.
+    let mut users: Vec<Vec<Vec<usize>>> =
+        read.iter().map(|r| vec![Vec::new(); r.trajectories.len()]).collect();
+    for (s, source) in read.iter().enumerate() {
+        for (e, episode) in source.episodes.iter().enumerate() {
+            if keep[s][e] {
+                users[s][episode.trajectory].push(e);
+            }
+        }
+    }
+    let live: Vec<(usize, usize)> = (0..read.len())
+        .flat_map(|s| (0..read[s].trajectories.len()).map(move |t| (s, t)))
+        .filter(|&(s, t)| !users[s][t].is_empty())
+        .collect();
+    let total_frames: u64 = live.iter().map(|&(s, t)| read[s].trajectories[t].frames.len() as u64).sum();
+    progress.stage("checking frames", total_frames);
+    let checked: Vec<Result<Vec<FrameInfo>>> = pool.install(|| {
+        live.par_iter()
+            .map(|&(s, t)| {
+                let frames = &read[s].trajectories[t].frames;
+                let infos = frames.iter().map(|f| image::check_file(&f.path)).collect::<Result<Vec<_>>>();
+                progress.advance(frames.len() as u64);
+                infos
+            })
+            .collect()
+    });
+    let mut frame_infos: HashMap<(usize, usize), Vec<FrameInfo>> = HashMap::new();
+    for (&(s, t), result) in live.iter().zip(checked) {
+        match result {
+            Ok(infos) => {
+                frame_infos.insert((s, t), infos);
+            }
+            Err(err) => {
+                for &e in &users[s][t] {
+                    let id = read[s].episodes[e].id.clone();
+                    let err = FnavError::input(
+                        err.problem().unwrap_or(InputProblem::UnreadableImage),
+                        Location::file(&opts.sources[s].path).record(&id).field("frames"),
+                        err.to_string(),
+                    );
+                    skip_or_fail(opts, &mut skipped, &mut skipped_per_source, s, &id, err)?;
+                    keep[s][e] = false;
+                }
+            }
+        }
+    }
+
+    // 4. Place: frame ids, episode indexes and sample numbers in input order; shards by size.
+    let mut shards: Vec<ShardPlan> = Vec::new();
+    let mut current = ShardPlan { trajectories: Vec::new() };
+    let mut current_bytes = 0u64;
+    let (mut next_frame, mut next_episode, mut next_sample) = (0u64, 0u64, 0u64);
+    for &(s, t) in &live {
+        let Some(infos) = frame_infos.get(&(s, t)) else { continue };
+        let trajectory = &read[s].trajectories[t];
+        let mut placed = PlacedTrajectory { trajectory, first_frame: next_frame as u32, episodes: Vec::new() };
+        for &e in &users[s][t] {
+            let episode = &read[s].episodes[e];
+            let steps = planner::plan_episode(episode, trajectory.frames.len(), opts.max_history);
+            placed.episodes.push(Placed {
+                source: s as u32,
+                episode,
+                index: next_episode as u32,
+                first_sample: next_sample as u32,
+                steps,
+            });
+            next_episode += 1;
+            next_sample += episode.actions.len() as u64;
+        }
+        next_frame += trajectory.frames.len() as u64;
+        if next_frame > u32::MAX as u64 || next_sample > u32::MAX as u64 {
+            return Err(FnavError::InvalidOption("more than 2^32 frames or samples in one dataset; split the build".into()));
+        }
+        current_bytes += infos.iter().map(|i| i.bytes).sum::<u64>();
+        current.trajectories.push(placed);
+        if current_bytes >= opts.shard_bytes {
+            shards.push(std::mem::replace(&mut current, ShardPlan { trajectories: Vec::new() }));
+            current_bytes = 0;
+        }
+    }
+    if !current.trajectories.is_empty() {
+        shards.push(current);
+    }
+    if next_episode == 0 {
+        return Err(FnavError::InvalidOption(format!(
+            "no episodes left to write ({} skipped); nothing to build",
+            skipped.len()
+        )));
+    }
+
+    // 5. Write shards in parallel.
+    prepare_output(&opts.out)?;
+    let shard_dir = shard::shards_dir(&opts.out);
+    progress.stage("writing shards", next_frame);
+    let names: Vec<&str> = opts.sources.iter().map(|s| s.name.as_str()).collect();
+    let written: Vec<WrittenShard> = pool.install(|| {
+        shards
+            .par_iter()
+            .enumerate()
+            .map(|(i, plan)| write_planned_shard(&shard_dir, i, plan, &names, &opts.prompt, progress))
+            .collect::<Result<Vec<_>>>()
+    })?;
+
+    // 6. The index, in dataset order.
+    progress.stage("writing index", 1);
+    let index_dir = opts.out.join("index");
+    let index_files = write_index(&index_dir, &shards, &written)?;
+    progress.advance(1);
+
+    // 7. The manifest, last.
+    let mut episodes_per_source = vec![0u64; opts.sources.len()];
+    for plan in &shards {
+        for t in &plan.trajectories {
+            for p in &t.episodes {
+                episodes_per_source[p.source as usize] += 1;
+            }
+        }
+    }
+    let sources = opts
+        .sources
+        .iter()
+        .enumerate()
+        .map(|(s, spec)| SourceRecord {
+            name: spec.name.clone(),
+            kind: spec.kind.as_str().to_string(),
+            path: spec.path.to_string_lossy().into_owned(),
+            prefix: spec.prefix.clone(),
+            options: spec.options.clone(),
+            episodes: episodes_per_source[s],
+            skipped: skipped_per_source[s],
+            filtered: read[s].filtered as u64,
+        })
+        .collect();
+    let shard_records: Vec<ShardRecord> = written
+        .iter()
+        .map(|w| ShardRecord {
+            file: w.file.clone(),
+            bytes: w.bytes,
+            crc32: manifest::crc_hex(w.crc32),
+            chunks: w.chunks,
+            episodes: w.episodes.len() as u64,
+            frames: w.frames.len() as u64,
+            samples: w.samples.len() as u64,
+        })
+        .collect();
+    let digest_parts: Vec<String> = shard_records
+        .iter()
+        .map(|s| format!("{}:{}:{}", s.file, s.bytes, s.crc32))
+        .chain(index_files.iter().map(|(n, f)| format!("{n}:{}:{}", f.bytes, f.crc32)))
+        .collect();
+    let manifest = Manifest {
+        format: manifest::FORMAT.to_string(),
+        version: manifest::FORMAT_VERSION,
+        dataset_id: manifest::digest(digest_parts.iter().map(|p| p.as_bytes())),
+        options: BuildRecord {
+            max_history: opts.max_history as u32,
+            shard_bytes: opts.shard_bytes,
+            on_error: match opts.on_error {
+                OnError::Fail => "fail".into(),
+                OnError::Skip => "skip".into(),
+            },
+            prompt: opts.prompt.clone(),
+            writer: shard::LIBRARY.to_string(),
+        },
+        sources,
+        counts: Counts {
+            episodes: next_episode,
+            trajectories: shards.iter().map(|s| s.trajectories.len() as u64).sum(),
+            samples: next_sample,
+            frames: next_frame,
+            frame_bytes: written.iter().map(|w| w.frame_bytes).sum(),
+            text_bytes: written.iter().map(|w| w.text_bytes).sum(),
+            shards: written.len() as u64,
+            skipped: skipped.len() as u64,
+        },
+        channels: BTreeMap::from([
+            ("episodes".to_string(), shard::EPISODE_TOPIC.to_string()),
+            ("samples".to_string(), shard::SAMPLE_TOPIC.to_string()),
+            ("frames".to_string(), shard::FRAME_TOPIC.to_string()),
+        ]),
+        shards: shard_records,
+        index: index_files,
+        skipped,
+    };
+    manifest.write(&opts.out)?;
+    Ok(manifest)
+}
+
+fn skip_or_fail(
+    opts: &BuildOptions,
+    skipped: &mut Vec<Skipped>,
+    per_source: &mut [u64],
+    source: usize,
+    episode: &str,
+    err: FnavError,
+) -> Result<()> {
+    if opts.on_error == OnError::Fail {
+        return Err(err);
+    }
+    skipped.push(Skipped {
+        source: opts.sources[source].name.clone(),
+        episode: Some(episode.to_string()),
+        problem: err.problem().map_or("error", |p| p.as_str()).to_string(),
+        reason: err.to_string(),
+    });
+    per_source[source] += 1;
+    Ok(())
+}
+
+fn check_source_names(sources: &[SourceSpec]) -> Result<()> {
+    let mut names = HashMap::new();
+    for spec in sources {
+        if let Some(other) = names.insert(spec.name.as_str(), spec) {
+            return Err(FnavError::InvalidOption(format!(
+                "two sources are named `{}` ({} and {}); give each a distinct name=",
+                spec.name,
+                other.path.display(),
+                spec.path.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Refuses an existing dataset unless `overwrite`; nothing is written yet.
+fn check_output(out: &Path, overwrite: bool) -> Result<()> {
+    if out.join(manifest::MANIFEST_FILE).exists() && !overwrite {
+        return Err(FnavError::DatasetExists { path: out.to_path_buf() });
+    }
+    if out.exists() && !out.is_dir() {
+        return Err(FnavError::InvalidOption(format!("--out {} exists and is not a directory", out.display())));
+    }
+    Ok(())
+}
+
+/// Removes the old manifest first (so a failed rebuild is never mistaken for a dataset), then
+/// the old shards and index. Anything else in the directory is left alone.
+fn prepare_output(out: &Path) -> Result<()> {
+    let manifest_path = out.join(manifest::MANIFEST_FILE);
+    if manifest_path.exists() {
+        std::fs::remove_file(&manifest_path).at(&manifest_path)?;
+    }
+    for dir in [shard::shards_dir(out), out.join("index")] {
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).at(&dir)?;
+        }
+        std::fs::create_dir_all(&dir).at(&dir)?;
+    }
+    Ok(())
+}
+
+fn write_planned_shard(
+    dir: &Path,
+    index: usize,
+    plan: &ShardPlan,
+    source_names: &[&str],
+    prompt: &str,
+    progress: &dyn Progress,
+) -> Result<WrittenShard> {
+    let items = plan.trajectories.iter().flat_map(|t| {
+        let frames = t.trajectory.frames.iter().enumerate().map(move |(k, f)| {
+            progress.advance(1);
+            ShardItem::Frame { id: t.first_frame + k as u32, path: &f.path }
+        });
+        let text = t.episodes.iter().flat_map(move |p| {
+            let episode = episode_json(t, p, source_names);
+            let samples = p.steps.iter().map(move |step| ShardItem::Sample {
+                id: p.first_sample + step.step,
+                json: sample_json(t, p, step, prompt),
+            });
+            std::iter::once(ShardItem::Episode { index: p.index, json: episode }).chain(samples)
+        });
+        frames.chain(text)
+    });
+    shard::write_shard(dir, &shard::shard_file_name(index), items)
+}
+
+fn episode_json(t: &PlacedTrajectory, p: &Placed, source_names: &[&str]) -> Vec<u8> {
+    let e = p.episode;
+    let message = EpisodeMessage {
+        episode_id: &e.id,
+        index: p.index,
+        source: source_names[p.source as usize],
+        instruction: &e.instruction,
+        actions: &e.actions,
+        frame_ids: [t.first_frame, t.trajectory.frames.len() as u32],
+        frames: t.trajectory.frames.iter().map(|f| f.name.as_str()).collect(),
+        first_sample: p.first_sample,
+        num_samples: p.steps.len() as u32,
+        scene_id: e.scene_id.as_deref(),
+        trajectory_id: e.trajectory_id.as_deref(),
+        extra: &e.extra,
+    };
+    serde_json::to_vec(&message).expect("episode serialises")
+}
+
+fn sample_json(t: &PlacedTrajectory, p: &Placed, step: &PlannedStep, prompt: &str) -> Vec<u8> {
+    let e = p.episode;
+    let frames = &t.trajectory.frames;
+    let rendered;
+    let (id, images, human): (std::borrow::Cow<str>, Vec<&str>, &str) = match &e.chat {
+        Some(chat) => {
+            let c = &chat[step.step as usize];
+            (c.id.as_str().into(), c.images.iter().map(String::as_str).collect(), &c.prompt)
+        }
+        None => {
+            let current = &frames[step.step as usize].name;
+            let file = current.rsplit_once('/').map_or(current.as_str(), |(_, f)| f);
+            rendered = planner::render_prompt(prompt, &e.instruction, step.history.len());
+            (
+                format!("{}/{}", e.id, file).into(),
+                step.history.iter().map(|&k| frames[k as usize].name.as_str()).collect(),
+                &rendered,
+            )
+        }
+    };
+    let message = SampleMessage {
+        id: &id,
+        images,
+        conversations: [Turn { from: "human", value: human }, Turn { from: "gpt", value: action_name(step.action) }],
+        episode_id: &e.id,
+        episode: p.index,
+        step: step.step,
+        action: step.action,
+        prev_action: step.prev_action,
+        frame_ids: step.history.iter().map(|&k| t.first_frame + k).collect(),
+        next_frame_id: step.next_frame.map(|k| t.first_frame + k),
+    };
+    serde_json::to_vec(&message).expect("sample serialises")
+}
+
+fn write_index(dir: &Path, shards: &[ShardPlan], written: &[WrittenShard]) -> Result<BTreeMap<String, FileRecord>> {
+    let mut frames = IndexWriter::create::<FrameEntry>(dir, index::FRAMES_FILE)?;
+    let mut episodes = IndexWriter::create::<EpisodeEntry>(dir, index::EPISODES_FILE)?;
+    let mut samples = IndexWriter::create::<SampleEntry>(dir, index::SAMPLES_FILE)?;
+    let mut history = IndexWriter::create::<u32>(dir, index::HISTORY_FILE)?;
+    let mut history_len = 0u64;
+    for (s, (plan, w)) in shards.iter().zip(written).enumerate() {
+        let shard = s as u32;
+        for span in &w.frames {
+            frames.push(&FrameEntry { shard, len: span.len, offset: span.offset })?;
+        }
+        let mut episode_spans = w.episodes.iter();
+        let mut sample_spans = w.samples.iter();
+        for t in &plan.trajectories {
+            for p in &t.episodes {
+                let span = episode_spans.next().expect("one span per episode");
+                episodes.push(&EpisodeEntry {
+                    shard,
+                    source: p.source,
+                    first_frame: t.first_frame,
+                    num_frames: t.trajectory.frames.len() as u32,
+                    first_sample: p.first_sample,
+                    num_samples: p.steps.len() as u32,
+                    msg_len: span.len,
+                    msg_offset: span.offset,
+                })?;
+                for step in &p.steps {
+                    let span = sample_spans.next().expect("one span per sample");
+                    samples.push(&SampleEntry {
+                        episode: p.index,
+                        step: step.step,
+                        next_frame: step.next_frame.map_or(NO_FRAME, |k| t.first_frame + k),
+                        action: step.action,
+                        prev_action: step.prev_action,
+                        history_len: step.history.len() as u8,
+                        shard,
+                        msg_len: span.len,
+                        history_start: history_len,
+                        msg_offset: span.offset,
+                    })?;
+                    for &k in &step.history {
+                        history.push(&(t.first_frame + k))?;
+                    }
+                    history_len += step.history.len() as u64;
+                }
+            }
+        }
+    }
+    let mut files = BTreeMap::new();
+    for (name, writer) in [
+        (index::FRAMES_FILE, frames),
+        (index::EPISODES_FILE, episodes),
+        (index::SAMPLES_FILE, samples),
+        (index::HISTORY_FILE, history),
+    ] {
+        let records = writer.finish()?;
+        let (bytes, crc) = shard::file_crc32(&dir.join(name))?;
+        files.insert(name.to_string(), FileRecord { records, bytes, crc32: manifest::crc_hex(crc) });
+    }
+    Ok(files)
+}

@@ -1,0 +1,82 @@
+//! The episode model every reader produces and every later stage consumes.
+
+use std::path::PathBuf;
+
+/// Discrete VLN-CE actions, as the released agent numbers and names them.
+pub const ACTION_NAMES: [&str; 4] = ["STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"];
+pub const STOP: u8 = 0;
+
+/// The action id for a name (`MOVE_FORWARD`), if it is one.
+pub fn action_from_name(name: &str) -> Option<u8> {
+    ACTION_NAMES.iter().position(|n| *n == name).map(|i| i as u8)
+}
+
+pub fn action_name(action: u8) -> &'static str {
+    ACTION_NAMES[action as usize]
+}
+
+/// One encoded frame file on disk.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FrameFile {
+    /// Where to read the bytes from.
+    pub path: PathBuf,
+    /// The path as the dataset refers to it (relative to the source root), kept verbatim so
+    /// that exports reproduce the input's image paths.
+    pub name: String,
+}
+
+/// A sequence of frames stored once in a shard. StreamVLN entries with several instructions
+/// are several episodes over one trajectory.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Trajectory {
+    pub frames: Vec<FrameFile>,
+}
+
+/// Per-step chat text kept verbatim from a chat source, so that an export reproduces it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChatStep {
+    /// The human turn's text.
+    pub prompt: String,
+    /// Indexes into the trajectory's frames, the current frame last.
+    pub history: Vec<u32>,
+    /// The image paths exactly as the record wrote them.
+    pub images: Vec<String>,
+    /// The record's id exactly as written.
+    pub id: String,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    /// Unique across the dataset (the source's `prefix=` is already applied).
+    pub id: String,
+    /// Index of the trajectory (within the reader's output) whose frames this episode uses.
+    pub trajectory: usize,
+    pub instruction: String,
+    /// `actions[k]` is the action taken after frame `k`; one per frame; the last is STOP.
+    pub actions: Vec<u8>,
+    pub scene_id: Option<String>,
+    pub trajectory_id: Option<String>,
+    /// Source fields kept for users (start pose, goals, reference path, language, ...).
+    pub extra: serde_json::Map<String, serde_json::Value>,
+    /// Only for chat sources: the per-step records as written.
+    pub chat: Option<Vec<ChatStep>>,
+}
+
+/// An episode that a reader skipped under `--on-error skip`, with why.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Skipped {
+    pub source: String,
+    pub episode: Option<String>,
+    pub problem: String,
+    pub reason: String,
+}
+
+/// What one reader returns: trajectories, the episodes over them, and what it skipped.
+#[derive(Debug, Default)]
+pub struct SourceEpisodes {
+    pub trajectories: Vec<Trajectory>,
+    pub episodes: Vec<Episode>,
+    pub skipped: Vec<Skipped>,
+    /// Episodes left out on purpose by an option (RxR's language filter), not by error.
+    pub filtered: usize,
+}

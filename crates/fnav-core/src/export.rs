@@ -1,0 +1,53 @@
+//! `export --format futurenav-json`: the per-step JSON list that the released
+//! FutureNav/JanusVLN loader reads (`id`, `images`, `conversations`), in sample order.
+
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::build::Progress;
+use crate::dataset::Dataset;
+use crate::error::{FnavError, IoContext, Result};
+
+#[derive(Serialize, Deserialize)]
+struct ReleasedRecord<'a> {
+    #[serde(borrow)]
+    id: std::borrow::Cow<'a, str>,
+    #[serde(borrow)]
+    images: Vec<std::borrow::Cow<'a, str>>,
+    conversations: Vec<Turn>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Turn {
+    from: String,
+    value: String,
+}
+
+/// Writes every sample to `out` through a temporary file; returns the record count.
+pub fn export_futurenav_json(root: &Path, out: &Path, progress: &dyn Progress) -> Result<u64> {
+    let dataset = Dataset::open(root)?;
+    let tmp = out.with_file_name(format!(
+        ".{}.tmp",
+        out.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default()
+    ));
+    let mut writer = BufWriter::with_capacity(1 << 20, std::fs::File::create(&tmp).at(&tmp)?);
+    let n = dataset.num_samples();
+    progress.stage("exporting", n);
+    writer.write_all(b"[").at(&tmp)?;
+    for i in 0..n {
+        let json = dataset.sample_json(i)?;
+        let record: ReleasedRecord = serde_json::from_slice(json).map_err(|e| {
+            FnavError::corrupt(dataset.shard_path(dataset.sample(i).map(|s| s.shard).unwrap_or(0)), format!("sample {i}: {e}"))
+        })?;
+        writer.write_all(if i == 0 { b"\n" } else { b",\n" }).at(&tmp)?;
+        serde_json::to_writer(&mut writer, &record).map_err(|e| FnavError::io(&tmp, e.into()))?;
+        progress.advance(1);
+    }
+    writer.write_all(b"\n]\n").at(&tmp)?;
+    let file = writer.into_inner().map_err(|e| FnavError::io(&tmp, e.into_error()))?;
+    file.sync_all().at(&tmp)?;
+    std::fs::rename(&tmp, out).at(out)?;
+    Ok(n)
+}

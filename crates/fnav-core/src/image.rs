@@ -1,0 +1,169 @@
+//! Cheap structural checks of encoded frames: the magic bytes, the dimensions in the header,
+//! and the end marker (which catches truncated files) — without decoding pixels, so checking
+//! costs a few small reads per file rather than a decode.
+
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::Path;
+
+use crate::error::{FnavError, InputProblem, Location, Result};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageFormat {
+    Jpeg,
+    Png,
+}
+
+impl ImageFormat {
+    pub fn sniff(bytes: &[u8]) -> Option<Self> {
+        if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+            Some(ImageFormat::Jpeg)
+        } else if bytes.starts_with(PNG_SIGNATURE) {
+            Some(ImageFormat::Png)
+        } else {
+            None
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ImageFormat::Jpeg => "jpeg",
+            ImageFormat::Png => "png",
+        }
+    }
+}
+
+const PNG_SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
+const PNG_IEND: &[u8] = b"\x00\x00\x00\x00IEND\xAE\x42\x60\x82";
+const HEAD_BYTES: usize = 64 * 1024;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameInfo {
+    pub format: ImageFormat,
+    pub width: u32,
+    pub height: u32,
+    pub bytes: u64,
+}
+
+/// Checks a frame file on disk, reading only its head and its last bytes.
+pub fn check_file(path: &Path) -> Result<FrameInfo> {
+    let mut file = File::open(path).map_err(|e| {
+        let problem = if e.kind() == std::io::ErrorKind::NotFound {
+            InputProblem::MissingFrame
+        } else {
+            InputProblem::UnreadableImage
+        };
+        FnavError::input(problem, Location::file(path), format!("cannot open frame: {e}"))
+    })?;
+    let unreadable = |message: String| FnavError::input(InputProblem::UnreadableImage, Location::file(path), message);
+    let size = file.metadata().map_err(|e| unreadable(e.to_string()))?.len();
+    let mut head = vec![0u8; HEAD_BYTES.min(size as usize)];
+    file.read_exact(&mut head).map_err(|e| unreadable(e.to_string()))?;
+    let tail_len = 16.min(size) as usize;
+    let mut tail = vec![0u8; tail_len];
+    file.seek(SeekFrom::End(-(tail_len as i64))).map_err(|e| unreadable(e.to_string()))?;
+    file.read_exact(&mut tail).map_err(|e| unreadable(e.to_string()))?;
+    check_parts(&head, &tail, size).map_err(unreadable)
+}
+
+/// Checks encoded bytes held in memory.
+pub fn check_bytes(bytes: &[u8]) -> std::result::Result<FrameInfo, String> {
+    let tail = &bytes[bytes.len().saturating_sub(16)..];
+    check_parts(&bytes[..bytes.len().min(HEAD_BYTES)], tail, bytes.len() as u64)
+}
+
+fn check_parts(head: &[u8], tail: &[u8], size: u64) -> std::result::Result<FrameInfo, String> {
+    match ImageFormat::sniff(head) {
+        Some(ImageFormat::Jpeg) => {
+            // Encoders may pad after the EOI marker; allow zero padding only.
+            let end = tail.iter().rposition(|b| *b != 0).map_or(0, |i| i + 1);
+            if end < 2 || tail[end - 2..end] != [0xFF, 0xD9] {
+                return Err("truncated JPEG: no end-of-image marker (FFD9)".into());
+            }
+            let (width, height) = jpeg_dimensions(head).ok_or("JPEG without a readable frame header (SOF)")?;
+            Ok(FrameInfo { format: ImageFormat::Jpeg, width, height, bytes: size })
+        }
+        Some(ImageFormat::Png) => {
+            if !tail.ends_with(PNG_IEND) {
+                return Err("truncated PNG: no IEND chunk at the end".into());
+            }
+            if head.len() < 24 || &head[12..16] != b"IHDR" {
+                return Err("PNG without an IHDR header".into());
+            }
+            let width = u32::from_be_bytes(head[16..20].try_into().unwrap());
+            let height = u32::from_be_bytes(head[20..24].try_into().unwrap());
+            Ok(FrameInfo { format: ImageFormat::Png, width, height, bytes: size })
+        }
+        None => Err("not a JPEG or PNG file (unknown magic bytes)".into()),
+    }
+}
+
+/// Walks JPEG segments to the first start-of-frame marker.
+fn jpeg_dimensions(head: &[u8]) -> Option<(u32, u32)> {
+    let mut i = 2;
+    while i + 4 <= head.len() {
+        if head[i] != 0xFF {
+            return None;
+        }
+        let marker = head[i + 1];
+        if marker == 0xFF {
+            i += 1;
+            continue;
+        }
+        let length = u16::from_be_bytes([head[i + 2], head[i + 3]]) as usize;
+        let is_sof = matches!(marker, 0xC0..=0xCF) && !matches!(marker, 0xC4 | 0xC8 | 0xCC);
+        if is_sof {
+            if i + 9 > head.len() {
+                return None;
+            }
+            let height = u16::from_be_bytes([head[i + 5], head[i + 6]]) as u32;
+            let width = u16::from_be_bytes([head[i + 7], head[i + 8]]) as u32;
+            return Some((width, height));
+        }
+        i += 2 + length;
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny_jpeg() -> Vec<u8> {
+        // SOI, an APP0 stub, SOF0 for 640x480, EOI.
+        let mut v = vec![0xFF, 0xD8, 0xFF, 0xE0, 0x00, 0x04, 0x00, 0x00];
+        v.extend([0xFF, 0xC0, 0x00, 0x11, 0x08, 0x01, 0xE0, 0x02, 0x80]);
+        v.extend([0u8; 12]);
+        v.extend([0xFF, 0xD9]);
+        v
+    }
+
+    #[test]
+    fn reads_jpeg_dimensions_and_refuses_truncation() {
+        let jpeg = tiny_jpeg();
+        let info = check_bytes(&jpeg).unwrap();
+        assert_eq!((info.width, info.height, info.format), (640, 480, ImageFormat::Jpeg));
+        assert!(check_bytes(&jpeg[..jpeg.len() - 2]).unwrap_err().contains("truncated JPEG"));
+    }
+
+    #[test]
+    fn refuses_unknown_bytes() {
+        assert!(check_bytes(b"GIF89a....").unwrap_err().contains("not a JPEG or PNG"));
+    }
+
+    #[test]
+    fn png_needs_its_iend_chunk() {
+        let mut png = PNG_SIGNATURE.to_vec();
+        png.extend([0, 0, 0, 13]);
+        png.extend(b"IHDR");
+        png.extend(320u32.to_be_bytes());
+        png.extend(240u32.to_be_bytes());
+        png.extend([8, 2, 0, 0, 0, 0, 0, 0, 0]);
+        let mut complete = png.clone();
+        complete.extend(PNG_IEND);
+        let info = check_bytes(&complete).unwrap();
+        assert_eq!((info.width, info.height), (320, 240));
+        assert!(check_bytes(&png).is_err());
+    }
+}

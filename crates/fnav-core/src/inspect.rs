@@ -1,0 +1,102 @@
+//! `inspect`: what a dataset holds, from its manifest and index.
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::dataset::Dataset;
+use crate::episode::Skipped;
+use crate::error::Result;
+use crate::manifest::{Counts, ShardRecord, SourceRecord};
+
+#[derive(Debug, Serialize)]
+pub struct Inspection {
+    pub path: String,
+    pub dataset_id: String,
+    pub sources: Vec<SourceRecord>,
+    pub counts: Counts,
+    pub total_bytes: u64,
+    pub actions: ActionCounts,
+    /// Steps per episode.
+    pub episode_length: LengthStats,
+    pub max_history: u32,
+    pub shards: Vec<ShardRecord>,
+    pub skipped: Vec<Skipped>,
+}
+
+/// Samples per action, in action-id order.
+#[derive(Debug, Default, Serialize)]
+#[serde(rename_all = "SCREAMING_SNAKE_CASE")]
+pub struct ActionCounts {
+    pub stop: u64,
+    pub move_forward: u64,
+    pub turn_left: u64,
+    pub turn_right: u64,
+}
+
+#[derive(Debug, Default, Serialize)]
+pub struct LengthStats {
+    pub min: u64,
+    pub median: f64,
+    pub mean: f64,
+    pub max: u64,
+}
+
+pub fn inspect(root: &Path) -> Result<Inspection> {
+    let dataset = Dataset::open(root)?;
+    let manifest = dataset.manifest();
+    let mut histogram = [0u64; 4];
+    for i in 0..dataset.num_samples() {
+        histogram[dataset.sample(i)?.action as usize] += 1;
+    }
+    let mut lengths = Vec::with_capacity(dataset.num_episodes() as usize);
+    for e in 0..dataset.num_episodes() {
+        lengths.push(dataset.episode(e)?.num_samples as u64);
+    }
+    Ok(Inspection {
+        path: root.display().to_string(),
+        dataset_id: manifest.dataset_id.clone(),
+        sources: manifest.sources.clone(),
+        counts: manifest.counts.clone(),
+        total_bytes: manifest.shards.iter().map(|s| s.bytes).sum::<u64>()
+            + manifest.index.values().map(|f| f.bytes).sum::<u64>(),
+        actions: ActionCounts {
+            stop: histogram[0],
+            move_forward: histogram[1],
+            turn_left: histogram[2],
+            turn_right: histogram[3],
+        },
+        episode_length: length_stats(&mut lengths),
+        max_history: manifest.options.max_history,
+        shards: manifest.shards.clone(),
+        skipped: manifest.skipped.clone(),
+    })
+}
+
+fn length_stats(lengths: &mut [u64]) -> LengthStats {
+    if lengths.is_empty() {
+        return LengthStats::default();
+    }
+    lengths.sort_unstable();
+    let n = lengths.len();
+    let median = if n % 2 == 1 { lengths[n / 2] as f64 } else { (lengths[n / 2 - 1] + lengths[n / 2]) as f64 / 2.0 };
+    LengthStats {
+        min: lengths[0],
+        median,
+        mean: lengths.iter().sum::<u64>() as f64 / n as f64,
+        max: lengths[n - 1],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn length_statistics() {
+        let stats = length_stats(&mut [5, 1, 3, 7]);
+        assert_eq!((stats.min, stats.max), (1, 7));
+        assert_eq!(stats.median, 4.0);
+        assert_eq!(stats.mean, 4.0);
+    }
+}

@@ -1,0 +1,19 @@
+//! fnav-core: turns VLN trajectories (VLN-CE, StreamVLN, per-step chat files) into MCAP shards
+//! with a memory-mapped sample index. Knows nothing of Python.
+
+pub mod build;
+pub mod dataset;
+pub mod episode;
+pub mod export;
+pub mod error;
+pub mod image;
+pub mod index;
+pub mod inspect;
+pub mod manifest;
+pub mod planner;
+pub mod readers;
+pub mod shard;
+pub mod source;
+pub mod verify;
+
+pub use error::{FnavError, InputProblem, Location, Result};

@@ -1,0 +1,134 @@
+//! `manifest.json`: what a dataset holds and how it was made. Written last and atomically; a
+//! directory without it is not a dataset.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::episode::Skipped;
+use crate::error::{FnavError, IoContext, Result};
+
+pub const MANIFEST_FILE: &str = "manifest.json";
+pub const FORMAT: &str = "fnav-dataset";
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub version: u32,
+    /// A digest of every shard and index file; feature caches record it to refuse a mismatch.
+    pub dataset_id: String,
+    pub options: BuildRecord,
+    pub sources: Vec<SourceRecord>,
+    pub counts: Counts,
+    pub channels: BTreeMap<String, String>,
+    pub shards: Vec<ShardRecord>,
+    pub index: BTreeMap<String, FileRecord>,
+    pub skipped: Vec<Skipped>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BuildRecord {
+    pub max_history: u32,
+    pub shard_bytes: u64,
+    pub on_error: String,
+    pub prompt: String,
+    pub writer: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SourceRecord {
+    pub name: String,
+    pub kind: String,
+    pub path: String,
+    pub prefix: String,
+    pub options: BTreeMap<String, String>,
+    pub episodes: u64,
+    pub skipped: u64,
+    /// Left out by an option (RxR's language filter), not by error.
+    pub filtered: u64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counts {
+    pub episodes: u64,
+    pub trajectories: u64,
+    pub samples: u64,
+    pub frames: u64,
+    pub frame_bytes: u64,
+    pub text_bytes: u64,
+    pub shards: u64,
+    pub skipped: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardRecord {
+    pub file: String,
+    pub bytes: u64,
+    pub crc32: String,
+    pub chunks: u64,
+    pub episodes: u64,
+    pub frames: u64,
+    pub samples: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileRecord {
+    pub records: u64,
+    pub bytes: u64,
+    pub crc32: String,
+}
+
+pub fn crc_hex(crc: u32) -> String {
+    format!("{crc:08x}")
+}
+
+impl Manifest {
+    pub fn read(root: &Path) -> Result<Self> {
+        let path = root.join(MANIFEST_FILE);
+        if !path.exists() {
+            let reason = if root.is_dir() {
+                "no manifest.json (an interrupted build leaves none; rebuild it)".to_string()
+            } else {
+                "no such directory".to_string()
+            };
+            return Err(FnavError::NotADataset { path: root.to_path_buf(), reason });
+        }
+        let bytes = std::fs::read(&path).at(&path)?;
+        let manifest: Manifest = serde_json::from_slice(&bytes)
+            .map_err(|e| FnavError::corrupt(&path, format!("unreadable manifest: {e}")))?;
+        if manifest.format != FORMAT || manifest.version != FORMAT_VERSION {
+            return Err(FnavError::NotADataset {
+                path: root.to_path_buf(),
+                reason: format!("format {} v{}, this fnav reads {FORMAT} v{FORMAT_VERSION}", manifest.format, manifest.version),
+            });
+        }
+        Ok(manifest)
+    }
+
+    /// Writes through a temporary file and a rename, so a reader never sees half a manifest.
+    pub fn write(&self, root: &Path) -> Result<()> {
+        let path = root.join(MANIFEST_FILE);
+        let tmp = root.join(format!(".{MANIFEST_FILE}.tmp"));
+        let mut bytes = serde_json::to_vec_pretty(self).expect("manifest serialises");
+        bytes.push(b'\n');
+        std::fs::write(&tmp, &bytes).at(&tmp)?;
+        std::fs::File::open(&tmp).and_then(|f| f.sync_all()).at(&tmp)?;
+        std::fs::rename(&tmp, &path).at(&path)
+    }
+}
+
+/// FNV-1a over the given parts: a stable digest that needs no extra dependency.
+pub fn digest<'a>(parts: impl IntoIterator<Item = &'a [u8]>) -> String {
+    let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+    for part in parts {
+        for byte in part {
+            hash ^= *byte as u64;
+            hash = hash.wrapping_mul(0x0100_0000_01b3);
+        }
+        hash ^= 0xff;
+        hash = hash.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{hash:016x}")
+}

@@ -1,0 +1,279 @@
+//! Helpers every reader shares: reading (gzipped) JSON with precise error positions, typed
+//! field access that names the field, and paths that must stay inside their root.
+
+use std::io::Read;
+use std::path::{Component, Path, PathBuf};
+
+use serde_json::{Map, Value};
+
+use crate::error::{FnavError, InputProblem, IoContext, Location, Result};
+
+/// Reads a file, gunzipping it when its name ends in `.gz`.
+pub fn read_maybe_gzipped(path: &Path) -> Result<Vec<u8>> {
+    let raw = std::fs::read(path).at(path)?;
+    if path.extension().is_some_and(|e| e == "gz") {
+        let mut out = Vec::with_capacity(raw.len() * 4);
+        flate2::read::MultiGzDecoder::new(raw.as_slice()).read_to_end(&mut out).map_err(|e| {
+            FnavError::input(
+                InputProblem::Gzip,
+                Location::file(path),
+                format!("truncated or corrupt gzip stream ({e}); re-download or re-compress the file"),
+            )
+        })?;
+        Ok(out)
+    } else {
+        Ok(raw)
+    }
+}
+
+fn json_error(path: &Path, line_offset: usize, err: &serde_json::Error) -> FnavError {
+    let line = err.line() + line_offset;
+    FnavError::input(
+        InputProblem::Json,
+        Location::file(path).record(format!("line {line}")),
+        format!("malformed JSON at line {line}, column {}: {err}", err.column()),
+    )
+}
+
+/// Parses a whole JSON document (gzipped or not).
+pub fn read_json(path: &Path) -> Result<Value> {
+    let bytes = read_maybe_gzipped(path)?;
+    serde_json::from_slice(&bytes).map_err(|e| json_error(path, 0, &e))
+}
+
+/// Parses JSON Lines: one value per non-empty line, with its 1-based line number.
+pub fn read_json_lines(path: &Path) -> Result<Vec<(usize, Value)>> {
+    let bytes = read_maybe_gzipped(path)?;
+    let mut out = Vec::new();
+    for (i, line) in bytes.split(|b| *b == b'\n').enumerate() {
+        if line.iter().all(u8::is_ascii_whitespace) {
+            continue;
+        }
+        let value = serde_json::from_slice(line).map_err(|e| json_error(path, i, &e))?;
+        out.push((i + 1, value));
+    }
+    Ok(out)
+}
+
+/// Typed access to the fields of one JSON record, naming the file, record and field on error.
+pub struct Record<'a> {
+    pub object: &'a Map<String, Value>,
+    pub location: Location,
+}
+
+impl<'a> Record<'a> {
+    pub fn new(value: &'a Value, location: Location) -> Result<Self> {
+        match value.as_object() {
+            Some(object) => Ok(Record { object, location }),
+            None => Err(FnavError::input(
+                InputProblem::WrongType,
+                location,
+                format!("expected a JSON object, found {}", type_name(value)),
+            )),
+        }
+    }
+
+    pub fn at(&self, field: &str) -> Location {
+        self.location.clone().field(field)
+    }
+
+    pub fn error(&self, problem: InputProblem, field: &str, message: impl Into<String>) -> FnavError {
+        FnavError::input(problem, self.at(field), message)
+    }
+
+    pub fn get(&self, field: &str) -> Option<&'a Value> {
+        self.object.get(field).filter(|v| !v.is_null())
+    }
+
+    pub fn require(&self, field: &str) -> Result<&'a Value> {
+        self.get(field)
+            .ok_or_else(|| self.error(InputProblem::MissingField, field, "required field is missing"))
+    }
+
+    fn wrong_type(&self, field: &str, expected: &str, found: &Value) -> FnavError {
+        self.error(
+            InputProblem::WrongType,
+            field,
+            format!("expected {expected}, found {}", type_name(found)),
+        )
+    }
+
+    pub fn str(&self, field: &str) -> Result<&'a str> {
+        let value = self.require(field)?;
+        value.as_str().ok_or_else(|| self.wrong_type(field, "a string", value))
+    }
+
+    pub fn array(&self, field: &str) -> Result<&'a Vec<Value>> {
+        let value = self.require(field)?;
+        value.as_array().ok_or_else(|| self.wrong_type(field, "an array", value))
+    }
+
+    pub fn object(&self, field: &str) -> Result<Record<'a>> {
+        let value = self.require(field)?;
+        Record::new(value, self.at(field))
+    }
+
+    /// An id that may be written as a number (R2R) or a string (RxR).
+    pub fn id(&self, field: &str) -> Result<String> {
+        let value = self.require(field)?;
+        match value {
+            Value::String(s) if !s.is_empty() => Ok(s.clone()),
+            Value::Number(n) => Ok(n.to_string()),
+            other => Err(self.wrong_type(field, "a non-empty string or an integer", other)),
+        }
+    }
+
+    /// A list of action ids, each checked to be one of the four actions.
+    pub fn actions(&self, field: &str) -> Result<Vec<i64>> {
+        let items = self.array(field)?;
+        items
+            .iter()
+            .enumerate()
+            .map(|(i, v)| {
+                v.as_i64().ok_or_else(|| {
+                    self.error(
+                        InputProblem::WrongType,
+                        &format!("{field}[{i}]"),
+                        format!("expected an integer action, found {}", type_name(v)),
+                    )
+                })
+            })
+            .collect()
+    }
+}
+
+pub fn type_name(value: &Value) -> &'static str {
+    match value {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "an array",
+        Value::Object(_) => "an object",
+    }
+}
+
+/// Checks that an action id is one of STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT.
+pub fn check_action(value: i64, location: impl FnOnce() -> Location) -> Result<u8> {
+    if (0..4).contains(&value) {
+        Ok(value as u8)
+    } else {
+        Err(FnavError::input(
+            InputProblem::BadAction,
+            location(),
+            format!("action {value} is not one of 0 STOP, 1 MOVE_FORWARD, 2 TURN_LEFT, 3 TURN_RIGHT"),
+        ))
+    }
+}
+
+/// Joins `relative` onto `root`, refusing absolute paths and `..` that climb out of `root`.
+pub fn resolve_under(root: &Path, relative: &str, location: impl FnOnce() -> Location) -> Result<PathBuf> {
+    let rel = Path::new(relative);
+    let mut depth = 0usize;
+    let mut escapes = rel.is_absolute();
+    for component in rel.components() {
+        match component {
+            Component::Normal(_) => depth += 1,
+            Component::ParentDir => {
+                if depth == 0 {
+                    escapes = true;
+                    break;
+                }
+                depth -= 1;
+            }
+            Component::CurDir => {}
+            Component::RootDir | Component::Prefix(_) => escapes = true,
+        }
+    }
+    if escapes {
+        return Err(FnavError::input(
+            InputProblem::PathEscapesRoot,
+            location(),
+            format!("path `{relative}` escapes its source root {}", root.display()),
+        ));
+    }
+    Ok(root.join(rel))
+}
+
+/// The frame number in a file name: `step_0012_MOVE_FORWARD.png` → 12, `005.jpg` → 5.
+pub fn frame_number(file_name: &str) -> Option<u64> {
+    let stem = file_name.rsplit_once('.').map_or(file_name, |(s, _)| s);
+    let digits = match stem.strip_prefix("step_") {
+        Some(rest) => rest.split('_').next().unwrap_or(""),
+        None => stem,
+    };
+    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
+/// The action a steps-layout file name carries: `step_0012_MOVE_FORWARD.png` → Some(1).
+pub fn action_in_step_name(file_name: &str) -> Option<u8> {
+    let stem = file_name.rsplit_once('.').map_or(file_name, |(s, _)| s);
+    let rest = stem.strip_prefix("step_")?;
+    let (_, action) = rest.split_once('_')?;
+    crate::episode::action_from_name(action)
+}
+
+/// Lists a directory's image files (jpg, jpeg, png), sorted by frame number then name.
+pub fn list_frames(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(dir).at(dir)? {
+        let entry = entry.at(dir)?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let lower = name.to_ascii_lowercase();
+        if lower.ends_with(".jpg") || lower.ends_with(".jpeg") || lower.ends_with(".png") {
+            files.push((name, entry.path()));
+        }
+    }
+    files.sort_by(|a, b| (frame_number(&a.0), &a.0).cmp(&(frame_number(&b.0), &b.0)));
+    Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_numbers_from_both_naming_schemes() {
+        assert_eq!(frame_number("step_0012_MOVE_FORWARD.png"), Some(12));
+        assert_eq!(frame_number("005.jpg"), Some(5));
+        assert_eq!(frame_number("cover.jpg"), None);
+        assert_eq!(action_in_step_name("step_0003_TURN_LEFT.jpg"), Some(2));
+        assert_eq!(action_in_step_name("003.jpg"), None);
+    }
+
+    #[test]
+    fn paths_that_climb_out_are_refused() {
+        let root = Path::new("/data/src");
+        let loc = || Location::file("x.json");
+        assert_eq!(resolve_under(root, "a/../b.jpg", loc).unwrap(), root.join("a/../b.jpg"));
+        for bad in ["../etc/passwd", "a/../../b", "/etc/passwd"] {
+            let err = resolve_under(root, bad, loc).unwrap_err();
+            assert_eq!(err.problem(), Some(InputProblem::PathEscapesRoot), "{bad}");
+        }
+    }
+
+    #[test]
+    fn truncated_gzip_names_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("val_seen.json.gz");
+        let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+        std::io::Write::write_all(&mut enc, br#"{"episodes": [1, 2, 3, 4, 5, 6, 7, 8]}"#).unwrap();
+        let bytes = enc.finish().unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+        let err = read_json(&path).unwrap_err();
+        assert_eq!(err.problem(), Some(InputProblem::Gzip));
+        assert!(err.to_string().contains("val_seen.json.gz"), "{err}");
+    }
+
+    #[test]
+    fn malformed_json_reports_line_and_column() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("train.json");
+        std::fs::write(&path, "[\n {\"id\": 1},\n {\"id\": }\n]").unwrap();
+        let err = read_json(&path).unwrap_err().to_string();
+        assert!(err.contains("line 3, column"), "{err}");
+    }
+}

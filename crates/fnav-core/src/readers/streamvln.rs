@@ -1,0 +1,122 @@
+//! StreamVLN trajectory data: `{dataset}/annotations.json`, a list of
+//! `{id, video: "images/<name>", instructions: [..], actions: [-1, a1..aT]}`, with frames in
+//! `{dataset}/{video}/rgb/NNN.jpg`. `actions[k]` is the action taken after frame k−1, so
+//! `len(actions)` equals the number of frames and the STOP after the last frame is implied.
+//! Each instruction is its own episode; the frames are stored once.
+
+use std::path::{Path, PathBuf};
+
+use serde_json::Value;
+
+use super::common::{self, Record};
+use super::{check_episode, Collector};
+use crate::episode::{Episode, FrameFile, SourceEpisodes, Trajectory, STOP};
+use crate::error::{FnavError, InputProblem, Location, Result};
+use crate::source::{OnError, SourceSpec};
+
+pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
+    let (root, annotations_path) = locate(&spec.path);
+    let doc = common::read_json(&annotations_path)?;
+    let entries = doc.as_array().ok_or_else(|| {
+        FnavError::input(
+            InputProblem::WrongType,
+            Location::file(&annotations_path),
+            format!("expected a JSON list of annotations, found {}", common::type_name(&doc)),
+        )
+    })?;
+    let mut collector = Collector::new(spec, on_error);
+    for (i, value) in entries.iter().enumerate() {
+        let label = format!("annotations[{i}]");
+        let location = Location::file(&annotations_path).record(&label);
+        let made = Record::new(value, location).and_then(|r| entry(&r, &root, &mut collector));
+        collector.add(&label, made)?;
+    }
+    Ok(collector.out)
+}
+
+/// Accepts the dataset folder or the annotations file itself.
+fn locate(path: &Path) -> (PathBuf, PathBuf) {
+    if path.is_dir() {
+        (path.to_path_buf(), path.join("annotations.json"))
+    } else {
+        (path.parent().unwrap_or(Path::new(".")).to_path_buf(), path.to_path_buf())
+    }
+}
+
+fn entry(
+    record: &Record,
+    root: &Path,
+    collector: &mut Collector,
+) -> Result<(Trajectory, Vec<Episode>)> {
+    let id = record.id("id")?;
+    let record = Record { object: record.object, location: record.location.clone().record(format!("id {id}")) };
+    let video = record.str("video")?;
+    let video_dir = common::resolve_under(root, video, || record.at("video"))?;
+    let rgb = video_dir.join("rgb");
+    if !rgb.is_dir() {
+        return Err(FnavError::input(
+            InputProblem::MissingFrame,
+            record.at("video"),
+            format!("no frames: {} is not a directory", rgb.display()),
+        ));
+    }
+    let files = common::list_frames(&rgb)?;
+    let frames: Vec<FrameFile> = files
+        .iter()
+        .map(|(name, path)| FrameFile { path: path.clone(), name: format!("{video}/rgb/{name}") })
+        .collect();
+
+    let raw = record.actions("actions")?;
+    if raw.len() != frames.len() {
+        return Err(record.error(
+            InputProblem::FrameCountMismatch,
+            "actions",
+            format!("{} actions but {} frames in {} (expected equal)", raw.len(), frames.len(), rgb.display()),
+        ));
+    }
+    let mut actions = Vec::with_capacity(raw.len());
+    for (k, a) in raw.iter().enumerate().skip(1) {
+        let action = common::check_action(*a, || record.at(&format!("actions[{k}]")))?;
+        if action == STOP {
+            return Err(record.error(
+                InputProblem::BadAction,
+                &format!("actions[{k}]"),
+                "STOP inside the actions list (StreamVLN implies the STOP after the last frame)",
+            ));
+        }
+        actions.push(action);
+    }
+    actions.push(STOP);
+
+    let instructions = record.array("instructions")?;
+    let mut episodes = Vec::new();
+    for (k, text) in instructions.iter().enumerate() {
+        let field = format!("instructions[{k}]");
+        let episode_id = format!("{id}_{k}");
+        let made = match text.as_str() {
+            Some(text) => check_episode(text, &actions, frames.len(), &record.location.clone().record(format!("id {id}, {field}")), "actions")
+                .map(|_| text.to_string()),
+            None => Err(record.error(InputProblem::WrongType, &field, "expected a string instruction")),
+        };
+        match made {
+            Ok(text) => episodes.push(Episode {
+                id: episode_id,
+                trajectory: 0,
+                instruction: text,
+                actions: actions.clone(),
+                scene_id: None,
+                trajectory_id: Some(id.clone()),
+                extra: serde_json::Map::from_iter([
+                    ("video".to_string(), Value::String(video.to_string())),
+                    ("instruction_index".to_string(), Value::from(k)),
+                ]),
+                chat: None,
+            }),
+            Err(e) => collector.skip(Some(&episode_id), e)?,
+        }
+    }
+    if instructions.is_empty() {
+        return Err(record.error(InputProblem::EmptyInstruction, "instructions", "no instructions"));
+    }
+    Ok((Trajectory { frames }, episodes))
+}

@@ -1,0 +1,246 @@
+//! The MCAP shard writer. A shard holds whole trajectories: each trajectory's frames (the
+//! original encoded bytes), then for each episode over it one episode record and its per-step
+//! chat samples. Chunks are uncompressed, so a frame's bytes sit verbatim at a known file offset
+//! and one frame is read without touching anything else; every chunk carries its CRC.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufWriter, Read};
+use std::path::{Path, PathBuf};
+
+use mcap::records::MessageHeader;
+use serde::Serialize;
+
+use crate::error::{FnavError, IoContext, Result};
+
+pub const EPISODE_TOPIC: &str = "/fnav/episodes";
+pub const SAMPLE_TOPIC: &str = "/fnav/samples";
+pub const FRAME_TOPIC: &str = "/fnav/frames";
+pub const FRAME_ENCODING: &str = "fnav.encoded-image";
+pub const PROFILE: &str = "fnav";
+pub const LIBRARY: &str = concat!("fnav-core ", env!("CARGO_PKG_VERSION"));
+/// Target uncompressed chunk size. Chunks are not compressed, so this only sets the CRC
+/// granularity that `verify` and MCAP readers check.
+pub const CHUNK_BYTES: u64 = 4 << 20;
+
+const EPISODE_SCHEMA: &str = r#"{"type":"object","title":"fnav.Episode","properties":{"episode_id":{"type":"string"},"index":{"type":"integer"},"source":{"type":"string"},"instruction":{"type":"string"},"actions":{"type":"array","items":{"type":"integer"}},"frame_ids":{"type":"array","items":{"type":"integer"},"description":"[first, count] of the dataset frame ids (the sequence numbers on /fnav/frames)"},"frames":{"type":"array","items":{"type":"string"}},"first_sample":{"type":"integer"},"num_samples":{"type":"integer"},"scene_id":{"type":["string","null"]},"trajectory_id":{"type":["string","null"]},"extra":{"type":"object"}}}"#;
+const SAMPLE_SCHEMA: &str = r#"{"type":"object","title":"fnav.ChatSample","properties":{"id":{"type":"string"},"images":{"type":"array","items":{"type":"string"}},"conversations":{"type":"array","items":{"type":"object","properties":{"from":{"type":"string"},"value":{"type":"string"}}}},"episode_id":{"type":"string"},"episode":{"type":"integer"},"step":{"type":"integer"},"action":{"type":"integer"},"prev_action":{"type":"integer"},"frame_ids":{"type":"array","items":{"type":"integer"}},"next_frame_id":{"type":["integer","null"]}}}"#;
+
+#[derive(Debug, Serialize)]
+pub struct Turn<'a> {
+    pub from: &'a str,
+    pub value: &'a str,
+}
+
+/// A per-step chat sample, with the released field names first.
+#[derive(Debug, Serialize)]
+pub struct SampleMessage<'a> {
+    pub id: &'a str,
+    pub images: Vec<&'a str>,
+    pub conversations: [Turn<'a>; 2],
+    pub episode_id: &'a str,
+    pub episode: u32,
+    pub step: u32,
+    pub action: u8,
+    pub prev_action: i8,
+    pub frame_ids: Vec<u32>,
+    pub next_frame_id: Option<u32>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct EpisodeMessage<'a> {
+    pub episode_id: &'a str,
+    pub index: u32,
+    pub source: &'a str,
+    pub instruction: &'a str,
+    pub actions: &'a [u8],
+    pub frame_ids: [u32; 2],
+    pub frames: Vec<&'a str>,
+    pub first_sample: u32,
+    pub num_samples: u32,
+    pub scene_id: Option<&'a str>,
+    pub trajectory_id: Option<&'a str>,
+    pub extra: &'a serde_json::Map<String, serde_json::Value>,
+}
+
+/// Where a message's payload sits in a shard file.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Span {
+    pub offset: u64,
+    pub len: u32,
+}
+
+/// One message to write, in order. Frames name their file; text is already serialised.
+pub enum ShardItem<'a> {
+    Frame { id: u32, path: &'a Path },
+    Episode { index: u32, json: Vec<u8> },
+    Sample { id: u32, json: Vec<u8> },
+}
+
+/// What a written shard holds, with every message's span, in write order per channel.
+#[derive(Debug, Default)]
+pub struct WrittenShard {
+    pub file: String,
+    pub bytes: u64,
+    pub crc32: u32,
+    pub frames: Vec<Span>,
+    pub episodes: Vec<Span>,
+    pub samples: Vec<Span>,
+    pub frame_bytes: u64,
+    pub text_bytes: u64,
+    pub chunks: u64,
+}
+
+struct Channels {
+    episodes: u16,
+    samples: u16,
+    frames: u16,
+}
+
+fn mcap_error(path: &Path, e: mcap::McapError) -> FnavError {
+    FnavError::corrupt(path, format!("MCAP write failed: {e}"))
+}
+
+/// Writes `items` to `dir/file` through a temporary file and a rename.
+pub fn write_shard<'a>(dir: &Path, file: &str, items: impl IntoIterator<Item = ShardItem<'a>>) -> Result<WrittenShard> {
+    let final_path = dir.join(file);
+    let tmp_path = dir.join(format!(".{file}.tmp"));
+    let handle = File::create(&tmp_path).at(&tmp_path)?;
+    let mut writer = mcap::WriteOptions::new()
+        .compression(None)
+        .chunk_size(Some(CHUNK_BYTES))
+        .profile(PROFILE)
+        .library(LIBRARY)
+        .create(BufWriter::with_capacity(1 << 20, handle))
+        .map_err(|e| mcap_error(&tmp_path, e))?;
+    let channels = add_channels(&mut writer).map_err(|e| mcap_error(&tmp_path, e))?;
+
+    // log_time counts messages in write order, so log-time order is file order.
+    let mut log_time = 0u64;
+    let mut kinds: Vec<u8> = Vec::new();
+    let mut frame_buf = Vec::new();
+    let mut shard = WrittenShard { file: file.to_string(), ..Default::default() };
+    for item in items {
+        let (channel_id, sequence, data): (u16, u32, &[u8]) = match &item {
+            ShardItem::Frame { id, path } => {
+                frame_buf.clear();
+                File::open(path).and_then(|mut f| f.read_to_end(&mut frame_buf)).at(path)?;
+                shard.frame_bytes += frame_buf.len() as u64;
+                (channels.frames, *id, &frame_buf)
+            }
+            ShardItem::Episode { index, json } => {
+                shard.text_bytes += json.len() as u64;
+                (channels.episodes, *index, json)
+            }
+            ShardItem::Sample { id, json } => {
+                shard.text_bytes += json.len() as u64;
+                (channels.samples, *id, json)
+            }
+        };
+        let header = MessageHeader { channel_id, sequence, log_time, publish_time: log_time };
+        writer.write_to_known_channel(&header, data).map_err(|e| mcap_error(&tmp_path, e))?;
+        kinds.push(channel_id as u8);
+        log_time += 1;
+    }
+    let summary = writer.finish().map_err(|e| mcap_error(&tmp_path, e))?;
+    let mut inner = writer.into_inner();
+    std::io::Write::flush(&mut inner).at(&tmp_path)?;
+    let handle = inner.into_inner().map_err(|e| FnavError::io(&tmp_path, e.into_error()))?;
+    handle.sync_all().at(&tmp_path)?;
+    drop(handle);
+
+    let spans = message_spans(&tmp_path, &summary)?;
+    for (time, channel) in kinds.iter().enumerate() {
+        let span = spans[time];
+        match *channel as u16 {
+            c if c == channels.frames => shard.frames.push(span),
+            c if c == channels.episodes => shard.episodes.push(span),
+            _ => shard.samples.push(span),
+        }
+    }
+    shard.chunks = summary.chunk_indexes.len() as u64;
+    let (bytes, crc32) = file_crc32(&tmp_path)?;
+    shard.bytes = bytes;
+    shard.crc32 = crc32;
+    std::fs::rename(&tmp_path, &final_path).at(&final_path)?;
+    Ok(shard)
+}
+
+fn add_channels<W: std::io::Write + std::io::Seek>(writer: &mut mcap::Writer<W>) -> mcap::McapResult<Channels> {
+    let episode_schema = writer.add_schema("fnav.Episode", "jsonschema", EPISODE_SCHEMA.as_bytes())?;
+    let sample_schema = writer.add_schema("fnav.ChatSample", "jsonschema", SAMPLE_SCHEMA.as_bytes())?;
+    let episodes = writer.add_channel(episode_schema, EPISODE_TOPIC, "json", &BTreeMap::new())?;
+    let samples = writer.add_channel(sample_schema, SAMPLE_TOPIC, "json", &BTreeMap::new())?;
+    let frame_meta = BTreeMap::from([(
+        "content".to_string(),
+        "the frame file's original bytes (JPEG or PNG); sequence = dataset frame id".to_string(),
+    )]);
+    let frames = writer.add_channel(0, FRAME_TOPIC, FRAME_ENCODING, &frame_meta)?;
+    Ok(Channels { episodes, samples, frames })
+}
+
+/// Byte spans of every message payload, indexed by log time (= write order). Read back from
+/// the file's own chunk and message indexes; valid because chunks are uncompressed.
+fn message_spans(path: &Path, summary: &mcap::Summary) -> Result<Vec<Span>> {
+    let file = File::open(path).at(path)?;
+    // SAFETY: the file was just written by us and is not modified while mapped.
+    let map = unsafe { memmap2::Mmap::map(&file) }.at(path)?;
+    let mut by_time: HashMap<u64, Span> = HashMap::new();
+    for chunk in &summary.chunk_indexes {
+        if !chunk.compression.is_empty() {
+            return Err(FnavError::corrupt(path, "unexpected compressed chunk"));
+        }
+        let records_start = chunk.chunk_start_offset + CHUNK_HEADER_BYTES;
+        let indexes = summary.read_message_indexes(&map, chunk).map_err(|e| mcap_error(path, e))?;
+        for entries in indexes.values() {
+            for entry in entries {
+                let record = (records_start + entry.offset) as usize;
+                let record_len = u64::from_le_bytes(map[record + 1..record + 9].try_into().unwrap());
+                by_time.insert(
+                    entry.log_time,
+                    Span {
+                        offset: record as u64 + RECORD_PREFIX + MESSAGE_HEADER_BYTES,
+                        len: (record_len - MESSAGE_HEADER_BYTES) as u32,
+                    },
+                );
+            }
+        }
+    }
+    let mut spans = vec![Span::default(); by_time.len()];
+    for (time, span) in by_time {
+        spans[time as usize] = span;
+    }
+    Ok(spans)
+}
+
+/// Opcode + record length.
+const RECORD_PREFIX: u64 = 1 + 8;
+/// Channel id, sequence, log time, publish time.
+const MESSAGE_HEADER_BYTES: u64 = 2 + 4 + 8 + 8;
+/// Record prefix, start/end time, uncompressed size, CRC, empty compression string, records length.
+const CHUNK_HEADER_BYTES: u64 = RECORD_PREFIX + 8 + 8 + 8 + 4 + 4 + 8;
+
+/// The size and CRC-32 (IEEE) of a whole file.
+pub fn file_crc32(path: &Path) -> Result<(u64, u32)> {
+    let mut file = File::open(path).at(path)?;
+    let mut hasher = crc32fast::Hasher::new();
+    let mut buf = vec![0u8; 1 << 20];
+    let mut total = 0u64;
+    loop {
+        let n = file.read(&mut buf).at(path)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+        total += n as u64;
+    }
+    Ok((total, hasher.finalize()))
+}
+
+pub fn shard_file_name(index: usize) -> String {
+    format!("shard-{index:05}.mcap")
+}
+
+pub fn shards_dir(root: &Path) -> PathBuf {
+    root.join("shards")
+}

@@ -1,0 +1,184 @@
+//! `verify`: every file checksum in the manifest, every chunk CRC, the message counts per
+//! channel, and every index entry resolving to a well-formed message or frame.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use crate::build::Progress;
+use crate::dataset::Dataset;
+use crate::error::{IoContext, Result};
+use crate::image;
+use crate::index::NO_FRAME;
+use crate::manifest::{self, Manifest};
+use crate::shard;
+
+/// What verify found: every problem, in the order found.
+#[derive(Debug, Default, serde::Serialize)]
+pub struct Report {
+    pub problems: Vec<String>,
+    pub shards: u64,
+    pub chunks: u64,
+    pub messages: u64,
+    pub samples: u64,
+    pub frames: u64,
+}
+
+pub fn verify(root: &Path, progress: &dyn Progress) -> Result<Report> {
+    let manifest = Manifest::read(root)?;
+    let mut report = Report::default();
+    let index_dir = root.join("index");
+    for (name, record) in &manifest.index {
+        check_file(&index_dir.join(name), record.bytes, &record.crc32, &mut report.problems)?;
+    }
+    progress.stage("checking shards", manifest.shards.len() as u64);
+    for record in &manifest.shards {
+        let path = shard::shards_dir(root).join(&record.file);
+        if check_file(&path, record.bytes, &record.crc32, &mut report.problems)? {
+            check_mcap(&path, record, &mut report)?;
+        }
+        report.shards += 1;
+        progress.advance(1);
+    }
+    if !report.problems.is_empty() {
+        return Ok(report); // index checks would only repeat what is already broken
+    }
+    let dataset = Dataset::open(root)?;
+    check_index(&dataset, &mut report, progress);
+    Ok(report)
+}
+
+/// Returns whether the file exists with the recorded size and CRC.
+fn check_file(path: &Path, bytes: u64, crc: &str, problems: &mut Vec<String>) -> Result<bool> {
+    if !path.exists() {
+        problems.push(format!("{}: missing", path.display()));
+        return Ok(false);
+    }
+    let (have_bytes, have_crc) = shard::file_crc32(path)?;
+    if have_bytes != bytes {
+        problems.push(format!("{}: {have_bytes} bytes, the manifest says {bytes}", path.display()));
+        return Ok(false);
+    }
+    if manifest::crc_hex(have_crc) != crc {
+        problems.push(format!("{}: CRC-32 {:08x}, the manifest says {crc}", path.display(), have_crc));
+        return Ok(false);
+    }
+    Ok(true)
+}
+
+fn check_mcap(path: &Path, record: &manifest::ShardRecord, report: &mut Report) -> Result<()> {
+    let file = std::fs::File::open(path).at(path)?;
+    // SAFETY: read-only map of a dataset file that is not being written.
+    let map = unsafe { memmap2::Mmap::map(&file) }.at(path)?;
+    let summary = match mcap::Summary::read(&map) {
+        Ok(Some(summary)) => summary,
+        Ok(None) => {
+            report.problems.push(format!("{}: no MCAP summary section", path.display()));
+            return Ok(());
+        }
+        Err(e) => {
+            report.problems.push(format!("{}: unreadable MCAP summary: {e}", path.display()));
+            return Ok(());
+        }
+    };
+    report.chunks += summary.chunk_indexes.len() as u64;
+    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    let options = mcap::read::Options::ValidateChunkCrcs.into();
+    let stream = match mcap::MessageStream::new_with_options(&map, options) {
+        Ok(s) => s,
+        Err(e) => {
+            report.problems.push(format!("{}: {e}", path.display()));
+            return Ok(());
+        }
+    };
+    for message in stream {
+        match message {
+            Ok(m) => *counts.entry(m.channel.topic.clone()).or_default() += 1,
+            Err(e) => {
+                report.problems.push(format!("{}: {e}", path.display()));
+                return Ok(());
+            }
+        }
+    }
+    report.messages += counts.values().sum::<u64>();
+    for (topic, want) in [
+        (shard::FRAME_TOPIC, record.frames),
+        (shard::EPISODE_TOPIC, record.episodes),
+        (shard::SAMPLE_TOPIC, record.samples),
+    ] {
+        let have = counts.get(topic).copied().unwrap_or(0);
+        if have != want {
+            report.problems.push(format!("{}: {have} messages on {topic}, the manifest says {want}", path.display()));
+        }
+    }
+    Ok(())
+}
+
+fn check_index(dataset: &Dataset, report: &mut Report, progress: &dyn Progress) {
+    let n_frames = dataset.num_frames();
+    progress.stage("checking index", n_frames + dataset.num_samples());
+    for id in 0..n_frames {
+        match dataset.frame(id) {
+            Ok(bytes) => {
+                if let Err(e) = image::check_bytes(bytes) {
+                    report.problems.push(format!("frame {id} in {}: {e}", shard_of(dataset, id)));
+                }
+            }
+            Err(e) => report.problems.push(e.to_string()),
+        }
+        report.frames += 1;
+        progress.advance(1);
+    }
+    for e in 0..dataset.num_episodes() {
+        if let Err(problem) = check_episode(dataset, e) {
+            report.problems.push(problem);
+        }
+    }
+    for i in 0..dataset.num_samples() {
+        if let Err(problem) = check_sample(dataset, i, n_frames) {
+            report.problems.push(problem);
+        }
+        report.samples += 1;
+        progress.advance(1);
+    }
+}
+
+fn shard_of(dataset: &Dataset, id: u64) -> String {
+    dataset.frame_entry(id).map(|e| dataset.shard_path(e.shard).display().to_string()).unwrap_or_default()
+}
+
+fn check_episode(dataset: &Dataset, e: u64) -> std::result::Result<(), String> {
+    let entry = dataset.episode(e).map_err(|err| err.to_string())?;
+    let json = dataset.episode_json(e).map_err(|err| err.to_string())?;
+    let value: serde_json::Value =
+        serde_json::from_slice(json).map_err(|err| format!("episode {e}: its record is not JSON: {err}"))?;
+    if value.get("index").and_then(|v| v.as_u64()) != Some(e) {
+        return Err(format!("episode {e}: the index points at the record of another episode"));
+    }
+    if entry.first_frame as u64 + entry.num_frames as u64 > dataset.num_frames() {
+        return Err(format!("episode {e}: frames past the end of the frame index"));
+    }
+    Ok(())
+}
+
+fn check_sample(dataset: &Dataset, i: u64, n_frames: u64) -> std::result::Result<(), String> {
+    let entry = dataset.sample(i).map_err(|e| e.to_string())?;
+    let json = dataset.sample_json(i).map_err(|e| e.to_string())?;
+    let value: serde_json::Value =
+        serde_json::from_slice(json).map_err(|e| format!("sample {i}: its record is not JSON: {e}"))?;
+    if value.get("step").and_then(|v| v.as_u64()) != Some(entry.step as u64)
+        || value.get("episode").and_then(|v| v.as_u64()) != Some(entry.episode as u64)
+    {
+        return Err(format!("sample {i}: the index points at the record of another sample"));
+    }
+    let history = dataset.history(&entry).map_err(|e| e.to_string())?;
+    if let Some(bad) = history.iter().find(|&&f| f as u64 >= n_frames) {
+        return Err(format!("sample {i}: history frame {bad} is past the last frame"));
+    }
+    if entry.next_frame != NO_FRAME && entry.next_frame as u64 >= n_frames {
+        return Err(format!("sample {i}: next frame {} is past the last frame", entry.next_frame));
+    }
+    if entry.episode as u64 >= dataset.num_episodes() {
+        return Err(format!("sample {i}: episode {} does not exist", entry.episode));
+    }
+    Ok(())
+}

@@ -1,0 +1,3 @@
+from fnav_data.cli import main
+
+raise SystemExit(main())

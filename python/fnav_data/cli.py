@@ -1,0 +1,287 @@
+"""The `fnav-data` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import textwrap
+
+from fnav_data import _core
+from fnav_data.ops import DEFAULT_SHARD_BYTES
+
+EPILOG_BUILD = """\
+sources (repeat --source; KIND:PATH[,key=value...]):
+  vlnce:EPISODES.json.gz,frames=DIR[,gt=auto|none|GT.json.gz][,layout=auto|steps|streamvln]
+        [,languages=en-US+en-IN]
+      R2R-CE / RxR-CE episodes with rendered frames in DIR/{episode_id}/step_NNNN_ACTION.png
+      (or DIR/{episode_id}/rgb/NNN.jpg). gt=auto takes {name}_gt.json.gz beside the episodes.
+      RxR episodes are filtered by instruction language (default en-US+en-IN).
+  streamvln:DATASET_DIR      StreamVLN data: DATASET_DIR/annotations.json + images/<video>/rgb/NNN.jpg
+                             (R2R, RxR, EnvDrop, ScaleVLN, DAgger); one episode per instruction.
+  chat:TRAIN.json|TRAIN.jsonl[,images=DIR]
+                             per-step JanusVLN/FutureNav chat records, regrouped into episodes;
+                             image paths are relative to DIR (default: the file's folder).
+  every kind also takes name=LABEL (reports, manifest) and prefix=STR (prepended to episode ids).
+
+examples:
+  fnav-data build-shards --source vlnce:R2R_VLNCE_v1-3_preprocessed/train/train.json.gz,frames=renders/train \\
+      --out data/r2r-train --workers 16
+  fnav-data build-shards --source streamvln:trajectory_data/ScaleVLN,prefix=scalevln/ \\
+      --source streamvln:trajectory_data/R2R,prefix=r2r/ --out data/mix --on-error skip
+"""
+
+
+class _TqdmProgress:
+    """The core's progress protocol on tqdm bars: one bar per stage, with rate and ETA."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+
+    def stage(self, name: str, total: int) -> None:
+        self.close()
+        if self.enabled:
+            from tqdm import tqdm
+
+            unit = "frame" if "frame" in name else "item"
+            self.bar = tqdm(total=total, desc=name, unit=unit, unit_scale=total >= 10_000,
+                            dynamic_ncols=True, file=sys.stderr)
+
+    def advance(self, n: int) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _parse_bytes(text: str) -> int:
+    units = {"k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
+    t = text.strip().lower().removesuffix("ib").removesuffix("b")
+    try:
+        if t and t[-1] in units:
+            return int(float(t[:-1]) * units[t[-1]])
+        return int(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a size like 512M or 2G, not {text!r}") from None
+
+
+def _human(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if abs(n) < 1000 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1000
+    return str(n)
+
+
+def _cmd_build(args) -> int:
+    from fnav_data.ops import build_shards
+
+    progress = _TqdmProgress(not args.quiet)
+    try:
+        manifest = build_shards(
+            args.source,
+            args.out,
+            workers=args.workers,
+            shard_bytes=args.shard_size,
+            max_history=args.max_history,
+            on_error=args.on_error,
+            overwrite=args.overwrite,
+            progress=progress,
+        )
+    finally:
+        progress.close()
+    c = manifest["counts"]
+    print(
+        f"built {args.out}: {c['episodes']} episodes, {c['samples']} samples, {c['frames']} frames "
+        f"in {c['shards']} shard(s), {_human(c['frame_bytes'] + c['text_bytes'])}"
+    )
+    if manifest["skipped"]:
+        print(f"skipped {len(manifest['skipped'])} episode(s) (listed in manifest.json and by `fnav-data inspect`):")
+        for s in manifest["skipped"][:10]:
+            print(f"  {s['source']}/{s['episode']}: {s['reason']}")
+        if len(manifest["skipped"]) > 10:
+            print(f"  ... and {len(manifest['skipped']) - 10} more")
+    for s in manifest["sources"]:
+        if s["filtered"]:
+            print(f"source {s['name']}: {s['filtered']} episode(s) left out by the language filter")
+    return 0
+
+
+def _print_inspection(info: dict) -> None:
+    c = info["counts"]
+    print(f"dataset {info['path']}  (id {info['dataset_id']})")
+    print(f"  episodes {c['episodes']}  samples {c['samples']}  frames {c['frames']}  trajectories {c['trajectories']}")
+    print(f"  bytes    {_human(info['total_bytes'])} on disk: frames {_human(c['frame_bytes'])}, text {_human(c['text_bytes'])}")
+    print(f"  history  up to {info['max_history']} past frames + the current one")
+    print("sources:")
+    for s in info["sources"]:
+        extra = "".join(f" {k}={v}" for k, v in s["options"].items())
+        print(f"  {s['name']:<12} {s['kind']:<9} {s['episodes']:>7} episodes  {s['skipped']} skipped  "
+              f"{s['filtered']} filtered  {s['path']}{extra}")
+    total = max(1, sum(info["actions"].values()))
+    print("actions:")
+    for name, n in info["actions"].items():
+        print(f"  {name:<13} {n:>9}  {100 * n / total:5.1f}%")
+    L = info["episode_length"]
+    print(f"episode length (steps): min {L['min']}  median {L['median']:g}  mean {L['mean']:.1f}  max {L['max']}")
+    print(f"shards ({len(info['shards'])}):")
+    for s in info["shards"]:
+        print(f"  {s['file']}  {_human(s['bytes']):>9}  {s['episodes']} episodes  {s['samples']} samples  "
+              f"{s['frames']} frames  {s['chunks']} chunks  crc32 {s['crc32']}")
+    if info["skipped"]:
+        print(f"skipped ({len(info['skipped'])}):")
+        for s in info["skipped"]:
+            print(f"  {s['source']}/{s['episode']} [{s['problem']}]: {s['reason']}")
+
+
+def _cmd_inspect(args) -> int:
+    from fnav_data.dataset import open_dataset
+    from fnav_data.ops import inspect
+
+    if args.sample is not None:
+        ds = open_dataset(args.path)
+        s = ds.sample(args.sample, frames=False)
+        if args.json:
+            print(json.dumps(s, indent=2, ensure_ascii=False))
+            return 0
+        print(f"sample {s['index']}: {s['id']}  (episode {s['episode_id']}, step {s['step']})")
+        print(f"action {s['label']} ({s['action']})  previous {s['prev_action']}  next frame {s['next_frame_id']}")
+        print("frames:")
+        for fid, name in zip(s["frame_ids"], s["images"]):
+            print(f"  {fid:>8}  {name}")
+        for turn in s["conversations"]:
+            print(f"--- {turn['from']}")
+            print(turn["value"])
+        return 0
+    info = inspect(args.path)
+    if args.json:
+        print(json.dumps(info, indent=2, ensure_ascii=False))
+    else:
+        _print_inspection(info)
+    return 0
+
+
+def _cmd_verify(args) -> int:
+    from fnav_data.ops import verify
+
+    progress = _TqdmProgress(not args.quiet)
+    try:
+        report = verify(args.path, progress=progress)
+    finally:
+        progress.close()
+    problems = report["problems"]
+    if args.json:
+        print(json.dumps(report, indent=2))
+    elif not problems:
+        print(f"ok: {report['shards']} shards, {report['chunks']} chunks, {report['messages']} messages, "
+              f"{report['samples']} samples and {report['frames']} frames checked")
+    else:
+        print(f"{len(problems)} problem(s) in {args.path}:", file=sys.stderr)
+        for p in problems[: args.max_problems]:
+            print(f"  {p}", file=sys.stderr)
+        if len(problems) > args.max_problems:
+            print(f"  ... and {len(problems) - args.max_problems} more", file=sys.stderr)
+    return 1 if problems else 0
+
+
+def _cmd_export(args) -> int:
+    from fnav_data.ops import export_futurenav_json
+
+    progress = _TqdmProgress(not args.quiet)
+    try:
+        n = export_futurenav_json(args.path, args.out, progress=progress)
+    finally:
+        progress.close()
+    print(f"wrote {n} records to {args.out}")
+    return 0
+
+
+def _cmd_make_sample(args) -> int:
+    from fnav_data import synth
+
+    specs = synth.write_sample(args.out)
+    print(f"wrote the built-in sample sources under {args.out}; build them with:")
+    print("  fnav-data build-shards " + " ".join(f"--source {s}" for s in specs) + " --out DIR")
+    if args.print_sources:
+        for s in specs:
+            print(s, file=sys.stderr)
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fnav-data",
+        description="Turn VLN trajectories into MCAP training shards with a memory-mapped sample index.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=textwrap.dedent("""\
+            typical flow:
+              fnav-data make-sample /tmp/fnav-sample            # synthetic inputs in the real layouts
+              fnav-data build-shards --source ... --out DIR     # shards + index + manifest
+              fnav-data inspect DIR                             # what is in it
+              fnav-data verify DIR                              # every CRC and index entry
+              fnav-data export DIR --format futurenav-json OUT.json
+            run `fnav-data COMMAND --help` for each command's options."""),
+    )
+    p.add_argument("--version", action="version", version=f"fnav-data {_core.__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    b = sub.add_parser("build-shards", help="build a dataset from one or more sources",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG_BUILD)
+    b.add_argument("--source", action="append", required=True, metavar="KIND:PATH[,k=v...]",
+                   help="an input source (repeatable; see below)")
+    b.add_argument("--out", required=True, help="output dataset directory")
+    b.add_argument("--workers", type=int, default=0, help="threads (default: one per core); output is identical at any count")
+    b.add_argument("--shard-size", type=_parse_bytes, default=DEFAULT_SHARD_BYTES, metavar="SIZE",
+                   help="target shard size, e.g. 512M or 2G (default 1G); episodes are never split")
+    b.add_argument("--max-history", type=int, default=8, help="past frames per sample (default 8, as released)")
+    b.add_argument("--on-error", choices=["fail", "skip"], default="fail",
+                   help="fail (default): stop at the first bad episode, naming file, record and field; "
+                        "skip: leave it out and list it in the manifest")
+    b.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+    b.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    b.set_defaults(run=_cmd_build)
+
+    i = sub.add_parser("inspect", help="sources, counts, bytes, actions, episode lengths, shards, skipped episodes")
+    i.add_argument("path")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.add_argument("--sample", type=int, metavar="N", help="print sample N's chat text and frame list instead")
+    i.set_defaults(run=_cmd_inspect)
+
+    v = sub.add_parser("verify", help="check every checksum, chunk CRC and index entry (exit 1 on problems)")
+    v.add_argument("path")
+    v.add_argument("--json", action="store_true")
+    v.add_argument("--max-problems", type=int, default=20, help="problems to list (default 20)")
+    v.add_argument("-q", "--quiet", action="store_true")
+    v.set_defaults(run=_cmd_verify)
+
+    e = sub.add_parser("export", help="write the per-step JSON the released FutureNav/JanusVLN loader reads")
+    e.add_argument("path")
+    e.add_argument("out", help="output .json file")
+    e.add_argument("--format", choices=["futurenav-json"], default="futurenav-json")
+    e.add_argument("-q", "--quiet", action="store_true")
+    e.set_defaults(run=_cmd_export)
+
+    m = sub.add_parser("make-sample", help="write the built-in synthetic sample sources (VLN-CE, StreamVLN, chat)")
+    m.add_argument("out")
+    m.add_argument("--print-sources", action="store_true", help="also print each --source spec on its own line (stderr)")
+    m.set_defaults(run=_cmd_make_sample)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except _core.InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        if getattr(args, "on_error", None) == "fail":
+            print("hint: fix the input, or pass --on-error skip to leave bad episodes out (they are listed)",
+                  file=sys.stderr)
+        return 1
+    except (_core.FnavError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1

@@ -1,0 +1,69 @@
+"""FutureNav settings that sit on top of a Qwen3-VL config."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from .spatial.config import VGGTConfig
+
+OBJECTIVES = ("policy", "forward", "inverse", "gen")
+FUSION_MODES = ("per_frame", "released")
+
+
+@dataclass
+class ObjectiveConfig:
+    """Which objectives run and their weights: L = sum(weight * loss) over enabled ones.
+
+    Defaults follow the paper: ``L_policy + 0.1 L_forward + 0.1 L_inverse + 0.1 L_gen``.
+    A disabled objective's head is not run and is frozen (so DDP sees no unused parameter).
+    """
+
+    policy: bool = True
+    forward: bool = True
+    inverse: bool = True
+    gen: bool = True
+    policy_weight: float = 1.0
+    forward_weight: float = 0.1
+    inverse_weight: float = 0.1
+    gen_weight: float = 0.1
+
+    def enabled(self, name: str) -> bool:
+        if name not in OBJECTIVES:
+            raise KeyError(f"unknown objective {name!r}; known: {OBJECTIVES}")
+        return bool(getattr(self, name))
+
+    def weight(self, name: str) -> float:
+        return float(getattr(self, f"{name}_weight"))
+
+
+@dataclass
+class FutureNavConfig:
+    """Model settings beyond the Qwen3-VL backbone.
+
+    fusion_mode:
+      * ``"per_frame"`` (default): each image token block is fused with the spatial features
+        of its own frame, resampled (bilinear, 2-D) to that image's merged-token grid.
+      * ``"released"``: as the released code, only the last frame of each sample is encoded
+        into merged tokens, the batch's tokens are concatenated and stretched linearly over all
+        image tokens of the batch. Use it to reproduce released checkpoints.
+    """
+
+    fusion_alpha: float = 0.2
+    fusion_mode: str = "per_frame"
+    merger_hidden_dim: int = 4096
+    spatial: VGGTConfig = field(default_factory=VGGTConfig.vggt_1b)
+    objectives: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+
+    def __post_init__(self) -> None:
+        if self.fusion_mode not in FUSION_MODES:
+            raise ValueError(f"fusion_mode must be one of {FUSION_MODES}, got {self.fusion_mode!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "FutureNavConfig":
+        values = dict(values)
+        spatial = VGGTConfig.from_dict(values.pop("spatial", {}))
+        objectives = ObjectiveConfig(**values.pop("objectives", {}))
+        return cls(spatial=spatial, objectives=objectives, **values)

@@ -1,0 +1,32 @@
+"""Published Qwen3-VL sizes, for random-weight runs (benchmarks, shape checks).
+
+For real training load the checkpoint's own config with ``FutureNavModel.from_qwen3vl``.
+Values mirror the public ``Qwen/Qwen3-VL-4B-Instruct`` config.json.
+"""
+
+from __future__ import annotations
+
+from transformers import Qwen3VLConfig
+
+
+def qwen3vl_4b_config() -> Qwen3VLConfig:
+    return Qwen3VLConfig(
+        text_config=dict(
+            vocab_size=151936,
+            hidden_size=2560,
+            intermediate_size=9728,
+            num_hidden_layers=36,
+            num_attention_heads=32,
+            num_key_value_heads=8,
+            head_dim=128,
+            max_position_embeddings=262144,
+            rope_parameters={"rope_type": "default", "rope_theta": 5000000.0, "mrope_section": [24, 20, 20],
+                             "mrope_interleaved": True},
+        ),
+        vision_config=dict(
+            depth=24, hidden_size=1024, intermediate_size=4096, num_heads=16, out_hidden_size=2560,
+            patch_size=16, spatial_merge_size=2, temporal_patch_size=2, num_position_embeddings=2304,
+            deepstack_visual_indexes=[5, 11, 17],
+        ),
+        tie_word_embeddings=True,
+    )

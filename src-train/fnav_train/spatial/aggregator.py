@@ -1,0 +1,138 @@
+"""VGGT aggregator: alternating frame / global attention over a frame sequence.
+
+Two ways to run it that give the same features:
+
+* ``forward(images)``: all ``S`` frames at once; global attention is *causal over frames*
+  (frame ``k`` sees frames ``0..k``), as in the streaming VGGT that FutureNav uses.
+* ``stream(frame, state)``: one frame at a time with a key/value cache per global block.
+
+Names of parameters follow the released aggregator (``patch_embed``, ``camera_token``,
+``register_token``, ``frame_blocks``, ``global_blocks``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from .config import VGGTConfig
+from .dinov2 import DinoV2Backbone
+from .layers import Block, RotaryEmbedding2D
+
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class StreamState:
+    """Per-sequence cache of the global blocks' keys/values, one entry per block."""
+
+    past_kv: list[tuple[torch.Tensor, torch.Tensor] | None] = field(default_factory=list)
+    frames_seen: int = 0
+
+
+class VGGTAggregator(nn.Module):
+    def __init__(self, config: VGGTConfig):
+        super().__init__()
+        self.config = config
+        dim = config.embed_dim
+        self.patch_embed = DinoV2Backbone(config)
+        self.rope = RotaryEmbedding2D(config.rope_frequency)
+
+        def make_block() -> Block:
+            return Block(
+                dim, config.num_heads, config.mlp_ratio, config.layer_scale_init, qk_norm=True, rope=self.rope
+            )
+
+        self.frame_blocks = nn.ModuleList(make_block() for _ in range(config.depth))
+        self.global_blocks = nn.ModuleList(make_block() for _ in range(config.depth))
+        # Index 0 is used by the first frame of a sequence, index 1 by every later frame.
+        self.camera_token = nn.Parameter(torch.randn(1, 2, 1, dim) * 1e-6)
+        self.register_token = nn.Parameter(torch.randn(1, 2, config.num_register_tokens, dim) * 1e-6)
+        self.register_buffer("_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("_std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def depth(self) -> int:
+        return self.config.depth
+
+    def _feature_layer_index(self) -> int:
+        index = self.config.feature_layer % self.config.depth
+        return index
+
+    def _embed_frames(self, images: torch.Tensor, first_frame_flags: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """images: [N, 3, H, W] in [0, 1]; first_frame_flags: [N] bool.
+
+        Returns tokens [N, T, C] (camera, registers, patches) and RoPE positions [N, T, 2].
+        """
+        if images.shape[1] != 3:
+            raise ValueError(f"spatial encoder expects RGB frames [.., 3, H, W], got {tuple(images.shape)}")
+        patch = self.config.patch_size
+        if images.shape[-2] % patch or images.shape[-1] % patch:
+            raise ValueError(
+                f"frame size {tuple(images.shape[-2:])} is not a multiple of the patch size {patch}; "
+                "use fnav_train.spatial.preprocess_frames_644"
+            )
+        normalised = (images - self._mean.to(images.dtype)) / self._std.to(images.dtype)
+        patches = self.patch_embed(normalised)
+        which = (~first_frame_flags).long()  # 0 for first frames, 1 otherwise
+        camera = self.camera_token[0, which].to(patches.dtype)  # [N, 1, C]
+        registers = self.register_token[0, which].to(patches.dtype)  # [N, R, C]
+        tokens = torch.cat((camera, registers, patches), dim=1)
+
+        rows, columns = images.shape[-2] // patch, images.shape[-1] // patch
+        grid = torch.cartesian_prod(
+            torch.arange(rows, device=images.device), torch.arange(columns, device=images.device)
+        )
+        # Special tokens sit at position 0, patches at 1-based positions (released layout).
+        special = torch.zeros(self.config.patch_start_idx, 2, dtype=grid.dtype, device=grid.device)
+        positions = torch.cat((special, grid + 1), dim=0).expand(images.shape[0], -1, -1)
+        return tokens, positions
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images: [B, S, 3, H, W] in [0, 1]. Returns the feature layer's patch tokens
+        ``[B, S, patches, 2 * embed_dim]`` (frame-causal over S)."""
+        batch, frames = images.shape[:2]
+        first = torch.zeros(batch, frames, dtype=torch.bool, device=images.device)
+        first[:, 0] = True
+        tokens, positions = self._embed_frames(images.flatten(0, 1), first.flatten())
+        per_frame = tokens.shape[1]
+        # Frame k attends to every token of frames 0..k (True = may attend).
+        frame_of_token = torch.arange(frames * per_frame, device=images.device) // per_frame
+        causal = frame_of_token[:, None] >= frame_of_token[None, :]
+        global_positions = positions.reshape(batch, frames * per_frame, 2)
+
+        feature_layer = self._feature_layer_index()
+        for layer in range(feature_layer + 1):
+            tokens, _ = self.frame_blocks[layer](tokens, positions)
+            frame_out = tokens
+            tokens = tokens.reshape(batch, frames * per_frame, -1)
+            tokens, _ = self.global_blocks[layer](tokens, global_positions, attn_mask=causal)
+            tokens = tokens.reshape(batch * frames, per_frame, -1)
+            global_out = tokens
+        features = torch.cat((frame_out, global_out), dim=-1)[:, self.config.patch_start_idx :]
+        return features.reshape(batch, frames, *features.shape[1:])
+
+    def new_stream(self) -> StreamState:
+        return StreamState(past_kv=[None] * self.config.depth)
+
+    def stream(self, frame: torch.Tensor, state: StreamState) -> torch.Tensor:
+        """frame: [B, 3, H, W]. Encodes the next frame of each sequence, attending to the
+        cached frames, and updates ``state`` in place. Returns [B, patches, 2 * embed_dim]."""
+        batch = frame.shape[0]
+        first = torch.full((batch,), state.frames_seen == 0, dtype=torch.bool, device=frame.device)
+        tokens, positions = self._embed_frames(frame, first)
+        feature_layer = self._feature_layer_index()
+        for layer in range(feature_layer + 1):
+            tokens, _ = self.frame_blocks[layer](tokens, positions)
+            frame_out = tokens
+            tokens, new_kv = self.global_blocks[layer](tokens, positions, past_kv=state.past_kv[layer])
+            past = state.past_kv[layer]
+            state.past_kv[layer] = new_kv if past is None else tuple(
+                torch.cat((old, new), dim=2) for old, new in zip(past, new_kv)
+            )
+            global_out = tokens
+        state.frames_seen += 1
+        return torch.cat((frame_out, global_out), dim=-1)[:, self.config.patch_start_idx :]

@@ -1,0 +1,64 @@
+"""The frozen spatial encoder: VGGT aggregator features for fusion and for targets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..checkpoint import LoadReport, load_state_dict_file, load_into_module
+from .aggregator import StreamState, VGGTAggregator
+from .config import VGGTConfig
+
+# Parts of a VGGT-1B / FutureNav file that FutureNav never runs; dropped on load and listed.
+UNUSED_VGGT_PREFIXES = ("camera_head.", "point_head.", "depth_head.", "track_head.")
+
+
+class VGGTSpatialEncoder(nn.Module):
+    """Frozen VGGT aggregator. Always in eval mode, never receives gradients."""
+
+    def __init__(self, config: VGGTConfig | None = None):
+        super().__init__()
+        self.config = config or VGGTConfig.vggt_1b()
+        self.aggregator = VGGTAggregator(self.config)
+        self.requires_grad_(False)
+        self.eval()
+
+    def train(self, mode: bool = True) -> "VGGTSpatialEncoder":
+        # Frozen: stays in eval mode whatever the parent module does.
+        return super().train(False)
+
+    @property
+    def feature_dim(self) -> int:
+        return self.config.feature_dim
+
+    @torch.no_grad()
+    def encode(self, frames: torch.Tensor) -> torch.Tensor:
+        """frames: [B, S, 3, H, W] in [0, 1] -> patch features [B, S, patches, feature_dim],
+        frame k seeing frames 0..k."""
+        return self.aggregator(frames.to(self._dtype()))
+
+    @torch.no_grad()
+    def encode_stream(self, frame: torch.Tensor, state: StreamState | None = None) -> tuple[torch.Tensor, StreamState]:
+        """Next frame [B, 3, H, W] of each stream -> ([B, patches, feature_dim], state)."""
+        state = state if state is not None else self.aggregator.new_stream()
+        return self.aggregator.stream(frame.to(self._dtype()), state), state
+
+    @torch.no_grad()
+    def pooled_features(self, frames: torch.Tensor) -> torch.Tensor:
+        """Each frame [N, 3, H, W] encoded on its own, patch tokens mean-pooled -> [N, feature_dim].
+
+        This is the forward/gen target and what ``encode-features`` writes to the cache.
+        """
+        return self.encode(frames[:, None]).mean(dim=2)[:, 0]
+
+    def _dtype(self) -> torch.dtype:
+        return self.aggregator.camera_token.dtype
+
+    def load_weights(self, path: str | Path) -> LoadReport:
+        """Load VGGT-1B (``aggregator.*``) or a FutureNav file (``vggt.aggregator.*``)."""
+        state = load_state_dict_file(path)
+        if any(key.startswith("vggt.") for key in state):
+            state = {key[len("vggt.") :]: value for key, value in state.items() if key.startswith("vggt.")}
+        return load_into_module(self, state, ignored_prefixes=UNUSED_VGGT_PREFIXES, source=str(path))

@@ -1,0 +1,90 @@
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from fnav_train import CheckpointMismatchError, VGGTConfig, VGGTSpatialEncoder, preprocess_frames_644
+from fnav_train.spatial import released_frame_size
+
+
+@pytest.fixture
+def encoder():
+    torch.manual_seed(0)
+    model = VGGTSpatialEncoder(VGGTConfig.tiny())
+    with torch.no_grad():  # make camera/register tokens matter, unlike their ~1e-6 init
+        model.aggregator.camera_token.normal_()
+        model.aggregator.register_token.normal_()
+    return model
+
+
+def test_features_have_the_second_to_last_layer_width(encoder):
+    frames = torch.rand(2, 3, 3, 28, 42)
+    features = encoder.encode(frames)
+    assert features.shape == (2, 3, 2 * 3, 2 * 32)
+    assert not features.requires_grad
+
+
+def test_streaming_output_equals_batch_causal_output(encoder):
+    frames = torch.rand(2, 4, 3, 28, 42)
+    batch_causal = encoder.encode(frames)
+    state = None
+    for index in range(frames.shape[1]):
+        streamed, state = encoder.encode_stream(frames[:, index], state)
+        torch.testing.assert_close(streamed, batch_causal[:, index], atol=1e-5, rtol=1e-5)
+
+
+def test_global_attention_is_causal_over_frames(encoder):
+    frames = torch.rand(1, 3, 3, 28, 42)
+    changed = frames.clone()
+    changed[:, 2] = torch.rand_like(changed[:, 2])
+    a, b = encoder.encode(frames), encoder.encode(changed)
+    torch.testing.assert_close(a[:, :2], b[:, :2])
+    assert not torch.allclose(a[:, 2], b[:, 2])
+
+
+def test_encoder_is_frozen_and_stays_in_eval_mode(encoder):
+    encoder.train()
+    assert not encoder.training
+    assert not any(p.requires_grad for p in encoder.parameters())
+
+
+def test_released_644_preprocessing_geometry():
+    assert released_frame_size(480, 640) == (490, 644)
+    frames = torch.rand(2, 3, 480, 640)
+    out = preprocess_frames_644(frames)
+    assert out.shape == (2, 3, 490, 644)
+    assert (out.shape[-2] // 14, out.shape[-1] // 14) == (35, 46)
+    tall = preprocess_frames_644(torch.rand(1, 3, 1000, 500))
+    assert tall.shape == (1, 3, 644, 644)
+    uint8 = preprocess_frames_644(torch.randint(0, 256, (1, 480, 640, 3), dtype=torch.uint8))
+    assert uint8.shape == (1, 3, 490, 644) and 0 <= float(uint8.min()) and float(uint8.max()) <= 1
+
+
+def test_load_weights_ignores_vggt_heads_and_names_missing_keys(tmp_path, encoder):
+    state = {f"aggregator.{k}": v.clone() for k, v in encoder.aggregator.state_dict().items()}
+    state["camera_head.trunk.0.weight"] = torch.zeros(3)
+    state["track_head.x"] = torch.zeros(3)
+    save_file(state, str(tmp_path / "model.safetensors"))
+    fresh = VGGTSpatialEncoder(VGGTConfig.tiny())
+    report = fresh.load_weights(tmp_path)
+    assert report.ignored == ["camera_head.trunk.0.weight", "track_head.x"]
+    frames = torch.rand(1, 2, 3, 28, 42)
+    torch.testing.assert_close(fresh.encode(frames), encoder.encode(frames))
+
+    del state["aggregator.global_blocks.1.ls2.gamma"]
+    save_file(state, str(tmp_path / "broken.safetensors"))
+    with pytest.raises(CheckpointMismatchError, match="missing 1 keys: aggregator.global_blocks.1.ls2.gamma"):
+        fresh.load_weights(tmp_path / "broken.safetensors")
+
+
+def test_feature_encoder_registered_for_encode_features():
+    from importlib.metadata import entry_points
+
+    from fnav_train.spatial.registry import get_feature_encoder
+
+    assert "vggt" in {ep.name for ep in entry_points(group="fnav.feature_encoders")}
+    encoder = get_feature_encoder("vggt", config=VGGTConfig.tiny())
+    frames = np.random.default_rng(0).integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
+    pooled = encoder(frames)
+    assert pooled.shape == (2, 64) and pooled.dtype == np.float32
+    assert {"encoder", "layer", "input_size", "pooling"} <= set(encoder.metadata())
