@@ -63,9 +63,11 @@ class Dataset:
         return self.sample(i)
 
     def episode(self, i: int) -> dict:
-        """Episode ``i``: id, source, instruction, actions, frame names and ids, samples, extras."""
+        """Episode ``i``: id, source (its name; ``source_index`` is its position), instruction,
+        actions, frame names and ids, samples, extras."""
         raw = self._core.episode(self._index(i, self.num_episodes, "episode"))
         record = json.loads(raw.pop("json"))
+        raw["source_index"] = raw.pop("source")  # keep the record's source name under `source`
         record.update(raw)
         return record
 
@@ -86,6 +88,8 @@ class Dataset:
         import pyarrow as pa
 
         table = _columns_to_table(self._core.episode_columns())
+        # The index's numeric source becomes `source_index`; `source` is the source's name.
+        table = table.rename_columns(["source_index" if n == "source" else n for n in table.column_names])
         records = [json.loads(self._core.episode(i)["json"]) for i in range(self.num_episodes)]
         for name in ("episode_id", "source", "instruction", "scene_id", "trajectory_id"):
             table = table.append_column(name, pa.array([r.get(name) for r in records], pa.string()))

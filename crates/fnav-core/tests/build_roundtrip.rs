@@ -1,0 +1,114 @@
+//! End-to-end through the core alone: build a StreamVLN source, read every frame and record
+//! back through the index, verify, and check that the thread count does not change a byte.
+
+use std::path::Path;
+
+use fnav_core::build::{build, BuildOptions, NoProgress};
+use fnav_core::dataset::Dataset;
+use fnav_core::source::SourceSpec;
+
+/// A structurally valid JPEG (SOI, SOF0, EOI) tagged with `id` so that files differ.
+fn jpeg(id: u32) -> Vec<u8> {
+    let mut v = vec![0xFF, 0xD8, 0xFF, 0xFE, 0x00, 0x06];
+    v.extend(id.to_be_bytes());
+    v.extend([0xFF, 0xC0, 0x00, 0x11, 0x08, 0x00, 0x18, 0x00, 0x20]);
+    v.extend([0u8; 12]);
+    v.extend([0xFF, 0xD9]);
+    v
+}
+
+fn write_streamvln(root: &Path, videos: &[(u32, usize)]) {
+    let mut annotations = Vec::new();
+    let mut frame_id = 0;
+    for &(id, n) in videos {
+        let rgb = root.join(format!("images/v{id}/rgb"));
+        std::fs::create_dir_all(&rgb).unwrap();
+        for k in 0..n {
+            std::fs::write(rgb.join(format!("{:03}.jpg", k + 1)), jpeg(frame_id)).unwrap();
+            frame_id += 1;
+        }
+        let mut actions = vec![-1i64];
+        actions.extend((1..n).map(|k| if k % 3 == 0 { 2 } else { 1 }));
+        annotations.push(serde_json::json!({
+            "id": id,
+            "video": format!("images/v{id}"),
+            "instructions": ["walk to the door", "stop by the door"],
+            "actions": actions,
+        }));
+    }
+    std::fs::write(root.join("annotations.json"), serde_json::to_vec(&annotations).unwrap()).unwrap();
+}
+
+fn build_with(src: &Path, out: &Path, workers: usize) -> fnav_core::manifest::Manifest {
+    let spec = SourceSpec::parse(&format!("streamvln:{}", src.display())).unwrap();
+    let mut opts = BuildOptions::new(vec![spec], out);
+    opts.workers = workers;
+    opts.shard_bytes = 100; // several shards
+    build(&opts, &NoProgress).unwrap()
+}
+
+fn dataset_bytes(root: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files = Vec::new();
+    for dir in ["shards", "index"] {
+        let mut names: Vec<_> = std::fs::read_dir(root.join(dir)).unwrap().map(|e| e.unwrap().path()).collect();
+        names.sort();
+        for path in names {
+            files.push((path.strip_prefix(root).unwrap().display().to_string(), std::fs::read(&path).unwrap()));
+        }
+    }
+    files.push(("manifest.json".into(), std::fs::read(root.join("manifest.json")).unwrap()));
+    files
+}
+
+#[test]
+fn frames_and_records_resolve_through_the_index() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("R2R");
+    write_streamvln(&src, &[(7, 5), (8, 12)]);
+    let manifest = build_with(&src, &tmp.path().join("ds"), 2);
+    assert_eq!(manifest.counts.episodes, 4); // two instructions per video
+    assert_eq!(manifest.counts.frames, 17); // frames stored once per video
+    assert_eq!(manifest.counts.samples, 2 * 5 + 2 * 12);
+    assert!(manifest.counts.shards >= 2);
+
+    let ds = Dataset::open(tmp.path().join("ds")).unwrap();
+    for id in 0..ds.num_frames() {
+        assert_eq!(ds.frame(id).unwrap(), jpeg(id as u32).as_slice(), "frame {id}");
+    }
+    // Sample 16 is step 6 of video 8's first episode.
+    let sample = ds.sample(16).unwrap();
+    assert_eq!((sample.episode, sample.step, sample.prev_action, sample.action), (2, 6, 2, 1));
+    assert_eq!(ds.history(&sample).unwrap(), vec![5, 6, 7, 8, 9, 10, 11]);
+    let record: serde_json::Value = serde_json::from_slice(ds.sample_json(16).unwrap()).unwrap();
+    assert_eq!(record["id"], "8_0/007.jpg");
+    assert_eq!(record["images"][6], "images/v8/rgb/007.jpg");
+    assert_eq!(record["conversations"][1]["value"], "MOVE_FORWARD");
+
+    let report = fnav_core::verify::verify(&tmp.path().join("ds"), &NoProgress).unwrap();
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+}
+
+#[test]
+fn output_is_byte_identical_at_any_worker_count() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("R2R");
+    write_streamvln(&src, &[(1, 9), (2, 4), (3, 14), (4, 6)]);
+    build_with(&src, &tmp.path().join("one"), 1);
+    build_with(&src, &tmp.path().join("four"), 4);
+    assert_eq!(dataset_bytes(&tmp.path().join("one")), dataset_bytes(&tmp.path().join("four")));
+}
+
+#[test]
+fn a_flipped_byte_in_a_shard_is_reported() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("R2R");
+    write_streamvln(&src, &[(1, 6)]);
+    let out = tmp.path().join("ds");
+    build_with(&src, &out, 1);
+    let shard = out.join("shards/shard-00000.mcap");
+    let mut bytes = std::fs::read(&shard).unwrap();
+    bytes[200] ^= 0x40;
+    std::fs::write(&shard, bytes).unwrap();
+    let report = fnav_core::verify::verify(&out, &NoProgress).unwrap();
+    assert!(report.problems.iter().any(|p| p.contains("shard-00000.mcap") && p.contains("CRC")), "{:?}", report.problems);
+}

@@ -1,0 +1,93 @@
+"""Helpers shared by the fnav-data tests (the fixtures live in conftest.py).
+
+Inputs are generated with :mod:`fnav_data.synth` in the real layouts, with tiny frames (32x24
+JPEGs) so the whole suite runs in seconds. ``build(tmp_path, *sources, **opts)`` builds a dataset
+and returns ``(out_dir, manifest)``; the session-scoped ``sample`` fixture holds one dataset built
+from all three source kinds, for tests that only read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import fnav_data
+from fnav_data import synth
+from fnav_data.synth import source_spec
+
+#: Frame size for every generated fixture: real JPEGs, but tiny.
+SIZE = (32, 24)
+
+
+def build(tmp_path, *sources, out=None, **opts):
+    """Builds ``sources`` into ``tmp_path/ds`` (or ``out``); returns ``(out, manifest)``."""
+    out = Path(out) if out is not None else Path(tmp_path) / "ds"
+    manifest = fnav_data.build_shards(list(sources), out, **opts)
+    return out, manifest
+
+
+def vlnce_spec(fx, **options):
+    return source_spec("vlnce", fx.episodes_path, gt=fx.gt_path, frames=fx.frames_root, **options)
+
+
+def streamvln_spec(fx, **options):
+    return source_spec("streamvln", fx.dataset_root, **options)
+
+
+def chat_spec(fx, **options):
+    return source_spec("chat", fx.path, **options)
+
+
+def no_manifest(out) -> bool:
+    return not (Path(out) / "manifest.json").exists()
+
+
+def read_json(path):
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def write_json(path, value):
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(value, f)
+
+
+@dataclass
+class Sample:
+    """A dataset built from a VLN-CE split, a StreamVLN set and a chat file."""
+
+    root: Path
+    out: Path
+    manifest: dict
+    vlnce: synth.VlnceFixture
+    streamvln: synth.StreamVlnFixture
+    chat: synth.ChatFixture
+    specs: list
+
+
+def make_inputs(root, *, episode_len=(4, 14)):
+    root = Path(root)
+    v = synth.write_vlnce(root / "r2r", n_episodes=4, size=SIZE, seed=0, episode_len=episode_len)
+    s = synth.write_streamvln(root / "svln", n_videos=3, instructions_per_video=2, numbering_start=1,
+                              size=SIZE, seed=1, episode_len=episode_len)
+    c = synth.write_chat(root / "chat", n_episodes=3, jsonl=True, id_style="numbered", size=SIZE, seed=2,
+                         episode_len=episode_len)
+    specs = [vlnce_spec(v, name="r2r"), streamvln_spec(s, name="svln"), chat_spec(c, name="chat")]
+    return v, s, c, specs
+
+
+def file_bytes(path) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
+
+
+def dataset_files(out) -> dict:
+    """Relative path → bytes of every file in a dataset directory."""
+    out = Path(out)
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+def listdir(path) -> list:
+    return sorted(os.listdir(path))
