@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gzip
+import json
 import os
 
 import pytest
@@ -38,6 +40,17 @@ def test_vlnce_episodes_keep_ids_instructions_and_gt_actions(tmp_path, layout):
         for k, path in enumerate(fx.frames[eid]):
             assert ds.frame(e["first_frame"] + k) == file_bytes(path)
     assert manifest["counts"]["samples"] == sum(len(a) for a in fx.actions.values())
+
+
+def test_vlnce_kept_fields_round_trip_exactly(tmp_path):
+    # Poses and goals are float32 values printed in full; they must come back bit for bit.
+    fx = synth.write_vlnce(tmp_path / "r2r", n_episodes=6, size=SIZE, seed=2, episode_len=(3, 4))
+    with gzip.open(fx.episodes_path, "rt") as f:
+        given = {str(e["episode_id"]): e for e in json.load(f)["episodes"]}
+    out, _ = build(tmp_path, vlnce_spec(fx))
+    for e in fnav_data.open_dataset(out).episodes():
+        for key in ("start_position", "start_rotation", "goals", "reference_path", "info"):
+            assert e["extra"][key] == given[e["episode_id"]][key], key
 
 
 def test_vlnce_png_frames_are_stored_as_png(tmp_path):

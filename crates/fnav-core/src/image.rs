@@ -36,7 +36,10 @@ impl ImageFormat {
 
 const PNG_SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
 const PNG_IEND: &[u8] = b"\x00\x00\x00\x00IEND\xAE\x42\x60\x82";
-const HEAD_BYTES: usize = 64 * 1024;
+/// Enough for the headers of nearly every JPEG and PNG; a JPEG whose frame header sits further
+/// in (large EXIF blocks) gets a second, larger read.
+const HEAD_BYTES: usize = 4 * 1024;
+const MAX_HEAD_BYTES: usize = 256 * 1024;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FrameInfo {
@@ -58,19 +61,29 @@ pub fn check_file(path: &Path) -> Result<FrameInfo> {
     })?;
     let unreadable = |message: String| FnavError::input(InputProblem::UnreadableImage, Location::file(path), message);
     let size = file.metadata().map_err(|e| unreadable(e.to_string()))?.len();
-    let mut head = vec![0u8; HEAD_BYTES.min(size as usize)];
-    file.read_exact(&mut head).map_err(|e| unreadable(e.to_string()))?;
+    let read_head = |file: &mut File, len: usize| -> Result<Vec<u8>> {
+        let mut head = vec![0u8; len.min(size as usize)];
+        file.seek(SeekFrom::Start(0)).map_err(|e| unreadable(e.to_string()))?;
+        file.read_exact(&mut head).map_err(|e| unreadable(e.to_string()))?;
+        Ok(head)
+    };
+    let mut head = read_head(&mut file, HEAD_BYTES)?;
     let tail_len = 16.min(size) as usize;
     let mut tail = vec![0u8; tail_len];
     file.seek(SeekFrom::End(-(tail_len as i64))).map_err(|e| unreadable(e.to_string()))?;
     file.read_exact(&mut tail).map_err(|e| unreadable(e.to_string()))?;
-    check_parts(&head, &tail, size).map_err(unreadable)
+    let mut checked = check_parts(&head, &tail, size);
+    if checked.as_ref().is_err_and(|e| e.contains("SOF")) && (head.len() as u64) < size {
+        head = read_head(&mut file, MAX_HEAD_BYTES)?;
+        checked = check_parts(&head, &tail, size);
+    }
+    checked.map_err(unreadable)
 }
 
 /// Checks encoded bytes held in memory.
 pub fn check_bytes(bytes: &[u8]) -> std::result::Result<FrameInfo, String> {
     let tail = &bytes[bytes.len().saturating_sub(16)..];
-    check_parts(&bytes[..bytes.len().min(HEAD_BYTES)], tail, bytes.len() as u64)
+    check_parts(&bytes[..bytes.len().min(MAX_HEAD_BYTES)], tail, bytes.len() as u64)
 }
 
 fn check_parts(head: &[u8], tail: &[u8], size: u64) -> std::result::Result<FrameInfo, String> {

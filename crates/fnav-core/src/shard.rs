@@ -3,7 +3,7 @@
 //! chat samples. Chunks are uncompressed, so a frame's bytes sit verbatim at a known file offset
 //! and one frame is read without touching anything else; every chunk carries its CRC.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Read};
 use std::path::{Path, PathBuf};
@@ -109,6 +109,8 @@ pub fn write_shard<'a>(dir: &Path, file: &str, items: impl IntoIterator<Item = S
     let mut writer = mcap::WriteOptions::new()
         .compression(None)
         .chunk_size(Some(CHUNK_BYTES))
+        // The manifest's whole-file CRC covers the data section; chunk CRCs stay on.
+        .calculate_data_section_crc(false)
         .profile(PROFILE)
         .library(LIBRARY)
         .create(BufWriter::with_capacity(1 << 20, handle))
@@ -117,7 +119,8 @@ pub fn write_shard<'a>(dir: &Path, file: &str, items: impl IntoIterator<Item = S
 
     // log_time counts messages in write order, so log-time order is file order.
     let mut log_time = 0u64;
-    let mut kinds: Vec<u8> = Vec::new();
+    // Channel and payload length of every message, by log time.
+    let mut written: Vec<(u16, u32)> = Vec::new();
     let mut frame_buf = Vec::new();
     let mut shard = WrittenShard { file: file.to_string(), ..Default::default() };
     for item in items {
@@ -139,7 +142,7 @@ pub fn write_shard<'a>(dir: &Path, file: &str, items: impl IntoIterator<Item = S
         };
         let header = MessageHeader { channel_id, sequence, log_time, publish_time: log_time };
         writer.write_to_known_channel(&header, data).map_err(|e| mcap_error(&tmp_path, e))?;
-        kinds.push(channel_id as u8);
+        written.push((channel_id, data.len() as u32));
         log_time += 1;
     }
     let summary = writer.finish().map_err(|e| mcap_error(&tmp_path, e))?;
@@ -149,10 +152,10 @@ pub fn write_shard<'a>(dir: &Path, file: &str, items: impl IntoIterator<Item = S
     handle.sync_all().at(&tmp_path)?;
     drop(handle);
 
-    let spans = message_spans(&tmp_path, &summary)?;
-    for (time, channel) in kinds.iter().enumerate() {
-        let span = spans[time];
-        match *channel as u16 {
+    let offsets = payload_offsets(&tmp_path, &summary, written.len())?;
+    for (&(channel, len), offset) in written.iter().zip(offsets) {
+        let span = Span { offset, len };
+        match channel {
             c if c == channels.frames => shard.frames.push(span),
             c if c == channels.episodes => shard.episodes.push(span),
             _ => shard.samples.push(span),
@@ -179,38 +182,31 @@ fn add_channels<W: std::io::Write + std::io::Seek>(writer: &mut mcap::Writer<W>)
     Ok(Channels { episodes, samples, frames })
 }
 
-/// Byte spans of every message payload, indexed by log time (= write order). Read back from
-/// the file's own chunk and message indexes; valid because chunks are uncompressed.
-fn message_spans(path: &Path, summary: &mcap::Summary) -> Result<Vec<Span>> {
+/// File offsets of every message payload, indexed by log time (= write order). Read from the
+/// file's own chunk and message indexes, which touch one small record per chunk; valid because
+/// chunks are uncompressed.
+fn payload_offsets(path: &Path, summary: &mcap::Summary, messages: usize) -> Result<Vec<u64>> {
     let file = File::open(path).at(path)?;
     // SAFETY: the file was just written by us and is not modified while mapped.
     let map = unsafe { memmap2::Mmap::map(&file) }.at(path)?;
-    let mut by_time: HashMap<u64, Span> = HashMap::new();
+    let mut offsets = vec![u64::MAX; messages];
     for chunk in &summary.chunk_indexes {
         if !chunk.compression.is_empty() {
             return Err(FnavError::corrupt(path, "unexpected compressed chunk"));
         }
         let records_start = chunk.chunk_start_offset + CHUNK_HEADER_BYTES;
         let indexes = summary.read_message_indexes(&map, chunk).map_err(|e| mcap_error(path, e))?;
-        for entries in indexes.values() {
-            for entry in entries {
-                let record = (records_start + entry.offset) as usize;
-                let record_len = u64::from_le_bytes(map[record + 1..record + 9].try_into().unwrap());
-                by_time.insert(
-                    entry.log_time,
-                    Span {
-                        offset: record as u64 + RECORD_PREFIX + MESSAGE_HEADER_BYTES,
-                        len: (record_len - MESSAGE_HEADER_BYTES) as u32,
-                    },
-                );
-            }
+        for entry in indexes.values().flatten() {
+            let slot = offsets
+                .get_mut(entry.log_time as usize)
+                .ok_or_else(|| FnavError::corrupt(path, format!("message index names log time {}", entry.log_time)))?;
+            *slot = records_start + entry.offset + RECORD_PREFIX + MESSAGE_HEADER_BYTES;
         }
     }
-    let mut spans = vec![Span::default(); by_time.len()];
-    for (time, span) in by_time {
-        spans[time as usize] = span;
+    if let Some(missing) = offsets.iter().position(|&o| o == u64::MAX) {
+        return Err(FnavError::corrupt(path, format!("message {missing} is missing from the message indexes")));
     }
-    Ok(spans)
+    Ok(offsets)
 }
 
 /// Opcode + record length.

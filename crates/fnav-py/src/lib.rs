@@ -1,6 +1,8 @@
 //! Thin PyO3 bindings of fnav-core: convert arguments, release the GIL around real work,
 //! and map core errors to specific Python exceptions. No format logic lives here.
 
+mod pixels;
+
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
@@ -298,5 +300,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(inspect, m)?)?;
     m.add_function(wrap_pyfunction!(export_futurenav_json, m)?)?;
     m.add_class::<Dataset>()?;
+    pixels::register(m)?;
     Ok(())
 }

@@ -74,6 +74,13 @@ fn entry(
             format!("{} actions but {} frames in {} (expected equal)", raw.len(), frames.len(), rgb.display()),
         ));
     }
+    if raw.first().is_some_and(|&a| a != -1) {
+        return Err(record.error(
+            InputProblem::BadAction,
+            "actions[0]",
+            format!("{} where StreamVLN writes -1 (no action leads to the first frame)", raw[0]),
+        ));
+    }
     let mut actions = Vec::with_capacity(raw.len());
     for (k, a) in raw.iter().enumerate().skip(1) {
         let action = common::check_action(*a, || record.at(&format!("actions[{k}]")))?;
