@@ -132,6 +132,16 @@ def _print_inspection(info: dict) -> None:
     for s in info["shards"]:
         print(f"  {s['file']}  {_human(s['bytes']):>9}  {s['episodes']} episodes  {s['samples']} samples  "
               f"{s['frames']} frames  {s['chunks']} chunks  crc32 {s['crc32']}")
+    if info["features"]:
+        print(f"feature caches ({len(info['features'])}):")
+        for f in info["features"]:
+            if f["problem"]:
+                print(f"  {f['name']:<16} unusable: {f['problem']}")
+                continue
+            state = "complete" if f["complete"] else "incomplete"
+            pct = 100 * f["valid_frames"] / max(1, f["frames"])
+            print(f"  {f['name']:<16} {f['encoder']} {f['dim']}-d {f['pooling']}  "
+                  f"{f['valid_frames']}/{f['frames']} frames ({pct:.1f}%)  {state}")
     if info["skipped"]:
         print(f"skipped ({len(info['skipped'])}):")
         for s in info["skipped"]:
@@ -178,7 +188,8 @@ def _cmd_verify(args) -> int:
         print(json.dumps(report, indent=2))
     elif not problems:
         print(f"ok: {report['shards']} shards, {report['chunks']} chunks, {report['messages']} messages, "
-              f"{report['samples']} samples and {report['frames']} frames checked")
+              f"{report['samples']} samples, {report['frames']} frames and "
+              f"{report['feature_caches']} feature cache(s) checked")
     else:
         print(f"{len(problems)} problem(s) in {args.path}:", file=sys.stderr)
         for p in problems[: args.max_problems]:
@@ -197,6 +208,25 @@ def _cmd_export(args) -> int:
     finally:
         progress.close()
     print(f"wrote {n} records to {args.out}")
+    return 0
+
+
+def _cmd_encode(args) -> int:
+    from fnav_data import encoders
+    from fnav_data.features import encode_features
+
+    encoder = encoders.resolve(args.encoder, device=args.device, **encoders.parse_options(args.option))
+    progress = _TqdmProgress(not args.quiet)
+    try:
+        meta = encode_features(
+            args.path, encoder, name=args.name, batch=args.batch, block_frames=args.block_frames,
+            threads=args.threads, overwrite=args.overwrite, progress=progress,
+        )
+    finally:
+        progress.close()
+    state = "complete" if meta["complete"] else "incomplete (rerun to resume)"
+    print(f"feature cache {meta['name']} ({meta['encoder']}, {meta['dim']}-d, {meta['pooling']}): "
+          f"{meta['frames']} frames, {state}")
     return 0
 
 
@@ -222,6 +252,7 @@ def _parser() -> argparse.ArgumentParser:
               fnav-data make-sample /tmp/fnav-sample            # synthetic inputs in the real layouts
               fnav-data build-shards --source ... --out DIR     # shards + index + manifest
               fnav-data inspect DIR                             # what is in it
+              fnav-data encode-features DIR --encoder NAME      # pooled spatial-feature targets
               fnav-data verify DIR                              # every CRC and index entry
               fnav-data export DIR --format futurenav-json OUT.json
             run `fnav-data COMMAND --help` for each command's options."""),
@@ -265,6 +296,36 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("-q", "--quiet", action="store_true")
     e.set_defaults(run=_cmd_export)
 
+    f = sub.add_parser(
+        "encode-features",
+        help="compute pooled spatial-feature targets for every frame (resumable)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=textwrap.dedent("""\
+            encoders: a built-in name (random-projection: a fixed random patch projection, for demos
+            and tests only), a name an installed package registers under the fnav.feature_encoders
+            entry points (the trainer registers vggt), or MODULE:FACTORY. --option key=value pairs go
+            to the factory, e.g. --option weights=/models/VGGT-1B/model.safetensors.
+
+            output: DIR/features/NAME/{targets.npy (float16 [frames, dim]), valid.npy, stats.npy, meta.json}.
+            A rerun skips finished blocks; a killed run never leaves a block marked valid that is not.
+
+            examples:
+              fnav-data encode-features data/r2r --encoder random-projection
+              fnav-data encode-features data/r2r --encoder vggt --option weights=/models/vggt.safetensors \\
+                  --device cuda --batch 32"""),
+    )
+    f.add_argument("path")
+    f.add_argument("--encoder", required=True, help="built-in name, entry-point name or MODULE:FACTORY")
+    f.add_argument("--option", action="append", metavar="KEY=VALUE", help="an option for the encoder factory (repeatable)")
+    f.add_argument("--name", help="cache name under features/ (default: the encoder's name)")
+    f.add_argument("--batch", type=int, default=64, help="frames per encoder call (default 64)")
+    f.add_argument("--device", default="cpu", help="cpu or cuda (passed to encoders that take a device)")
+    f.add_argument("--block-frames", type=int, default=4096, help="frames per resumable block (default 4096)")
+    f.add_argument("--threads", type=int, default=0, help="pooling threads (default: one per core)")
+    f.add_argument("--overwrite", action="store_true", help="discard an existing cache of this name")
+    f.add_argument("-q", "--quiet", action="store_true")
+    f.set_defaults(run=_cmd_encode)
+
     m = sub.add_parser("make-sample", help="write the built-in synthetic sample sources (VLN-CE, StreamVLN, chat)")
     m.add_argument("out")
     m.add_argument("--print-sources", action="store_true", help="also print each --source spec on its own line (stderr)")
@@ -282,6 +343,6 @@ def main(argv: list[str] | None = None) -> int:
             print("hint: fix the input, or pass --on-error skip to leave bad episodes out (they are listed)",
                   file=sys.stderr)
         return 1
-    except (_core.FnavError, OSError) as e:
+    except (_core.FnavError, OSError, ValueError, TypeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -7,6 +7,7 @@ use serde::Serialize;
 use crate::dataset::Dataset;
 use crate::episode::Skipped;
 use crate::error::Result;
+use crate::features;
 use crate::manifest::{Counts, ShardRecord, SourceRecord};
 
 #[derive(Debug, Serialize)]
@@ -22,6 +23,21 @@ pub struct Inspection {
     pub max_history: u32,
     pub shards: Vec<ShardRecord>,
     pub skipped: Vec<Skipped>,
+    pub features: Vec<FeatureCoverage>,
+}
+
+/// A feature cache and how much of the dataset it covers.
+#[derive(Debug, Serialize)]
+pub struct FeatureCoverage {
+    pub name: String,
+    pub encoder: String,
+    pub dim: u32,
+    pub pooling: String,
+    pub complete: bool,
+    pub valid_frames: u64,
+    pub frames: u64,
+    /// Why the cache cannot be used with this dataset, if it cannot.
+    pub problem: Option<String>,
 }
 
 /// Samples per action, in action-id order.
@@ -70,7 +86,40 @@ pub fn inspect(root: &Path) -> Result<Inspection> {
         max_history: manifest.options.max_history,
         shards: manifest.shards.clone(),
         skipped: manifest.skipped.clone(),
+        features: feature_coverage(root)?,
     })
+}
+
+fn feature_coverage(root: &Path) -> Result<Vec<FeatureCoverage>> {
+    let mut out = Vec::new();
+    for name in features::list_caches(root)? {
+        out.push(match features::FeatureStore::open(root, &name) {
+            Ok(store) => {
+                let meta = store.meta();
+                FeatureCoverage {
+                    name,
+                    encoder: meta.spec.encoder.clone(),
+                    dim: meta.spec.dim,
+                    pooling: meta.spec.pooling.clone(),
+                    complete: meta.complete,
+                    valid_frames: store.valid_count(),
+                    frames: meta.frames,
+                    problem: None,
+                }
+            }
+            Err(e) => FeatureCoverage {
+                name,
+                encoder: String::new(),
+                dim: 0,
+                pooling: String::new(),
+                complete: false,
+                valid_frames: 0,
+                frames: 0,
+                problem: Some(e.to_string()),
+            },
+        });
+    }
+    Ok(out)
 }
 
 fn length_stats(lengths: &mut [u64]) -> LengthStats {

@@ -7,6 +7,7 @@ use std::path::Path;
 use crate::build::Progress;
 use crate::dataset::Dataset;
 use crate::error::{IoContext, Result};
+use crate::features;
 use crate::image;
 use crate::index::NO_FRAME;
 use crate::manifest::{self, Manifest};
@@ -21,6 +22,7 @@ pub struct Report {
     pub messages: u64,
     pub samples: u64,
     pub frames: u64,
+    pub feature_caches: u64,
 }
 
 pub fn verify(root: &Path, progress: &dyn Progress) -> Result<Report> {
@@ -44,6 +46,13 @@ pub fn verify(root: &Path, progress: &dyn Progress) -> Result<Report> {
     }
     let dataset = Dataset::open(root)?;
     check_index(&dataset, &mut report, progress);
+    for name in features::list_caches(root)? {
+        match features::FeatureStore::open(root, &name) {
+            Ok(store) => report.problems.extend(store.check(&features::cache_dir(root, &name))?),
+            Err(e) => report.problems.push(e.to_string()),
+        }
+        report.feature_caches += 1;
+    }
     Ok(report)
 }
 

@@ -1,6 +1,7 @@
 //! Thin PyO3 bindings of fnav-core: convert arguments, release the GIL around real work,
 //! and map core errors to specific Python exceptions. No format logic lives here.
 
+mod features;
 mod pixels;
 
 use std::path::PathBuf;
@@ -25,7 +26,7 @@ create_exception!(_core, NotADatasetError, FnavException, "The directory is not 
 create_exception!(_core, CorruptDatasetError, FnavException, "A dataset that does not match its manifest or index.");
 create_exception!(_core, OptionError, FnavException, "An invalid option.");
 
-fn to_py(err: FnavError) -> PyErr {
+pub(crate) fn to_py(err: FnavError) -> PyErr {
     let message = err.to_string();
     match err {
         FnavError::Input { problem, location, .. } => Python::attach(|py| {
@@ -300,6 +301,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(inspect, m)?)?;
     m.add_function(wrap_pyfunction!(export_futurenav_json, m)?)?;
     m.add_class::<Dataset>()?;
+    features::register(m)?;
     pixels::register(m)?;
     Ok(())
 }

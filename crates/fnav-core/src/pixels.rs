@@ -1,0 +1,822 @@
+//! The native image batch path: encoded JPEG/PNG frames in, model tensors out, one call per
+//! batch.
+//!
+//! Two outputs, each optional:
+//! - **Qwen3-VL** `pixel_values` `[sum of patches, C·T·P·P]` and `image_grid_thw` `[n, 3]`,
+//!   exactly as transformers' `Qwen2VLImageProcessor` (the processor Qwen3-VL uses) builds them:
+//!   `smart_resize` to multiples of `patch·merge` within `[min_pixels, max_pixels]`, bicubic
+//!   resampling, rescale by 1/255, normalise by mean/std, the single frame repeated
+//!   `temporal_patch_size` times, rows ordered (merge-block row, merge-block column, row in
+//!   block, column in block) and each row laid out (channel, time, y, x).
+//! - **VGGT** `images_vggt` `[n, 3, H, W]` in `[0, 1]`: the released `load_and_preprocess_images`
+//!   in "crop" mode with the target width FutureNav uses (644): width → 644, height →
+//!   `round(h·644/w / 14)·14`, bicubic, centre crop of the height to ≤ 644; frames of different
+//!   shapes are padded (centred, value 1.0) to the largest, as the released code does.
+//!
+//! Resampling reproduces Pillow's `Image.resize(..., BICUBIC)` on 8-bit images bit for bit
+//! (its fixed-point two-pass filter, `a = -0.5`, support scaled when shrinking), which is what
+//! both reference pipelines call. Transparency is composited onto white as Pillow's
+//! `alpha_composite` does (transformers' `convert_to_rgb`); grey is replicated to RGB.
+//!
+//! [`QwenSource::Vggt`] reproduces the released FutureNav training and evaluation code, which
+//! feeds the VGGT tensor (not the decoded frame) to the Qwen processor: crop its top-left to
+//! multiples of `patch·merge`, resample the float image if `smart_resize` asks for another size
+//! (bicubic, antialiased, in f32, as torch's `interpolate(..., antialias=True)` that the fast
+//! processor calls), no rescale, normalise.
+//!
+//! Threads: `threads <= 1` works on the calling thread; more builds a local rayon pool for the
+//! call and drops it after. Rayon's global pool is never touched, so the path is safe in forked
+//! DataLoader workers.
+
+use std::io::Cursor;
+
+use crate::error::{FnavError, InputProblem, Location, Result};
+use crate::image::ImageFormat;
+
+/// transformers' Qwen3-VL preprocessor_config: `size = {shortest_edge: 65536, longest_edge:
+/// 16777216}`, patch 16, temporal patch 2, merge 2, mean = std = 0.5, rescale 1/255, BICUBIC.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QwenOptions {
+    pub patch_size: usize,
+    pub temporal_patch_size: usize,
+    pub merge_size: usize,
+    pub min_pixels: u64,
+    pub max_pixels: u64,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub source: QwenSource,
+}
+
+impl Default for QwenOptions {
+    fn default() -> Self {
+        QwenOptions {
+            patch_size: 16,
+            temporal_patch_size: 2,
+            merge_size: 2,
+            min_pixels: 65_536,
+            max_pixels: 16_777_216,
+            mean: [0.5; 3],
+            std: [0.5; 3],
+            source: QwenSource::Frame,
+        }
+    }
+}
+
+/// What the Qwen processor is applied to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QwenSource {
+    /// The decoded frame (transformers' processor on the image, as its documentation uses it).
+    Frame,
+    /// The VGGT-preprocessed frame, cropped to multiples of `patch·merge` (the released
+    /// FutureNav training and evaluation code).
+    Vggt,
+}
+
+impl QwenSource {
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "frame" => Ok(QwenSource::Frame),
+            "vggt" => Ok(QwenSource::Vggt),
+            other => Err(FnavError::InvalidOption(format!("qwen source {other:?}: expected \"frame\" or \"vggt\""))),
+        }
+    }
+}
+
+/// The released VGGT preprocessing, "crop" mode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VggtOptions {
+    /// Output width; the released VGGT uses 518, FutureNav/JanusVLN 644.
+    pub width: usize,
+    /// Heights are rounded to a multiple of this (14, VGGT's patch).
+    pub multiple: usize,
+}
+
+impl Default for VggtOptions {
+    fn default() -> Self {
+        VggtOptions { width: 644, multiple: 14 }
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BatchOptions {
+    pub qwen: Option<QwenOptions>,
+    pub vggt: Option<VggtOptions>,
+    /// 0 or 1: the calling thread only; more: a local pool of that many threads for this call.
+    pub threads: usize,
+}
+
+/// Per-image geometry, known from the headers before any pixel is decoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ImageGeometry {
+    pub width: usize,
+    pub height: usize,
+    /// Qwen: the resized height and width, the grid (t, h, w) and the first row in pixel_values.
+    pub qwen_size: (usize, usize),
+    pub grid_thw: [i64; 3],
+    pub qwen_row: usize,
+    /// VGGT: the resized (height, width) before cropping, and the crop's first row.
+    pub vggt_resized: (usize, usize),
+    pub vggt_crop_top: usize,
+    pub vggt_size: (usize, usize),
+}
+
+/// The layout of one batch's outputs: sizes to allocate, then [`BatchPlan::fill`].
+#[derive(Debug, Clone)]
+pub struct BatchPlan {
+    pub options: BatchOptions,
+    pub images: Vec<ImageGeometry>,
+    /// Total rows of pixel_values and floats per row.
+    pub qwen_rows: usize,
+    pub qwen_row_len: usize,
+    /// `[n, 3, H, W]` of images_vggt.
+    pub vggt_shape: [usize; 4],
+}
+
+/// Decoded outputs of a whole batch, for Rust callers (Python fills its own buffers).
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub pixel_values: Vec<f32>,
+    pub qwen_row_len: usize,
+    pub image_grid_thw: Vec<[i64; 3]>,
+    pub images_vggt: Vec<f32>,
+    pub vggt_shape: [usize; 4],
+}
+
+fn bad_image(index: usize, message: impl Into<String>) -> FnavError {
+    FnavError::input(InputProblem::UnreadableImage, Location::file("<image batch>").record(format!("image {index}")), message)
+}
+
+/// transformers' `smart_resize`: (height, width) as multiples of `factor` within the pixel
+/// limits, keeping the aspect ratio as closely as possible. Python's `round` is half-to-even.
+pub fn smart_resize(height: usize, width: usize, factor: usize, min_pixels: u64, max_pixels: u64) -> Result<(usize, usize)> {
+    let (h, w, f) = (height as f64, width as f64, factor as f64);
+    if h.max(w) / h.min(w) > 200.0 {
+        return Err(FnavError::InvalidOption(format!(
+            "absolute aspect ratio must be smaller than 200, got {}",
+            h.max(w) / h.min(w)
+        )));
+    }
+    let mut h_bar = (h / f).round_ties_even() * f;
+    let mut w_bar = (w / f).round_ties_even() * f;
+    if h_bar * w_bar > max_pixels as f64 {
+        let beta = ((h * w) / max_pixels as f64).sqrt();
+        h_bar = f.max((h / beta / f).floor() * f);
+        w_bar = f.max((w / beta / f).floor() * f);
+    } else if h_bar * w_bar < min_pixels as f64 {
+        let beta = (min_pixels as f64 / (h * w)).sqrt();
+        h_bar = (h * beta / f).ceil() * f;
+        w_bar = (w * beta / f).ceil() * f;
+    }
+    Ok((h_bar as usize, w_bar as usize))
+}
+
+/// The released VGGT "crop" geometry: (resized height, resized width, crop top, cropped height).
+pub fn vggt_geometry(height: usize, width: usize, opts: &VggtOptions) -> (usize, usize, usize, usize) {
+    let new_w = opts.width;
+    let m = opts.multiple as f64;
+    // Python: round(height * (new_width / width) / 14) * 14, half to even.
+    let new_h = ((height as f64 * (new_w as f64 / width as f64) / m).round_ties_even() * m) as usize;
+    if new_h > opts.width {
+        let top = (new_h - opts.width) / 2;
+        (new_h, new_w, top, opts.width)
+    } else {
+        (new_h, new_w, 0, new_h)
+    }
+}
+
+/// Width and height from the header, without decoding pixels.
+pub fn header_size(bytes: &[u8]) -> std::result::Result<(usize, usize), String> {
+    match ImageFormat::sniff(bytes) {
+        Some(ImageFormat::Jpeg) => {
+            let mut d = zune_jpeg::JpegDecoder::new(zune_core::bytestream::ZCursor::new(bytes));
+            d.decode_headers().map_err(|e| format!("bad JPEG: {e}"))?;
+            let (w, h) = d.dimensions().ok_or("bad JPEG: no frame header")?;
+            Ok((w, h))
+        }
+        Some(ImageFormat::Png) => {
+            let info = png::Decoder::new(Cursor::new(bytes)).read_info().map_err(|e| format!("bad PNG: {e}"))?;
+            let i = info.info();
+            Ok((i.width as usize, i.height as usize))
+        }
+        None => Err("not a JPEG or PNG (unknown magic bytes)".into()),
+    }
+}
+
+/// An 8-bit RGB image, interleaved.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Rgb8 {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+/// Decodes a JPEG or PNG to RGB, compositing transparency onto white.
+pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<Rgb8, String> {
+    match ImageFormat::sniff(bytes) {
+        Some(ImageFormat::Jpeg) => {
+            let options = zune_core::options::DecoderOptions::default()
+                .jpeg_set_out_colorspace(zune_core::colorspace::ColorSpace::RGB)
+                .set_strict_mode(true)
+                .set_max_width(1 << 16)
+                .set_max_height(1 << 16);
+            let mut d = zune_jpeg::JpegDecoder::new_with_options(zune_core::bytestream::ZCursor::new(bytes), options);
+            let data = d.decode().map_err(|e| format!("bad JPEG: {e}"))?;
+            let (width, height) = d.dimensions().ok_or("bad JPEG: no frame header")?;
+            if data.len() != width * height * 3 {
+                return Err(format!("bad JPEG: decoded {} bytes for {width}x{height} RGB", data.len()));
+            }
+            Ok(Rgb8 { width, height, data })
+        }
+        Some(ImageFormat::Png) => decode_png(bytes),
+        None => Err("not a JPEG or PNG (unknown magic bytes)".into()),
+    }
+}
+
+fn decode_png(bytes: &[u8]) -> std::result::Result<Rgb8, String> {
+    let mut decoder = png::Decoder::new(Cursor::new(bytes));
+    // Palette and tRNS become RGB(A)/GA; 16-bit samples keep their high byte (as Pillow does for
+    // 16-bit RGB; Pillow clips 16-bit grey instead, which renders never use).
+    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = decoder.read_info().map_err(|e| format!("bad PNG: {e}"))?;
+    let mut buf = vec![0u8; reader.output_buffer_size().ok_or("bad PNG: image too large")?];
+    let info = reader.next_frame(&mut buf).map_err(|e| format!("bad PNG: {e}"))?;
+    let (width, height) = (info.width as usize, info.height as usize);
+    let buf = &buf[..info.buffer_size()];
+    let n = width * height;
+    let mut data = vec![0u8; n * 3];
+    match info.color_type {
+        png::ColorType::Rgb => data.copy_from_slice(&buf[..n * 3]),
+        png::ColorType::Grayscale => {
+            for (px, &g) in data.chunks_exact_mut(3).zip(buf) {
+                px.fill(g);
+            }
+        }
+        png::ColorType::Rgba => {
+            for (px, s) in data.chunks_exact_mut(3).zip(buf.chunks_exact(4)) {
+                for c in 0..3 {
+                    px[c] = over_white(s[c], s[3]);
+                }
+            }
+        }
+        png::ColorType::GrayscaleAlpha => {
+            for (px, s) in data.chunks_exact_mut(3).zip(buf.chunks_exact(2)) {
+                px.fill(over_white(s[0], s[1]));
+            }
+        }
+        png::ColorType::Indexed => return Err("bad PNG: palette was not expanded".into()),
+    }
+    Ok(Rgb8 { width, height, data })
+}
+
+/// One channel of Pillow's `alpha_composite(white, src)` (AlphaComposite.c, 7 extra bits).
+#[inline]
+pub fn over_white(v: u8, a: u8) -> u8 {
+    if a == 0 {
+        return 255;
+    }
+    const BITS: u32 = 7;
+    let (v, a) = (v as u32, a as u32);
+    let blend = 255 * (255 - a);
+    let outa255 = a * 255 + blend;
+    let coef1 = a * 255 * 255 * (1 << BITS) / outa255;
+    let coef2 = 255 * (1 << BITS) - coef1;
+    let tmp = v * coef1 + 255 * coef2 + (0x80 << BITS);
+    ((((tmp >> 8) + tmp) >> 8) >> BITS) as u8
+}
+
+// ---------------------------------------------------------------------------------------------
+// Resampling
+
+fn bicubic(x: f64) -> f64 {
+    const A: f64 = -0.5;
+    let x = x.abs();
+    if x < 1.0 {
+        ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+    } else if x < 2.0 {
+        (((x - 5.0) * x + 8.0) * x - 4.0) * A
+    } else {
+        0.0
+    }
+}
+
+/// Pillow's `precompute_coeffs` for BICUBIC: per output pixel the first input index, the count
+/// and the normalised weights (`ksize` per pixel).
+struct Coeffs {
+    ksize: usize,
+    bounds: Vec<(usize, usize)>,
+    weights: Vec<f64>,
+}
+
+fn coeffs(in_size: usize, out_size: usize) -> Coeffs {
+    let scale = in_size as f64 / out_size as f64;
+    let filterscale = scale.max(1.0);
+    let support = 2.0 * filterscale;
+    let ksize = support.ceil() as usize * 2 + 1;
+    let mut bounds = Vec::with_capacity(out_size);
+    let mut weights = vec![0.0; out_size * ksize];
+    for xx in 0..out_size {
+        let center = (xx as f64 + 0.5) * scale;
+        let ss = 1.0 / filterscale;
+        // C's (int) truncates toward zero; values here are > -1 only after the clamp.
+        let xmin = ((center - support + 0.5) as i64).max(0) as usize;
+        let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize - xmin;
+        let k = &mut weights[xx * ksize..xx * ksize + ksize];
+        let mut ww = 0.0;
+        for (x, kx) in k.iter_mut().enumerate().take(xmax) {
+            let w = bicubic((x as f64 + xmin as f64 - center + 0.5) * ss);
+            *kx = w;
+            ww += w;
+        }
+        if ww != 0.0 {
+            for kx in k.iter_mut().take(xmax) {
+                *kx /= ww;
+            }
+        }
+        bounds.push((xmin, xmax));
+    }
+    Coeffs { ksize, bounds, weights }
+}
+
+const PRECISION_BITS: u32 = 32 - 8 - 2;
+
+fn fixed_point(c: &Coeffs) -> Vec<i32> {
+    c.weights
+        .iter()
+        .map(|&w| {
+            let s = w * (1u32 << PRECISION_BITS) as f64;
+            if w < 0.0 { (-0.5 + s) as i32 } else { (0.5 + s) as i32 }
+        })
+        .collect()
+}
+
+#[inline]
+fn clip8(v: i32) -> u8 {
+    if v >= (1 << PRECISION_BITS << 8) {
+        255
+    } else if v <= 0 {
+        0
+    } else {
+        (v >> PRECISION_BITS) as u8
+    }
+}
+
+/// Pillow's `Image.resize((w, h), BICUBIC)` of an 8-bit RGB image, bit for bit: horizontal pass
+/// into an 8-bit buffer (only the rows the vertical pass reads), then the vertical pass; a
+/// dimension that keeps its size is not filtered.
+pub fn resize_rgb8(src: &Rgb8, out_w: usize, out_h: usize) -> Rgb8 {
+    if out_w == src.width && out_h == src.height {
+        return src.clone();
+    }
+    let need_h = out_w != src.width;
+    let need_v = out_h != src.height;
+    let cv = coeffs(src.height, out_h);
+    let kv = fixed_point(&cv);
+    let (row_first, row_last) = if need_v {
+        (cv.bounds[0].0, cv.bounds[out_h - 1].0 + cv.bounds[out_h - 1].1)
+    } else {
+        (0, src.height)
+    };
+    let tmp = if need_h {
+        let ch = coeffs(src.width, out_w);
+        let kh = fixed_point(&ch);
+        let rows = row_last - row_first;
+        let mut out = vec![0u8; rows * out_w * 3];
+        for y in 0..rows {
+            let src_row = &src.data[(y + row_first) * src.width * 3..(y + row_first + 1) * src.width * 3];
+            let dst_row = &mut out[y * out_w * 3..(y + 1) * out_w * 3];
+            for xx in 0..out_w {
+                let (xmin, xn) = ch.bounds[xx];
+                let k = &kh[xx * ch.ksize..xx * ch.ksize + xn];
+                let mut s = [1i32 << (PRECISION_BITS - 1); 3];
+                for (x, &kx) in k.iter().enumerate() {
+                    let p = &src_row[(xmin + x) * 3..(xmin + x) * 3 + 3];
+                    s[0] += p[0] as i32 * kx;
+                    s[1] += p[1] as i32 * kx;
+                    s[2] += p[2] as i32 * kx;
+                }
+                dst_row[xx * 3] = clip8(s[0]);
+                dst_row[xx * 3 + 1] = clip8(s[1]);
+                dst_row[xx * 3 + 2] = clip8(s[2]);
+            }
+        }
+        Rgb8 { width: out_w, height: rows, data: out }
+    } else {
+        Rgb8 { width: src.width, height: row_last - row_first, data: src.data[row_first * src.width * 3..row_last * src.width * 3].to_vec() }
+    };
+    if !need_v {
+        return tmp;
+    }
+    let w3 = tmp.width * 3;
+    let mut out = vec![0u8; out_h * w3];
+    let mut acc = vec![0i32; w3];
+    for yy in 0..out_h {
+        let (ymin, yn) = cv.bounds[yy];
+        let ymin = ymin - row_first;
+        let k = &kv[yy * cv.ksize..yy * cv.ksize + yn];
+        acc.fill(1 << (PRECISION_BITS - 1));
+        for (y, &ky) in k.iter().enumerate() {
+            let row = &tmp.data[(ymin + y) * w3..(ymin + y + 1) * w3];
+            for (a, &p) in acc.iter_mut().zip(row) {
+                *a += p as i32 * ky;
+            }
+        }
+        for (o, &a) in out[yy * w3..(yy + 1) * w3].iter_mut().zip(&acc) {
+            *o = clip8(a);
+        }
+    }
+    Rgb8 { width: tmp.width, height: out_h, data: out }
+}
+
+/// Antialiased bicubic resize of a planar f32 image (`[c][h][w]`), in f32: the weights of
+/// torch's `interpolate(mode="bicubic", antialias=True, align_corners=False)` (Pillow's filter,
+/// `a = -0.5`), width first, then height.
+pub fn resize_planar_f32(src: &[f32], channels: usize, h: usize, w: usize, out_h: usize, out_w: usize) -> Vec<f32> {
+    let mut cur = src.to_vec();
+    let (mut ch, mut cw) = (h, w);
+    if out_w != w {
+        let c = coeffs(w, out_w);
+        let k: Vec<f32> = c.weights.iter().map(|&x| x as f32).collect();
+        let mut next = vec![0f32; channels * ch * out_w];
+        for (src_row, dst_row) in cur.chunks_exact(cw).zip(next.chunks_exact_mut(out_w)) {
+            for (xx, d) in dst_row.iter_mut().enumerate() {
+                let (xmin, xn) = c.bounds[xx];
+                let kk = &k[xx * c.ksize..xx * c.ksize + xn];
+                *d = kk.iter().zip(&src_row[xmin..xmin + xn]).map(|(a, b)| a * b).sum();
+            }
+        }
+        cur = next;
+        cw = out_w;
+    }
+    if out_h != h {
+        let c = coeffs(h, out_h);
+        let k: Vec<f32> = c.weights.iter().map(|&x| x as f32).collect();
+        let mut next = vec![0f32; channels * out_h * cw];
+        for (plane, dst) in cur.chunks_exact(ch * cw).zip(next.chunks_exact_mut(out_h * cw)) {
+            for yy in 0..out_h {
+                let (ymin, yn) = c.bounds[yy];
+                let out_row = &mut dst[yy * cw..(yy + 1) * cw];
+                for (y, &ky) in k[yy * c.ksize..yy * c.ksize + yn].iter().enumerate() {
+                    let row = &plane[(ymin + y) * cw..(ymin + y + 1) * cw];
+                    for (o, &p) in out_row.iter_mut().zip(row) {
+                        *o += ky * p;
+                    }
+                }
+            }
+        }
+        cur = next;
+        ch = out_h;
+    }
+    debug_assert_eq!(cur.len(), channels * ch * cw);
+    cur
+}
+
+// ---------------------------------------------------------------------------------------------
+// Patchify
+
+/// Writes one image's rows of pixel_values. `value(c, y, x)` gives the normalised sample.
+fn patchify(out: &mut [f32], h: usize, w: usize, q: &QwenOptions, value: impl Fn(usize, usize, usize) -> f32) {
+    let (p, m, t) = (q.patch_size, q.merge_size, q.temporal_patch_size);
+    let (gh, gw) = (h / p, w / p);
+    let row_len = 3 * t * p * p;
+    let slab = p * p;
+    let mut row = 0;
+    for bh in 0..gh / m {
+        for bw in 0..gw / m {
+            for mh in 0..m {
+                for mw in 0..m {
+                    let dst = &mut out[row * row_len..(row + 1) * row_len];
+                    let (y0, x0) = ((bh * m + mh) * p, (bw * m + mw) * p);
+                    for c in 0..3 {
+                        let base = c * t * slab;
+                        for py in 0..p {
+                            for px in 0..p {
+                                dst[base + py * p + px] = value(c, y0 + py, x0 + px);
+                            }
+                        }
+                        for ti in 1..t {
+                            dst.copy_within(base..base + slab, base + ti * slab);
+                        }
+                    }
+                    row += 1;
+                }
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The batch
+
+impl BatchPlan {
+    /// Reads every header and lays out the outputs. Fails on the first unreadable image, naming
+    /// its index.
+    pub fn new(images: &[&[u8]], options: &BatchOptions) -> Result<BatchPlan> {
+        if let Some(q) = &options.qwen {
+            if q.patch_size == 0 || q.merge_size == 0 || q.temporal_patch_size == 0 {
+                return Err(FnavError::InvalidOption("patch_size, merge_size and temporal_patch_size must be positive".into()));
+            }
+        }
+        if let Some(v) = &options.vggt {
+            if v.width == 0 || v.multiple == 0 {
+                return Err(FnavError::InvalidOption("vggt width and multiple must be positive".into()));
+            }
+        }
+        if options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt) && options.vggt.is_none() {
+            // The geometry still comes from VggtOptions; use the defaults.
+        }
+        let mut geoms = Vec::with_capacity(images.len());
+        let mut qwen_rows = 0;
+        for (i, bytes) in images.iter().enumerate() {
+            let (width, height) = header_size(bytes).map_err(|e| bad_image(i, e))?;
+            if width == 0 || height == 0 {
+                return Err(bad_image(i, format!("empty image ({width}x{height})")));
+            }
+            let vopts = options.vggt.clone().unwrap_or_default();
+            let (vh, vw, top, crop_h) = vggt_geometry(height, width, &vopts);
+            if vh == 0 {
+                return Err(bad_image(i, format!("{width}x{height} is too flat for the VGGT geometry")));
+            }
+            let mut g = ImageGeometry {
+                width,
+                height,
+                qwen_size: (0, 0),
+                grid_thw: [0; 3],
+                qwen_row: qwen_rows,
+                vggt_resized: (vh, vw),
+                vggt_crop_top: top,
+                vggt_size: (crop_h, vw),
+            };
+            if let Some(q) = &options.qwen {
+                let factor = q.patch_size * q.merge_size;
+                let (sh, sw) = match q.source {
+                    QwenSource::Frame => (height, width),
+                    QwenSource::Vggt => {
+                        let (h, w) = (crop_h, vw);
+                        (h - (h / q.patch_size) % q.merge_size * q.patch_size, w - (w / q.patch_size) % q.merge_size * q.patch_size)
+                    }
+                };
+                if sh == 0 || sw == 0 {
+                    return Err(bad_image(i, format!("{width}x{height} leaves nothing after the crop to the patch grid")));
+                }
+                let (rh, rw) = smart_resize(sh, sw, factor, q.min_pixels, q.max_pixels).map_err(|e| bad_image(i, e.to_string()))?;
+                let (gh, gw) = (rh / q.patch_size, rw / q.patch_size);
+                g.qwen_size = (rh, rw);
+                g.grid_thw = [1, gh as i64, gw as i64];
+                qwen_rows += gh * gw;
+            }
+            geoms.push(g);
+        }
+        let qwen_row_len = options.qwen.as_ref().map_or(0, |q| 3 * q.temporal_patch_size * q.patch_size * q.patch_size);
+        let vggt_shape = match &options.vggt {
+            Some(_) => {
+                let h = geoms.iter().map(|g| g.vggt_size.0).max().unwrap_or(0);
+                let w = geoms.iter().map(|g| g.vggt_size.1).max().unwrap_or(0);
+                [images.len(), 3, h, w]
+            }
+            None => [0; 4],
+        };
+        Ok(BatchPlan { options: options.clone(), images: geoms, qwen_rows, qwen_row_len, vggt_shape })
+    }
+
+    pub fn qwen_len(&self) -> usize {
+        self.qwen_rows * self.qwen_row_len
+    }
+
+    pub fn vggt_len(&self) -> usize {
+        self.vggt_shape.iter().product()
+    }
+
+    pub fn grid_thw(&self) -> Vec<[i64; 3]> {
+        if self.options.qwen.is_some() { self.images.iter().map(|g| g.grid_thw).collect() } else { Vec::new() }
+    }
+
+    /// Decodes and writes every image into `qwen_out` (`qwen_len()` floats) and `vggt_out`
+    /// (`vggt_len()` floats). The images must be those the plan was made from.
+    pub fn fill(&self, images: &[&[u8]], qwen_out: &mut [f32], vggt_out: &mut [f32]) -> Result<()> {
+        if images.len() != self.images.len() {
+            return Err(FnavError::InvalidOption(format!("plan is for {} images, got {}", self.images.len(), images.len())));
+        }
+        if qwen_out.len() != self.qwen_len() || vggt_out.len() != self.vggt_len() {
+            return Err(FnavError::InvalidOption("output buffers do not match the plan".into()));
+        }
+        // Split the outputs into disjoint per-image slices.
+        let mut qwen_parts = Vec::with_capacity(images.len());
+        let mut rest = qwen_out;
+        for g in &self.images {
+            let n = (g.grid_thw[1] * g.grid_thw[2]) as usize * self.qwen_row_len;
+            let (head, tail) = rest.split_at_mut(n);
+            qwen_parts.push(head);
+            rest = tail;
+        }
+        let per_vggt = if self.images.is_empty() { 0 } else { self.vggt_len() / self.images.len() };
+        let mut vggt_parts: Vec<&mut [f32]> = if per_vggt > 0 { vggt_out.chunks_mut(per_vggt).collect() } else { Vec::new() };
+        vggt_parts.resize_with(images.len(), Default::default);
+        let jobs: Vec<_> = images.iter().zip(&self.images).zip(qwen_parts.into_iter().zip(vggt_parts)).enumerate().collect();
+        let run = |(i, ((bytes, g), (q, v))): (usize, ((&&[u8], &ImageGeometry), (&mut [f32], &mut [f32])))| {
+            self.fill_one(bytes, g, q, v).map_err(|e| bad_image(i, e))
+        };
+        if self.options.threads <= 1 || images.len() <= 1 {
+            jobs.into_iter().try_for_each(run)
+        } else {
+            use rayon::prelude::*;
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(self.options.threads.min(images.len()))
+                .build()
+                .map_err(|e| FnavError::InvalidOption(format!("cannot start {} threads: {e}", self.options.threads)))?;
+            // Collect all results so the first failing image (lowest index) is the one reported.
+            let results: Vec<Result<()>> = pool.install(|| jobs.into_par_iter().map(run).collect());
+            results.into_iter().collect()
+        }
+    }
+
+    fn fill_one(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [f32], vggt_out: &mut [f32]) -> std::result::Result<(), String> {
+        let rgb = decode_rgb(bytes)?;
+        if (rgb.width, rgb.height) != (g.width, g.height) {
+            return Err(format!("decoded {}x{}, header said {}x{}", rgb.width, rgb.height, g.width, g.height));
+        }
+        let need_vggt = self.options.vggt.is_some() || self.options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt);
+        // The VGGT image, planar f32 in [0, 1], before batch padding.
+        let vggt = need_vggt.then(|| {
+            let (vh, vw) = g.vggt_resized;
+            let resized = resize_rgb8(&rgb, vw, vh);
+            let (ch, top) = (g.vggt_size.0, g.vggt_crop_top);
+            let mut planar = vec![0f32; 3 * ch * vw];
+            for c in 0..3 {
+                for y in 0..ch {
+                    let src = &resized.data[(top + y) * vw * 3..(top + y + 1) * vw * 3];
+                    let dst = &mut planar[(c * ch + y) * vw..(c * ch + y + 1) * vw];
+                    for (d, s) in dst.iter_mut().zip(src.chunks_exact(3)) {
+                        *d = s[c] as f32 / 255.0;
+                    }
+                }
+            }
+            planar
+        });
+        if let Some(q) = &self.options.qwen {
+            let (rh, rw) = g.qwen_size;
+            match q.source {
+                QwenSource::Frame => {
+                    let resized = resize_rgb8(&rgb, rw, rh);
+                    // transformers: float64(u8) * (1/255) -> float32, then (x - mean) / std in f32.
+                    let mut lut = [[0f32; 256]; 3];
+                    for (c, table) in lut.iter_mut().enumerate() {
+                        for (v, e) in table.iter_mut().enumerate() {
+                            *e = ((v as f64 * (1.0 / 255.0)) as f32 - q.mean[c]) / q.std[c];
+                        }
+                    }
+                    let data = &resized.data;
+                    patchify(qwen_out, rh, rw, q, |c, y, x| lut[c][data[(y * rw + x) * 3 + c] as usize]);
+                }
+                QwenSource::Vggt => {
+                    let planar = vggt.as_ref().expect("vggt image is computed for this source");
+                    let (vh, vw) = g.vggt_size;
+                    let p = q.patch_size;
+                    let (sh, sw) = (vh - (vh / p) % q.merge_size * p, vw - (vw / p) % q.merge_size * p);
+                    let mut crop = vec![0f32; 3 * sh * sw];
+                    for c in 0..3 {
+                        for y in 0..sh {
+                            crop[(c * sh + y) * sw..(c * sh + y + 1) * sw].copy_from_slice(&planar[(c * vh + y) * vw..(c * vh + y) * vw + sw]);
+                        }
+                    }
+                    let img = if (sh, sw) == (rh, rw) { crop } else { resize_planar_f32(&crop, 3, sh, sw, rh, rw) };
+                    patchify(qwen_out, rh, rw, q, |c, y, x| (img[(c * rh + y) * rw + x] - q.mean[c]) / q.std[c]);
+                }
+            }
+        }
+        if self.options.vggt.is_some() {
+            let planar = vggt.as_ref().expect("vggt image is computed");
+            let [_, _, bh, bw] = self.vggt_shape;
+            let (h, w) = g.vggt_size;
+            if (h, w) == (bh, bw) {
+                vggt_out.copy_from_slice(planar);
+            } else {
+                // Centred white padding, as the released code does for mixed shapes.
+                vggt_out.fill(1.0);
+                let (top, left) = ((bh - h) / 2, (bw - w) / 2);
+                for c in 0..3 {
+                    for y in 0..h {
+                        let dst = (c * bh + top + y) * bw + left;
+                        vggt_out[dst..dst + w].copy_from_slice(&planar[(c * h + y) * w..(c * h + y + 1) * w]);
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Plans, allocates and fills a batch.
+pub fn process_batch(images: &[&[u8]], options: &BatchOptions) -> Result<Batch> {
+    let plan = BatchPlan::new(images, options)?;
+    let mut pixel_values = vec![0f32; plan.qwen_len()];
+    let mut images_vggt = vec![0f32; plan.vggt_len()];
+    plan.fill(images, &mut pixel_values, &mut images_vggt)?;
+    Ok(Batch { pixel_values, qwen_row_len: plan.qwen_row_len, image_grid_thw: plan.grid_thw(), images_vggt, vggt_shape: plan.vggt_shape })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png_bytes(w: u32, h: u32, color: png::ColorType, data: &[u8]) -> Vec<u8> {
+        let mut out = Vec::new();
+        {
+            let mut enc = png::Encoder::new(&mut out, w, h);
+            enc.set_color(color);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut writer = enc.write_header().unwrap();
+            writer.write_image_data(data).unwrap();
+        }
+        out
+    }
+
+    fn gradient(w: usize, h: usize) -> Vec<u8> {
+        (0..w * h * 3).map(|i| ((i * 7 + i / (w * 3) * 13) % 256) as u8).collect()
+    }
+
+    #[test]
+    fn smart_resize_matches_transformers_examples() {
+        // 640x480 stays; Qwen3-VL defaults (factor 32, min 65536, max 16777216).
+        assert_eq!(smart_resize(480, 640, 32, 65_536, 16_777_216).unwrap(), (480, 640));
+        // 490x644 (the VGGT frame) rounds to 480x640.
+        assert_eq!(smart_resize(490, 644, 32, 784, 1_605_632).unwrap(), (480, 640));
+        // Small images grow to min_pixels: 100x80 -> ceil to multiples of 32.
+        let (h, w) = smart_resize(80, 100, 32, 65_536, 16_777_216).unwrap();
+        assert!(h * w >= 65_536 && h % 32 == 0 && w % 32 == 0);
+        // Python rounds half to even: 48/32 = 1.5 -> 2, 80/32 = 2.5 -> 2.
+        assert_eq!(smart_resize(48, 80, 32, 1, u64::MAX).unwrap(), (64, 64));
+        assert!(smart_resize(1, 300, 32, 1, u64::MAX).is_err());
+    }
+
+    #[test]
+    fn vggt_geometry_of_a_640x480_render() {
+        // DESIGN §2: 640x480 becomes 490x644 (a 35x46 patch grid).
+        assert_eq!(vggt_geometry(480, 640, &VggtOptions::default()), (490, 644, 0, 490));
+        // Portrait frames are centre-cropped to 644 rows.
+        let (h, w, top, ch) = vggt_geometry(1000, 500, &VggtOptions::default());
+        assert_eq!((h, w, ch), (1288, 644, 644));
+        assert_eq!(top, (1288 - 644) / 2);
+    }
+
+    #[test]
+    fn over_white_matches_known_values() {
+        assert_eq!(over_white(0, 255), 0);
+        assert_eq!(over_white(200, 255), 200);
+        assert_eq!(over_white(0, 0), 255);
+        assert_eq!(over_white(0, 128), 127);
+    }
+
+    #[test]
+    fn resize_to_same_size_is_identity_and_constant_stays_constant() {
+        let img = Rgb8 { width: 37, height: 23, data: gradient(37, 23) };
+        assert_eq!(resize_rgb8(&img, 37, 23), img);
+        let flat = Rgb8 { width: 50, height: 30, data: vec![77; 50 * 30 * 3] };
+        for (w, h) in [(644, 490), (17, 9), (50, 61), (13, 30)] {
+            let r = resize_rgb8(&flat, w, h);
+            assert_eq!((r.width, r.height), (w, h));
+            assert!(r.data.iter().all(|&v| v == 77), "{w}x{h}");
+        }
+        let f = resize_planar_f32(&vec![0.25; 3 * 30 * 50], 3, 30, 50, 48, 64);
+        assert!(f.iter().all(|v| (v - 0.25).abs() < 1e-6));
+    }
+
+    #[test]
+    fn batch_shapes_and_patch_layout() {
+        let (w, h) = (64usize, 64usize);
+        let data = gradient(w, h);
+        let bytes = png_bytes(w as u32, h as u32, png::ColorType::Rgb, &data);
+        let q = QwenOptions { min_pixels: 1, ..Default::default() };
+        let opts = BatchOptions { qwen: Some(q), vggt: Some(VggtOptions::default()), threads: 1 };
+        let b = process_batch(&[&bytes, &bytes], &opts).unwrap();
+        assert_eq!(b.image_grid_thw, vec![[1, 4, 4], [1, 4, 4]]);
+        assert_eq!(b.qwen_row_len, 1536);
+        assert_eq!(b.pixel_values.len(), 32 * 1536);
+        assert_eq!(b.vggt_shape, [2, 3, 644, 644]);
+        // Row 1 is merge block (0,0), column 1: pixel (y, x) = (py, 16 + px); channel 0, t 0 and 1.
+        let row = &b.pixel_values[1536..2 * 1536];
+        let expect = |c: usize, y: usize, x: usize| (data[(y * w + x) * 3 + c] as f32 / 255.0 - 0.5) / 0.5;
+        assert!((row[0] - expect(0, 0, 16)).abs() < 1e-6);
+        assert!((row[256 + 17] - expect(0, 1, 17)).abs() < 1e-6);
+        assert!((row[2 * 256 + 3] - expect(1, 0, 19)).abs() < 1e-6);
+        // Row 2 is merge block (0,0), row 1: pixel (16 + py, px).
+        let row2 = &b.pixel_values[2 * 1536..3 * 1536];
+        assert!((row2[5] - expect(0, 16, 5)).abs() < 1e-6);
+        // Threads give the same bytes.
+        let b4 = process_batch(&[&bytes, &bytes], &BatchOptions { threads: 4, ..opts }).unwrap();
+        assert_eq!(b.pixel_values, b4.pixel_values);
+        assert_eq!(b.images_vggt, b4.images_vggt);
+    }
+
+    #[test]
+    fn bad_bytes_name_the_image_index() {
+        let good = png_bytes(8, 8, png::ColorType::Grayscale, &[9; 64]);
+        let opts = BatchOptions { qwen: Some(QwenOptions::default()), vggt: None, threads: 1 };
+        let err = process_batch(&[&good, b"not an image"], &opts).unwrap_err();
+        assert_eq!(err.problem(), Some(InputProblem::UnreadableImage));
+        assert!(err.to_string().contains("image 1"), "{err}");
+        // A header that reads but data that does not: truncated PNG.
+        let truncated = &good[..good.len() - 20];
+        let err = process_batch(&[&good, &good, truncated], &BatchOptions { threads: 2, ..opts }).unwrap_err();
+        assert!(err.to_string().contains("image 2"), "{err}");
+    }
+}
