@@ -191,7 +191,7 @@ def test_a_full_disk_leaves_nothing_corrupt_marked_valid(dataset, tmp_path):
     with pytest.raises(RuntimeError):  # create the cache, then fail before any block is done
         encode_features(dataset, Counting(projection(), fail_after=1), batch=2, block_frames=4)
     # RLIMIT_FSIZE makes writes past ~2.5 blocks of targets fail as a full disk would.
-    header, row = 128, DIM * 2
+    header, row = 4096, DIM * 2  # targets start on a page boundary
     prelude = (
         "import resource; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
         f"resource.setrlimit(resource.RLIMIT_FSIZE, ({header + 10 * row}, resource.RLIM_INFINITY))"

@@ -92,13 +92,25 @@ fn write_meta(dir: &Path, meta: &FeatureMeta) -> Result<()> {
 
 /// The `.npy` v1.0 header for a C-ordered array, padded so the data starts 64-byte aligned.
 pub fn npy_header(descr: &str, shape: &[u64]) -> Vec<u8> {
+    npy_header_aligned(descr, shape, 64)
+}
+
+/// Targets start on a page boundary, so a 4 KiB row (2048 float16) is one page, not two.
+const TARGETS_ALIGN: usize = 4096;
+
+fn targets_header(meta: &FeatureMeta) -> Vec<u8> {
+    npy_header_aligned("<f2", &[meta.frames, meta.spec.dim as u64], TARGETS_ALIGN)
+}
+
+/// The `.npy` v1.0 header, padded with spaces so the data starts at a multiple of `align`.
+pub fn npy_header_aligned(descr: &str, shape: &[u64], align: usize) -> Vec<u8> {
     let dims = match shape {
         [n] => format!("({n},)"),
         _ => format!("({})", shape.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")),
     };
     let dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {dims}, }}");
     let unpadded = 10 + dict.len() + 1;
-    let total = unpadded.div_ceil(64) * 64;
+    let total = unpadded.div_ceil(align) * align;
     let mut header = Vec::with_capacity(total);
     header.extend(b"\x93NUMPY\x01\x00");
     header.extend(((total - 10) as u16).to_le_bytes());
@@ -202,7 +214,7 @@ impl FeatureWriter {
         }
         let targets_path = dir.join(TARGETS_FILE);
         let valid_path = dir.join(VALID_FILE);
-        let targets_header = npy_header("<f2", &[meta.frames, meta.spec.dim as u64]);
+        let targets_header = targets_header(&meta);
         let valid_header = npy_header("|u1", &[meta.frames]);
         let open_rw = |path: &Path| OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path).at(path);
         let targets = open_rw(&targets_path)?;
@@ -407,7 +419,7 @@ impl FeatureStore {
             // readers consult before reading a row.
             unsafe { memmap2::Mmap::map(&file) }.at(&path)
         };
-        let header_len = npy_header("<f2", &[meta.frames, meta.spec.dim as u64]).len();
+        let header_len = targets_header(meta).len();
         let valid_header_len = npy_header("|u1", &[meta.frames]).len();
         let targets = map(TARGETS_FILE)?;
         let valid = map(VALID_FILE)?;
@@ -531,6 +543,7 @@ mod tests {
         let text = std::str::from_utf8(&h[10..]).unwrap();
         assert!(text.contains("'shape': (2430000, 2048)"), "{text}");
         assert!(npy_header("|u1", &[7]).windows(4).any(|w| w == b"(7,)"));
+        assert_eq!(npy_header_aligned("<f2", &[10, 2048], 4096).len(), 4096);
     }
 
     #[test]

@@ -473,35 +473,49 @@ pub fn resize_planar_f32(src: &[f32], channels: usize, h: usize, w: usize, out_h
 // ---------------------------------------------------------------------------------------------
 // Patchify
 
-/// Writes one image's rows of pixel_values. `value(c, y, x)` gives the normalised sample.
-fn patchify(out: &mut [f32], h: usize, w: usize, q: &QwenOptions, value: impl Fn(usize, usize, usize) -> f32) {
+/// Writes one image's rows of pixel_values from a planar (`[3][h][w]`) normalised image:
+/// each row copies `patch` runs of `patch` floats per channel, then repeats the slab in time.
+fn patchify(out: &mut [f32], plane: &[f32], h: usize, w: usize, q: &QwenOptions) {
     let (p, m, t) = (q.patch_size, q.merge_size, q.temporal_patch_size);
     let (gh, gw) = (h / p, w / p);
     let row_len = 3 * t * p * p;
     let slab = p * p;
-    let mut row = 0;
+    let mut rows = out.chunks_exact_mut(row_len);
     for bh in 0..gh / m {
         for bw in 0..gw / m {
             for mh in 0..m {
                 for mw in 0..m {
-                    let dst = &mut out[row * row_len..(row + 1) * row_len];
+                    let dst = rows.next().expect("output sized by the plan");
                     let (y0, x0) = ((bh * m + mh) * p, (bw * m + mw) * p);
                     for c in 0..3 {
                         let base = c * t * slab;
                         for py in 0..p {
-                            for px in 0..p {
-                                dst[base + py * p + px] = value(c, y0 + py, x0 + px);
-                            }
+                            let src = (c * h + y0 + py) * w + x0;
+                            dst[base + py * p..base + py * p + p].copy_from_slice(&plane[src..src + p]);
                         }
                         for ti in 1..t {
                             dst.copy_within(base..base + slab, base + ti * slab);
                         }
                     }
-                    row += 1;
                 }
             }
         }
     }
+}
+
+/// Interleaved RGB8 to planar f32 through a per-channel table.
+fn planar_lut(rgb: &Rgb8, rows: std::ops::Range<usize>, lut: &[[f32; 256]; 3]) -> Vec<f32> {
+    let (w, n) = (rgb.width, rows.len());
+    let mut planar = vec![0f32; 3 * n * w];
+    let (r, rest) = planar.split_at_mut(n * w);
+    let (g, b) = rest.split_at_mut(n * w);
+    let src = &rgb.data[rows.start * w * 3..rows.end * w * 3];
+    for (i, px) in src.chunks_exact(3).enumerate() {
+        r[i] = lut[0][px[0] as usize];
+        g[i] = lut[1][px[1] as usize];
+        b[i] = lut[2][px[2] as usize];
+    }
+    planar
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -521,9 +535,6 @@ impl BatchPlan {
                 return Err(FnavError::InvalidOption("vggt width and multiple must be positive".into()));
             }
         }
-        if options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt) && options.vggt.is_none() {
-            // The geometry still comes from VggtOptions; use the defaults.
-        }
         let mut geoms = Vec::with_capacity(images.len());
         let mut qwen_rows = 0;
         for (i, bytes) in images.iter().enumerate() {
@@ -531,6 +542,7 @@ impl BatchPlan {
             if width == 0 || height == 0 {
                 return Err(bad_image(i, format!("empty image ({width}x{height})")));
             }
+            // Qwen's "vggt" source needs the VGGT geometry even when images_vggt is not asked for.
             let vopts = options.vggt.clone().unwrap_or_default();
             let (vh, vw, top, crop_h) = vggt_geometry(height, width, &vopts);
             if vh == 0 {
@@ -612,6 +624,7 @@ impl BatchPlan {
         let mut vggt_parts: Vec<&mut [f32]> = if per_vggt > 0 { vggt_out.chunks_mut(per_vggt).collect() } else { Vec::new() };
         vggt_parts.resize_with(images.len(), Default::default);
         let jobs: Vec<_> = images.iter().zip(&self.images).zip(qwen_parts.into_iter().zip(vggt_parts)).enumerate().collect();
+        #[allow(clippy::type_complexity)]
         let run = |(i, ((bytes, g), (q, v))): (usize, ((&&[u8], &ImageGeometry), (&mut [f32], &mut [f32])))| {
             self.fill_one(bytes, g, q, v).map_err(|e| bad_image(i, e))
         };
@@ -640,17 +653,14 @@ impl BatchPlan {
             let (vh, vw) = g.vggt_resized;
             let resized = resize_rgb8(&rgb, vw, vh);
             let (ch, top) = (g.vggt_size.0, g.vggt_crop_top);
-            let mut planar = vec![0f32; 3 * ch * vw];
-            for c in 0..3 {
-                for y in 0..ch {
-                    let src = &resized.data[(top + y) * vw * 3..(top + y + 1) * vw * 3];
-                    let dst = &mut planar[(c * ch + y) * vw..(c * ch + y + 1) * vw];
-                    for (d, s) in dst.iter_mut().zip(src.chunks_exact(3)) {
-                        *d = s[c] as f32 / 255.0;
-                    }
+            // torchvision's ToTensor: float32(v) / 255 in f32.
+            let mut lut = [[0f32; 256]; 3];
+            for table in lut.iter_mut() {
+                for (v, e) in table.iter_mut().enumerate() {
+                    *e = v as f32 / 255.0;
                 }
             }
-            planar
+            planar_lut(&resized, top..top + ch, &lut)
         });
         if let Some(q) = &self.options.qwen {
             let (rh, rw) = g.qwen_size;
@@ -664,8 +674,8 @@ impl BatchPlan {
                             *e = ((v as f64 * (1.0 / 255.0)) as f32 - q.mean[c]) / q.std[c];
                         }
                     }
-                    let data = &resized.data;
-                    patchify(qwen_out, rh, rw, q, |c, y, x| lut[c][data[(y * rw + x) * 3 + c] as usize]);
+                    let plane = planar_lut(&resized, 0..rh, &lut);
+                    patchify(qwen_out, &plane, rh, rw, q);
                 }
                 QwenSource::Vggt => {
                     let planar = vggt.as_ref().expect("vggt image is computed for this source");
@@ -678,8 +688,13 @@ impl BatchPlan {
                             crop[(c * sh + y) * sw..(c * sh + y + 1) * sw].copy_from_slice(&planar[(c * vh + y) * vw..(c * vh + y) * vw + sw]);
                         }
                     }
-                    let img = if (sh, sw) == (rh, rw) { crop } else { resize_planar_f32(&crop, 3, sh, sw, rh, rw) };
-                    patchify(qwen_out, rh, rw, q, |c, y, x| (img[(c * rh + y) * rw + x] - q.mean[c]) / q.std[c]);
+                    let mut img = if (sh, sw) == (rh, rw) { crop } else { resize_planar_f32(&crop, 3, sh, sw, rh, rw) };
+                    for (c, plane) in img.chunks_exact_mut(rh * rw).enumerate() {
+                        for v in plane.iter_mut() {
+                            *v = (*v - q.mean[c]) / q.std[c];
+                        }
+                    }
+                    patchify(qwen_out, &img, rh, rw, q);
                 }
             }
         }
@@ -818,5 +833,32 @@ mod tests {
         let truncated = &good[..good.len() - 20];
         let err = process_batch(&[&good, &good, truncated], &BatchOptions { threads: 2, ..opts }).unwrap_err();
         assert!(err.to_string().contains("image 2"), "{err}");
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+    /// `cargo test --release -p fnav-core pixels::timing -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn stage_times() {
+        let w = 640;
+        let h = 480;
+        let data: Vec<u8> = (0..w * h * 3).map(|i| ((i * 7 + i / (w * 3) * 13) % 256) as u8).collect();
+        let rgb = Rgb8 { width: w, height: h, data };
+        let t = std::time::Instant::now();
+        for _ in 0..9 { std::hint::black_box(resize_rgb8(&rgb, 644, 490)); }
+        eprintln!("resize 640x480->644x490 x9: {:?}", t.elapsed());
+        let lut = [[0.5f32; 256]; 3];
+        let t = std::time::Instant::now();
+        for _ in 0..9 { std::hint::black_box(planar_lut(&rgb, 0..480, &lut)); }
+        eprintln!("planar_lut x9: {:?}", t.elapsed());
+        let plane = planar_lut(&rgb, 0..480, &lut);
+        let q = QwenOptions::default();
+        let mut out = vec![0f32; 1200 * 1536];
+        let t = std::time::Instant::now();
+        for _ in 0..9 { patchify(&mut out, &plane, 480, 640, &q); }
+        eprintln!("patchify x9 (warm buffer): {:?}", t.elapsed());
     }
 }
