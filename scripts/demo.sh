@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job on built-in sample data: write synthetic VLN-CE, StreamVLN and chat sources in
-# their real layouts, build shards, inspect and verify them, and export the released JSON.
+# their real layouts, build shards, cache spatial-feature targets (with the built-in demo
+# encoder), inspect and verify the result, and export the released JSON.
 # Usage: scripts/demo.sh [OUT_DIR]   (default: ./fnav-demo, replaced on each run)
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -15,6 +16,7 @@ args=()
 for s in "${sources[@]}"; do args+=(--source "$s"); done
 set -x
 fnav-data build-shards "${args[@]}" --out "$out/dataset" --overwrite
+fnav-data encode-features "$out/dataset" --encoder random-projection --overwrite
 fnav-data inspect "$out/dataset"
 fnav-data inspect "$out/dataset" --sample 12
 fnav-data verify "$out/dataset"

@@ -12,6 +12,7 @@ pub mod index;
 pub mod inspect;
 pub mod manifest;
 pub mod pixels;
+pub mod permutation;
 pub mod planner;
 pub mod readers;
 pub mod shard;

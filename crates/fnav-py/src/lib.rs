@@ -3,6 +3,7 @@
 
 mod features;
 mod pixels;
+mod sampler;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -303,5 +304,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Dataset>()?;
     features::register(m)?;
     pixels::register(m)?;
+    sampler::register(m)?;
     Ok(())
 }
