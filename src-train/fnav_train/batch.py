@@ -49,7 +49,7 @@ class SequenceLayout:
     image_spans: list[tuple[int, int, int]]
     images_per_sample: list[int]
     context_index: torch.Tensor  # [B] token just before the assistant's answer
-    action_index: torch.Tensor  # [B] last action token (teacher-forced)
+    action_index: torch.Tensor  # [B] last action token (teacher-forced), not a labelled <|im_end|>
     has_action: torch.Tensor  # [B] bool: the sample has labelled action tokens
     last_image_index: torch.Tensor  # [B] last token of the current image
     current_image_weights: torch.Tensor  # [B, L] averaging weights over the current image
@@ -71,7 +71,10 @@ def locate_sequence_layout(
     mm_token_type_ids: torch.Tensor | None,
     image_grid_thw: torch.Tensor | None,
     merge_size: int,
+    end_token_ids: tuple[int, ...] = (),
 ) -> SequenceLayout:
+    """``end_token_ids``: tokens closing the answer (``<|im_end|>``); when labelled they are
+    skipped when locating the last action token."""
     batch, length = input_ids.shape
     device = input_ids.device
     valid = attention_mask.bool() if attention_mask is not None else torch.ones_like(input_ids, dtype=torch.bool)
@@ -119,12 +122,16 @@ def locate_sequence_layout(
     last_valid = (valid.long() * torch.arange(length, device=device)).amax(dim=1)
     if labels is not None:
         labelled = labels != IGNORE_INDEX
-        has_action = labelled.any(dim=1)
+        action_tokens = labelled
+        if end_token_ids:
+            ends = torch.tensor(end_token_ids, dtype=labels.dtype, device=labels.device)
+            action_tokens = labelled & ~torch.isin(labels, ends)
+        has_action = action_tokens.any(dim=1)
         positions = torch.arange(length, device=device).expand(batch, -1)
         first_label = torch.where(labelled, positions, length).amin(dim=1)
-        last_label = torch.where(labelled, positions, -1).amax(dim=1)
+        last_action = torch.where(action_tokens, positions, -1).amax(dim=1)
         context_index = torch.where(has_action, (first_label - 1).clamp(min=0), last_valid)
-        action_index = torch.where(has_action, last_label, last_valid)
+        action_index = torch.where(has_action, last_action, last_valid)
     else:
         has_action = torch.zeros(batch, dtype=torch.bool, device=device)
         context_index = last_valid

@@ -51,10 +51,15 @@ class FutureNavConfig:
     fusion_alpha: float = 0.2
     fusion_mode: str = "per_frame"
     merger_hidden_dim: int = 4096
+    # Tokens that close the assistant's answer (Qwen's ``<|im_end|>`` = 151645). The loader
+    # labels it by default; it is policy-supervised but never taken as the "last action
+    # token" that ``forward_head`` reads.
+    answer_end_token_ids: tuple[int, ...] = (151645,)
     spatial: VGGTConfig = field(default_factory=VGGTConfig.vggt_1b)
     objectives: ObjectiveConfig = field(default_factory=ObjectiveConfig)
 
     def __post_init__(self) -> None:
+        self.answer_end_token_ids = tuple(int(i) for i in self.answer_end_token_ids)
         if self.fusion_mode not in FUSION_MODES:
             raise ValueError(f"fusion_mode must be one of {FUSION_MODES}, got {self.fusion_mode!r}")
 

@@ -192,7 +192,8 @@ class FutureNavModel(nn.Module):
         check_batch_keys(unknown)
         objectives = self.config.objectives
         layout = locate_sequence_layout(
-            input_ids, attention_mask, labels, mm_token_type_ids, image_grid_thw, self.merge_size
+            input_ids, attention_mask, labels, mm_token_type_ids, image_grid_thw, self.merge_size,
+            self.config.answer_end_token_ids,
         )
         hidden = self._hidden_states(
             input_ids, attention_mask, mm_token_type_ids, pixel_values, image_grid_thw, images_vggt, layout
@@ -211,7 +212,7 @@ class FutureNavModel(nn.Module):
             targets, target_mask = self._next_targets(next_targets, next_target_mask, next_images_vggt, hidden)
             if objectives.forward:
                 prediction = self.forward_head(torch.cat((summary.last_image, summary.action), dim=-1))
-                losses["forward"] = masked_mse(prediction, targets, target_mask & layout.has_action)
+                losses["forward"] = masked_mse(prediction, targets, torch.ones_like(target_mask))
             if objectives.gen:
                 prediction = self.gen_head(torch.cat((summary.context, summary.current_image), dim=-1))
                 losses["gen"] = masked_mse(prediction, targets, target_mask)
@@ -240,6 +241,7 @@ class FutureNavModel(nn.Module):
             batch.get("mm_token_type_ids"),
             batch.get("image_grid_thw"),
             self.merge_size,
+            self.config.answer_end_token_ids,
         )
         hidden = self._hidden_states(
             batch["input_ids"],
@@ -316,9 +318,10 @@ class FutureNavModel(nn.Module):
         token_counts = [embed.shape[0] for embed in image_embeds]
 
         if self.config.fusion_mode == "released":
-            # Each sample's current frame, concatenated, stretched over all image tokens.
+            # Each sample's current frame, concatenated, stretched over all image tokens
+            # (a sample without images contributes nothing, as in the released code).
             current = torch.stack(
-                [features[b, max(count, 1) - 1] for b, count in enumerate(layout.images_per_sample)]
+                [features[b, count - 1] for b, count in enumerate(layout.images_per_sample) if count > 0]
             )
             merged = self.merger_vggt(current, rows, columns).flatten(0, 1)
             total = sum(token_counts)

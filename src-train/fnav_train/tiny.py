@@ -40,7 +40,7 @@ def tiny_qwen3vl_config(hidden: int = 64, layers: int = 2, vision_depth: int = 2
 
 
 def tiny_futurenav_config(**overrides) -> FutureNavConfig:
-    values = dict(merger_hidden_dim=64, spatial=VGGTConfig.tiny())
+    values = dict(merger_hidden_dim=64, spatial=VGGTConfig.tiny(), answer_end_token_ids=(IM_END,))
     values.update(overrides)
     return FutureNavConfig(**values)
 
@@ -55,9 +55,11 @@ def synthetic_batch(
     prompt_tokens: int = 6,
     target_dim: int = 64,
     seed: int = 0,
+    label_im_end: bool = True,
 ) -> dict[str, torch.Tensor]:
     """A batch with exactly the loader's keys: right-padded chat samples whose labels mark
-    only the action tokens, Qwen3-VL patches, VGGT frames and next-frame targets."""
+    only the action tokens (and, as the loader does by default, the ``<|im_end|>`` closing the
+    answer), Qwen3-VL patches, VGGT frames and next-frame targets."""
     from .actions import ACTION_NAMES
 
     generator = torch.Generator().manual_seed(seed)
@@ -74,7 +76,7 @@ def synthetic_batch(
             ids += [vision_start] + [image_token] * tokens_per_image + [vision_end]
         ids += torch.randint(20, 400, (prompt_tokens,), generator=generator).tolist()
         answer = TINY_ACTION_TOKENS[ACTION_NAMES[action]]
-        labels = [IGNORE_INDEX] * len(ids) + answer + [IGNORE_INDEX]
+        labels = [IGNORE_INDEX] * len(ids) + answer + [IM_END if label_im_end else IGNORE_INDEX]
         ids += answer + [IM_END]
         sequences.append(ids)
         label_rows.append(labels)

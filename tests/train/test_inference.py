@@ -49,16 +49,61 @@ def test_scoring_mode_equals_full_sequence_log_probabilities(make_model, prompt)
     assert torch.equal(prediction.actions, prediction.scores.argmax(1))
 
 
-def test_greedy_decodes_and_parses(make_model, prompt):
+def left_padded_prompts(qwen_config):
+    """Two prompts of different lengths (2 images and 1 image), left-padded, plus each alone."""
+    batch = synthetic_batch(qwen_config, images_per_sample=(2, 1))
+    rows = [ids[: int((labels != -100).nonzero()[0])] for ids, labels in zip(batch["input_ids"], batch["labels"])]
+    width = max(len(row) for row in rows)
+    input_ids = torch.zeros(2, width, dtype=torch.long)
+    attention_mask = torch.zeros(2, width, dtype=torch.long)
+    for index, row in enumerate(rows):
+        input_ids[index, width - len(row):] = row
+        attention_mask[index, width - len(row):] = 1
+    image = qwen_config.image_token_id
+    padded = dict(input_ids=input_ids, attention_mask=attention_mask, mm_token_type_ids=(input_ids == image).long(),
+                  pixel_values=batch["pixel_values"], image_grid_thw=batch["image_grid_thw"],
+                  images_vggt=batch["images_vggt"])
+    patches = int(batch["image_grid_thw"][0].prod())
+    alone = [
+        dict(input_ids=row[None], attention_mask=torch.ones(1, len(row), dtype=torch.long),
+             mm_token_type_ids=(row[None] == image).long(),
+             pixel_values=batch["pixel_values"][first * patches:(first + count) * patches],
+             image_grid_thw=batch["image_grid_thw"][first:first + count],
+             images_vggt=batch["images_vggt"][index:index + 1, :count])
+        for index, (row, first, count) in enumerate(zip(rows, (0, 2), (2, 1)))
+    ]
+    return padded, alone
+
+
+def test_left_padded_scoring_equals_each_prompt_alone(make_model, qwen_config):
     model = make_model()
-    decoded = {tuple(ids): name for name, ids in TINY_ACTION_TOKENS.items()}
-    vocabulary = ActionVocabulary(TINY_ACTION_TOKENS, (IM_END,), decode=lambda ids: decoded.get(tuple(ids[:2]), decoded.get(tuple(ids[:1]), "")))
-    prediction = predict_action(model, prompt, vocabulary, mode="greedy", max_new_tokens=3)
-    assert len(prediction.texts) == 2
-    assert prediction.actions.tolist() == [parse_action_text(text) for text in prediction.texts]
+    padded, alone = left_padded_prompts(qwen_config)
+    scores = predict_action(model, padded, VOCABULARY, mode="score").scores
+    for row, prompt in enumerate(alone):
+        torch.testing.assert_close(scores[row], predict_action(model, prompt, VOCABULARY, mode="score").scores[0],
+                                   atol=1e-4, rtol=1e-4)
+
+
+def test_greedy_equals_uncached_argmax_decoding_on_left_padded_prompts(make_model, qwen_config):
+    model = make_model()
+    padded, _ = left_padded_prompts(qwen_config)
+    as_text = ActionVocabulary(TINY_ACTION_TOKENS, (IM_END,), decode=lambda ids: " ".join(map(str, ids)))
+    prediction = predict_action(model, padded, as_text, mode="greedy", max_new_tokens=4)
+    expected, current = [[], []], dict(padded)
     with torch.no_grad():
-        first = model(**prompt).logits[:, -1].argmax(-1)
-    assert len(prediction.texts[0]) >= 0 and first.shape == (2,)
+        for _ in range(4):  # full re-encoding every step, no KV cache
+            token = model(**current).logits[:, -1].argmax(-1)
+            for row in range(2):
+                expected[row].append(int(token[row]))
+            ones = torch.ones(2, 1, dtype=torch.long)
+            current = dict(current, input_ids=torch.cat((current["input_ids"], token[:, None]), 1),
+                           attention_mask=torch.cat((current["attention_mask"], ones), 1),
+                           mm_token_type_ids=torch.cat((current["mm_token_type_ids"], 0 * ones), 1))
+    # Decoding stops at the end token; compare up to it.
+    for row in range(2):
+        stop = expected[row].index(IM_END) if IM_END in expected[row] else 4
+        assert prediction.texts[row] == " ".join(map(str, expected[row][:stop]))
+    assert prediction.actions.tolist() == [parse_action_text(text) for text in prediction.texts]
 
 
 @pytest.mark.parametrize("mode", ["score", "greedy"])

@@ -3,7 +3,7 @@ import torch
 
 from fnav_train import BatchContractError, ObjectiveConfig
 from fnav_train.batch import BATCH_KEYS
-from fnav_train.tiny import synthetic_batch
+from fnav_train.tiny import IM_END, synthetic_batch
 
 LOADER_KEYS = {
     "input_ids", "attention_mask", "labels", "mm_token_type_ids", "pixel_values", "image_grid_thw",
@@ -101,8 +101,10 @@ def test_policy_loss_is_cross_entropy_on_the_labelled_action_tokens_only(make_mo
     logits = model(**{k: v for k, v in batch.items() if k != "labels"}).logits
     labels = batch["labels"]
     supervised = labels[:, 1:] != -100
-    # Only the action tokens are labelled: 2 tokens each for MOVE_FORWARD and TURN_LEFT.
-    assert int(supervised.sum()) == 4
+    # Only the answer is labelled: 2 tokens each for MOVE_FORWARD and TURN_LEFT, plus the
+    # <|im_end|> closing each answer (the loader's default).
+    assert int(supervised.sum()) == 6
+    assert int((labels == IM_END).sum()) == 2
     manual = torch.nn.functional.cross_entropy(logits[:, :-1][supervised], labels[:, 1:][supervised])
     assert torch.allclose(policy, manual, atol=1e-5)
 
@@ -177,3 +179,102 @@ def test_released_fusion_reads_only_the_current_frame(make_model, batch):
     changed["images_vggt"] = batch["images_vggt"].clone()
     changed["images_vggt"][1, 1] = 0.5  # padding frame of sample 1 (it has one image)
     assert torch.equal(model(**changed).losses["policy"], first)
+
+
+def test_forward_head_reads_the_last_action_token_not_a_labelled_im_end(make_model, qwen_config):
+    from fnav_train.batch import locate_sequence_layout
+
+    model = make_model()
+    with_end = synthetic_batch(qwen_config, label_im_end=True)
+    without_end = synthetic_batch(qwen_config, label_im_end=False)
+    layouts = [
+        locate_sequence_layout(b["input_ids"], b["attention_mask"], b["labels"], b["mm_token_type_ids"],
+                               b["image_grid_thw"], 2, model.config.answer_end_token_ids)
+        for b in (with_end, without_end)
+    ]
+    end_positions = (with_end["input_ids"] == IM_END).nonzero()[:, 1]
+    assert layouts[0].action_index.tolist() == (end_positions - 1).tolist()
+    assert torch.equal(layouts[0].action_index, layouts[1].action_index)
+    assert torch.equal(layouts[0].context_index, layouts[1].context_index)
+    # h_act is causal up to the last action token: what follows it cannot change L_forward.
+    changed = {k: v.clone() for k, v in with_end.items()}
+    changed["input_ids"][changed["input_ids"] == IM_END] = 7
+    reference = model(**with_end).losses["forward"]
+    assert torch.equal(model(**changed).losses["forward"], reference)
+    assert torch.equal(model(**without_end).losses["forward"], reference)
+
+
+def _positions_from_tokens(batch, qwen_config):
+    """Where the heads must read, found from the raw tokens (independently of the model)."""
+    rows = []
+    for ids, labels in zip(batch["input_ids"], batch["labels"]):
+        image = (ids == qwen_config.image_token_id).nonzero()[:, 0].tolist()
+        spans, start = [], image[0]
+        for a, b in zip(image, image[1:] + [None]):
+            if b != a + 1:
+                spans.append((start, a + 1))
+                start = b
+        labelled = (labels != -100).nonzero()[:, 0]
+        actions = [int(p) for p in labelled if int(labels[p]) != IM_END]
+        rows.append(dict(current=spans[-1], previous=spans[-2] if len(spans) > 1 else spans[-1],
+                         context=int(labelled[0]) - 1, action=actions[-1]))
+    return rows
+
+
+def test_heads_read_exactly_the_designed_summaries(make_model, batch, qwen_config):
+    model = make_model()
+    inputs = {}
+    for name in ("forward_head", "inverse_head", "gen_head"):
+        getattr(model, name).register_forward_hook(
+            lambda module, args, output, name=name: inputs.__setitem__(name, args[0].detach())
+        )
+    model(**batch)
+    from fnav_train.batch import locate_sequence_layout
+
+    layout = locate_sequence_layout(batch["input_ids"], batch["attention_mask"], batch["labels"],
+                                    batch["mm_token_type_ids"], batch["image_grid_thw"], 2, (IM_END,))
+    with torch.no_grad():
+        hidden = model._hidden_states(batch["input_ids"], batch["attention_mask"], batch["mm_token_type_ids"],
+                                      batch["pixel_values"], batch["image_grid_thw"], batch["images_vggt"], layout)
+    for row, where in enumerate(_positions_from_tokens(batch, qwen_config)):
+        h = hidden[row]
+        current = h[slice(*where["current"])].mean(0)
+        previous = h[slice(*where["previous"])].mean(0)
+        context, action, observation = h[where["context"]], h[where["action"]], h[where["current"][1] - 1]
+        torch.testing.assert_close(inputs["inverse_head"][row],
+                                   torch.cat((context, previous, current, current - previous)))
+        torch.testing.assert_close(inputs["forward_head"][row], torch.cat((observation, action)))
+        torch.testing.assert_close(inputs["gen_head"][row], torch.cat((context, current)))
+    # Sample 0 has a history: its "previous" image is the second-to-last one, not the current.
+    assert not torch.allclose(inputs["inverse_head"][0, 64:128], inputs["inverse_head"][0, 128:192])
+
+
+def test_released_fusion_equals_the_released_algorithm(make_model, qwen_config):
+    """Stream each sample's own frames, keep the last one's features, 2x2-merge, concatenate
+    over the batch, stretch linearly over all image tokens, add alpha times that."""
+    model = make_model(fusion_mode="released")
+    with torch.no_grad():
+        model.vggt.aggregator.camera_token.normal_()
+        model.vggt.aggregator.register_token.normal_()
+    batch = synthetic_batch(qwen_config, images_per_sample=(3, 1), vggt_size=(70, 98))
+    from fnav_train.batch import locate_sequence_layout
+
+    layout = locate_sequence_layout(batch["input_ids"], batch["attention_mask"], batch["labels"],
+                                    batch["mm_token_type_ids"], batch["image_grid_thw"], 2)
+    with torch.no_grad():
+        ours = torch.cat(model.fused_image_features(batch["pixel_values"], batch["image_grid_thw"],
+                                                    batch["images_vggt"], layout).pooler_output)
+        qwen = torch.cat(model.model.get_image_features(batch["pixel_values"], batch["image_grid_thw"],
+                                                        return_dict=True).pooler_output)
+        rows, columns, merger = 70 // 14, 98 // 14, model.merger_vggt
+        spatial = []
+        for sample, count in enumerate((3, 1)):
+            state = None
+            for k in range(count):
+                features, state = model.vggt.encode_stream(batch["images_vggt"][sample : sample + 1, k], state)
+            grid = features.view(1, rows, columns, -1)[:, :4, :6].reshape(1, 2, 2, 3, 2, -1).permute(0, 1, 3, 2, 4, 5)
+            spatial.append(merger.mlp(merger.ln_q(grid).reshape(-1, 4 * grid.shape[-1])))
+        spatial = torch.cat(spatial)  # 2 samples x 2x3 merged tokens
+        assert spatial.shape[0] == 12 and qwen.shape[0] == 16
+        stretched = torch.nn.functional.interpolate(spatial.T[None], size=16, mode="linear", align_corners=False)[0].T
+    torch.testing.assert_close(ours, qwen + 0.2 * stretched)

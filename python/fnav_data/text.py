@@ -1,0 +1,394 @@
+"""Chat text for Qwen3-VL: one per-step sample to ``input_ids``, ``labels``, ``mm_token_type_ids``.
+
+:class:`ChatTokenizer` gives, token for token, what transformers' ``Qwen3VLProcessor`` gives
+for the Qwen3-VL-Instruct chat template followed by the processor's ``<|image_pad|>``
+expansion, without rendering Jinja or re-tokenising the whole prompt per sample:
+
+>>> from fnav_data.text import ChatTokenizer, collate_text
+>>> chat = ChatTokenizer("tokenizer.json")                                   # doctest: +SKIP
+>>> s = chat.encode("walk past the sofa", [300] * 9, "MOVE_FORWARD", instruction_key=17)  # doctest: +SKIP
+>>> batch = collate_text([s, s2], chat.pad_id)                               # doctest: +SKIP
+
+The rendered sequence (Qwen3-VL-Instruct template; images first, as the released agent sends
+them; ``N_i = t*h*w // merge_size**2`` pads for image ``i``)::
+
+    <|im_start|>system\\n{system}<|im_end|>\\n
+    <|im_start|>user\\n<|vision_start|><|image_pad|>*N_0<|vision_end|>...{user text}<|im_end|>\\n
+    <|im_start|>assistant\\n{answer}<|im_end|>\\n
+
+- The Qwen3-VL-Instruct template puts the image blocks back to back (no separator, no
+  ``Picture i:`` unless ``add_vision_id``), adds *no* default system turn (unlike Qwen2-VL's
+  "You are a helpful assistant."), and renders the assistant turn verbatim (no ``<think>``
+  block: that is the Thinking variant's template). ``system_prompt=None`` drops the system turn.
+- With ``answer=None`` the sequence ends with the generation prompt
+  ``<|im_start|>assistant\\n`` (inference) and every label is -100.
+- ``labels`` are -100 except the answer's tokens and, with ``label_im_end=True`` (default),
+  the ``<|im_end|>`` that closes the answer, so that a fine-tuned policy learns to stop
+  generating; the ``\\n`` after it stays -100.
+- ``mm_token_type_ids`` is what ``ProcessorMixin.create_mm_token_type_ids`` gives for
+  Qwen3-VL in transformers 5.x: 1 on ``<|image_pad|>`` only (``image_token_ids`` is
+  ``[image_token_id]``), 0 on ``<|vision_start|>``/``<|vision_end|>`` and all text. The model's
+  ``get_rope_index`` groups consecutive 1s into one image, which is why the 0-typed
+  ``<|vision_end|><|vision_start|>`` between two images matters.
+
+Why concatenation is exact
+--------------------------
+The tokenizer splits its input on added tokens first and then normalises (NFC),
+pre-tokenises and BPE-merges each stretch of text between two added tokens on its own. Every
+piece this module tokenises is one whole such stretch (e.g. the user text from
+``<|vision_end|>`` to ``<|im_end|>``, or ``assistant\\n{answer}`` up to ``<|im_end|>``), so no
+merge can cross a piece boundary: the concatenation equals tokenising the rendered string,
+whatever the instruction holds (leading/trailing spaces, newlines, combining marks, even
+special-token text). ``tests/test_text.py`` checks it against ``tokenizer.encode`` of the
+whole string and against ``Qwen3VLProcessor`` itself.
+
+Cost: fixed pieces are tokenised at construction; the user text (with the instruction) once
+per ``instruction_key`` (an LRU of ``cache_size`` entries; without a key, the instruction
+string is the key); each distinct answer once. A sample is then a few slice assignments.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from collections.abc import Sequence
+from typing import Any, Hashable
+
+import numpy as np
+
+__all__ = [
+    "ACTIONS",
+    "DEFAULT_SYSTEM_PROMPT",
+    "DEFAULT_USER_TEMPLATE",
+    "IGNORE_INDEX",
+    "IMAGE_PLACEHOLDER",
+    "ChatTokenizer",
+    "collate_text",
+    "image_token_counts",
+]
+
+IGNORE_INDEX = -100
+
+#: The action names, indexed by action id (STOP=0, MOVE_FORWARD=1, TURN_LEFT=2, TURN_RIGHT=3).
+ACTIONS = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
+
+#: The released FutureNav evaluation agent's system prompt (its typo "your should" kept).
+DEFAULT_SYSTEM_PROMPT = (
+    "You are a visual language navigation model, and your should go to the locations to complete "
+    "the given task. Compare the observation and instruction to infer your current progress, and "
+    "then select the correct direction from the candidates to go to the target location and "
+    "finish the task."
+)
+
+#: The released evaluation user text, after the images. ``{instruction}`` is the only
+#: placeholder; it is replaced literally (other braces are left alone).
+DEFAULT_USER_TEMPLATE = (
+    "These images are your historical observations and your current observation.\n"
+    " Your task is to {instruction} \n"
+    " You should take one of the following actions:\n"
+    " MOVE_FORWARD\n TURN_LEFT\n TURN_RIGHT\n STOP."
+)
+
+#: The image placeholder of chat-source human turns (JanusVLN/FutureNav per-step JSON).
+IMAGE_PLACEHOLDER = "<image>"
+
+IM_START, IM_END = "<|im_start|>", "<|im_end|>"
+VISION_START, VISION_END, IMAGE_PAD = "<|vision_start|>", "<|vision_end|>", "<|image_pad|>"
+PAD_TOKEN = "<|endoftext|>"
+
+
+def image_token_counts(image_grid_thw: Any, merge_size: int = 2) -> list[int]:
+    """``<|image_pad|>`` count per image, as ``Qwen3VLProcessor.replace_image_token``: ``t*h*w // merge**2``."""
+    grid = np.asarray(image_grid_thw, dtype=np.int64).reshape(-1, 3)
+    return [int(n) for n in grid.prod(axis=1) // (merge_size * merge_size)]
+
+
+def _backend(tokenizer: Any) -> Any:
+    if isinstance(tokenizer, (str, os.PathLike)):
+        from tokenizers import Tokenizer
+
+        return Tokenizer.from_file(os.fspath(tokenizer))
+    # a transformers fast tokenizer: use its Rust tokenizer directly
+    return getattr(tokenizer, "backend_tokenizer", tokenizer)
+
+
+class ChatTokenizer:
+    """Per-step VLN samples to Qwen3-VL token arrays, equal to the processor + chat template.
+
+    Args:
+        tokenizer: a ``tokenizers.Tokenizer``, a path to a ``tokenizer.json``, or a transformers
+            fast tokenizer (its ``backend_tokenizer`` is used). Anything with
+            ``encode(text, add_special_tokens=False).ids`` and ``token_to_id`` works.
+        system_prompt: the system turn's text; ``None`` for no system turn. Default: the
+            released evaluation prompt.
+        user_template: the user text after the images; ``{instruction}`` is replaced by the
+            instruction. Default: the released evaluation text.
+        use_human_text: build the user turn from the sample's stored human turn (``human_text``
+            of :meth:`encode`) verbatim, each ``<image>`` placeholder becoming that image's
+            vision block, instead of images + ``user_template``.
+        label_im_end: also train on the ``<|im_end|>`` closing the answer (default True).
+        cache_size: entries of the per-episode user-text LRU.
+    """
+
+    def __init__(
+        self,
+        tokenizer: Any,
+        *,
+        system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
+        user_template: str = DEFAULT_USER_TEMPLATE,
+        use_human_text: bool = False,
+        label_im_end: bool = True,
+        cache_size: int = 4096,
+        image_placeholder: str = IMAGE_PLACEHOLDER,
+    ) -> None:
+        self.tokenizer = _backend(tokenizer)
+        self.system_prompt = system_prompt
+        self.user_template = user_template
+        self.use_human_text = use_human_text
+        self.label_im_end = label_im_end
+        self.cache_size = int(cache_size)
+        self.image_placeholder = image_placeholder
+        if self.cache_size < 1:
+            raise ValueError(f"cache_size must be >= 1, got {cache_size}")
+
+        def tid(tok: str) -> int:
+            i = self.tokenizer.token_to_id(tok)
+            if i is None:
+                raise ValueError(f"tokenizer has no {tok!r} token: not a Qwen3-VL tokenizer")
+            return int(i)
+
+        self.im_start_id, self.im_end_id = tid(IM_START), tid(IM_END)
+        self.vision_start_id, self.vision_end_id = tid(VISION_START), tid(VISION_END)
+        self.image_pad_id = tid(IMAGE_PAD)
+        self.pad_id = tid(PAD_TOKEN)
+
+        # Fixed pieces. Each ends at an added token (or the end of the text), see module doc.
+        head = "" if system_prompt is None else f"{IM_START}system\n{system_prompt}{IM_END}\n"
+        self._head = self._tok(head + IM_START)                          # ... <|im_start|>
+        self._user_nl = self._tok("user\n")                              # before the 1st image
+        self._mid = self._tok(f"{IM_END}\n{IM_START}")                  # end of user turn
+        self._gen = self._tok("assistant\n")                            # generation prompt
+        self._nl = self._tok("\n")                                      # after the answer's <|im_end|>
+        self._user_cache: OrderedDict[Hashable, tuple[str, np.ndarray]] = OrderedDict()
+        self._run_cache: OrderedDict[Hashable, tuple[str, np.ndarray]] = OrderedDict()
+        self._answer_cache: dict[str, tuple[np.ndarray, int]] = {}
+        self.cache_hits = 0
+        self.cache_misses = 0
+
+    # -- tokenising pieces --------------------------------------------------------------------
+
+    def _tok(self, text: str) -> np.ndarray:
+        if not text:
+            return np.empty(0, dtype=np.int64)
+        return np.asarray(self.tokenizer.encode(text, add_special_tokens=False).ids, dtype=np.int64)
+
+    def _lru(self, cache: OrderedDict, key: Hashable, text: str) -> np.ndarray:
+        hit = cache.get(key)
+        if hit is not None and hit[0] == text:
+            cache.move_to_end(key)
+            self.cache_hits += 1
+            return hit[1]
+        self.cache_misses += 1
+        ids = self._tok(text)
+        cache[key] = (text, ids)
+        cache.move_to_end(key)
+        if len(cache) > self.cache_size:
+            cache.popitem(last=False)
+        return ids
+
+    def user_text(self, instruction: str) -> str:
+        """The template's user text for ``instruction``."""
+        return self.user_template.replace("{instruction}", instruction)
+
+    def _answer(self, answer: str) -> tuple[np.ndarray, int]:
+        hit = self._answer_cache.get(answer)
+        if hit is None:
+            ids = self._tok("assistant\n" + answer)
+            n = len(self._gen)
+            if not np.array_equal(ids[:n], self._gen):
+                # a merge across "assistant\n" and the answer (an answer starting with a
+                # newline): label from the first token that differs
+                n = next(i for i in range(n) if ids[i] != self._gen[i])
+            hit = (ids, n)
+            if len(self._answer_cache) < 1024:
+                self._answer_cache[answer] = hit
+        return hit
+
+    # -- the sample ----------------------------------------------------------------------------
+
+    def _user_runs(
+        self, instruction: str, counts: Sequence[int], key: Hashable | None, human_text: str | None
+    ) -> list[np.ndarray]:
+        """Token runs between the images: ``len(counts) + 1`` arrays (run i precedes image i)."""
+        n = len(counts)
+        if self.use_human_text:
+            if human_text is None:
+                raise ValueError("use_human_text=True needs the sample's human_text")
+            texts = human_text.split(self.image_placeholder)
+            if len(texts) - 1 != n:
+                raise ValueError(
+                    f"human_text has {len(texts) - 1} {self.image_placeholder!r} placeholders but "
+                    f"{n} image token counts were given"
+                )
+            texts[0] = "user\n" + texts[0]
+            runs = []
+            for t in texts:
+                runs.append(self._lru(self._run_cache, t, t))
+            return runs
+        text = self.user_text(instruction)
+        if n == 0:
+            return [self._lru(self._user_cache, ("u", instruction if key is None else key), "user\n" + text)]
+        last = self._lru(self._user_cache, instruction if key is None else key, text)
+        empty = np.empty(0, dtype=np.int64)
+        return [self._user_nl] + [empty] * (n - 1) + [last]
+
+    def encode(
+        self,
+        instruction: str,
+        image_token_counts: Sequence[int],
+        answer: str | None,
+        *,
+        instruction_key: Hashable | None = None,
+        human_text: str | None = None,
+    ) -> dict[str, np.ndarray]:
+        """One sample: 1-D int64 ``input_ids``, ``labels``, ``mm_token_type_ids``, ``attention_mask``.
+
+        Args:
+            instruction: the episode's instruction (unused with ``use_human_text``).
+            image_token_counts: ``<|image_pad|>`` tokens per image, in order (history frames,
+                then the current one); see :func:`image_token_counts`.
+            answer: the assistant's answer (an action name), or ``None`` for an inference
+                prompt ending with ``<|im_start|>assistant\\n``.
+            instruction_key: cache key of the instruction, e.g. the episode index; the cached
+                text is checked against ``instruction``, so a reused key never gives stale ids.
+            human_text: the stored human turn with ``<image>`` placeholders; used only when
+                the tokenizer was built with ``use_human_text=True``.
+        """
+        counts = [int(c) for c in image_token_counts]
+        if any(c < 1 for c in counts):
+            raise ValueError(f"image token counts must be >= 1, got {counts}")
+        runs = self._user_runs(instruction, counts, instruction_key, human_text)
+        if answer is None:
+            tail, n_skip, n_ans = self._gen, 0, 0
+        else:
+            ans, n_skip = self._answer(answer)
+            n_ans = len(ans) - n_skip
+            tail = ans
+        total = (
+            len(self._head) + sum(len(r) for r in runs) + sum(counts) + 2 * len(counts)
+            + len(self._mid) + len(tail) + (0 if answer is None else 1 + len(self._nl))
+        )
+        ids = np.empty(total, dtype=np.int64)
+        mm = np.zeros(total, dtype=np.int64)
+        pos = 0
+
+        def put(a: np.ndarray) -> None:
+            nonlocal pos
+            ids[pos:pos + len(a)] = a
+            pos += len(a)
+
+        put(self._head)
+        for i, c in enumerate(counts):
+            put(runs[i])
+            ids[pos] = self.vision_start_id
+            ids[pos + 1:pos + 1 + c] = self.image_pad_id
+            mm[pos + 1:pos + 1 + c] = 1
+            ids[pos + 1 + c] = self.vision_end_id
+            pos += c + 2
+        put(runs[-1])
+        put(self._mid)
+        put(tail)
+        labels = np.full(total, IGNORE_INDEX, dtype=np.int64)
+        if answer is not None:
+            ids[pos] = self.im_end_id
+            start, stop = pos - n_ans, pos + (1 if self.label_im_end else 0)
+            labels[start:stop] = ids[start:stop]
+            pos += 1
+            put(self._nl)
+        assert pos == total
+        return {
+            "input_ids": ids,
+            "labels": labels,
+            "mm_token_type_ids": mm,
+            "attention_mask": np.ones(total, dtype=np.int64),
+        }
+
+    def render(
+        self,
+        instruction: str,
+        image_token_counts: Sequence[int] | int,
+        answer: str | None,
+        *,
+        human_text: str | None = None,
+        expand: bool = True,
+    ) -> str:
+        """The prompt as text (for inspection): the chat template's output, with the
+        ``<|image_pad|>`` expansion when ``expand`` (else one pad per image, as the template
+        writes it). ``image_token_counts`` may be a number of images when ``expand=False``."""
+        counts = [1] * image_token_counts if isinstance(image_token_counts, int) else list(image_token_counts)
+        blocks = [VISION_START + IMAGE_PAD * (c if expand else 1) + VISION_END for c in counts]
+        if self.use_human_text:
+            if human_text is None:
+                raise ValueError("use_human_text=True needs the sample's human_text")
+            texts = human_text.split(self.image_placeholder)
+            if len(texts) - 1 != len(counts):
+                raise ValueError("placeholder count does not match the image count")
+            user = texts[0] + "".join(b + t for b, t in zip(blocks, texts[1:]))
+        else:
+            user = "".join(blocks) + self.user_text(instruction)
+        head = "" if self.system_prompt is None else f"{IM_START}system\n{self.system_prompt}{IM_END}\n"
+        s = f"{head}{IM_START}user\n{user}{IM_END}\n{IM_START}assistant\n"
+        return s if answer is None else f"{s}{answer}{IM_END}\n"
+
+    def collate(self, samples: Sequence[dict[str, Any]], *, padding_side: str = "right") -> dict[str, Any]:
+        """:func:`collate_text` with this tokenizer's pad id (``<|endoftext|>``)."""
+        return collate_text(samples, self.pad_id, padding_side=padding_side)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # caches are per process: a pickled copy (DataLoader spawn workers) starts empty
+        state = self.__dict__.copy()
+        state["_user_cache"], state["_run_cache"] = OrderedDict(), OrderedDict()
+        state["_answer_cache"] = {}
+        return state
+
+
+_PAD_VALUES = {"labels": IGNORE_INDEX, "mm_token_type_ids": 0, "attention_mask": 0}
+
+
+def collate_text(
+    samples: Sequence[dict[str, Any]],
+    pad_id: int,
+    *,
+    padding_side: str = "right",
+    keys: Sequence[str] = ("input_ids", "labels", "mm_token_type_ids", "attention_mask"),
+) -> dict[str, Any]:
+    """Pad encoded samples to the batch's longest into ``[B, L]`` int64 torch tensors.
+
+    ``input_ids`` pad with ``pad_id``, ``labels`` with -100, ``mm_token_type_ids`` and
+    ``attention_mask`` with 0. ``padding_side="right"`` for training, ``"left"`` for batched
+    generation. Keys missing from the samples are skipped.
+    """
+    import torch
+
+    if padding_side not in ("right", "left"):
+        raise ValueError(f"padding_side must be 'right' or 'left', got {padding_side!r}")
+    if not samples:
+        raise ValueError("collate_text needs at least one sample")
+    lengths = [len(s["input_ids"]) for s in samples]
+    width = max(lengths)
+    out: dict[str, Any] = {}
+    for key in keys:
+        if key not in samples[0]:
+            continue
+        fill = pad_id if key == "input_ids" else _PAD_VALUES.get(key, 0)
+        arr = np.full((len(samples), width), fill, dtype=np.int64)
+        for row, (s, n) in enumerate(zip(samples, lengths)):
+            v = np.asarray(s[key], dtype=np.int64)
+            if len(v) != n:
+                raise ValueError(f"sample {row}: {key} has length {len(v)}, input_ids {n}")
+            if padding_side == "right":
+                arr[row, :n] = v
+            else:
+                arr[row, width - n:] = v
+        out[key] = torch.from_numpy(arr)
+    return out
