@@ -13,7 +13,7 @@ import torch
 import fnav_data
 from fnav_data import encoders, synth
 from fnav_data.features import encode_features
-from fnav_data.torch import BATCH_KEYS, FutureNavDataset, make_dataloader
+from fnav_data.torch import BATCH_KEYS, FutureNavDataset, MissingTargetError, make_dataloader
 from fnav_helpers import SIZE, build, streamvln_spec
 
 
@@ -124,3 +124,25 @@ def test_a_corrupt_frame_names_the_shard_and_the_sample(dataset):
     loader = make(dataset)
     with pytest.raises(fnav_data.CorruptDatasetError, match=r"shard-00000\.mcap: sample 0, frame"):
         loader.__getitems__([0])
+
+
+def test_a_missing_target_names_the_shard_and_sample_unless_masked(tmp_path):
+    fx = synth.write_streamvln(tmp_path / "src", n_videos=1, instructions_per_video=1, size=SIZE, seed=8,
+                               episode_len=(9, 9))
+    out, _ = build(tmp_path, streamvln_spec(fx))
+
+    class Crash(encoders.RandomPatchProjection):
+        calls = 0
+
+        def __call__(self, frames):
+            Crash.calls += 1
+            if Crash.calls > 1:
+                raise RuntimeError("stop")
+            return super().__call__(frames)
+
+    with pytest.raises(RuntimeError):  # only the first block of 4 frames gets encoded
+        encode_features(out, Crash(dim=TARGET_DIM), name="targets", batch=4, block_frames=4)
+    with pytest.raises(MissingTargetError, match=r"shard-00000\.mcap: sample 5: frame 6 has no target"):
+        make(out).__getitems__([0, 5])
+    batch = make(out, missing_targets="mask").__getitems__([0, 5])
+    assert batch["next_target_mask"].tolist() == [True, False]

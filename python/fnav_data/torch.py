@@ -40,6 +40,10 @@ BATCH_KEYS = (
 )
 
 
+class MissingTargetError(_core.FnavError):
+    """A sample's next-frame target is not in the feature cache (an unfinished encode-features)."""
+
+
 class FutureNavDataset(torch.utils.data.Dataset):
     """Per-step FutureNav training samples over a dataset directory.
 
@@ -53,6 +57,9 @@ class FutureNavDataset(torch.utils.data.Dataset):
         qwen_source: ``"frame"`` (the processor on each frame) or ``"vggt"`` (as the released code:
             from the VGGT tensor); min_pixels/max_pixels: Qwen3-VL's pixel limits.
         threads: native threads per batch (1 inside DataLoader workers).
+        missing_targets: ``"error"`` (default): a sample whose next frame has no valid cached
+            target raises :class:`MissingTargetError` naming the shard and sample; ``"mask"``:
+            its ``next_target_mask`` is False.
     """
 
     def __init__(
@@ -68,8 +75,12 @@ class FutureNavDataset(torch.utils.data.Dataset):
         vggt_width: int = 644,
         threads: int = 1,
         episode_cache: int = 4096,
+        missing_targets: str = "error",
         **prompt_options: Any,
     ) -> None:
+        if missing_targets not in ("error", "mask"):
+            raise ValueError(f"missing_targets must be 'error' or 'mask', not {missing_targets!r}")
+        self.missing_targets = missing_targets
         self.path = os.fspath(path)
         self.data = open_dataset(self.path)
         self.chat = tokenizer if isinstance(tokenizer, ChatTokenizer) else ChatTokenizer(tokenizer, **prompt_options)
@@ -164,6 +175,14 @@ class FutureNavDataset(torch.utils.data.Dataset):
             return torch.zeros(len(samples), self.target_dim), torch.zeros(len(samples), dtype=torch.bool)
         ids = [s["next_frame_id"] if s["next_frame_id"] is not None else 0 for s in samples]
         rows, valid = self.features.gather(ids)
+        if self.missing_targets == "error":
+            for s, ok, needed in zip(samples, valid, has_next):
+                if needed and not ok:
+                    raise MissingTargetError(
+                        f"{self._where(s['index'], s['shard'])}: frame {s['next_frame_id']} has no target in feature "
+                        f"cache {self.features.name!r} (incomplete; rerun fnav-data encode-features, or pass "
+                        "missing_targets='mask')"
+                    )
         return torch.from_numpy(rows.astype(np.float32)), torch.from_numpy(valid & has_next)
 
 

@@ -113,9 +113,17 @@ class FutureNavModel(nn.Module):
 
         The backbone comes through ``from_pretrained``; the spatial encoder, merger and heads
         are then loaded strictly from the same files. ``fusion_mode`` defaults to ``"released"``
-        here, because that is how released weights were trained.
+        here, because that is how released weights were trained, and ``fusion_alpha`` /
+        ``merger_hidden_dim`` come from the checkpoint config's ``lam`` /
+        ``vggt_merger_hidden_dim`` when it has them (released defaults 0.2 / 4096).
         """
-        config = config or FutureNavConfig(fusion_mode="released")
+        if config is None:
+            released = Qwen3VLConfig.from_pretrained(str(path), local_files_only=True)
+            config = FutureNavConfig(
+                fusion_mode="released",
+                fusion_alpha=float(getattr(released, "lam", 0.2)),
+                merger_hidden_dim=int(getattr(released, "vggt_merger_hidden_dim", 4096)),
+            )
         model = cls.from_qwen3vl(path, config, **from_pretrained_kwargs)
         state = _read_tensors_with_prefixes(Path(path), FUTURENAV_PREFIXES)
         return model, model.load_futurenav_state_dict(state, source=str(path))
@@ -212,7 +220,7 @@ class FutureNavModel(nn.Module):
             targets, target_mask = self._next_targets(next_targets, next_target_mask, next_images_vggt, hidden)
             if objectives.forward:
                 prediction = self.forward_head(torch.cat((summary.last_image, summary.action), dim=-1))
-                losses["forward"] = masked_mse(prediction, targets, torch.ones_like(target_mask))
+                losses["forward"] = masked_mse(prediction, targets, target_mask & layout.has_action)
             if objectives.gen:
                 prediction = self.gen_head(torch.cat((summary.context, summary.current_image), dim=-1))
                 losses["gen"] = masked_mse(prediction, targets, target_mask)

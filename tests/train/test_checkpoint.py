@@ -155,3 +155,22 @@ def test_from_qwen3vl_initialises_the_new_modules_explicitly(tmp_path, qwen_conf
             assert torch.isfinite(tensor).all(), (name, key)
         linear = getattr(model, name).mlp[0] if name == "merger_vggt" else getattr(model, name)[1]
         assert 0.01 < float(linear.weight.detach().std()) < 0.03 and float(linear.bias.detach().abs().max()) == 0.0
+
+
+def test_released_checkpoint_config_sets_alpha_and_merger_width(tmp_path, qwen_config, monkeypatch):
+    from transformers import Qwen3VLConfig
+
+    config = Qwen3VLConfig.from_dict(qwen_config.to_dict())
+    config.lam, config.vggt_merger_hidden_dim = 0.3, 48
+    config.save_pretrained(tmp_path)
+    seen = {}
+
+    def stop_before_the_weights(cls, path, config=None, **kwargs):
+        seen["config"] = config
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(FutureNavModel, "from_qwen3vl", classmethod(stop_before_the_weights))
+    with pytest.raises(RuntimeError, match="stop"):
+        FutureNavModel.from_released_checkpoint(tmp_path)
+    assert seen["config"].fusion_mode == "released"
+    assert seen["config"].fusion_alpha == 0.3 and seen["config"].merger_hidden_dim == 48

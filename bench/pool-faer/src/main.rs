@@ -22,7 +22,7 @@ fn time(runs: usize, mut f: impl FnMut()) -> f64 {
 
 fn main() {
     let (n, dim) = (64usize, 2048usize);
-    println!("| patches per frame | threads | plain loop (fnav-core) | faer (ones^T x patches) | memcpy floor | faer / loop |");
+    println!("| patches per frame | threads | plain loop (fnav-core) | faer (ones^T x patches) | copy of the input (read + write) | faer / loop |");
     println!("|---:|---:|---:|---:|---:|---:|");
     for patches in [391usize, 1610] {
         let data: Vec<f32> = (0..n * patches * dim).map(|i| ((i * 2654435761) % 1000) as f32 / 1000.0).collect();
