@@ -44,23 +44,34 @@ class _SavedBytes:
         return tensor
 
 
-def train_step_cost(model, batch, device, runs):
-    times = []
+def one_step(model, batch, device):
+    """One forward+backward: (seconds, peak or saved-for-backward bytes)."""
+    model.zero_grad(set_to_none=True)
+    _sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    saved = _SavedBytes()
+    start = time.perf_counter()
+    with torch.autograd.graph.saved_tensors_hooks(saved.pack, lambda t: t):
+        loss = model(**batch).loss
+    loss.backward()
+    _sync(device)
+    seconds = time.perf_counter() - start
+    return seconds, torch.cuda.max_memory_allocated() if device.type == "cuda" else saved.total
+
+
+def train_step_costs(model, batch, device, runs, settings):
+    """Median step time and memory per objective setting, the settings interleaved run by run
+    so that warm-up and load drift fall on every side alike."""
+    times = {name: [] for name in settings}
+    memory = {}
     for run in range(runs + 2):
-        model.zero_grad(set_to_none=True)
-        _sync(device)
-        if device.type == "cuda":
-            torch.cuda.reset_peak_memory_stats()
-        saved = _SavedBytes()
-        start = time.perf_counter()
-        with torch.autograd.graph.saved_tensors_hooks(saved.pack, lambda t: t):
-            loss = model(**batch).loss
-        loss.backward()
-        _sync(device)
-        if run >= 2:  # warm-up runs excluded
-            times.append(time.perf_counter() - start)
-    memory = torch.cuda.max_memory_allocated() if device.type == "cuda" else saved.total
-    return statistics.median(times), memory
+        for name, objectives in settings.items():
+            model.set_objectives(objectives)
+            seconds, memory[name] = one_step(model, batch, device)
+            if run >= 2:  # warm-up runs excluded
+                times[name].append(seconds)
+    return {name: (statistics.median(t), memory[name]) for name, t in times.items()}
 
 
 @torch.no_grad()
@@ -93,10 +104,8 @@ def main():
         ).items()}
         batch["next_target_mask"][:] = True
         model.train()
-        model.set_objectives(POLICY_ONLY)
-        policy_time, policy_memory = train_step_cost(model, batch, device, args.runs)
-        model.set_objectives(ALL_FOUR)
-        all_time, all_memory = train_step_cost(model, batch, device, args.runs)
+        costs = train_step_costs(model, batch, device, args.runs, {"policy": POLICY_ONLY, "all": ALL_FOUR})
+        (policy_time, policy_memory), (all_time, all_memory) = costs["policy"], costs["all"]
 
         model.eval()
         cut = int((batch["labels"][0] != -100).nonzero()[0])

@@ -62,13 +62,24 @@ impl Progress for NoProgress {
     fn advance(&self, _: u64) {}
 }
 
-/// An episode placed in the dataset.
+/// An episode placed in the dataset. Its steps are planned again where they are needed
+/// (writing the shard, then the index) rather than held for the whole build, so memory does not
+/// grow with the sample count.
 struct Placed<'a> {
     source: u32,
     episode: &'a Episode,
     index: u32,
     first_sample: u32,
-    steps: Vec<PlannedStep>,
+}
+
+impl Placed<'_> {
+    fn steps(&self, trajectory: &Trajectory, max_history: usize) -> Vec<PlannedStep> {
+        planner::plan_episode(self.episode, trajectory.frames.len(), max_history)
+    }
+
+    fn num_samples(&self) -> u32 {
+        self.episode.actions.len() as u32
+    }
 }
 
 /// A trajectory placed in a shard, with its first frame id.
@@ -148,9 +159,11 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     let checked: Vec<Result<Vec<FrameInfo>>> = pool.install(|| {
         live.par_iter()
             .map(|&(s, t)| {
-                let frames = &read[s].trajectories[t].frames;
-                let infos = frames.iter().map(|f| image::check_file(&f.path)).collect::<Result<Vec<_>>>();
-                progress.advance(frames.len() as u64);
+                let trajectory = &read[s].trajectories[t];
+                let infos = (0..trajectory.frames.len())
+                    .map(|k| image::check_file(&trajectory.frame_path(k)))
+                    .collect::<Result<Vec<_>>>();
+                progress.advance(trajectory.frames.len() as u64);
                 infos
             })
             .collect()
@@ -187,13 +200,11 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         let mut placed = PlacedTrajectory { trajectory, first_frame: next_frame as u32, episodes: Vec::new() };
         for &e in &users[s][t] {
             let episode = &read[s].episodes[e];
-            let steps = planner::plan_episode(episode, trajectory.frames.len(), opts.max_history);
             placed.episodes.push(Placed {
                 source: s as u32,
                 episode,
                 index: next_episode as u32,
                 first_sample: next_sample as u32,
-                steps,
             });
             next_episode += 1;
             next_sample += episode.actions.len() as u64;
@@ -228,14 +239,14 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         shards
             .par_iter()
             .enumerate()
-            .map(|(i, plan)| write_planned_shard(&shard_dir, i, plan, &names, &opts.prompt, progress))
+            .map(|(i, plan)| write_planned_shard(&shard_dir, i, plan, &names, opts, progress))
             .collect::<Result<Vec<_>>>()
     })?;
 
     // 6. The index, in dataset order.
     progress.stage("writing index", 1);
     let index_dir = opts.out.join("index");
-    let index_files = write_index(&index_dir, &shards, &written)?;
+    let index_files = write_index(&index_dir, &shards, &written, opts.max_history)?;
     progress.advance(1);
 
     // 7. The manifest, last.
@@ -385,19 +396,20 @@ fn write_planned_shard(
     index: usize,
     plan: &ShardPlan,
     source_names: &[&str],
-    prompt: &str,
+    opts: &BuildOptions,
     progress: &dyn Progress,
 ) -> Result<WrittenShard> {
+    let prompt = opts.prompt.as_str();
     let items = plan.trajectories.iter().flat_map(|t| {
-        let frames = t.trajectory.frames.iter().enumerate().map(move |(k, f)| {
+        let frames = (0..t.trajectory.frames.len()).map(move |k| {
             progress.advance(1);
-            ShardItem::Frame { id: t.first_frame + k as u32, path: &f.path }
+            ShardItem::Frame { id: t.first_frame + k as u32, path: t.trajectory.frame_path(k) }
         });
         let text = t.episodes.iter().flat_map(move |p| {
             let episode = episode_json(t, p, source_names);
-            let samples = p.steps.iter().map(move |step| ShardItem::Sample {
+            let samples = p.steps(t.trajectory, opts.max_history).into_iter().map(move |step| ShardItem::Sample {
                 id: p.first_sample + step.step,
-                json: sample_json(t, p, step, prompt),
+                json: sample_json(t, p, &step, prompt),
             });
             std::iter::once(ShardItem::Episode { index: p.index, json: episode }).chain(samples)
         });
@@ -417,7 +429,7 @@ fn episode_json(t: &PlacedTrajectory, p: &Placed, source_names: &[&str]) -> Vec<
         frame_ids: [t.first_frame, t.trajectory.frames.len() as u32],
         frames: t.trajectory.frames.iter().map(|f| f.name.as_str()).collect(),
         first_sample: p.first_sample,
-        num_samples: p.steps.len() as u32,
+        num_samples: p.num_samples(),
         scene_id: e.scene_id.as_deref(),
         trajectory_id: e.trajectory_id.as_deref(),
         extra: &e.extra,
@@ -460,7 +472,12 @@ fn sample_json(t: &PlacedTrajectory, p: &Placed, step: &PlannedStep, prompt: &st
     serde_json::to_vec(&message).expect("sample serialises")
 }
 
-fn write_index(dir: &Path, shards: &[ShardPlan], written: &[WrittenShard]) -> Result<BTreeMap<String, FileRecord>> {
+fn write_index(
+    dir: &Path,
+    shards: &[ShardPlan],
+    written: &[WrittenShard],
+    max_history: usize,
+) -> Result<BTreeMap<String, FileRecord>> {
     let mut frames = IndexWriter::create::<FrameEntry>(dir, index::FRAMES_FILE)?;
     let mut episodes = IndexWriter::create::<EpisodeEntry>(dir, index::EPISODES_FILE)?;
     let mut samples = IndexWriter::create::<SampleEntry>(dir, index::SAMPLES_FILE)?;
@@ -482,11 +499,11 @@ fn write_index(dir: &Path, shards: &[ShardPlan], written: &[WrittenShard]) -> Re
                     first_frame: t.first_frame,
                     num_frames: t.trajectory.frames.len() as u32,
                     first_sample: p.first_sample,
-                    num_samples: p.steps.len() as u32,
+                    num_samples: p.num_samples(),
                     msg_len: span.len,
                     msg_offset: span.offset,
                 })?;
-                for step in &p.steps {
+                for step in &p.steps(t.trajectory, max_history) {
                     let span = sample_spans.next().expect("one span per sample");
                     samples.push(&SampleEntry {
                         episode: p.index,

@@ -1,6 +1,7 @@
 //! The episode model every reader produces and every later stage consumes.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Discrete VLN-CE actions, as the released agent numbers and names them.
 pub const ACTION_NAMES: [&str; 4] = ["STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"];
@@ -18,10 +19,8 @@ pub fn action_name(action: u8) -> &'static str {
 /// One encoded frame file on disk.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FrameFile {
-    /// Where to read the bytes from.
-    pub path: PathBuf,
-    /// The path as the dataset refers to it (relative to the source root), kept verbatim so
-    /// that exports reproduce the input's image paths.
+    /// The path as the dataset refers to it, relative to its trajectory's root, kept verbatim
+    /// so that exports reproduce the input's image paths.
     pub name: String,
 }
 
@@ -29,7 +28,17 @@ pub struct FrameFile {
 /// are several episodes over one trajectory.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Trajectory {
+    /// The folder frame names are relative to (shared by a source's trajectories, so that a
+    /// build holds one path per source rather than one per frame).
+    pub root: Arc<Path>,
     pub frames: Vec<FrameFile>,
+}
+
+impl Trajectory {
+    /// Where frame `k`'s bytes are read from.
+    pub fn frame_path(&self, k: usize) -> PathBuf {
+        self.root.join(&self.frames[k].name)
+    }
 }
 
 /// Per-step chat text kept verbatim from a chat source, so that an export reproduces it.

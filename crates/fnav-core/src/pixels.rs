@@ -33,6 +33,8 @@ use std::io::Cursor;
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::image::ImageFormat;
 
+mod kernels;
+
 /// transformers' Qwen3-VL preprocessor_config: `size = {shortest_edge: 65536, longest_edge:
 /// 16777216}`, patch 16, temporal patch 2, merge 2, mean = std = 0.5, rescale 1/255, BICUBIC.
 #[derive(Debug, Clone, PartialEq)]
@@ -229,6 +231,34 @@ pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<Rgb8, String> {
         }
         Some(ImageFormat::Png) => decode_png(bytes),
         None => Err("not a JPEG or PNG (unknown magic bytes)".into()),
+    }
+}
+
+/// [`decode_rgb`] into a reused buffer (`out` becomes `3·w·h` bytes): `(width, height)`.
+pub fn decode_rgb_into(bytes: &[u8], out: &mut Vec<u8>) -> std::result::Result<(usize, usize), String> {
+    match ImageFormat::sniff(bytes) {
+        Some(ImageFormat::Jpeg) => {
+            let options = zune_core::options::DecoderOptions::default()
+                .jpeg_set_out_colorspace(zune_core::colorspace::ColorSpace::RGB)
+                .set_strict_mode(true)
+                .set_max_width(1 << 16)
+                .set_max_height(1 << 16);
+            let mut d = zune_jpeg::JpegDecoder::new_with_options(zune_core::bytestream::ZCursor::new(bytes), options);
+            d.decode_headers().map_err(|e| format!("bad JPEG: {e}"))?;
+            let (width, height) = d.dimensions().ok_or("bad JPEG: no frame header")?;
+            let size = d.output_buffer_size().ok_or("bad JPEG: image too large")?;
+            if size != width * height * 3 {
+                return Err(format!("bad JPEG: {size} output bytes for {width}x{height} RGB"));
+            }
+            out.resize(size, 0);
+            d.decode_into(out).map_err(|e| format!("bad JPEG: {e}"))?;
+            Ok((width, height))
+        }
+        _ => {
+            let rgb = decode_rgb(bytes)?;
+            *out = rgb.data;
+            Ok((rgb.width, rgb.height))
+        }
     }
 }
 
@@ -518,6 +548,40 @@ fn planar_lut(rgb: &Rgb8, rows: std::ops::Range<usize>, lut: &[[f32; 256]; 3]) -
     planar
 }
 
+/// The released FutureNav path: the VGGT image (planar f32 `[3][vh][vw]`) cropped to multiples of
+/// `patch·merge`, resampled in f32 if `smart_resize` asks for another size, normalised, patchified.
+fn qwen_from_vggt(qwen_out: &mut [f32], planar: &[f32], vh: usize, vw: usize, rh: usize, rw: usize, q: &QwenOptions) {
+    let p = q.patch_size;
+    let (sh, sw) = (vh - (vh / p) % q.merge_size * p, vw - (vw / p) % q.merge_size * p);
+    let mut crop = vec![0f32; 3 * sh * sw];
+    for c in 0..3 {
+        for y in 0..sh {
+            crop[(c * sh + y) * sw..(c * sh + y + 1) * sw].copy_from_slice(&planar[(c * vh + y) * vw..(c * vh + y) * vw + sw]);
+        }
+    }
+    let mut img = if (sh, sw) == (rh, rw) { crop } else { resize_planar_f32(&crop, 3, sh, sw, rh, rw) };
+    for (c, plane) in img.chunks_exact_mut(rh * rw).enumerate() {
+        for v in plane.iter_mut() {
+            *v = (*v - q.mean[c]) / q.std[c];
+        }
+    }
+    patchify(qwen_out, &img, rh, rw, q);
+}
+
+/// Per-thread buffers reused across images and calls.
+#[derive(Default)]
+struct Scratch {
+    rgb: Vec<u8>,
+    planes: Vec<u8>,
+    resized: Vec<u8>,
+    qwen: Vec<u8>,
+    tmp: Vec<u8>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
 // ---------------------------------------------------------------------------------------------
 // The batch
 
@@ -642,7 +706,82 @@ impl BatchPlan {
         }
     }
 
+    /// One image: decode into reused scratch, split into u8 planes, resize each output's rows
+    /// straight from them, and write the floats once, in their final place.
     fn fill_one(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [f32], vggt_out: &mut [f32]) -> std::result::Result<(), String> {
+        SCRATCH.with(|s| {
+            let mut s = s.borrow_mut();
+            let s = &mut *s;
+            self.fill_one_with(bytes, g, qwen_out, vggt_out, s)
+        })
+    }
+
+    fn fill_one_with(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [f32], vggt_out: &mut [f32], s: &mut Scratch) -> std::result::Result<(), String> {
+        let (width, height) = decode_rgb_into(bytes, &mut s.rgb)?;
+        if (width, height) != (g.width, g.height) {
+            return Err(format!("decoded {width}x{height}, header said {}x{}", g.width, g.height));
+        }
+        let (w, h) = (width, height);
+        s.planes.resize(3 * w * h, 0);
+        kernels::deinterleave(&s.rgb[..3 * w * h], &mut s.planes);
+        let qwen_vggt = self.options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt);
+        if self.options.vggt.is_some() || qwen_vggt {
+            let (vh, vw) = g.vggt_resized;
+            let (ch, top) = (g.vggt_size.0, g.vggt_crop_top);
+            kernels::resize_planes(&s.planes, h, w, vh, vw, top..top + ch, &mut s.resized, &mut s.tmp);
+            if self.options.vggt.is_some() {
+                let [_, _, bh, bw] = self.vggt_shape;
+                if (ch, vw) != (bh, bw) {
+                    // Centred white padding, as the released code does for mixed shapes.
+                    vggt_out.fill(1.0);
+                }
+                let (pt, pl) = ((bh - ch) / 2, (bw - vw) / 2);
+                for c in 0..3 {
+                    let src = &s.resized[c * ch * vw..(c + 1) * ch * vw];
+                    if (ch, vw) == (bh, bw) {
+                        kernels::to_unit(src, &mut vggt_out[c * ch * vw..(c + 1) * ch * vw]);
+                    } else {
+                        for y in 0..ch {
+                            let d = (c * bh + pt + y) * bw + pl;
+                            kernels::to_unit(&src[y * vw..(y + 1) * vw], &mut vggt_out[d..d + vw]);
+                        }
+                    }
+                }
+            }
+        }
+        if let Some(q) = &self.options.qwen {
+            let (rh, rw) = g.qwen_size;
+            match q.source {
+                QwenSource::Frame => {
+                    // transformers: float64(u8) * (1/255) -> float32, then (x - mean) / std in f32.
+                    let mut lut = [[0f32; 256]; 3];
+                    for (c, table) in lut.iter_mut().enumerate() {
+                        for (v, e) in table.iter_mut().enumerate() {
+                            *e = ((v as f64 * (1.0 / 255.0)) as f32 - q.mean[c]) / q.std[c];
+                        }
+                    }
+                    let planes: &[u8] = if (rh, rw) == (h, w) {
+                        &s.planes
+                    } else {
+                        kernels::resize_planes(&s.planes, h, w, rh, rw, 0..rh, &mut s.qwen, &mut s.tmp);
+                        &s.qwen
+                    };
+                    kernels::patchify_u8(qwen_out, planes, rh, rw, q.patch_size, q.merge_size, q.temporal_patch_size, &lut);
+                }
+                QwenSource::Vggt => {
+                    let (vh, vw) = g.vggt_size;
+                    let mut planar = vec![0f32; 3 * vh * vw];
+                    kernels::to_unit(&s.resized[..3 * vh * vw], &mut planar);
+                    qwen_from_vggt(qwen_out, &planar, vh, vw, rh, rw, q);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The straightforward per-image path the fast one must equal bit for bit (tests).
+    #[cfg(test)]
+    fn fill_one_reference(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [f32], vggt_out: &mut [f32]) -> std::result::Result<(), String> {
         let rgb = decode_rgb(bytes)?;
         if (rgb.width, rgb.height) != (g.width, g.height) {
             return Err(format!("decoded {}x{}, header said {}x{}", rgb.width, rgb.height, g.width, g.height));
@@ -680,21 +819,7 @@ impl BatchPlan {
                 QwenSource::Vggt => {
                     let planar = vggt.as_ref().expect("vggt image is computed for this source");
                     let (vh, vw) = g.vggt_size;
-                    let p = q.patch_size;
-                    let (sh, sw) = (vh - (vh / p) % q.merge_size * p, vw - (vw / p) % q.merge_size * p);
-                    let mut crop = vec![0f32; 3 * sh * sw];
-                    for c in 0..3 {
-                        for y in 0..sh {
-                            crop[(c * sh + y) * sw..(c * sh + y + 1) * sw].copy_from_slice(&planar[(c * vh + y) * vw..(c * vh + y) * vw + sw]);
-                        }
-                    }
-                    let mut img = if (sh, sw) == (rh, rw) { crop } else { resize_planar_f32(&crop, 3, sh, sw, rh, rw) };
-                    for (c, plane) in img.chunks_exact_mut(rh * rw).enumerate() {
-                        for v in plane.iter_mut() {
-                            *v = (*v - q.mean[c]) / q.std[c];
-                        }
-                    }
-                    patchify(qwen_out, &img, rh, rw, q);
+                    qwen_from_vggt(qwen_out, planar, vh, vw, rh, rw, q);
                 }
             }
         }

@@ -71,8 +71,8 @@ pub struct Span {
 }
 
 /// One message to write, in order. Frames name their file; text is already serialised.
-pub enum ShardItem<'a> {
-    Frame { id: u32, path: &'a Path },
+pub enum ShardItem {
+    Frame { id: u32, path: PathBuf },
     Episode { index: u32, json: Vec<u8> },
     Sample { id: u32, json: Vec<u8> },
 }
@@ -102,7 +102,7 @@ fn mcap_error(path: &Path, e: mcap::McapError) -> FnavError {
 }
 
 /// Writes `items` to `dir/file` through a temporary file and a rename.
-pub fn write_shard<'a>(dir: &Path, file: &str, items: impl IntoIterator<Item = ShardItem<'a>>) -> Result<WrittenShard> {
+pub fn write_shard(dir: &Path, file: &str, items: impl IntoIterator<Item = ShardItem>) -> Result<WrittenShard> {
     let final_path = dir.join(file);
     let tmp_path = dir.join(format!(".{file}.tmp"));
     let handle = File::create(&tmp_path).at(&tmp_path)?;
@@ -127,7 +127,7 @@ pub fn write_shard<'a>(dir: &Path, file: &str, items: impl IntoIterator<Item = S
         let (channel_id, sequence, data): (u16, u32, &[u8]) = match &item {
             ShardItem::Frame { id, path } => {
                 frame_buf.clear();
-                File::open(path).and_then(|mut f| f.read_to_end(&mut frame_buf)).at(path)?;
+                File::open(path).and_then(|mut f| f.read_to_end(&mut frame_buf)).at(&*path)?;
                 shard.frame_bytes += frame_buf.len() as u64;
                 (channels.frames, *id, &frame_buf)
             }

@@ -5,7 +5,8 @@
 //! so previous/next links survive whatever the naming.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
+use std::sync::Arc;
 
 use serde_json::Value;
 
@@ -27,9 +28,9 @@ struct StepRecord {
 
 pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
     let path = spec.path.as_path();
-    let images_root = match spec.option("images") {
-        Some(dir) => PathBuf::from(dir),
-        None => path.parent().unwrap_or(Path::new(".")).to_path_buf(),
+    let images_root: Arc<Path> = match spec.option("images") {
+        Some(dir) => Path::new(dir).into(),
+        None => path.parent().unwrap_or(Path::new(".")).into(),
     };
     let values: Vec<(Location, Value)> = if is_json_lines(path) {
         common::read_json_lines(path)?
@@ -143,7 +144,7 @@ fn step_record(record: &Record) -> Result<StepRecord> {
     Ok(StepRecord { location: record.location.clone(), id, number, images, prompt, action })
 }
 
-fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Path) -> Result<(Trajectory, Vec<Episode>)> {
+fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Arc<Path>) -> Result<(Trajectory, Vec<Episode>)> {
     steps.sort_by_key(|s| s.number);
     for pair in steps.windows(2) {
         if pair[1].number != pair[0].number + 1 {
@@ -162,7 +163,8 @@ fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Path) -> Res
     let mut index_of: HashMap<&str, u32> = HashMap::new();
     for (k, step) in steps.iter().enumerate() {
         let current = step.images.last().unwrap();
-        let path = common::resolve_under(images_root, current, || step.location.clone().field("images"))?;
+        // Refuses paths that climb out of the images root; the path itself is rebuilt on use.
+        common::resolve_under(images_root, current, || step.location.clone().field("images"))?;
         if index_of.insert(current.as_str(), k as u32).is_some() {
             return Err(FnavError::input(
                 InputProblem::InconsistentRecords,
@@ -170,7 +172,7 @@ fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Path) -> Res
                 format!("current frame `{current}` is also the current frame of an earlier step"),
             ));
         }
-        frames.push(FrameFile { path, name: current.clone() });
+        frames.push(FrameFile { name: current.clone() });
     }
     let mut chat = Vec::with_capacity(steps.len());
     for (k, step) in steps.iter().enumerate() {
@@ -203,7 +205,7 @@ fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Path) -> Res
         extra: serde_json::Map::new(),
         chat: Some(chat),
     };
-    Ok((Trajectory { frames }, vec![episode]))
+    Ok((Trajectory { root: images_root.clone(), frames }, vec![episode]))
 }
 
 /// The instruction inside the released prompt ("... Your task is to {instruction} \n You

@@ -5,6 +5,7 @@
 //! Each instruction is its own episode; the frames are stored once.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde_json::Value;
 
@@ -16,6 +17,7 @@ use crate::source::{OnError, SourceSpec};
 
 pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
     let (root, annotations_path) = locate(&spec.path);
+    let root: Arc<Path> = root.into();
     let doc = common::read_json(&annotations_path)?;
     let entries = doc.as_array().ok_or_else(|| {
         FnavError::input(
@@ -45,7 +47,7 @@ fn locate(path: &Path) -> (PathBuf, PathBuf) {
 
 fn entry(
     record: &Record,
-    root: &Path,
+    root: &Arc<Path>,
     collector: &mut Collector,
 ) -> Result<(Trajectory, Vec<Episode>)> {
     let id = record.id("id")?;
@@ -61,10 +63,7 @@ fn entry(
         ));
     }
     let files = common::list_frames(&rgb)?;
-    let frames: Vec<FrameFile> = files
-        .iter()
-        .map(|(name, path)| FrameFile { path: path.clone(), name: format!("{video}/rgb/{name}") })
-        .collect();
+    let frames: Vec<FrameFile> = files.iter().map(|(name, _)| FrameFile { name: format!("{video}/rgb/{name}") }).collect();
 
     let raw = record.actions("actions")?;
     if raw.len() != frames.len() {
@@ -125,5 +124,5 @@ fn entry(
     if instructions.is_empty() {
         return Err(record.error(InputProblem::EmptyInstruction, "instructions", "no instructions"));
     }
-    Ok((Trajectory { frames }, episodes))
+    Ok((Trajectory { root: root.clone(), frames }, episodes))
 }

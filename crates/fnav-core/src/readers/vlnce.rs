@@ -5,6 +5,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde_json::Value;
 
@@ -29,12 +30,13 @@ enum Layout {
 
 pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
     let episodes_path = spec.path.as_path();
-    let frames_root = PathBuf::from(spec.option("frames").ok_or_else(|| {
+    let frames_root: Arc<Path> = Path::new(spec.option("frames").ok_or_else(|| {
         FnavError::InvalidOption(format!(
             "source `{}`: vlnce sources need frames=DIR (the rendered frames; episode files hold none)",
             spec.name
         ))
-    })?);
+    })?)
+    .into();
     let layout = match spec.option("layout").unwrap_or("auto") {
         "steps" => Layout::Steps,
         "streamvln" => Layout::StreamVln,
@@ -123,7 +125,7 @@ fn episode(
     record: &Record,
     id: &str,
     gt: Option<&GroundTruth>,
-    frames_root: &Path,
+    frames_root: &Arc<Path>,
     layout: Layout,
 ) -> Result<(Trajectory, Vec<Episode>)> {
     let instruction = record.object("instruction")?;
@@ -195,7 +197,7 @@ fn episode(
         extra,
         chat: None,
     };
-    Ok((Trajectory { frames }, vec![episode]))
+    Ok((Trajectory { root: frames_root.clone(), frames }, vec![episode]))
 }
 
 fn gt_actions(gt: &GroundTruth, id: &str) -> Result<Vec<u8>> {
@@ -213,10 +215,7 @@ fn gt_actions(gt: &GroundTruth, id: &str) -> Result<Vec<u8>> {
 }
 
 fn frame_files(files: &[(String, PathBuf)], prefix: &str) -> Vec<FrameFile> {
-    files
-        .iter()
-        .map(|(name, path)| FrameFile { path: path.clone(), name: format!("{prefix}/{name}") })
-        .collect()
+    files.iter().map(|(name, _)| FrameFile { name: format!("{prefix}/{name}") }).collect()
 }
 
 /// Actions from `step_NNNN_ACTION.ext` names; every frame must carry one.
