@@ -579,7 +579,8 @@ def child_released_stages(cfg: dict) -> dict:
     tokenizer, processor, feats = released_parts(info)
     data = ReleasedDataset(info["json"], info["data_path"], tokenizer, processor, feats, info["eligible"])
     acc = {k: [] for k in ("PIL open + convert (9 frames)", "deepcopy image processor (x9)", "VGGT 644 resize + ToTensor (x9)",
-                           "Qwen image processor (x9)", "deepcopy tokenizer", "chat template + tokenise", "whole _get_item")}
+                           "Qwen image processor (x9)", "deepcopy tokenizer", "preprocess_qwen_2_visual (deepcopy + template)",
+                           "whole _get_item")}
     data._get_item(data.eligible[0])  # warm
     for k in range(1, 1 + cfg["samples"]):
         i = data.eligible[k * 7 % len(data.eligible)]
@@ -603,7 +604,7 @@ def child_released_stages(cfg: dict) -> dict:
         merged = [int(o["image_grid_thw"][0].prod()) // 4 for o in out]
         t = time.perf_counter()
         released_preprocess_qwen_2_visual(copy.deepcopy([rec["conversations"]]), tokenizer, merged)
-        acc["chat template + tokenise"].append(time.perf_counter() - t - acc["deepcopy tokenizer"][-1])
+        acc["preprocess_qwen_2_visual (deepcopy + template)"].append(time.perf_counter() - t)
         t = time.perf_counter()
         data._get_item(i)
         acc["whole _get_item"].append(time.perf_counter() - t)

@@ -16,6 +16,10 @@ pub fn action_name(action: u8) -> &'static str {
     ACTION_NAMES[action as usize]
 }
 
+/// Extra episode fields, verbatim JSON by name (raw text: exact, and far smaller in memory
+/// than parsed values).
+pub type Extra = std::collections::BTreeMap<String, Box<serde_json::value::RawValue>>;
+
 /// One encoded frame file on disk.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FrameFile {
@@ -54,7 +58,7 @@ pub struct ChatStep {
     pub id: String,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct Episode {
     /// Unique across the dataset (the source's `prefix=` is already applied).
     pub id: String,
@@ -65,8 +69,9 @@ pub struct Episode {
     pub actions: Vec<u8>,
     pub scene_id: Option<String>,
     pub trajectory_id: Option<String>,
-    /// Source fields kept for users (start pose, goals, reference path, language, ...).
-    pub extra: serde_json::Map<String, serde_json::Value>,
+    /// Source fields kept for users (start pose, goals, reference path, language, ...), as
+    /// their original JSON text.
+    pub extra: Extra,
     /// Only for chat sources: the per-step records as written.
     pub chat: Option<Vec<ChatStep>>,
 }

@@ -534,6 +534,7 @@ fn patchify(out: &mut [f32], plane: &[f32], h: usize, w: usize, q: &QwenOptions)
 }
 
 /// Interleaved RGB8 to planar f32 through a per-channel table.
+#[cfg(test)]
 fn planar_lut(rgb: &Rgb8, rows: std::ops::Range<usize>, lut: &[[f32; 256]; 3]) -> Vec<f32> {
     let (w, n) = (rgb.width, rows.len());
     let mut planar = vec![0f32; 3 * n * w];
@@ -945,6 +946,58 @@ mod tests {
         let b4 = process_batch(&[&bytes, &bytes], &BatchOptions { threads: 4, ..opts }).unwrap();
         assert_eq!(b.pixel_values, b4.pixel_values);
         assert_eq!(b.images_vggt, b4.images_vggt);
+    }
+
+    fn noisy(w: usize, h: usize, seed: u64) -> Vec<u8> {
+        let mut x = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (0..w * h * 3)
+            .map(|i| {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                let base = (i % (w * 3)) * 255 / (w * 3) + (i / (w * 3)) * 97 / h;
+                ((base as u64 + (x >> 59)) % 256) as u8
+            })
+            .collect()
+    }
+
+    #[test]
+    fn fast_path_equals_the_reference_path_bit_for_bit() {
+        let sizes = [(640, 480), (480, 640), (333, 251), (97, 61), (64, 64), (13, 7), (300, 1000), (1000, 700), (645, 3), (5, 400)];
+        let qwens = [
+            QwenOptions::default(),
+            QwenOptions { min_pixels: 784, max_pixels: 100_000, ..Default::default() },
+            QwenOptions { source: QwenSource::Vggt, min_pixels: 784, max_pixels: 1_605_632, ..Default::default() },
+            QwenOptions { mean: [0.48145466, 0.4578275, 0.40821073], std: [0.26862954, 0.26130258, 0.27577711], temporal_patch_size: 3, merge_size: 1, patch_size: 14, ..Default::default() },
+        ];
+        for (k, &(w, h)) in sizes.iter().enumerate() {
+            let bytes = png_bytes(w as u32, h as u32, png::ColorType::Rgb, &noisy(w, h, k as u64));
+            for (qi, q) in qwens.iter().enumerate() {
+                for vw in [644, 518] {
+                    let opts = BatchOptions { qwen: Some(q.clone()), vggt: Some(VggtOptions { width: vw, ..Default::default() }), threads: 1 };
+                    let Ok(plan) = BatchPlan::new(&[&bytes], &opts) else { continue };
+                    let (mut q1, mut v1) = (vec![0f32; plan.qwen_len()], vec![0f32; plan.vggt_len()]);
+                    let (mut q2, mut v2) = (vec![7f32; plan.qwen_len()], vec![7f32; plan.vggt_len()]);
+                    plan.fill_one(&bytes, &plan.images[0], &mut q1, &mut v1).unwrap();
+                    plan.fill_one_reference(&bytes, &plan.images[0], &mut q2, &mut v2).unwrap();
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert!(bits(&q1) == bits(&q2), "{w}x{h} qwen {qi} vggt {vw}: pixel_values differ");
+                    assert!(bits(&v1) == bits(&v2), "{w}x{h} qwen {qi} vggt {vw}: images_vggt differ");
+                }
+            }
+        }
+        // Every resize of the tables against the per-pixel resampler, both directions.
+        for &(w, h) in &[(640, 480), (97, 61), (13, 7), (1000, 700)] {
+            let img = Rgb8 { width: w, height: h, data: noisy(w, h, 9) };
+            for &(ow, oh) in &[(644, 490), (w, 37), (31, h), (w * 2 + 1, h / 3 + 1), (7, 5)] {
+                let r = resize_rgb8(&img, ow, oh);
+                let mut planes = vec![0u8; 3 * w * h];
+                kernels::deinterleave(&img.data, &mut planes);
+                let (mut out, mut tmp) = (Vec::new(), Vec::new());
+                kernels::resize_planes(&planes, h, w, oh, ow, 0..oh, &mut out, &mut tmp);
+                let mut expect = vec![0u8; 3 * ow * oh];
+                kernels::deinterleave(&r.data, &mut expect);
+                assert!(out == expect, "{w}x{h} -> {ow}x{oh}");
+            }
+        }
     }
 
     #[test]

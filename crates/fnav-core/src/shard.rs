@@ -60,7 +60,7 @@ pub struct EpisodeMessage<'a> {
     pub num_samples: u32,
     pub scene_id: Option<&'a str>,
     pub trajectory_id: Option<&'a str>,
-    pub extra: &'a serde_json::Map<String, serde_json::Value>,
+    pub extra: &'a crate::episode::Extra,
 }
 
 /// Where a message's payload sits in a shard file.

@@ -202,7 +202,7 @@ fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Arc<Path>) -
         actions,
         scene_id: None,
         trajectory_id: None,
-        extra: serde_json::Map::new(),
+        extra: Default::default(),
         chat: Some(chat),
     };
     Ok((Trajectory { root: images_root.clone(), frames }, vec![episode]))

@@ -28,6 +28,13 @@ pub fn read_maybe_gzipped(path: &Path) -> Result<Vec<u8>> {
 
 fn json_error(path: &Path, line_offset: usize, err: &serde_json::Error) -> FnavError {
     let line = err.line() + line_offset;
+    if err.is_data() {
+        return FnavError::input(
+            InputProblem::WrongType,
+            Location::file(path).record(format!("line {line}")),
+            format!("unexpected JSON structure at line {line}, column {}: {err}", err.column()),
+        );
+    }
     FnavError::input(
         InputProblem::Json,
         Location::file(path).record(format!("line {line}")),
@@ -37,8 +44,19 @@ fn json_error(path: &Path, line_offset: usize, err: &serde_json::Error) -> FnavE
 
 /// Parses a whole JSON document (gzipped or not).
 pub fn read_json(path: &Path) -> Result<Value> {
+    read_json_as(path)
+}
+
+/// Parses a whole JSON document into a typed value; large inputs use this with
+/// `Box<RawValue>` records so that no full value tree is ever built.
+pub fn read_json_as<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let bytes = read_maybe_gzipped(path)?;
     serde_json::from_slice(&bytes).map_err(|e| json_error(path, 0, &e))
+}
+
+/// A JSON value as raw text (for kept fields made up by a reader).
+pub fn raw(value: &Value) -> Box<serde_json::value::RawValue> {
+    serde_json::value::to_raw_value(value).expect("a JSON value serialises")
 }
 
 /// Parses JSON Lines: one value per non-empty line, with its 1-based line number.

@@ -11,26 +11,21 @@ use serde_json::Value;
 
 use super::common::{self, Record};
 use super::{check_episode, Collector};
-use crate::episode::{Episode, FrameFile, SourceEpisodes, Trajectory, STOP};
+use crate::episode::{Episode, Extra, FrameFile, SourceEpisodes, Trajectory, STOP};
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::source::{OnError, SourceSpec};
 
 pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
     let (root, annotations_path) = locate(&spec.path);
     let root: Arc<Path> = root.into();
-    let doc = common::read_json(&annotations_path)?;
-    let entries = doc.as_array().ok_or_else(|| {
-        FnavError::input(
-            InputProblem::WrongType,
-            Location::file(&annotations_path),
-            format!("expected a JSON list of annotations, found {}", common::type_name(&doc)),
-        )
-    })?;
+    // The list is held as raw text; one entry's value tree at a time.
+    let entries: Vec<Box<serde_json::value::RawValue>> = common::read_json_as(&annotations_path)?;
     let mut collector = Collector::new(spec, on_error);
-    for (i, value) in entries.iter().enumerate() {
+    for (i, raw) in entries.iter().enumerate() {
+        let value: Value = serde_json::from_str(raw.get()).expect("raw JSON parses");
         let label = format!("annotations[{i}]");
         let location = Location::file(&annotations_path).record(&label);
-        let made = Record::new(value, location).and_then(|r| entry(&r, &root, &mut collector));
+        let made = Record::new(&value, location).and_then(|r| entry(&r, &root, &mut collector));
         collector.add(&label, made)?;
     }
     Ok(collector.out)
@@ -112,9 +107,9 @@ fn entry(
                 actions: actions.clone(),
                 scene_id: None,
                 trajectory_id: Some(id.clone()),
-                extra: serde_json::Map::from_iter([
-                    ("video".to_string(), Value::String(video.to_string())),
-                    ("instruction_index".to_string(), Value::from(k)),
+                extra: Extra::from([
+                    ("video".to_string(), common::raw(&Value::String(video.to_string()))),
+                    ("instruction_index".to_string(), common::raw(&Value::from(k))),
                 ]),
                 chat: None,
             }),

@@ -3,7 +3,7 @@
 //! (`{frames}/{episode_id}/step_NNNN_ACTION.png`) or the StreamVLN layout
 //! (`{frames}/{episode_id}/rgb/NNN.jpg`).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -11,7 +11,7 @@ use serde_json::Value;
 
 use super::common::{self, Record};
 use super::{check_episode, Collector};
-use crate::episode::{Episode, FrameFile, SourceEpisodes, Trajectory};
+use crate::episode::{Episode, Extra, FrameFile, SourceEpisodes, Trajectory};
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::source::{OnError, SourceSpec};
 
@@ -51,13 +51,14 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
     let languages: Vec<&str> =
         spec.option("languages").unwrap_or(DEFAULT_LANGUAGES).split('+').filter(|l| !l.is_empty()).collect();
 
-    let doc = common::read_json(episodes_path)?;
-    let top = Record::new(&doc, Location::file(episodes_path))?;
-    let episodes = top.array("episodes")?;
+    let file: EpisodeFile = common::read_json_as(episodes_path)?;
     let gt = read_ground_truth(spec, episodes_path)?;
 
     let mut collector = Collector::new(spec, on_error);
-    for (i, value) in episodes.iter().enumerate() {
+    for (i, raw) in file.episodes.iter().enumerate() {
+        // One episode's value tree at a time; the file is held as raw text.
+        let value: Value = serde_json::from_str(raw.get()).expect("raw JSON parses");
+        let value = &value;
         let location = Location::file(episodes_path).record(format!("episodes[{i}]"));
         let record = match Record::new(value, location) {
             Ok(r) => r,
@@ -80,7 +81,7 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
             }
         }
         let record = Record { object: record.object, location: Location::file(episodes_path).record(&id) };
-        let made = episode(&record, &id, gt.as_ref(), &frames_root, layout);
+        let made = episode(&record, raw.get(), &id, gt.as_ref(), &frames_root, layout);
         collector.add(&id, made)?;
     }
     Ok(collector.out)
@@ -90,9 +91,21 @@ fn language_of(record: &Record) -> Option<String> {
     record.get("instruction")?.get("language")?.as_str().map(str::to_string)
 }
 
+/// `{split}.json.gz`: the episodes as raw text (`instruction_vocab` is skipped unread).
+#[derive(serde::Deserialize)]
+struct EpisodeFile {
+    episodes: Vec<Box<serde_json::value::RawValue>>,
+}
+
+/// One ground-truth entry; `locations` and `forward_steps` are skipped unread.
+#[derive(serde::Deserialize)]
+struct GtEntry {
+    actions: Vec<Value>,
+}
+
 struct GroundTruth {
     path: PathBuf,
-    entries: HashMap<String, Value>,
+    entries: HashMap<String, GtEntry>,
 }
 
 /// `gt=auto` (the default) takes `{name}_gt.json.gz` beside the episodes when it exists.
@@ -110,19 +123,13 @@ fn read_ground_truth(spec: &SourceSpec, episodes_path: &Path) -> Result<Option<G
         }
         explicit => PathBuf::from(explicit),
     };
-    let doc = common::read_json(&path)?;
-    let Value::Object(map) = doc else {
-        return Err(FnavError::input(
-            InputProblem::WrongType,
-            Location::file(&path),
-            "ground truth must be an object keyed by episode id",
-        ));
-    };
-    Ok(Some(GroundTruth { path, entries: map.into_iter().collect() }))
+    let entries = common::read_json_as(&path)?;
+    Ok(Some(GroundTruth { path, entries }))
 }
 
 fn episode(
     record: &Record,
+    raw: &str,
     id: &str,
     gt: Option<&GroundTruth>,
     frames_root: &Arc<Path>,
@@ -175,14 +182,16 @@ fn episode(
     let gt_field = if gt.is_some() { "actions (ground truth)" } else { "frame file names" };
     check_episode(&text, &actions, frames.len(), &record.location, gt_field)?;
 
-    let mut extra = serde_json::Map::new();
+    let fields: BTreeMap<String, Box<serde_json::value::RawValue>> =
+        serde_json::from_str(raw).expect("an episode record is an object (checked)");
+    let mut extra = Extra::new();
     for key in KEPT_FIELDS {
-        if let Some(v) = record.get(key) {
-            extra.insert(key.to_string(), v.clone());
+        if record.get(key).is_some() {
+            extra.insert(key.to_string(), fields[key].clone());
         }
     }
     if let Some(language) = language_of(record) {
-        extra.insert("language".into(), Value::String(language));
+        extra.insert("language".into(), common::raw(&Value::String(language)));
     }
     let episode = Episode {
         id: id.to_string(),
@@ -205,12 +214,21 @@ fn gt_actions(gt: &GroundTruth, id: &str) -> Result<Vec<u8>> {
     let entry = gt.entries.get(id).ok_or_else(|| {
         FnavError::input(InputProblem::MissingField, location.clone(), "no ground truth for this episode")
     })?;
-    let record = Record::new(entry, location)?;
-    record
-        .actions("actions")?
-        .into_iter()
+    entry
+        .actions
+        .iter()
         .enumerate()
-        .map(|(k, a)| common::check_action(a, || record.at(&format!("actions[{k}]"))))
+        .map(|(k, a)| {
+            let at = || location.clone().field(format!("actions[{k}]"));
+            let a = a.as_i64().ok_or_else(|| {
+                FnavError::input(
+                    InputProblem::WrongType,
+                    at(),
+                    format!("expected an integer action, found {}", common::type_name(a)),
+                )
+            })?;
+            common::check_action(a, at)
+        })
         .collect()
 }
 
