@@ -139,35 +139,80 @@ macro_rules! multiversion {
     };
 }
 
-multiversion! {
-    /// Horizontal pass of one plane: rows `rows` of `src` (width `t`'s input) into `dst`
-    /// (`rows.len() × t.out`).
-    pub(crate) fn hpass(t: &HTable, src: &[u8], in_w: usize, rows: Range<usize>, dst: &mut [u8]) {
-        let len = t.len;
-        let full = t.out / LANES;
-        let (blocks, _) = t.w.as_chunks::<LANES>();
-        for (y, out) in rows.zip(dst.chunks_exact_mut(t.out)) {
-            let row = &src[y * in_w..(y + 1) * in_w];
-            for (b, &base) in t.base.iter().enumerate() {
-                let win = &row[base..base + len];
-                let wb = &blocks[b * len..(b + 1) * len];
-                let mut acc = [BIAS; LANES];
-                for (&p, wj) in win.iter().zip(wb) {
-                    let p = p as i32;
-                    for l in 0..LANES {
-                        acc[l] += p * wj[l];
-                    }
+/// Horizontal pass of one plane: rows `rows` of `src` (width `in_w`) into `dst`
+/// (`rows.len() × t.out`).
+pub(crate) fn hpass(t: &HTable, src: &[u8], in_w: usize, rows: Range<usize>, dst: &mut [u8]) {
+    assert!(rows.end * in_w <= src.len() && dst.len() >= rows.len() * t.out);
+    assert!(t.base.iter().all(|&b| b + t.len <= in_w) && t.w.len() == t.base.len() * t.len * LANES);
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present; the asserts above bound every load and store.
+        unsafe { hpass_avx2(t, src, in_w, rows, dst) };
+        return;
+    }
+    hpass_scalar(t, src, in_w, rows, dst)
+}
+
+fn hpass_scalar(t: &HTable, src: &[u8], in_w: usize, rows: Range<usize>, dst: &mut [u8]) {
+    let len = t.len;
+    let (blocks, _) = t.w.as_chunks::<LANES>();
+    for (y, out) in rows.zip(dst.chunks_exact_mut(t.out)) {
+        let row = &src[y * in_w..(y + 1) * in_w];
+        for (b, &base) in t.base.iter().enumerate() {
+            let win = &row[base..base + len];
+            let wb = &blocks[b * len..(b + 1) * len];
+            let mut acc = [BIAS; LANES];
+            for (&p, wj) in win.iter().zip(wb) {
+                for l in 0..LANES {
+                    acc[l] += p as i32 * wj[l];
                 }
-                if b < full {
-                    let o: &mut [u8; LANES] = (&mut out[b * LANES..b * LANES + LANES]).try_into().unwrap();
-                    for l in 0..LANES {
-                        o[l] = clip8(acc[l]);
-                    }
-                } else {
-                    for (o, &a) in out[b * LANES..].iter_mut().zip(&acc) {
-                        *o = clip8(a);
-                    }
-                }
+            }
+            for (o, &a) in out[b * LANES..].iter_mut().zip(&acc) {
+                *o = clip8(a);
+            }
+        }
+    }
+}
+
+/// The same sums with one broadcast multiply-add per window pixel (8 outputs per vector).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn hpass_avx2(t: &HTable, src: &[u8], in_w: usize, rows: Range<usize>, dst: &mut [u8]) {
+    use std::arch::x86_64::*;
+    let len = t.len;
+    let full = t.out / LANES;
+    let bias = _mm256_set1_epi32(BIAS);
+    let w = t.w.as_ptr();
+    for (y, out) in rows.zip(dst.chunks_exact_mut(t.out)) {
+        let row = src.as_ptr().add(y * in_w);
+        for (b, &base) in t.base.iter().enumerate() {
+            let win = row.add(base);
+            let wb = w.add(b * len * LANES);
+            let mut acc0 = bias;
+            let mut acc1 = _mm256_setzero_si256();
+            let mut j = 0;
+            while j + 1 < len {
+                let p0 = _mm256_set1_epi32(*win.add(j) as i32);
+                let p1 = _mm256_set1_epi32(*win.add(j + 1) as i32);
+                acc0 = _mm256_add_epi32(acc0, _mm256_mullo_epi32(p0, _mm256_loadu_si256(wb.add(j * LANES) as *const __m256i)));
+                acc1 = _mm256_add_epi32(acc1, _mm256_mullo_epi32(p1, _mm256_loadu_si256(wb.add((j + 1) * LANES) as *const __m256i)));
+                j += 2;
+            }
+            if j < len {
+                let p0 = _mm256_set1_epi32(*win.add(j) as i32);
+                acc0 = _mm256_add_epi32(acc0, _mm256_mullo_epi32(p0, _mm256_loadu_si256(wb.add(j * LANES) as *const __m256i)));
+            }
+            let v = _mm256_srai_epi32::<{ PRECISION_BITS as i32 }>(_mm256_add_epi32(acc0, acc1));
+            // i32 -> i16 -> u8 with saturation: the same as clamping to 0..=255.
+            let v16 = _mm_packs_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+            let v8 = _mm_packus_epi16(v16, v16);
+            if b < full {
+                _mm_storel_epi64(out.as_mut_ptr().add(b * LANES) as *mut __m128i, v8);
+            } else {
+                let mut tail = [0u8; 16];
+                _mm_storeu_si128(tail.as_mut_ptr() as *mut __m128i, v8);
+                let n = t.out - b * LANES;
+                out[b * LANES..].copy_from_slice(&tail[..n]);
             }
         }
     }
