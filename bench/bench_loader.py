@@ -491,11 +491,14 @@ def child_throughput(cfg: dict) -> dict:
 
 
 def child_first_batch(cfg: dict) -> dict:
+    from fnav_data.text import ChatTokenizer
     from fnav_data.torch import FutureNavDataset, make_dataloader
 
     t_imports = time.perf_counter() - T_START
     t0 = time.perf_counter()
-    data = FutureNavDataset(cfg["dataset"], str(tokenizer_json()), features="vggt", vggt=True, vggt_width=VGGT_WIDTH, threads=1)
+    chat = ChatTokenizer(str(tokenizer_json()))  # what FutureNavDataset(path, "tokenizer.json") does first
+    tt = time.perf_counter()
+    data = FutureNavDataset(cfg["dataset"], chat, features="vggt", vggt=True, vggt_width=VGGT_WIDTH, threads=1)
     t1 = time.perf_counter()
     loader = make_dataloader(data, batch_size=cfg["batch"], num_workers=cfg["workers"], seed=0)
     t2 = time.perf_counter()
@@ -503,7 +506,7 @@ def child_first_batch(cfg: dict) -> dict:
     b = next(it)
     t3 = time.perf_counter()
     assert len(b["action_labels"]) == cfg["batch"]
-    return {"samples": len(data), "imports": t_imports, "dataset": t1 - t0, "loader": t2 - t1, "first": t3 - t2,
+    return {"samples": len(data), "imports": t_imports, "tokenizer": tt - t0, "dataset": t1 - tt, "loader": t2 - t1, "first": t3 - t2,
             "total": t3 - t0, "main_rss": proc_status(), "batch_frames": int(b["image_grid_thw"].shape[0])}
 
 
@@ -723,11 +726,15 @@ def main() -> None:
 
     if res["first_batch"]:
         print(f"\n### Time to first batch (batch {B}; page cache warm; imports not counted)\n")
-        print("| dataset | samples | workers | FutureNavDataset() | make_dataloader() | next(iter(loader)) | total | imports |")
-        print("|---|---:|---:|---:|---:|---:|---:|---:|")
+        print("total = tokenizer.json load (ChatTokenizer) + FutureNavDataset() over it + make_dataloader() + "
+              "next(iter(loader)); the last includes starting the workers and one batch's work\n")
+        print("| dataset | samples | workers | tokenizer.json load | FutureNavDataset() | make_dataloader() | "
+              "next(iter(loader)) | total | without tokenizer load | imports |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for r in res["first_batch"]:
-            print(f"| {r['name']} | {r['samples']:,} | {r['workers']} | {r['dataset'] * 1e3:.1f} ms | {r['loader'] * 1e3:.1f} ms | "
-                  f"{r['first'] * 1e3:.0f} ms | **{r['total']:.3f} s** | {r['imports']:.1f} s |")
+            print(f"| {r['name']} | {r['samples']:,} | {r['workers']} | {r['tokenizer'] * 1e3:.0f} ms | {r['dataset'] * 1e3:.1f} ms | "
+                  f"{r['loader'] * 1e3:.1f} ms | {r['first'] * 1e3:.0f} ms | **{r['total']:.3f} s** | "
+                  f"{r['total'] - r['tokenizer']:.3f} s | {r['imports']:.1f} s |")
 
     if res["rss_scale"]:
         s, b = T.get("ours/2"), res["rss_scale"]["2.43M"]
@@ -769,7 +776,8 @@ def main() -> None:
             print(f"| ≥ 0.6 of ceiling, {w} workers | {x:.2f} | {'yes' if x >= 0.6 else 'no'} |")
     for r in res["first_batch"]:
         if r["name"] == "2.43M":
-            print(f"| first batch < 1 s at 2.43M, {r['workers']} workers | {r['total']:.3f} s | {'yes' if r['total'] < 1 else 'no'} |")
+            print(f"| first batch < 1 s at 2.43M, {r['workers']} workers | {r['total']:.3f} s "
+                  f"({r['total'] - r['tokenizer']:.3f} s with the tokenizer loaded) | {'yes' if r['total'] < 1 else 'no'} |")
     if res["rss_scale"] and T.get("ours/2"):
         a = statistics.mean(x["RssAnon"] for x in T["ours/2"]["workers_rss"])
         b = statistics.mean(x["RssAnon"] for x in res["rss_scale"]["2.43M"]["workers_rss"])

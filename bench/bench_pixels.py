@@ -11,7 +11,10 @@ Rows (median seconds per batch of 9 over --repeat runs, after one warm-up):
 - released VGGT preprocessing: PIL open + 644-wide bicubic resize + ToTensor + crop per frame;
 - released per-frame path: both of the above per frame (what FutureNav's loader does, without
   its deep copies of the processor);
-- ours: Qwen only, VGGT only, both; threads=1 and threads=2.
+- ours: Qwen only, VGGT only, both; threads=1 and threads=2. Output memory is reused from the
+  batch dropped just before (what a loader does); "fresh output memory" keeps the last batches
+  alive so every call maps new pages (~95 MB: page faults cost about as much as decoding).
+The last column is the fraction of our decode-only ceiling (1 thread).
 """
 
 from __future__ import annotations
@@ -100,18 +103,22 @@ def main() -> None:
         ("ours: Qwen only, 1 thread", lambda: process_images(batch, vggt=False), "transformers Qwen3-VL processor"),
         ("ours: VGGT only, 1 thread", lambda: process_images(batch, qwen=False), "released VGGT preprocessing"),
         ("ours: both, 1 thread", lambda: process_images(batch), "released per-frame path (both)"),
+        ("ours: both, 1 thread, fresh output memory", lambda: alive.append(process_images(batch)) or alive.pop(0), "released per-frame path (both)"),
         ("ours: both, 2 threads", lambda: process_images(batch, threads=2), "released per-frame path (both)"),
     ]
+    alive = [None] * 6
     results = {}
     for name, fn, _ in rows:
         results[name] = timed(fn, a.repeat)
     print(f"{N_FRAMES} x 640x480 q90 JPEG, median of {a.repeat}; torch threads 1\n")
-    print(f"| {'path':<34} | {'ms / batch':>10} | {'images/s':>9} | {'vs baseline':>11} |")
-    print(f"|{'-' * 36}|{'-' * 12}|{'-' * 11}|{'-' * 13}|")
+    ceiling = results["decode only, ours (zune-jpeg)"]
+    print(f"| {'path':<42} | {'ms / batch':>10} | {'images/s':>9} | {'vs baseline':>11} | {'of decode ceiling':>17} |")
+    print(f"|{'-' * 44}|{'-' * 12}|{'-' * 11}|{'-' * 13}|{'-' * 19}|")
     for name, _, base in rows:
         s = results[name]
         ratio = f"{results[base] / s:.1f}x" if base else ""
-        print(f"| {name:<34} | {s * 1e3:>10.1f} | {N_FRAMES / s:>9.0f} | {ratio:>11} |")
+        frac = f"{ceiling / s:.2f}" if name.startswith("ours") else ""
+        print(f"| {name:<42} | {s * 1e3:>10.1f} | {N_FRAMES / s:>9.0f} | {ratio:>11} | {frac:>17} |")
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"seconds_per_batch": results, "frames": N_FRAMES, "repeat": a.repeat}, f, indent=2)

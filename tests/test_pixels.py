@@ -248,3 +248,36 @@ def test_safe_in_forked_workers_after_the_parent_used_threads():
         p.join(timeout=60)
         assert p.exitcode == 0
     assert results == [expected, expected]
+
+
+def test_jpeg_equals_transformers_processor_on_our_decoded_frame(processor):
+    """Same decoder on both sides: what is left (resize, rescale, normalise, patchify) is exact."""
+    for size in [(640, 480), (333, 251)]:
+        data = encode(scene(*size, seed=11), "JPEG", quality=90)
+        decoded = Image.fromarray(decode_rgb(data))
+        ours = process_images([data, data])
+        ref = processor([decoded, decoded], return_tensors="np")
+        assert np.abs(ours["pixel_values"] - ref["pixel_values"]).max() == 0.0
+        w, h = size
+        new_h = round(h * (644 / w) / 14) * 14
+        vggt = torch.from_numpy(np.array(decoded.resize((644, new_h), Image.Resampling.BICUBIC))).permute(2, 0, 1).float().div(255)
+        assert np.abs(ours["images_vggt"][1] - vggt.numpy()).max() == 0.0
+
+
+def test_reused_output_memory_never_changes_arrays_still_alive():
+    a = [encode(scene(640, 480, seed=s), "JPEG", quality=90) for s in range(3)]
+    b = [encode(scene(640, 480, seed=s + 10), "JPEG", quality=90) for s in range(3)]
+    first = process_images(a)
+    kept = {k: v.copy() for k, v in first.items()}
+    for _ in range(3):
+        del first
+        first = process_images(b)  # reuses the memory of the batch just dropped
+        other = process_images(a)  # while `first` is alive: other memory
+        for k in kept:
+            np.testing.assert_array_equal(other[k], kept[k])
+        del other
+    view = process_images(a, return_tensors="pt")["pixel_values"]  # the dict is gone, the tensor is not
+    for _ in range(3):
+        process_images(b)
+    np.testing.assert_array_equal(view.numpy(), kept["pixel_values"])
+    assert first["pixel_values"].flags.writeable and first["images_vggt"].flags.writeable

@@ -3,7 +3,9 @@
 One call per batch; decoding, resizing, normalising and patchifying run in Rust with the GIL
 released, on the calling thread (``threads=1``, right for DataLoader workers) or on a pool made
 for that call only (``threads>1``); rayon's global pool is never used, so forked workers are
-safe.
+safe. The output arrays are writable views of native buffers; once a batch's arrays are all
+gone their memory is kept (a few buffers per process) and reused by the next batch of the same
+size, which spares the page faults of mapping ~95 MB afresh per 9 frames.
 
 >>> from fnav_data.pixels import process_images
 >>> out = process_images([open(p, "rb").read() for p in paths])     # doctest: +SKIP

@@ -162,6 +162,8 @@ class FutureNavDataset(torch.utils.data.Dataset):
 
     @staticmethod
     def _per_sample_frames(frames: np.ndarray, per_sample: list[int]) -> torch.Tensor:
+        if len(set(per_sample)) == 1:  # the common case (9 frames each): a view, no copy
+            return torch.from_numpy(frames.reshape(len(per_sample), per_sample[0], *frames.shape[1:]))
         out = np.zeros((len(per_sample), max(per_sample), *frames.shape[1:]), dtype=frames.dtype)
         start = 0
         for b, n in enumerate(per_sample):

@@ -24,6 +24,13 @@
 //! (bicubic, antialiased, in f32, as torch's `interpolate(..., antialias=True)` that the fast
 //! processor calls), no rescale, normalise.
 //!
+//! Speed (see `kernels`): each frame is decoded into reused per-thread scratch, split into u8
+//! planes, resized with cached fixed-tap tables (an AVX2 horizontal pass, a row-wise vertical
+//! pass, only the rows the crop keeps), and written once into the caller's buffers in their
+//! final layout; a frame whose size `smart_resize` keeps is not resampled. The per-pixel
+//! functions ([`resize_rgb8`], `patchify`) stay as the reference the tests compare against bit
+//! for bit.
+//!
 //! Threads: `threads <= 1` works on the calling thread; more builds a local rayon pool for the
 //! call and drops it after. Rayon's global pool is never touched, so the path is safe in forked
 //! DataLoader workers.
@@ -961,7 +968,8 @@ mod tests {
 
     #[test]
     fn fast_path_equals_the_reference_path_bit_for_bit() {
-        let sizes = [(640, 480), (480, 640), (333, 251), (97, 61), (64, 64), (13, 7), (300, 1000), (1000, 700), (645, 3), (5, 400)];
+        // Large sizes once (debug builds run this), small ones with every option.
+        let sizes = [(640, 480), (333, 251), (97, 61), (64, 64), (13, 7), (645, 3), (5, 400), (300, 1000), (1000, 700)];
         let qwens = [
             QwenOptions::default(),
             QwenOptions { min_pixels: 784, max_pixels: 100_000, ..Default::default() },
@@ -970,8 +978,9 @@ mod tests {
         ];
         for (k, &(w, h)) in sizes.iter().enumerate() {
             let bytes = png_bytes(w as u32, h as u32, png::ColorType::Rgb, &noisy(w, h, k as u64));
-            for (qi, q) in qwens.iter().enumerate() {
-                for vw in [644, 518] {
+            let big = w * h > 200_000;
+            for (qi, q) in qwens.iter().enumerate().take(if big { 1 } else { qwens.len() }) {
+                for vw in [644, 518].into_iter().take(if big { 1 } else { 2 }) {
                     let opts = BatchOptions { qwen: Some(q.clone()), vggt: Some(VggtOptions { width: vw, ..Default::default() }), threads: 1 };
                     let Ok(plan) = BatchPlan::new(&[&bytes], &opts) else { continue };
                     let (mut q1, mut v1) = (vec![0f32; plan.qwen_len()], vec![0f32; plan.vggt_len()]);
@@ -985,7 +994,7 @@ mod tests {
             }
         }
         // Every resize of the tables against the per-pixel resampler, both directions.
-        for &(w, h) in &[(640, 480), (97, 61), (13, 7), (1000, 700)] {
+        for &(w, h) in &[(640, 480), (97, 61), (13, 7), (501, 333)] {
             let img = Rgb8 { width: w, height: h, data: noisy(w, h, 9) };
             for &(ow, oh) in &[(644, 490), (w, 37), (31, h), (w * 2 + 1, h / 3 + 1), (7, 5)] {
                 let r = resize_rgb8(&img, ow, oh);
@@ -1033,7 +1042,8 @@ mod timing {
                 t.elapsed().as_secs_f64() * 1e3
             })
             .collect();
-        eprintln!("{label:<44} {:>7.2} ms (median of {reps})", median(runs));
+        let min = runs.iter().cloned().fold(f64::INFINITY, f64::min);
+        eprintln!("{label:<44} {:>7.2} ms median, {min:>7.2} min (of {reps})", median(runs));
     }
 
     /// Stage times per batch of 9 frames:
@@ -1063,6 +1073,14 @@ mod timing {
         };
         let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
         let reps = 15;
+        if std::env::var("FNAV_PIXELS_PROFILE_FILL").is_ok() {
+            // Only the whole path on warm buffers, for a profiler.
+            let opts = BatchOptions { qwen: Some(QwenOptions::default()), vggt: Some(VggtOptions::default()), threads: 1 };
+            let plan = BatchPlan::new(&refs, &opts).unwrap();
+            let (mut qo, mut vo) = (vec![0f32; plan.qwen_len()], vec![0f32; plan.vggt_len()]);
+            time("fill, both outputs, warm buffers", 100, || plan.fill(&refs, &mut qo, &mut vo).unwrap());
+            return;
+        }
         let n = refs.len();
         let mut rgb = Vec::new();
         time(&format!("decode x{n}"), reps, || {

@@ -1,41 +1,118 @@
 //! Bindings of the native image batch path (fnav_core::pixels). Registered from lib.rs.
 //!
 //! One call per batch: the encoded frames are borrowed from their `bytes` objects (no copy),
-//! the outputs are allocated as uninitialised `bytearray`s while the GIL is held, and all
-//! decoding, resizing and patchifying runs with the GIL released, writing straight into them.
-//! Python wraps the buffers with `np.frombuffer` (zero copy).
+//! the outputs are writable buffer objects (reused memory when an earlier batch's arrays are
+//! gone, see [`PixelBuffer`]) made while the GIL is held, and all decoding, resizing and
+//! patchifying runs with the GIL released, writing straight into them. Python wraps the
+//! buffers with `np.frombuffer` (zero copy).
 
 use fnav_core::pixels::{BatchOptions, BatchPlan, QwenOptions, QwenSource, VggtOptions};
-use pyo3::exceptions::{PyTypeError, PyValueError};
+use std::ffi::{c_int, c_void};
+
+use pyo3::exceptions::{PyBufferError, PyTypeError, PyValueError};
 use pyo3::ffi;
 use pyo3::prelude::*;
-use pyo3::types::{PyByteArray, PyBytes, PyDict};
+use pyo3::types::{PyBytes, PyDict};
 
 use crate::to_py;
 
-/// A bytearray of `floats * 4` uninitialised bytes, and its buffer as f32 (malloc alignment).
-fn float_bytearray(py: Python<'_>, floats: usize) -> PyResult<(Bound<'_, PyByteArray>, *mut f32)> {
-    let len = floats.checked_mul(4).ok_or_else(|| PyValueError::new_err("output too large"))?;
-    // SAFETY: a NULL source makes CPython allocate `len` uninitialised bytes; we own the only
-    // reference and write every byte before Python sees it.
-    let array = unsafe {
-        let ptr = ffi::PyByteArray_FromStringAndSize(std::ptr::null(), len as ffi::Py_ssize_t);
-        Bound::from_owned_ptr_or_err(py, ptr)?.cast_into_unchecked::<PyByteArray>()
-    };
-    let data = unsafe { ffi::PyByteArray_AsString(array.as_ptr()) } as *mut f32;
-    if floats > 0 && (data as usize) % std::mem::align_of::<f32>() != 0 {
-        return Err(PyValueError::new_err("bytearray buffer is not 4-byte aligned"));
+/// An output buffer of f32 handed to Python through the buffer protocol (writable bytes, which
+/// `np.frombuffer` views as float32 without a copy). When the last view goes away its memory
+/// returns to a small per-process pool, so the next batch of the same size writes into pages
+/// that are already mapped: a fresh 66 MB `pixel_values` costs ~16k first-touch page faults
+/// (about as long as the decode of a frame per batch), a reused one none.
+#[pyclass(name = "_PixelBuffer", module = "fnav_data._core", frozen)]
+struct PixelBuffer {
+    data: Vec<f32>,
+    ptr: *mut f32,
+    len: usize,
+}
+
+// SAFETY: `ptr` points into `data`, which is never reallocated while the object lives.
+unsafe impl Send for PixelBuffer {}
+unsafe impl Sync for PixelBuffer {}
+
+/// Buffers waiting for reuse: at most POOL_BUFFERS, POOL_BYTES together.
+static POOL: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
+const POOL_BUFFERS: usize = 4;
+const POOL_BYTES: usize = 512 << 20;
+
+/// A buffer of exactly `len` floats, from the pool if one of that size waits there (contents
+/// arbitrary: the batch path writes every element). Never blocks: a contended pool (only
+/// possible in a child forked while another thread held it) is skipped.
+fn take_buffer(len: usize) -> Vec<f32> {
+    if let Ok(mut pool) = POOL.try_lock() {
+        if let Some(i) = pool.iter().position(|v| v.len() == len) {
+            return pool.swap_remove(i);
+        }
     }
-    Ok((array, data))
+    vec![0f32; len]
+}
+
+impl Drop for PixelBuffer {
+    fn drop(&mut self) {
+        let v = std::mem::take(&mut self.data);
+        if v.is_empty() {
+            return;
+        }
+        if let Ok(mut pool) = POOL.try_lock() {
+            let bytes = |p: &Vec<Vec<f32>>| p.iter().map(|v| v.len() * 4).sum::<usize>();
+            while !pool.is_empty() && (pool.len() >= POOL_BUFFERS || bytes(&pool) + v.len() * 4 > POOL_BYTES) {
+                pool.remove(0);
+            }
+            if v.len() * 4 <= POOL_BYTES {
+                pool.push(v);
+            }
+        }
+    }
+}
+
+#[pymethods]
+impl PixelBuffer {
+    unsafe fn __getbuffer__(slf: Bound<'_, Self>, view: *mut ffi::Py_buffer, flags: c_int) -> PyResult<()> {
+        if view.is_null() {
+            return Err(PyBufferError::new_err("no view to fill"));
+        }
+        let this = slf.get();
+        // SAFETY: `view` is a valid Py_buffer to fill; the memory lives as long as `obj`, which
+        // the view holds a reference to. One flat writable buffer of bytes, like a bytearray.
+        unsafe {
+            (*view).buf = this.ptr as *mut c_void;
+            (*view).len = (this.len * 4) as ffi::Py_ssize_t;
+            (*view).readonly = 0;
+            (*view).itemsize = 1;
+            (*view).format = if flags & ffi::PyBUF_FORMAT == ffi::PyBUF_FORMAT { c"B".as_ptr() as *mut _ } else { std::ptr::null_mut() };
+            (*view).ndim = 1;
+            (*view).shape = if flags & ffi::PyBUF_ND == ffi::PyBUF_ND { &mut (*view).len as *mut ffi::Py_ssize_t } else { std::ptr::null_mut() };
+            (*view).strides = if flags & ffi::PyBUF_STRIDES == ffi::PyBUF_STRIDES { &mut (*view).itemsize as *mut ffi::Py_ssize_t } else { std::ptr::null_mut() };
+            (*view).suboffsets = std::ptr::null_mut();
+            (*view).internal = std::ptr::null_mut();
+            (*view).obj = slf.into_any().into_ptr();
+        }
+        Ok(())
+    }
+
+    unsafe fn __releasebuffer__(&self, _view: *mut ffi::Py_buffer) {}
+
+    fn __len__(&self) -> usize {
+        self.len * 4
+    }
+}
+
+fn pixel_buffer(py: Python<'_>, floats: usize) -> PyResult<(Bound<'_, PixelBuffer>, *mut f32)> {
+    let mut v = take_buffer(floats);
+    let ptr = v.as_mut_ptr();
+    let b = Bound::new(py, PixelBuffer { data: v, ptr, len: floats })?;
+    Ok((b, ptr))
 }
 
 /// Raw output pointers moved into the GIL-free closure.
 struct Out(*mut f32, usize, *mut f32, usize);
-// SAFETY: the buffers belong to bytearrays nobody else references until this call returns.
+// SAFETY: the buffers belong to objects nobody else references until this call returns.
 unsafe impl Send for Out {}
 
 /// Decodes a batch of encoded JPEG/PNG frames into Qwen3-VL `pixel_values` / `image_grid_thw`
-/// and VGGT `images_vggt`. Returns a dict of bytearray buffers (float32 / int64, native order)
+/// and VGGT `images_vggt`. Returns a dict of writable buffers (float32 / int64, native order)
 /// and shapes; `fnav_data.pixels` wraps them as arrays.
 #[pyfunction]
 #[pyo3(signature = (images, *, qwen=true, vggt=true, patch_size=16, temporal_patch_size=2, merge_size=2,
@@ -85,12 +162,12 @@ fn process_images<'py>(
         threads,
     };
     let plan = py.detach(|| BatchPlan::new(&bytes, &options)).map_err(to_py)?;
-    let (qwen_buf, qwen_ptr) = float_bytearray(py, plan.qwen_len())?;
-    let (vggt_buf, vggt_ptr) = float_bytearray(py, plan.vggt_len())?;
+    let (qwen_buf, qwen_ptr) = pixel_buffer(py, plan.qwen_len())?;
+    let (vggt_buf, vggt_ptr) = pixel_buffer(py, plan.vggt_len())?;
     let out = Out(qwen_ptr, plan.qwen_len(), vggt_ptr, plan.vggt_len());
     py.detach(move || {
         let out = out;
-        // SAFETY: see Out; lengths are those the bytearrays were allocated with.
+        // SAFETY: see Out; lengths are those the buffers were allocated with.
         let (q, v) = unsafe {
             (
                 if out.1 == 0 { &mut [][..] } else { std::slice::from_raw_parts_mut(out.0, out.1) },

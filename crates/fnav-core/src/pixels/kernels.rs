@@ -33,6 +33,10 @@ pub(crate) struct HTable {
     len: usize,
     base: Vec<usize>,
     w: Vec<i32>,
+    /// The same weights split as `w = hi·2¹¹ + lo` (`lo` in `0..2¹¹`), both i16, for pairs of
+    /// window pixels: per block and pair, 8 lanes × (hi_j, hi_j+1), then 8 × (lo_j, lo_j+1).
+    /// The pair sums of `vpmaddwd` then give the exact i32 sums with half the multiplies.
+    w16: Vec<i16>,
 }
 
 /// Vertical taps: output row `y` reads input rows `start[y]..start[y] + taps`.
@@ -69,7 +73,22 @@ fn htable(in_size: usize, out_size: usize) -> HTable {
             }
         }
     }
-    HTable { out: out_size, len, base, w }
+    let pairs = len.div_ceil(2);
+    let mut w16 = vec![0i16; nb * pairs * 4 * LANES];
+    for b in 0..nb {
+        for q in 0..pairs {
+            for lane in 0..LANES {
+                for e in 0..2 {
+                    let j = 2 * q + e;
+                    let v = if j < len { w[(b * len + j) * LANES + lane] } else { 0 };
+                    let o = (b * pairs + q) * 4 * LANES;
+                    w16[o + 2 * lane + e] = (v >> 11) as i16;
+                    w16[o + 2 * LANES + 2 * lane + e] = (v & 0x7ff) as i16;
+                }
+            }
+        }
+    }
+    HTable { out: out_size, len, base, w, w16 }
 }
 
 fn vtable(in_size: usize, out_size: usize) -> VTable {
@@ -88,9 +107,10 @@ fn vtable(in_size: usize, out_size: usize) -> VTable {
     VTable { taps, start, w }
 }
 
+type Cache<T> = HashMap<(usize, usize), Rc<T>>;
+
 thread_local! {
-    static TABLES: RefCell<(HashMap<(usize, usize), Rc<HTable>>, HashMap<(usize, usize), Rc<VTable>>)> =
-        RefCell::new((HashMap::new(), HashMap::new()));
+    static TABLES: RefCell<(Cache<HTable>, Cache<VTable>)> = RefCell::new((HashMap::new(), HashMap::new()));
 }
 
 /// The cached tables for resizing `in_size → out_size` (a few sizes per run; capped).
@@ -143,7 +163,7 @@ macro_rules! multiversion {
 /// (`rows.len() × t.out`).
 pub(crate) fn hpass(t: &HTable, src: &[u8], in_w: usize, rows: Range<usize>, dst: &mut [u8]) {
     assert!(rows.end * in_w <= src.len() && dst.len() >= rows.len() * t.out);
-    assert!(t.base.iter().all(|&b| b + t.len <= in_w) && t.w.len() == t.base.len() * t.len * LANES);
+    assert!(t.base.iter().all(|&b| b + t.len <= in_w) && t.w16.len() == t.base.len() * t.len.div_ceil(2) * 4 * LANES);
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: AVX2 is present; the asserts above bound every load and store.
@@ -174,35 +194,33 @@ fn hpass_scalar(t: &HTable, src: &[u8], in_w: usize, rows: Range<usize>, dst: &m
     }
 }
 
-/// The same sums with one broadcast multiply-add per window pixel (8 outputs per vector).
+/// The same sums, 8 outputs per vector: per pair of window pixels one broadcast and two
+/// `vpmaddwd` (high and low halves of the weights), recombined exactly at the end.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn hpass_avx2(t: &HTable, src: &[u8], in_w: usize, rows: Range<usize>, dst: &mut [u8]) {
     use std::arch::x86_64::*;
     let len = t.len;
+    let pairs = len.div_ceil(2);
     let full = t.out / LANES;
     let bias = _mm256_set1_epi32(BIAS);
-    let w = t.w.as_ptr();
+    let w = t.w16.as_ptr() as *const __m256i;
     for (y, out) in rows.zip(dst.chunks_exact_mut(t.out)) {
         let row = src.as_ptr().add(y * in_w);
         for (b, &base) in t.base.iter().enumerate() {
             let win = row.add(base);
-            let wb = w.add(b * len * LANES);
-            let mut acc0 = bias;
-            let mut acc1 = _mm256_setzero_si256();
-            let mut j = 0;
-            while j + 1 < len {
-                let p0 = _mm256_set1_epi32(*win.add(j) as i32);
-                let p1 = _mm256_set1_epi32(*win.add(j + 1) as i32);
-                acc0 = _mm256_add_epi32(acc0, _mm256_mullo_epi32(p0, _mm256_loadu_si256(wb.add(j * LANES) as *const __m256i)));
-                acc1 = _mm256_add_epi32(acc1, _mm256_mullo_epi32(p1, _mm256_loadu_si256(wb.add((j + 1) * LANES) as *const __m256i)));
-                j += 2;
+            let wb = w.add(b * pairs * 2);
+            let mut hi = _mm256_setzero_si256();
+            let mut lo = _mm256_setzero_si256();
+            for q in 0..pairs {
+                let p0 = *win.add(2 * q) as i32;
+                let p1 = if 2 * q + 1 < len { *win.add(2 * q + 1) as i32 } else { 0 };
+                let pp = _mm256_set1_epi32(p0 | (p1 << 16));
+                hi = _mm256_add_epi32(hi, _mm256_madd_epi16(pp, _mm256_loadu_si256(wb.add(2 * q))));
+                lo = _mm256_add_epi32(lo, _mm256_madd_epi16(pp, _mm256_loadu_si256(wb.add(2 * q + 1))));
             }
-            if j < len {
-                let p0 = _mm256_set1_epi32(*win.add(j) as i32);
-                acc0 = _mm256_add_epi32(acc0, _mm256_mullo_epi32(p0, _mm256_loadu_si256(wb.add(j * LANES) as *const __m256i)));
-            }
-            let v = _mm256_srai_epi32::<{ PRECISION_BITS as i32 }>(_mm256_add_epi32(acc0, acc1));
+            let acc = _mm256_add_epi32(_mm256_add_epi32(_mm256_slli_epi32::<11>(hi), lo), bias);
+            let v = _mm256_srai_epi32::<{ PRECISION_BITS as i32 }>(acc);
             // i32 -> i16 -> u8 with saturation: the same as clamping to 0..=255.
             let v16 = _mm_packs_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
             let v8 = _mm_packus_epi16(v16, v16);
@@ -262,48 +280,95 @@ multiversion! {
 }
 
 multiversion! {
-    /// torchvision's ToTensor of one u8 row: `float32(v) / 255`.
-    pub(crate) fn to_unit(src: &[u8], dst: &mut [f32]) {
+    fn to_unit_into(src: &[u8], dst: &mut [f32]) {
         for (o, &v) in dst.iter_mut().zip(src) {
             *o = v as f32 / 255.0;
         }
     }
 }
 
-multiversion! {
-    /// Qwen's patch rows straight from three u8 planes (`[3][h][w]`) through per-channel tables:
-    /// each row (channel, time, y, x), the frame repeated in time.
-    pub(crate) fn patchify_u8(out: &mut [f32], planes: &[u8], h: usize, w: usize, p: usize, m: usize, t: usize, lut: &[[f32; 256]; 3]) {
-        let (gh, gw) = (h / p, w / p);
-        let slab = p * p;
-        let row_len = 3 * t * slab;
-        let mut rows = out.chunks_exact_mut(row_len);
-        for bh in 0..gh / m {
-            for bw in 0..gw / m {
-                for mh in 0..m {
-                    for mw in 0..m {
-                        let dst = rows.next().expect("output sized by the plan");
-                        let (y0, x0) = ((bh * m + mh) * p, (bw * m + mw) * p);
-                        for (c, table) in lut.iter().enumerate() {
-                            let base = c * t * slab;
-                            for py in 0..p {
-                                let s = (c * h + y0 + py) * w + x0;
-                                let src = &planes[s..s + p];
-                                let d = &mut dst[base + py * p..base + py * p + p];
-                                for (o, &v) in d.iter_mut().zip(src) {
-                                    *o = table[v as usize];
-                                }
+/// torchvision's ToTensor of u8 samples: `float32(v) / 255`, written with streaming stores.
+pub(crate) fn to_unit(src: &[u8], dst: &mut [f32]) {
+    const CHUNK: usize = 256;
+    let mut buf = [0f32; CHUNK];
+    for (s, d) in src.chunks(CHUNK).zip(dst.chunks_mut(CHUNK)) {
+        to_unit_into(s, &mut buf[..s.len()]);
+        stream_copy(d, &buf[..s.len()]);
+    }
+    stream_fence();
+}
+
+/// Qwen's patch rows straight from three u8 planes (`[3][h][w]`) through per-channel tables:
+/// each row (channel, time, y, x), the frame repeated in time. Each channel's `p × p` slab is
+/// built once in a small buffer and then written `t` times in order, with non-temporal stores
+/// where the output allows (66 MB per batch of 9 frames: far more than any cache, and read next
+/// by someone else), so the output is written once, front to back, without being read first.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn patchify_u8(out: &mut [f32], planes: &[u8], h: usize, w: usize, p: usize, m: usize, t: usize, lut: &[[f32; 256]; 3]) {
+    let (gh, gw) = (h / p, w / p);
+    let slab = p * p;
+    let row_len = 3 * t * slab;
+    assert!(out.len() >= (gh / m * m) * (gw / m * m) * row_len && planes.len() >= 3 * h * w);
+    let mut buf = vec![0f32; slab];
+    let mut rows = out.chunks_exact_mut(row_len);
+    for bh in 0..gh / m {
+        for bw in 0..gw / m {
+            for mh in 0..m {
+                for mw in 0..m {
+                    let dst = rows.next().expect("output sized by the plan");
+                    let (y0, x0) = ((bh * m + mh) * p, (bw * m + mw) * p);
+                    for (c, table) in lut.iter().enumerate() {
+                        for py in 0..p {
+                            let s = (c * h + y0 + py) * w + x0;
+                            for (o, &v) in buf[py * p..py * p + p].iter_mut().zip(&planes[s..s + p]) {
+                                *o = table[v as usize];
                             }
-                            let (first, rest) = dst[base..base + t * slab].split_at_mut(slab);
-                            for copy in rest.chunks_exact_mut(slab) {
-                                copy.copy_from_slice(first);
-                            }
+                        }
+                        for d in dst[c * t * slab..(c + 1) * t * slab].chunks_exact_mut(slab) {
+                            stream_copy(d, &buf);
                         }
                     }
                 }
             }
         }
     }
+    stream_fence();
+}
+
+/// `dst.copy_from_slice(src)`, with non-temporal stores for the 16-byte-aligned body.
+#[inline(always)]
+fn stream_copy(dst: &mut [f32], src: &[f32]) {
+    assert_eq!(dst.len(), src.len());
+    #[cfg(target_arch = "x86_64")]
+    if (dst.as_ptr() as usize).is_multiple_of(4) {
+        use std::arch::x86_64::*;
+        let head = (((16 - (dst.as_ptr() as usize) % 16) % 16) / 4).min(dst.len());
+        dst[..head].copy_from_slice(&src[..head]);
+        let n = head + (dst.len() - head) / 4 * 4;
+        // SAFETY: SSE is part of x86_64; every store is a 16-byte-aligned run of 4 floats inside
+        // `dst`, every load inside `src`.
+        unsafe {
+            let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
+            let mut i = head;
+            while i < n {
+                _mm_stream_ps(d.add(i), _mm_loadu_ps(s.add(i)));
+                i += 4;
+            }
+        }
+        dst[n..].copy_from_slice(&src[n..]);
+        return;
+    }
+    dst.copy_from_slice(src)
+}
+
+/// Orders the non-temporal stores before whatever follows (another thread reading the output).
+#[inline(always)]
+pub(crate) fn stream_fence() {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE is part of x86_64.
+    unsafe {
+        std::arch::x86_64::_mm_sfence()
+    };
 }
 
 /// Resizes three u8 planes (`[3][h][w]`) with Pillow's BICUBIC to `out_h × out_w` and keeps
@@ -345,6 +410,37 @@ pub(crate) fn resize_planes(src: &[u8], h: usize, w: usize, out_h: usize, out_w:
             for c in 0..3 {
                 hpass(&ht, &src[c * h * w..(c + 1) * h * w], w, first..last, tmp);
                 vpass(&vt, tmp, out_w, first, rows.clone(), &mut dst[c * n * out_w..(c + 1) * n * out_w]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vector_and_scalar_horizontal_passes_agree() {
+        let (w, h) = (203, 5);
+        let src: Vec<u8> = (0..w * h).map(|i| ((i * 37 + i / w * 11) % 256) as u8).collect();
+        for out in [1, 7, 8, 9, 100, 202, 204, 407, 640] {
+            let t = htable(w, out);
+            let (mut a, mut b) = (vec![0u8; h * out], vec![1u8; h * out]);
+            hpass(&t, &src, w, 0..h, &mut a);
+            hpass_scalar(&t, &src, w, 0..h, &mut b);
+            assert_eq!(a, b, "{w} -> {out}");
+        }
+    }
+
+    #[test]
+    fn stream_copy_handles_any_alignment_and_length() {
+        let src: Vec<f32> = (0..103).map(|i| i as f32).collect();
+        for off in 0..4 {
+            for n in [0, 1, 3, 4, 5, 17, 99] {
+                let mut dst = vec![0f32; 104];
+                stream_copy(&mut dst[off..off + n], &src[..n]);
+                stream_fence();
+                assert_eq!(&dst[off..off + n], &src[..n]);
             }
         }
     }
