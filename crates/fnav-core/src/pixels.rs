@@ -221,24 +221,9 @@ pub struct Rgb8 {
 
 /// Decodes a JPEG or PNG to RGB, compositing transparency onto white.
 pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<Rgb8, String> {
-    match ImageFormat::sniff(bytes) {
-        Some(ImageFormat::Jpeg) => {
-            let options = zune_core::options::DecoderOptions::default()
-                .jpeg_set_out_colorspace(zune_core::colorspace::ColorSpace::RGB)
-                .set_strict_mode(true)
-                .set_max_width(1 << 16)
-                .set_max_height(1 << 16);
-            let mut d = zune_jpeg::JpegDecoder::new_with_options(zune_core::bytestream::ZCursor::new(bytes), options);
-            let data = d.decode().map_err(|e| format!("bad JPEG: {e}"))?;
-            let (width, height) = d.dimensions().ok_or("bad JPEG: no frame header")?;
-            if data.len() != width * height * 3 {
-                return Err(format!("bad JPEG: decoded {} bytes for {width}x{height} RGB", data.len()));
-            }
-            Ok(Rgb8 { width, height, data })
-        }
-        Some(ImageFormat::Png) => decode_png(bytes),
-        None => Err("not a JPEG or PNG (unknown magic bytes)".into()),
-    }
+    let mut data = Vec::new();
+    let (width, height) = decode_rgb_into(bytes, &mut data)?;
+    Ok(Rgb8 { width, height, data })
 }
 
 /// [`decode_rgb`] into a reused buffer (`out` becomes `3·w·h` bytes): `(width, height)`.
@@ -261,11 +246,12 @@ pub fn decode_rgb_into(bytes: &[u8], out: &mut Vec<u8>) -> std::result::Result<(
             d.decode_into(out).map_err(|e| format!("bad JPEG: {e}"))?;
             Ok((width, height))
         }
-        _ => {
-            let rgb = decode_rgb(bytes)?;
+        Some(ImageFormat::Png) => {
+            let rgb = decode_png(bytes)?;
             *out = rgb.data;
             Ok((rgb.width, rgb.height))
         }
+        None => Err("not a JPEG or PNG (unknown magic bytes)".into()),
     }
 }
 
