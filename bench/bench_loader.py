@@ -30,6 +30,8 @@ Loaders (same 9-frame samples, same shuffled order, batch ``--batch``, each run 
   threads=1)`` + ``make_dataloader`` (``ElasticSampler``, ``collate_fn=identity``; one native image
   call per batch); the default ``qwen_source="frame"`` and, at 0 workers, ``qwen_source="vggt"`` (the
   released geometry: Qwen pixels from the VGGT tensor).
+  Also ``dtype="bfloat16"`` (what a bf16 model casts the pixels to; half the bytes) and, with
+  workers, ``shared_slots=0`` (no shared slots: torch copies each batch into fresh shared memory).
 - ``decode-only ceiling``: Pillow ``Image.open`` + ``load()`` of the 9 JPEG files, nothing else.
 
 Data (cached under ``--work``, default /tmp/fnav-bench-loader): a VLN-CE R2R-like slice from
@@ -441,13 +443,15 @@ def batch_size_of(batch, default):
     return default
 
 
-def make_loader(kind: str, info: dict, workers: int, batch: int, seed: int = 0, qwen_source: str = "frame"):
+def make_loader(kind: str, info: dict, workers: int, batch: int, seed: int = 0, qwen_source: str = "frame",
+                dtype: str = "float32", shared_slots: int = 16):
     from fnav_data.sampler import ElasticSampler
     from fnav_data.torch import FutureNavDataset, make_dataloader
 
     if kind == "ours":
         data = FutureNavDataset(info["dataset"], str(tokenizer_json()), features="vggt", vggt=True,
-                                vggt_width=VGGT_WIDTH, threads=1, qwen_source=qwen_source)
+                                vggt_width=VGGT_WIDTH, threads=1, qwen_source=qwen_source, dtype=dtype,
+                                shared_slots=shared_slots)
         if "eligible" in info:
             data = NineFrames(data, info["eligible"])
         return make_dataloader(data, batch_size=batch, num_workers=workers, seed=seed)
@@ -476,7 +480,8 @@ def worker_pids(it) -> list[int]:
 def child_throughput(cfg: dict) -> dict:
     info = json.loads(Path(cfg["info"]).read_text()) if "info" in cfg else cfg["info_inline"]
     batch, workers = cfg["batch"], cfg["workers"]
-    loader = make_loader(cfg["kind"], info, workers, batch, qwen_source=cfg.get("qwen_source", "frame"))
+    loader = make_loader(cfg["kind"], info, workers, batch, qwen_source=cfg.get("qwen_source", "frame"),
+                         dtype=cfg.get("dtype", "float32"), shared_slots=cfg.get("shared_slots", 16))
     it = iter(loader)
     for _ in range(cfg["warm"]):
         next(it)
@@ -524,7 +529,7 @@ def child_profile(cfg: dict) -> dict:
     for idx in batches[:2]:
         ds.__getitems__(idx)
     stages = {k: [] for k in ("sample read", "pixels (native)", "text", "assemble tensors", "targets", "__getitems__ total",
-                              "share_memory_ (worker->main IPC copy)")}
+                              "share_memory_ (the copy to fresh shared memory that shared_slots=0 pays)")}
     nbytes = 0
     for idx in batches[2:]:
         t = time.perf_counter()
@@ -561,7 +566,7 @@ def child_profile(cfg: dict) -> dict:
         for v in b.values():
             if isinstance(v, torch.Tensor):
                 v.share_memory_()  # what a DataLoader worker does to every tensor it sends
-        stages["share_memory_ (worker->main IPC copy)"].append(time.perf_counter() - t)
+        stages["share_memory_ (the copy to fresh shared memory that shared_slots=0 pays)"].append(time.perf_counter() - t)
     prof = cProfile.Profile()
     prof.enable()
     for idx in batches[2:]:
@@ -673,13 +678,16 @@ def main() -> None:
         cfg = dict(mode="throughput", kind=kind, workers=w, batch=B, warm=warm, window=window, repeat=args.repeat, **extra)
         r = run_child({**cfg, "info": small_info} if "info_inline" not in extra else cfg)
         r["median"] = statistics.median(r["rates"])
-        print(f"[run] {kind:8s} workers={w} {extra.get('qwen_source', '')}: {r['median']:.2f} samples/s "
+        print(f"[run] {kind:8s} workers={w} {extra}: {r['median']:.2f} samples/s "
               f"(runs {', '.join(f'{x:.2f}' for x in r['rates'])})", file=sys.stderr)
         return r
 
     for w in workers:
         for kind in ("released", "ours", "ceiling"):
             res["throughput"][f"{kind}/{w}"] = thr(kind, w)
+        res["throughput"][f"ours-bf16/{w}"] = thr("ours", w, dtype="bfloat16")
+        if w > 0:
+            res["throughput"][f"ours-noslots/{w}"] = thr("ours", w, shared_slots=0)
     if 0 in workers:
         res["throughput"]["ours-vggt/0"] = thr("ours", 0, qwen_source="vggt")
 
@@ -709,10 +717,11 @@ def main() -> None:
           f"load avg {load[0]:.1f} at the end (machine shared with other builds)\n")
     print(f"median of {args.repeat} timed windows after warm-up; RSS in MiB per worker process "
           "(0 workers: the main process)\n")
-    print("| loader | workers | samples/s | × released | of decode-only ceiling | VmRSS / worker | RssAnon / worker |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("| loader | workers | samples/s | × released | of decode-only ceiling | VmRSS / worker | RssAnon / worker | RssShmem / worker |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     T = res["throughput"]
-    for kind, label in (("released", "released FutureNav path"), ("ours", "fnav FutureNavDataset"),
+    for kind, label in (("released", "released FutureNav path"), ("ours", "fnav FutureNavDataset (float32)"),
+                        ("ours-bf16", "fnav, dtype=bfloat16"), ("ours-noslots", "fnav float32, shared_slots=0 (torch's copy)"),
                         ("ours-vggt", "fnav, qwen_source=vggt"), ("ceiling", "decode-only ceiling (Pillow)")):
         for w in workers:
             r = T.get(f"{kind}/{w}")
@@ -722,7 +731,8 @@ def main() -> None:
             rss = r["workers_rss"] or [r["main_rss"]]
             ratio = f"{r['median'] / base['median']:.1f}×" if base else "–"
             frac = f"{r['median'] / ceil['median']:.2f}" if ceil else "–"
-            print(f"| {label} | {w} | {r['median']:.2f} | {ratio} | {frac} | {fmt_rss(rss, 'VmRSS')} | {fmt_rss(rss, 'RssAnon')} |")
+            print(f"| {label} | {w} | {r['median']:.2f} | {ratio} | {frac} | {fmt_rss(rss, 'VmRSS')} | {fmt_rss(rss, 'RssAnon')} | "
+                  f"{fmt_rss(rss, 'RssShmem')} |")
 
     if res["first_batch"]:
         print(f"\n### Time to first batch (batch {B}; page cache warm; imports not counted)\n")
@@ -767,13 +777,14 @@ def main() -> None:
     print("\n### Targets\n")
     print("| target | measured | met |\n|---|---|---|")
     for w in workers:
-        o, b, c = T.get(f"ours/{w}"), T.get(f"released/{w}"), T.get(f"ceiling/{w}")
-        if o and b:
-            x = o["median"] / b["median"]
-            print(f"| ≥ 15× released, {w} workers | {x:.1f}× | {'yes' if x >= 15 else 'no'} |")
-        if o and c:
-            x = o["median"] / c["median"]
-            print(f"| ≥ 0.6 of ceiling, {w} workers | {x:.2f} | {'yes' if x >= 0.6 else 'no'} |")
+        for kind, label in (("ours", "float32"), ("ours-bf16", "bfloat16")):
+            o, b, c = T.get(f"{kind}/{w}"), T.get(f"released/{w}"), T.get(f"ceiling/{w}")
+            if o and b:
+                x = o["median"] / b["median"]
+                print(f"| ≥ 15× released, {w} workers, {label} | {x:.1f}× | {'yes' if x >= 15 else 'no'} |")
+            if o and c:
+                x = o["median"] / c["median"]
+                print(f"| ≥ 0.6 of ceiling, {w} workers, {label} | {x:.2f} | {'yes' if x >= 0.6 else 'no'} |")
     for r in res["first_batch"]:
         if r["name"] == "2.43M":
             print(f"| first batch < 1 s at 2.43M, {r['workers']} workers | {r['total']:.3f} s "

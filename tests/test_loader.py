@@ -68,7 +68,8 @@ def test_next_targets_are_the_cached_rows_of_frame_t_plus_1(dataset):
         np.testing.assert_array_equal(batch["next_targets"][b].numpy(), cache.targets[nxt].astype(np.float32))
 
 
-def test_the_model_takes_loader_batches_unchanged(dataset):
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_the_model_takes_loader_batches_unchanged(dataset, dtype):
     fnav_train = pytest.importorskip("fnav_train")
     from transformers import Qwen3VLConfig
 
@@ -87,8 +88,9 @@ def test_the_model_takes_loader_batches_unchanged(dataset):
     torch.manual_seed(0)
     model = fnav_train.FutureNavModel.from_qwen_config(
         qwen, fnav_train.FutureNavConfig(merger_hidden_dim=64, spatial=VGGTConfig.tiny()))
-    loader = make_dataloader(make(dataset), batch_size=2, seed=0)
+    loader = make_dataloader(make(dataset, dtype=dtype), batch_size=2, seed=0)
     batch = next(iter(loader))
+    assert batch["pixel_values"].dtype == batch["images_vggt"].dtype == getattr(torch, dtype)
     out = model(**batch)
     assert set(out.losses) == {"policy", "forward", "inverse", "gen"}
     assert all(torch.isfinite(v) for v in out.losses.values())
@@ -137,3 +139,74 @@ def test_a_missing_target_names_the_shard_and_sample_unless_masked(tmp_path):
         make(out).__getitems__([0, 5])
     batch = make(out, missing_targets="mask").__getitems__([0, 5])
     assert batch["next_target_mask"].tolist() == [True, False]
+
+
+def _same_batches(a: dict, b: dict) -> None:
+    assert list(a) == list(b)
+    for k in a:
+        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+        assert torch.equal(a[k], b[k]), k
+
+
+def _in_order(data, batch_size):
+    """The batches a 0-worker loader gives (the reference the worker paths must equal)."""
+    return list(make_dataloader(data, batch_size=batch_size, num_workers=0, seed=3))
+
+
+@pytest.mark.parametrize("slots", [16, 1, 0], ids=["shared-slots", "slots-exhausted", "no-slots"])
+def test_worker_batches_equal_in_process_batches_through_shared_slots_or_not(dataset, slots):
+    data = make(dataset, shared_slots=slots)
+    expected = _in_order(data, 3)
+    got = list(make_dataloader(data, batch_size=3, num_workers=2, seed=3, prefetch_factor=2))
+    assert len(got) == len(expected)
+    for a, b in zip(got, expected):
+        assert type(a) is dict  # a plain dict in the main process, whichever path it took
+        _same_batches(a, b)
+
+
+def test_a_shared_slot_is_held_while_its_tensors_live_and_then_reused(dataset):
+    from fnav_data import torch as fnav_torch
+
+    data = make(dataset, shared_slots=4)
+    slots = fnav_torch._SHARED_SLOTS[data._slots_key]
+    it = iter(make_dataloader(data, batch_size=2, num_workers=1, seed=0, prefetch_factor=1, persistent_workers=True))
+    first = next(it)
+    held = [s for s in range(slots.slots) if slots.status(s)[1] == 0xFFFFFFFF]
+    assert len(held) == 1, [slots.status(s) for s in range(slots.slots)]
+    view = first["images_vggt"][0, :1]  # a view keeps the slot, like the whole batch does
+    del first
+    assert slots.status(held[0])[1] == 0xFFFFFFFF
+    del view
+    assert slots.status(held[0])[1] == 0, "the slot is handed back once no tensor views it"
+    generations = {s: slots.status(s)[0] for s in range(slots.slots)}
+    for _ in range(3):
+        next(it)
+    # Later batches reuse the same few slots (lowest free first) instead of fresh memory.
+    assert sum(slots.status(s)[0] - generations[s] for s in range(slots.slots)) >= 3
+    assert max(s for s in range(slots.slots) if slots.status(s)[0] > 0) <= 2
+    del it
+
+
+def test_a_batch_whose_slot_changed_hands_is_refused_not_read(dataset):
+    from fnav_data import torch as fnav_torch
+
+    data = make(dataset, shared_slots=2)
+    slots = fnav_torch._SHARED_SLOTS[data._slots_key]
+    claim = slots.claim(4096)
+    assert claim is not None
+    dead_pid = (1 << 22) + 77  # never a live pid: a sender that died with its batch unsent
+    assert slots.abandon(*claim)
+    with pytest.raises(fnav_data.FnavError, match="changed hands"):
+        fnav_torch._rebuild_slot_batch(data._slots_key, claim[0], claim[1], dead_pid, {}, {}, [])
+
+
+def test_bfloat16_pixels_are_the_float32_pixels_rounded(dataset):
+    idx = [0, 2, 5]
+    f32 = make(dataset).__getitems__(idx)
+    bf16 = make(dataset, dtype="bfloat16").__getitems__(idx)
+    for k in ("pixel_values", "images_vggt"):
+        assert bf16[k].dtype == torch.bfloat16
+        assert torch.equal(bf16[k], f32[k].to(torch.bfloat16)), k
+    for k in set(BATCH_KEYS) - {"pixel_values", "images_vggt"}:
+        assert torch.equal(bf16[k], f32[k]), k
+

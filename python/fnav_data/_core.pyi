@@ -97,23 +97,56 @@ class FeatureStore:
     def valid_mask(self) -> list[bool]: ...
     def gather(self, frames: Sequence[int]) -> tuple[bytearray, list[bool]]: ...
 
-def process_images(
-    images: Sequence[bytes],
-    *,
-    qwen: bool = True,
-    vggt: bool = True,
-    patch_size: int = 16,
-    temporal_patch_size: int = 2,
-    merge_size: int = 2,
-    min_pixels: int = 65536,
-    max_pixels: int = 16777216,
-    image_mean: Sequence[float] = (0.5, 0.5, 0.5),
-    image_std: Sequence[float] = (0.5, 0.5, 0.5),
-    qwen_source: str = "frame",
-    vggt_width: int = 644,
-    threads: int = 1,
-) -> dict[str, Any]:
-    """Decodes, resizes, normalises and patchifies a batch; buffers + shapes (see fnav_data.pixels)."""
+class ImagePlan:
+    """One batch's output layout, read from the image headers (see fnav_data.pixels)."""
+
+    def __init__(
+        self,
+        images: Sequence[bytes],
+        *,
+        qwen: bool = True,
+        vggt: bool = True,
+        patch_size: int = 16,
+        temporal_patch_size: int = 2,
+        merge_size: int = 2,
+        min_pixels: int = 65536,
+        max_pixels: int = 16777216,
+        image_mean: Sequence[float] = (0.5, 0.5, 0.5),
+        image_std: Sequence[float] = (0.5, 0.5, 0.5),
+        qwen_source: str = "frame",
+        vggt_width: int = 644,
+        threads: int = 1,
+        dtype: str = "float32",
+    ) -> None: ...
+    @property
+    def pixel_values_shape(self) -> tuple[int, int]: ...
+    @property
+    def images_vggt_shape(self) -> list[int]: ...
+    @property
+    def pixel_values_nbytes(self) -> int: ...
+    @property
+    def images_vggt_nbytes(self) -> int: ...
+    @property
+    def image_grid_thw(self) -> bytes: ...
+    def fill(self, images: Sequence[bytes], pixel_values: Any, images_vggt: Any) -> None:
+        """Decodes into two writable byte buffers of exactly the planned sizes (GIL released)."""
+
+def output_buffer(nbytes: int) -> Any:
+    """Writable, page-aligned output memory, reused from dropped buffers of the same size."""
+
+class SharedSlots:
+    """Shared memory for batches made in forked DataLoader workers (see fnav_data.torch)."""
+
+    def __init__(self, slots: int, slot_bytes: int) -> None: ...
+    @property
+    def slots(self) -> int: ...
+    @property
+    def slot_bytes(self) -> int: ...
+    def claim(self, nbytes: int) -> tuple[int, int] | None: ...
+    def view(self, slot: int) -> Any: ...
+    def receive(self, slot: int, generation: int, pid: int) -> Any: ...
+    def abandon(self, slot: int, generation: int) -> bool: ...
+    def status(self, slot: int) -> tuple[int, int]: ...
 
 def smart_resize(
     height: int, width: int, factor: int = 32, min_pixels: int = 65536, max_pixels: int = 16777216

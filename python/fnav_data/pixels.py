@@ -5,7 +5,9 @@ released, on the calling thread (``threads=1``, right for DataLoader workers) or
 for that call only (``threads>1``); rayon's global pool is never used, so forked workers are
 safe. The output arrays are writable views of native buffers; once a batch's arrays are all
 gone their memory is kept (a few buffers per process) and reused by the next batch of the same
-size, which spares the page faults of mapping ~95 MB afresh per 9 frames.
+size, which spares the page faults of mapping ~95 MB afresh per 9 frames. A caller may give its
+own memory instead (``into=``): the torch dataset gives DataLoader workers slots of shared
+memory (``fnav_data.torch``), so a batch crosses to the main process without a copy.
 
 >>> from fnav_data.pixels import process_images
 >>> out = process_images([open(p, "rb").read() for p in paths])     # doctest: +SKIP
@@ -32,7 +34,7 @@ resampled to 480x640), not from the frame itself.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -60,20 +62,30 @@ def process_images(
     qwen_source: str = "frame",
     vggt_width: int = 644,
     threads: int = 1,
+    dtype: str = "float32",
     return_tensors: str = "np",
+    into: Callable[[int, int], tuple[Any, Any] | None] | None = None,
 ) -> dict[str, Any]:
     """Decodes a batch of encoded frames (``bytes``, JPEG or PNG, any mix of sizes).
 
-    Returns ``pixel_values`` float32 ``[sum of patches, C*T*P*P]`` and ``image_grid_thw`` int64
-    ``[n, 3]`` (when ``qwen``), ``images_vggt`` float32 ``[n, 3, H, W]`` (when ``vggt``; mixed
-    shapes are centred on white padding, as the released code does). ``return_tensors="pt"``
-    gives torch tensors (zero copy). Unreadable bytes raise ``fnav_data.InputError`` whose
-    ``record`` is ``"image <index>"``.
+    Returns ``pixel_values`` ``[sum of patches, C*T*P*P]`` and ``image_grid_thw`` int64
+    ``[n, 3]`` (when ``qwen``), ``images_vggt`` ``[n, 3, H, W]`` (when ``vggt``; mixed shapes are
+    centred on white padding, as the released code does). ``dtype``: ``"float32"`` (what
+    transformers' processor returns) or ``"bfloat16"`` (the same values rounded to nearest even,
+    which is what a bfloat16 model casts them to first; half the bytes; needs
+    ``return_tensors="pt"``). ``return_tensors="pt"`` gives torch tensors (zero copy).
+
+    ``into(pixel_values_nbytes, images_vggt_nbytes)`` may return two writable byte buffers to
+    write into (``None``: reused private memory). Unreadable bytes raise
+    ``fnav_data.InputError`` whose ``record`` is ``"image <index>"``.
     """
     if return_tensors not in ("np", "pt"):
         raise ValueError(f"return_tensors must be 'np' or 'pt', got {return_tensors!r}")
-    raw = _core.process_images(
-        list(images),
+    if dtype == "bfloat16" and return_tensors != "pt":
+        raise ValueError("dtype='bfloat16' needs return_tensors='pt' (numpy has no bfloat16)")
+    images = list(images)
+    plan = _core.ImagePlan(
+        images,
         qwen=qwen,
         vggt=vggt,
         patch_size=patch_size,
@@ -86,18 +98,37 @@ def process_images(
         qwen_source=qwen_source,
         vggt_width=vggt_width,
         threads=threads,
+        dtype=dtype,
     )
+    nq, nv = plan.pixel_values_nbytes, plan.images_vggt_nbytes
+    buffers = into(nq, nv) if into is not None else None
+    if buffers is None:
+        buffers = (_core.output_buffer(nq), _core.output_buffer(nv))
+    plan.fill(images, buffers[0], buffers[1])
     out: dict[str, Any] = {}
     if qwen:
-        out["pixel_values"] = np.frombuffer(raw["pixel_values"], dtype=np.float32).reshape(raw["pixel_values_shape"])
-        out["image_grid_thw"] = np.frombuffer(raw["image_grid_thw"], dtype=np.int64).reshape(raw["image_grid_thw_shape"]).copy()
+        out["pixel_values"] = (buffers[0], plan.pixel_values_shape)
+        out["image_grid_thw"] = np.frombuffer(plan.image_grid_thw, dtype=np.int64).reshape(-1, 3).copy()
     if vggt:
-        out["images_vggt"] = np.frombuffer(raw["images_vggt"], dtype=np.float32).reshape(raw["images_vggt_shape"])
-    if return_tensors == "pt":
-        import torch
+        out["images_vggt"] = (buffers[1], tuple(plan.images_vggt_shape))
+    if return_tensors == "np":
+        return {k: np.frombuffer(v[0], dtype=np.float32).reshape(v[1]) if isinstance(v, tuple) else v for k, v in out.items()}
+    import torch
 
-        out = {k: torch.from_numpy(v) for k, v in out.items()}
-    return out
+    tdtype = torch.float32 if dtype == "float32" else torch.bfloat16
+    return {k: _tensor(v[0], tdtype, v[1]) if isinstance(v, tuple) else torch.from_numpy(v) for k, v in out.items()}
+
+
+def _tensor(buffer: Any, dtype: Any, shape: Sequence[int]) -> Any:
+    """A torch tensor over a byte buffer (zero copy; the tensor keeps the buffer alive)."""
+    import math
+
+    import torch
+
+    n = math.prod(shape)
+    if n == 0:
+        return torch.empty(tuple(shape), dtype=dtype)
+    return torch.frombuffer(buffer, dtype=dtype, count=n).view(tuple(shape))
 
 
 def smart_resize(height: int, width: int, factor: int = 32, min_pixels: int = QWEN3_VL_MIN_PIXELS, max_pixels: int = QWEN3_VL_MAX_PIXELS) -> tuple[int, int]:

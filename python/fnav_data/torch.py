@@ -10,17 +10,29 @@ Batch keys (``BATCH_KEYS``): ``input_ids``, ``attention_mask``, ``labels`` (-100
 answer), ``mm_token_type_ids`` ``[B, L]``; ``pixel_values`` ``[sum patches, 3*2*16*16]`` and
 ``image_grid_thw`` ``[n_images, 3]`` (Qwen3-VL); ``images_vggt`` ``[B, S, 3, H, W]`` in [0, 1]
 (sample b's k-th image at ``[b, k]``, zeros after its last image; left out with ``vggt=False``);
+``pixel_values`` and ``images_vggt`` are float32, or bfloat16 with ``dtype="bfloat16"``;
 ``action_labels``, ``prev_action_labels`` ``[B]`` (-1 at an episode's start); ``next_targets``
 ``[B, dim]`` float32 and ``next_target_mask`` ``[B]`` (False where there is no next frame or no
 valid cached target; all False without a feature cache).
 
 Errors name the shard and the sample; a sample is never replaced by another.
+
+Inside DataLoader workers the two large tensors (``pixel_values``, ``images_vggt``: ~100 MB per
+9-frame sample in float32) are written straight into a slot of shared memory that the dataset
+mapped before the workers forked (:class:`fnav_data._core.SharedSlots`), and only the slot's
+number travels; the main process wraps the slot as tensors and the slot is reused once the last
+of them is gone. Fresh shared memory per batch, what a DataLoader does otherwise, costs a page
+fault per 4 KiB plus a copy. When every slot is busy (the main process holds many batches) or a
+batch is larger than a slot, that batch takes the ordinary path instead: slower, never wrong.
+Touched slots stay mapped while the dataset lives (``shared_slots=0`` turns this off).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
+import weakref
 from collections import OrderedDict
 from typing import Any, Sequence
 
@@ -38,6 +50,13 @@ BATCH_KEYS = (
     "input_ids", "attention_mask", "labels", "mm_token_type_ids", "pixel_values", "image_grid_thw",
     "images_vggt", "action_labels", "prev_action_labels", "next_targets", "next_target_mask",
 )
+
+
+# Slots made in this process, by key; forked workers inherit the table and the mappings.
+_SHARED_SLOTS: dict[str, _core.SharedSlots] = {}
+_SLOT_KEYS = itertools.count()
+_SLOT_ALIGN = 4096
+SHARED_KEYS = ("pixel_values", "images_vggt")
 
 
 class MissingTargetError(_core.FnavError):
@@ -60,6 +79,13 @@ class FutureNavDataset(torch.utils.data.Dataset):
         missing_targets: ``"error"`` (default): a sample whose next frame has no valid cached
             target raises :class:`MissingTargetError` naming the shard and sample; ``"mask"``:
             its ``next_target_mask`` is False.
+        dtype: ``"float32"`` (transformers' processor output) or ``"bfloat16"`` (the same values
+            as a bfloat16 model sees them after its first cast; half the bytes) for
+            ``pixel_values`` and ``images_vggt``.
+        shared_slots / slot_bytes: shared-memory slots for batches made in DataLoader workers
+            (see the module doc); address space is reserved, memory is taken only as slots are
+            used. At least ``num_workers * prefetch_factor + 2`` slots keep every batch on the
+            fast path.
     """
 
     def __init__(
@@ -76,6 +102,9 @@ class FutureNavDataset(torch.utils.data.Dataset):
         threads: int = 1,
         episode_cache: int = 4096,
         missing_targets: str = "error",
+        dtype: str = "float32",
+        shared_slots: int = 16,
+        slot_bytes: int = 4 << 30,
         **prompt_options: Any,
     ) -> None:
         if missing_targets not in ("error", "mask"):
@@ -88,8 +117,14 @@ class FutureNavDataset(torch.utils.data.Dataset):
         self.vggt = vggt
         self.image_options = dict(
             qwen_source=qwen_source, min_pixels=min_pixels, max_pixels=max_pixels, vggt_width=vggt_width,
-            threads=threads,
+            threads=threads, dtype=dtype, return_tensors="pt",
         )
+        self._slots_key: str | None = None
+        if shared_slots:
+            self._slots_key = f"{os.getpid()}:{next(_SLOT_KEYS)}"
+            _SHARED_SLOTS[self._slots_key] = _core.SharedSlots(shared_slots, slot_bytes)
+            # Batches still out keep the mapping alive on their own; the table entry goes with us.
+            weakref.finalize(self, _SHARED_SLOTS.pop, self._slots_key, None)
         self.target_dim = self.features.dim if self.features else 2048
         self._episodes: OrderedDict[int, str] = OrderedDict()
         self._episode_cache = episode_cache
@@ -126,11 +161,24 @@ class FutureNavDataset(torch.utils.data.Dataset):
             except _core.FnavError as e:
                 raise _core.CorruptDatasetError(f"{self._where(int(i))}: {e}") from e
         images = [frame for s in samples for frame in s["frames"]]
+        slot = _WorkerSlot.open(self._slots_key)
         try:
-            pixels = process_images(images, qwen=True, vggt=self.vggt, **self.image_options)
-        except _core.FnavError as e:
-            raise _core.CorruptDatasetError(f"{self._image_owner(samples, e)}: {e}") from e
-        counts = image_token_counts(pixels["image_grid_thw"])
+            try:
+                pixels = process_images(images, qwen=True, vggt=self.vggt, into=slot.buffers if slot else None,
+                                        **self.image_options)
+            except _core.FnavError as e:
+                raise _core.CorruptDatasetError(f"{self._image_owner(samples, e)}: {e}") from e
+            batch = self._assemble(samples, pixels)
+        except BaseException:
+            if slot:
+                slot.abandon()
+            raise
+        if slot and slot.claimed:
+            return slot.batch(batch)
+        return batch
+
+    def _assemble(self, samples: list[dict], pixels: dict[str, Any]) -> dict[str, Any]:
+        counts = image_token_counts(pixels["image_grid_thw"].numpy())
         encoded, start = [], 0
         for s in samples:
             n = len(s["frames"])
@@ -140,14 +188,18 @@ class FutureNavDataset(torch.utils.data.Dataset):
             ))
             start += n
         batch = self.chat.collate(encoded)
-        batch["pixel_values"] = torch.from_numpy(pixels["pixel_values"])
-        batch["image_grid_thw"] = torch.from_numpy(pixels["image_grid_thw"])
+        batch["pixel_values"] = pixels["pixel_values"]
+        batch["image_grid_thw"] = pixels["image_grid_thw"]
         if self.vggt:
             batch["images_vggt"] = self._per_sample_frames(pixels["images_vggt"], [len(s["frames"]) for s in samples])
         batch["action_labels"] = torch.tensor([s["action"] for s in samples], dtype=torch.long)
         batch["prev_action_labels"] = torch.tensor([s["prev_action"] for s in samples], dtype=torch.long)
         batch["next_targets"], batch["next_target_mask"] = self._targets(samples)
         return batch
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Shared slots reach workers by fork only; a spawned worker takes the ordinary path.
+        return {**self.__dict__, "_slots_key": None}
 
     def _image_owner(self, samples: list[dict], error: Exception) -> str:
         """Names the sample (and shard) whose frame a per-image error is about."""
@@ -161,15 +213,15 @@ class FutureNavDataset(torch.utils.data.Dataset):
         return ", ".join(self._where(s["index"], s["shard"]) for s in samples)
 
     @staticmethod
-    def _per_sample_frames(frames: np.ndarray, per_sample: list[int]) -> torch.Tensor:
+    def _per_sample_frames(frames: torch.Tensor, per_sample: list[int]) -> torch.Tensor:
         if len(set(per_sample)) == 1:  # the common case (9 frames each): a view, no copy
-            return torch.from_numpy(frames.reshape(len(per_sample), per_sample[0], *frames.shape[1:]))
-        out = np.zeros((len(per_sample), max(per_sample), *frames.shape[1:]), dtype=frames.dtype)
+            return frames.view(len(per_sample), per_sample[0], *frames.shape[1:])
+        out = torch.zeros((len(per_sample), max(per_sample), *frames.shape[1:]), dtype=frames.dtype)
         start = 0
         for b, n in enumerate(per_sample):
             out[b, :n] = frames[start:start + n]
             start += n
-        return torch.from_numpy(out)
+        return out
 
     def _targets(self, samples: list[dict]) -> tuple[torch.Tensor, torch.Tensor]:
         has_next = np.array([s["next_frame_id"] is not None for s in samples])
@@ -186,6 +238,72 @@ class FutureNavDataset(torch.utils.data.Dataset):
                         "missing_targets='mask')"
                     )
         return torch.from_numpy(rows.astype(np.float32)), torch.from_numpy(valid & has_next)
+
+
+class _WorkerSlot:
+    """A batch's claim on a shared slot, inside a DataLoader worker (see the module doc)."""
+
+    def __init__(self, key: str, slots: _core.SharedSlots) -> None:
+        self.key, self.slots = key, slots
+        self.claimed: tuple[int, int] | None = None
+        self.layout: dict[str, int] = {}
+
+    @classmethod
+    def open(cls, key: str | None) -> "_WorkerSlot | None":
+        if key is None or key not in _SHARED_SLOTS or torch.utils.data.get_worker_info() is None:
+            return None
+        return cls(key, _SHARED_SLOTS[key])
+
+    def buffers(self, pixel_bytes: int, vggt_bytes: int) -> tuple[memoryview, memoryview] | None:
+        vggt_at = -(-pixel_bytes // _SLOT_ALIGN) * _SLOT_ALIGN
+        claim = self.slots.claim(vggt_at + vggt_bytes)
+        if claim is None:
+            return None  # every slot busy, or too big: the ordinary path
+        self.claimed = claim
+        memory = memoryview(self.slots.view(claim[0]))
+        self.base = np.frombuffer(memory, dtype=np.uint8).ctypes.data
+        self.layout = {"pixel_values": 0, "images_vggt": vggt_at}
+        return memory[:pixel_bytes], memory[vggt_at:vggt_at + vggt_bytes]
+
+    def abandon(self) -> None:
+        if self.claimed:
+            self.slots.abandon(*self.claimed)
+            self.claimed = None
+
+    def batch(self, batch: dict[str, Any]) -> "_SlotBatch":
+        assert self.claimed is not None
+        # Only tensors that are the slot's own bytes travel as offsets (a padded images_vggt, for
+        # samples of different lengths, is a copy and takes the ordinary path).
+        shared = {k: (self.layout[k], str(batch[k].dtype).removeprefix("torch."), tuple(batch[k].shape))
+                  for k in SHARED_KEYS
+                  if k in batch and batch[k].is_contiguous() and batch[k].data_ptr() == self.base + self.layout[k]}
+        return _SlotBatch(batch, (self.key, *self.claimed, os.getpid(), shared))
+
+
+class _SlotBatch(dict):
+    """A batch whose large tensors live in a shared slot: pickles as the slot's number and the
+    small tensors, and unpickles (in the main process) as a plain dict over the slot."""
+
+    def __init__(self, batch: dict[str, Any], ticket: tuple) -> None:
+        super().__init__(batch)
+        self.ticket = ticket
+
+    def __reduce__(self):
+        small = {k: v for k, v in self.items() if k not in self.ticket[4]}
+        return _rebuild_slot_batch, (*self.ticket, small, list(self.keys()))
+
+
+def _rebuild_slot_batch(key: str, slot: int, generation: int, pid: int, shared: dict, small: dict, order: list) -> dict:
+    from fnav_data.pixels import _tensor
+
+    slots = _SHARED_SLOTS.get(key)
+    if slots is None:
+        raise _core.FnavError(f"a batch arrived in shared slot {slot} of {key!r}, which this process does not have "
+                              "(the dataset must be made before the DataLoader forks its workers)")
+    memory = slots.receive(slot, generation, pid)  # hands the slot back when the last tensor is gone
+    view = memoryview(memory)
+    tensors = {k: _tensor(view[at:], getattr(torch, dtype), shape) for k, (at, dtype, shape) in shared.items()}
+    return {k: tensors[k] if k in tensors else small[k] for k in order}
 
 
 def identity(batch: Any) -> Any:

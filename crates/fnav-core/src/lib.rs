@@ -11,11 +11,13 @@ pub mod image;
 pub mod index;
 pub mod inspect;
 pub mod manifest;
+pub mod page_buffer;
 pub mod pixels;
 pub mod permutation;
 pub mod planner;
 pub mod readers;
 pub mod shard;
+pub mod shared_slots;
 pub mod source;
 pub mod verify;
 

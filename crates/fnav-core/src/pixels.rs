@@ -151,6 +151,31 @@ pub struct Batch {
     pub vggt_shape: [usize; 4],
 }
 
+/// The element type of the float outputs: `f32` (what transformers' processor returns) or
+/// `half::bf16` (what a bfloat16 model casts its pixel inputs to first: the same values, half the
+/// bytes to write and to move between processes). Rounding is to nearest, ties to even, as
+/// torch's `.to(torch.bfloat16)`.
+pub trait Sample: Copy + Send + Sync + 'static {
+    const ONE: Self;
+    fn from_f32(v: f32) -> Self;
+}
+
+impl Sample for f32 {
+    const ONE: f32 = 1.0;
+    #[inline(always)]
+    fn from_f32(v: f32) -> f32 {
+        v
+    }
+}
+
+impl Sample for half::bf16 {
+    const ONE: half::bf16 = half::bf16::ONE;
+    #[inline(always)]
+    fn from_f32(v: f32) -> half::bf16 {
+        half::bf16::from_f32(v)
+    }
+}
+
 fn bad_image(index: usize, message: impl Into<String>) -> FnavError {
     FnavError::input(InputProblem::UnreadableImage, Location::file("<image batch>").record(format!("image {index}")), message)
 }
@@ -498,7 +523,7 @@ pub fn resize_planar_f32(src: &[f32], channels: usize, h: usize, w: usize, out_h
 
 /// Writes one image's rows of pixel_values from a planar (`[3][h][w]`) normalised image:
 /// each row copies `patch` runs of `patch` floats per channel, then repeats the slab in time.
-fn patchify(out: &mut [f32], plane: &[f32], h: usize, w: usize, q: &QwenOptions) {
+fn patchify<T: Sample>(out: &mut [T], plane: &[f32], h: usize, w: usize, q: &QwenOptions) {
     let (p, m, t) = (q.patch_size, q.merge_size, q.temporal_patch_size);
     let (gh, gw) = (h / p, w / p);
     let row_len = 3 * t * p * p;
@@ -514,7 +539,9 @@ fn patchify(out: &mut [f32], plane: &[f32], h: usize, w: usize, q: &QwenOptions)
                         let base = c * t * slab;
                         for py in 0..p {
                             let src = (c * h + y0 + py) * w + x0;
-                            dst[base + py * p..base + py * p + p].copy_from_slice(&plane[src..src + p]);
+                            for (o, &v) in dst[base + py * p..base + py * p + p].iter_mut().zip(&plane[src..src + p]) {
+                                *o = T::from_f32(v);
+                            }
                         }
                         for ti in 1..t {
                             dst.copy_within(base..base + slab, base + ti * slab);
@@ -544,7 +571,7 @@ fn planar_lut(rgb: &Rgb8, rows: std::ops::Range<usize>, lut: &[[f32; 256]; 3]) -
 
 /// The released FutureNav path: the VGGT image (planar f32 `[3][vh][vw]`) cropped to multiples of
 /// `patch·merge`, resampled in f32 if `smart_resize` asks for another size, normalised, patchified.
-fn qwen_from_vggt(qwen_out: &mut [f32], planar: &[f32], vh: usize, vw: usize, rh: usize, rw: usize, q: &QwenOptions) {
+fn qwen_from_vggt<T: Sample>(qwen_out: &mut [T], planar: &[f32], vh: usize, vw: usize, rh: usize, rw: usize, q: &QwenOptions) {
     let p = q.patch_size;
     let (sh, sw) = (vh - (vh / p) % q.merge_size * p, vw - (vw / p) % q.merge_size * p);
     let mut crop = vec![0f32; 3 * sh * sw];
@@ -660,9 +687,9 @@ impl BatchPlan {
         if self.options.qwen.is_some() { self.images.iter().map(|g| g.grid_thw).collect() } else { Vec::new() }
     }
 
-    /// Decodes and writes every image into `qwen_out` (`qwen_len()` floats) and `vggt_out`
-    /// (`vggt_len()` floats). The images must be those the plan was made from.
-    pub fn fill(&self, images: &[&[u8]], qwen_out: &mut [f32], vggt_out: &mut [f32]) -> Result<()> {
+    /// Decodes and writes every image into `qwen_out` (`qwen_len()` samples) and `vggt_out`
+    /// (`vggt_len()` samples). The images must be those the plan was made from.
+    pub fn fill<T: Sample>(&self, images: &[&[u8]], qwen_out: &mut [T], vggt_out: &mut [T]) -> Result<()> {
         if images.len() != self.images.len() {
             return Err(FnavError::InvalidOption(format!("plan is for {} images, got {}", self.images.len(), images.len())));
         }
@@ -679,11 +706,11 @@ impl BatchPlan {
             rest = tail;
         }
         let per_vggt = if self.images.is_empty() { 0 } else { self.vggt_len() / self.images.len() };
-        let mut vggt_parts: Vec<&mut [f32]> = if per_vggt > 0 { vggt_out.chunks_mut(per_vggt).collect() } else { Vec::new() };
+        let mut vggt_parts: Vec<&mut [T]> = if per_vggt > 0 { vggt_out.chunks_mut(per_vggt).collect() } else { Vec::new() };
         vggt_parts.resize_with(images.len(), Default::default);
         let jobs: Vec<_> = images.iter().zip(&self.images).zip(qwen_parts.into_iter().zip(vggt_parts)).enumerate().collect();
         #[allow(clippy::type_complexity)]
-        let run = |(i, ((bytes, g), (q, v))): (usize, ((&&[u8], &ImageGeometry), (&mut [f32], &mut [f32])))| {
+        let run = |(i, ((bytes, g), (q, v))): (usize, ((&&[u8], &ImageGeometry), (&mut [T], &mut [T])))| {
             self.fill_one(bytes, g, q, v).map_err(|e| bad_image(i, e))
         };
         if self.options.threads <= 1 || images.len() <= 1 {
@@ -702,7 +729,7 @@ impl BatchPlan {
 
     /// One image: decode into reused scratch, split into u8 planes, resize each output's rows
     /// straight from them, and write the floats once, in their final place.
-    fn fill_one(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [f32], vggt_out: &mut [f32]) -> std::result::Result<(), String> {
+    fn fill_one<T: Sample>(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [T], vggt_out: &mut [T]) -> std::result::Result<(), String> {
         SCRATCH.with(|s| {
             let mut s = s.borrow_mut();
             let s = &mut *s;
@@ -710,7 +737,7 @@ impl BatchPlan {
         })
     }
 
-    fn fill_one_with(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [f32], vggt_out: &mut [f32], s: &mut Scratch) -> std::result::Result<(), String> {
+    fn fill_one_with<T: Sample>(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [T], vggt_out: &mut [T], s: &mut Scratch) -> std::result::Result<(), String> {
         let (width, height) = decode_rgb_into(bytes, &mut s.rgb)?;
         if (width, height) != (g.width, g.height) {
             return Err(format!("decoded {width}x{height}, header said {}x{}", g.width, g.height));
@@ -727,7 +754,7 @@ impl BatchPlan {
                 let [_, _, bh, bw] = self.vggt_shape;
                 if (ch, vw) != (bh, bw) {
                     // Centred white padding, as the released code does for mixed shapes.
-                    vggt_out.fill(1.0);
+                    vggt_out.fill(T::ONE);
                 }
                 let (pt, pl) = ((bh - ch) / 2, (bw - vw) / 2);
                 for c in 0..3 {
@@ -748,10 +775,10 @@ impl BatchPlan {
             match q.source {
                 QwenSource::Frame => {
                     // transformers: float64(u8) * (1/255) -> float32, then (x - mean) / std in f32.
-                    let mut lut = [[0f32; 256]; 3];
+                    let mut lut = [[T::ONE; 256]; 3];
                     for (c, table) in lut.iter_mut().enumerate() {
                         for (v, e) in table.iter_mut().enumerate() {
-                            *e = ((v as f64 * (1.0 / 255.0)) as f32 - q.mean[c]) / q.std[c];
+                            *e = T::from_f32(((v as f64 * (1.0 / 255.0)) as f32 - q.mean[c]) / q.std[c]);
                         }
                     }
                     let planes: &[u8] = if (rh, rw) == (h, w) {
@@ -992,6 +1019,29 @@ mod tests {
                 kernels::deinterleave(&r.data, &mut expect);
                 assert!(out == expect, "{w}x{h} -> {ow}x{oh}");
             }
+        }
+    }
+
+    #[test]
+    fn bfloat16_output_is_the_float32_output_rounded() {
+        let a = png_bytes(70, 50, png::ColorType::Rgb, &noisy(70, 50, 3));
+        let b = png_bytes(64, 64, png::ColorType::Rgb, &noisy(64, 64, 4));
+        let imgs: Vec<&[u8]> = vec![&a, &b];
+        for source in [QwenSource::Frame, QwenSource::Vggt] {
+            let opts = BatchOptions {
+                qwen: Some(QwenOptions { min_pixels: 784, source, ..Default::default() }),
+                vggt: Some(VggtOptions { width: 84, ..Default::default() }),
+                threads: 1,
+            };
+            let plan = BatchPlan::new(&imgs, &opts).unwrap();
+            let (mut q32, mut v32) = (vec![0f32; plan.qwen_len()], vec![0f32; plan.vggt_len()]);
+            let (mut q16, mut v16) = (vec![half::bf16::ZERO; plan.qwen_len()], vec![half::bf16::ZERO; plan.vggt_len()]);
+            plan.fill(&imgs, &mut q32, &mut v32).unwrap();
+            plan.fill(&imgs, &mut q16, &mut v16).unwrap();
+            let round = |v: &[f32]| v.iter().map(|&x| half::bf16::from_f32(x).to_bits()).collect::<Vec<_>>();
+            let bits = |v: &[half::bf16]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&q16), round(&q32), "{source:?}");
+            assert_eq!(bits(&v16), round(&v32), "{source:?}");
         }
     }
 

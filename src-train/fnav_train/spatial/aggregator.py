@@ -75,7 +75,10 @@ class VGGTAggregator(nn.Module):
                 f"frame size {tuple(images.shape[-2:])} is not a multiple of the patch size {patch}; "
                 "use fnav_train.spatial.preprocess_frames_644"
             )
-        normalised = (images - self._mean.to(images.dtype)) / self._std.to(images.dtype)
+        # Normalised in float32 whatever the frames' dtype (the loader may send bfloat16), then in
+        # the encoder's own dtype.
+        frames = images.float()
+        normalised = ((frames - self._mean.float()) / self._std.float()).to(self.patch_embed.patch_embed.proj.weight.dtype)
         patches = self.patch_embed(normalised)
         which = (~first_frame_flags).long()  # 0 for first frames, 1 otherwise
         camera = self.camera_token[0, which].to(patches.dtype)  # [N, 1, C]

@@ -15,7 +15,7 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::rc::Rc;
 
-use super::{coeffs, fixed_point, PRECISION_BITS};
+use super::{coeffs, fixed_point, Sample, PRECISION_BITS};
 
 const LANES: usize = 8;
 const BIAS: i32 = 1 << (PRECISION_BITS - 1);
@@ -287,13 +287,18 @@ multiversion! {
     }
 }
 
-/// torchvision's ToTensor of u8 samples: `float32(v) / 255`, written with streaming stores.
-pub(crate) fn to_unit(src: &[u8], dst: &mut [f32]) {
+/// torchvision's ToTensor of u8 samples: `float32(v) / 255` (then the output type), written with
+/// streaming stores.
+pub(crate) fn to_unit<T: Sample>(src: &[u8], dst: &mut [T]) {
     const CHUNK: usize = 256;
     let mut buf = [0f32; CHUNK];
+    let mut out = [T::ONE; CHUNK];
     for (s, d) in src.chunks(CHUNK).zip(dst.chunks_mut(CHUNK)) {
         to_unit_into(s, &mut buf[..s.len()]);
-        stream_copy(d, &buf[..s.len()]);
+        for (o, &v) in out.iter_mut().zip(&buf[..s.len()]) {
+            *o = T::from_f32(v);
+        }
+        stream_copy(d, &out[..s.len()]);
     }
     stream_fence();
 }
@@ -304,12 +309,12 @@ pub(crate) fn to_unit(src: &[u8], dst: &mut [f32]) {
 /// where the output allows (66 MB per batch of 9 frames: far more than any cache, and read next
 /// by someone else), so the output is written once, front to back, without being read first.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn patchify_u8(out: &mut [f32], planes: &[u8], h: usize, w: usize, p: usize, m: usize, t: usize, lut: &[[f32; 256]; 3]) {
+pub(crate) fn patchify_u8<T: Sample>(out: &mut [T], planes: &[u8], h: usize, w: usize, p: usize, m: usize, t: usize, lut: &[[T; 256]; 3]) {
     let (gh, gw) = (h / p, w / p);
     let slab = p * p;
     let row_len = 3 * t * slab;
     assert!(out.len() >= (gh / m * m) * (gw / m * m) * row_len && planes.len() >= 3 * h * w);
-    let mut buf = vec![0f32; slab];
+    let mut buf = vec![lut[0][0]; slab];
     let mut rows = out.chunks_exact_mut(row_len);
     for bh in 0..gh / m {
         for bw in 0..gw / m {
@@ -337,26 +342,31 @@ pub(crate) fn patchify_u8(out: &mut [f32], planes: &[u8], h: usize, w: usize, p:
 
 /// `dst.copy_from_slice(src)`, with non-temporal stores for the 16-byte-aligned body.
 #[inline(always)]
-fn stream_copy(dst: &mut [f32], src: &[f32]) {
+fn stream_copy<T: Sample>(dst: &mut [T], src: &[T]) {
     assert_eq!(dst.len(), src.len());
     #[cfg(target_arch = "x86_64")]
-    if (dst.as_ptr() as usize).is_multiple_of(4) {
+    {
         use std::arch::x86_64::*;
-        let head = (((16 - (dst.as_ptr() as usize) % 16) % 16) / 4).min(dst.len());
-        dst[..head].copy_from_slice(&src[..head]);
-        let n = head + (dst.len() - head) / 4 * 4;
-        // SAFETY: SSE is part of x86_64; every store is a 16-byte-aligned run of 4 floats inside
-        // `dst`, every load inside `src`.
-        unsafe {
-            let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
-            let mut i = head;
-            while i < n {
-                _mm_stream_ps(d.add(i), _mm_loadu_ps(s.add(i)));
-                i += 4;
+        let size = std::mem::size_of::<T>();
+        let addr = dst.as_ptr() as usize;
+        if addr.is_multiple_of(size) {
+            let head = (((16 - addr % 16) % 16) / size).min(dst.len());
+            dst[..head].copy_from_slice(&src[..head]);
+            let per = 16 / size;
+            let n = head + (dst.len() - head) / per * per;
+            // SAFETY: SSE2 is part of x86_64; every store is a 16-byte-aligned run inside `dst`,
+            // every load a 16-byte run inside `src` (T is a plain number: f32 or bf16).
+            unsafe {
+                let (d, s) = (dst.as_mut_ptr() as *mut u8, src.as_ptr() as *const u8);
+                let mut i = head * size;
+                while i < n * size {
+                    _mm_stream_si128(d.add(i) as *mut __m128i, _mm_loadu_si128(s.add(i) as *const __m128i));
+                    i += 16;
+                }
             }
+            dst[n..].copy_from_slice(&src[n..]);
+            return;
         }
-        dst[n..].copy_from_slice(&src[n..]);
-        return;
     }
     dst.copy_from_slice(src)
 }
