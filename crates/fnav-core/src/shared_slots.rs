@@ -140,17 +140,8 @@ impl SharedSlots {
         None
     }
 
-    /// The writable memory of a slot the caller has claimed.
-    ///
-    /// # Safety
-    /// The caller must own the slot (a successful `claim` or `receive` not yet released) and must
-    /// not let two live mutable slices of it overlap.
-    pub unsafe fn slot_mut(&self, slot: usize) -> &mut [u8] {
-        assert!(slot < self.slots);
-        // SAFETY: inside the mapping; exclusivity is the caller's promise.
-        unsafe { std::slice::from_raw_parts_mut(self.slot_ptr(slot), self.slot_bytes) }
-    }
-
+    /// The first byte of a slot (`slot_bytes()` long). Writing it is for the slot's owner only:
+    /// a successful `claim` or `receive` not yet released or abandoned.
     pub fn slot_ptr(&self, slot: usize) -> *mut u8 {
         assert!(slot < self.slots);
         // SAFETY: slot < slots, so the offset is inside the mapping.
@@ -242,7 +233,7 @@ mod tests {
         assert!(pid >= 0);
         if pid == 0 {
             let c = s.claim(std::process::id(), 4).unwrap();
-            unsafe { s.slot_mut(c.slot)[..4].copy_from_slice(b"fnav") };
+            unsafe { std::ptr::copy_nonoverlapping(b"fnav".as_ptr(), s.slot_ptr(c.slot), 4) };
             unsafe { libc::_exit(0) };
         }
         let mut status = 0;
@@ -250,6 +241,6 @@ mod tests {
         let (generation, holder) = s.status(0);
         assert_eq!(holder, pid as u32);
         s.receive(Claim { slot: 0, generation }, pid as u32).unwrap();
-        assert_eq!(unsafe { &s.slot_mut(0)[..4] }, b"fnav");
+        assert_eq!(unsafe { std::slice::from_raw_parts(s.slot_ptr(0), 4) }, b"fnav");
     }
 }
