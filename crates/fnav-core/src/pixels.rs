@@ -170,9 +170,13 @@ impl Sample for f32 {
 
 impl Sample for half::bf16 {
     const ONE: half::bf16 = half::bf16::ONE;
+    /// Round to nearest, ties to even, without `half`'s NaN branch (the batch path only makes
+    /// finite values), so the conversion loops vectorise; equal to `bf16::from_f32` on finite
+    /// input (tested).
     #[inline(always)]
     fn from_f32(v: f32) -> half::bf16 {
-        half::bf16::from_f32(v)
+        let bits = v.to_bits();
+        half::bf16::from_bits(((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16)
     }
 }
 
@@ -1019,6 +1023,23 @@ mod tests {
                 kernels::deinterleave(&r.data, &mut expect);
                 assert!(out == expect, "{w}x{h} -> {ow}x{oh}");
             }
+        }
+    }
+
+    #[test]
+    fn bfloat16_rounding_equals_half_on_finite_values() {
+        let mut x = 0x1234_5678u32;
+        for _ in 0..200_000 {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            let v = f32::from_bits(x);
+            if v.is_finite() && half::bf16::from_f32(v).is_finite() {
+                assert_eq!(<half::bf16 as Sample>::from_f32(v).to_bits(), half::bf16::from_f32(v).to_bits(), "{v}");
+            }
+        }
+        for v in [0.0f32, -0.0, 1.0, -1.0, 1.0 / 255.0, 0.5, f32::MIN_POSITIVE] {
+            assert_eq!(<half::bf16 as Sample>::from_f32(v).to_bits(), half::bf16::from_f32(v).to_bits(), "{v}");
         }
     }
 
