@@ -550,8 +550,8 @@ def child_profile(cfg: dict) -> dict:
         out = ds.chat.collate(enc)
         stages["text"].append(time.perf_counter() - t)
         t = time.perf_counter()
-        out["pixel_values"] = torch.from_numpy(px["pixel_values"])
-        out["image_grid_thw"] = torch.from_numpy(px["image_grid_thw"])
+        out["pixel_values"] = px["pixel_values"]
+        out["image_grid_thw"] = px["image_grid_thw"]
         out["images_vggt"] = ds._per_sample_frames(px["images_vggt"], [len(s["frames"]) for s in samples])
         out["action_labels"] = torch.tensor([s["action"] for s in samples])
         stages["assemble tensors"].append(time.perf_counter() - t)
