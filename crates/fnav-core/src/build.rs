@@ -141,8 +141,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     }
 
     // 3. Check every frame that a kept episode uses, in parallel.
-    let mut users: Vec<Vec<Vec<usize>>> =
-        read.iter().map(|r| vec![Vec::new(); r.trajectories.len()]).collect();
+    let mut users: Vec<Vec<Vec<usize>>> = read.iter().map(|r| vec![Vec::new(); r.trajectories.len()]).collect();
     for (s, source) in read.iter().enumerate() {
         for (e, episode) in source.episodes.iter().enumerate() {
             if keep[s][e] {
@@ -211,7 +210,9 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         }
         next_frame += trajectory.frames.len() as u64;
         if next_frame > u32::MAX as u64 || next_sample > u32::MAX as u64 {
-            return Err(FnavError::InvalidOption("more than 2^32 frames or samples in one dataset; split the build".into()));
+            return Err(FnavError::InvalidOption(
+                "more than 2^32 frames or samples in one dataset; split the build".into(),
+            ));
         }
         current_bytes += infos.iter().map(|i| i.bytes).sum::<u64>();
         current.trajectories.push(placed);

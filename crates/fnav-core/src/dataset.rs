@@ -35,10 +35,7 @@ impl Dataset {
             (index::SAMPLES_FILE, samples.len(), counts.samples),
         ] {
             if have != want {
-                return Err(FnavError::corrupt(
-                    dir.join(what),
-                    format!("{have} records but the manifest says {want}"),
-                ));
+                return Err(FnavError::corrupt(dir.join(what), format!("{have} records but the manifest says {want}")));
             }
         }
         let mut shards = Vec::with_capacity(manifest.shards.len());
@@ -94,7 +91,10 @@ impl Dataset {
         (0..entry.history_len as u64)
             .map(|k| {
                 self.history.get(entry.history_start + k).ok_or_else(|| {
-                    FnavError::corrupt(self.history.path(), format!("history entry {} is missing", entry.history_start + k))
+                    FnavError::corrupt(
+                        self.history.path(),
+                        format!("history entry {} is missing", entry.history_start + k),
+                    )
                 })
             })
             .collect()
@@ -120,12 +120,20 @@ impl Dataset {
 
     fn span(&self, shard: u32, offset: u64, len: u32, what: impl Fn() -> String) -> Result<&[u8]> {
         let map = self.shards.get(shard as usize).ok_or_else(|| {
-            FnavError::corrupt(self.root.join("index"), format!("{} points at shard {shard}, which does not exist", what()))
+            FnavError::corrupt(
+                self.root.join("index"),
+                format!("{} points at shard {shard}, which does not exist", what()),
+            )
         })?;
         let end = offset.checked_add(len as u64).filter(|&end| end <= map.len() as u64).ok_or_else(|| {
             FnavError::corrupt(
                 self.shard_path(shard),
-                format!("{} lies at bytes {offset}..{} past the end of the shard ({} bytes)", what(), offset + len as u64, map.len()),
+                format!(
+                    "{} lies at bytes {offset}..{} past the end of the shard ({} bytes)",
+                    what(),
+                    offset + len as u64,
+                    map.len()
+                ),
             )
         })?;
         Ok(&map[offset as usize..end as usize])

@@ -39,7 +39,10 @@ pub fn export_futurenav_json(root: &Path, out: &Path, progress: &dyn Progress) -
     for i in 0..n {
         let json = dataset.sample_json(i)?;
         let record: ReleasedRecord = serde_json::from_slice(json).map_err(|e| {
-            FnavError::corrupt(dataset.shard_path(dataset.sample(i).map(|s| s.shard).unwrap_or(0)), format!("sample {i}: {e}"))
+            FnavError::corrupt(
+                dataset.shard_path(dataset.sample(i).map(|s| s.shard).unwrap_or(0)),
+                format!("sample {i}: {e}"),
+            )
         })?;
         writer.write_all(if i == 0 { b"\n" } else { b",\n" }).at(&tmp)?;
         serde_json::to_writer(&mut writer, &record).map_err(|e| FnavError::io(&tmp, e.into()))?;

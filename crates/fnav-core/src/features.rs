@@ -166,7 +166,14 @@ pub struct FeatureWriter {
 impl FeatureWriter {
     /// Opens `features/<name>` of the dataset at `root` for writing: creates it, or resumes it
     /// when it exists with the same spec and dataset (unless `overwrite`, which starts afresh).
-    pub fn open(root: &Path, name: &str, spec: FeatureSpec, block_frames: u64, threads: usize, overwrite: bool) -> Result<Self> {
+    pub fn open(
+        root: &Path,
+        name: &str,
+        spec: FeatureSpec,
+        block_frames: u64,
+        threads: usize,
+        overwrite: bool,
+    ) -> Result<Self> {
         check_name(name)?;
         if spec.dim == 0 || block_frames == 0 {
             return Err(FnavError::InvalidOption("feature dim and block size must be positive".into()));
@@ -216,7 +223,8 @@ impl FeatureWriter {
         let valid_path = dir.join(VALID_FILE);
         let targets_header = targets_header(&meta);
         let valid_header = npy_header("|u1", &[meta.frames]);
-        let open_rw = |path: &Path| OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path).at(path);
+        let open_rw =
+            |path: &Path| OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path).at(path);
         let targets = open_rw(&targets_path)?;
         let valid = open_rw(&valid_path)?;
         let mut written = vec![false; meta.frames as usize];
@@ -229,9 +237,7 @@ impl FeatureWriter {
         } else {
             targets.write_all_at(&targets_header, 0).at(&targets_path)?;
             // Full size up front (sparse), so readers always map [frames, dim]; rows fill in.
-            targets
-                .set_len(targets_header.len() as u64 + meta.frames * meta.spec.dim as u64 * 2)
-                .at(&targets_path)?;
+            targets.set_len(targets_header.len() as u64 + meta.frames * meta.spec.dim as u64 * 2).at(&targets_path)?;
             valid.write_all_at(&valid_header, 0).at(&valid_path)?;
             valid.set_len(valid_header.len() as u64 + meta.frames).at(&valid_path)?;
             targets.sync_all().at(&targets_path)?;
@@ -298,7 +304,10 @@ impl FeatureWriter {
     pub fn write_pooled(&mut self, first: u64, rows: &[f32]) -> Result<()> {
         let dim = self.meta.spec.dim as usize;
         if rows.len() % dim != 0 {
-            return Err(FnavError::InvalidOption(format!("{} values is not a whole number of {dim}-d rows", rows.len())));
+            return Err(FnavError::InvalidOption(format!(
+                "{} values is not a whole number of {dim}-d rows",
+                rows.len()
+            )));
         }
         let n = rows.len() / dim;
         let end = first + n as u64;
@@ -329,7 +338,10 @@ impl FeatureWriter {
     pub fn commit_block(&mut self, b: u64) -> Result<()> {
         let (start, end) = self.block_range(b);
         if let Some(missing) = self.written[start as usize..end as usize].iter().position(|w| !*w) {
-            return Err(FnavError::InvalidOption(format!("block {b}: frame {} was never written", start + missing as u64)));
+            return Err(FnavError::InvalidOption(format!(
+                "block {b}: frame {} was never written",
+                start + missing as u64
+            )));
         }
         self.targets.sync_data().at(self.dir.join(TARGETS_FILE))?;
         let flags = vec![1u8; (end - start) as usize];
@@ -366,7 +378,9 @@ impl FeatureWriter {
 }
 
 fn check_name(name: &str) -> Result<()> {
-    let ok = !name.is_empty() && name.bytes().all(|b| b.is_ascii_alphanumeric() || b"-_.".contains(&b)) && !name.starts_with('.');
+    let ok = !name.is_empty()
+        && name.bytes().all(|b| b.is_ascii_alphanumeric() || b"-_.".contains(&b))
+        && !name.starts_with('.');
     if ok {
         Ok(())
     } else {
@@ -438,7 +452,9 @@ impl FeatureStore {
     }
 
     pub fn is_valid(&self, frame: u64) -> bool {
-        frame < self.meta.frames && self.valid[self.valid_header_len + frame as usize] == 1 && self.row_bytes(frame).is_some()
+        frame < self.meta.frames
+            && self.valid[self.valid_header_len + frame as usize] == 1
+            && self.row_bytes(frame).is_some()
     }
 
     pub fn valid_count(&self) -> u64 {
@@ -464,7 +480,11 @@ impl FeatureStore {
     pub fn gather(&self, frames: &[u64], out: &mut [u8]) -> Result<Vec<bool>> {
         let row = self.dim() * 2;
         if out.len() != frames.len() * row {
-            return Err(FnavError::InvalidOption(format!("output holds {} bytes, expected {}", out.len(), frames.len() * row)));
+            return Err(FnavError::InvalidOption(format!(
+                "output holds {} bytes, expected {}",
+                out.len(),
+                frames.len() * row
+            )));
         }
         let mut mask = Vec::with_capacity(frames.len());
         for (dst, &frame) in out.chunks_exact_mut(row).zip(frames) {
@@ -512,7 +532,11 @@ impl FeatureStore {
         let valid = self.valid_count();
         if self.meta.complete {
             if valid != self.meta.frames {
-                problems.push(format!("{}: marked complete but {valid} of {} frames are valid", dir.display(), self.meta.frames));
+                problems.push(format!(
+                    "{}: marked complete but {valid} of {} frames are valid",
+                    dir.display(),
+                    self.meta.frames
+                ));
             }
             let (_, crc) = crate::shard::file_crc32(&dir.join(TARGETS_FILE))?;
             if self.meta.checksum.as_deref() != Some(manifest::crc_hex(crc).as_str()) {

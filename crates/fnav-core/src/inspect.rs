@@ -129,12 +129,7 @@ fn length_stats(lengths: &mut [u64]) -> LengthStats {
     lengths.sort_unstable();
     let n = lengths.len();
     let median = if n % 2 == 1 { lengths[n / 2] as f64 } else { (lengths[n / 2 - 1] + lengths[n / 2]) as f64 / 2.0 };
-    LengthStats {
-        min: lengths[0],
-        median,
-        mean: lengths.iter().sum::<u64>() as f64 / n as f64,
-        max: lengths[n - 1],
-    }
+    LengthStats { min: lengths[0], median, mean: lengths.iter().sum::<u64>() as f64 / n as f64, max: lengths[n - 1] }
 }
 
 #[cfg(test)]

@@ -101,7 +101,10 @@ impl Manifest {
         if manifest.format != FORMAT || manifest.version != FORMAT_VERSION {
             return Err(FnavError::NotADataset {
                 path: root.to_path_buf(),
-                reason: format!("format {} v{}, this fnav reads {FORMAT} v{FORMAT_VERSION}", manifest.format, manifest.version),
+                reason: format!(
+                    "format {} v{}, this fnav reads {FORMAT} v{FORMAT_VERSION}",
+                    manifest.format, manifest.version
+                ),
             });
         }
         Ok(manifest)

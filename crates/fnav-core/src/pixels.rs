@@ -181,12 +181,22 @@ impl Sample for half::bf16 {
 }
 
 fn bad_image(index: usize, message: impl Into<String>) -> FnavError {
-    FnavError::input(InputProblem::UnreadableImage, Location::file("<image batch>").record(format!("image {index}")), message)
+    FnavError::input(
+        InputProblem::UnreadableImage,
+        Location::file("<image batch>").record(format!("image {index}")),
+        message,
+    )
 }
 
 /// transformers' `smart_resize`: (height, width) as multiples of `factor` within the pixel
 /// limits, keeping the aspect ratio as closely as possible. Python's `round` is half-to-even.
-pub fn smart_resize(height: usize, width: usize, factor: usize, min_pixels: u64, max_pixels: u64) -> Result<(usize, usize)> {
+pub fn smart_resize(
+    height: usize,
+    width: usize,
+    factor: usize,
+    min_pixels: u64,
+    max_pixels: u64,
+) -> Result<(usize, usize)> {
     let (h, w, f) = (height as f64, width as f64, factor as f64);
     if h.max(w) / h.min(w) > 200.0 {
         return Err(FnavError::InvalidOption(format!(
@@ -396,7 +406,11 @@ fn fixed_point(c: &Coeffs) -> Vec<i32> {
         .iter()
         .map(|&w| {
             let s = w * (1u32 << PRECISION_BITS) as f64;
-            if w < 0.0 { (-0.5 + s) as i32 } else { (0.5 + s) as i32 }
+            if w < 0.0 {
+                (-0.5 + s) as i32
+            } else {
+                (0.5 + s) as i32
+            }
         })
         .collect()
 }
@@ -423,11 +437,8 @@ pub fn resize_rgb8(src: &Rgb8, out_w: usize, out_h: usize) -> Rgb8 {
     let need_v = out_h != src.height;
     let cv = coeffs(src.height, out_h);
     let kv = fixed_point(&cv);
-    let (row_first, row_last) = if need_v {
-        (cv.bounds[0].0, cv.bounds[out_h - 1].0 + cv.bounds[out_h - 1].1)
-    } else {
-        (0, src.height)
-    };
+    let (row_first, row_last) =
+        if need_v { (cv.bounds[0].0, cv.bounds[out_h - 1].0 + cv.bounds[out_h - 1].1) } else { (0, src.height) };
     let tmp = if need_h {
         let ch = coeffs(src.width, out_w);
         let kh = fixed_point(&ch);
@@ -453,7 +464,11 @@ pub fn resize_rgb8(src: &Rgb8, out_w: usize, out_h: usize) -> Rgb8 {
         }
         Rgb8 { width: out_w, height: rows, data: out }
     } else {
-        Rgb8 { width: src.width, height: row_last - row_first, data: src.data[row_first * src.width * 3..row_last * src.width * 3].to_vec() }
+        Rgb8 {
+            width: src.width,
+            height: row_last - row_first,
+            data: src.data[row_first * src.width * 3..row_last * src.width * 3].to_vec(),
+        }
     };
     if !need_v {
         return tmp;
@@ -575,13 +590,22 @@ fn planar_lut(rgb: &Rgb8, rows: std::ops::Range<usize>, lut: &[[f32; 256]; 3]) -
 
 /// The released FutureNav path: the VGGT image (planar f32 `[3][vh][vw]`) cropped to multiples of
 /// `patch·merge`, resampled in f32 if `smart_resize` asks for another size, normalised, patchified.
-fn qwen_from_vggt<T: Sample>(qwen_out: &mut [T], planar: &[f32], vh: usize, vw: usize, rh: usize, rw: usize, q: &QwenOptions) {
+fn qwen_from_vggt<T: Sample>(
+    qwen_out: &mut [T],
+    planar: &[f32],
+    vh: usize,
+    vw: usize,
+    rh: usize,
+    rw: usize,
+    q: &QwenOptions,
+) {
     let p = q.patch_size;
     let (sh, sw) = (vh - (vh / p) % q.merge_size * p, vw - (vw / p) % q.merge_size * p);
     let mut crop = vec![0f32; 3 * sh * sw];
     for c in 0..3 {
         for y in 0..sh {
-            crop[(c * sh + y) * sw..(c * sh + y + 1) * sw].copy_from_slice(&planar[(c * vh + y) * vw..(c * vh + y) * vw + sw]);
+            crop[(c * sh + y) * sw..(c * sh + y + 1) * sw]
+                .copy_from_slice(&planar[(c * vh + y) * vw..(c * vh + y) * vw + sw]);
         }
     }
     let mut img = if (sh, sw) == (rh, rw) { crop } else { resize_planar_f32(&crop, 3, sh, sw, rh, rw) };
@@ -616,7 +640,9 @@ impl BatchPlan {
     pub fn new(images: &[&[u8]], options: &BatchOptions) -> Result<BatchPlan> {
         if let Some(q) = &options.qwen {
             if q.patch_size == 0 || q.merge_size == 0 || q.temporal_patch_size == 0 {
-                return Err(FnavError::InvalidOption("patch_size, merge_size and temporal_patch_size must be positive".into()));
+                return Err(FnavError::InvalidOption(
+                    "patch_size, merge_size and temporal_patch_size must be positive".into(),
+                ));
             }
         }
         if let Some(v) = &options.vggt {
@@ -653,13 +679,20 @@ impl BatchPlan {
                     QwenSource::Frame => (height, width),
                     QwenSource::Vggt => {
                         let (h, w) = (crop_h, vw);
-                        (h - (h / q.patch_size) % q.merge_size * q.patch_size, w - (w / q.patch_size) % q.merge_size * q.patch_size)
+                        (
+                            h - (h / q.patch_size) % q.merge_size * q.patch_size,
+                            w - (w / q.patch_size) % q.merge_size * q.patch_size,
+                        )
                     }
                 };
                 if sh == 0 || sw == 0 {
-                    return Err(bad_image(i, format!("{width}x{height} leaves nothing after the crop to the patch grid")));
+                    return Err(bad_image(
+                        i,
+                        format!("{width}x{height} leaves nothing after the crop to the patch grid"),
+                    ));
                 }
-                let (rh, rw) = smart_resize(sh, sw, factor, q.min_pixels, q.max_pixels).map_err(|e| bad_image(i, e.to_string()))?;
+                let (rh, rw) = smart_resize(sh, sw, factor, q.min_pixels, q.max_pixels)
+                    .map_err(|e| bad_image(i, e.to_string()))?;
                 let (gh, gw) = (rh / q.patch_size, rw / q.patch_size);
                 g.qwen_size = (rh, rw);
                 g.grid_thw = [1, gh as i64, gw as i64];
@@ -688,14 +721,22 @@ impl BatchPlan {
     }
 
     pub fn grid_thw(&self) -> Vec<[i64; 3]> {
-        if self.options.qwen.is_some() { self.images.iter().map(|g| g.grid_thw).collect() } else { Vec::new() }
+        if self.options.qwen.is_some() {
+            self.images.iter().map(|g| g.grid_thw).collect()
+        } else {
+            Vec::new()
+        }
     }
 
     /// Decodes and writes every image into `qwen_out` (`qwen_len()` samples) and `vggt_out`
     /// (`vggt_len()` samples). The images must be those the plan was made from.
     pub fn fill<T: Sample>(&self, images: &[&[u8]], qwen_out: &mut [T], vggt_out: &mut [T]) -> Result<()> {
         if images.len() != self.images.len() {
-            return Err(FnavError::InvalidOption(format!("plan is for {} images, got {}", self.images.len(), images.len())));
+            return Err(FnavError::InvalidOption(format!(
+                "plan is for {} images, got {}",
+                self.images.len(),
+                images.len()
+            )));
         }
         if qwen_out.len() != self.qwen_len() || vggt_out.len() != self.vggt_len() {
             return Err(FnavError::InvalidOption("output buffers do not match the plan".into()));
@@ -710,9 +751,11 @@ impl BatchPlan {
             rest = tail;
         }
         let per_vggt = if self.images.is_empty() { 0 } else { self.vggt_len() / self.images.len() };
-        let mut vggt_parts: Vec<&mut [T]> = if per_vggt > 0 { vggt_out.chunks_mut(per_vggt).collect() } else { Vec::new() };
+        let mut vggt_parts: Vec<&mut [T]> =
+            if per_vggt > 0 { vggt_out.chunks_mut(per_vggt).collect() } else { Vec::new() };
         vggt_parts.resize_with(images.len(), Default::default);
-        let jobs: Vec<_> = images.iter().zip(&self.images).zip(qwen_parts.into_iter().zip(vggt_parts)).enumerate().collect();
+        let jobs: Vec<_> =
+            images.iter().zip(&self.images).zip(qwen_parts.into_iter().zip(vggt_parts)).enumerate().collect();
         #[allow(clippy::type_complexity)]
         let run = |(i, ((bytes, g), (q, v))): (usize, ((&&[u8], &ImageGeometry), (&mut [T], &mut [T])))| {
             self.fill_one(bytes, g, q, v).map_err(|e| bad_image(i, e))
@@ -733,7 +776,13 @@ impl BatchPlan {
 
     /// One image: decode into reused scratch, split into u8 planes, resize each output's rows
     /// straight from them, and write the floats once, in their final place.
-    fn fill_one<T: Sample>(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [T], vggt_out: &mut [T]) -> std::result::Result<(), String> {
+    fn fill_one<T: Sample>(
+        &self,
+        bytes: &[u8],
+        g: &ImageGeometry,
+        qwen_out: &mut [T],
+        vggt_out: &mut [T],
+    ) -> std::result::Result<(), String> {
         SCRATCH.with(|s| {
             let mut s = s.borrow_mut();
             let s = &mut *s;
@@ -741,7 +790,14 @@ impl BatchPlan {
         })
     }
 
-    fn fill_one_with<T: Sample>(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [T], vggt_out: &mut [T], s: &mut Scratch) -> std::result::Result<(), String> {
+    fn fill_one_with<T: Sample>(
+        &self,
+        bytes: &[u8],
+        g: &ImageGeometry,
+        qwen_out: &mut [T],
+        vggt_out: &mut [T],
+        s: &mut Scratch,
+    ) -> std::result::Result<(), String> {
         let (width, height) = decode_rgb_into(bytes, &mut s.rgb)?;
         if (width, height) != (g.width, g.height) {
             return Err(format!("decoded {width}x{height}, header said {}x{}", g.width, g.height));
@@ -791,7 +847,16 @@ impl BatchPlan {
                         kernels::resize_planes(&s.planes, h, w, rh, rw, 0..rh, &mut s.qwen, &mut s.tmp);
                         &s.qwen
                     };
-                    kernels::patchify_u8(qwen_out, planes, rh, rw, q.patch_size, q.merge_size, q.temporal_patch_size, &lut);
+                    kernels::patchify_u8(
+                        qwen_out,
+                        planes,
+                        rh,
+                        rw,
+                        q.patch_size,
+                        q.merge_size,
+                        q.temporal_patch_size,
+                        &lut,
+                    );
                 }
                 QwenSource::Vggt => {
                     let (vh, vw) = g.vggt_size;
@@ -806,12 +871,19 @@ impl BatchPlan {
 
     /// The straightforward per-image path the fast one must equal bit for bit (tests).
     #[cfg(test)]
-    fn fill_one_reference(&self, bytes: &[u8], g: &ImageGeometry, qwen_out: &mut [f32], vggt_out: &mut [f32]) -> std::result::Result<(), String> {
+    fn fill_one_reference(
+        &self,
+        bytes: &[u8],
+        g: &ImageGeometry,
+        qwen_out: &mut [f32],
+        vggt_out: &mut [f32],
+    ) -> std::result::Result<(), String> {
         let rgb = decode_rgb(bytes)?;
         if (rgb.width, rgb.height) != (g.width, g.height) {
             return Err(format!("decoded {}x{}, header said {}x{}", rgb.width, rgb.height, g.width, g.height));
         }
-        let need_vggt = self.options.vggt.is_some() || self.options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt);
+        let need_vggt =
+            self.options.vggt.is_some() || self.options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt);
         // The VGGT image, planar f32 in [0, 1], before batch padding.
         let vggt = need_vggt.then(|| {
             let (vh, vw) = g.vggt_resized;
@@ -876,7 +948,13 @@ pub fn process_batch(images: &[&[u8]], options: &BatchOptions) -> Result<Batch> 
     let mut pixel_values = vec![0f32; plan.qwen_len()];
     let mut images_vggt = vec![0f32; plan.vggt_len()];
     plan.fill(images, &mut pixel_values, &mut images_vggt)?;
-    Ok(Batch { pixel_values, qwen_row_len: plan.qwen_row_len, image_grid_thw: plan.grid_thw(), images_vggt, vggt_shape: plan.vggt_shape })
+    Ok(Batch {
+        pixel_values,
+        qwen_row_len: plan.qwen_row_len,
+        image_grid_thw: plan.grid_thw(),
+        images_vggt,
+        vggt_shape: plan.vggt_shape,
+    })
 }
 
 #[cfg(test)]
@@ -991,14 +1069,25 @@ mod tests {
             QwenOptions::default(),
             QwenOptions { min_pixels: 784, max_pixels: 100_000, ..Default::default() },
             QwenOptions { source: QwenSource::Vggt, min_pixels: 784, max_pixels: 1_605_632, ..Default::default() },
-            QwenOptions { mean: [0.48145466, 0.4578275, 0.40821073], std: [0.26862954, 0.26130258, 0.27577711], temporal_patch_size: 3, merge_size: 1, patch_size: 14, ..Default::default() },
+            QwenOptions {
+                mean: [0.48145466, 0.4578275, 0.40821073],
+                std: [0.26862954, 0.26130258, 0.27577711],
+                temporal_patch_size: 3,
+                merge_size: 1,
+                patch_size: 14,
+                ..Default::default()
+            },
         ];
         for (k, &(w, h)) in sizes.iter().enumerate() {
             let bytes = png_bytes(w as u32, h as u32, png::ColorType::Rgb, &noisy(w, h, k as u64));
             let big = w * h > 200_000;
             for (qi, q) in qwens.iter().enumerate().take(if big { 1 } else { qwens.len() }) {
                 for vw in [644, 518].into_iter().take(if big { 1 } else { 2 }) {
-                    let opts = BatchOptions { qwen: Some(q.clone()), vggt: Some(VggtOptions { width: vw, ..Default::default() }), threads: 1 };
+                    let opts = BatchOptions {
+                        qwen: Some(q.clone()),
+                        vggt: Some(VggtOptions { width: vw, ..Default::default() }),
+                        threads: 1,
+                    };
                     let Ok(plan) = BatchPlan::new(&[&bytes], &opts) else { continue };
                     let (mut q1, mut v1) = (vec![0f32; plan.qwen_len()], vec![0f32; plan.vggt_len()]);
                     let (mut q2, mut v2) = (vec![7f32; plan.qwen_len()], vec![7f32; plan.vggt_len()]);
@@ -1132,7 +1221,8 @@ mod timing {
         let reps = 15;
         if std::env::var("FNAV_PIXELS_PROFILE_FILL").is_ok() {
             // Only the whole path on warm buffers, for a profiler.
-            let opts = BatchOptions { qwen: Some(QwenOptions::default()), vggt: Some(VggtOptions::default()), threads: 1 };
+            let opts =
+                BatchOptions { qwen: Some(QwenOptions::default()), vggt: Some(VggtOptions::default()), threads: 1 };
             let plan = BatchPlan::new(&refs, &opts).unwrap();
             let (mut qo, mut vo) = (vec![0f32; plan.qwen_len()], vec![0f32; plan.vggt_len()]);
             time("fill, both outputs, warm buffers", 100, || plan.fill(&refs, &mut qo, &mut vo).unwrap());

@@ -70,7 +70,9 @@ impl SharedSlots {
     /// memory is taken as slots are written.
     pub fn new(slots: usize, slot_bytes: usize) -> Result<SharedSlots> {
         if slots == 0 || slots > MAX_SLOTS {
-            return Err(FnavError::InvalidOption(format!("shared slots: between 1 and {MAX_SLOTS} slots, not {slots}")));
+            return Err(FnavError::InvalidOption(format!(
+                "shared slots: between 1 and {MAX_SLOTS} slots, not {slots}"
+            )));
         }
         if slot_bytes == 0 {
             return Err(FnavError::InvalidOption("shared slots: slot size must be positive".into()));
@@ -93,7 +95,10 @@ impl SharedSlots {
         };
         if base == libc::MAP_FAILED {
             let err = std::io::Error::last_os_error();
-            return Err(FnavError::InvalidOption(format!("shared slots: cannot reserve {} GiB of shared memory: {err}", len >> 30)));
+            return Err(FnavError::InvalidOption(format!(
+                "shared slots: cannot reserve {} GiB of shared memory: {err}",
+                len >> 30
+            )));
         }
         Ok(SharedSlots { base: base as *mut u8, len, slots, slot_bytes })
     }
@@ -166,14 +171,24 @@ impl SharedSlots {
     /// Hands a received slot back for reuse (main process, once nothing views it).
     pub fn release(&self, claim: Claim) -> bool {
         self.state(claim.slot)
-            .compare_exchange(word(claim.generation, RECEIVED), word(claim.generation, FREE), Ordering::AcqRel, Ordering::Acquire)
+            .compare_exchange(
+                word(claim.generation, RECEIVED),
+                word(claim.generation, FREE),
+                Ordering::AcqRel,
+                Ordering::Acquire,
+            )
             .is_ok()
     }
 
     /// Frees a slot the worker claimed but will not send.
     pub fn abandon(&self, claim: Claim, pid: u32) -> bool {
         self.state(claim.slot)
-            .compare_exchange(word(claim.generation, pid), word(claim.generation, FREE), Ordering::AcqRel, Ordering::Acquire)
+            .compare_exchange(
+                word(claim.generation, pid),
+                word(claim.generation, FREE),
+                Ordering::AcqRel,
+                Ordering::Acquire,
+            )
             .is_ok()
     }
 }

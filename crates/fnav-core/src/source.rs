@@ -51,9 +51,7 @@ impl OnError {
         match text {
             "fail" => Ok(OnError::Fail),
             "skip" => Ok(OnError::Skip),
-            other => Err(FnavError::InvalidOption(format!(
-                "--on-error takes `fail` or `skip`, not `{other}`"
-            ))),
+            other => Err(FnavError::InvalidOption(format!("--on-error takes `fail` or `skip`, not `{other}`"))),
         }
     }
 }
@@ -73,9 +71,7 @@ impl SourceSpec {
     /// Parses `KIND:PATH[,key=value...]`, e.g.
     /// `vlnce:R2R/val_seen/val_seen.json.gz,frames=renders/val_seen,name=r2r`.
     pub fn parse(spec: &str) -> Result<Self> {
-        let bad = |message: String| {
-            FnavError::input(InputProblem::BadSourceSpec, Location::file(spec), message)
-        };
+        let bad = |message: String| FnavError::input(InputProblem::BadSourceSpec, Location::file(spec), message);
         let (kind_text, rest) = spec.split_once(':').ok_or_else(|| {
             bad("a source is KIND:PATH[,key=value...] with KIND one of vlnce, streamvln, chat".into())
         })?;
@@ -94,9 +90,7 @@ impl SourceSpec {
         let mut name = None;
         let mut prefix = String::new();
         for part in parts {
-            let (key, value) = part
-                .split_once('=')
-                .ok_or_else(|| bad(format!("option `{part}` is not key=value")))?;
+            let (key, value) = part.split_once('=').ok_or_else(|| bad(format!("option `{part}` is not key=value")))?;
             match key {
                 "name" => name = Some(value.to_string()),
                 "prefix" => prefix = value.to_string(),
@@ -125,11 +119,7 @@ impl SourceSpec {
 /// `val_seen` for `.../val_seen.json.gz`, `R2R` for a StreamVLN dataset folder.
 fn default_name(kind: SourceKind, path: &std::path::Path) -> String {
     let file = path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
-    let stem = file
-        .trim_end_matches(".gz")
-        .trim_end_matches(".jsonl")
-        .trim_end_matches(".json")
-        .to_string();
+    let stem = file.trim_end_matches(".gz").trim_end_matches(".jsonl").trim_end_matches(".json").to_string();
     if stem.is_empty() {
         kind.as_str().to_string()
     } else {

@@ -110,5 +110,9 @@ fn a_flipped_byte_in_a_shard_is_reported() {
     bytes[200] ^= 0x40;
     std::fs::write(&shard, bytes).unwrap();
     let report = fnav_core::verify::verify(&out, &NoProgress).unwrap();
-    assert!(report.problems.iter().any(|p| p.contains("shard-00000.mcap") && p.contains("CRC")), "{:?}", report.problems);
+    assert!(
+        report.problems.iter().any(|p| p.contains("shard-00000.mcap") && p.contains("CRC")),
+        "{:?}",
+        report.problems
+    );
 }

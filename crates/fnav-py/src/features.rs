@@ -8,9 +8,9 @@ use std::sync::Mutex;
 use fnav_core::features::{FeatureSpec, FeatureStore as CoreStore, FeatureWriter as CoreWriter};
 use pyo3::buffer::PyBuffer;
 use pyo3::exceptions::{PyBufferError, PyValueError};
+use pyo3::ffi;
 use pyo3::prelude::*;
 use pyo3::types::PyByteArray;
-use pyo3::ffi;
 
 use crate::to_py;
 
@@ -32,12 +32,19 @@ impl FeatureWriter {
     /// Creates `features/<name>` of a dataset, or resumes it (same spec, same dataset).
     #[new]
     #[pyo3(signature = (dataset, name, spec_json, *, block_frames=fnav_core::features::DEFAULT_BLOCK_FRAMES, threads=0, overwrite=false))]
-    fn new(py: Python<'_>, dataset: PathBuf, name: &str, spec_json: &str, block_frames: u64, threads: usize, overwrite: bool) -> PyResult<Self> {
-        let spec: FeatureSpec = serde_json::from_str(spec_json)
-            .map_err(|e| PyValueError::new_err(format!("encoder spec: {e}")))?;
-        let writer = py
-            .detach(|| CoreWriter::open(&dataset, name, spec, block_frames, threads, overwrite))
-            .map_err(to_py)?;
+    fn new(
+        py: Python<'_>,
+        dataset: PathBuf,
+        name: &str,
+        spec_json: &str,
+        block_frames: u64,
+        threads: usize,
+        overwrite: bool,
+    ) -> PyResult<Self> {
+        let spec: FeatureSpec =
+            serde_json::from_str(spec_json).map_err(|e| PyValueError::new_err(format!("encoder spec: {e}")))?;
+        let writer =
+            py.detach(|| CoreWriter::open(&dataset, name, spec, block_frames, threads, overwrite)).map_err(to_py)?;
         Ok(FeatureWriter { inner: Mutex::new(Some(writer)) })
     }
 
@@ -54,7 +61,14 @@ impl FeatureWriter {
     }
 
     /// Pools float32 `[n, n_patches, dim]` patch features into frames `first..first+n`.
-    fn write_patches(&self, py: Python<'_>, first: u64, patches: PyBuffer<f32>, n: usize, n_patches: usize) -> PyResult<()> {
+    fn write_patches(
+        &self,
+        py: Python<'_>,
+        first: u64,
+        patches: PyBuffer<f32>,
+        n: usize,
+        n_patches: usize,
+    ) -> PyResult<()> {
         let values = patches.to_vec(py)?;
         py.detach(|| self.with(|w| w.write_patches(first, &values, n, n_patches)))
     }

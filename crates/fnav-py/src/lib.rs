@@ -21,7 +21,12 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList};
 
 create_exception!(_core, FnavException, PyException, "Base class of fnav errors.");
-create_exception!(_core, InputError, FnavException, "Bad input data; `.problem`, `.file`, `.record` and `.field` say what and where.");
+create_exception!(
+    _core,
+    InputError,
+    FnavException,
+    "Bad input data; `.problem`, `.file`, `.record` and `.field` say what and where."
+);
 create_exception!(_core, DatasetExistsError, FnavException, "The output directory already holds a dataset.");
 create_exception!(_core, NotADatasetError, FnavException, "The directory is not an fnav dataset (no manifest).");
 create_exception!(_core, CorruptDatasetError, FnavException, "A dataset that does not match its manifest or index.");
@@ -163,7 +168,13 @@ struct Dataset {
     inner: CoreDataset,
 }
 
-fn sample_dict<'py>(py: Python<'py>, i: u64, entry: &SampleEntry, history: Vec<u32>, json: &[u8]) -> PyResult<Bound<'py, PyDict>> {
+fn sample_dict<'py>(
+    py: Python<'py>,
+    i: u64,
+    entry: &SampleEntry,
+    history: Vec<u32>,
+    json: &[u8],
+) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("index", i)?;
     d.set_item("episode", entry.episode)?;
@@ -257,8 +268,15 @@ impl Dataset {
             cols[5].extend(s.next_frame.to_le_bytes());
             cols[6].extend(s.shard.to_le_bytes());
         }
-        let names = [("episode", "<u4"), ("step", "<u4"), ("action", "u1"), ("prev_action", "i1"),
-            ("has_next_frame", "?"), ("next_frame_id", "<u4"), ("shard", "<u4")];
+        let names = [
+            ("episode", "<u4"),
+            ("step", "<u4"),
+            ("action", "u1"),
+            ("prev_action", "i1"),
+            ("has_next_frame", "?"),
+            ("next_frame_id", "<u4"),
+            ("shard", "<u4"),
+        ];
         columns_dict(py, &names, cols)
     }
 
@@ -267,17 +285,29 @@ impl Dataset {
         let mut cols: [Vec<u8>; 6] = Default::default();
         for i in 0..self.inner.num_episodes() {
             let e = self.inner.episode(i).map_err(to_py)?;
-            for (col, v) in cols.iter_mut().zip([e.shard, e.source, e.first_frame, e.num_frames, e.first_sample, e.num_samples]) {
+            for (col, v) in
+                cols.iter_mut().zip([e.shard, e.source, e.first_frame, e.num_frames, e.first_sample, e.num_samples])
+            {
                 col.extend(v.to_le_bytes());
             }
         }
-        let names = [("shard", "<u4"), ("source", "<u4"), ("first_frame", "<u4"), ("num_frames", "<u4"),
-            ("first_sample", "<u4"), ("num_samples", "<u4")];
+        let names = [
+            ("shard", "<u4"),
+            ("source", "<u4"),
+            ("first_frame", "<u4"),
+            ("num_frames", "<u4"),
+            ("first_sample", "<u4"),
+            ("num_samples", "<u4"),
+        ];
         columns_dict(py, &names, cols)
     }
 }
 
-fn columns_dict<'py, const N: usize>(py: Python<'py>, names: &[(&str, &str); N], cols: [Vec<u8>; N]) -> PyResult<Bound<'py, PyDict>> {
+fn columns_dict<'py, const N: usize>(
+    py: Python<'py>,
+    names: &[(&str, &str); N],
+    cols: [Vec<u8>; N],
+) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     for ((name, dtype), col) in names.iter().zip(cols) {
         d.set_item(*name, (PyBytes::new(py, &col), *dtype))?;

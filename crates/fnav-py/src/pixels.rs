@@ -27,7 +27,14 @@ use crate::to_py;
 ///
 /// # Safety
 /// `view` must be a valid Py_buffer to fill and `ptr..ptr+len` must stay valid while `owner` lives.
-unsafe fn export_bytes(view: *mut ffi::Py_buffer, owner: Bound<'_, PyAny>, ptr: *mut u8, len: usize, readonly: bool, flags: c_int) -> PyResult<()> {
+unsafe fn export_bytes(
+    view: *mut ffi::Py_buffer,
+    owner: Bound<'_, PyAny>,
+    ptr: *mut u8,
+    len: usize,
+    readonly: bool,
+    flags: c_int,
+) -> PyResult<()> {
     if view.is_null() {
         return Err(PyBufferError::new_err("no view to fill"));
     }
@@ -40,10 +47,19 @@ unsafe fn export_bytes(view: *mut ffi::Py_buffer, owner: Bound<'_, PyAny>, ptr: 
         (*view).len = len as ffi::Py_ssize_t;
         (*view).readonly = readonly as c_int;
         (*view).itemsize = 1;
-        (*view).format = if flags & ffi::PyBUF_FORMAT == ffi::PyBUF_FORMAT { c"B".as_ptr() as *mut _ } else { std::ptr::null_mut() };
+        (*view).format =
+            if flags & ffi::PyBUF_FORMAT == ffi::PyBUF_FORMAT { c"B".as_ptr() as *mut _ } else { std::ptr::null_mut() };
         (*view).ndim = 1;
-        (*view).shape = if flags & ffi::PyBUF_ND == ffi::PyBUF_ND { &mut (*view).len as *mut ffi::Py_ssize_t } else { std::ptr::null_mut() };
-        (*view).strides = if flags & ffi::PyBUF_STRIDES == ffi::PyBUF_STRIDES { &mut (*view).itemsize as *mut ffi::Py_ssize_t } else { std::ptr::null_mut() };
+        (*view).shape = if flags & ffi::PyBUF_ND == ffi::PyBUF_ND {
+            &mut (*view).len as *mut ffi::Py_ssize_t
+        } else {
+            std::ptr::null_mut()
+        };
+        (*view).strides = if flags & ffi::PyBUF_STRIDES == ffi::PyBUF_STRIDES {
+            &mut (*view).itemsize as *mut ffi::Py_ssize_t
+        } else {
+            std::ptr::null_mut()
+        };
         (*view).suboffsets = std::ptr::null_mut();
         (*view).internal = std::ptr::null_mut();
         (*view).obj = owner.into_ptr();
@@ -252,9 +268,12 @@ fn borrow_frames<'a, 'py>(images: &'a [Bound<'py, PyAny>]) -> PyResult<Vec<&'a [
         .iter()
         .enumerate()
         .map(|(i, item)| {
-            item.cast::<PyBytes>()
-                .map(|b| b.as_bytes())
-                .map_err(|_| PyTypeError::new_err(format!("image {i}: expected bytes, got {}", item.get_type().name().map(|n| n.to_string()).unwrap_or_default())))
+            item.cast::<PyBytes>().map(|b| b.as_bytes()).map_err(|_| {
+                PyTypeError::new_err(format!(
+                    "image {i}: expected bytes, got {}",
+                    item.get_type().name().map(|n| n.to_string()).unwrap_or_default()
+                ))
+            })
         })
         .collect()
 }
@@ -276,7 +295,10 @@ fn out_ptr(buffer: &PyBuffer<u8>, name: &str, nbytes: usize, align: usize) -> Py
         return Err(PyValueError::new_err(format!("{name}: the output buffer is not contiguous")));
     }
     if buffer.len_bytes() != nbytes {
-        return Err(PyValueError::new_err(format!("{name}: the plan needs {nbytes} bytes, the buffer has {}", buffer.len_bytes())));
+        return Err(PyValueError::new_err(format!(
+            "{name}: the plan needs {nbytes} bytes, the buffer has {}",
+            buffer.len_bytes()
+        )));
     }
     let addr = buffer.buf_ptr() as usize;
     if !addr.is_multiple_of(align) {
@@ -362,7 +384,13 @@ impl ImagePlan {
 
     /// Decodes the images (the ones the plan was made from) into two writable byte buffers of
     /// exactly `pixel_values_nbytes` and `images_vggt_nbytes`, with the GIL released.
-    fn fill(&self, py: Python<'_>, images: Vec<Bound<'_, PyAny>>, pixel_values: PyBuffer<u8>, images_vggt: PyBuffer<u8>) -> PyResult<()> {
+    fn fill(
+        &self,
+        py: Python<'_>,
+        images: Vec<Bound<'_, PyAny>>,
+        pixel_values: PyBuffer<u8>,
+        images_vggt: PyBuffer<u8>,
+    ) -> PyResult<()> {
         let frames = borrow_frames(&images)?;
         let align = self.dtype.itemsize();
         let q = out_ptr(&pixel_values, "pixel_values", self.pixel_values_nbytes(), align)?;
@@ -374,7 +402,11 @@ impl ImagePlan {
             // whole call, writable, contiguous, aligned and exactly this long (checked above);
             // empty outputs get no pointer at all.
             unsafe fn out<'a, T>(addr: usize, n: usize) -> &'a mut [T] {
-                if n == 0 { &mut [] } else { unsafe { std::slice::from_raw_parts_mut(addr as *mut T, n) } }
+                if n == 0 {
+                    &mut []
+                } else {
+                    unsafe { std::slice::from_raw_parts_mut(addr as *mut T, n) }
+                }
             }
             unsafe {
                 match dtype {
@@ -390,7 +422,13 @@ impl ImagePlan {
 /// transformers' `smart_resize(height, width, factor, min_pixels, max_pixels)`.
 #[pyfunction]
 #[pyo3(signature = (height, width, factor=32, min_pixels=65_536, max_pixels=16_777_216))]
-fn smart_resize(height: usize, width: usize, factor: usize, min_pixels: u64, max_pixels: u64) -> PyResult<(usize, usize)> {
+fn smart_resize(
+    height: usize,
+    width: usize,
+    factor: usize,
+    min_pixels: u64,
+    max_pixels: u64,
+) -> PyResult<(usize, usize)> {
     fnav_core::pixels::smart_resize(height, width, factor, min_pixels, max_pixels).map_err(to_py)
 }
 

@@ -65,8 +65,10 @@ impl PyPermutation {
 
     fn __repr__(&self) -> String {
         let (n, seed, epoch, block, shuffle) = self.args;
-        format!("Permutation(n={n}, seed={seed}, epoch={epoch}, block_size={block}, shuffle={})",
-            if shuffle { "True" } else { "False" })
+        format!(
+            "Permutation(n={n}, seed={seed}, epoch={epoch}, block_size={block}, shuffle={})",
+            if shuffle { "True" } else { "False" }
+        )
     }
 }
 

@@ -53,7 +53,8 @@ fn htable(in_size: usize, out_size: usize) -> HTable {
     let mut len = 0;
     for b in 0..nb {
         let first = c.bounds[b * LANES].0;
-        let last = (b * LANES..((b + 1) * LANES).min(out_size)).map(|x| c.bounds[x].0 + c.bounds[x].1).max().unwrap_or(first);
+        let last =
+            (b * LANES..((b + 1) * LANES).min(out_size)).map(|x| c.bounds[x].0 + c.bounds[x].1).max().unwrap_or(first);
         len = len.max(last - first);
     }
     let len = len.min(in_size);
@@ -309,7 +310,16 @@ pub(crate) fn to_unit<T: Sample>(src: &[u8], dst: &mut [T]) {
 /// where the output allows (66 MB per batch of 9 frames: far more than any cache, and read next
 /// by someone else), so the output is written once, front to back, without being read first.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn patchify_u8<T: Sample>(out: &mut [T], planes: &[u8], h: usize, w: usize, p: usize, m: usize, t: usize, lut: &[[T; 256]; 3]) {
+pub(crate) fn patchify_u8<T: Sample>(
+    out: &mut [T],
+    planes: &[u8],
+    h: usize,
+    w: usize,
+    p: usize,
+    m: usize,
+    t: usize,
+    lut: &[[T; 256]; 3],
+) {
     let (gh, gw) = (h / p, w / p);
     let slab = p * p;
     let row_len = 3 * t * slab;
@@ -384,7 +394,16 @@ pub(crate) fn stream_fence() {
 /// Resizes three u8 planes (`[3][h][w]`) with Pillow's BICUBIC to `out_h × out_w` and keeps
 /// output rows `rows`: `dst` becomes `[3][rows.len()][out_w]`. `tmp` is scratch.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn resize_planes(src: &[u8], h: usize, w: usize, out_h: usize, out_w: usize, rows: Range<usize>, dst: &mut Vec<u8>, tmp: &mut Vec<u8>) {
+pub(crate) fn resize_planes(
+    src: &[u8],
+    h: usize,
+    w: usize,
+    out_h: usize,
+    out_w: usize,
+    rows: Range<usize>,
+    dst: &mut Vec<u8>,
+    tmp: &mut Vec<u8>,
+) {
     let n = rows.len();
     dst.resize(3 * n * out_w, 0);
     let need_h = out_w != w;
@@ -398,7 +417,13 @@ pub(crate) fn resize_planes(src: &[u8], h: usize, w: usize, out_h: usize, out_w:
         (true, false) => {
             let ht = tables_h(w, out_w);
             for c in 0..3 {
-                hpass(&ht, &src[c * h * w..(c + 1) * h * w], w, rows.clone(), &mut dst[c * n * out_w..(c + 1) * n * out_w]);
+                hpass(
+                    &ht,
+                    &src[c * h * w..(c + 1) * h * w],
+                    w,
+                    rows.clone(),
+                    &mut dst[c * n * out_w..(c + 1) * n * out_w],
+                );
             }
         }
         (false, true) => {

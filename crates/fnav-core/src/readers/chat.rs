@@ -39,11 +39,9 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
             .collect()
     } else {
         match common::read_json(path)? {
-            Value::Array(items) => items
-                .into_iter()
-                .enumerate()
-                .map(|(i, v)| (Location::file(path).record(format!("[{i}]")), v))
-                .collect(),
+            Value::Array(items) => {
+                items.into_iter().enumerate().map(|(i, v)| (Location::file(path).record(format!("[{i}]")), v)).collect()
+            }
             other => {
                 return Err(FnavError::input(
                     InputProblem::WrongType,
@@ -113,9 +111,9 @@ fn step_record(record: &Record) -> Result<StepRecord> {
         .iter()
         .enumerate()
         .map(|(k, v)| {
-            v.as_str().map(str::to_string).ok_or_else(|| {
-                record.error(InputProblem::WrongType, &format!("images[{k}]"), "expected a path string")
-            })
+            v.as_str()
+                .map(str::to_string)
+                .ok_or_else(|| record.error(InputProblem::WrongType, &format!("images[{k}]"), "expected a path string"))
         })
         .collect::<Result<_>>()?;
     if images.is_empty() {
@@ -129,7 +127,11 @@ fn step_record(record: &Record) -> Result<StepRecord> {
             .and_then(|t| t.get("value").and_then(Value::as_str))
             .map(str::to_string)
             .ok_or_else(|| {
-                record.error(InputProblem::MissingField, "conversations", format!("no `{who}` turn with a string value"))
+                record.error(
+                    InputProblem::MissingField,
+                    "conversations",
+                    format!("no `{who}` turn with a string value"),
+                )
             })
     };
     let prompt = turn("human")?;

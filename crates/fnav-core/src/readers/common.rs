@@ -104,16 +104,11 @@ impl<'a> Record<'a> {
     }
 
     pub fn require(&self, field: &str) -> Result<&'a Value> {
-        self.get(field)
-            .ok_or_else(|| self.error(InputProblem::MissingField, field, "required field is missing"))
+        self.get(field).ok_or_else(|| self.error(InputProblem::MissingField, field, "required field is missing"))
     }
 
     fn wrong_type(&self, field: &str, expected: &str, found: &Value) -> FnavError {
-        self.error(
-            InputProblem::WrongType,
-            field,
-            format!("expected {expected}, found {}", type_name(found)),
-        )
+        self.error(InputProblem::WrongType, field, format!("expected {expected}, found {}", type_name(found)))
     }
 
     pub fn str(&self, field: &str) -> Result<&'a str> {

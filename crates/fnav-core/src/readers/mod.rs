@@ -36,11 +36,7 @@ impl<'a> Collector<'a> {
     }
 
     /// Adds a trajectory and the episodes over it, or records why they were skipped.
-    pub fn add(
-        &mut self,
-        label: &str,
-        made: Result<(Trajectory, Vec<Episode>)>,
-    ) -> Result<()> {
+    pub fn add(&mut self, label: &str, made: Result<(Trajectory, Vec<Episode>)>) -> Result<()> {
         match made {
             Ok((trajectory, mut episodes)) => {
                 let index = self.out.trajectories.len();
@@ -95,11 +91,7 @@ pub(crate) fn check_episode(
         ));
     }
     if n_frames == 0 {
-        return Err(FnavError::input(
-            InputProblem::MissingFrame,
-            location.clone(),
-            "the episode has no frames",
-        ));
+        return Err(FnavError::input(InputProblem::MissingFrame, location.clone(), "the episode has no frames"));
     }
     if let Some(k) = actions[..actions.len() - 1].iter().position(|a| *a == STOP) {
         return Err(FnavError::input(

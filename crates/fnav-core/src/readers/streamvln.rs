@@ -40,11 +40,7 @@ fn locate(path: &Path) -> (PathBuf, PathBuf) {
     }
 }
 
-fn entry(
-    record: &Record,
-    root: &Arc<Path>,
-    collector: &mut Collector,
-) -> Result<(Trajectory, Vec<Episode>)> {
+fn entry(record: &Record, root: &Arc<Path>, collector: &mut Collector) -> Result<(Trajectory, Vec<Episode>)> {
     let id = record.id("id")?;
     let record = Record { object: record.object, location: record.location.clone().record(format!("id {id}")) };
     let video = record.str("video")?;
@@ -58,7 +54,8 @@ fn entry(
         ));
     }
     let files = common::list_frames(&rgb)?;
-    let frames: Vec<FrameFile> = files.iter().map(|(name, _)| FrameFile { name: format!("{video}/rgb/{name}") }).collect();
+    let frames: Vec<FrameFile> =
+        files.iter().map(|(name, _)| FrameFile { name: format!("{video}/rgb/{name}") }).collect();
 
     let raw = record.actions("actions")?;
     if raw.len() != frames.len() {
@@ -95,8 +92,14 @@ fn entry(
         let field = format!("instructions[{k}]");
         let episode_id = format!("{id}_{k}");
         let made = match text.as_str() {
-            Some(text) => check_episode(text, &actions, frames.len(), &record.location.clone().record(format!("id {id}, {field}")), "actions")
-                .map(|_| text.to_string()),
+            Some(text) => check_episode(
+                text,
+                &actions,
+                frames.len(),
+                &record.location.clone().record(format!("id {id}, {field}")),
+                "actions",
+            )
+            .map(|_| text.to_string()),
             None => Err(record.error(InputProblem::WrongType, &field, "expected a string instruction")),
         };
         match made {

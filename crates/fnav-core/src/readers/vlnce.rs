@@ -260,12 +260,7 @@ fn check_names_agree(named: &[u8], gt: &[u8], dir: &Path, truth: &GroundTruth) -
         return Err(FnavError::input(
             InputProblem::FrameCountMismatch,
             Location::file(dir).field("frames"),
-            format!(
-                "{} frame files but {} ground-truth actions in {}",
-                named.len(),
-                gt.len(),
-                truth.path.display()
-            ),
+            format!("{} frame files but {} ground-truth actions in {}", named.len(), gt.len(), truth.path.display()),
         ));
     }
     if let Some(k) = named.iter().zip(gt).position(|(a, b)| a != b) {
