@@ -305,8 +305,9 @@ def test_absolute_image_path_is_refused(tmp_path, tiny_chat):
 def test_output_that_holds_a_dataset_is_refused_unless_overwrite(tmp_path, tiny_chat):
     out, first = build(tmp_path, chat_spec(tiny_chat))
     before = file_bytes(out / "manifest.json")
-    with pytest.raises(fnav_data.DatasetExistsError, match="--overwrite"):
+    with pytest.raises(fnav_data.DatasetExistsError, match="already holds a dataset") as e:
         build(tmp_path, chat_spec(tiny_chat))
+    assert e.value.file == str(out)
     assert file_bytes(out / "manifest.json") == before  # the old dataset is untouched
     _, again = build(tmp_path, chat_spec(tiny_chat), overwrite=True)
     assert again["dataset_id"] == first["dataset_id"]

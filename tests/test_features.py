@@ -66,7 +66,7 @@ def test_encode_features_writes_a_cache_that_np_load_opens(dataset):
     valid = np.load(os.path.join(cache_dir(dataset), "valid.npy"))
     assert valid.dtype == np.uint8 and valid.all()
     on_disk = json.load(open(os.path.join(cache_dir(dataset), "meta.json")))
-    assert on_disk["encoder"] == "random-projection" and on_disk["checksum"]
+    assert on_disk["encoder"] == "random-projection" and on_disk["stats_checksum"]
 
 
 def test_targets_are_the_mean_pooled_encoder_patches(dataset):
@@ -237,7 +237,7 @@ def test_non_finite_encoder_output_names_the_frame(dataset):
             out[6 - first, 2, 5] = np.nan
         return out
 
-    with pytest.raises(fnav_data.OptionError, match="frame 6"):
+    with pytest.raises(fnav_data.EncoderOutputError, match="frame 6"):
         encode_features(dataset, Scripted(nan_at_frame_6), batch=4, block_frames=4)
     valid = open_features(dataset, "random-projection").valid
     assert valid[:4].all() and not valid[4:].any()
@@ -263,13 +263,23 @@ def test_a_cache_with_other_settings_is_not_resumed(dataset):
         encode_features(dataset, encoders.RandomPatchProjection(dim=DIM * 2), block_frames=4)
 
 
-def test_verify_catches_a_changed_target(dataset):
+def test_a_changed_target_row_is_refused_by_gather_and_listed_by_verify(dataset):
     encode_features(dataset, projection())
     path = os.path.join(cache_dir(dataset), "targets.npy")
     data = bytearray(open(path, "rb").read())
-    data[-1] ^= 0x01
+    data[-1] ^= 0x01  # the last frame's last byte
     open(path, "wb").write(data)
-    assert any("targets.npy" in p and "CRC" in p for p in fnav_data.verify(dataset)["problems"])
+    cache = open_features(dataset, "random-projection")
+    last = cache.meta["frames"] - 1
+    rows, _ = cache.gather([0, 1])  # other rows still read
+    with pytest.raises(fnav_data.CorruptDatasetError, match=f"frame {last}") as e:
+        cache.gather([0, last])
+    assert (e.value.problem, e.value.file, e.value.frame) == ("checksum", path, last)
+    assert e.value.offset == len(data) - DIM * 2
+    with pytest.raises(fnav_data.CorruptDatasetError):
+        cache.targets  # the zero-copy view checks every row first
+    problems = fnav_data.verify(dataset)["problems"]
+    assert any("targets.npy" in p and f"frame {last}" in p and "checksum" in p for p in problems), problems
 
 
 def test_cli_encode_features_and_inspect_coverage(dataset, capsys):

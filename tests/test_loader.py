@@ -106,17 +106,20 @@ def test_forked_dataloader_workers_deliver_every_sample(dataset):
     assert sorted(labels.tolist()) == expected
 
 
-def test_a_corrupt_frame_names_the_shard_and_the_sample(dataset):
+def test_a_changed_frame_names_the_shard_offset_sample_and_frame(dataset):
     ds = fnav_data.open_dataset(dataset)
     shard = Path(dataset) / "shards" / ds.manifest["shards"][0]["file"]
-    frame = ds.frame(ds.sample(0, frames=False)["frame_ids"][-1])
+    frame_id = ds.sample(0, frames=False)["frame_ids"][-1]
+    frame = ds.frame(frame_id)
     data = bytearray(shard.read_bytes())
     offset = data.find(frame)
     data[offset + 2:offset + len(frame) - 2] = b"\x00" * (len(frame) - 4)  # keep SOI/EOI, wipe the rest
     shard.write_bytes(bytes(data))
     loader = make(dataset)
-    with pytest.raises(fnav_data.CorruptDatasetError, match=r"shard-00000\.mcap: sample 0, frame"):
+    with pytest.raises(fnav_data.CorruptDatasetError, match=r"shard-00000\.mcap at byte \d+, sample 0, frame") as e:
         loader.__getitems__([0])
+    err = e.value
+    assert (err.problem, err.file, err.offset, err.sample, err.frame) == ("checksum", str(shard), offset, 0, frame_id)
 
 
 def test_a_missing_target_names_the_shard_and_sample_unless_masked(tmp_path):
@@ -178,11 +181,11 @@ def test_a_shared_slot_is_held_while_its_tensors_live_and_then_reused(dataset):
     assert slots.status(held[0])[1] == 0xFFFFFFFF
     del view
     assert slots.status(held[0])[1] == 0, "the slot is handed back once no tensor views it"
-    generations = {s: slots.status(s)[0] for s in range(slots.slots)}
     for _ in range(3):
         next(it)
-    # Later batches reuse the same few slots (lowest free first) instead of fresh memory.
-    assert sum(slots.status(s)[0] - generations[s] for s in range(slots.slots)) >= 3
+    # Later batches reuse the same few slots (lowest free first) instead of fresh memory: every
+    # claim so far (the first batch, these three, perhaps one prefetched) went to slots 0..2.
+    assert sum(slots.status(s)[0] for s in range(slots.slots)) >= 4
     assert max(s for s in range(slots.slots) if slots.status(s)[0] > 0) <= 2
     del it
 
@@ -192,12 +195,13 @@ def test_a_batch_whose_slot_changed_hands_is_refused_not_read(dataset):
 
     data = make(dataset, shared_slots=2)
     slots = fnav_torch._SHARED_SLOTS[data._slots_key]
-    claim = slots.claim(4096)
-    assert claim is not None
+    lease = slots.claim(4096)
+    assert lease is not None
     dead_pid = (1 << 22) + 77  # never a live pid: a sender that died with its batch unsent
-    assert slots.abandon(*claim)
-    with pytest.raises(fnav_data.FnavError, match="changed hands"):
-        fnav_torch._rebuild_slot_batch(data._slots_key, claim[0], claim[1], dead_pid, {}, {}, [])
+    lease.abandon()
+    with pytest.raises(fnav_data.LostSlotError, match="changed hands") as e:
+        fnav_torch._rebuild_slot_batch(data._slots_key, lease.slot, lease.generation, dead_pid, {}, {}, [])
+    assert e.value.slot == lease.slot
 
 
 def test_bfloat16_pixels_are_the_float32_pixels_rounded(dataset):

@@ -101,9 +101,10 @@ def test_vlnce_gt_disagreeing_with_frame_names_is_refused(tmp_path, tiny_vlnce):
     assert err.value.field == "frame 0"
 
 
-def test_vlnce_without_frames_option_is_an_option_error(tmp_path, tiny_vlnce):
-    with pytest.raises(fnav_data.OptionError, match="frames="):
+def test_vlnce_without_frames_option_is_a_source_spec_error_naming_the_field(tmp_path, tiny_vlnce):
+    with pytest.raises(fnav_data.InputError, match="frames=") as e:
         build(tmp_path, source_spec("vlnce", tiny_vlnce.episodes_path))
+    assert (e.value.problem, e.value.field) == ("bad_source_spec", "frames")
 
 
 def test_rxr_guide_files_are_filtered_by_language(tmp_path):

@@ -5,32 +5,61 @@ memory-mapped sample index, and fast loaders over them.
 >>> ds = fnav_data.open_dataset("out/r2r")      # doctest: +SKIP
 >>> ds[0]["conversations"][1]["value"]          # doctest: +SKIP
 'MOVE_FORWARD'
+
+Every exception is defined in :mod:`fnav_data.errors` and exported here; the facts and defaults
+the core owns (action names, the prompt, pixel limits, ...) are constants of ``fnav_data._core``.
 """
 
 from fnav_data._core import (
     ACTION_NAMES,
     DEFAULT_PROMPT,
-    CorruptDatasetError,
-    DatasetExistsError,
-    FnavError,
-    InputError,
-    NotADatasetError,
-    OptionError,
+    MOVE_FORWARD,
+    STOP,
+    TURN_LEFT,
+    TURN_RIGHT,
     __version__,
 )
 from fnav_data.dataset import Dataset, open_dataset
+from fnav_data.errors import (
+    CorruptDatasetError,
+    DatasetExistsError,
+    EncoderOutputError,
+    FnavError,
+    ImageError,
+    InputError,
+    LostSlotError,
+    MissingTargetError,
+    NotADatasetError,
+    NotFoundError,
+    OptionError,
+    OutOfRangeError,
+    ResourceError,
+    UsageError,
+)
 from fnav_data.ops import build_shards, export_futurenav_json, inspect, verify
 
 __all__ = [
     "ACTION_NAMES",
     "DEFAULT_PROMPT",
+    "MOVE_FORWARD",
+    "STOP",
+    "TURN_LEFT",
+    "TURN_RIGHT",
     "CorruptDatasetError",
     "Dataset",
     "DatasetExistsError",
+    "EncoderOutputError",
     "FnavError",
+    "ImageError",
     "InputError",
+    "LostSlotError",
+    "MissingTargetError",
     "NotADatasetError",
+    "NotFoundError",
     "OptionError",
+    "OutOfRangeError",
+    "ResourceError",
+    "UsageError",
     "__version__",
     "build_shards",
     "export_futurenav_json",

@@ -7,21 +7,36 @@ these functions directly; they are the thin layer it calls.
 from typing import Any, Protocol, Sequence
 
 __version__: str
-ACTION_NAMES: list[str]
+
+# Facts and defaults the core owns (one definition each; see crates/fnav-py/src/lib.rs).
+ACTION_NAMES: tuple[str, ...]
+STOP: int
+MOVE_FORWARD: int
+TURN_LEFT: int
+TURN_RIGHT: int
+NO_PREVIOUS_ACTION: int
 DEFAULT_PROMPT: str
+DEFAULT_MAX_HISTORY: int
+DEFAULT_SHARD_BYTES: int
+DEFAULT_WORKERS: int
+DEFAULT_ON_ERROR: str
+ON_ERROR_CHOICES: tuple[str, ...]
+DEFAULT_RXR_LANGUAGES: str
+DEFAULT_BLOCK_FRAMES: int
+DEFAULT_POOL_THREADS: int
+POOLINGS: tuple[str, ...]
+PATCH_SIZE: int
+TEMPORAL_PATCH_SIZE: int
+MERGE_SIZE: int
+QWEN3_VL_MIN_PIXELS: int
+QWEN3_VL_MAX_PIXELS: int
+IMAGE_MEAN: tuple[float, float, float]
+IMAGE_STD: tuple[float, float, float]
+DEFAULT_QWEN_SOURCE: str
+VGGT_WIDTH: int
+VGGT_MULTIPLE: int
 
-class FnavError(Exception): ...
-
-class InputError(FnavError):
-    problem: str
-    file: str
-    record: str | None
-    field: str | None
-
-class DatasetExistsError(FnavError): ...
-class NotADatasetError(FnavError): ...
-class CorruptDatasetError(FnavError): ...
-class OptionError(FnavError): ...
+# Exceptions are defined in fnav_data.errors; the core raises those classes.
 
 class _Progress(Protocol):
     def stage(self, name: str, total: int) -> None: ...
@@ -31,10 +46,10 @@ def build_shards(
     sources: list[str],
     out: str,
     *,
-    workers: int = 0,
+    workers: int = ...,
     shard_bytes: int = ...,
-    max_history: int = 8,
-    on_error: str = "fail",
+    max_history: int = ...,
+    on_error: str = ...,
     overwrite: bool = False,
     progress: _Progress | None = None,
 ) -> str:
@@ -56,12 +71,12 @@ class Dataset:
     @property
     def num_frames(self) -> int: ...
     def manifest_json(self) -> str: ...
-    def sample(self, i: int) -> dict[str, Any]:
-        """index, episode, step, action, prev_action, frame_ids, next_frame_id, shard, json (bytes)."""
+    def sample(self, i: int, *, frames: bool = False) -> dict[str, Any]:
+        """index, episode, step, action, prev_action, frame_ids, next_frame_id, shard, json (bytes),
+        and with ``frames`` the frames' bytes (``frames``); every byte checked."""
     def episode(self, i: int) -> dict[str, Any]:
         """index, shard, source, first_frame, num_frames, first_sample, num_samples, json (bytes)."""
     def frame(self, id: int) -> bytes: ...
-    def frames(self, ids: Sequence[int]) -> list[bytes]: ...
     def sample_columns(self) -> dict[str, tuple[bytes, str]]: ...
     def episode_columns(self) -> dict[str, tuple[bytes, str]]: ...
 
@@ -72,8 +87,8 @@ class FeatureWriter:
         name: str,
         spec_json: str,
         *,
-        block_frames: int = 4096,
-        threads: int = 0,
+        block_frames: int = ...,
+        threads: int = ...,
         overwrite: bool = False,
     ) -> None: ...
     def meta_json(self) -> str: ...
@@ -95,6 +110,8 @@ class FeatureStore:
     @property
     def dim(self) -> int: ...
     def valid_mask(self) -> list[bool]: ...
+    def check_rows(self) -> None: ...
+    def stats(self) -> tuple[bytes, bytes]: ...
     def gather(self, frames: Sequence[int]) -> tuple[bytearray, list[bool]]: ...
 
 class ImagePlan:
@@ -106,15 +123,15 @@ class ImagePlan:
         *,
         qwen: bool = True,
         vggt: bool = True,
-        patch_size: int = 16,
-        temporal_patch_size: int = 2,
-        merge_size: int = 2,
-        min_pixels: int = 65536,
-        max_pixels: int = 16777216,
-        image_mean: Sequence[float] = (0.5, 0.5, 0.5),
-        image_std: Sequence[float] = (0.5, 0.5, 0.5),
-        qwen_source: str = "frame",
-        vggt_width: int = 644,
+        patch_size: int = ...,
+        temporal_patch_size: int = ...,
+        merge_size: int = ...,
+        min_pixels: int = ...,
+        max_pixels: int = ...,
+        image_mean: Sequence[float] = ...,
+        image_std: Sequence[float] = ...,
+        qwen_source: str = ...,
+        vggt_width: int = ...,
         threads: int = 1,
         dtype: str = "float32",
     ) -> None: ...
@@ -127,11 +144,23 @@ class ImagePlan:
     @property
     def images_vggt_nbytes(self) -> int: ...
     @property
+    def nbytes(self) -> int:
+        """Output memory the batch needs: pixel_values at 0, images_vggt at ``images_vggt_at``."""
+    @property
+    def images_vggt_at(self) -> int: ...
+    @property
     def image_grid_thw(self) -> bytes: ...
-    def fill(self, images: Sequence[bytes], pixel_values: Any, images_vggt: Any) -> None:
-        """Decodes into two writable byte buffers of exactly the planned sizes (GIL released)."""
+    def fill(self, images: Sequence[bytes], out: _OutputBuffer | SlotLease) -> None:
+        """Decodes into fnav output memory nothing views (GIL released, exclusive while it runs)."""
 
-def output_buffer(nbytes: int) -> Any:
+class _OutputBuffer:
+    """Writable, page-aligned output memory (buffer protocol); counts its views."""
+
+    def __len__(self) -> int: ...
+    def __buffer__(self, flags: int, /) -> memoryview: ...
+    def __release_buffer__(self, buffer: memoryview, /) -> None: ...
+
+def output_buffer(nbytes: int) -> _OutputBuffer:
     """Writable, page-aligned output memory, reused from dropped buffers of the same size."""
 
 class SharedSlots:
@@ -142,14 +171,33 @@ class SharedSlots:
     def slots(self) -> int: ...
     @property
     def slot_bytes(self) -> int: ...
-    def claim(self, nbytes: int) -> tuple[int, int] | None: ...
-    def view(self, slot: int) -> Any: ...
-    def receive(self, slot: int, generation: int, pid: int) -> Any: ...
-    def abandon(self, slot: int, generation: int) -> bool: ...
+    def claim(self, nbytes: int) -> SlotLease | None: ...
+    def receive(self, slot: int, generation: int, pid: int) -> _SlotMemory: ...
     def status(self, slot: int) -> tuple[int, int]: ...
 
+class SlotLease:
+    """A claimed slot's writable memory (buffer protocol), in the claiming process only."""
+
+    @property
+    def slot(self) -> int: ...
+    @property
+    def generation(self) -> int: ...
+    @property
+    def address(self) -> int: ...
+    def abandon(self) -> None: ...
+    def __len__(self) -> int: ...
+    def __buffer__(self, flags: int, /) -> memoryview: ...
+    def __release_buffer__(self, buffer: memoryview, /) -> None: ...
+
+class _SlotMemory:
+    """A received slot's memory in the main process; handed back when dropped."""
+
+    def __len__(self) -> int: ...
+    def __buffer__(self, flags: int, /) -> memoryview: ...
+    def __release_buffer__(self, buffer: memoryview, /) -> None: ...
+
 def smart_resize(
-    height: int, width: int, factor: int = 32, min_pixels: int = 65536, max_pixels: int = 16777216
+    height: int, width: int, factor: int = ..., min_pixels: int = ..., max_pixels: int = ...
 ) -> tuple[int, int]: ...
 def decode_rgb(image: bytes) -> tuple[bytes, int, int]: ...
 

@@ -7,16 +7,17 @@ import json
 import sys
 import textwrap
 
-from fnav_data import _core
-from fnav_data.ops import DEFAULT_SHARD_BYTES
+from fnav_data import _core, errors
+from fnav_data.encoders import DEFAULT_DEVICE
+from fnav_data.features import DEFAULT_ENCODE_BATCH
 
 EPILOG_BUILD = """\
 sources (repeat --source; KIND:PATH[,key=value...]):
   vlnce:EPISODES.json.gz,frames=DIR[,gt=auto|none|GT.json.gz][,layout=auto|steps|streamvln]
-        [,languages=en-US+en-IN]
+        [,languages={languages}]
       R2R-CE / RxR-CE episodes with rendered frames in DIR/{episode_id}/step_NNNN_ACTION.png
       (or DIR/{episode_id}/rgb/NNN.jpg). gt=auto takes {name}_gt.json.gz beside the episodes.
-      RxR episodes are filtered by instruction language (default en-US+en-IN).
+      RxR episodes are filtered by instruction language (default {languages}).
   streamvln:DATASET_DIR      StreamVLN data: DATASET_DIR/annotations.json + images/<video>/rgb/NNN.jpg
                              (R2R, RxR, EnvDrop, ScaleVLN, DAgger); one episode per instruction.
   chat:TRAIN.json|TRAIN.jsonl[,images=DIR]
@@ -29,7 +30,7 @@ examples:
       --out data/r2r-train --workers 16
   fnav-data build-shards --source streamvln:trajectory_data/ScaleVLN,prefix=scalevln/ \\
       --source streamvln:trajectory_data/R2R,prefix=r2r/ --out data/mix --on-error skip
-"""
+""".replace("{languages}", _core.DEFAULT_RXR_LANGUAGES)
 
 
 class _TqdmProgress:
@@ -67,6 +68,14 @@ def _parse_bytes(text: str) -> int:
         return int(t)
     except ValueError:
         raise argparse.ArgumentTypeError(f"a size like 512M or 2G, not {text!r}") from None
+
+
+def _size(n: int) -> str:
+    """A byte count as --shard-size takes it (1G, 512M, ...)."""
+    for unit, shift in (("T", 40), ("G", 30), ("M", 20), ("K", 10)):
+        if n >= 1 << shift and n % (1 << shift) == 0:
+            return f"{n >> shift}{unit}"
+    return str(n)
 
 
 def _human(n: float) -> str:
@@ -265,13 +274,16 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--source", action="append", required=True, metavar="KIND:PATH[,k=v...]",
                    help="an input source (repeatable; see below)")
     b.add_argument("--out", required=True, help="output dataset directory")
-    b.add_argument("--workers", type=int, default=0, help="threads (default: one per core); output is identical at any count")
-    b.add_argument("--shard-size", type=_parse_bytes, default=DEFAULT_SHARD_BYTES, metavar="SIZE",
-                   help="target shard size, e.g. 512M or 2G (default 1G); episodes are never split")
-    b.add_argument("--max-history", type=int, default=8, help="past frames per sample (default 8, as released)")
-    b.add_argument("--on-error", choices=["fail", "skip"], default="fail",
-                   help="fail (default): stop at the first bad episode, naming file, record and field; "
-                        "skip: leave it out and list it in the manifest")
+    b.add_argument("--workers", type=int, default=_core.DEFAULT_WORKERS,
+                   help="threads (default %(default)s: one per core); output is identical at any count")
+    b.add_argument("--shard-size", type=_parse_bytes, default=_core.DEFAULT_SHARD_BYTES, metavar="SIZE",
+                   help=f"target shard size, e.g. 512M or 2G (default {_size(_core.DEFAULT_SHARD_BYTES)}); "
+                        "episodes are never split")
+    b.add_argument("--max-history", type=int, default=_core.DEFAULT_MAX_HISTORY,
+                   help="past frames per sample (default %(default)s, as released)")
+    b.add_argument("--on-error", choices=_core.ON_ERROR_CHOICES, default=_core.DEFAULT_ON_ERROR,
+                   help="fail: stop at the first bad episode, naming file, record and field; "
+                        "skip: leave it out and list it in the manifest (default %(default)s)")
     b.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     b.set_defaults(run=_cmd_build)
@@ -318,10 +330,14 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--encoder", required=True, help="built-in name, entry-point name or MODULE:FACTORY")
     f.add_argument("--option", action="append", metavar="KEY=VALUE", help="an option for the encoder factory (repeatable)")
     f.add_argument("--name", help="cache name under features/ (default: the encoder's name)")
-    f.add_argument("--batch", type=int, default=64, help="frames per encoder call (default 64)")
-    f.add_argument("--device", default="cpu", help="cpu or cuda (passed to encoders that take a device)")
-    f.add_argument("--block-frames", type=int, default=4096, help="frames per resumable block (default 4096)")
-    f.add_argument("--threads", type=int, default=0, help="pooling threads (default: one per core)")
+    f.add_argument("--batch", type=int, default=DEFAULT_ENCODE_BATCH,
+                   help="frames per encoder call (default %(default)s)")
+    f.add_argument("--device", default=DEFAULT_DEVICE,
+                   help="cpu or cuda (passed to encoders that take a device; default %(default)s)")
+    f.add_argument("--block-frames", type=int, default=_core.DEFAULT_BLOCK_FRAMES,
+                   help="frames per resumable block (default %(default)s)")
+    f.add_argument("--threads", type=int, default=_core.DEFAULT_POOL_THREADS,
+                   help="pooling threads (default %(default)s: one per core)")
     f.add_argument("--overwrite", action="store_true", help="discard an existing cache of this name")
     f.add_argument("-q", "--quiet", action="store_true")
     f.set_defaults(run=_cmd_encode)
@@ -333,16 +349,50 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+#: The command-line flag of each library option that errors name (OptionError.option).
+_FLAGS = {
+    "sources": "--source", "out": "--out", "max_history": "--max-history", "on_error": "--on-error",
+    "shard_bytes": "--shard-size", "workers": "--workers", "name": "--name", "block_frames": "--block-frames",
+    "threads": "--threads", "batch": "--batch",
+}
+
+
+def _describe(e: BaseException) -> str:
+    """The message, with a library option named by its flag."""
+    if isinstance(e, errors.OptionError) and e.option in _FLAGS:
+        return f"{_FLAGS[e.option]}: {e.detail}"
+    return str(e)
+
+
+def _hint(e: BaseException, args: argparse.Namespace) -> str | None:
+    """What to do next, in terms of this command line (the library's messages name no flags)."""
+    path = getattr(args, "path", None) or getattr(args, "out", None) or "DIR"
+    if isinstance(e, errors.InputError) and getattr(args, "on_error", None) == "fail":
+        return "fix the input, or pass --on-error skip to leave bad episodes out (they are listed)"
+    if isinstance(e, errors.DatasetExistsError):
+        return "pass --overwrite to replace it"
+    if isinstance(e, errors.OptionError) and e.option == "name" and args.command == "encode-features":
+        return "choose another --name, or pass --overwrite to replace the cache"
+    if isinstance(e, errors.NotFoundError) and e.what == "feature cache":
+        return f"make it with `fnav-data encode-features {path} --encoder ENCODER --name {e.name}`"
+    if isinstance(e, errors.CorruptDatasetError):
+        if e.problem in ("stale", "unverifiable") and args.command == "encode-features":
+            return "pass --overwrite to encode the cache afresh"
+        if e.problem == "unverifiable":
+            return "rebuild it with `fnav-data build-shards ... --overwrite`"
+        return f"`fnav-data verify {path}` lists every damaged file"
+    if isinstance(e, errors.NotADatasetError):
+        return "build one with `fnav-data build-shards --source ... --out DIR`"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return args.run(args)
-    except _core.InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        if getattr(args, "on_error", None) == "fail":
-            print("hint: fix the input, or pass --on-error skip to leave bad episodes out (they are listed)",
-                  file=sys.stderr)
-        return 1
-    except (_core.FnavError, OSError, ValueError, TypeError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (errors.FnavError, OSError, ValueError, TypeError) as e:
+        print(f"error: {_describe(e)}", file=sys.stderr)
+        hint = _hint(e, args)
+        if hint:
+            print(f"hint: {hint}", file=sys.stderr)
         return 1

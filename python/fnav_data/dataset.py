@@ -8,6 +8,7 @@ from functools import cached_property
 from typing import Iterator
 
 from fnav_data import _core
+from fnav_data.errors import OutOfRangeError
 
 
 class Dataset:
@@ -43,20 +44,20 @@ class Dataset:
         if i < 0:
             i += n
         if not 0 <= i < n:
-            raise IndexError(f"{what} {i} is out of range (the dataset has {n})")
+            raise OutOfRangeError(f"{what} {i} is out of range (the dataset has {n})", what=what + "s", index=i, len=n)
         return i
 
     def sample(self, i: int, *, frames: bool = True) -> dict:
         """Sample ``i``: its chat record (``id``, ``images``, ``conversations``), ``action``
         (the label) and ``label`` (its name), ``prev_action``, ``frame_ids`` (history, the
         current frame last), ``next_frame_id``, and with ``frames=True`` the encoded bytes of
-        its frames (``frames``) in ``frame_ids`` order."""
-        raw = self._core.sample(self._index(i, len(self), "sample"))
+        its frames (``frames``) in ``frame_ids`` order. Every byte is checked against its checksum
+        first: a mismatch raises :class:`fnav_data.CorruptDatasetError` naming the file, offset,
+        sample and frame."""
+        raw = self._core.sample(self._index(i, len(self), "sample"), frames=frames)
         record = json.loads(raw.pop("json"))
         record.update(raw)
         record["label"] = _core.ACTION_NAMES[record["action"]]
-        if frames:
-            record["frames"] = self._core.frames(record["frame_ids"])
         return record
 
     def __getitem__(self, i: int) -> dict:
@@ -76,7 +77,7 @@ class Dataset:
             yield self.episode(i)
 
     def frame(self, frame_id: int) -> bytes:
-        """The original encoded bytes (JPEG or PNG) of a frame."""
+        """The original encoded bytes (JPEG or PNG) of a frame, checked against its checksum."""
         return self._core.frame(frame_id)
 
     def sample_table(self):

@@ -26,7 +26,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from fnav_data.errors import OptionError
+
 ENTRY_POINT_GROUP = "fnav.feature_encoders"
+#: Where encoders run unless told otherwise (``--device``).
+DEFAULT_DEVICE = "cpu"
 
 
 class RandomPatchProjection:
@@ -82,7 +86,7 @@ def parse_options(pairs: list[str] | None) -> dict:
     for pair in pairs or []:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise ValueError(f"encoder option {pair!r} is not key=value")
+            raise OptionError.invalid("option", f"encoder option {pair!r} is not key=value")
         options[key] = _parse_value(value)
     return options
 
@@ -93,7 +97,7 @@ def available() -> list[str]:
     return sorted(names)
 
 
-def resolve(spec: str, *, device: str = "cpu", **options) -> Any:
+def resolve(spec: str, *, device: str = DEFAULT_DEVICE, **options) -> Any:
     """The encoder named by ``spec`` (built-in, entry point, or ``MODULE:FACTORY``)."""
     if spec in BUILTIN:
         factory = BUILTIN[spec]
@@ -106,9 +110,9 @@ def resolve(spec: str, *, device: str = "cpu", **options) -> Any:
             try:
                 factory = getattr(importlib.import_module(module), attr)
             except (ImportError, AttributeError) as e:
-                raise ValueError(f"cannot load encoder factory {spec!r}: {e}") from e
+                raise OptionError.invalid("encoder", f"cannot load encoder factory {spec!r}: {e}") from e
         else:
-            raise ValueError(f"unknown encoder {spec!r}; known: {', '.join(available())}, or MODULE:FACTORY")
+            raise OptionError.invalid("encoder", f"unknown encoder {spec!r}; known: {', '.join(available())}, or MODULE:FACTORY")
     try:
         accepts_device = "device" in inspect.signature(factory).parameters
     except (TypeError, ValueError):

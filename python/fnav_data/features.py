@@ -18,10 +18,10 @@ import numpy as np
 
 from fnav_data import _core
 from fnav_data.dataset import open_dataset
+from fnav_data.errors import CorruptDatasetError, EncoderOutputError, OptionError
 
-
-class EncoderOutputError(_core.FnavError):
-    """An encoder returned something of the wrong shape or dtype."""
+#: Frames per encoder call (``encode-features --batch``).
+DEFAULT_ENCODE_BATCH = 64
 
 
 def _decode(ds, frame_ids: range, size) -> np.ndarray:
@@ -29,13 +29,15 @@ def _decode(ds, frame_ids: range, size) -> np.ndarray:
 
     images = []
     for fid in frame_ids:
+        data = ds.frame(fid)  # checked against its checksum
         try:
-            im = Image.open(io.BytesIO(ds.frame(fid)))
+            im = Image.open(io.BytesIO(data))
             im = im.convert("RGB")
             if size is not None and im.size != tuple(size):
                 im = im.resize(tuple(size), Image.BILINEAR)
         except Exception as e:  # PIL raises many types; name the frame either way
-            raise _core.CorruptDatasetError(f"{ds.path}: frame {fid} does not decode: {e}") from e
+            raise CorruptDatasetError(f"{ds.path}: frame {fid} does not decode: {e}", problem="undecodable",
+                                      file=ds.path, frame=fid) from e
         images.append(np.asarray(im))
     shapes = {a.shape for a in images}
     if len(shapes) > 1:
@@ -64,9 +66,9 @@ def encode_features(
     encoder: Any,
     *,
     name: str | None = None,
-    batch: int = 64,
-    block_frames: int = 4096,
-    threads: int = 0,
+    batch: int = DEFAULT_ENCODE_BATCH,
+    block_frames: int = _core.DEFAULT_BLOCK_FRAMES,
+    threads: int = _core.DEFAULT_POOL_THREADS,
     decode_workers: int = 2,
     overwrite: bool = False,
     progress: Any = None,
@@ -77,7 +79,7 @@ def encode_features(
     valid whose rows are not on disk. ``progress`` is an object with ``stage``/``advance``.
     """
     if batch < 1:
-        raise ValueError("batch must be at least 1")
+        raise OptionError.invalid("batch", f"must be at least 1, not {batch}")
     dataset = os.fspath(dataset)
     ds = open_dataset(dataset)
     meta = encoder.metadata() if hasattr(encoder, "metadata") else {}
@@ -122,8 +124,10 @@ def encode_features(
 
 
 class FeatureCache:
-    """A feature cache opened for reading. ``targets`` is the whole float16 [frames, dim] array
-    as a read-only, zero-copy numpy view of the mapped file; ``gather`` copies a batch."""
+    """A feature cache opened for reading. ``gather`` copies a batch of rows, each checked against
+    its checksum; ``targets`` is the whole float16 [frames, dim] array as a read-only, zero-copy
+    numpy view of the mapped file, whose valid rows are all checked once when it is first asked
+    for (a pass over the file)."""
 
     def __init__(self, dataset: str | os.PathLike, name: str):
         self.dataset = os.fspath(dataset)
@@ -137,6 +141,7 @@ class FeatureCache:
 
     @cached_property
     def targets(self) -> np.ndarray:
+        self._store.check_rows()
         return np.asarray(self._store)
 
     @cached_property
@@ -144,18 +149,19 @@ class FeatureCache:
         return np.array(self._store.valid_mask(), dtype=bool)
 
     def gather(self, frame_ids) -> tuple[np.ndarray, np.ndarray]:
-        """float16 [n, dim] rows (zeros where invalid, writeable) and the bool validity mask."""
+        """float16 [n, dim] rows (zeros where invalid, writeable) and the bool validity mask. A row
+        that fails its checksum raises :class:`fnav_data.CorruptDatasetError` naming the file,
+        offset and frame."""
         ids = [int(i) for i in frame_ids]
         data, mask = self._store.gather(ids)
         return np.frombuffer(data, dtype=np.float16).reshape(len(ids), self.dim), np.array(mask, dtype=bool)
 
     @cached_property
     def stats(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per-dimension (mean, std) of the valid targets, for optional normalisation."""
-        if not self.meta["complete"]:
-            raise _core.OptionError(f"feature cache {self.name!r} is not complete; finish encode-features first")
-        mean, std = np.load(os.path.join(self.dataset, "features", self.name, "stats.npy"))
-        return mean, std
+        """Per-dimension (mean, std) of the valid targets, for optional normalisation (a complete
+        cache only; checked against its checksum)."""
+        mean, std = self._store.stats()
+        return np.frombuffer(mean, dtype="<f4"), np.frombuffer(std, dtype="<f4")
 
 
 def open_features(dataset: str | os.PathLike, name: str) -> FeatureCache:

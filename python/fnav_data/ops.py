@@ -9,23 +9,23 @@ from typing import Any, Sequence
 
 from fnav_data import _core
 
-DEFAULT_SHARD_BYTES = 1 << 30
-
 
 def build_shards(
     sources: Sequence[str],
     out: str | os.PathLike,
     *,
-    workers: int = 0,
-    shard_bytes: int = DEFAULT_SHARD_BYTES,
-    max_history: int = 8,
-    on_error: str = "fail",
+    workers: int = _core.DEFAULT_WORKERS,
+    shard_bytes: int = _core.DEFAULT_SHARD_BYTES,
+    max_history: int = _core.DEFAULT_MAX_HISTORY,
+    on_error: str = _core.DEFAULT_ON_ERROR,
     overwrite: bool = False,
     progress: Any = None,
 ) -> dict:
     """Builds a dataset from ``KIND:PATH[,key=value...]`` sources; returns its manifest.
 
     ``workers=0`` uses one thread per core; the output is byte-identical at any worker count.
+    An existing dataset in ``out`` is refused (:class:`fnav_data.DatasetExistsError`) unless
+    ``overwrite=True``.
     ``progress`` is an object with ``stage(name, total)`` and ``advance(n)`` (see the CLI).
     """
     manifest = _core.build_shards(

@@ -5,9 +5,11 @@ released, on the calling thread (``threads=1``, right for DataLoader workers) or
 for that call only (``threads>1``); rayon's global pool is never used, so forked workers are
 safe. The output arrays are writable views of native buffers; once a batch's arrays are all
 gone their memory is kept (a few buffers per process) and reused by the next batch of the same
-size, which spares the page faults of mapping ~95 MB afresh per 9 frames. A caller may give its
-own memory instead (``into=``): the torch dataset gives DataLoader workers slots of shared
-memory (``fnav_data.torch``), so a batch crosses to the main process without a copy.
+size, which spares the page faults of mapping ~95 MB afresh per 9 frames. A caller may give fnav output
+memory of its own instead (``into=``): the torch dataset gives DataLoader workers slots of shared
+memory (``fnav_data.torch``), so a batch crosses to the main process without a copy. The native
+call writes only memory that nothing else views while it runs (it refuses memory with live arrays
+over it), which is what makes writing it with the GIL released sound.
 
 >>> from fnav_data.pixels import process_images
 >>> out = process_images([open(p, "rb").read() for p in paths])     # doctest: +SKIP
@@ -40,9 +42,10 @@ from typing import Any
 import numpy as np
 
 from fnav_data import _core
+from fnav_data.errors import OptionError
 
-QWEN3_VL_MIN_PIXELS = 65_536
-QWEN3_VL_MAX_PIXELS = 16_777_216
+QWEN3_VL_MIN_PIXELS = _core.QWEN3_VL_MIN_PIXELS
+QWEN3_VL_MAX_PIXELS = _core.QWEN3_VL_MAX_PIXELS
 
 __all__ = ["QWEN3_VL_MAX_PIXELS", "QWEN3_VL_MIN_PIXELS", "decode_rgb", "process_images", "smart_resize"]
 
@@ -52,19 +55,19 @@ def process_images(
     *,
     qwen: bool = True,
     vggt: bool = True,
-    patch_size: int = 16,
-    temporal_patch_size: int = 2,
-    merge_size: int = 2,
+    patch_size: int = _core.PATCH_SIZE,
+    temporal_patch_size: int = _core.TEMPORAL_PATCH_SIZE,
+    merge_size: int = _core.MERGE_SIZE,
     min_pixels: int = QWEN3_VL_MIN_PIXELS,
     max_pixels: int = QWEN3_VL_MAX_PIXELS,
-    image_mean: Sequence[float] = (0.5, 0.5, 0.5),
-    image_std: Sequence[float] = (0.5, 0.5, 0.5),
-    qwen_source: str = "frame",
-    vggt_width: int = 644,
+    image_mean: Sequence[float] = _core.IMAGE_MEAN,
+    image_std: Sequence[float] = _core.IMAGE_STD,
+    qwen_source: str = _core.DEFAULT_QWEN_SOURCE,
+    vggt_width: int = _core.VGGT_WIDTH,
     threads: int = 1,
     dtype: str = "float32",
     return_tensors: str = "np",
-    into: Callable[[int, int], tuple[Any, Any] | None] | None = None,
+    into: Callable[[int], Any] | None = None,
 ) -> dict[str, Any]:
     """Decodes a batch of encoded frames (``bytes``, JPEG or PNG, any mix of sizes).
 
@@ -75,14 +78,14 @@ def process_images(
     which is what a bfloat16 model casts them to first; half the bytes; needs
     ``return_tensors="pt"``). ``return_tensors="pt"`` gives torch tensors (zero copy).
 
-    ``into(pixel_values_nbytes, images_vggt_nbytes)`` may return two writable byte buffers to
-    write into (``None``: reused private memory). Unreadable bytes raise
-    ``fnav_data.InputError`` whose ``record`` is ``"image <index>"``.
+    ``into(nbytes)`` may return fnav output memory of at least ``nbytes`` to write into (a
+    shared slot's lease; ``None``: reused private memory). Unreadable bytes raise
+    :class:`fnav_data.ImageError` whose ``image`` is the image's position in ``images``.
     """
     if return_tensors not in ("np", "pt"):
-        raise ValueError(f"return_tensors must be 'np' or 'pt', got {return_tensors!r}")
+        raise OptionError.invalid("return_tensors", f"'np' or 'pt', not {return_tensors!r}")
     if dtype == "bfloat16" and return_tensors != "pt":
-        raise ValueError("dtype='bfloat16' needs return_tensors='pt' (numpy has no bfloat16)")
+        raise OptionError.invalid("dtype", "'bfloat16' needs return_tensors='pt' (numpy has no bfloat16)")
     images = list(images)
     plan = _core.ImagePlan(
         images,
@@ -100,23 +103,31 @@ def process_images(
         threads=threads,
         dtype=dtype,
     )
-    nq, nv = plan.pixel_values_nbytes, plan.images_vggt_nbytes
-    buffers = into(nq, nv) if into is not None else None
-    if buffers is None:
-        buffers = (_core.output_buffer(nq), _core.output_buffer(nv))
-    plan.fill(images, buffers[0], buffers[1])
+    memory = into(plan.nbytes) if into is not None else None
+    if memory is None:
+        memory = _core.output_buffer(plan.nbytes)
+    plan.fill(images, memory)  # before any view of the memory exists
+    view = memoryview(memory)
+    grid = np.frombuffer(plan.image_grid_thw, dtype=np.int64).reshape(-1, 3).copy()
+    if return_tensors == "pt":
+        import torch
+
+        tdtype = torch.float32 if dtype == "float32" else torch.bfloat16
+
+        def wrap(at: int, nbytes: int, shape: Sequence[int]) -> Any:
+            return _tensor(view[at:at + nbytes], tdtype, shape)
+
+        grid = torch.from_numpy(grid)
+    else:
+        def wrap(at: int, nbytes: int, shape: Sequence[int]) -> Any:
+            return np.frombuffer(view[at:at + nbytes], dtype=np.float32).reshape(shape)
     out: dict[str, Any] = {}
     if qwen:
-        out["pixel_values"] = (buffers[0], plan.pixel_values_shape)
-        out["image_grid_thw"] = np.frombuffer(plan.image_grid_thw, dtype=np.int64).reshape(-1, 3).copy()
+        out["pixel_values"] = wrap(0, plan.pixel_values_nbytes, plan.pixel_values_shape)
+        out["image_grid_thw"] = grid
     if vggt:
-        out["images_vggt"] = (buffers[1], tuple(plan.images_vggt_shape))
-    if return_tensors == "np":
-        return {k: np.frombuffer(v[0], dtype=np.float32).reshape(v[1]) if isinstance(v, tuple) else v for k, v in out.items()}
-    import torch
-
-    tdtype = torch.float32 if dtype == "float32" else torch.bfloat16
-    return {k: _tensor(v[0], tdtype, v[1]) if isinstance(v, tuple) else torch.from_numpy(v) for k, v in out.items()}
+        out["images_vggt"] = wrap(plan.images_vggt_at, plan.images_vggt_nbytes, tuple(plan.images_vggt_shape))
+    return out
 
 
 def _tensor(buffer: Any, dtype: Any, shape: Sequence[int]) -> Any:
@@ -131,7 +142,13 @@ def _tensor(buffer: Any, dtype: Any, shape: Sequence[int]) -> Any:
     return torch.frombuffer(buffer, dtype=dtype, count=n).view(tuple(shape))
 
 
-def smart_resize(height: int, width: int, factor: int = 32, min_pixels: int = QWEN3_VL_MIN_PIXELS, max_pixels: int = QWEN3_VL_MAX_PIXELS) -> tuple[int, int]:
+def smart_resize(
+    height: int,
+    width: int,
+    factor: int = _core.PATCH_SIZE * _core.MERGE_SIZE,
+    min_pixels: int = QWEN3_VL_MIN_PIXELS,
+    max_pixels: int = QWEN3_VL_MAX_PIXELS,
+) -> tuple[int, int]:
     """transformers' ``smart_resize``: the (height, width) the Qwen processor resizes to."""
     return _core.smart_resize(height, width, factor, min_pixels, max_pixels)
 

@@ -46,6 +46,7 @@ import torch
 from torch.utils.data import Sampler
 
 from fnav_data import _core
+from fnav_data.errors import OptionError
 
 __all__ = ["ElasticSampler"]
 
@@ -87,14 +88,14 @@ class ElasticSampler(Sampler[int]):
     ):
         n = num_samples if isinstance(num_samples, int) else len(num_samples)
         if n < 0:
-            raise ValueError(f"num_samples must be >= 0, got {n}")
+            raise OptionError.invalid("num_samples", f"must be >= 0, not {n}")
         world, rank = _dist_defaults(num_replicas, rank)
         if world < 1:
-            raise ValueError(f"num_replicas must be >= 1, got {world}")
+            raise OptionError.invalid("num_replicas", f"must be >= 1, not {world}")
         if not 0 <= rank < world:
-            raise ValueError(f"rank must be in [0, {world}), got {rank}")
+            raise OptionError.invalid("rank", f"must be in [0, {world}), not {rank}")
         if int(block_size) < 1:
-            raise ValueError(f"block_size must be >= 1, got {block_size}")
+            raise OptionError.invalid("block_size", f"must be >= 1, not {block_size}")
         self.num_samples = int(n)
         self.seed = int(seed) & _MASK64
         self.shuffle = bool(shuffle)
@@ -123,7 +124,7 @@ class ElasticSampler(Sampler[int]):
         :meth:`load_state_dict`); setting the same epoch keeps it."""
         epoch = int(epoch)
         if epoch < 0:
-            raise ValueError(f"epoch must be >= 0, got {epoch}")
+            raise OptionError.invalid("epoch", f"must be >= 0, not {epoch}")
         if epoch != self._epoch:
             self._epoch = epoch
             self._perm = self._make_perm()
@@ -185,13 +186,13 @@ class ElasticSampler(Sampler[int]):
         to ``torch.utils.data.get_worker_info()`` (0 and 1 outside a worker). Does not change the
         sampler's state."""
         if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+            raise OptionError.invalid("batch_size", f"must be >= 1, not {batch_size}")
         if worker_id is None or num_workers is None:
             info = torch.utils.data.get_worker_info()
             worker_id = info.id if info is not None else 0
             num_workers = info.num_workers if info is not None else 1
         if not 0 <= worker_id < num_workers:
-            raise ValueError(f"worker_id must be in [0, {num_workers}), got {worker_id}")
+            raise OptionError.invalid("worker_id", f"must be in [0, {num_workers}), not {worker_id}")
         start = 0 if self._finished else self._start
         world = self.num_replicas
         total = self._count(start)
@@ -215,7 +216,7 @@ class ElasticSampler(Sampler[int]):
         else:
             local = int(consumed)
             if local < 0:
-                raise ValueError(f"consumed must be >= 0, got {local}")
+                raise OptionError.invalid("consumed", f"must be >= 0, not {local}")
         return {
             "version": _STATE_VERSION,
             "seed": self.seed,
@@ -229,19 +230,19 @@ class ElasticSampler(Sampler[int]):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Continues the saved epoch at its global offset with this sampler's ``num_replicas``
-        and ``rank``; takes effect at the next ``iter()``. Raises ``ValueError`` when the saved
+        and ``rank``; takes effect at the next ``iter()``. Raises ``OptionError`` when the saved
         order (seed, num_samples, shuffle, block_size) differs from this sampler's."""
         if state.get("version") != _STATE_VERSION:
-            raise ValueError(f"unsupported ElasticSampler state version {state.get('version')!r}")
+            raise OptionError.invalid("state", f"unsupported ElasticSampler state version {state.get('version')!r}")
         mine = {"seed": self.seed, "num_samples": self.num_samples, "shuffle": self.shuffle,
                 "block_size": self.block_size}
         for key, value in mine.items():
             if state[key] != value:
-                raise ValueError(f"ElasticSampler state has {key}={state[key]!r}, this sampler "
-                                 f"{key}={value!r}: the order would differ")
+                raise OptionError.invalid("state", f"the ElasticSampler state has {key}={state[key]!r}, this sampler "
+                                          f"{key}={value!r}: the order would differ")
         consumed = int(state["consumed"])
         if consumed < 0:
-            raise ValueError(f"consumed must be >= 0, got {consumed}")
+            raise OptionError.invalid("consumed", f"must be >= 0, not {consumed}")
         epoch = int(state["epoch"])
         if epoch != self._epoch:
             self._epoch = epoch

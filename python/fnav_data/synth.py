@@ -42,6 +42,16 @@ from typing import Iterable, Sequence
 import numpy as np
 from PIL import Image, ImageChops, ImageDraw
 
+from fnav_data._core import (
+    ACTION_NAMES,
+    DEFAULT_MAX_HISTORY,
+    DEFAULT_PROMPT,
+    MOVE_FORWARD,
+    STOP,
+    TURN_LEFT,
+    TURN_RIGHT,
+)
+
 __all__ = [
     "STOP",
     "MOVE_FORWARD",
@@ -69,20 +79,14 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # Constants (DESIGN.md §2)
 
-STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
-ACTION_NAMES = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
+
 FORWARD_STEP_M = 0.25
 TURN_ANGLE_DEG = 15.0
 GOAL_RADIUS_M = 3.0
 R2R_TOKEN_PAD = 200  # instruction_tokens are padded to 200 in R2R_VLNCE_v1-3_preprocessed
 
 #: The evaluation prompt of the released agent (user turn after the images).
-PROMPT_TEMPLATE = (
-    "These images are your historical observations and your current observation.\n"
-    " Your task is to {instruction} \n"
-    " You should take one of the following actions:\n"
-    " MOVE_FORWARD\n TURN_LEFT\n TURN_RIGHT\n STOP."
-)
+PROMPT_TEMPLATE = DEFAULT_PROMPT
 
 _EXT = {"jpeg": "jpg", "png": "png"}
 
@@ -416,7 +420,7 @@ def _episode(seed: int, i: int, episode_len: tuple[int, int], scans: list[str], 
                     int(rng.integers(1, 8000)))
 
 
-def history_indices(t: int, max_history: int = 8) -> list[int]:
+def history_indices(t: int, max_history: int = DEFAULT_MAX_HISTORY) -> list[int]:
     """Frame indices shown at step ``t``: ``0..t`` if ``t <= max_history``, else
     ``floor(linspace(0, t, max_history + 1))`` (the current frame last)."""
     if max_history < 1:
@@ -683,7 +687,7 @@ def write_chat(
     image_format="jpeg",
     size=(640, 480),
     seed=0,
-    max_history=8,
+    max_history=DEFAULT_MAX_HISTORY,
     episode_len=(6, 20),
     shuffle=False,
     quality=90,

@@ -56,6 +56,8 @@ from typing import Any, Hashable
 
 import numpy as np
 
+from fnav_data import _core
+
 __all__ = [
     "ACTIONS",
     "DEFAULT_SYSTEM_PROMPT",
@@ -70,7 +72,7 @@ __all__ = [
 IGNORE_INDEX = -100
 
 #: The action names, indexed by action id (STOP=0, MOVE_FORWARD=1, TURN_LEFT=2, TURN_RIGHT=3).
-ACTIONS = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
+ACTIONS = _core.ACTION_NAMES
 
 #: The released FutureNav evaluation agent's system prompt (its typo "your should" kept).
 DEFAULT_SYSTEM_PROMPT = (
@@ -80,14 +82,10 @@ DEFAULT_SYSTEM_PROMPT = (
     "finish the task."
 )
 
-#: The released evaluation user text, after the images. ``{instruction}`` is the only
-#: placeholder; it is replaced literally (other braces are left alone).
-DEFAULT_USER_TEMPLATE = (
-    "These images are your historical observations and your current observation.\n"
-    " Your task is to {instruction} \n"
-    " You should take one of the following actions:\n"
-    " MOVE_FORWARD\n TURN_LEFT\n TURN_RIGHT\n STOP."
-)
+#: The released evaluation user text, after the images (the prompt the core stores in every
+#: sample). ``{instruction}`` is the only placeholder; it is replaced literally (other braces are
+#: left alone).
+DEFAULT_USER_TEMPLATE = _core.DEFAULT_PROMPT
 
 #: The image placeholder of chat-source human turns (JanusVLN/FutureNav per-step JSON).
 IMAGE_PLACEHOLDER = "<image>"
@@ -97,7 +95,7 @@ VISION_START, VISION_END, IMAGE_PAD = "<|vision_start|>", "<|vision_end|>", "<|i
 PAD_TOKEN = "<|endoftext|>"
 
 
-def image_token_counts(image_grid_thw: Any, merge_size: int = 2) -> list[int]:
+def image_token_counts(image_grid_thw: Any, merge_size: int = _core.MERGE_SIZE) -> list[int]:
     """``<|image_pad|>`` count per image, as ``Qwen3VLProcessor.replace_image_token``: ``t*h*w // merge**2``."""
     grid = np.asarray(image_grid_thw, dtype=np.int64).reshape(-1, 3)
     return [int(n) for n in grid.prod(axis=1) // (merge_size * merge_size)]

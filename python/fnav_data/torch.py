@@ -15,7 +15,9 @@ answer), ``mm_token_type_ids`` ``[B, L]``; ``pixel_values`` ``[sum patches, 3*2*
 ``[B, dim]`` float32 and ``next_target_mask`` ``[B]`` (False where there is no next frame or no
 valid cached target; all False without a feature cache).
 
-Errors name the shard and the sample; a sample is never replaced by another.
+Errors name the shard and the sample (:class:`fnav_data.CorruptDatasetError` with ``file``,
+``offset``, ``sample`` and ``frame``); a sample is never replaced by another. Every exception
+pickles with its fields, so one raised in a DataLoader worker reaches the main process intact.
 
 Inside DataLoader workers the two large tensors (``pixel_values``, ``images_vggt``: ~100 MB per
 9-frame sample in float32) are written straight into a slot of shared memory that the dataset
@@ -41,6 +43,7 @@ import torch
 
 from fnav_data import _core
 from fnav_data.dataset import open_dataset
+from fnav_data.errors import CorruptDatasetError, ImageError, LostSlotError, MissingTargetError, OptionError
 from fnav_data.features import open_features
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS, process_images
 from fnav_data.sampler import ElasticSampler
@@ -55,12 +58,13 @@ BATCH_KEYS = (
 # Slots made in this process, by key; forked workers inherit the table and the mappings.
 _SHARED_SLOTS: dict[str, _core.SharedSlots] = {}
 _SLOT_KEYS = itertools.count()
-_SLOT_ALIGN = 4096
 SHARED_KEYS = ("pixel_values", "images_vggt")
-
-
-class MissingTargetError(_core.FnavError):
-    """A sample's next-frame target is not in the feature cache (an unfinished encode-features)."""
+#: Shared-memory slots per dataset, and the address space each reserves (memory is taken only
+#: as slots are used).
+DEFAULT_SHARED_SLOTS = 16
+DEFAULT_SLOT_BYTES = 4 << 30
+#: The spatial-feature width when no cache says otherwise (VGGT's 2 x 1024).
+DEFAULT_TARGET_DIM = 2048
 
 
 class FutureNavDataset(torch.utils.data.Dataset):
@@ -95,20 +99,20 @@ class FutureNavDataset(torch.utils.data.Dataset):
         *,
         features: str | None = None,
         vggt: bool = True,
-        qwen_source: str = "frame",
+        qwen_source: str = _core.DEFAULT_QWEN_SOURCE,
         min_pixels: int = QWEN3_VL_MIN_PIXELS,
         max_pixels: int = QWEN3_VL_MAX_PIXELS,
-        vggt_width: int = 644,
+        vggt_width: int = _core.VGGT_WIDTH,
         threads: int = 1,
         episode_cache: int = 4096,
         missing_targets: str = "error",
         dtype: str = "float32",
-        shared_slots: int = 16,
-        slot_bytes: int = 4 << 30,
+        shared_slots: int = DEFAULT_SHARED_SLOTS,
+        slot_bytes: int = DEFAULT_SLOT_BYTES,
         **prompt_options: Any,
     ) -> None:
         if missing_targets not in ("error", "mask"):
-            raise ValueError(f"missing_targets must be 'error' or 'mask', not {missing_targets!r}")
+            raise OptionError.invalid("missing_targets", f"'error' or 'mask', not {missing_targets!r}")
         self.missing_targets = missing_targets
         self.path = os.fspath(path)
         self.data = open_dataset(self.path)
@@ -125,7 +129,7 @@ class FutureNavDataset(torch.utils.data.Dataset):
             _SHARED_SLOTS[self._slots_key] = _core.SharedSlots(shared_slots, slot_bytes)
             # Batches still out keep the mapping alive on their own; the table entry goes with us.
             weakref.finalize(self, _SHARED_SLOTS.pop, self._slots_key, None)
-        self.target_dim = self.features.dim if self.features else 2048
+        self.target_dim = self.features.dim if self.features else DEFAULT_TARGET_DIM
         self._episodes: OrderedDict[int, str] = OrderedDict()
         self._episode_cache = episode_cache
 
@@ -143,31 +147,25 @@ class FutureNavDataset(torch.utils.data.Dataset):
             self._episodes.move_to_end(episode)
         return text
 
-    def _where(self, i: int, shard: int | None = None) -> str:
-        if shard is None:
-            return f"{self.path}: sample {i}"
-        return f"{self.path}/shards/{self.data.manifest['shards'][shard]['file']}: sample {i}"
+    def _shard_path(self, shard: int) -> str:
+        return os.path.join(self.path, "shards", self.data.manifest["shards"][shard]["file"])
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         """A batch of one sample (use a DataLoader with ``collate_fn=identity`` for real batches)."""
         return self.__getitems__([i])
 
     def __getitems__(self, indices: Sequence[int]) -> dict[str, Any]:
-        """One whole batch: read the samples, decode every frame in one native call, tokenise."""
-        samples = []
-        for i in indices:
-            try:
-                samples.append(self.data.sample(int(i)))
-            except _core.FnavError as e:
-                raise _core.CorruptDatasetError(f"{self._where(int(i))}: {e}") from e
+        """One whole batch: read the samples (every byte checked), decode every frame in one native
+        call, tokenise."""
+        samples = [self.data.sample(int(i)) for i in indices]  # errors name file, sample, frame
         images = [frame for s in samples for frame in s["frames"]]
         slot = _WorkerSlot.open(self._slots_key)
         try:
             try:
-                pixels = process_images(images, qwen=True, vggt=self.vggt, into=slot.buffers if slot else None,
+                pixels = process_images(images, qwen=True, vggt=self.vggt, into=slot.claim if slot else None,
                                         **self.image_options)
-            except _core.FnavError as e:
-                raise _core.CorruptDatasetError(f"{self._image_owner(samples, e)}: {e}") from e
+            except ImageError as e:
+                raise self._undecodable(samples, e) from e
             batch = self._assemble(samples, pixels)
         except BaseException:
             if slot:
@@ -201,16 +199,19 @@ class FutureNavDataset(torch.utils.data.Dataset):
         # Shared slots reach workers by fork only; a spawned worker takes the ordinary path.
         return {**self.__dict__, "_slots_key": None}
 
-    def _image_owner(self, samples: list[dict], error: Exception) -> str:
-        """Names the sample (and shard) whose frame a per-image error is about."""
-        record = getattr(error, "record", None) or ""
-        if record.startswith("image "):
-            k = int(record.split()[1])
-            for s in samples:
-                if k < len(s["frames"]):
-                    return self._where(s["index"], s["shard"]) + f", frame {s['frame_ids'][k]}"
-                k -= len(s["frames"])
-        return ", ".join(self._where(s["index"], s["shard"]) for s in samples)
+    def _undecodable(self, samples: list[dict], error: ImageError) -> CorruptDatasetError:
+        """The sample, frame and shard a batch image that does not decode belongs to (its bytes
+        passed their checksum: they were stored that way)."""
+        k = error.image
+        for s in samples:
+            if k < len(s["frames"]):
+                file, frame = self._shard_path(s["shard"]), s["frame_ids"][k]
+                return CorruptDatasetError(
+                    f"{file}: sample {s['index']}, frame {frame}: the stored image does not decode: {error}",
+                    problem="undecodable", file=file, sample=s["index"], frame=frame,
+                )
+            k -= len(s["frames"])
+        raise AssertionError(f"image {error.image} is not in this batch of {len(samples)} samples") from error
 
     @staticmethod
     def _per_sample_frames(frames: torch.Tensor, per_sample: list[int]) -> torch.Tensor:
@@ -232,10 +233,12 @@ class FutureNavDataset(torch.utils.data.Dataset):
         if self.missing_targets == "error":
             for s, ok, needed in zip(samples, valid, has_next):
                 if needed and not ok:
+                    file = self._shard_path(s["shard"])
                     raise MissingTargetError(
-                        f"{self._where(s['index'], s['shard'])}: frame {s['next_frame_id']} has no target in feature "
-                        f"cache {self.features.name!r} (incomplete; rerun fnav-data encode-features, or pass "
-                        "missing_targets='mask')"
+                        f"{file}: sample {s['index']}: frame {s['next_frame_id']} has no target in feature "
+                        f"cache {self.features.name!r} (incomplete; finish encode-features, or pass "
+                        "missing_targets='mask')",
+                        file=file, sample=s["index"], frame=s["next_frame_id"],
                     )
         return torch.from_numpy(rows.astype(np.float32)), torch.from_numpy(valid & has_next)
 
@@ -245,8 +248,7 @@ class _WorkerSlot:
 
     def __init__(self, key: str, slots: _core.SharedSlots) -> None:
         self.key, self.slots = key, slots
-        self.claimed: tuple[int, int] | None = None
-        self.layout: dict[str, int] = {}
+        self.lease: _core.SlotLease | None = None
 
     @classmethod
     def open(cls, key: str | None) -> "_WorkerSlot | None":
@@ -254,30 +256,30 @@ class _WorkerSlot:
             return None
         return cls(key, _SHARED_SLOTS[key])
 
-    def buffers(self, pixel_bytes: int, vggt_bytes: int) -> tuple[memoryview, memoryview] | None:
-        vggt_at = -(-pixel_bytes // _SLOT_ALIGN) * _SLOT_ALIGN
-        claim = self.slots.claim(vggt_at + vggt_bytes)
-        if claim is None:
-            return None  # every slot busy, or too big: the ordinary path
-        self.claimed = claim
-        memory = memoryview(self.slots.view(claim[0]))
-        self.base = np.frombuffer(memory, dtype=np.uint8).ctypes.data
-        self.layout = {"pixel_values": 0, "images_vggt": vggt_at}
-        return memory[:pixel_bytes], memory[vggt_at:vggt_at + vggt_bytes]
+    def claim(self, nbytes: int) -> "_core.SlotLease | None":
+        """The memory the batch's images are written into: a claimed slot's lease, or None (every
+        slot busy, or the batch too big: the ordinary path)."""
+        self.lease = self.slots.claim(nbytes)
+        return self.lease
+
+    @property
+    def claimed(self) -> bool:
+        return self.lease is not None
 
     def abandon(self) -> None:
-        if self.claimed:
-            self.slots.abandon(*self.claimed)
-            self.claimed = None
+        if self.lease is not None:
+            self.lease.abandon()
+            self.lease = None
 
     def batch(self, batch: dict[str, Any]) -> "_SlotBatch":
-        assert self.claimed is not None
+        assert self.lease is not None
+        base, end = self.lease.address, self.lease.address + len(self.lease)
         # Only tensors that are the slot's own bytes travel as offsets (a padded images_vggt, for
         # samples of different lengths, is a copy and takes the ordinary path).
-        shared = {k: (self.layout[k], str(batch[k].dtype).removeprefix("torch."), tuple(batch[k].shape))
+        shared = {k: (batch[k].data_ptr() - base, str(batch[k].dtype).removeprefix("torch."), tuple(batch[k].shape))
                   for k in SHARED_KEYS
-                  if k in batch and batch[k].is_contiguous() and batch[k].data_ptr() == self.base + self.layout[k]}
-        return _SlotBatch(batch, (self.key, *self.claimed, os.getpid(), shared))
+                  if k in batch and batch[k].is_contiguous() and base <= batch[k].data_ptr() < end}
+        return _SlotBatch(batch, (self.key, self.lease.slot, self.lease.generation, os.getpid(), shared))
 
 
 class _SlotBatch(dict):
@@ -298,8 +300,8 @@ def _rebuild_slot_batch(key: str, slot: int, generation: int, pid: int, shared: 
 
     slots = _SHARED_SLOTS.get(key)
     if slots is None:
-        raise _core.FnavError(f"a batch arrived in shared slot {slot} of {key!r}, which this process does not have "
-                              "(the dataset must be made before the DataLoader forks its workers)")
+        raise LostSlotError(f"a batch arrived in shared slot {slot} of {key!r}, which this process does not have "
+                            "(the dataset must be made before the DataLoader forks its workers)", slot=slot)
     memory = slots.receive(slot, generation, pid)  # hands the slot back when the last tensor is gone
     view = memoryview(memory)
     tensors = {k: _tensor(view[at:], getattr(torch, dtype), shape) for k, (at, dtype, shape) in shared.items()}

@@ -18,6 +18,8 @@ use crate::shard::{self, EpisodeMessage, SampleMessage, ShardItem, Turn, Written
 use crate::source::{OnError, SourceSpec};
 
 pub const DEFAULT_SHARD_BYTES: u64 = 1 << 30;
+/// Build threads: 0 means one per core.
+pub const DEFAULT_WORKERS: usize = 0;
 
 #[derive(Debug, Clone)]
 pub struct BuildOptions {
@@ -38,7 +40,7 @@ impl BuildOptions {
         BuildOptions {
             sources,
             out: out.into(),
-            workers: 0,
+            workers: DEFAULT_WORKERS,
             shard_bytes: DEFAULT_SHARD_BYTES,
             max_history: planner::DEFAULT_MAX_HISTORY,
             on_error: OnError::Fail,
@@ -96,17 +98,20 @@ struct ShardPlan<'a> {
 pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     check_output(&opts.out, opts.overwrite)?;
     if opts.sources.is_empty() {
-        return Err(FnavError::InvalidOption("no --source given".into()));
+        return Err(FnavError::option("sources", "no source given"));
     }
     if opts.max_history > 255 {
-        return Err(FnavError::InvalidOption("--max-history must be at most 255".into()));
+        return Err(FnavError::option("max_history", format!("must be at most 255, not {}", opts.max_history)));
     }
     check_source_names(&opts.sources)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(opts.workers)
         .thread_name(|i| format!("fnav-build-{i}"))
         .build()
-        .map_err(|e| FnavError::InvalidOption(format!("cannot start {} workers: {e}", opts.workers)))?;
+        .map_err(|e| FnavError::Resource {
+            message: format!("cannot start {} build threads", opts.workers),
+            source: std::io::Error::other(e),
+        })?;
 
     // 1. Read every source.
     progress.stage("reading sources", opts.sources.len() as u64);
@@ -210,8 +215,9 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         }
         next_frame += trajectory.frames.len() as u64;
         if next_frame > u32::MAX as u64 || next_sample > u32::MAX as u64 {
-            return Err(FnavError::InvalidOption(
-                "more than 2^32 frames or samples in one dataset; split the build".into(),
+            return Err(FnavError::option(
+                "sources",
+                "more than 2^32 frames or samples in one dataset; split the build",
             ));
         }
         current_bytes += infos.iter().map(|i| i.bytes).sum::<u64>();
@@ -225,10 +231,10 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         shards.push(current);
     }
     if next_episode == 0 {
-        return Err(FnavError::InvalidOption(format!(
-            "no episodes left to write ({} skipped); nothing to build",
-            skipped.len()
-        )));
+        return Err(FnavError::option(
+            "sources",
+            format!("no episodes left to write ({} skipped); nothing to build", skipped.len()),
+        ));
     }
 
     // 5. Write shards in parallel.
@@ -245,10 +251,9 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     })?;
 
     // 6. The index, in dataset order.
-    progress.stage("writing index", 1);
+    progress.stage("writing index", next_episode);
     let index_dir = opts.out.join("index");
-    let index_files = write_index(&index_dir, &shards, &written, opts.max_history)?;
-    progress.advance(1);
+    let index_files = write_index(&index_dir, &shards, &written, opts.max_history, progress)?;
 
     // 7. The manifest, last.
     let mut episodes_per_source = vec![0u64; opts.sources.len()];
@@ -298,10 +303,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         options: BuildRecord {
             max_history: opts.max_history as u32,
             shard_bytes: opts.shard_bytes,
-            on_error: match opts.on_error {
-                OnError::Fail => "fail".into(),
-                OnError::Skip => "skip".into(),
-            },
+            on_error: opts.on_error.as_str().to_string(),
             prompt: opts.prompt.clone(),
             writer: shard::LIBRARY.to_string(),
         },
@@ -354,12 +356,15 @@ fn check_source_names(sources: &[SourceSpec]) -> Result<()> {
     let mut names = HashMap::new();
     for spec in sources {
         if let Some(other) = names.insert(spec.name.as_str(), spec) {
-            return Err(FnavError::InvalidOption(format!(
-                "two sources are named `{}` ({} and {}); give each a distinct name=",
-                spec.name,
-                other.path.display(),
-                spec.path.display()
-            )));
+            return Err(FnavError::option(
+                "sources",
+                format!(
+                    "two sources are named `{}` ({} and {}); give each a distinct name=",
+                    spec.name,
+                    other.path.display(),
+                    spec.path.display()
+                ),
+            ));
         }
     }
     Ok(())
@@ -371,7 +376,7 @@ fn check_output(out: &Path, overwrite: bool) -> Result<()> {
         return Err(FnavError::DatasetExists { path: out.to_path_buf() });
     }
     if out.exists() && !out.is_dir() {
-        return Err(FnavError::InvalidOption(format!("--out {} exists and is not a directory", out.display())));
+        return Err(FnavError::option("out", format!("{} exists and is not a directory", out.display())));
     }
     Ok(())
 }
@@ -478,6 +483,7 @@ fn write_index(
     shards: &[ShardPlan],
     written: &[WrittenShard],
     max_history: usize,
+    progress: &dyn Progress,
 ) -> Result<BTreeMap<String, FileRecord>> {
     let mut frames = IndexWriter::create::<FrameEntry>(dir, index::FRAMES_FILE)?;
     let mut episodes = IndexWriter::create::<EpisodeEntry>(dir, index::EPISODES_FILE)?;
@@ -487,14 +493,14 @@ fn write_index(
     for (s, (plan, w)) in shards.iter().zip(written).enumerate() {
         let shard = s as u32;
         for span in &w.frames {
-            frames.push(&FrameEntry { shard, len: span.len, offset: span.offset })?;
+            frames.push(&FrameEntry { shard, len: span.len, offset: span.offset, crc: span.crc }, &[])?;
         }
         let mut episode_spans = w.episodes.iter();
         let mut sample_spans = w.samples.iter();
         for t in &plan.trajectories {
             for p in &t.episodes {
                 let span = episode_spans.next().expect("one span per episode");
-                episodes.push(&EpisodeEntry {
+                let episode = EpisodeEntry {
                     shard,
                     source: p.source,
                     first_frame: t.first_frame,
@@ -502,11 +508,15 @@ fn write_index(
                     first_sample: p.first_sample,
                     num_samples: p.num_samples(),
                     msg_len: span.len,
+                    msg_crc: span.crc,
                     msg_offset: span.offset,
-                })?;
+                };
+                episodes.push(&episode, &[])?;
                 for step in &p.steps(t.trajectory, max_history) {
                     let span = sample_spans.next().expect("one span per sample");
-                    samples.push(&SampleEntry {
+                    let ids: Vec<u32> = step.history.iter().map(|&k| t.first_frame + k).collect();
+                    let ids_bytes: Vec<u8> = ids.iter().flat_map(|id| id.to_le_bytes()).collect();
+                    let sample = SampleEntry {
                         episode: p.index,
                         step: step.step,
                         next_frame: step.next_frame.map_or(NO_FRAME, |k| t.first_frame + k),
@@ -517,12 +527,16 @@ fn write_index(
                         msg_len: span.len,
                         history_start: history_len,
                         msg_offset: span.offset,
-                    })?;
-                    for &k in &step.history {
-                        history.push(&(t.first_frame + k))?;
+                        msg_crc: span.crc,
+                    };
+                    // The sample's checksum covers its history entries too.
+                    samples.push(&sample, &ids_bytes)?;
+                    for id in &ids {
+                        history.push(id, &[])?;
                     }
-                    history_len += step.history.len() as u64;
+                    history_len += ids.len() as u64;
                 }
+                progress.advance(1);
             }
         }
     }

@@ -6,6 +6,11 @@ use std::sync::Arc;
 /// Discrete VLN-CE actions, as the released agent numbers and names them.
 pub const ACTION_NAMES: [&str; 4] = ["STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"];
 pub const STOP: u8 = 0;
+pub const MOVE_FORWARD: u8 = 1;
+pub const TURN_LEFT: u8 = 2;
+pub const TURN_RIGHT: u8 = 3;
+/// The previous action of an episode's first step (there is none).
+pub const NO_PREVIOUS_ACTION: i8 = -1;
 
 /// The action id for a name (`MOVE_FORWARD`), if it is one.
 pub fn action_from_name(name: &str) -> Option<u8> {

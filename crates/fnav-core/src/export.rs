@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::build::Progress;
 use crate::dataset::Dataset;
-use crate::error::{FnavError, IoContext, Result};
+use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
 
 #[derive(Serialize, Deserialize)]
 struct ReleasedRecord<'a> {
@@ -37,12 +37,12 @@ pub fn export_futurenav_json(root: &Path, out: &Path, progress: &dyn Progress) -
     progress.stage("exporting", n);
     writer.write_all(b"[").at(&tmp)?;
     for i in 0..n {
-        let json = dataset.sample_json(i)?;
+        let sample = dataset.sample(i)?;
+        let json = dataset.sample_json(i, &sample.entry)?;
         let record: ReleasedRecord = serde_json::from_slice(json).map_err(|e| {
-            FnavError::corrupt(
-                dataset.shard_path(dataset.sample(i).map(|s| s.shard).unwrap_or(0)),
-                format!("sample {i}: {e}"),
-            )
+            let path = dataset.shard_path(sample.entry.shard);
+            let c = Corruption::new(CorruptProblem::Format, path, format!("the sample record is not valid: {e}"));
+            FnavError::from(c.offset(sample.entry.msg_offset).sample(i))
         })?;
         writer.write_all(if i == 0 { b"\n" } else { b",\n" }).at(&tmp)?;
         serde_json::to_writer(&mut writer, &record).map_err(|e| FnavError::io(&tmp, e.into()))?;

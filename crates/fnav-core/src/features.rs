@@ -1,28 +1,39 @@
 //! The spatial-feature target cache: one directory per encoder under `features/<name>/` with
 //! `targets.npy` (float16 `[n_frames, dim]`, opens with `np.load(mmap_mode="r")`), `valid.npy`
-//! (uint8 per frame), `stats.npy` (float32 `[2, dim]`: per-dimension mean and std) and
-//! `meta.json`. Written in blocks of frames; a block is marked valid only after its rows are on
-//! disk, so a killed or failed run never leaves a valid block that is not, and a rerun resumes.
+//! (uint8 per frame), `checks.npy` (uint32 per frame: the checksum of the row, checked on every
+//! read), `stats.npy` (float32 `[2, dim]`: per-dimension mean and std) and `meta.json`. Written
+//! in blocks of frames; a block is marked valid only after its rows and checksums are on disk, so
+//! a killed or failed run never leaves a valid block that is not, and a rerun resumes. A valid
+//! row is never written again, so readers may read valid rows while a resumed encode writes the
+//! others (see [`crate::mapped`]).
 
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU8, Ordering};
 
 use half::f16;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{FnavError, IoContext, Result};
+use crate::checksum;
+use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
 use crate::manifest::{self, Manifest};
 
 pub const FEATURES_DIR: &str = "features";
 pub const META_FILE: &str = "meta.json";
 pub const TARGETS_FILE: &str = "targets.npy";
 pub const VALID_FILE: &str = "valid.npy";
+pub const CHECKS_FILE: &str = "checks.npy";
 pub const STATS_FILE: &str = "stats.npy";
 pub const FORMAT: &str = "fnav-features";
+/// 2: every row has a checksum in `checks.npy`. Version 1 caches are refused (re-encode them).
+pub const FORMAT_VERSION: u32 = 2;
 pub const DEFAULT_BLOCK_FRAMES: u64 = 4096;
+/// Pooling threads: 0 means one per core.
+pub const DEFAULT_THREADS: usize = 0;
+pub const POOLINGS: [&str; 2] = ["mean", "mean+rms"];
 
 /// What an encoder declares about the features it makes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,8 +60,8 @@ pub struct FeatureMeta {
     /// The `dataset_id` of the dataset the frames belong to.
     pub dataset_id: String,
     pub complete: bool,
-    /// CRC-32 of `targets.npy`, once complete.
-    pub checksum: Option<String>,
+    /// The checksum of `stats.npy`, written once the cache is complete.
+    pub stats_checksum: Option<String>,
 }
 
 pub fn cache_dir(dataset: &Path, name: &str) -> PathBuf {
@@ -77,7 +88,21 @@ pub fn list_caches(dataset: &Path) -> Result<Vec<String>> {
 fn read_meta(dir: &Path) -> Result<FeatureMeta> {
     let path = dir.join(META_FILE);
     let bytes = std::fs::read(&path).at(&path)?;
-    serde_json::from_slice(&bytes).map_err(|e| FnavError::corrupt(&path, format!("unreadable feature metadata: {e}")))
+    let value: serde_json::Value = serde_json::from_slice(&bytes)
+        .map_err(|e| FnavError::corrupt(CorruptProblem::Format, &path, format!("unreadable feature metadata: {e}")))?;
+    let version = value.get("version").and_then(|v| v.as_u64()).unwrap_or(0);
+    if version < FORMAT_VERSION as u64 {
+        return Err(FnavError::corrupt(
+            CorruptProblem::Unverifiable,
+            dir,
+            format!(
+                "feature cache format v{version} was written by an older fnav without row checksums, so its \
+                 rows cannot be verified; encode it again"
+            ),
+        ));
+    }
+    serde_json::from_value(value)
+        .map_err(|e| FnavError::corrupt(CorruptProblem::Format, &path, format!("unreadable feature metadata: {e}")))
 }
 
 fn write_meta(dir: &Path, meta: &FeatureMeta) -> Result<()> {
@@ -156,11 +181,23 @@ pub struct FeatureWriter {
     meta: FeatureMeta,
     targets: File,
     valid: File,
+    checks: File,
     header_len: u64,
     valid_header_len: u64,
+    checks_header_len: u64,
     /// Rows written in this run (or found valid), per frame.
     written: Vec<bool>,
+    /// Rows marked valid on disk: readers may be reading them, so they are never written again.
+    committed: Vec<bool>,
     pool: rayon::ThreadPool,
+}
+
+fn valid_header(frames: u64) -> Vec<u8> {
+    npy_header("|u1", &[frames])
+}
+
+fn checks_header(frames: u64) -> Vec<u8> {
+    npy_header("<u4", &[frames])
 }
 
 impl FeatureWriter {
@@ -175,17 +212,20 @@ impl FeatureWriter {
         overwrite: bool,
     ) -> Result<Self> {
         check_name(name)?;
-        if spec.dim == 0 || block_frames == 0 {
-            return Err(FnavError::InvalidOption("feature dim and block size must be positive".into()));
+        if spec.dim == 0 {
+            return Err(FnavError::option("feature_dim", "must be positive"));
         }
-        if spec.pooling != "mean" && spec.pooling != "mean+rms" {
-            return Err(FnavError::InvalidOption(format!("pooling `{}` is not mean or mean+rms", spec.pooling)));
+        if block_frames == 0 {
+            return Err(FnavError::option("block_frames", "must be positive"));
+        }
+        if !POOLINGS.contains(&spec.pooling.as_str()) {
+            return Err(FnavError::option("pooling", format!("`{}` is not one of {POOLINGS:?}", spec.pooling)));
         }
         let manifest = Manifest::read(root)?;
         let dir = cache_dir(root, name);
         let meta = FeatureMeta {
             format: FORMAT.to_string(),
-            version: 1,
+            version: FORMAT_VERSION,
             name: name.to_string(),
             spec,
             dtype: "float16".to_string(),
@@ -193,9 +233,10 @@ impl FeatureWriter {
             block_frames,
             dataset_id: manifest.dataset_id.clone(),
             complete: false,
-            checksum: None,
+            stats_checksum: None,
         };
         if overwrite && dir.exists() {
+            // Unlinked files stay intact for readers that still map them.
             std::fs::remove_dir_all(&dir).at(&dir)?;
         }
         let resume = dir.join(META_FILE).exists();
@@ -203,60 +244,77 @@ impl FeatureWriter {
             let old = read_meta(&dir)?;
             if old.dataset_id != meta.dataset_id {
                 return Err(FnavError::corrupt(
+                    CorruptProblem::Stale,
                     &dir,
                     format!(
-                        "this cache was made for dataset {}, not {} (the dataset was rebuilt); pass --overwrite to start it afresh",
+                        "this cache was made for dataset {}, not {} (the dataset was rebuilt); start it afresh",
                         old.dataset_id, meta.dataset_id
                     ),
                 ));
             }
             if old.spec != meta.spec || old.block_frames != meta.block_frames || old.frames != meta.frames {
-                return Err(FnavError::InvalidOption(format!(
-                    "feature cache `{name}` exists with other settings ({} / {} / dim {} / block {}); choose another --name or pass --overwrite",
-                    old.spec.encoder, old.spec.pooling, old.spec.dim, old.block_frames
-                )));
+                return Err(FnavError::option(
+                    "name",
+                    format!(
+                        "feature cache `{name}` exists with other settings ({} / {} / dim {} / block {})",
+                        old.spec.encoder, old.spec.pooling, old.spec.dim, old.block_frames
+                    ),
+                ));
             }
         } else {
             std::fs::create_dir_all(&dir).at(&dir)?;
         }
-        let targets_path = dir.join(TARGETS_FILE);
-        let valid_path = dir.join(VALID_FILE);
         let targets_header = targets_header(&meta);
-        let valid_header = npy_header("|u1", &[meta.frames]);
-        let open_rw =
-            |path: &Path| OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path).at(path);
-        let targets = open_rw(&targets_path)?;
-        let valid = open_rw(&valid_path)?;
-        let mut written = vec![false; meta.frames as usize];
+        let valid_header = valid_header(meta.frames);
+        let checks_header = checks_header(meta.frames);
+        let open_rw = |name: &str| {
+            let path = dir.join(name);
+            OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).at(&path)
+        };
+        let targets = open_rw(TARGETS_FILE)?;
+        let valid = open_rw(VALID_FILE)?;
+        let checks = open_rw(CHECKS_FILE)?;
+        let mut committed = vec![false; meta.frames as usize];
         if resume {
             let mut flags = vec![0u8; meta.frames as usize];
-            valid.read_exact_at(&mut flags, valid_header.len() as u64).at(&valid_path)?;
-            for (w, f) in written.iter_mut().zip(&flags) {
-                *w = *f == 1;
+            valid.read_exact_at(&mut flags, valid_header.len() as u64).at(dir.join(VALID_FILE))?;
+            for (c, f) in committed.iter_mut().zip(&flags) {
+                *c = *f == 1;
             }
         } else {
-            targets.write_all_at(&targets_header, 0).at(&targets_path)?;
             // Full size up front (sparse), so readers always map [frames, dim]; rows fill in.
-            targets.set_len(targets_header.len() as u64 + meta.frames * meta.spec.dim as u64 * 2).at(&targets_path)?;
-            valid.write_all_at(&valid_header, 0).at(&valid_path)?;
-            valid.set_len(valid_header.len() as u64 + meta.frames).at(&valid_path)?;
-            targets.sync_all().at(&targets_path)?;
-            valid.sync_all().at(&valid_path)?;
+            let sized = [
+                (&targets, TARGETS_FILE, &targets_header, meta.frames * meta.spec.dim as u64 * 2),
+                (&valid, VALID_FILE, &valid_header, meta.frames),
+                (&checks, CHECKS_FILE, &checks_header, meta.frames * 4),
+            ];
+            for (file, name, header, body) in sized {
+                let path = dir.join(name);
+                file.write_all_at(header, 0).at(&path)?;
+                file.set_len(header.len() as u64 + body).at(&path)?;
+                file.sync_all().at(&path)?;
+            }
             write_meta(&dir, &meta)?;
         }
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("fnav-features-{i}"))
             .build()
-            .map_err(|e| FnavError::InvalidOption(format!("cannot start {threads} threads: {e}")))?;
+            .map_err(|e| FnavError::Resource {
+                message: format!("cannot start {threads} pooling threads"),
+                source: std::io::Error::other(e),
+            })?;
         Ok(FeatureWriter {
             dir,
             header_len: targets_header.len() as u64,
             valid_header_len: valid_header.len() as u64,
+            checks_header_len: checks_header.len() as u64,
             meta,
             targets,
             valid,
-            written,
+            checks,
+            written: committed.clone(),
+            committed,
             pool,
         })
     }
@@ -280,7 +338,7 @@ impl FeatureWriter {
         (0..self.num_blocks())
             .filter(|&b| {
                 let (start, end) = self.block_range(b);
-                !self.written[start as usize..end as usize].iter().all(|w| *w)
+                !self.committed[start as usize..end as usize].iter().all(|c| *c)
             })
             .collect()
     }
@@ -289,7 +347,7 @@ impl FeatureWriter {
     pub fn write_patches(&mut self, first: u64, patches: &[f32], n: usize, n_patches: usize) -> Result<()> {
         let dim = self.meta.spec.dim as usize;
         if n_patches == 0 || patches.len() != n * n_patches * dim {
-            return Err(FnavError::InvalidOption(format!(
+            return Err(FnavError::EncoderOutput(format!(
                 "encoder output for frames {first}..{}: {} values, expected [{n}, {n_patches}, {dim}]",
                 first + n as u64,
                 patches.len()
@@ -300,11 +358,11 @@ impl FeatureWriter {
         self.write_pooled(first, &pooled)
     }
 
-    /// Writes already pooled `[n, dim]` rows as frames `first..first+n`.
+    /// Writes already pooled `[n, dim]` rows as frames `first..first+n`, with their checksums.
     pub fn write_pooled(&mut self, first: u64, rows: &[f32]) -> Result<()> {
         let dim = self.meta.spec.dim as usize;
-        if rows.len() % dim != 0 {
-            return Err(FnavError::InvalidOption(format!(
+        if !rows.len().is_multiple_of(dim) {
+            return Err(FnavError::EncoderOutput(format!(
                 "{} values is not a whole number of {dim}-d rows",
                 rows.len()
             )));
@@ -314,9 +372,17 @@ impl FeatureWriter {
         if end > self.meta.frames {
             return Err(FnavError::OutOfRange { what: "frames", index: end - 1, len: self.meta.frames });
         }
+        if let Some(k) = self.committed[first as usize..end as usize].iter().position(|c| *c) {
+            return Err(FnavError::Misuse(format!(
+                "frame {} of feature cache `{}` is already valid; a valid row is never written again \
+                 (readers may be reading it)",
+                first + k as u64,
+                self.meta.name
+            )));
+        }
         if let Some(bad) = rows.iter().position(|v| !v.is_finite()) {
             let frame = first + (bad / dim) as u64;
-            return Err(FnavError::InvalidOption(format!(
+            return Err(FnavError::EncoderOutput(format!(
                 "encoder `{}` gave {} for frame {frame} (dimension {}); refusing to store non-finite targets",
                 self.meta.spec.encoder,
                 rows[bad],
@@ -327,40 +393,41 @@ impl FeatureWriter {
         for v in rows {
             bytes.extend(f16::from_f32(*v).to_le_bytes());
         }
-        let offset = self.header_len + first * dim as u64 * 2;
+        let checks: Vec<u8> = bytes.chunks_exact(dim * 2).flat_map(|row| checksum::of(row).to_le_bytes()).collect();
         let path = self.dir.join(TARGETS_FILE);
-        self.targets.write_all_at(&bytes, offset).at(&path)?;
+        self.targets.write_all_at(&bytes, self.header_len + first * dim as u64 * 2).at(&path)?;
+        let path = self.dir.join(CHECKS_FILE);
+        self.checks.write_all_at(&checks, self.checks_header_len + first * 4).at(&path)?;
         self.written[first as usize..end as usize].iter_mut().for_each(|w| *w = true);
         Ok(())
     }
 
-    /// Makes block `b` durable, then marks it valid. Refuses a block with unwritten rows.
+    /// Makes block `b`'s rows and checksums durable, then marks it valid. Refuses a block with
+    /// unwritten rows.
     pub fn commit_block(&mut self, b: u64) -> Result<()> {
         let (start, end) = self.block_range(b);
         if let Some(missing) = self.written[start as usize..end as usize].iter().position(|w| !*w) {
-            return Err(FnavError::InvalidOption(format!(
-                "block {b}: frame {} was never written",
-                start + missing as u64
-            )));
+            return Err(FnavError::Misuse(format!("block {b}: frame {} was never written", start + missing as u64)));
         }
         self.targets.sync_data().at(self.dir.join(TARGETS_FILE))?;
+        self.checks.sync_data().at(self.dir.join(CHECKS_FILE))?;
         let flags = vec![1u8; (end - start) as usize];
         let path = self.dir.join(VALID_FILE);
         self.valid.write_all_at(&flags, self.valid_header_len + start).at(&path)?;
-        self.valid.sync_data().at(&path)
+        self.valid.sync_data().at(&path)?;
+        self.committed[start as usize..end as usize].iter_mut().for_each(|c| *c = true);
+        Ok(())
     }
 
-    /// When every block is valid: per-dimension statistics, the checksum, and `complete` in
-    /// `meta.json`. Returns the metadata either way.
+    /// When every block is valid: per-dimension statistics (their checksum in `meta.json`) and
+    /// `complete`. Returns the metadata either way.
     pub fn finish(mut self) -> Result<FeatureMeta> {
         if !self.pending_blocks().is_empty() {
             return Ok(self.meta);
         }
         let dim = self.meta.spec.dim as u64;
-        let path = self.dir.join(TARGETS_FILE);
-        self.targets.sync_all().at(&path)?;
         let store = FeatureStore::open_dir(&self.dir, &self.meta)?;
-        let (mean, std) = store.statistics();
+        let (mean, std) = store.statistics()?;
         let mut stats = npy_header("<f4", &[2, dim]);
         for v in mean.iter().chain(&std) {
             stats.extend(v.to_le_bytes());
@@ -369,9 +436,8 @@ impl FeatureWriter {
         let tmp = self.dir.join(format!(".{STATS_FILE}.tmp"));
         File::create(&tmp).and_then(|mut f| f.write_all(&stats).and_then(|_| f.sync_all())).at(&tmp)?;
         std::fs::rename(&tmp, &stats_path).at(&stats_path)?;
-        let (_, crc) = crate::shard::file_crc32(&path)?;
         self.meta.complete = true;
-        self.meta.checksum = Some(manifest::crc_hex(crc));
+        self.meta.stats_checksum = Some(manifest::crc_hex(checksum::of(&stats)));
         write_meta(&self.dir, &self.meta)?;
         Ok(self.meta)
     }
@@ -384,18 +450,53 @@ fn check_name(name: &str) -> Result<()> {
     if ok {
         Ok(())
     } else {
-        Err(FnavError::InvalidOption(format!("feature cache name `{name}` must be letters, digits, '-', '_' or '.'")))
+        Err(FnavError::option("name", format!("feature cache name `{name}` must be letters, digits, '-', '_' or '.'")))
     }
 }
 
-/// Read access to a cache: zero-copy rows from the mapped `targets.npy`, the validity mask,
-/// and batch gathers by frame id.
+/// A file of the cache mapped raw, with the length of its `.npy` header.
+struct RawFile {
+    map: memmap2::MmapRaw,
+    header: usize,
+    path: PathBuf,
+}
+
+impl RawFile {
+    fn open(dir: &Path, name: &str, header: usize, body: usize) -> Result<Self> {
+        let path = dir.join(name);
+        let file = File::open(&path).at(&path)?;
+        let map = crate::mapped::map_raw(&file, &path)?;
+        if map.len() != header + body {
+            return Err(FnavError::corrupt(
+                CorruptProblem::Truncated,
+                &path,
+                format!("{} bytes, expected {} for this cache's frame count", map.len(), header + body),
+            ));
+        }
+        Ok(RawFile { map, header, path })
+    }
+
+    /// Copies `out.len()` bytes at `offset` past the header. The caller guarantees the range is
+    /// inside the file and is not being written (see [`crate::mapped`]).
+    fn copy_out(&self, offset: usize, out: &mut [u8]) {
+        assert!(self.header + offset + out.len() <= self.map.len(), "read past the mapped file");
+        // SAFETY: the range is inside the mapping (asserted), `out` is our own memory, so they do
+        // not overlap; the bytes are not written while we copy (the caller's guarantee: rows and
+        // checksums of valid frames are never written again).
+        unsafe {
+            std::ptr::copy_nonoverlapping(self.map.as_ptr().add(self.header + offset), out.as_mut_ptr(), out.len())
+        }
+    }
+}
+
+/// Read access to a cache: checked rows from the mapped `targets.npy`, the validity mask, and
+/// batch gathers by frame id.
 pub struct FeatureStore {
     meta: FeatureMeta,
-    targets: memmap2::Mmap,
-    valid: memmap2::Mmap,
-    header_len: usize,
-    valid_header_len: usize,
+    dir: PathBuf,
+    targets: RawFile,
+    valid: RawFile,
+    checks: RawFile,
 }
 
 impl FeatureStore {
@@ -406,18 +507,24 @@ impl FeatureStore {
         let dir = cache_dir(root, name);
         if !dir.join(META_FILE).exists() {
             let known = list_caches(root)?;
-            return Err(FnavError::InvalidOption(format!(
-                "{} has no feature cache `{name}` (it has: {}); make one with `fnav-data encode-features`",
-                root.display(),
-                if known.is_empty() { "none".to_string() } else { known.join(", ") }
-            )));
+            return Err(FnavError::NotFound {
+                what: "feature cache",
+                name: name.to_string(),
+                message: format!(
+                    "{} has no feature cache `{name}` (it has: {})",
+                    root.display(),
+                    if known.is_empty() { "none".to_string() } else { known.join(", ") }
+                ),
+            });
         }
         let meta = read_meta(&dir)?;
         if meta.dataset_id != manifest.dataset_id || meta.frames != manifest.counts.frames {
             return Err(FnavError::corrupt(
+                CorruptProblem::Stale,
                 &dir,
                 format!(
-                    "feature cache `{name}` was made for dataset {} ({} frames), not this one ({}, {} frames); re-encode it",
+                    "feature cache `{name}` was made for dataset {} ({} frames), not this one ({}, {} frames); \
+                     encode it again",
                     meta.dataset_id, meta.frames, manifest.dataset_id, manifest.counts.frames
                 ),
             ));
@@ -426,21 +533,15 @@ impl FeatureStore {
     }
 
     fn open_dir(dir: &Path, meta: &FeatureMeta) -> Result<Self> {
-        let map = |name: &str| -> Result<memmap2::Mmap> {
-            let path = dir.join(name);
-            let file = File::open(&path).at(&path)?;
-            // SAFETY: read-only map; writers only append rows and flip validity flags, which
-            // readers consult before reading a row.
-            unsafe { memmap2::Mmap::map(&file) }.at(&path)
-        };
-        let header_len = targets_header(meta).len();
-        let valid_header_len = npy_header("|u1", &[meta.frames]).len();
-        let targets = map(TARGETS_FILE)?;
-        let valid = map(VALID_FILE)?;
-        if valid.len() != valid_header_len + meta.frames as usize {
-            return Err(FnavError::corrupt(dir.join(VALID_FILE), "validity mask has the wrong size"));
-        }
-        Ok(FeatureStore { meta: meta.clone(), targets, valid, header_len, valid_header_len })
+        let frames = meta.frames as usize;
+        let row = meta.spec.dim as usize * 2;
+        Ok(FeatureStore {
+            meta: meta.clone(),
+            dir: dir.to_path_buf(),
+            targets: RawFile::open(dir, TARGETS_FILE, targets_header(meta).len(), frames * row)?,
+            valid: RawFile::open(dir, VALID_FILE, valid_header(meta.frames).len(), frames)?,
+            checks: RawFile::open(dir, CHECKS_FILE, checks_header(meta.frames).len(), frames * 4)?,
+        })
     }
 
     pub fn meta(&self) -> &FeatureMeta {
@@ -451,48 +552,105 @@ impl FeatureStore {
         self.meta.spec.dim as usize
     }
 
+    fn row_bytes(&self) -> usize {
+        self.dim() * 2
+    }
+
     pub fn is_valid(&self, frame: u64) -> bool {
-        frame < self.meta.frames
-            && self.valid[self.valid_header_len + frame as usize] == 1
-            && self.row_bytes(frame).is_some()
+        if frame >= self.meta.frames {
+            return false;
+        }
+        let at = self.valid.header + frame as usize;
+        // SAFETY: `at` is inside the mapping (its length was checked at open and frame < frames);
+        // AtomicU8 has the alignment of u8, and an atomic load is sound while a writer changes
+        // the flag through the file.
+        let flag = unsafe { &*(self.valid.map.as_ptr().add(at) as *const AtomicU8) };
+        // Acquire: a flag seen set is followed by reads of the row it publishes.
+        flag.load(Ordering::Acquire) == 1
     }
 
     pub fn valid_count(&self) -> u64 {
-        self.valid[self.valid_header_len..].iter().filter(|f| **f == 1).count() as u64
+        (0..self.meta.frames).filter(|&f| self.is_valid(f)).count() as u64
     }
 
-    fn row_bytes(&self, frame: u64) -> Option<&[u8]> {
-        let row = self.dim() * 2;
-        let start = self.header_len + frame as usize * row;
-        self.targets.get(start..start + row)
+    /// Copies valid frame `frame`'s row into `out` and checks it against its checksum.
+    fn read_row(&self, frame: u64, out: &mut [u8]) -> Result<()> {
+        let row = self.row_bytes();
+        let offset = frame as usize * row;
+        self.targets.copy_out(offset, out);
+        let mut check = [0u8; 4];
+        self.checks.copy_out(frame as usize * 4, &mut check);
+        let want = u32::from_le_bytes(check);
+        let have = checksum::of(out);
+        if have != want {
+            let c = Corruption::new(
+                CorruptProblem::Checksum,
+                &self.targets.path,
+                format!("the row has checksum {have:08x}, {} recorded {want:08x}", CHECKS_FILE),
+            );
+            return Err(c.offset((self.targets.header + offset) as u64).frame(frame).into());
+        }
+        Ok(())
     }
 
-    /// The whole `[frames, dim]` float16 array as little-endian bytes (rows of invalid frames
-    /// are zero or stale: consult the mask).
-    pub fn data(&self) -> &[u8] {
-        let len = self.meta.frames as usize * self.dim() * 2;
-        let end = (self.header_len + len).min(self.targets.len());
-        &self.targets[self.header_len.min(end)..end]
+    /// Asks the CPU to start loading a row (and its checksum) into cache; a hint only.
+    fn prefetch_row(&self, frame: u64) {
+        #[cfg(target_arch = "x86_64")]
+        if frame < self.meta.frames {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let row = self.row_bytes();
+            let base = self.targets.map.as_ptr().wrapping_add(self.targets.header + frame as usize * row);
+            let check = self.checks.map.as_ptr().wrapping_add(self.checks.header + frame as usize * 4);
+            // SAFETY: SSE is part of x86_64; a prefetch reads nothing the program sees and never
+            // faults, whatever the address (these lie inside the mapping anyway).
+            unsafe {
+                for line in (0..row).step_by(64) {
+                    _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(line) as *const i8);
+                }
+                _mm_prefetch::<_MM_HINT_T0>(check as *const i8);
+            }
+        }
+    }
+
+    /// The whole `[frames, dim]` float16 array (rows of invalid frames are zero or being written:
+    /// consult the mask), as a pointer and a byte length, for a read-only zero-copy export.
+    /// Unchecked: call [`FeatureStore::check_rows`] first.
+    pub fn data_ptr(&self) -> (*const u8, usize) {
+        // SAFETY: the header is inside the mapping (its length was checked at open).
+        (unsafe { self.targets.map.as_ptr().add(self.targets.header) }, self.meta.frames as usize * self.row_bytes())
+    }
+
+    /// Checks every valid row against its checksum; the first bad one is the error.
+    pub fn check_rows(&self) -> Result<()> {
+        let mut buf = vec![0u8; self.row_bytes()];
+        (0..self.meta.frames).filter(|&f| self.is_valid(f)).try_for_each(|f| self.read_row(f, &mut buf))
     }
 
     /// Copies the rows of `frames` into `out` (`frames.len() * dim` float16 values as bytes),
-    /// zeroing invalid ones, and returns the mask.
+    /// each checked, zeroing invalid ones, and returns the mask.
     pub fn gather(&self, frames: &[u64], out: &mut [u8]) -> Result<Vec<bool>> {
-        let row = self.dim() * 2;
+        let row = self.row_bytes();
         if out.len() != frames.len() * row {
-            return Err(FnavError::InvalidOption(format!(
-                "output holds {} bytes, expected {}",
+            return Err(FnavError::Misuse(format!(
+                "gather output holds {} bytes, expected {}",
                 out.len(),
                 frames.len() * row
             )));
         }
         let mut mask = Vec::with_capacity(frames.len());
-        for (dst, &frame) in out.chunks_exact_mut(row).zip(frames) {
+        if let Some(&first) = frames.first() {
+            self.prefetch_row(first);
+        }
+        for (k, (dst, &frame)) in out.chunks_exact_mut(row).zip(frames).enumerate() {
+            // The next row comes from memory while this one is copied and checked from cache.
+            if let Some(&next) = frames.get(k + 1) {
+                self.prefetch_row(next);
+            }
             if frame >= self.meta.frames {
                 return Err(FnavError::OutOfRange { what: "frames", index: frame, len: self.meta.frames });
             }
             if self.is_valid(frame) {
-                dst.copy_from_slice(self.row_bytes(frame).unwrap());
+                self.read_row(frame, dst)?;
                 mask.push(true);
             } else {
                 dst.fill(0);
@@ -502,17 +660,18 @@ impl FeatureStore {
         Ok(mask)
     }
 
-    /// Per-dimension mean and standard deviation over the valid rows.
-    pub fn statistics(&self) -> (Vec<f32>, Vec<f32>) {
+    /// Per-dimension mean and standard deviation over the valid rows (each checked).
+    pub fn statistics(&self) -> Result<(Vec<f32>, Vec<f32>)> {
         let dim = self.dim();
         let mut sum = vec![0f64; dim];
         let mut sq = vec![0f64; dim];
         let mut n = 0u64;
+        let mut row = vec![0u8; self.row_bytes()];
         for frame in 0..self.meta.frames {
             if !self.is_valid(frame) {
                 continue;
             }
-            let row = self.row_bytes(frame).unwrap();
+            self.read_row(frame, &mut row)?;
             for (k, pair) in row.chunks_exact(2).enumerate() {
                 let v = f16::from_le_bytes([pair[0], pair[1]]).to_f64();
                 sum[k] += v;
@@ -523,35 +682,67 @@ impl FeatureStore {
         let n = n.max(1) as f64;
         let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
         let std = sq.iter().zip(&sum).map(|(q, s)| ((q / n - (s / n).powi(2)).max(0.0)).sqrt() as f32).collect();
-        (mean, std)
+        Ok((mean, std))
     }
 
-    /// Problems with a complete cache: its checksum and mask; empty when sound.
-    pub fn check(&self, dir: &Path) -> Result<Vec<String>> {
+    /// The stored `stats.npy` of a complete cache as (mean, std), checked against `meta.json`.
+    pub fn stats(&self) -> Result<(Vec<f32>, Vec<f32>)> {
+        if !self.meta.complete {
+            return Err(FnavError::Misuse(format!(
+                "feature cache `{}` is not complete; its statistics exist once every frame is encoded",
+                self.meta.name
+            )));
+        }
+        let path = self.dir.join(STATS_FILE);
+        let bytes = std::fs::read(&path).at(&path)?;
+        let have = manifest::crc_hex(checksum::of(&bytes));
+        if self.meta.stats_checksum.as_deref() != Some(have.as_str()) {
+            return Err(FnavError::corrupt(
+                CorruptProblem::Checksum,
+                &path,
+                format!(
+                    "checksum {have}, meta.json recorded {}",
+                    self.meta.stats_checksum.as_deref().unwrap_or("none")
+                ),
+            ));
+        }
+        let dim = self.dim();
+        let header = npy_header("<f4", &[2, dim as u64]).len();
+        if bytes.len() != header + 2 * dim * 4 {
+            return Err(FnavError::corrupt(CorruptProblem::Format, &path, "not a float32 [2, dim] array"));
+        }
+        let values: Vec<f32> =
+            bytes[header..].chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+        Ok((values[..dim].to_vec(), values[dim..].to_vec()))
+    }
+
+    /// Problems with the cache, each naming the file and frame: every valid row's checksum, and
+    /// for a complete cache its mask and statistics; empty when sound.
+    pub fn check(&self) -> Vec<String> {
         let mut problems = Vec::new();
-        let valid = self.valid_count();
+        let mut buf = vec![0u8; self.row_bytes()];
+        let mut valid = 0;
+        for frame in 0..self.meta.frames {
+            if self.is_valid(frame) {
+                valid += 1;
+                if let Err(e) = self.read_row(frame, &mut buf) {
+                    problems.push(e.to_string());
+                }
+            }
+        }
         if self.meta.complete {
             if valid != self.meta.frames {
                 problems.push(format!(
                     "{}: marked complete but {valid} of {} frames are valid",
-                    dir.display(),
+                    self.dir.display(),
                     self.meta.frames
                 ));
             }
-            let (_, crc) = crate::shard::file_crc32(&dir.join(TARGETS_FILE))?;
-            if self.meta.checksum.as_deref() != Some(manifest::crc_hex(crc).as_str()) {
-                problems.push(format!(
-                    "{}: CRC-32 {:08x}, meta.json says {}",
-                    dir.join(TARGETS_FILE).display(),
-                    crc,
-                    self.meta.checksum.as_deref().unwrap_or("none")
-                ));
-            }
-            if !dir.join(STATS_FILE).exists() {
-                problems.push(format!("{}: missing", dir.join(STATS_FILE).display()));
+            if let Err(e) = self.stats() {
+                problems.push(e.to_string());
             }
         }
-        Ok(problems)
+        problems
     }
 }
 

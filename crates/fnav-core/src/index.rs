@@ -3,18 +3,26 @@
 //! O(1) and nothing is ever loaded whole.
 //!
 //! Each file starts with a 16-byte header: `FNAVIDX\0`, format version (u32), record size (u32).
+//! Frame, episode and sample records end in a checksum ([`crate::checksum`]) of their other
+//! bytes, so a flipped bit in the index is caught when the record is read; a sample's checksum
+//! also covers its history entries in `history.bin`. Frame, episode and sample records also
+//! carry the checksum of the bytes they point at in the shard, checked on every read.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use crate::error::{FnavError, IoContext, Result};
+use crate::checksum;
+use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
 
 pub const MAGIC: &[u8; 8] = b"FNAVIDX\0";
-pub const VERSION: u32 = 1;
+/// 2: records carry checksums. Version 1 (no checksums) is refused with a message to rebuild.
+pub const VERSION: u32 = 2;
 pub const HEADER_BYTES: usize = 16;
 /// `next_frame` when a step has no next frame.
 pub const NO_FRAME: u32 = u32::MAX;
+/// Bytes of the trailing record checksum.
+const CHECK_BYTES: usize = 4;
 
 pub const FRAMES_FILE: &str = "frames.bin";
 pub const EPISODES_FILE: &str = "episodes.bin";
@@ -22,12 +30,13 @@ pub const SAMPLES_FILE: &str = "samples.bin";
 pub const HISTORY_FILE: &str = "history.bin";
 pub const INDEX_FILES: [&str; 4] = [FRAMES_FILE, EPISODES_FILE, SAMPLES_FILE, HISTORY_FILE];
 
-/// Where a frame's encoded bytes are.
+/// Where a frame's encoded bytes are, and their checksum.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FrameEntry {
     pub shard: u32,
     pub len: u32,
     pub offset: u64,
+    pub crc: u32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,6 +48,7 @@ pub struct EpisodeEntry {
     pub first_sample: u32,
     pub num_samples: u32,
     pub msg_len: u32,
+    pub msg_crc: u32,
     pub msg_offset: u64,
 }
 
@@ -54,13 +64,21 @@ pub struct SampleEntry {
     pub msg_len: u32,
     pub history_start: u64,
     pub msg_offset: u64,
+    pub msg_crc: u32,
 }
 
-/// A fixed-size record of an index file.
+/// A fixed-size record of an index file. `encode` writes the record's body; records with
+/// `CHECKED` get a trailing checksum of that body (and of what the writer adds) on top, so
+/// `SIZE` is the body plus [`CHECK_BYTES`].
 pub trait IndexRecord: Sized {
     const SIZE: usize;
+    const CHECKED: bool;
     fn encode(&self, out: &mut Vec<u8>);
     fn decode(bytes: &[u8]) -> Self;
+    /// Names the record in a corruption report (the frame or sample it describes).
+    fn tag(c: Corruption, _index: u64) -> Corruption {
+        c
+    }
 }
 
 fn u32_at(b: &[u8], at: usize) -> u32 {
@@ -72,19 +90,25 @@ fn u64_at(b: &[u8], at: usize) -> u64 {
 }
 
 impl IndexRecord for FrameEntry {
-    const SIZE: usize = 16;
+    const SIZE: usize = 24;
+    const CHECKED: bool = true;
     fn encode(&self, out: &mut Vec<u8>) {
         out.extend(self.shard.to_le_bytes());
         out.extend(self.len.to_le_bytes());
         out.extend(self.offset.to_le_bytes());
+        out.extend(self.crc.to_le_bytes());
     }
     fn decode(b: &[u8]) -> Self {
-        FrameEntry { shard: u32_at(b, 0), len: u32_at(b, 4), offset: u64_at(b, 8) }
+        FrameEntry { shard: u32_at(b, 0), len: u32_at(b, 4), offset: u64_at(b, 8), crc: u32_at(b, 16) }
+    }
+    fn tag(c: Corruption, index: u64) -> Corruption {
+        c.frame(index)
     }
 }
 
 impl IndexRecord for EpisodeEntry {
-    const SIZE: usize = 40;
+    const SIZE: usize = 48;
+    const CHECKED: bool = true;
     fn encode(&self, out: &mut Vec<u8>) {
         for v in [
             self.shard,
@@ -94,11 +118,12 @@ impl IndexRecord for EpisodeEntry {
             self.first_sample,
             self.num_samples,
             self.msg_len,
-            0,
+            self.msg_crc,
         ] {
             out.extend(v.to_le_bytes());
         }
         out.extend(self.msg_offset.to_le_bytes());
+        out.extend(0u32.to_le_bytes());
     }
     fn decode(b: &[u8]) -> Self {
         EpisodeEntry {
@@ -109,13 +134,15 @@ impl IndexRecord for EpisodeEntry {
             first_sample: u32_at(b, 16),
             num_samples: u32_at(b, 20),
             msg_len: u32_at(b, 24),
+            msg_crc: u32_at(b, 28),
             msg_offset: u64_at(b, 32),
         }
     }
 }
 
 impl IndexRecord for SampleEntry {
-    const SIZE: usize = 40;
+    const SIZE: usize = 48;
+    const CHECKED: bool = true;
     fn encode(&self, out: &mut Vec<u8>) {
         out.extend(self.episode.to_le_bytes());
         out.extend(self.step.to_le_bytes());
@@ -125,6 +152,7 @@ impl IndexRecord for SampleEntry {
         out.extend(self.msg_len.to_le_bytes());
         out.extend(self.history_start.to_le_bytes());
         out.extend(self.msg_offset.to_le_bytes());
+        out.extend(self.msg_crc.to_le_bytes());
     }
     fn decode(b: &[u8]) -> Self {
         SampleEntry {
@@ -138,12 +166,17 @@ impl IndexRecord for SampleEntry {
             msg_len: u32_at(b, 20),
             history_start: u64_at(b, 24),
             msg_offset: u64_at(b, 32),
+            msg_crc: u32_at(b, 40),
         }
+    }
+    fn tag(c: Corruption, index: u64) -> Corruption {
+        c.sample(index)
     }
 }
 
 impl IndexRecord for u32 {
     const SIZE: usize = 4;
+    const CHECKED: bool = false;
     fn encode(&self, out: &mut Vec<u8>) {
         out.extend(self.to_le_bytes());
     }
@@ -174,9 +207,19 @@ impl IndexWriter {
         Ok(IndexWriter { tmp, path, out, buf: Vec::with_capacity(64), count: 0 })
     }
 
-    pub fn push<R: IndexRecord>(&mut self, record: &R) -> Result<()> {
+    /// Appends a record; a checked record gets its checksum over its body followed by `covered`
+    /// (a sample's history entries), which a reader must present again to verify it.
+    pub fn push<R: IndexRecord>(&mut self, record: &R, covered: &[u8]) -> Result<()> {
         self.buf.clear();
         record.encode(&mut self.buf);
+        if R::CHECKED {
+            let mut h = checksum::Hasher::new();
+            h.update(&self.buf);
+            h.update(covered);
+            let check = h.finish();
+            self.buf.extend(check.to_le_bytes());
+        }
+        debug_assert_eq!(self.buf.len(), R::SIZE);
         self.count += 1;
         self.out.write_all(&self.buf).at(&self.tmp)
     }
@@ -201,22 +244,36 @@ pub struct IndexFile<R> {
 impl<R: IndexRecord> IndexFile<R> {
     pub fn open(path: &Path) -> Result<Self> {
         let file = File::open(path).at(path)?;
-        // SAFETY: dataset files are immutable once the manifest exists; we never write through it.
-        let map = unsafe { memmap2::Mmap::map(&file) }.at(path)?;
+        let map = crate::mapped::map_immutable(&file, path)?;
         if map.len() < HEADER_BYTES || &map[..8] != MAGIC {
-            return Err(FnavError::corrupt(path, "not an fnav index file (bad magic)"));
+            return Err(FnavError::corrupt(CorruptProblem::Format, path, "not an fnav index file (bad magic)"));
         }
         let version = u32_at(&map, 8);
         let size = u32_at(&map, 12) as usize;
+        if version < VERSION {
+            return Err(FnavError::corrupt(
+                CorruptProblem::Unverifiable,
+                path,
+                format!(
+                    "index version {version} was written by an older fnav without record checksums, so its reads \
+                     cannot be verified; rebuild the dataset (build-shards) to read it"
+                ),
+            ));
+        }
         if version != VERSION || size != R::SIZE {
             return Err(FnavError::corrupt(
+                CorruptProblem::Format,
                 path,
                 format!("index version {version} / record size {size}, expected {VERSION} / {}", R::SIZE),
             ));
         }
         let body = map.len() - HEADER_BYTES;
-        if body % R::SIZE != 0 {
-            return Err(FnavError::corrupt(path, format!("{body} bytes is not a whole number of records")));
+        if !body.is_multiple_of(R::SIZE) {
+            return Err(FnavError::corrupt(
+                CorruptProblem::Truncated,
+                path,
+                format!("{body} bytes is not a whole number of records"),
+            ));
         }
         Ok(IndexFile { path: path.to_path_buf(), len: (body / R::SIZE) as u64, map, _record: Default::default() })
     }
@@ -229,11 +286,52 @@ impl<R: IndexRecord> IndexFile<R> {
         self.len == 0
     }
 
-    pub fn get(&self, i: u64) -> Option<R> {
+    fn raw(&self, i: u64) -> Option<(u64, &[u8])> {
         (i < self.len).then(|| {
             let at = HEADER_BYTES + i as usize * R::SIZE;
-            R::decode(&self.map[at..at + R::SIZE])
+            (at as u64, &self.map[at..at + R::SIZE])
         })
+    }
+
+    /// Record `i` of an unchecked record type.
+    pub fn get(&self, i: u64) -> Option<R> {
+        debug_assert!(!R::CHECKED, "checked records are read with get_checked");
+        self.raw(i).map(|(_, b)| R::decode(b))
+    }
+
+    /// Record `i`, verified against its checksum. `covered` gives the bytes the writer covered
+    /// beyond the record (a sample's history entries), from the decoded record. None when `i`
+    /// is out of range.
+    pub fn get_checked(
+        &self,
+        i: u64,
+        covered: impl FnOnce(&R, &mut checksum::Hasher) -> Result<()>,
+    ) -> Result<Option<R>> {
+        let Some((at, bytes)) = self.raw(i) else { return Ok(None) };
+        let (body, check) = bytes.split_at(R::SIZE - CHECK_BYTES);
+        let record = R::decode(body);
+        let mut h = checksum::Hasher::new();
+        h.update(body);
+        covered(&record, &mut h)?;
+        let want = u32::from_le_bytes(check.try_into().unwrap());
+        let have = h.finish();
+        if have != want {
+            let c = Corruption::new(
+                CorruptProblem::Checksum,
+                &self.path,
+                format!("index record {i} has checksum {have:08x}, recorded {want:08x}"),
+            )
+            .offset(at);
+            return Err(R::tag(c, i).into());
+        }
+        Ok(Some(record))
+    }
+
+    /// The raw bytes of entries `start..start + n` (for checksums that cover them).
+    pub fn bytes(&self, start: u64, n: u64) -> Option<&[u8]> {
+        let from = HEADER_BYTES as u64 + start.checked_mul(R::SIZE as u64)?;
+        let to = from.checked_add(n.checked_mul(R::SIZE as u64)?)?;
+        (to <= self.map.len() as u64).then(|| &self.map[from as usize..to as usize])
     }
 
     pub fn path(&self) -> &Path {
@@ -259,16 +357,60 @@ mod tests {
             msg_len: 512,
             history_start: 1 << 40,
             msg_offset: 123_456_789_000,
+            msg_crc: 0xdead_beef,
         };
         let mut writer = IndexWriter::create::<SampleEntry>(dir.path(), SAMPLES_FILE).unwrap();
-        writer.push(&sample).unwrap();
-        writer.push(&SampleEntry { step: 8, ..sample }).unwrap();
+        writer.push(&sample, b"history").unwrap();
+        writer.push(&SampleEntry { step: 8, ..sample }, b"").unwrap();
         assert_eq!(writer.finish().unwrap(), 2);
         let index = IndexFile::<SampleEntry>::open(&dir.path().join(SAMPLES_FILE)).unwrap();
         assert_eq!(index.len(), 2);
-        assert_eq!(index.get(0), Some(sample));
-        assert_eq!(index.get(1).unwrap().step, 8);
-        assert_eq!(index.get(2), None);
+        let cover = |bytes: &'static [u8]| {
+            move |_: &SampleEntry, h: &mut checksum::Hasher| {
+                h.update(bytes);
+                Ok(())
+            }
+        };
+        assert_eq!(index.get_checked(0, cover(b"history")).unwrap(), Some(sample));
+        assert_eq!(index.get_checked(1, cover(b"")).unwrap().unwrap().step, 8);
+        assert_eq!(index.get_checked(2, cover(b"")).unwrap(), None);
+        // The checksum covers what the writer covered: other history bytes do not verify.
+        let err = index.get_checked(0, cover(b"histpry")).unwrap_err();
+        let FnavError::Corrupt(c) = err else { panic!("{err}") };
+        assert_eq!((c.problem, c.sample, c.offset), (CorruptProblem::Checksum, Some(0), Some(HEADER_BYTES as u64)));
+    }
+
+    #[test]
+    fn a_flipped_bit_in_a_record_is_caught_when_it_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut writer = IndexWriter::create::<FrameEntry>(dir.path(), FRAMES_FILE).unwrap();
+        for k in 0..3u32 {
+            writer.push(&FrameEntry { shard: 0, len: 100 + k, offset: 1000 * k as u64, crc: k }, b"").unwrap();
+        }
+        writer.finish().unwrap();
+        let path = dir.path().join(FRAMES_FILE);
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes[HEADER_BYTES + FrameEntry::SIZE + 9] ^= 0x10; // frame 1's offset
+        std::fs::write(&path, &bytes).unwrap();
+        let index = IndexFile::<FrameEntry>::open(&path).unwrap();
+        let none = |_: &FrameEntry, _: &mut checksum::Hasher| Ok(());
+        assert_eq!(index.get_checked(0, none).unwrap().unwrap().len, 100);
+        let FnavError::Corrupt(c) = index.get_checked(1, none).unwrap_err() else { panic!() };
+        assert_eq!((c.frame, c.offset), (Some(1), Some((HEADER_BYTES + FrameEntry::SIZE) as u64)));
+        assert_eq!(c.file, path);
+    }
+
+    #[test]
+    fn an_index_without_checksums_is_refused_with_a_rebuild_message() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(HISTORY_FILE);
+        let mut old = MAGIC.to_vec();
+        old.extend(1u32.to_le_bytes());
+        old.extend(4u32.to_le_bytes());
+        std::fs::write(&path, &old).unwrap();
+        let err = IndexFile::<u32>::open(&path).err().unwrap();
+        assert!(err.to_string().contains("rebuild"), "{err}");
+        assert!(matches!(err, FnavError::Corrupt(c) if c.problem == CorruptProblem::Unverifiable));
     }
 
     #[test]

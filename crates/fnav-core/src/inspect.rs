@@ -63,7 +63,7 @@ pub fn inspect(root: &Path) -> Result<Inspection> {
     let manifest = dataset.manifest();
     let mut histogram = [0u64; 4];
     for i in 0..dataset.num_samples() {
-        histogram[dataset.sample(i)?.action as usize] += 1;
+        histogram[dataset.sample(i)?.entry.action as usize] += 1;
     }
     let mut lengths = Vec::with_capacity(dataset.num_episodes() as usize);
     for e in 0..dataset.num_episodes() {

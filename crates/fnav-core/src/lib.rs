@@ -2,6 +2,7 @@
 //! with a memory-mapped sample index. Knows nothing of Python.
 
 pub mod build;
+pub mod checksum;
 pub mod dataset;
 pub mod episode;
 pub mod error;
@@ -11,6 +12,7 @@ pub mod image;
 pub mod index;
 pub mod inspect;
 pub mod manifest;
+pub mod mapped;
 pub mod page_buffer;
 pub mod permutation;
 pub mod pixels;
@@ -21,4 +23,4 @@ pub mod shared_slots;
 pub mod source;
 pub mod verify;
 
-pub use error::{FnavError, InputProblem, Location, Result};
+pub use error::{CorruptProblem, Corruption, FnavError, InputProblem, Location, Result};

@@ -7,11 +7,12 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::episode::Skipped;
-use crate::error::{FnavError, IoContext, Result};
+use crate::error::{CorruptProblem, FnavError, IoContext, Result};
 
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const FORMAT: &str = "fnav-dataset";
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: index records and stored messages carry checksums, checked on every read.
+pub const FORMAT_VERSION: u32 = 2;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
@@ -97,7 +98,17 @@ impl Manifest {
         }
         let bytes = std::fs::read(&path).at(&path)?;
         let manifest: Manifest = serde_json::from_slice(&bytes)
-            .map_err(|e| FnavError::corrupt(&path, format!("unreadable manifest: {e}")))?;
+            .map_err(|e| FnavError::corrupt(CorruptProblem::Format, &path, format!("unreadable manifest: {e}")))?;
+        if manifest.format == FORMAT && manifest.version < FORMAT_VERSION {
+            return Err(FnavError::NotADataset {
+                path: root.to_path_buf(),
+                reason: format!(
+                    "format v{} was written by an older fnav that kept no checksums, so its reads cannot be \
+                     verified; rebuild it (build-shards) with this fnav, which reads v{FORMAT_VERSION}",
+                    manifest.version
+                ),
+            });
+        }
         if manifest.format != FORMAT || manifest.version != FORMAT_VERSION {
             return Err(FnavError::NotADataset {
                 path: root.to_path_buf(),

@@ -10,8 +10,11 @@ pub struct PageBuffer {
     len: usize,
 }
 
-// SAFETY: the mapping is owned by this value alone; &self gives no access to its bytes.
+// SAFETY: the mapping is owned by this value alone (unmapped once, in Drop) and is not tied to a
+// thread.
 unsafe impl Send for PageBuffer {}
+// SAFETY: &self gives no access to the bytes, only their address; whoever writes through it
+// must own the buffer exclusively (see the binding's exclusive output memory).
 unsafe impl Sync for PageBuffer {}
 
 impl PageBuffer {
@@ -30,8 +33,7 @@ impl PageBuffer {
             )
         };
         if ptr == libc::MAP_FAILED {
-            let err = std::io::Error::last_os_error();
-            return Err(FnavError::InvalidOption(format!("cannot allocate {len} bytes of output memory: {err}")));
+            return Err(FnavError::resource(format!("cannot allocate {len} bytes of output memory")));
         }
         // Advice only: without huge pages the buffer works the same, in 4 KiB pages.
         // SAFETY: the range is the mapping just made.

@@ -161,7 +161,7 @@ pub struct BlockPermutation {
 impl BlockPermutation {
     pub fn new(n: u64, seed: u64, epoch: u64, block: u64, shuffle: bool) -> Result<Self> {
         if block == 0 {
-            return Err(FnavError::InvalidOption("block_size must be at least 1".into()));
+            return Err(FnavError::option("block_size", "must be at least 1"));
         }
         let nblocks = n.div_ceil(block);
         let blocks = Permutation::new(nblocks, seed, epoch);

@@ -37,7 +37,7 @@
 
 use std::io::Cursor;
 
-use crate::error::{FnavError, InputProblem, Location, Result};
+use crate::error::{FnavError, Result};
 use crate::image::ImageFormat;
 
 mod kernels;
@@ -56,16 +56,30 @@ pub struct QwenOptions {
     pub source: QwenSource,
 }
 
+/// Qwen3-VL's image processor settings (its `preprocessor_config.json`).
+pub const PATCH_SIZE: usize = 16;
+pub const TEMPORAL_PATCH_SIZE: usize = 2;
+pub const MERGE_SIZE: usize = 2;
+pub const QWEN3_VL_MIN_PIXELS: u64 = 65_536;
+pub const QWEN3_VL_MAX_PIXELS: u64 = 16_777_216;
+pub const IMAGE_MEAN: [f32; 3] = [0.5; 3];
+pub const IMAGE_STD: [f32; 3] = [0.5; 3];
+pub const DEFAULT_QWEN_SOURCE: &str = "frame";
+/// FutureNav/JanusVLN's VGGT input width (the released VGGT uses 518) and VGGT's patch, the
+/// multiple heights are rounded to.
+pub const VGGT_WIDTH: usize = 644;
+pub const VGGT_MULTIPLE: usize = 14;
+
 impl Default for QwenOptions {
     fn default() -> Self {
         QwenOptions {
-            patch_size: 16,
-            temporal_patch_size: 2,
-            merge_size: 2,
-            min_pixels: 65_536,
-            max_pixels: 16_777_216,
-            mean: [0.5; 3],
-            std: [0.5; 3],
+            patch_size: PATCH_SIZE,
+            temporal_patch_size: TEMPORAL_PATCH_SIZE,
+            merge_size: MERGE_SIZE,
+            min_pixels: QWEN3_VL_MIN_PIXELS,
+            max_pixels: QWEN3_VL_MAX_PIXELS,
+            mean: IMAGE_MEAN,
+            std: IMAGE_STD,
             source: QwenSource::Frame,
         }
     }
@@ -86,7 +100,7 @@ impl QwenSource {
         match s {
             "frame" => Ok(QwenSource::Frame),
             "vggt" => Ok(QwenSource::Vggt),
-            other => Err(FnavError::InvalidOption(format!("qwen source {other:?}: expected \"frame\" or \"vggt\""))),
+            other => Err(FnavError::option("qwen_source", format!("expected \"frame\" or \"vggt\", not {other:?}"))),
         }
     }
 }
@@ -102,7 +116,7 @@ pub struct VggtOptions {
 
 impl Default for VggtOptions {
     fn default() -> Self {
-        VggtOptions { width: 644, multiple: 14 }
+        VggtOptions { width: VGGT_WIDTH, multiple: VGGT_MULTIPLE }
     }
 }
 
@@ -181,11 +195,7 @@ impl Sample for half::bf16 {
 }
 
 fn bad_image(index: usize, message: impl Into<String>) -> FnavError {
-    FnavError::input(
-        InputProblem::UnreadableImage,
-        Location::file("<image batch>").record(format!("image {index}")),
-        message,
-    )
+    FnavError::BadImage { index, message: message.into() }
 }
 
 /// transformers' `smart_resize`: (height, width) as multiples of `factor` within the pixel
@@ -199,10 +209,10 @@ pub fn smart_resize(
 ) -> Result<(usize, usize)> {
     let (h, w, f) = (height as f64, width as f64, factor as f64);
     if h.max(w) / h.min(w) > 200.0 {
-        return Err(FnavError::InvalidOption(format!(
-            "absolute aspect ratio must be smaller than 200, got {}",
-            h.max(w) / h.min(w)
-        )));
+        return Err(FnavError::option(
+            "height/width",
+            format!("absolute aspect ratio must be smaller than 200, got {}", h.max(w) / h.min(w)),
+        ));
     }
     let mut h_bar = (h / f).round_ties_even() * f;
     let mut w_bar = (w / f).round_ties_even() * f;
@@ -640,14 +650,15 @@ impl BatchPlan {
     pub fn new(images: &[&[u8]], options: &BatchOptions) -> Result<BatchPlan> {
         if let Some(q) = &options.qwen {
             if q.patch_size == 0 || q.merge_size == 0 || q.temporal_patch_size == 0 {
-                return Err(FnavError::InvalidOption(
-                    "patch_size, merge_size and temporal_patch_size must be positive".into(),
+                return Err(FnavError::option(
+                    "patch_size/merge_size/temporal_patch_size",
+                    "patch_size, merge_size and temporal_patch_size must be positive",
                 ));
             }
         }
         if let Some(v) = &options.vggt {
             if v.width == 0 || v.multiple == 0 {
-                return Err(FnavError::InvalidOption("vggt width and multiple must be positive".into()));
+                return Err(FnavError::option("vggt_width", "the VGGT width and patch multiple must be positive"));
             }
         }
         let mut geoms = Vec::with_capacity(images.len());
@@ -691,8 +702,10 @@ impl BatchPlan {
                         format!("{width}x{height} leaves nothing after the crop to the patch grid"),
                     ));
                 }
-                let (rh, rw) = smart_resize(sh, sw, factor, q.min_pixels, q.max_pixels)
-                    .map_err(|e| bad_image(i, e.to_string()))?;
+                let (rh, rw) = smart_resize(sh, sw, factor, q.min_pixels, q.max_pixels).map_err(|e| match e {
+                    FnavError::InvalidOption { message, .. } => bad_image(i, message),
+                    other => other,
+                })?;
                 let (gh, gw) = (rh / q.patch_size, rw / q.patch_size);
                 g.qwen_size = (rh, rw);
                 g.grid_thw = [1, gh as i64, gw as i64];
@@ -732,14 +745,14 @@ impl BatchPlan {
     /// (`vggt_len()` samples). The images must be those the plan was made from.
     pub fn fill<T: Sample>(&self, images: &[&[u8]], qwen_out: &mut [T], vggt_out: &mut [T]) -> Result<()> {
         if images.len() != self.images.len() {
-            return Err(FnavError::InvalidOption(format!(
-                "plan is for {} images, got {}",
+            return Err(FnavError::Misuse(format!(
+                "the plan is for {} images, fill got {}",
                 self.images.len(),
                 images.len()
             )));
         }
         if qwen_out.len() != self.qwen_len() || vggt_out.len() != self.vggt_len() {
-            return Err(FnavError::InvalidOption("output buffers do not match the plan".into()));
+            return Err(FnavError::Misuse("output buffers do not match the plan".into()));
         }
         // Split the outputs into disjoint per-image slices.
         let mut qwen_parts = Vec::with_capacity(images.len());
@@ -767,7 +780,10 @@ impl BatchPlan {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(self.options.threads.min(images.len()))
                 .build()
-                .map_err(|e| FnavError::InvalidOption(format!("cannot start {} threads: {e}", self.options.threads)))?;
+                .map_err(|e| FnavError::Resource {
+                    message: format!("cannot start {} image threads", self.options.threads),
+                    source: std::io::Error::other(e),
+                })?;
             // Collect all results so the first failing image (lowest index) is the one reported.
             let results: Vec<Result<()>> = pool.install(|| jobs.into_par_iter().map(run).collect());
             results.into_iter().collect()
@@ -1069,6 +1085,7 @@ mod tests {
             QwenOptions::default(),
             QwenOptions { min_pixels: 784, max_pixels: 100_000, ..Default::default() },
             QwenOptions { source: QwenSource::Vggt, min_pixels: 784, max_pixels: 1_605_632, ..Default::default() },
+            #[allow(clippy::excessive_precision)] // CLIP's constants, digit for digit as transformers has them
             QwenOptions {
                 mean: [0.48145466, 0.4578275, 0.40821073],
                 std: [0.26862954, 0.26130258, 0.27577711],
@@ -1160,12 +1177,11 @@ mod tests {
         let good = png_bytes(8, 8, png::ColorType::Grayscale, &[9; 64]);
         let opts = BatchOptions { qwen: Some(QwenOptions::default()), vggt: None, threads: 1 };
         let err = process_batch(&[&good, b"not an image"], &opts).unwrap_err();
-        assert_eq!(err.problem(), Some(InputProblem::UnreadableImage));
-        assert!(err.to_string().contains("image 1"), "{err}");
+        assert!(matches!(err, FnavError::BadImage { index: 1, .. }), "{err}");
         // A header that reads but data that does not: truncated PNG.
         let truncated = &good[..good.len() - 20];
         let err = process_batch(&[&good, &good, truncated], &BatchOptions { threads: 2, ..opts }).unwrap_err();
-        assert!(err.to_string().contains("image 2"), "{err}");
+        assert!(matches!(err, FnavError::BadImage { index: 2, .. }), "{err}");
     }
 }
 

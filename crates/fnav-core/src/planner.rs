@@ -1,7 +1,7 @@
 //! The sample planner: one training sample per step of an episode, with the released history
 //! rule, the action taken, the previous action and the next frame.
 
-use crate::episode::{Episode, STOP};
+use crate::episode::{Episode, NO_PREVIOUS_ACTION, STOP};
 
 /// The released FutureNav/JanusVLN history length: 8 past frames plus the current one.
 pub const DEFAULT_MAX_HISTORY: usize = 8;
@@ -56,7 +56,7 @@ pub fn plan_episode(episode: &Episode, n_frames: usize, max_history: usize) -> V
             PlannedStep {
                 step: t as u32,
                 action,
-                prev_action: if t == 0 { -1 } else { episode.actions[t - 1] as i8 },
+                prev_action: if t == 0 { NO_PREVIOUS_ACTION } else { episode.actions[t - 1] as i8 },
                 history,
                 next_frame,
             }

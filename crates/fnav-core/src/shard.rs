@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 use mcap::records::MessageHeader;
 use serde::Serialize;
 
-use crate::error::{FnavError, IoContext, Result};
+use crate::checksum;
+use crate::error::{CorruptProblem, FnavError, IoContext, Result};
 
 pub const EPISODE_TOPIC: &str = "/fnav/episodes";
 pub const SAMPLE_TOPIC: &str = "/fnav/samples";
@@ -63,11 +64,12 @@ pub struct EpisodeMessage<'a> {
     pub extra: &'a crate::episode::Extra,
 }
 
-/// Where a message's payload sits in a shard file.
+/// Where a message's payload sits in a shard file, and its checksum.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Span {
     pub offset: u64,
     pub len: u32,
+    pub crc: u32,
 }
 
 /// One message to write, in order. Frames name their file; text is already serialised.
@@ -98,7 +100,10 @@ struct Channels {
 }
 
 fn mcap_error(path: &Path, e: mcap::McapError) -> FnavError {
-    FnavError::corrupt(path, format!("MCAP write failed: {e}"))
+    match e {
+        mcap::McapError::Io(source) => FnavError::io(path, source),
+        other => FnavError::corrupt(CorruptProblem::Format, path, format!("MCAP: {other}")),
+    }
 }
 
 /// Writes `items` to `dir/file` through a temporary file and a rename.
@@ -117,17 +122,16 @@ pub fn write_shard(dir: &Path, file: &str, items: impl IntoIterator<Item = Shard
         .map_err(|e| mcap_error(&tmp_path, e))?;
     let channels = add_channels(&mut writer).map_err(|e| mcap_error(&tmp_path, e))?;
 
-    // log_time counts messages in write order, so log-time order is file order.
-    let mut log_time = 0u64;
-    // Channel and payload length of every message, by log time.
-    let mut written: Vec<(u16, u32)> = Vec::new();
+    // Channel, payload length and checksum of every message, by log time.
+    let mut written: Vec<(u16, u32, u32)> = Vec::new();
     let mut frame_buf = Vec::new();
     let mut shard = WrittenShard { file: file.to_string(), ..Default::default() };
-    for item in items {
+    // log_time counts messages in write order, so log-time order is file order.
+    for (log_time, item) in (0u64..).zip(items) {
         let (channel_id, sequence, data): (u16, u32, &[u8]) = match &item {
             ShardItem::Frame { id, path } => {
                 frame_buf.clear();
-                File::open(path).and_then(|mut f| f.read_to_end(&mut frame_buf)).at(&*path)?;
+                File::open(path).and_then(|mut f| f.read_to_end(&mut frame_buf)).at(path)?;
                 shard.frame_bytes += frame_buf.len() as u64;
                 (channels.frames, *id, &frame_buf)
             }
@@ -142,8 +146,7 @@ pub fn write_shard(dir: &Path, file: &str, items: impl IntoIterator<Item = Shard
         };
         let header = MessageHeader { channel_id, sequence, log_time, publish_time: log_time };
         writer.write_to_known_channel(&header, data).map_err(|e| mcap_error(&tmp_path, e))?;
-        written.push((channel_id, data.len() as u32));
-        log_time += 1;
+        written.push((channel_id, data.len() as u32, checksum::of(data)));
     }
     let summary = writer.finish().map_err(|e| mcap_error(&tmp_path, e))?;
     let mut inner = writer.into_inner();
@@ -153,8 +156,8 @@ pub fn write_shard(dir: &Path, file: &str, items: impl IntoIterator<Item = Shard
     drop(handle);
 
     let offsets = payload_offsets(&tmp_path, &summary, written.len())?;
-    for (&(channel, len), offset) in written.iter().zip(offsets) {
-        let span = Span { offset, len };
+    for (&(channel, len, crc), offset) in written.iter().zip(offsets) {
+        let span = Span { offset, len, crc };
         match channel {
             c if c == channels.frames => shard.frames.push(span),
             c if c == channels.episodes => shard.episodes.push(span),
@@ -187,24 +190,32 @@ fn add_channels<W: std::io::Write + std::io::Seek>(writer: &mut mcap::Writer<W>)
 /// chunks are uncompressed.
 fn payload_offsets(path: &Path, summary: &mcap::Summary, messages: usize) -> Result<Vec<u64>> {
     let file = File::open(path).at(path)?;
-    // SAFETY: the file was just written by us and is not modified while mapped.
-    let map = unsafe { memmap2::Mmap::map(&file) }.at(path)?;
+    // Finished, synced and not yet renamed: nothing writes it any more.
+    let map = crate::mapped::map_immutable(&file, path)?;
     let mut offsets = vec![u64::MAX; messages];
     for chunk in &summary.chunk_indexes {
         if !chunk.compression.is_empty() {
-            return Err(FnavError::corrupt(path, "unexpected compressed chunk"));
+            return Err(FnavError::corrupt(CorruptProblem::Format, path, "unexpected compressed chunk"));
         }
         let records_start = chunk.chunk_start_offset + CHUNK_HEADER_BYTES;
         let indexes = summary.read_message_indexes(&map, chunk).map_err(|e| mcap_error(path, e))?;
         for entry in indexes.values().flatten() {
-            let slot = offsets
-                .get_mut(entry.log_time as usize)
-                .ok_or_else(|| FnavError::corrupt(path, format!("message index names log time {}", entry.log_time)))?;
+            let slot = offsets.get_mut(entry.log_time as usize).ok_or_else(|| {
+                FnavError::corrupt(
+                    CorruptProblem::Format,
+                    path,
+                    format!("message index names log time {}", entry.log_time),
+                )
+            })?;
             *slot = records_start + entry.offset + RECORD_PREFIX + MESSAGE_HEADER_BYTES;
         }
     }
     if let Some(missing) = offsets.iter().position(|&o| o == u64::MAX) {
-        return Err(FnavError::corrupt(path, format!("message {missing} is missing from the message indexes")));
+        return Err(FnavError::corrupt(
+            CorruptProblem::Format,
+            path,
+            format!("message {missing} is missing from the message indexes"),
+        ));
     }
     Ok(offsets)
 }

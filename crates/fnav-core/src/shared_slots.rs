@@ -40,9 +40,11 @@ pub struct SharedSlots {
     slot_bytes: usize,
 }
 
-// SAFETY: the mapping is plain shared memory; slot ownership is arbitrated by the atomic state
-// words, and the pointer is never reallocated while the object lives.
+// SAFETY: the value owns its mapping (unmapped once, in Drop) and holds no thread-bound state; the
+// pointer stays valid wherever the value moves.
 unsafe impl Send for SharedSlots {}
+// SAFETY: &self methods touch the mapping only through atomic state words (header page) and hand
+// out slot pointers whose use is arbitrated by those words; nothing is mutated non-atomically.
 unsafe impl Sync for SharedSlots {}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -70,18 +72,16 @@ impl SharedSlots {
     /// memory is taken as slots are written.
     pub fn new(slots: usize, slot_bytes: usize) -> Result<SharedSlots> {
         if slots == 0 || slots > MAX_SLOTS {
-            return Err(FnavError::InvalidOption(format!(
-                "shared slots: between 1 and {MAX_SLOTS} slots, not {slots}"
-            )));
+            return Err(FnavError::option("shared_slots", format!("between 1 and {MAX_SLOTS} slots, not {slots}")));
         }
         if slot_bytes == 0 {
-            return Err(FnavError::InvalidOption("shared slots: slot size must be positive".into()));
+            return Err(FnavError::option("slot_bytes", "must be positive"));
         }
         let slot_bytes = slot_bytes.div_ceil(SLOT_ALIGN) * SLOT_ALIGN;
         let len = slots
             .checked_mul(slot_bytes)
             .and_then(|n| n.checked_add(SLOT_ALIGN))
-            .ok_or_else(|| FnavError::InvalidOption("shared slots: size overflows".into()))?;
+            .ok_or_else(|| FnavError::option("slot_bytes", "slots × slot size overflows the address space"))?;
         // SAFETY: a fresh anonymous mapping; no existing memory is affected.
         let base = unsafe {
             libc::mmap(
@@ -94,9 +94,8 @@ impl SharedSlots {
             )
         };
         if base == libc::MAP_FAILED {
-            let err = std::io::Error::last_os_error();
-            return Err(FnavError::InvalidOption(format!(
-                "shared slots: cannot reserve {} GiB of shared memory: {err}",
+            return Err(FnavError::resource(format!(
+                "shared slots: cannot reserve {} GiB of address space",
                 len >> 30
             )));
         }
@@ -157,14 +156,23 @@ impl SharedSlots {
     /// batch.
     pub fn receive(&self, claim: Claim, pid: u32) -> Result<()> {
         self.state(claim.slot)
-            .compare_exchange(word(claim.generation, pid), word(claim.generation, RECEIVED), Ordering::AcqRel, Ordering::Acquire)
+            .compare_exchange(
+                word(claim.generation, pid),
+                word(claim.generation, RECEIVED),
+                Ordering::AcqRel,
+                Ordering::Acquire,
+            )
             .map(|_| ())
             .map_err(|now| {
                 let (g, h) = split(now);
-                FnavError::InvalidOption(format!(
-                    "shared slot {} changed hands before its batch was read (sent as generation {} by pid {pid}, now generation {g} held by {h}); the batch is lost, not replaced",
-                    claim.slot, claim.generation
-                ))
+                FnavError::LostSlot {
+                    slot: claim.slot,
+                    message: format!(
+                        "changed hands before its batch was read (sent as generation {} by pid {pid}, now generation \
+                         {g} held by {h}); the batch is lost, not replaced",
+                        claim.generation
+                    ),
+                }
             })
     }
 
@@ -248,14 +256,18 @@ mod tests {
         assert!(pid >= 0);
         if pid == 0 {
             let c = s.claim(std::process::id(), 4).unwrap();
+            // SAFETY: the child owns the slot it claimed, which is at least 4 bytes.
             unsafe { std::ptr::copy_nonoverlapping(b"fnav".as_ptr(), s.slot_ptr(c.slot), 4) };
+            // SAFETY: _exit ends the child without running the test harness's destructors.
             unsafe { libc::_exit(0) };
         }
         let mut status = 0;
+        // SAFETY: waits for the child forked above; `status` is a valid out-pointer.
         unsafe { libc::waitpid(pid, &mut status, 0) };
         let (generation, holder) = s.status(0);
         assert_eq!(holder, pid as u32);
         s.receive(Claim { slot: 0, generation }, pid as u32).unwrap();
+        // SAFETY: the slot was received by this process and the child has exited.
         assert_eq!(unsafe { std::slice::from_raw_parts(s.slot_ptr(0), 4) }, b"fnav");
     }
 }

@@ -47,11 +47,20 @@ pub enum OnError {
 }
 
 impl OnError {
+    pub const CHOICES: [&str; 2] = ["fail", "skip"];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            OnError::Fail => "fail",
+            OnError::Skip => "skip",
+        }
+    }
+
     pub fn parse(text: &str) -> Result<Self> {
         match text {
             "fail" => Ok(OnError::Fail),
             "skip" => Ok(OnError::Skip),
-            other => Err(FnavError::InvalidOption(format!("--on-error takes `fail` or `skip`, not `{other}`"))),
+            other => Err(FnavError::option("on_error", format!("takes `fail` or `skip`, not `{other}`"))),
         }
     }
 }

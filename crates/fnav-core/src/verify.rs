@@ -29,26 +29,33 @@ pub fn verify(root: &Path, progress: &dyn Progress) -> Result<Report> {
     let manifest = Manifest::read(root)?;
     let mut report = Report::default();
     let index_dir = root.join("index");
+    let mut index_sound = true;
     for (name, record) in &manifest.index {
-        check_file(&index_dir.join(name), record.bytes, &record.crc32, &mut report.problems)?;
+        index_sound &=
+            check_file(&index_dir.join(name), record.bytes, &record.crc32, &mut report.problems)? == FileState::Sound;
     }
     progress.stage("checking shards", manifest.shards.len() as u64);
+    let mut shards_present = true;
     for record in &manifest.shards {
         let path = shard::shards_dir(root).join(&record.file);
-        if check_file(&path, record.bytes, &record.crc32, &mut report.problems)? {
-            check_mcap(&path, record, &mut report)?;
+        match check_file(&path, record.bytes, &record.crc32, &mut report.problems)? {
+            FileState::Sound => check_mcap(&path, record, &mut report)?,
+            FileState::Missing => shards_present = false,
+            FileState::Damaged => {}
         }
         report.shards += 1;
         progress.advance(1);
     }
-    if !report.problems.is_empty() {
-        return Ok(report); // index checks would only repeat what is already broken
+    // With a sound index, every record's own checksum names the frame or sample a damaged
+    // shard's bad bytes belong to.
+    if !index_sound || !shards_present {
+        return Ok(report);
     }
     let dataset = Dataset::open(root)?;
     check_index(&dataset, &mut report, progress);
     for name in features::list_caches(root)? {
         match features::FeatureStore::open(root, &name) {
-            Ok(store) => report.problems.extend(store.check(&features::cache_dir(root, &name))?),
+            Ok(store) => report.problems.extend(store.check()),
             Err(e) => report.problems.push(e.to_string()),
         }
         report.feature_caches += 1;
@@ -56,28 +63,34 @@ pub fn verify(root: &Path, progress: &dyn Progress) -> Result<Report> {
     Ok(report)
 }
 
-/// Returns whether the file exists with the recorded size and CRC.
-fn check_file(path: &Path, bytes: u64, crc: &str, problems: &mut Vec<String>) -> Result<bool> {
+#[derive(PartialEq, Eq)]
+enum FileState {
+    Sound,
+    Missing,
+    /// Present, but not the recorded size or checksum.
+    Damaged,
+}
+
+fn check_file(path: &Path, bytes: u64, crc: &str, problems: &mut Vec<String>) -> Result<FileState> {
     if !path.exists() {
         problems.push(format!("{}: missing", path.display()));
-        return Ok(false);
+        return Ok(FileState::Missing);
     }
     let (have_bytes, have_crc) = shard::file_crc32(path)?;
     if have_bytes != bytes {
         problems.push(format!("{}: {have_bytes} bytes, the manifest says {bytes}", path.display()));
-        return Ok(false);
+        return Ok(FileState::Damaged);
     }
     if manifest::crc_hex(have_crc) != crc {
         problems.push(format!("{}: CRC-32 {:08x}, the manifest says {crc}", path.display(), have_crc));
-        return Ok(false);
+        return Ok(FileState::Damaged);
     }
-    Ok(true)
+    Ok(FileState::Sound)
 }
 
 fn check_mcap(path: &Path, record: &manifest::ShardRecord, report: &mut Report) -> Result<()> {
     let file = std::fs::File::open(path).at(path)?;
-    // SAFETY: read-only map of a dataset file that is not being written.
-    let map = unsafe { memmap2::Mmap::map(&file) }.at(path)?;
+    let map = crate::mapped::map_immutable(&file, path)?;
     let summary = match mcap::Summary::read(&map) {
         Ok(Some(summary)) => summary,
         Ok(None) => {
@@ -170,8 +183,9 @@ fn check_episode(dataset: &Dataset, e: u64) -> std::result::Result<(), String> {
 }
 
 fn check_sample(dataset: &Dataset, i: u64, n_frames: u64) -> std::result::Result<(), String> {
-    let entry = dataset.sample(i).map_err(|e| e.to_string())?;
-    let json = dataset.sample_json(i).map_err(|e| e.to_string())?;
+    let sample = dataset.sample(i).map_err(|e| e.to_string())?;
+    let entry = sample.entry;
+    let json = dataset.sample_json(i, &entry).map_err(|e| e.to_string())?;
     let value: serde_json::Value =
         serde_json::from_slice(json).map_err(|e| format!("sample {i}: its record is not JSON: {e}"))?;
     if value.get("step").and_then(|v| v.as_u64()) != Some(entry.step as u64)
@@ -179,8 +193,7 @@ fn check_sample(dataset: &Dataset, i: u64, n_frames: u64) -> std::result::Result
     {
         return Err(format!("sample {i}: the index points at the record of another sample"));
     }
-    let history = dataset.history(&entry).map_err(|e| e.to_string())?;
-    if let Some(bad) = history.iter().find(|&&f| f as u64 >= n_frames) {
+    if let Some(bad) = sample.history.iter().find(|&&f| f as u64 >= n_frames) {
         return Err(format!("sample {i}: history frame {bad} is past the last frame"));
     }
     if entry.next_frame != NO_FRAME && entry.next_frame as u64 >= n_frames {

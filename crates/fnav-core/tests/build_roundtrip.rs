@@ -5,7 +5,9 @@ use std::path::Path;
 
 use fnav_core::build::{build, BuildOptions, NoProgress};
 use fnav_core::dataset::Dataset;
+use fnav_core::index::{FrameEntry, IndexRecord, HEADER_BYTES};
 use fnav_core::source::SourceSpec;
+use fnav_core::{CorruptProblem, FnavError};
 
 /// A structurally valid JPEG (SOI, SOF0, EOI) tagged with `id` so that files differ.
 fn jpeg(id: u32) -> Vec<u8> {
@@ -77,9 +79,10 @@ fn frames_and_records_resolve_through_the_index() {
     }
     // Sample 16 is step 6 of video 8's first episode.
     let sample = ds.sample(16).unwrap();
-    assert_eq!((sample.episode, sample.step, sample.prev_action, sample.action), (2, 6, 2, 1));
-    assert_eq!(ds.history(&sample).unwrap(), vec![5, 6, 7, 8, 9, 10, 11]);
-    let record: serde_json::Value = serde_json::from_slice(ds.sample_json(16).unwrap()).unwrap();
+    let e = sample.entry;
+    assert_eq!((e.episode, e.step, e.prev_action, e.action), (2, 6, 2, 1));
+    assert_eq!(sample.history, vec![5, 6, 7, 8, 9, 10, 11]);
+    let record: serde_json::Value = serde_json::from_slice(ds.sample_json(16, &e).unwrap()).unwrap();
     assert_eq!(record["id"], "8_0/007.jpg");
     assert_eq!(record["images"][6], "images/v8/rgb/007.jpg");
     assert_eq!(record["conversations"][1]["value"], "MOVE_FORWARD");
@@ -115,4 +118,66 @@ fn a_flipped_byte_in_a_shard_is_reported() {
         "{:?}",
         report.problems
     );
+}
+
+fn flip(path: &Path, at: u64) {
+    let mut bytes = std::fs::read(path).unwrap();
+    bytes[at as usize] ^= 0x08;
+    std::fs::write(path, bytes).unwrap();
+}
+
+fn corruption(err: FnavError) -> Box<fnav_core::Corruption> {
+    match err {
+        FnavError::Corrupt(c) => c,
+        other => panic!("expected a corruption, got {other}"),
+    }
+}
+
+#[test]
+fn every_read_checks_what_it_returns() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("R2R");
+    write_streamvln(&src, &[(1, 6), (2, 5)]);
+    let out = tmp.path().join("ds");
+    build_with(&src, &out, 1);
+    let (frame, sample) = {
+        let ds = Dataset::open(&out).unwrap();
+        (ds.frame_entry(3).unwrap(), ds.sample(4).unwrap())
+    };
+    let shard = |s: u32| out.join(format!("shards/shard-{s:05}.mcap"));
+
+    // A bit of a frame's bytes.
+    flip(&shard(frame.shard), frame.offset + 5);
+    let ds = Dataset::open(&out).unwrap();
+    let c = corruption(ds.frame(3).unwrap_err());
+    assert_eq!((c.problem, c.frame, c.offset), (CorruptProblem::Checksum, Some(3), Some(frame.offset)));
+    assert_eq!(c.file, shard(frame.shard));
+    // Through a sample that shows it, the sample is named too.
+    let holder = (0..ds.num_samples()).map(|i| ds.sample(i).unwrap()).position(|s| s.history.contains(&3)).unwrap();
+    let holder = holder as u64;
+    let c = corruption(ds.sample_frames(holder, &ds.sample(holder).unwrap().history).unwrap_err());
+    assert_eq!((c.sample, c.frame), (Some(holder), Some(3)));
+    let report = fnav_core::verify::verify(&out, &NoProgress).unwrap();
+    assert!(report.problems.iter().any(|p| p.contains("frame 3") && p.contains("checksum")), "{:?}", report.problems);
+    flip(&shard(frame.shard), frame.offset + 5);
+
+    // A bit of a sample's JSON record.
+    flip(&shard(sample.entry.shard), sample.entry.msg_offset + 2);
+    let c = corruption(ds.sample_json(4, &sample.entry).unwrap_err());
+    assert_eq!((c.problem, c.sample, c.offset), (CorruptProblem::Checksum, Some(4), Some(sample.entry.msg_offset)));
+    flip(&shard(sample.entry.shard), sample.entry.msg_offset + 2);
+
+    // A bit of the frame index, and of a history entry (covered by its sample's checksum).
+    drop(ds);
+    let frames = out.join("index/frames.bin");
+    flip(&frames, (HEADER_BYTES + 3 * FrameEntry::SIZE + 9) as u64);
+    let c = corruption(Dataset::open(&out).unwrap().frame(3).unwrap_err());
+    assert_eq!((c.file.as_path(), c.frame), (frames.as_path(), Some(3)));
+    flip(&frames, (HEADER_BYTES + 3 * FrameEntry::SIZE + 9) as u64);
+    let history = out.join("index/history.bin");
+    flip(&history, HEADER_BYTES as u64 + sample.entry.history_start * 4);
+    let c = corruption(Dataset::open(&out).unwrap().sample(4).unwrap_err());
+    assert_eq!((c.sample, c.file), (Some(4), out.join("index/samples.bin")));
+    let report = fnav_core::verify::verify(&out, &NoProgress).unwrap();
+    assert!(report.problems.iter().any(|p| p.contains("history.bin")), "{:?}", report.problems);
 }

@@ -6,11 +6,12 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 
 use fnav_core::features::{FeatureSpec, FeatureStore as CoreStore, FeatureWriter as CoreWriter};
+use fnav_core::FnavError;
 use pyo3::buffer::PyBuffer;
-use pyo3::exceptions::{PyBufferError, PyValueError};
+use pyo3::exceptions::PyBufferError;
 use pyo3::ffi;
 use pyo3::prelude::*;
-use pyo3::types::PyByteArray;
+use pyo3::types::{PyByteArray, PyBytes};
 
 use crate::to_py;
 
@@ -19,10 +20,14 @@ pub struct FeatureWriter {
     inner: Mutex<Option<CoreWriter>>,
 }
 
+fn finished() -> PyErr {
+    to_py(FnavError::Misuse("this feature writer is finished".into()))
+}
+
 impl FeatureWriter {
     fn with<T>(&self, f: impl FnOnce(&mut CoreWriter) -> fnav_core::Result<T>) -> PyResult<T> {
         let mut guard = self.inner.lock().expect("writer lock");
-        let writer = guard.as_mut().ok_or_else(|| PyValueError::new_err("this feature writer is finished"))?;
+        let writer = guard.as_mut().ok_or_else(finished)?;
         f(writer).map_err(to_py)
     }
 }
@@ -31,7 +36,8 @@ impl FeatureWriter {
 impl FeatureWriter {
     /// Creates `features/<name>` of a dataset, or resumes it (same spec, same dataset).
     #[new]
-    #[pyo3(signature = (dataset, name, spec_json, *, block_frames=fnav_core::features::DEFAULT_BLOCK_FRAMES, threads=0, overwrite=false))]
+    #[pyo3(signature = (dataset, name, spec_json, *, block_frames=fnav_core::features::DEFAULT_BLOCK_FRAMES,
+        threads=fnav_core::features::DEFAULT_THREADS, overwrite=false))]
     fn new(
         py: Python<'_>,
         dataset: PathBuf,
@@ -41,8 +47,8 @@ impl FeatureWriter {
         threads: usize,
         overwrite: bool,
     ) -> PyResult<Self> {
-        let spec: FeatureSpec =
-            serde_json::from_str(spec_json).map_err(|e| PyValueError::new_err(format!("encoder spec: {e}")))?;
+        let spec: FeatureSpec = serde_json::from_str(spec_json)
+            .map_err(|e| to_py(FnavError::option("spec_json", format!("not a feature spec: {e}"))))?;
         let writer =
             py.detach(|| CoreWriter::open(&dataset, name, spec, block_frames, threads, overwrite)).map_err(to_py)?;
         Ok(FeatureWriter { inner: Mutex::new(Some(writer)) })
@@ -86,7 +92,7 @@ impl FeatureWriter {
     /// Statistics, checksum and `complete` once every block is valid; returns meta.json.
     fn finish(&self, py: Python<'_>) -> PyResult<String> {
         let writer = self.inner.lock().expect("writer lock").take();
-        let writer = writer.ok_or_else(|| PyValueError::new_err("this feature writer is finished"))?;
+        let writer = writer.ok_or_else(finished)?;
         let meta = py.detach(|| writer.finish()).map_err(to_py)?;
         Ok(serde_json::to_string(&meta).expect("meta serialises"))
     }
@@ -109,7 +115,7 @@ impl FeatureStore {
     fn new(py: Python<'_>, dataset: PathBuf, name: &str) -> PyResult<Self> {
         let inner = py.detach(|| CoreStore::open(&dataset, name)).map_err(to_py)?;
         let dim = inner.dim() as ffi::Py_ssize_t;
-        let rows = (inner.data().len() / (inner.dim() * 2)) as ffi::Py_ssize_t;
+        let rows = inner.meta().frames as ffi::Py_ssize_t;
         Ok(FeatureStore { inner, shape: [rows, dim], strides: [dim * 2, 2] })
     }
 
@@ -128,7 +134,22 @@ impl FeatureStore {
         py.detach(|| (0..frames).map(|f| self.inner.is_valid(f)).collect())
     }
 
-    /// Rows of `frames` as a writeable bytearray of float16 (zeros where invalid), and the mask.
+    /// Checks every valid row against its checksum (once before trusting the zero-copy view of
+    /// the whole array, which `gather` does not go through); GIL released.
+    fn check_rows(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.inner.check_rows()).map_err(to_py)
+    }
+
+    /// The stored per-dimension (mean, std) of a complete cache as float32 little-endian bytes,
+    /// checked against meta.json.
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyBytes>, Bound<'py, PyBytes>)> {
+        let (mean, std) = py.detach(|| self.inner.stats()).map_err(to_py)?;
+        let bytes = |v: &[f32]| PyBytes::new(py, &v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>());
+        Ok((bytes(&mean), bytes(&std)))
+    }
+
+    /// Rows of `frames` as a writeable bytearray of float16 (zeros where invalid; each valid row
+    /// checked against its checksum), and the mask.
     fn gather<'py>(&self, py: Python<'py>, frames: Vec<u64>) -> PyResult<(Bound<'py, PyByteArray>, Vec<bool>)> {
         let row = self.inner.dim() * 2;
         let mut mask = Vec::new();
@@ -157,12 +178,14 @@ impl FeatureStore {
             return Err(PyBufferError::new_err("feature targets are a 2-d array; ask for shape information"));
         }
         let this = slf.get();
-        let data = this.inner.data();
-        // SAFETY: `view` is a valid Py_buffer to fill; the data, shape and strides live as long
-        // as `obj`, which the view holds a reference to.
+        let (data, len) = this.inner.data_ptr();
+        // SAFETY: `view` is a valid Py_buffer to fill; the data (the store's mapping), shape and
+        // strides live as long as `obj`, which the view holds a reference to. The export is
+        // read-only, and it is raw memory for Python, not a Rust reference: rows of frames not
+        // yet valid may still be written by an encoder.
         unsafe {
-            (*view).buf = data.as_ptr() as *mut c_void;
-            (*view).len = data.len() as ffi::Py_ssize_t;
+            (*view).buf = data as *mut c_void;
+            (*view).len = len as ffi::Py_ssize_t;
             (*view).readonly = 1;
             (*view).itemsize = 2;
             (*view).format = if flags & ffi::PyBUF_FORMAT == ffi::PyBUF_FORMAT {

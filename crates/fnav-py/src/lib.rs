@@ -11,47 +11,124 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use fnav_core::build::{BuildOptions, Progress};
-use fnav_core::dataset::Dataset as CoreDataset;
-use fnav_core::index::{SampleEntry, NO_FRAME};
+use fnav_core::dataset::{Dataset as CoreDataset, Sample};
+use fnav_core::index::NO_FRAME;
 use fnav_core::source::{OnError, SourceSpec};
 use fnav_core::FnavError;
-use pyo3::create_exception;
-use pyo3::exceptions::{PyException, PyIndexError, PyOSError};
+use pyo3::exceptions::{
+    PyFileExistsError, PyFileNotFoundError, PyIsADirectoryError, PyNotADirectoryError, PyOSError, PyPermissionError,
+    PyRuntimeError,
+};
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict, PyList};
+use pyo3::types::{PyBytes, PyDict, PyList, PyTuple};
 
-create_exception!(_core, FnavException, PyException, "Base class of fnav errors.");
-create_exception!(
-    _core,
-    InputError,
-    FnavException,
-    "Bad input data; `.problem`, `.file`, `.record` and `.field` say what and where."
-);
-create_exception!(_core, DatasetExistsError, FnavException, "The output directory already holds a dataset.");
-create_exception!(_core, NotADatasetError, FnavException, "The directory is not an fnav dataset (no manifest).");
-create_exception!(_core, CorruptDatasetError, FnavException, "A dataset that does not match its manifest or index.");
-create_exception!(_core, OptionError, FnavException, "An invalid option.");
+/// The module that defines every exception class (`python/fnav_data/errors.py`): the classes
+/// live in Python so that they have importable names and pickle with their fields.
+const ERRORS_MODULE: &str = "fnav_data.errors";
+
+/// An instance of `fnav_data.errors.<class>(message, **fields)`.
+fn raise(py: Python<'_>, class: &str, message: String, fields: &[(&str, Py<PyAny>)]) -> PyErr {
+    let made = (|| -> PyResult<PyErr> {
+        let kwargs = PyDict::new(py);
+        for (name, value) in fields {
+            kwargs.set_item(name, value)?;
+        }
+        let instance = py.import(ERRORS_MODULE)?.getattr(class)?.call((message.as_str(),), Some(&kwargs))?;
+        Ok(PyErr::from_value(instance))
+    })();
+    made.unwrap_or_else(|e| PyRuntimeError::new_err(format!("{message} (and raising {class} failed: {e})")))
+}
+
+/// An `OSError` of the subclass the error's kind calls for (`FileNotFoundError`, ...), with the
+/// path as its `filename`.
+fn os_error(path: &std::path::Path, source: &std::io::Error) -> PyErr {
+    use std::io::ErrorKind;
+    let file = path.display().to_string();
+    let reason = source.to_string();
+    if let Some(errno) = source.raw_os_error() {
+        // OSError(errno, ...) makes the subclass for errno itself.
+        return PyOSError::new_err((errno, reason, file));
+    }
+    match source.kind() {
+        ErrorKind::NotFound => PyFileNotFoundError::new_err((reason, file)),
+        ErrorKind::PermissionDenied => PyPermissionError::new_err((reason, file)),
+        ErrorKind::AlreadyExists => PyFileExistsError::new_err((reason, file)),
+        ErrorKind::IsADirectory => PyIsADirectoryError::new_err((reason, file)),
+        ErrorKind::NotADirectory => PyNotADirectoryError::new_err((reason, file)),
+        _ => PyOSError::new_err(format!("{file}: {reason}")),
+    }
+}
 
 pub(crate) fn to_py(err: FnavError) -> PyErr {
     let message = err.to_string();
-    match err {
-        FnavError::Input { problem, location, .. } => Python::attach(|py| {
-            let err = InputError::new_err(message);
-            let value = err.value(py);
-            let set = |k: &str, v: Option<String>| value.setattr(k, v).expect("exception attributes are settable");
-            set("problem", Some(problem.as_str().to_string()));
-            set("file", Some(location.file.display().to_string()));
-            set("record", location.record);
-            set("field", location.field);
-            err
-        }),
-        FnavError::Io { .. } => PyOSError::new_err(message),
-        FnavError::DatasetExists { .. } => DatasetExistsError::new_err(message),
-        FnavError::NotADataset { .. } => NotADatasetError::new_err(message),
-        FnavError::Corrupt { .. } => CorruptDatasetError::new_err(message),
-        FnavError::InvalidOption(_) => OptionError::new_err(message),
-        FnavError::OutOfRange { .. } => PyIndexError::new_err(message),
-    }
+    Python::attach(|py| {
+        let obj = |v: Option<String>| v.into_pyobject(py).expect("str").unbind();
+        let num = |v: Option<u64>| v.into_pyobject(py).expect("int").unbind();
+        let path = |p: &std::path::Path| obj(Some(p.display().to_string()));
+        match err {
+            FnavError::Input { problem, location, .. } => raise(
+                py,
+                "InputError",
+                message,
+                &[
+                    ("problem", obj(Some(problem.as_str().into()))),
+                    ("file", path(&location.file)),
+                    ("record", obj(location.record)),
+                    ("field", obj(location.field)),
+                ],
+            ),
+            FnavError::BadImage { index, .. } => raise(
+                py,
+                "ImageError",
+                message,
+                &[
+                    ("problem", obj(Some("unreadable_image".into()))),
+                    ("record", obj(Some(format!("image {index}")))),
+                    ("image", num(Some(index as u64))),
+                ],
+            ),
+            FnavError::Io { path, source } => os_error(&path, &source),
+            FnavError::DatasetExists { path: p } => raise(py, "DatasetExistsError", message, &[("file", path(&p))]),
+            FnavError::NotADataset { path: p, reason } => {
+                raise(py, "NotADatasetError", message, &[("file", path(&p)), ("reason", obj(Some(reason)))])
+            }
+            FnavError::Corrupt(c) => raise(
+                py,
+                "CorruptDatasetError",
+                message,
+                &[
+                    ("problem", obj(Some(c.problem.as_str().into()))),
+                    ("file", path(&c.file)),
+                    ("offset", num(c.offset)),
+                    ("sample", num(c.sample)),
+                    ("frame", num(c.frame)),
+                ],
+            ),
+            FnavError::InvalidOption { option, message: detail } => raise(
+                py,
+                "OptionError",
+                message,
+                &[("option", obj(Some(option.into()))), ("detail", obj(Some(detail)))],
+            ),
+            FnavError::NotFound { what, name, .. } => {
+                raise(py, "NotFoundError", message, &[("what", obj(Some(what.into()))), ("name", obj(Some(name)))])
+            }
+            FnavError::Resource { source, .. } => {
+                raise(py, "ResourceError", message, &[("errno", num(source.raw_os_error().map(|e| e as u64)))])
+            }
+            FnavError::LostSlot { slot, .. } => {
+                raise(py, "LostSlotError", message, &[("slot", num(Some(slot as u64)))])
+            }
+            FnavError::Misuse(_) => raise(py, "UsageError", message, &[]),
+            FnavError::EncoderOutput(_) => raise(py, "EncoderOutputError", message, &[]),
+            FnavError::OutOfRange { what, index, len } => raise(
+                py,
+                "OutOfRangeError",
+                message,
+                &[("what", obj(Some(what.into()))), ("index", num(Some(index))), ("len", num(Some(len)))],
+            ),
+        }
+    })
 }
 
 /// Forwards progress to a Python object with `stage(name, total)` and `advance(n)`, at most
@@ -112,8 +189,9 @@ impl Drop for PyProgress {
 
 /// Builds a dataset; returns the manifest as JSON.
 #[pyfunction]
-#[pyo3(signature = (sources, out, *, workers=0, shard_bytes=fnav_core::build::DEFAULT_SHARD_BYTES,
-    max_history=fnav_core::planner::DEFAULT_MAX_HISTORY, on_error="fail", overwrite=false, progress=None))]
+#[pyo3(signature = (sources, out, *, workers=fnav_core::build::DEFAULT_WORKERS,
+    shard_bytes=fnav_core::build::DEFAULT_SHARD_BYTES, max_history=fnav_core::planner::DEFAULT_MAX_HISTORY,
+    on_error=OnError::default().as_str(), overwrite=false, progress=None))]
 #[allow(clippy::too_many_arguments)]
 fn build_shards(
     py: Python<'_>,
@@ -168,13 +246,8 @@ struct Dataset {
     inner: CoreDataset,
 }
 
-fn sample_dict<'py>(
-    py: Python<'py>,
-    i: u64,
-    entry: &SampleEntry,
-    history: Vec<u32>,
-    json: &[u8],
-) -> PyResult<Bound<'py, PyDict>> {
+fn sample_dict<'py>(py: Python<'py>, i: u64, sample: Sample, json: &[u8]) -> PyResult<Bound<'py, PyDict>> {
+    let Sample { entry, history } = sample;
     let d = PyDict::new(py);
     d.set_item("index", i)?;
     d.set_item("episode", entry.episode)?;
@@ -214,12 +287,19 @@ impl Dataset {
         serde_json::to_string(self.inner.manifest()).expect("manifest serialises")
     }
 
-    /// Index fields of sample `i` plus its stored JSON record (`json`, bytes).
-    fn sample<'py>(&self, py: Python<'py>, i: u64) -> PyResult<Bound<'py, PyDict>> {
-        let entry = self.inner.sample(i).map_err(to_py)?;
-        let history = self.inner.history(&entry).map_err(to_py)?;
-        let json = self.inner.sample_json(i).map_err(to_py)?;
-        sample_dict(py, i, &entry, history, json)
+    /// Index fields of sample `i` plus its stored JSON record (`json`, bytes) and, with
+    /// `frames`, the encoded bytes of its frames (`frames`, in `frame_ids` order). Everything is
+    /// checked against its checksum; a failure names the sample (and the frame).
+    #[pyo3(signature = (i, *, frames=false))]
+    fn sample<'py>(&self, py: Python<'py>, i: u64, frames: bool) -> PyResult<Bound<'py, PyDict>> {
+        let sample = self.inner.sample(i).map_err(to_py)?;
+        let json = self.inner.sample_json(i, &sample.entry).map_err(to_py)?;
+        let images = if frames { Some(self.inner.sample_frames(i, &sample.history).map_err(to_py)?) } else { None };
+        let d = sample_dict(py, i, sample, json)?;
+        if let Some(images) = images {
+            d.set_item("frames", PyList::new(py, images.into_iter().map(|b| PyBytes::new(py, b)))?)?;
+        }
+        Ok(d)
     }
 
     /// Index fields of episode `i` plus its stored JSON record (`json`, bytes).
@@ -244,22 +324,12 @@ impl Dataset {
         Ok(PyBytes::new(py, bytes))
     }
 
-    /// The encoded bytes of several frames, in order.
-    fn frames<'py>(&self, py: Python<'py>, ids: Vec<u64>) -> PyResult<Bound<'py, PyList>> {
-        let items = ids
-            .iter()
-            .map(|&id| self.inner.frame(id).map(|b| PyBytes::new(py, b)))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(to_py)?;
-        PyList::new(py, items)
-    }
-
     /// Columns of the sample table: name → (little-endian bytes, numpy dtype string).
     fn sample_columns<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let n = self.inner.num_samples();
         let mut cols: [Vec<u8>; 7] = Default::default();
         for i in 0..n {
-            let s = self.inner.sample(i).map_err(to_py)?;
+            let s = self.inner.sample(i).map_err(to_py)?.entry;
             cols[0].extend(s.episode.to_le_bytes());
             cols[1].extend(s.step.to_le_bytes());
             cols[2].push(s.action);
@@ -315,18 +385,43 @@ fn columns_dict<'py, const N: usize>(
     Ok(d)
 }
 
+/// The facts and defaults the core owns; the Python modules, the CLI and the stubs take them
+/// from here (one place each).
+fn add_constants(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    use fnav_core::{build, episode, features, pixels, planner, readers};
+    m.add("ACTION_NAMES", PyTuple::new(m.py(), episode::ACTION_NAMES)?)?;
+    m.add("STOP", episode::STOP)?;
+    m.add("MOVE_FORWARD", episode::MOVE_FORWARD)?;
+    m.add("TURN_LEFT", episode::TURN_LEFT)?;
+    m.add("TURN_RIGHT", episode::TURN_RIGHT)?;
+    m.add("NO_PREVIOUS_ACTION", episode::NO_PREVIOUS_ACTION)?;
+    m.add("DEFAULT_PROMPT", planner::DEFAULT_PROMPT)?;
+    m.add("DEFAULT_MAX_HISTORY", planner::DEFAULT_MAX_HISTORY)?;
+    m.add("DEFAULT_SHARD_BYTES", build::DEFAULT_SHARD_BYTES)?;
+    m.add("DEFAULT_WORKERS", build::DEFAULT_WORKERS)?;
+    m.add("DEFAULT_ON_ERROR", OnError::default().as_str())?;
+    m.add("ON_ERROR_CHOICES", PyTuple::new(m.py(), OnError::CHOICES)?)?;
+    m.add("DEFAULT_RXR_LANGUAGES", readers::vlnce::DEFAULT_LANGUAGES)?;
+    m.add("DEFAULT_BLOCK_FRAMES", features::DEFAULT_BLOCK_FRAMES)?;
+    m.add("DEFAULT_POOL_THREADS", features::DEFAULT_THREADS)?;
+    m.add("POOLINGS", PyTuple::new(m.py(), features::POOLINGS)?)?;
+    m.add("PATCH_SIZE", pixels::PATCH_SIZE)?;
+    m.add("TEMPORAL_PATCH_SIZE", pixels::TEMPORAL_PATCH_SIZE)?;
+    m.add("MERGE_SIZE", pixels::MERGE_SIZE)?;
+    m.add("QWEN3_VL_MIN_PIXELS", pixels::QWEN3_VL_MIN_PIXELS)?;
+    m.add("QWEN3_VL_MAX_PIXELS", pixels::QWEN3_VL_MAX_PIXELS)?;
+    m.add("IMAGE_MEAN", PyTuple::new(m.py(), pixels::IMAGE_MEAN)?)?;
+    m.add("IMAGE_STD", PyTuple::new(m.py(), pixels::IMAGE_STD)?)?;
+    m.add("DEFAULT_QWEN_SOURCE", pixels::DEFAULT_QWEN_SOURCE)?;
+    m.add("VGGT_WIDTH", pixels::VGGT_WIDTH)?;
+    m.add("VGGT_MULTIPLE", pixels::VGGT_MULTIPLE)?;
+    Ok(())
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    let py = m.py();
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
-    m.add("FnavError", py.get_type::<FnavException>())?;
-    m.add("InputError", py.get_type::<InputError>())?;
-    m.add("DatasetExistsError", py.get_type::<DatasetExistsError>())?;
-    m.add("NotADatasetError", py.get_type::<NotADatasetError>())?;
-    m.add("CorruptDatasetError", py.get_type::<CorruptDatasetError>())?;
-    m.add("OptionError", py.get_type::<OptionError>())?;
-    m.add("ACTION_NAMES", fnav_core::episode::ACTION_NAMES.to_vec())?;
-    m.add("DEFAULT_PROMPT", fnav_core::planner::DEFAULT_PROMPT)?;
+    add_constants(m)?;
     m.add_function(wrap_pyfunction!(build_shards, m)?)?;
     m.add_function(wrap_pyfunction!(verify, m)?)?;
     m.add_function(wrap_pyfunction!(inspect, m)?)?;

@@ -2,19 +2,24 @@
 //! Registered from lib.rs.
 //!
 //! One batch is two calls: `ImagePlan(images, ...)` reads the headers and says how many bytes each
-//! output takes; `plan.fill(images, pixel_values, images_vggt)` decodes, resizes and patchifies
-//! into two writable buffers the caller chose, with the GIL released. The caller's buffers are
-//! either `output_buffer(n)` (reused private memory, below) or a slot of [`SharedSlots`] (shared
-//! memory a DataLoader worker writes and the main process reads in place). The encoded frames
-//! are borrowed from their `bytes` objects (no copy).
+//! output takes; `plan.fill(images, out, pixel_values_at, images_vggt_at)` decodes, resizes and
+//! patchifies into `out` at two byte offsets, with the GIL released. `out` is fnav's own output
+//! memory, nothing else: `output_buffer(n)` (reused private memory) or the lease a
+//! [`SharedSlots`] claim returns (shared memory a DataLoader worker writes and the main process
+//! reads in place). Each counts the buffer views it has handed out, and a fill starts only when
+//! there are none and holds the memory exclusively until it ends, so no array or tensor can read
+//! or write it while native code writes it, and the two outputs are checked not to overlap: that
+//! is what makes writing through `&mut [T]` with the GIL released sound. The encoded frames are
+//! borrowed from their `bytes` objects (no copy).
 
 use fnav_core::page_buffer::PageBuffer;
-use fnav_core::pixels::{BatchOptions, BatchPlan, QwenOptions, QwenSource, VggtOptions};
+use fnav_core::pixels::{self as px, BatchOptions, BatchPlan, QwenOptions, QwenSource, VggtOptions};
 use fnav_core::shared_slots::{Claim, SharedSlots as CoreSlots};
+use fnav_core::FnavError;
 use std::ffi::{c_int, c_void};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 
-use pyo3::buffer::PyBuffer;
 use pyo3::exceptions::{PyBufferError, PyTypeError, PyValueError};
 use pyo3::ffi;
 use pyo3::prelude::*;
@@ -67,6 +72,48 @@ unsafe fn export_bytes(
     Ok(())
 }
 
+/// How many buffer views of a piece of output memory exist, or that a fill holds it.
+#[derive(Default)]
+struct Views(AtomicUsize);
+
+/// The `Views` value while a fill writes the memory.
+const FILLING: usize = usize::MAX;
+
+impl Views {
+    /// A new view, unless a fill holds the memory.
+    fn export(&self) -> PyResult<()> {
+        self.0
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n != FILLING).then_some(n + 1))
+            .map(|_| ())
+            .map_err(|_| PyBufferError::new_err("this output memory is being filled; it can be viewed after the fill"))
+    }
+
+    fn release(&self) {
+        let _ = self.0.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n != FILLING && n > 0).then(|| n - 1));
+    }
+
+    /// Exclusive use for one fill: refused while any view exists (an array or tensor that could
+    /// read or write the memory during the fill).
+    fn begin_fill(&self) -> PyResult<FillGuard<'_>> {
+        match self.0.compare_exchange(0, FILLING, Ordering::AcqRel, Ordering::Acquire) {
+            Ok(_) => Ok(FillGuard(self)),
+            Err(FILLING) => Err(to_py(FnavError::Misuse("this output memory is already being filled".into()))),
+            Err(n) => Err(to_py(FnavError::Misuse(format!(
+                "this output memory is viewed by {n} buffer(s) (arrays, tensors, memoryviews); fill writes only \
+                 into memory nothing else can read or write while it runs"
+            )))),
+        }
+    }
+}
+
+struct FillGuard<'a>(&'a Views);
+
+impl Drop for FillGuard<'_> {
+    fn drop(&mut self) {
+        self.0 .0.store(0, Ordering::Release);
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Reused private output memory
 
@@ -77,6 +124,7 @@ unsafe fn export_bytes(
 #[pyclass(name = "_OutputBuffer", module = "fnav_data._core", frozen)]
 struct OutputBuffer {
     memory: Option<PageBuffer>,
+    views: Views,
 }
 
 /// Buffers waiting for reuse: at most POOL_BUFFERS, POOL_BYTES together.
@@ -94,6 +142,12 @@ fn take_buffer(len: usize) -> PyResult<PageBuffer> {
         }
     }
     PageBuffer::new(len).map_err(to_py)
+}
+
+impl OutputBuffer {
+    fn memory(&self) -> &PageBuffer {
+        self.memory.as_ref().expect("set until dropped")
+    }
 }
 
 impl Drop for OutputBuffer {
@@ -115,31 +169,40 @@ impl Drop for OutputBuffer {
 #[pymethods]
 impl OutputBuffer {
     unsafe fn __getbuffer__(slf: Bound<'_, Self>, view: *mut ffi::Py_buffer, flags: c_int) -> PyResult<()> {
-        let memory = slf.get().memory.as_ref().expect("set until dropped");
-        let (ptr, len) = (memory.as_mut_ptr(), memory.len());
+        let this = slf.get();
+        this.views.export()?;
+        let (ptr, len) = (this.memory().as_mut_ptr(), this.memory().len());
         // SAFETY: the mapping lives as long as the object, which the view holds.
-        unsafe { export_bytes(view, slf.into_any(), ptr, len, false, flags) }
+        let exported = unsafe { export_bytes(view, slf.clone().into_any(), ptr, len, false, flags) };
+        if exported.is_err() {
+            this.views.release();
+        }
+        exported
     }
 
-    unsafe fn __releasebuffer__(&self, _view: *mut ffi::Py_buffer) {}
+    unsafe fn __releasebuffer__(&self, _view: *mut ffi::Py_buffer) {
+        self.views.release();
+    }
 
     fn __len__(&self) -> usize {
-        self.memory.as_ref().map_or(0, |m| m.len())
+        self.memory().len()
     }
 }
 
 /// `nbytes` of writable, page-aligned output memory (reused from dropped buffers of that size).
 #[pyfunction]
 fn output_buffer(nbytes: usize) -> PyResult<OutputBuffer> {
-    Ok(OutputBuffer { memory: Some(take_buffer(nbytes)?) })
+    Ok(OutputBuffer { memory: Some(take_buffer(nbytes)?), views: Views::default() })
 }
 
 // ---------------------------------------------------------------------------------------------
 // Shared slots
 
 /// Shared memory made before DataLoader workers fork: a worker claims a slot, writes a batch into
-/// it and sends only the slot's number; the main process reads it in place and hands it back
-/// when the last tensor over it is gone (see fnav_core::shared_slots).
+/// the lease the claim returns and sends only the slot's number; the main process reads it in
+/// place and hands it back when the last tensor over it is gone (see fnav_core::shared_slots).
+/// A slot's memory is reachable only through a claim's lease (writable, in the claiming process)
+/// or a receive (in the main process), so no process can view a slot it does not hold.
 #[pyclass(name = "SharedSlots", module = "fnav_data._core", frozen)]
 struct SharedSlots {
     inner: Arc<CoreSlots>,
@@ -162,31 +225,27 @@ impl SharedSlots {
         self.inner.slot_bytes()
     }
 
-    /// Claims a free slot of at least `nbytes` for this process: `(slot, generation)`, or None
-    /// when every slot is taken or the batch is larger than a slot.
-    fn claim(&self, nbytes: usize) -> Option<(usize, u32)> {
-        self.inner.claim(std::process::id(), nbytes).map(|c| (c.slot, c.generation))
-    }
-
-    /// The writable memory of a slot this process claimed.
-    fn view(&self, slot: usize) -> PyResult<SlotMemory> {
-        self.check(slot)?;
-        Ok(SlotMemory { slots: self.inner.clone(), slot, lease: None })
+    /// Claims a free slot of at least `nbytes` for this process: its lease (the slot's writable
+    /// memory), or None when every slot is taken or the batch is larger than a slot.
+    fn claim(&self, nbytes: usize) -> Option<SlotLease> {
+        let pid = std::process::id();
+        self.inner.claim(pid, nbytes).map(|claim| SlotLease {
+            slots: self.inner.clone(),
+            claim,
+            pid,
+            views: Views::default(),
+            abandoned: AtomicBool::new(false),
+        })
     }
 
     /// Takes over a slot that process `pid` sent as `generation`; the returned buffer hands the
-    /// slot back when it (and every array over it) is gone.
+    /// slot back when it (and every array over it) is gone. Refuses (LostSlotError) a slot that
+    /// is not that process's batch of that generation.
     fn receive(&self, slot: usize, generation: u32, pid: u32) -> PyResult<SlotMemory> {
         self.check(slot)?;
         let claim = Claim { slot, generation };
         self.inner.receive(claim, pid).map_err(to_py)?;
-        Ok(SlotMemory { slots: self.inner.clone(), slot, lease: Some(claim) })
-    }
-
-    /// Frees a slot this process claimed and will not send.
-    fn abandon(&self, slot: usize, generation: u32) -> PyResult<bool> {
-        self.check(slot)?;
-        Ok(self.inner.abandon(Claim { slot, generation }, std::process::id()))
+        Ok(SlotMemory { slots: self.inner.clone(), claim })
     }
 
     /// `(generation, holder)`: holder 0 is free, 4294967295 the main process, else a worker pid.
@@ -205,19 +264,97 @@ impl SharedSlots {
     }
 }
 
-/// One slot's bytes, writable. A received slot is handed back when this object is dropped.
+/// A claimed slot, in the process that claimed it: its writable memory (buffer protocol), until
+/// the batch is sent (the lease is then simply dropped) or `abandon()`ed.
+#[pyclass(name = "SlotLease", module = "fnav_data._core", frozen)]
+struct SlotLease {
+    slots: Arc<CoreSlots>,
+    claim: Claim,
+    pid: u32,
+    views: Views,
+    abandoned: AtomicBool,
+}
+
+impl SlotLease {
+    fn check_live(&self) -> PyResult<()> {
+        if self.abandoned.load(Ordering::Acquire) {
+            return Err(to_py(FnavError::Misuse(format!(
+                "the lease of shared slot {} was abandoned; claim a slot again",
+                self.claim.slot
+            ))));
+        }
+        if std::process::id() != self.pid {
+            return Err(to_py(FnavError::Misuse(format!(
+                "shared slot {} was claimed by process {}, not this one ({})",
+                self.claim.slot,
+                self.pid,
+                std::process::id()
+            ))));
+        }
+        Ok(())
+    }
+}
+
+#[pymethods]
+impl SlotLease {
+    #[getter]
+    fn slot(&self) -> usize {
+        self.claim.slot
+    }
+
+    #[getter]
+    fn generation(&self) -> u32 {
+        self.claim.generation
+    }
+
+    /// The address of the slot's first byte (to tell which tensors live in it).
+    #[getter]
+    fn address(&self) -> usize {
+        self.slots.slot_ptr(self.claim.slot) as usize
+    }
+
+    /// Frees the slot: this process will not send it (its batch failed). Views made before stay
+    /// valid memory but another worker may reuse the slot, so they must not be used; no new
+    /// view or fill is allowed.
+    fn abandon(&self) -> PyResult<()> {
+        self.check_live()?;
+        self.abandoned.store(true, Ordering::Release);
+        self.slots.abandon(self.claim, self.pid);
+        Ok(())
+    }
+
+    unsafe fn __getbuffer__(slf: Bound<'_, Self>, view: *mut ffi::Py_buffer, flags: c_int) -> PyResult<()> {
+        let this = slf.get();
+        this.check_live()?;
+        this.views.export()?;
+        let (ptr, len) = (this.slots.slot_ptr(this.claim.slot), this.slots.slot_bytes());
+        // SAFETY: the mapping lives as long as `slots`, which the object (held by the view) owns.
+        let exported = unsafe { export_bytes(view, slf.clone().into_any(), ptr, len, false, flags) };
+        if exported.is_err() {
+            this.views.release();
+        }
+        exported
+    }
+
+    unsafe fn __releasebuffer__(&self, _view: *mut ffi::Py_buffer) {
+        self.views.release();
+    }
+
+    fn __len__(&self) -> usize {
+        self.slots.slot_bytes()
+    }
+}
+
+/// A received slot's bytes, in the main process; handed back when this object is dropped.
 #[pyclass(name = "_SlotMemory", module = "fnav_data._core", frozen)]
 struct SlotMemory {
     slots: Arc<CoreSlots>,
-    slot: usize,
-    lease: Option<Claim>,
+    claim: Claim,
 }
 
 impl Drop for SlotMemory {
     fn drop(&mut self) {
-        if let Some(claim) = self.lease {
-            self.slots.release(claim);
-        }
+        self.slots.release(self.claim);
     }
 }
 
@@ -225,8 +362,9 @@ impl Drop for SlotMemory {
 impl SlotMemory {
     unsafe fn __getbuffer__(slf: Bound<'_, Self>, view: *mut ffi::Py_buffer, flags: c_int) -> PyResult<()> {
         let this = slf.get();
-        let (ptr, len) = (this.slots.slot_ptr(this.slot), this.slots.slot_bytes());
-        // SAFETY: the mapping lives as long as `slots`, which the object (held by the view) owns.
+        let (ptr, len) = (this.slots.slot_ptr(this.claim.slot), this.slots.slot_bytes());
+        // SAFETY: the mapping lives as long as `slots`, which the object (held by the view) owns;
+        // the worker that wrote the slot sent it and writes it no more.
         unsafe { export_bytes(view, slf.into_any(), ptr, len, false, flags) }
     }
 
@@ -251,7 +389,7 @@ impl Dtype {
         match s {
             "float32" => Ok(Dtype::Float32),
             "bfloat16" => Ok(Dtype::BFloat16),
-            other => Err(PyValueError::new_err(format!("dtype must be \"float32\" or \"bfloat16\", not {other:?}"))),
+            other => Err(to_py(FnavError::option("dtype", format!("\"float32\" or \"bfloat16\", not {other:?}")))),
         }
     }
 
@@ -285,34 +423,53 @@ struct ImagePlan {
     dtype: Dtype,
 }
 
-/// A writable, C-contiguous byte buffer's address, checked against the size and alignment the
-/// plan needs.
-fn out_ptr(buffer: &PyBuffer<u8>, name: &str, nbytes: usize, align: usize) -> PyResult<usize> {
-    if buffer.readonly() {
-        return Err(PyValueError::new_err(format!("{name}: the output buffer is read-only")));
+/// Outputs start on page boundaries inside the output memory.
+const OUTPUT_ALIGN: usize = 4096;
+
+/// Output memory `fill` may write: fnav's own kinds, which count their views.
+enum OutputMemory<'a> {
+    Private(&'a OutputBuffer),
+    Slot(&'a SlotLease),
+}
+
+impl<'a> OutputMemory<'a> {
+    fn from_object(out: &'a Bound<'_, PyAny>) -> PyResult<Self> {
+        if let Ok(b) = out.cast::<OutputBuffer>() {
+            return Ok(OutputMemory::Private(b.get()));
+        }
+        if let Ok(l) = out.cast::<SlotLease>() {
+            l.get().check_live()?;
+            return Ok(OutputMemory::Slot(l.get()));
+        }
+        Err(to_py(FnavError::Misuse(format!(
+            "fill writes only into fnav output memory (output_buffer(n), or the lease of a shared slot), which can \
+             prove nothing else reads or writes it during the fill; got {}",
+            out.get_type().name().map(|n| n.to_string()).unwrap_or_default()
+        ))))
     }
-    if !buffer.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!("{name}: the output buffer is not contiguous")));
+
+    fn views(&self) -> &'a Views {
+        match self {
+            OutputMemory::Private(b) => &b.views,
+            OutputMemory::Slot(l) => &l.views,
+        }
     }
-    if buffer.len_bytes() != nbytes {
-        return Err(PyValueError::new_err(format!(
-            "{name}: the plan needs {nbytes} bytes, the buffer has {}",
-            buffer.len_bytes()
-        )));
+
+    fn span(&self) -> (*mut u8, usize) {
+        match self {
+            OutputMemory::Private(b) => (b.memory().as_mut_ptr(), b.memory().len()),
+            OutputMemory::Slot(l) => (l.slots.slot_ptr(l.claim.slot), l.slots.slot_bytes()),
+        }
     }
-    let addr = buffer.buf_ptr() as usize;
-    if !addr.is_multiple_of(align) {
-        return Err(PyValueError::new_err(format!("{name}: the output buffer is not aligned to {align} bytes")));
-    }
-    Ok(addr)
 }
 
 #[pymethods]
 impl ImagePlan {
     #[new]
-    #[pyo3(signature = (images, *, qwen=true, vggt=true, patch_size=16, temporal_patch_size=2, merge_size=2,
-        min_pixels=65_536, max_pixels=16_777_216, image_mean=[0.5, 0.5, 0.5], image_std=[0.5, 0.5, 0.5],
-        qwen_source="frame", vggt_width=644, threads=1, dtype="float32"))]
+    #[pyo3(signature = (images, *, qwen=true, vggt=true, patch_size=px::PATCH_SIZE,
+        temporal_patch_size=px::TEMPORAL_PATCH_SIZE, merge_size=px::MERGE_SIZE, min_pixels=px::QWEN3_VL_MIN_PIXELS,
+        max_pixels=px::QWEN3_VL_MAX_PIXELS, image_mean=px::IMAGE_MEAN, image_std=px::IMAGE_STD,
+        qwen_source=px::DEFAULT_QWEN_SOURCE, vggt_width=px::VGGT_WIDTH, threads=1, dtype="float32"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -382,32 +539,53 @@ impl ImagePlan {
         PyBytes::new(py, &grid)
     }
 
-    /// Decodes the images (the ones the plan was made from) into two writable byte buffers of
-    /// exactly `pixel_values_nbytes` and `images_vggt_nbytes`, with the GIL released.
-    fn fill(
-        &self,
-        py: Python<'_>,
-        images: Vec<Bound<'_, PyAny>>,
-        pixel_values: PyBuffer<u8>,
-        images_vggt: PyBuffer<u8>,
-    ) -> PyResult<()> {
+    /// Bytes of output memory the batch needs: `pixel_values` at offset 0, `images_vggt` at
+    /// `images_vggt_at` (page-aligned, after the end of `pixel_values`).
+    #[getter]
+    fn nbytes(&self) -> usize {
+        self.images_vggt_at() + self.images_vggt_nbytes()
+    }
+
+    #[getter]
+    fn images_vggt_at(&self) -> usize {
+        self.pixel_values_nbytes().div_ceil(OUTPUT_ALIGN) * OUTPUT_ALIGN
+    }
+
+    /// Decodes the images (the ones the plan was made from) into `out`, fnav output memory of at
+    /// least `nbytes` (`output_buffer(n)` or a shared slot's lease) that nothing views: the GIL
+    /// is released and the fill holds the memory exclusively until it returns.
+    fn fill(&self, py: Python<'_>, images: Vec<Bound<'_, PyAny>>, out: Bound<'_, PyAny>) -> PyResult<()> {
         let frames = borrow_frames(&images)?;
-        let align = self.dtype.itemsize();
-        let q = out_ptr(&pixel_values, "pixel_values", self.pixel_values_nbytes(), align)?;
-        let v = out_ptr(&images_vggt, "images_vggt", self.images_vggt_nbytes(), align)?;
+        let memory = OutputMemory::from_object(&out)?;
+        let (base, len) = memory.span();
+        if len < self.nbytes() {
+            return Err(to_py(FnavError::Misuse(format!(
+                "the plan needs {} bytes of output memory, this one has {len}",
+                self.nbytes()
+            ))));
+        }
+        let _exclusive = memory.views().begin_fill()?;
         let (qn, vn) = (self.plan.qwen_len(), self.plan.vggt_len());
+        let (q, v) = (base as usize, base as usize + self.images_vggt_at());
         let (plan, dtype) = (&self.plan, self.dtype);
         py.detach(move || {
-            // SAFETY: both buffers are exported (held by `pixel_values` / `images_vggt`) for the
-            // whole call, writable, contiguous, aligned and exactly this long (checked above);
-            // empty outputs get no pointer at all.
+            /// # Safety
+            /// `addr..addr + n * size_of::<T>()` must be writable memory, aligned for `T`, that
+            /// nothing else reads or writes while the slice lives.
             unsafe fn out<'a, T>(addr: usize, n: usize) -> &'a mut [T] {
                 if n == 0 {
                     &mut []
                 } else {
+                    // SAFETY: per the function's contract.
                     unsafe { std::slice::from_raw_parts_mut(addr as *mut T, n) }
                 }
             }
+            // SAFETY: both ranges lie inside `out`'s memory (its length was checked against
+            // `nbytes`), do not overlap (images_vggt starts after pixel_values ends), and are
+            // aligned (page-aligned memory, page-aligned offsets). `out` is alive for the whole
+            // call (we hold a reference) and nothing else can read or write it: it has no
+            // buffer views and `_exclusive` refuses new ones until the fill returns; a slot is
+            // held by this process's claim.
             unsafe {
                 match dtype {
                     Dtype::Float32 => plan.fill::<f32>(&frames, out(q, qn), out(v, vn)),
@@ -421,7 +599,8 @@ impl ImagePlan {
 
 /// transformers' `smart_resize(height, width, factor, min_pixels, max_pixels)`.
 #[pyfunction]
-#[pyo3(signature = (height, width, factor=32, min_pixels=65_536, max_pixels=16_777_216))]
+#[pyo3(signature = (height, width, factor=px::PATCH_SIZE * px::MERGE_SIZE, min_pixels=px::QWEN3_VL_MIN_PIXELS,
+    max_pixels=px::QWEN3_VL_MAX_PIXELS))]
 fn smart_resize(
     height: usize,
     width: usize,
@@ -436,13 +615,16 @@ fn smart_resize(
 /// HWC order. The decode step of the batch path alone (tests, the decode-only ceiling).
 #[pyfunction]
 fn decode_rgb<'py>(py: Python<'py>, image: &[u8]) -> PyResult<(Bound<'py, PyBytes>, usize, usize)> {
-    let rgb = py.detach(|| fnav_core::pixels::decode_rgb(image)).map_err(PyValueError::new_err)?;
+    let rgb = py
+        .detach(|| fnav_core::pixels::decode_rgb(image))
+        .map_err(|message| to_py(FnavError::BadImage { index: 0, message }))?;
     Ok((PyBytes::new(py, &rgb.data), rgb.height, rgb.width))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<ImagePlan>()?;
     m.add_class::<SharedSlots>()?;
+    m.add_class::<SlotLease>()?;
     m.add_function(wrap_pyfunction!(decode_rgb, m)?)?;
     m.add_function(wrap_pyfunction!(output_buffer, m)?)?;
     m.add_function(wrap_pyfunction!(smart_resize, m)?)?;

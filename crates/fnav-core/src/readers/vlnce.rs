@@ -31,10 +31,14 @@ enum Layout {
 pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
     let episodes_path = spec.path.as_path();
     let frames_root: Arc<Path> = Path::new(spec.option("frames").ok_or_else(|| {
-        FnavError::InvalidOption(format!(
-            "source `{}`: vlnce sources need frames=DIR (the rendered frames; episode files hold none)",
-            spec.name
-        ))
+        FnavError::input(
+            InputProblem::BadSourceSpec,
+            Location::file(&spec.path).field("frames"),
+            format!(
+                "source `{}`: vlnce sources need frames=DIR (the rendered frames; episode files hold none)",
+                spec.name
+            ),
+        )
     })?)
     .into();
     let layout = match spec.option("layout").unwrap_or("auto") {
@@ -42,10 +46,11 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
         "streamvln" => Layout::StreamVln,
         "auto" => Layout::Auto,
         other => {
-            return Err(FnavError::InvalidOption(format!(
-                "source `{}`: layout= takes steps, streamvln or auto, not `{other}`",
-                spec.name
-            )))
+            return Err(FnavError::input(
+                InputProblem::BadSourceSpec,
+                Location::file(&spec.path).field("layout"),
+                format!("source `{}`: layout= takes steps, streamvln or auto, not `{other}`", spec.name),
+            ))
         }
     };
     let languages: Vec<&str> =
