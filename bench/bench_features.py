@@ -25,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import zlib
 
 import numpy as np
 
@@ -60,8 +61,15 @@ def make_sparse_cache(dataset: str, frames: int) -> None:
     spec = {"encoder": "bench", "layer": "", "input": {}, "pooling": "mean", "dim": DIM}
     writer = _core.FeatureWriter(dataset, "bench", json.dumps(spec), block_frames=frames)
     del writer
-    # Mark every frame valid (bench only: the rows stay sparse zeros, read through the page cache).
-    valid = np.load(os.path.join(dataset, "features", "bench", "valid.npy"), mmap_mode="r+")
+    # Mark every frame valid (bench only: the rows stay sparse zeros, read through the page cache),
+    # with the checksum of a zero row (CRC-32, what the core computes) where the cache keeps them.
+    cache = os.path.join(dataset, "features", "bench")
+    checks = os.path.join(cache, "checks.npy")
+    if os.path.exists(checks):
+        table = np.load(checks, mmap_mode="r+")
+        table[:] = zlib.crc32(bytes(DIM * 2))
+        table.flush()
+    valid = np.load(os.path.join(cache, "valid.npy"), mmap_mode="r+")
     valid[:] = 1
     valid.flush()
 
@@ -80,8 +88,7 @@ base_rss, base_anon = rss("VmRSS"), rss("RssAnon")
 t0 = time.perf_counter()
 if mode == "ours":
     cache = open_features(path, "bench")
-    cache.targets  # the zero-copy view
-    gather = lambda ids: torch.from_numpy(cache.gather(ids)[0])
+    gather = lambda ids: torch.from_numpy(cache.gather(ids)[0])  # each row checked
 else:
     table = torch.load(path)
     keys = list(table)

@@ -1,0 +1,122 @@
+"""Every fact and default is defined once: the core owns it and exports it through ``_core``; the
+Python modules, the CLI (and its ``--help``) take it from there. The trainer package does not
+depend on fnav_data, so its copies are checked equal here."""
+
+from __future__ import annotations
+
+import inspect
+import re
+
+import pytest
+
+import fnav_data
+from fnav_data import _core, cli, encoders, features, pixels, synth, text
+
+
+def subcommand(name: str):
+    parser = cli._parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    return sub.choices[name]
+
+
+def cli_defaults(name: str) -> dict:
+    return {a.dest: a.default for a in subcommand(name)._actions if a.dest != "help"}
+
+
+def defaults(fn) -> dict:
+    return {k: p.default for k, p in inspect.signature(fn).parameters.items() if p.default is not p.empty}
+
+
+def help_text(name: str) -> str:
+    return " ".join(subcommand(name).format_help().split())
+
+
+def test_build_shards_cli_defaults_are_the_library_defaults_and_help_shows_them():
+    got, lib = cli_defaults("build-shards"), defaults(fnav_data.build_shards)
+    assert got["workers"] == lib["workers"] == _core.DEFAULT_WORKERS
+    assert got["shard_size"] == lib["shard_bytes"] == _core.DEFAULT_SHARD_BYTES
+    assert got["max_history"] == lib["max_history"] == _core.DEFAULT_MAX_HISTORY
+    assert got["on_error"] == lib["on_error"] == _core.DEFAULT_ON_ERROR
+    assert tuple(next(a for a in subcommand("build-shards")._actions if a.dest == "on_error").choices) == \
+        _core.ON_ERROR_CHOICES
+    shown = help_text("build-shards")
+    assert f"default {_core.DEFAULT_MAX_HISTORY}," in shown
+    assert f"default {_core.DEFAULT_SHARD_BYTES >> 30}G" in shown
+    assert f"(default {_core.DEFAULT_ON_ERROR})" in shown
+    assert f"default {_core.DEFAULT_WORKERS}:" in shown
+    assert f"(default {_core.DEFAULT_RXR_LANGUAGES})" in shown
+
+
+def test_encode_features_cli_defaults_are_the_library_defaults_and_help_shows_them():
+    got, lib = cli_defaults("encode-features"), defaults(features.encode_features)
+    assert got["batch"] == lib["batch"] == features.DEFAULT_ENCODE_BATCH
+    assert got["block_frames"] == lib["block_frames"] == _core.DEFAULT_BLOCK_FRAMES
+    assert got["threads"] == lib["threads"] == _core.DEFAULT_POOL_THREADS
+    assert got["device"] == defaults(encoders.resolve)["device"] == encoders.DEFAULT_DEVICE
+    shown = help_text("encode-features")
+    for value in (features.DEFAULT_ENCODE_BATCH, _core.DEFAULT_BLOCK_FRAMES, encoders.DEFAULT_DEVICE):
+        assert f"default {value}" in shown, value
+
+
+def test_pixel_defaults_come_from_the_core():
+    got = defaults(pixels.process_images)
+    assert got["patch_size"] == _core.PATCH_SIZE == 16
+    assert got["temporal_patch_size"] == _core.TEMPORAL_PATCH_SIZE == 2
+    assert got["merge_size"] == _core.MERGE_SIZE == 2
+    assert (got["min_pixels"], got["max_pixels"]) == (_core.QWEN3_VL_MIN_PIXELS, _core.QWEN3_VL_MAX_PIXELS)
+    assert tuple(got["image_mean"]) == _core.IMAGE_MEAN and tuple(got["image_std"]) == _core.IMAGE_STD
+    assert got["qwen_source"] == _core.DEFAULT_QWEN_SOURCE and got["vggt_width"] == _core.VGGT_WIDTH
+    assert defaults(pixels.smart_resize)["factor"] == _core.PATCH_SIZE * _core.MERGE_SIZE
+    torch = pytest.importorskip("torch")  # noqa: F841
+    from fnav_data.torch import FutureNavDataset
+
+    ds = defaults(FutureNavDataset.__init__)
+    assert ds["vggt_width"] == _core.VGGT_WIDTH and ds["qwen_source"] == _core.DEFAULT_QWEN_SOURCE
+    assert (ds["min_pixels"], ds["max_pixels"]) == (_core.QWEN3_VL_MIN_PIXELS, _core.QWEN3_VL_MAX_PIXELS)
+
+
+def test_actions_and_prompt_are_the_cores():
+    assert _core.ACTION_NAMES == ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
+    ids = (_core.STOP, _core.MOVE_FORWARD, _core.TURN_LEFT, _core.TURN_RIGHT)
+    assert [_core.ACTION_NAMES[i] for i in ids] == list(_core.ACTION_NAMES)
+    assert text.ACTIONS is _core.ACTION_NAMES and synth.ACTION_NAMES is _core.ACTION_NAMES
+    assert text.DEFAULT_USER_TEMPLATE is _core.DEFAULT_PROMPT and synth.PROMPT_TEMPLATE is _core.DEFAULT_PROMPT
+    assert fnav_data.ACTION_NAMES is _core.ACTION_NAMES
+    assert defaults(text.image_token_counts)["merge_size"] == _core.MERGE_SIZE
+    assert defaults(synth.history_indices)["max_history"] == _core.DEFAULT_MAX_HISTORY
+
+
+def test_the_trainers_copies_equal_the_cores():
+    fnav_train = pytest.importorskip("fnav_train")  # noqa: F841
+    from fnav_train import actions, batch, objectives
+    from fnav_train.spatial import preprocess
+    from fnav_data.torch import BATCH_KEYS
+
+    assert actions.ACTION_NAMES == _core.ACTION_NAMES
+    assert (actions.STOP, actions.MOVE_FORWARD, actions.TURN_LEFT, actions.TURN_RIGHT) == (
+        _core.STOP, _core.MOVE_FORWARD, _core.TURN_LEFT, _core.TURN_RIGHT)
+    assert objectives.NO_PREVIOUS_ACTION == _core.NO_PREVIOUS_ACTION
+    assert batch.IGNORE_INDEX == text.IGNORE_INDEX
+    assert set(BATCH_KEYS) <= set(batch.BATCH_KEYS), "every loader key is part of the model's contract"
+    assert (preprocess.RELEASED_WIDTH, preprocess.PATCH_SIZE) == (_core.VGGT_WIDTH, _core.VGGT_MULTIPLE)
+
+
+def test_no_layer_writes_a_core_default_as_a_literal():
+    """The defaults the core exports appear as literals nowhere in the Python package, except where
+    a value is documented for people (docstrings and comments are fine: they are not read)."""
+    import pathlib
+
+    literals = {"644", "65_536", "65536", "16_777_216", "16777216"}  # values no other setting shares
+    allowed = {"_core.pyi"}
+    found = []
+    for path in pathlib.Path(fnav_data.__file__).parent.glob("*.py"):
+        if path.name in allowed:
+            continue
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            code = line.split("#", 1)[0]
+            if re.search(r'"[^"]*"', code):
+                code = re.sub(r'"[^"]*"', '""', code)
+            for literal in literals:
+                if re.search(rf"(?<![\w.]){re.escape(literal)}(?![\w])", code) and "=" in code:
+                    found.append(f"{path.name}:{n}: {line.strip()}")
+    assert not found, "\n".join(found)
