@@ -273,7 +273,8 @@ def message_sizes(ds: Path) -> dict | None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "fnav-bench",
                     help="cache and output directory (default: %(default)s)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per tool and slice; the median is reported")
@@ -307,7 +308,8 @@ def main(argv=None) -> int:
     slices = make_slices(a.work, a.episodes, (lo, hi), (w, h), a.seed, a.pool_size)
     if a.generate_only:
         for name, sl in slices.items():
-            print(f"{name}: {synth.source_spec('vlnce', sl['episodes_path'], gt=sl['gt_path'], frames=sl['frames_root'])}")
+            spec = synth.source_spec("vlnce", sl["episodes_path"], gt=sl["gt_path"], frames=sl["frames_root"])
+            print(f"{name}: {spec}")
         return 0
 
     tools = ["tar"] + ([] if prefix is None else ["fnav-data"])
@@ -327,7 +329,8 @@ def main(argv=None) -> int:
         warm_s = warm_cache(sl)
         note = ""
         if mem_avail is not None and sl["frame_bytes"] > 0.6 * mem_avail:
-            note = f" (WARNING: {sl['frame_bytes'] / 1e9:.1f} GB of frames vs {mem_avail / 1e9:.1f} GB available: cache may not stay warm)"
+            note = (f" (WARNING: {sl['frame_bytes'] / 1e9:.1f} GB of frames vs {mem_avail / 1e9:.1f} GB available: "
+                    "cache may not stay warm)")
         print(f"\n[{sname}] {sl['n_episodes']} episodes, {sl['n_frames']} frames, {sl['frame_bytes'] / 1e9:.2f} GB; "
               f"page cache warmed in {warm_s:.1f} s{note}", flush=True)
         times: dict[str, list[float]] = {t: [] for t in tools}
@@ -367,11 +370,14 @@ def main(argv=None) -> int:
 
     print("\nWarm page cache (every frame file read once before timing); outputs on the same disk as "
           f"the frames ({a.work}); outputs deleted + sync before each run; median of {a.repeat} runs, "
-          f"alternating order; peak RSS = max RSS of the largest process ({'GNU time' if GNU_TIME else 'wait4 wrapper'}).")
+          "alternating order; peak RSS = max RSS of the largest process "
+          f"({'GNU time' if GNU_TIME else 'wait4 wrapper'}).")
     if prefix is not None:
-        print(f"fnav-data: `{' '.join(build_shards_command(prefix, slices['full'], a.work / 'out_full_ds', a.workers))}`")
+        command = build_shards_command(prefix, slices["full"], a.work / "out_full_ds", a.workers)
+        print(f"fnav-data: `{' '.join(command)}`")
     print()
-    print("| slice | tool | episodes | frames | frame GB | median s | files/s | MB/s | ratio to tar | peak RSS MiB | output GB |")
+    print("| slice | tool | episodes | frames | frame GB | median s | files/s | MB/s | ratio to tar | peak RSS MiB "
+          "| output GB |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in results:
         out_gb = f"{r['output_bytes'] / 1e9:.2f}" if r["output_bytes"] is not None else "-"
@@ -384,7 +390,8 @@ def main(argv=None) -> int:
     for tool in tools:
         if (("half", tool) in by) and (("full", tool) in by):
             h_, f_ = by[("half", tool)]["peak_rss"], by[("full", tool)]["peak_rss"]
-            print(f"memory flatness, {tool}: peak RSS {h_ / 2**20:.1f} MiB (half) -> {f_ / 2**20:.1f} MiB (full), x{f_ / h_:.2f}")
+            print(f"memory flatness, {tool}: peak RSS {h_ / 2**20:.1f} MiB (half) -> {f_ / 2**20:.1f} MiB (full), "
+                  f"x{f_ / h_:.2f}")
     for r in results:
         ms = r.get("message_sizes")
         if ms:

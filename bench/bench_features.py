@@ -18,7 +18,6 @@ import gc
 import io
 import json
 import os
-import random
 import shutil
 import statistics
 import subprocess
@@ -31,7 +30,7 @@ import numpy as np
 
 import fnav_data
 from fnav_data import _core, encoders, synth
-from fnav_data.features import encode_features, open_features
+from fnav_data.features import encode_features
 
 DIM = 2048
 BATCH = 64
@@ -140,7 +139,8 @@ def bench_store(args, work):
           f"{median_of(ours, 'anon_added_mib'):.1f} MiB | {median_of(ours, 'batches_per_s'):,.0f} |")
     print(f"| released dict + torch.load | {args.dict_frames:,} (measured) | {median_of(released, 'open_s'):.2f} s | "
           f"{median_of(released, 'anon_added_mib'):.0f} MiB | {median_of(released, 'batches_per_s'):,.0f} |")
-    print(f"| released dict, scaled x{scale:.1f} | {args.frames:,} (linear) | {scale * median_of(released, 'open_s'):.0f} s | "
+    print(f"| released dict, scaled x{scale:.1f} | {args.frames:,} (linear) | "
+          f"{scale * median_of(released, 'open_s'):.0f} s | "
           f"{scale * median_of(released, 'anon_added_mib') / 1024:.1f} GiB | — |")
     print(f"\nThe mapped cache's pages are file-backed page cache, shared by every worker and reclaimable: "
           f"after {args.batches:,} random batches a worker maps {median_of(ours, 'file_rss_mib'):,.0f} MiB of it "
@@ -187,7 +187,8 @@ def bench_encode(args, work):
     whole = sum(s for _, s in stages)
     for name, s in stages:
         print(f"| {name} | {s:.2f} | {n / s:,.0f} | {100 * s / whole:.0f}% |")
-    print(f"| **encode-features end to end** (decode overlapped with encoding) | {total_s:.2f} | {n / total_s:,.0f} | — |")
+    print(f"| **encode-features end to end** (decode overlapped with encoding) | {total_s:.2f} | "
+          f"{n / total_s:,.0f} | — |")
 
 
 def main() -> None:

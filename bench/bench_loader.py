@@ -55,7 +55,6 @@ import copy
 import cProfile
 import hashlib
 import importlib.util
-import io
 import json
 import os
 import pstats
@@ -124,7 +123,8 @@ def prepare_small(work: Path) -> dict:
 
     root = work / "small"
     marker = root / "done.json"
-    params = {**SMALL, "size": list(SMALL["size"]), "episode_len": list(SMALL["episode_len"]), "v": fnav_data.__version__}
+    params = {**SMALL, "size": list(SMALL["size"]), "episode_len": list(SMALL["episode_len"]),
+              "v": fnav_data.__version__}
     info_path = root / "info.json"
     if _cached(marker, params):
         return json.loads(info_path.read_text())
@@ -233,7 +233,8 @@ def released_preprocess_qwen_2_visual(sources, tokenizer, grid_thw):
                 new_parts = []
                 for k in range(len(parts) - 1):
                     new_parts.append(parts[k])
-                    new_parts.append("<|vision_start|>" + "<|image_pad|>" * int(grid_thw[visual_replicate_index]) + "<|vision_end|>")
+                    new_parts.append("<|vision_start|>" + "<|image_pad|>" * int(grid_thw[visual_replicate_index])
+                                     + "<|vision_end|>")
                     visual_replicate_index += 1
                 new_parts.append(parts[-1])
                 content = "".join(new_parts)
@@ -314,14 +315,16 @@ class ReleasedDataset(torch.utils.data.Dataset):
             height = height - (height // patch_size) % merge_size * patch_size
         images = images[:, :, :height, :width]
         out = image_processor(images, return_tensors="pt", do_rescale=False)
-        return {"pixel_values": out["pixel_values"], "image_grid_thw": out["image_grid_thw"][0], "images_vggt": images_vggt}
+        return {"pixel_values": out["pixel_values"], "image_grid_thw": out["image_grid_thw"][0],
+                "images_vggt": images_vggt}
 
     # -- per sample --
     def _base_item(self, i):
         from PIL import Image
 
         sources = [self.list_data_dict[i]]
-        sources[0]["conversations"][0]["value"] = sources[0]["conversations"][0]["value"].replace("<image>\n", "<image>")
+        first_turn = sources[0]["conversations"][0]
+        first_turn["value"] = first_turn["value"].replace("<image>\n", "<image>")
         sources[0]["image"] = sources[0]["images"]
         folder = self.list_data_dict[i]["data_path"]
         files = [Image.open(os.path.join(folder, f)).convert("RGB") for f in self.list_data_dict[i]["image"]]
@@ -364,8 +367,9 @@ class ReleasedCollate:
         self.pad = pad_token_id
 
     def __call__(self, instances):
-        input_ids = torch.nn.utils.rnn.pad_sequence([x["input_ids"] for x in instances], batch_first=True, padding_value=self.pad)
-        labels = torch.nn.utils.rnn.pad_sequence([x["labels"] for x in instances], batch_first=True, padding_value=IGNORE_INDEX)
+        pad_sequence = torch.nn.utils.rnn.pad_sequence
+        input_ids = pad_sequence([x["input_ids"] for x in instances], batch_first=True, padding_value=self.pad)
+        labels = pad_sequence([x["labels"] for x in instances], batch_first=True, padding_value=IGNORE_INDEX)
         batch = {"input_ids": input_ids, "labels": labels, "attention_mask": input_ids.ne(self.pad)}
         batch["pixel_values"] = torch.cat([im for x in instances for im in x["pixel_values"]], dim=0)
         batch["image_grid_thw"] = torch.stack([g for x in instances for g in x["image_grid_thw"]], dim=0)
@@ -387,7 +391,8 @@ def released_parts(info):
 
     tokenizer = Qwen2TokenizerFast(tokenizer_file=str(tokenizer_json()))
     processor = Qwen2VLImageProcessorPil(patch_size=16, temporal_patch_size=2, merge_size=2, image_mean=[0.5] * 3,
-                                         image_std=[0.5] * 3, min_pixels=RELEASED_MIN_PIXELS, max_pixels=RELEASED_MAX_PIXELS)
+                                         image_std=[0.5] * 3, min_pixels=RELEASED_MIN_PIXELS,
+                                         max_pixels=RELEASED_MAX_PIXELS)
     cache = open_features(info["dataset"], "vggt")
     # The released .pt: one dict {image path: tensor[2048]} for every frame, all in memory.
     feats = {os.path.join(info["data_path"], p): torch.from_numpy(np.array(cache.targets[fid]))
@@ -461,7 +466,8 @@ def make_loader(kind: str, info: dict, workers: int, batch: int, seed: int = 0, 
         collate = ReleasedCollate(tokenizer.pad_token_id)
     elif kind == "ceiling":
         records = json.load(open(info["json"]))
-        data = DecodeOnly([[os.path.join(info["data_path"], p) for p in records[i]["images"]] for i in info["eligible"]])
+        data = DecodeOnly([[os.path.join(info["data_path"], p) for p in records[i]["images"]]
+                           for i in info["eligible"]])
         collate = sum_collate
     else:
         raise ValueError(kind)
@@ -511,8 +517,9 @@ def child_first_batch(cfg: dict) -> dict:
     b = next(it)
     t3 = time.perf_counter()
     assert len(b["action_labels"]) == cfg["batch"]
-    return {"samples": len(data), "imports": t_imports, "tokenizer": tt - t0, "dataset": t1 - tt, "loader": t2 - t1, "first": t3 - t2,
-            "total": t3 - t0, "main_rss": proc_status(), "batch_frames": int(b["image_grid_thw"].shape[0])}
+    return {"samples": len(data), "imports": t_imports, "tokenizer": tt - t0, "dataset": t1 - tt, "loader": t2 - t1,
+            "first": t3 - t2, "total": t3 - t0, "main_rss": proc_status(),
+            "batch_frames": int(b["image_grid_thw"].shape[0])}
 
 
 def child_profile(cfg: dict) -> dict:
@@ -522,14 +529,16 @@ def child_profile(cfg: dict) -> dict:
 
     info = json.loads(Path(cfg["info"]).read_text())
     batch = cfg["batch"]
-    ds = FutureNavDataset(info["dataset"], str(tokenizer_json()), features="vggt", vggt=True, vggt_width=VGGT_WIDTH, threads=1)
+    ds = FutureNavDataset(info["dataset"], str(tokenizer_json()), features="vggt", vggt=True, vggt_width=VGGT_WIDTH,
+                          threads=1)
     rng = np.random.default_rng(1)
     elig = np.asarray(info["eligible"])
     batches = [[int(x) for x in rng.choice(elig, batch, replace=False)] for _ in range(cfg["batches"] + 2)]
     for idx in batches[:2]:
         ds.__getitems__(idx)
-    stages = {k: [] for k in ("sample read", "pixels (native)", "text", "assemble tensors", "targets", "__getitems__ total",
-                              "share_memory_ (the copy to fresh shared memory that shared_slots=0 pays)")}
+    share = "share_memory_ (the copy to fresh shared memory that shared_slots=0 pays)"
+    stages = {k: [] for k in ("sample read", "pixels (native)", "text", "assemble tensors", "targets",
+                              "__getitems__ total", share)}
     nbytes = 0
     for idx in batches[2:]:
         t = time.perf_counter()
@@ -566,7 +575,7 @@ def child_profile(cfg: dict) -> dict:
         for v in b.values():
             if isinstance(v, torch.Tensor):
                 v.share_memory_()  # what a DataLoader worker does to every tensor it sends
-        stages["share_memory_ (the copy to fresh shared memory that shared_slots=0 pays)"].append(time.perf_counter() - t)
+        stages[share].append(time.perf_counter() - t)
     prof = cProfile.Profile()
     prof.enable()
     for idx in batches[2:]:
@@ -586,9 +595,9 @@ def child_released_stages(cfg: dict) -> dict:
     info = json.loads(Path(cfg["info"]).read_text())
     tokenizer, processor, feats = released_parts(info)
     data = ReleasedDataset(info["json"], info["data_path"], tokenizer, processor, feats, info["eligible"])
-    acc = {k: [] for k in ("PIL open + convert (9 frames)", "deepcopy image processor (x9)", "VGGT 644 resize + ToTensor (x9)",
-                           "Qwen image processor (x9)", "deepcopy tokenizer", "preprocess_qwen_2_visual (deepcopy + template)",
-                           "whole _get_item")}
+    acc = {k: [] for k in ("PIL open + convert (9 frames)", "deepcopy image processor (x9)",
+                           "VGGT 644 resize + ToTensor (x9)", "Qwen image processor (x9)", "deepcopy tokenizer",
+                           "preprocess_qwen_2_visual (deepcopy + template)", "whole _get_item")}
     data._get_item(data.eligible[0])  # warm
     for k in range(1, 1 + cfg["samples"]):
         i = data.eligible[k * 7 % len(data.eligible)]
@@ -624,7 +633,8 @@ CHILDREN = {"throughput": child_throughput, "first_batch": child_first_batch, "p
 
 
 def run_child(cfg: dict, timeout: float = 600) -> dict:
-    p = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)], capture_output=True, text=True, timeout=timeout)
+    p = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)], capture_output=True, text=True,
+                       timeout=timeout)
     if p.returncode != 0:
         raise RuntimeError(f"child {cfg.get('mode')} {cfg.get('kind', '')} failed:\n{p.stderr[-4000:]}")
     return json.loads(p.stdout.strip().splitlines()[-1])
@@ -675,7 +685,8 @@ def main() -> None:
 
     def thr(kind, w, **extra):
         warm, window = window_batches(kind, w)
-        cfg = dict(mode="throughput", kind=kind, workers=w, batch=B, warm=warm, window=window, repeat=args.repeat, **extra)
+        cfg = dict(mode="throughput", kind=kind, workers=w, batch=B, warm=warm, window=window, repeat=args.repeat,
+                   **extra)
         r = run_child({**cfg, "info": small_info} if "info_inline" not in extra else cfg)
         r["median"] = statistics.median(r["rates"])
         print(f"[run] {kind:8s} workers={w} {extra}: {r['median']:.2f} samples/s "
@@ -701,8 +712,8 @@ def main() -> None:
             print(f"[run] first batch {name} workers={w}: {r['total']:.3f} s", file=sys.stderr)
     if big is not None:
         warm, window = window_batches("ours", 2)
-        r = run_child(dict(mode="throughput", kind="ours", workers=2, batch=B, warm=warm, window=window, repeat=args.repeat,
-                           info_inline={"dataset": big["dataset"]}))
+        r = run_child(dict(mode="throughput", kind="ours", workers=2, batch=B, warm=warm, window=window,
+                           repeat=args.repeat, info_inline={"dataset": big["dataset"]}))
         r["median"] = statistics.median(r["rates"])
         res["rss_scale"]["2.43M"] = r
         print(f"[run] ours workers=2 on 2.43M: {r['median']:.2f} samples/s", file=sys.stderr)
@@ -717,11 +728,13 @@ def main() -> None:
           f"load avg {load[0]:.1f} at the end (machine shared with other builds)\n")
     print(f"median of {args.repeat} timed windows after warm-up; RSS in MiB per worker process "
           "(0 workers: the main process)\n")
-    print("| loader | workers | samples/s | × released | of decode-only ceiling | VmRSS / worker | RssAnon / worker | RssShmem / worker |")
+    print("| loader | workers | samples/s | × released | of decode-only ceiling | VmRSS / worker | RssAnon / worker "
+          "| RssShmem / worker |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     T = res["throughput"]
     for kind, label in (("released", "released FutureNav path"), ("ours", "fnav FutureNavDataset (float32)"),
-                        ("ours-bf16", "fnav, dtype=bfloat16"), ("ours-noslots", "fnav float32, shared_slots=0 (torch's copy)"),
+                        ("ours-bf16", "fnav, dtype=bfloat16"),
+                        ("ours-noslots", "fnav float32, shared_slots=0 (torch's copy)"),
                         ("ours-vggt", "fnav, qwen_source=vggt"), ("ceiling", "decode-only ceiling (Pillow)")):
         for w in workers:
             r = T.get(f"{kind}/{w}")
@@ -731,8 +744,8 @@ def main() -> None:
             rss = r["workers_rss"] or [r["main_rss"]]
             ratio = f"{r['median'] / base['median']:.1f}×" if base else "–"
             frac = f"{r['median'] / ceil['median']:.2f}" if ceil else "–"
-            print(f"| {label} | {w} | {r['median']:.2f} | {ratio} | {frac} | {fmt_rss(rss, 'VmRSS')} | {fmt_rss(rss, 'RssAnon')} | "
-                  f"{fmt_rss(rss, 'RssShmem')} |")
+            print(f"| {label} | {w} | {r['median']:.2f} | {ratio} | {frac} | {fmt_rss(rss, 'VmRSS')} | "
+                  f"{fmt_rss(rss, 'RssAnon')} | {fmt_rss(rss, 'RssShmem')} |")
 
     if res["first_batch"]:
         print(f"\n### Time to first batch (batch {B}; page cache warm; imports not counted)\n")
@@ -742,8 +755,9 @@ def main() -> None:
               "next(iter(loader)) | total | without tokenizer load | imports |")
         print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for r in res["first_batch"]:
-            print(f"| {r['name']} | {r['samples']:,} | {r['workers']} | {r['tokenizer'] * 1e3:.0f} ms | {r['dataset'] * 1e3:.1f} ms | "
-                  f"{r['loader'] * 1e3:.1f} ms | {r['first'] * 1e3:.0f} ms | **{r['total']:.3f} s** | "
+            print(f"| {r['name']} | {r['samples']:,} | {r['workers']} | {r['tokenizer'] * 1e3:.0f} ms | "
+                  f"{r['dataset'] * 1e3:.1f} ms | {r['loader'] * 1e3:.1f} ms | {r['first'] * 1e3:.0f} ms | "
+                  f"**{r['total']:.3f} s** | "
                   f"{r['total'] - r['tokenizer']:.3f} s | {r['imports']:.1f} s |")
 
     if res["rss_scale"]:
@@ -760,7 +774,8 @@ def main() -> None:
     if "profile" in res:
         p = res["profile"]
         tot = p["stages"]["__getitems__ total"]
-        print(f"\n### Where one fnav batch goes (batch {B} x 9 frames, in process, median of 5; batch = {p['batch_mib']:.0f} MiB of tensors)\n")
+        print(f"\n### Where one fnav batch goes (batch {B} x 9 frames, in process, median of 5; "
+              f"batch = {p['batch_mib']:.0f} MiB of tensors)\n")
         print("| stage | ms / batch | share of __getitems__ |\n|---|---:|---:|")
         for k, v in p["stages"].items():
             print(f"| {k} | {v * 1e3:.1f} | {v / tot:.0%} |")
@@ -788,7 +803,8 @@ def main() -> None:
     for r in res["first_batch"]:
         if r["name"] == "2.43M":
             print(f"| first batch < 1 s at 2.43M, {r['workers']} workers | {r['total']:.3f} s "
-                  f"({r['total'] - r['tokenizer']:.3f} s with the tokenizer loaded) | {'yes' if r['total'] < 1 else 'no'} |")
+                  f"({r['total'] - r['tokenizer']:.3f} s with the tokenizer loaded) | "
+                  f"{'yes' if r['total'] < 1 else 'no'} |")
     if res["rss_scale"] and T.get("ours/2"):
         a = statistics.mean(x["RssAnon"] for x in T["ours/2"]["workers_rss"])
         b = statistics.mean(x["RssAnon"] for x in res["rss_scale"]["2.43M"]["workers_rss"])

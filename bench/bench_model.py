@@ -13,6 +13,7 @@ memory, the part the heads can add to).
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import time
 
@@ -111,9 +112,9 @@ def main():
         cut = int((batch["labels"][0] != -100).nonzero()[0])
         prompt = {k: batch[k][:, :cut] for k in ("input_ids", "attention_mask", "mm_token_type_ids")}
         prompt.update(pixel_values=batch["pixel_values"], image_grid_thw=batch["image_grid_thw"])
-        bare = latency(lambda: backbone(**prompt, use_cache=False), device, args.runs)
-        policy_no_frames = latency(lambda: model(**prompt), device, args.runs)
-        policy_fused = latency(lambda: model(**prompt, images_vggt=batch["images_vggt"]), device, args.runs)
+        bare = latency(functools.partial(backbone, **prompt, use_cache=False), device, args.runs)
+        policy_no_frames = latency(functools.partial(model, **prompt), device, args.runs)
+        policy_fused = latency(functools.partial(model, **prompt, images_vggt=batch["images_vggt"]), device, args.runs)
         rows.append((label, policy_time, all_time, policy_memory, all_memory, bare, policy_no_frames, policy_fused))
 
     print(f"device: {device}  batch: 2 samples x 9 images (16 tokens each), median of {args.runs} runs")

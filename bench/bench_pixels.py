@@ -40,7 +40,8 @@ def frames() -> list[bytes]:
     for seed in range(N_FRAMES):
         rng = np.random.default_rng(seed)
         y, x = np.mgrid[0:480, 0:640]
-        img = np.stack([x * 255 / 640, y * 255 / 480, ((x + y + seed * 7) % 64) * 4], -1) + rng.normal(0, 12, (480, 640, 3))
+        img = np.stack([x * 255 / 640, y * 255 / 480, ((x + y + seed * 7) % 64) * 4], -1)
+        img = img + rng.normal(0, 12, (480, 640, 3))
         buf = io.BytesIO()
         Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(buf, "JPEG", quality=90)
         out.append(buf.getvalue())
@@ -103,7 +104,8 @@ def main() -> None:
         ("ours: Qwen only, 1 thread", lambda: process_images(batch, vggt=False), "transformers Qwen3-VL processor"),
         ("ours: VGGT only, 1 thread", lambda: process_images(batch, qwen=False), "released VGGT preprocessing"),
         ("ours: both, 1 thread", lambda: process_images(batch), "released per-frame path (both)"),
-        ("ours: both, 1 thread, fresh output memory", lambda: alive.append(process_images(batch)) or alive.pop(0), "released per-frame path (both)"),
+        ("ours: both, 1 thread, fresh output memory", lambda: alive.append(process_images(batch)) or alive.pop(0),
+         "released per-frame path (both)"),
         ("ours: both, 2 threads", lambda: process_images(batch, threads=2), "released per-frame path (both)"),
     ]
     alive = [None] * 6

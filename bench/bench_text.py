@@ -132,13 +132,13 @@ def main() -> None:
     k = args.released_samples
 
     def released():
-        for e, ins, a in samples[:k]:
+        for _, ins, a in samples[:k]:
             released_sample(hf_tok, chat, ins, counts, a, deep=True)
 
     m = min(args.template_samples, n)
 
     def template():
-        for e, ins, a in samples[:m]:
+        for _, ins, a in samples[:m]:
             released_sample(hf_tok, chat, ins, counts, a, deep=False)
 
     def per_episode():
@@ -148,7 +148,7 @@ def main() -> None:
 
     def cold():
         c = ChatTokenizer(chat.tokenizer)
-        for i, (e, ins, a) in enumerate(samples):
+        for i, (_, ins, a) in enumerate(samples):
             c.encode(f"{i} {ins}", counts, a, instruction_key=i)
 
     def with_collate():
@@ -173,7 +173,7 @@ def main() -> None:
     print(f"{args.frames} frames x {args.tokens_per_frame} tokens, {len(ours['input_ids'])} tokens/sample, "
           f"{args.episodes} episodes x {args.steps} steps, median of {args.repeat}; "
           f"{os.cpu_count()} CPUs visible, 1 thread")
-    print(f"| path | samples/s | µs/sample | × released |\n|---|---:|---:|---:|")
+    print("| path | samples/s | µs/sample | × released |\n|---|---:|---:|---:|")
     for name, r, _ in rows:
         print(f"| {name} | {r:,.1f} | {1e6 / r:,.1f} | {r / base:,.0f} |")
 

@@ -47,7 +47,8 @@ def main():
         model.model.language_model.gradient_checkpointing_enable()
     print(f"built in {time.perf_counter() - start:.1f}s; trainable params "
           f"{sum(p.numel() for p in model.trainable_parameters()) / 1e9:.3f}B")
-    batch = synthetic_batch(qwen_config, images_per_sample=(9,), actions=(1,), prev_actions=(2,), prompt_tokens=96, **geometry)
+    batch = synthetic_batch(qwen_config, images_per_sample=(9,), actions=(1,), prev_actions=(2,), prompt_tokens=96,
+                            **geometry)
     batch = {k: (v.to(device, dtype) if v.is_floating_point() else v.to(device)) for k, v in batch.items()}
     batch["next_target_mask"][:] = True
     model.train()

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The whole test suite: set-up, Rust unit and integration tests, then pytest. Non-zero on any failure.
+# The whole test suite: set-up, then the cheap gates (cargo fmt, ruff, stubtest of the _core stubs),
+# then the Rust tests, clippy and pytest. Non-zero on the first failure.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 venv=${FNAV_VENV:-$HOME/.cache/fnav/venv}
@@ -8,13 +9,37 @@ export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
 
 bash "$root/scripts/setup.sh"
 cd "$root"
-echo "== cargo test (fnav-core)" >&2
-cargo test --quiet -p fnav-core
+# pyo3's build script (clippy checks fnav-py) uses this interpreter rather than whichever python is
+# on PATH, so a different PATH does not rebuild pyo3.
+export PYO3_PYTHON="$venv/bin/python"
+
+now_us() { echo "${EPOCHREALTIME/[.,]/}"; }  # microseconds (bash 5), whatever the locale's decimal mark
+since() { local us=$(($(now_us) - $1)); echo "$((us / 1000000)).$((us / 100000 % 10)) s"; }
+
+# gate NAME COMMAND...: runs one check and prints how long it took; set -e stops the script if it fails.
+gate() {
+  local name=$1 start
+  shift
+  echo "== $name" >&2
+  start=$(now_us)
+  "$@"
+  echo "== $name: passed in $(since "$start")" >&2
+}
+
+gate "cargo fmt --check" cargo fmt --check
+gate "ruff check" "$venv/bin/ruff" check --quiet python tests src-train bench
+gate "stubtest fnav_data._core" "$venv/bin/python" -m mypy.stubtest fnav_data._core \
+  --allowlist python/fnav_data/stubtest-allowlist.txt
+gate "cargo test (fnav-core)" cargo test --quiet -p fnav-core
+gate "cargo clippy" cargo clippy --all-targets --quiet -- -D warnings
+
 echo "== pytest" >&2
+start=$(now_us)
 set +e
 "$venv/bin/python" -m pytest -q "$@"
 status=$?
 set -e
+echo "== pytest: exit $status after $(since "$start")" >&2
 if [[ $status -eq 5 ]]; then
   echo "pytest collected no tests" >&2
   exit 1

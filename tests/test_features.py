@@ -73,8 +73,10 @@ def test_targets_are_the_mean_pooled_encoder_patches(dataset):
     encode_features(dataset, projection())
     ds = fnav_data.open_dataset(dataset)
     enc = projection()
-    frames = np.stack([np.asarray(Image.open(io.BytesIO(ds.frame(i))).convert("RGB").resize(enc.input_size, Image.BILINEAR))
-                       for i in range(ds.num_frames)])
+    frames = np.stack([
+        np.asarray(Image.open(io.BytesIO(ds.frame(i))).convert("RGB").resize(enc.input_size, Image.BILINEAR))
+        for i in range(ds.num_frames)
+    ])
     expected = enc(frames).mean(axis=1)
     cache = open_features(dataset, "random-projection")
     np.testing.assert_allclose(cache.targets.astype(np.float32), expected, rtol=2e-3, atol=2e-3)
@@ -277,7 +279,7 @@ def test_a_changed_target_row_is_refused_by_gather_and_listed_by_verify(dataset)
     assert (e.value.problem, e.value.file, e.value.frame) == ("checksum", path, last)
     assert e.value.offset == len(data) - DIM * 2
     with pytest.raises(fnav_data.CorruptDatasetError):
-        cache.targets  # the zero-copy view checks every row first
+        _ = cache.targets  # the zero-copy view checks every row first
     problems = fnav_data.verify(dataset)["problems"]
     assert any("targets.npy" in p and f"frame {last}" in p and "checksum" in p for p in problems), problems
 

@@ -53,7 +53,7 @@ def test_a_batch_has_every_key_with_consistent_shapes(dataset):
     assert batch["prev_action_labels"].tolist() == [s["prev_action"] for s in samples]
     assert batch["next_targets"].shape == (3, TARGET_DIM) and batch["next_target_mask"].all()
     # Labels cover exactly the answer (action name tokens + <|im_end|>).
-    for b, s in enumerate(samples):
+    for b in range(len(samples)):
         answer = batch["input_ids"][b][batch["labels"][b] != -100].tolist()
         assert answer[-1] == 151645 and len(answer) >= 2
 

@@ -151,7 +151,8 @@ def test_alpha_is_composited_on_white_as_transformers_does(processor):
     v, a = np.meshgrid(np.arange(256, dtype=np.uint8), np.arange(256, dtype=np.uint8))
     rgba = np.stack([v, 255 - v, v // 2, a], -1)
     data = encode(rgba, "PNG")
-    expected = np.array(Image.alpha_composite(Image.new("RGBA", (256, 256), (255,) * 4), Image.fromarray(rgba)).convert("RGB"))
+    white = Image.new("RGBA", (256, 256), (255,) * 4)
+    expected = np.array(Image.alpha_composite(white, Image.fromarray(rgba)).convert("RGB"))
     np.testing.assert_array_equal(decode_rgb(data), expected)
     ours = process_images([data])
     ref = processor(Image.open(io.BytesIO(data)), return_tensors="np")
@@ -260,7 +261,8 @@ def test_jpeg_equals_transformers_processor_on_our_decoded_frame(processor):
         assert np.abs(ours["pixel_values"] - ref["pixel_values"]).max() == 0.0
         w, h = size
         new_h = round(h * (644 / w) / 14) * 14
-        vggt = torch.from_numpy(np.array(decoded.resize((644, new_h), Image.Resampling.BICUBIC))).permute(2, 0, 1).float().div(255)
+        resized = np.array(decoded.resize((644, new_h), Image.Resampling.BICUBIC))
+        vggt = torch.from_numpy(resized).permute(2, 0, 1).float().div(255)
         assert np.abs(ours["images_vggt"][1] - vggt.numpy()).max() == 0.0
 
 

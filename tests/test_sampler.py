@@ -9,7 +9,6 @@ import pickle
 import time
 
 import pytest
-import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from fnav_data import _core

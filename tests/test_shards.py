@@ -52,7 +52,7 @@ def test_every_shard_reads_with_crc_checks_and_counts_match_the_manifest(sample,
 def test_samples_decode_as_released_chat_records(sample, shards):
     n = 0
     for messages, _ in shards.values():
-        for topic, encoding, seq, data in messages:
+        for topic, encoding, _seq, data in messages:
             if topic != TOPICS["samples"]:
                 continue
             assert encoding == "json"
@@ -110,7 +110,7 @@ def test_frames_sit_verbatim_in_the_file_so_one_frame_reads_without_decompressio
 def test_episode_records_name_their_samples(sample, shards):
     for messages, _ in shards.values():
         samples = {}
-        for topic, _, seq, data in messages:
+        for topic, _, _seq, data in messages:
             if topic == TOPICS["samples"]:
                 rec = json.loads(data)
                 samples[(rec["episode"], rec["step"])] = rec

@@ -4,7 +4,64 @@ Use the Python API (``fnav_data.open_dataset``, ``fnav_data.build_shards``, ...)
 these functions directly; they are the thin layer it calls.
 """
 
-from typing import Any, Protocol, Sequence
+import os
+from collections.abc import Sequence
+from typing import Any, Protocol, Self, TypeAlias, final
+
+import numpy as np
+from typing_extensions import Buffer
+
+# The runtime module's __all__ (pyo3 fills it in registration order).
+__all__ = [
+    "__version__",
+    "ACTION_NAMES",
+    "STOP",
+    "MOVE_FORWARD",
+    "TURN_LEFT",
+    "TURN_RIGHT",
+    "NO_PREVIOUS_ACTION",
+    "DEFAULT_PROMPT",
+    "DEFAULT_MAX_HISTORY",
+    "DEFAULT_SHARD_BYTES",
+    "DEFAULT_WORKERS",
+    "DEFAULT_ON_ERROR",
+    "ON_ERROR_CHOICES",
+    "DEFAULT_RXR_LANGUAGES",
+    "DEFAULT_BLOCK_FRAMES",
+    "DEFAULT_POOL_THREADS",
+    "POOLINGS",
+    "PATCH_SIZE",
+    "TEMPORAL_PATCH_SIZE",
+    "MERGE_SIZE",
+    "QWEN3_VL_MIN_PIXELS",
+    "QWEN3_VL_MAX_PIXELS",
+    "IMAGE_MEAN",
+    "IMAGE_STD",
+    "DEFAULT_QWEN_SOURCE",
+    "VGGT_WIDTH",
+    "VGGT_MULTIPLE",
+    "build_shards",
+    "verify",
+    "inspect",
+    "export_futurenav_json",
+    "Dataset",
+    "FeatureWriter",
+    "FeatureStore",
+    "ImagePlan",
+    "SharedSlots",
+    "SlotLease",
+    "decode_rgb",
+    "output_buffer",
+    "smart_resize",
+    "Permutation",
+    "_permutation",
+    "permute",
+]
+
+# Paths: the core takes PathBuf, which accepts str and os.PathLike[str].
+_Path: TypeAlias = str | os.PathLike[str]
+# A float32 buffer (PyBuffer<f32>); numpy arrays are Buffers to type checkers only on Python 3.12+.
+_Float32Buffer: TypeAlias = Buffer | np.ndarray[Any, np.dtype[np.float32]]
 
 __version__: str
 
@@ -43,8 +100,8 @@ class _Progress(Protocol):
     def advance(self, n: int) -> None: ...
 
 def build_shards(
-    sources: list[str],
-    out: str,
+    sources: Sequence[str],
+    out: _Path,
     *,
     workers: int = ...,
     shard_bytes: int = ...,
@@ -55,16 +112,19 @@ def build_shards(
 ) -> str:
     """Builds a dataset; returns manifest.json's text."""
 
-def verify(path: str, *, progress: _Progress | None = None) -> str:
+def verify(path: _Path, *, progress: _Progress | None = None) -> str:
     """Returns the verify report as JSON (``problems`` empty when sound)."""
 
-def inspect(path: str) -> str:
+def inspect(path: _Path) -> str:
     """Returns the inspection as JSON."""
 
-def export_futurenav_json(path: str, out: str, *, progress: _Progress | None = None) -> int: ...
+def export_futurenav_json(path: _Path, out: _Path, *, progress: _Progress | None = None) -> int: ...
 
+# The classes are PyO3 classes: built by __new__ (no __init__), not subclassable (@final).
+
+@final
 class Dataset:
-    def __init__(self, path: str) -> None: ...
+    def __new__(cls, path: _Path) -> Self: ...
     def __len__(self) -> int: ...
     @property
     def num_episodes(self) -> int: ...
@@ -80,32 +140,34 @@ class Dataset:
     def sample_columns(self) -> dict[str, tuple[bytes, str]]: ...
     def episode_columns(self) -> dict[str, tuple[bytes, str]]: ...
 
+@final
 class FeatureWriter:
-    def __init__(
-        self,
-        dataset: str,
+    def __new__(
+        cls,
+        dataset: _Path,
         name: str,
         spec_json: str,
         *,
         block_frames: int = ...,
         threads: int = ...,
         overwrite: bool = False,
-    ) -> None: ...
+    ) -> Self: ...
     def meta_json(self) -> str: ...
     def pending_blocks(self) -> list[int]: ...
     def block_range(self, block: int) -> tuple[int, int]: ...
-    def write_patches(self, first: int, patches: Any, n: int, n_patches: int) -> None:
+    def write_patches(self, first: int, patches: _Float32Buffer, n: int, n_patches: int) -> None:
         """``patches``: a C-contiguous float32 buffer of shape [n, n_patches, dim]."""
-    def write_pooled(self, first: int, rows: Any) -> None:
+    def write_pooled(self, first: int, rows: _Float32Buffer) -> None:
         """``rows``: a C-contiguous float32 buffer of shape [n, dim]."""
     def commit_block(self, block: int) -> None: ...
     def finish(self) -> str: ...
 
+@final
 class FeatureStore:
     """Supports the buffer protocol: ``np.asarray(store)`` is the float16 [frames, dim] array,
     read-only and zero-copy."""
 
-    def __init__(self, dataset: str, name: str) -> None: ...
+    def __new__(cls, dataset: _Path, name: str) -> Self: ...
     def meta_json(self) -> str: ...
     @property
     def dim(self) -> int: ...
@@ -113,12 +175,15 @@ class FeatureStore:
     def check_rows(self) -> None: ...
     def stats(self) -> tuple[bytes, bytes]: ...
     def gather(self, frames: Sequence[int]) -> tuple[bytearray, list[bool]]: ...
+    def __buffer__(self, flags: int, /) -> memoryview: ...
+    def __release_buffer__(self, buffer: memoryview, /) -> None: ...
 
+@final
 class ImagePlan:
     """One batch's output layout, read from the image headers (see fnav_data.pixels)."""
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         images: Sequence[bytes],
         *,
         qwen: bool = True,
@@ -134,7 +199,7 @@ class ImagePlan:
         vggt_width: int = ...,
         threads: int = 1,
         dtype: str = "float32",
-    ) -> None: ...
+    ) -> Self: ...
     @property
     def pixel_values_shape(self) -> tuple[int, int]: ...
     @property
@@ -153,6 +218,8 @@ class ImagePlan:
     def fill(self, images: Sequence[bytes], out: _OutputBuffer | SlotLease) -> None:
         """Decodes into fnav output memory nothing views (GIL released, exclusive while it runs)."""
 
+# Not a module attribute at runtime: only output_buffer() makes one.
+@final
 class _OutputBuffer:
     """Writable, page-aligned output memory (buffer protocol); counts its views."""
 
@@ -163,10 +230,11 @@ class _OutputBuffer:
 def output_buffer(nbytes: int) -> _OutputBuffer:
     """Writable, page-aligned output memory, reused from dropped buffers of the same size."""
 
+@final
 class SharedSlots:
     """Shared memory for batches made in forked DataLoader workers (see fnav_data.torch)."""
 
-    def __init__(self, slots: int, slot_bytes: int) -> None: ...
+    def __new__(cls, slots: int, slot_bytes: int) -> Self: ...
     @property
     def slots(self) -> int: ...
     @property
@@ -175,8 +243,10 @@ class SharedSlots:
     def receive(self, slot: int, generation: int, pid: int) -> _SlotMemory: ...
     def status(self, slot: int) -> tuple[int, int]: ...
 
+@final
 class SlotLease:
-    """A claimed slot's writable memory (buffer protocol), in the claiming process only."""
+    """A claimed slot's writable memory (buffer protocol), in the claiming process only. Made by
+    SharedSlots.claim, not constructible."""
 
     @property
     def slot(self) -> int: ...
@@ -189,6 +259,8 @@ class SlotLease:
     def __buffer__(self, flags: int, /) -> memoryview: ...
     def __release_buffer__(self, buffer: memoryview, /) -> None: ...
 
+# Not a module attribute at runtime: only SharedSlots.receive() makes one.
+@final
 class _SlotMemory:
     """A received slot's memory in the main process; handed back when dropped."""
 
@@ -201,13 +273,17 @@ def smart_resize(
 ) -> tuple[int, int]: ...
 def decode_rgb(image: bytes) -> tuple[bytes, int, int]: ...
 
+@final
 class Permutation:
     """A keyed permutation of range(n) with O(1) memory (see fnav_data.sampler)."""
 
-    def __init__(self, n: int, seed: int, epoch: int, *, block_size: int = 1, shuffle: bool = True) -> None: ...
+    def __new__(cls, n: int, seed: int, epoch: int, *, block_size: int = 1, shuffle: bool = True) -> Self: ...
     def __len__(self) -> int: ...
-    def __getitem__(self, position: int) -> int: ...
+    def __getitem__(self, position: int, /) -> int: ...
     def take(self, positions: Sequence[int]) -> list[int]: ...
     def progression(self, start: int, step: int, count: int) -> list[int]: ...
+
+def _permutation(n: int, seed: int, epoch: int, block_size: int, shuffle: bool) -> Permutation:
+    """Positional constructor used by pickling (Permutation.__reduce__)."""
 
 def permute(seed: int, epoch: int, n: int, positions: Sequence[int], *, block_size: int = 1) -> list[int]: ...

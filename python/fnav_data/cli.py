@@ -124,7 +124,8 @@ def _print_inspection(info: dict) -> None:
     c = info["counts"]
     print(f"dataset {info['path']}  (id {info['dataset_id']})")
     print(f"  episodes {c['episodes']}  samples {c['samples']}  frames {c['frames']}  trajectories {c['trajectories']}")
-    print(f"  bytes    {_human(info['total_bytes'])} on disk: frames {_human(c['frame_bytes'])}, text {_human(c['text_bytes'])}")
+    print(f"  bytes    {_human(info['total_bytes'])} on disk: frames {_human(c['frame_bytes'])}, "
+          f"text {_human(c['text_bytes'])}")
     print(f"  history  up to {info['max_history']} past frames + the current one")
     print("sources:")
     for s in info["sources"]:
@@ -328,7 +329,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     f.add_argument("path")
     f.add_argument("--encoder", required=True, help="built-in name, entry-point name or MODULE:FACTORY")
-    f.add_argument("--option", action="append", metavar="KEY=VALUE", help="an option for the encoder factory (repeatable)")
+    f.add_argument("--option", action="append", metavar="KEY=VALUE",
+                   help="an option for the encoder factory (repeatable)")
     f.add_argument("--name", help="cache name under features/ (default: the encoder's name)")
     f.add_argument("--batch", type=int, default=DEFAULT_ENCODE_BATCH,
                    help="frames per encoder call (default %(default)s)")
@@ -344,7 +346,8 @@ def _parser() -> argparse.ArgumentParser:
 
     m = sub.add_parser("make-sample", help="write the built-in synthetic sample sources (VLN-CE, StreamVLN, chat)")
     m.add_argument("out")
-    m.add_argument("--print-sources", action="store_true", help="also print each --source spec on its own line (stderr)")
+    m.add_argument("--print-sources", action="store_true",
+                   help="also print each --source spec on its own line (stderr)")
     m.set_defaults(run=_cmd_make_sample)
     return p
 

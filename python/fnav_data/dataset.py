@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
 from functools import cached_property
-from typing import Iterator
 
 from fnav_data import _core
 from fnav_data.errors import OutOfRangeError

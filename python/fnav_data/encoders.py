@@ -21,8 +21,9 @@ from __future__ import annotations
 
 import importlib
 import inspect
+from collections.abc import Callable
 from importlib.metadata import entry_points
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -112,7 +113,9 @@ def resolve(spec: str, *, device: str = DEFAULT_DEVICE, **options) -> Any:
             except (ImportError, AttributeError) as e:
                 raise OptionError.invalid("encoder", f"cannot load encoder factory {spec!r}: {e}") from e
         else:
-            raise OptionError.invalid("encoder", f"unknown encoder {spec!r}; known: {', '.join(available())}, or MODULE:FACTORY")
+            raise OptionError.invalid(
+                "encoder", f"unknown encoder {spec!r}; known: {', '.join(available())}, or MODULE:FACTORY"
+            )
     try:
         accepts_device = "device" in inspect.signature(factory).parameters
     except (TypeError, ValueError):

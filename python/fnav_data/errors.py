@@ -106,7 +106,7 @@ class OptionError(FnavError, ValueError):
     fields = ("option", "detail")
 
     @classmethod
-    def invalid(cls, option: str, detail: str) -> "OptionError":
+    def invalid(cls, option: str, detail: str) -> OptionError:
         """``OptionError("option: detail")``, the message the core gives its own."""
         return cls(f"{option}: {detail}", option=option, detail=detail)
 

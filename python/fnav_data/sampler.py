@@ -40,7 +40,8 @@ samples actually trained on, ``sampler.state_dict(consumed=steps * batch_size)``
 
 from __future__ import annotations
 
-from typing import Any, Iterator, Sized
+from collections.abc import Iterator, Sized
+from typing import Any
 
 import torch
 from torch.utils.data import Sampler

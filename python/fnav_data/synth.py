@@ -36,8 +36,8 @@ import os
 import struct
 import sys
 import zlib
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
 
 import numpy as np
 from PIL import Image, ImageChops, ImageDraw
@@ -729,7 +729,8 @@ def write_chat(
                 "id": f"{name}/{files[t]}",
                 "images": imgs,
                 "conversations": [
-                    {"from": "human", "value": "<image>\n" * len(imgs) + PROMPT_TEMPLATE.format(instruction=instruction)},
+                    {"from": "human",
+                     "value": "<image>\n" * len(imgs) + PROMPT_TEMPLATE.format(instruction=instruction)},
                     {"from": "gpt", "value": ACTION_NAMES[a]},
                 ],
             })

@@ -51,8 +51,8 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from collections.abc import Sequence
-from typing import Any, Hashable
+from collections.abc import Hashable, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -36,7 +36,8 @@ import json
 import os
 import weakref
 from collections import OrderedDict
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -251,12 +252,12 @@ class _WorkerSlot:
         self.lease: _core.SlotLease | None = None
 
     @classmethod
-    def open(cls, key: str | None) -> "_WorkerSlot | None":
+    def open(cls, key: str | None) -> _WorkerSlot | None:
         if key is None or key not in _SHARED_SLOTS or torch.utils.data.get_worker_info() is None:
             return None
         return cls(key, _SHARED_SLOTS[key])
 
-    def claim(self, nbytes: int) -> "_core.SlotLease | None":
+    def claim(self, nbytes: int) -> _core.SlotLease | None:
         """The memory the batch's images are written into: a claimed slot's lease, or None (every
         slot busy, or the batch too big: the ordinary path)."""
         self.lease = self.slots.claim(nbytes)
@@ -271,7 +272,7 @@ class _WorkerSlot:
             self.lease.abandon()
             self.lease = None
 
-    def batch(self, batch: dict[str, Any]) -> "_SlotBatch":
+    def batch(self, batch: dict[str, Any]) -> _SlotBatch:
         assert self.lease is not None
         base, end = self.lease.address, self.lease.address + len(self.lease)
         # Only tensors that are the slot's own bytes travel as offsets (a padded images_vggt, for

@@ -67,7 +67,7 @@ class FutureNavConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "FutureNavConfig":
+    def from_dict(cls, values: dict) -> FutureNavConfig:
         values = dict(values)
         spatial = VGGTConfig.from_dict(values.pop("spatial", {}))
         objectives = ObjectiveConfig(**values.pop("objectives", {}))

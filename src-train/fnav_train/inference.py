@@ -12,8 +12,8 @@ training batches minus the targets.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 
@@ -33,7 +33,7 @@ class ActionVocabulary:
     decode: Callable[[list[int]], str] | None = None
 
     @classmethod
-    def from_tokenizer(cls, tokenizer) -> "ActionVocabulary":
+    def from_tokenizer(cls, tokenizer) -> ActionVocabulary:
         ids = {name: tokenizer.encode(name, add_special_tokens=False) for name in ACTION_NAMES}
         end = tuple(i for i in {tokenizer.convert_tokens_to_ids("<|im_end|>"), tokenizer.eos_token_id} if i is not None)
         return cls(ids, end, lambda tokens: tokenizer.decode(tokens, skip_special_tokens=True))

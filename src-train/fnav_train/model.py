@@ -79,7 +79,7 @@ class FutureNavModel(nn.Module):
     @classmethod
     def from_qwen_config(
         cls, qwen_config: Qwen3VLConfig, config: FutureNavConfig | None = None
-    ) -> "FutureNavModel":
+    ) -> FutureNavModel:
         """Random weights, e.g. for tests and benchmarks."""
         return cls(Qwen3VLForConditionalGeneration(qwen_config), config)
 
@@ -90,7 +90,7 @@ class FutureNavModel(nn.Module):
         config: FutureNavConfig | None = None,
         spatial_weights: str | Path | None = None,
         **from_pretrained_kwargs,
-    ) -> "FutureNavModel":
+    ) -> FutureNavModel:
         """Start from a local Qwen3-VL checkpoint directory (no hub access) and, optionally,
         local VGGT-1B weights. Merger and heads start from explicit random init."""
         from_pretrained_kwargs.setdefault("local_files_only", True)
@@ -108,7 +108,7 @@ class FutureNavModel(nn.Module):
     @classmethod
     def from_released_checkpoint(
         cls, path: str | Path, config: FutureNavConfig | None = None, **from_pretrained_kwargs
-    ) -> tuple["FutureNavModel", LoadReport]:
+    ) -> tuple[FutureNavModel, LoadReport]:
         """Load a released FutureNav checkpoint directory (config.json + safetensors shards).
 
         The backbone comes through ``from_pretrained``; the spatial encoder, merger and heads
@@ -155,7 +155,7 @@ class FutureNavModel(nn.Module):
             getattr(self, head).requires_grad_(self.config.objectives.enabled(objective))
         self.train(self.training)
 
-    def train(self, mode: bool = True) -> "FutureNavModel":
+    def train(self, mode: bool = True) -> FutureNavModel:
         super().train(mode)
         # Frozen parts stay in eval mode (no dropout, fixed statistics).
         self.model.visual.eval()

@@ -103,5 +103,7 @@ def synthetic_batch(
         "action_labels": torch.tensor(actions, dtype=torch.long),
         "prev_action_labels": torch.tensor(prev_actions, dtype=torch.long),
         "next_targets": torch.randn(batch_size, target_dim, generator=generator),
-        "next_target_mask": torch.tensor([True] + [False] * (batch_size - 1)) if batch_size > 1 else torch.ones(1, dtype=torch.bool),
+        "next_target_mask": (
+            torch.tensor([True] + [False] * (batch_size - 1)) if batch_size > 1 else torch.ones(1, dtype=torch.bool)
+        ),
     }

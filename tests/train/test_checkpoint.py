@@ -59,7 +59,9 @@ BLOCK = {
     "norm2.bias": (C,), "mlp.fc1.weight": (4 * C, C), "mlp.fc1.bias": (4 * C,), "mlp.fc2.weight": (C, 4 * C),
     "mlp.fc2.bias": (C,), "ls2.gamma": (C,),
 }
-QK_NORM = {"attn.q_norm.weight": (64,), "attn.q_norm.bias": (64,), "attn.k_norm.weight": (64,), "attn.k_norm.bias": (64,)}
+QK_NORM = {
+    "attn.q_norm.weight": (64,), "attn.q_norm.bias": (64,), "attn.k_norm.weight": (64,), "attn.k_norm.bias": (64,)
+}
 RELEASED_AGGREGATOR = {
     "aggregator.camera_token": (1, 2, 1, C),
     "aggregator.register_token": (1, 2, 4, C),
@@ -111,7 +113,9 @@ def test_released_state_dict_loads_with_no_missing_or_unexpected_keys(make_model
         for p in target.parameters():
             p.add_(1.0)
     report = target.load_released_state_dict(state)
-    assert report.ignored == ["vggt.depth_head.scratch.output_conv2.0.weight", "vggt.point_head.scratch.output_conv2.0.weight"]
+    assert report.ignored == [
+        "vggt.depth_head.scratch.output_conv2.0.weight", "vggt.point_head.scratch.output_conv2.0.weight"
+    ]
     for (name, a), b in zip(source.state_dict().items(), target.state_dict().values()):
         assert torch.equal(a, b), name
 

@@ -90,7 +90,9 @@ def test_each_objective_switch_changes_only_its_own_loss(make_model, batch, obje
 
 
 def test_objective_weights_are_configurable(make_model, batch):
-    model = make_model(objectives=ObjectiveConfig(policy_weight=0.0, forward_weight=1.0, inverse_weight=0.0, gen_weight=0.0))
+    model = make_model(
+        objectives=ObjectiveConfig(policy_weight=0.0, forward_weight=1.0, inverse_weight=0.0, gen_weight=0.0)
+    )
     output = model(**batch)
     assert torch.allclose(output.loss, output.losses["forward"])
 
@@ -161,7 +163,8 @@ def test_per_frame_fusion_uses_each_images_own_frame(make_model, batch):
     def fused(images_vggt):
         layout = locate_sequence_layout(batch["input_ids"], batch["attention_mask"], batch["labels"],
                                         batch["mm_token_type_ids"], batch["image_grid_thw"], 2)
-        return model.fused_image_features(batch["pixel_values"], batch["image_grid_thw"], images_vggt, layout).pooler_output
+        fused = model.fused_image_features(batch["pixel_values"], batch["image_grid_thw"], images_vggt, layout)
+        return fused.pooler_output
 
     base = fused(batch["images_vggt"])
     later_frame_changed = batch["images_vggt"].clone()

@@ -145,6 +145,14 @@ impl Dataset {
             .map(|&id| {
                 self.frame(id as u64).map_err(|e| match e {
                     FnavError::Corrupt(c) => c.sample(i).into(),
+                    // A history entry past the frame index: the index disagrees with itself.
+                    FnavError::OutOfRange { len, .. } => Corruption::new(
+                        CorruptProblem::Mismatch,
+                        self.history.path(),
+                        format!("a history entry names frame {id}; the dataset has {len} frames"),
+                    )
+                    .sample(i)
+                    .into(),
                     other => other,
                 })
             })

@@ -78,7 +78,8 @@ class VGGTAggregator(nn.Module):
         # Normalised in float32 whatever the frames' dtype (the loader may send bfloat16), then in
         # the encoder's own dtype.
         frames = images.float()
-        normalised = ((frames - self._mean.float()) / self._std.float()).to(self.patch_embed.patch_embed.proj.weight.dtype)
+        dtype = self.patch_embed.patch_embed.proj.weight.dtype
+        normalised = ((frames - self._mean.float()) / self._std.float()).to(dtype)
         patches = self.patch_embed(normalised)
         which = (~first_frame_flags).long()  # 0 for first frames, 1 otherwise
         camera = self.camera_token[0, which].to(patches.dtype)  # [N, 1, C]

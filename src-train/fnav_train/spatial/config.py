@@ -43,15 +43,15 @@ class VGGTConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "VGGTConfig":
+    def from_dict(cls, values: dict) -> VGGTConfig:
         return cls(**values)
 
     @classmethod
-    def vggt_1b(cls) -> "VGGTConfig":
+    def vggt_1b(cls) -> VGGTConfig:
         return cls()
 
     @classmethod
-    def tiny(cls) -> "VGGTConfig":
+    def tiny(cls) -> VGGTConfig:
         """A few-thousand-parameter aggregator for tests; same structure as VGGT-1B."""
         return cls(
             img_size=56,

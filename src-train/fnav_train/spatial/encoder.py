@@ -25,7 +25,7 @@ class VGGTSpatialEncoder(nn.Module):
         self.requires_grad_(False)
         self.eval()
 
-    def train(self, mode: bool = True) -> "VGGTSpatialEncoder":
+    def train(self, mode: bool = True) -> VGGTSpatialEncoder:
         # Frozen: stays in eval mode whatever the parent module does.
         return super().train(False)
 

@@ -6,8 +6,8 @@ The data package discovers builders through the ``fnav.feature_encoders`` entry-
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch

@@ -1,0 +1,159 @@
+"""What verified reads cost: this checkout against a baseline build without checksums, run side by
+side (alternating, each measurement in a fresh process), on the two paths a training run uses.
+
+    python bench/bench_verified_reads.py --baseline /tmp/fnav-base/python [--repeat 5]
+
+``--baseline`` is a ``PYTHONPATH`` entry holding another build's ``fnav_data`` package with its
+compiled ``_core`` (e.g. a ``git worktree`` of an earlier commit, with the ``_core.abi3.so`` of
+``maturin build --release`` copied into its ``python/fnav_data/``). Each build writes its own
+datasets from the same generated sources (the formats differ).
+
+- gather: random batches of 64 rows from a 2.43M x 2048 float16 feature cache (a sparse file,
+  every row valid; page cache warm), as ``FutureNavDataset`` reads next-frame targets.
+- loader: ``FutureNavDataset`` + ``make_dataloader`` (batch 4, 9 frames of 640x480 JPEG per
+  sample, a 2048-d cache) at 0 and 2 DataLoader workers, samples/s after a warm-up.
+
+Reported: the median of ``--repeat`` runs per build and the ratio; the verified-read overhead is
+``baseline / ours - 1`` of the time per batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+PREPARE = r"""
+import json, os, sys, zlib
+import numpy as np
+import fnav_data
+from fnav_data import _core, encoders, synth
+from fnav_data.features import encode_features
+work, frames, src_root = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+DIM = 2048
+# gather: a dataset whose manifest claims `frames` frames, with a sparse cache of that size.
+small = synth.write_streamvln(os.path.join(work, "tiny-src"), n_videos=1, instructions_per_video=1,
+                              size=(32, 24), episode_len=(3, 3))
+store = os.path.join(work, "store")
+fnav_data.build_shards([f"streamvln:{small.dataset_root}"], store, overwrite=True)
+manifest = json.load(open(os.path.join(store, "manifest.json")))
+manifest["counts"]["frames"] = frames
+json.dump(manifest, open(os.path.join(store, "manifest.json"), "w"))
+spec = {"encoder": "bench", "layer": "", "input": {}, "pooling": "mean", "dim": DIM}
+writer = _core.FeatureWriter(store, "bench", json.dumps(spec), block_frames=frames, overwrite=True)
+del writer
+cache = os.path.join(store, "features", "bench")
+if os.path.exists(os.path.join(cache, "checks.npy")):  # rows stay zeros: the checksum of a zero row
+    checks = np.load(os.path.join(cache, "checks.npy"), mmap_mode="r+")
+    checks[:] = zlib.crc32(bytes(DIM * 2))
+    checks.flush()
+valid = np.load(os.path.join(cache, "valid.npy"), mmap_mode="r+")
+valid[:] = 1
+valid.flush()
+# loader: the generated VLN-CE slice, built by this build, with a 2048-d cache.
+fx = json.load(open(os.path.join(src_root, "fixture.json")))
+loader_ds = os.path.join(work, "loader")
+fnav_data.build_shards([synth.source_spec("vlnce", fx["episodes"], gt=fx["gt"], frames=fx["frames"])], loader_ds,
+                       overwrite=True)
+encode_features(loader_ds, encoders.RandomPatchProjection(dim=DIM), name="targets", overwrite=True)
+print("ok")
+"""
+
+GATHER = r"""
+import json, sys, time
+import numpy as np
+from fnav_data.features import open_features
+path, frames, batches = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+cache = open_features(path, "bench")
+ids = np.random.default_rng(0).integers(0, frames, size=(batches, 64))
+for row in ids[:500]:
+    cache.gather(row.tolist())
+t0 = time.perf_counter()
+for row in ids:
+    cache.gather(row.tolist())
+print(json.dumps({"batches_per_s": batches / (time.perf_counter() - t0)}))
+"""
+
+LOADER = r"""
+import json, sys, time, itertools
+from fnav_data.torch import FutureNavDataset, make_dataloader
+path, tokenizer, workers, batches = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+data = FutureNavDataset(path, tokenizer, features="targets", vggt=True, vggt_width=644, threads=1)
+loader = make_dataloader(data, batch_size=4, num_workers=workers, seed=0)
+it = iter(loader)
+for _ in range(3 + 2 * workers):
+    next(it)
+t0 = time.perf_counter()
+n = 0
+for batch in itertools.islice(it, batches):
+    n += len(batch["action_labels"])
+print(json.dumps({"samples_per_s": n / (time.perf_counter() - t0)}))
+"""
+
+
+def run(pythonpath: str | None, code: str, *args) -> dict:
+    env = dict(os.environ)
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, env=env,
+                         cwd=tempfile.gettempdir())
+    if out.returncode != 0:
+        raise SystemExit(f"child failed ({pythonpath or 'ours'}):\n{out.stderr}")
+    return json.loads(out.stdout.strip().splitlines()[-1]) if code is not PREPARE else {}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--baseline", required=True, help="PYTHONPATH entry of the build to compare against")
+    p.add_argument("--frames", type=int, default=2_430_000)
+    p.add_argument("--batches", type=int, default=20_000, help="gather batches per run")
+    p.add_argument("--loader-batches", type=int, default=15)
+    p.add_argument("--workers", default="0,2")
+    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--work", default="/tmp/fnav-bench-verified")
+    a = p.parse_args()
+
+    sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+    from fnav_helpers import qwen_tokenizer_json
+
+    from fnav_data import synth
+
+    tokenizer = qwen_tokenizer_json()
+    src = os.path.join(a.work, "src")
+    if not os.path.exists(os.path.join(src, "fixture.json")):
+        fx = synth.write_vlnce(src, n_episodes=12, size=(640, 480), seed=1, episode_len=(40, 60))
+        json.dump({"episodes": fx.episodes_path, "gt": fx.gt_path, "frames": fx.frames_root},
+                  open(os.path.join(src, "fixture.json"), "w"))
+    builds = {"ours": None, "baseline": a.baseline}
+    for name, path in builds.items():
+        run(path, PREPARE, os.path.join(a.work, name), a.frames, src)
+    results: dict[str, dict[str, list[float]]] = {name: {} for name in builds}
+    workers = [int(w) for w in a.workers.split(",")]
+    for r in range(a.repeat):
+        order = list(builds.items()) if r % 2 == 0 else list(reversed(builds.items()))
+        for name, path in order:
+            g = run(path, GATHER, os.path.join(a.work, name, "store"), a.frames, a.batches)
+            results[name].setdefault("gather", []).append(g["batches_per_s"])
+            for w in workers:
+                s = run(path, LOADER, os.path.join(a.work, name, "loader"), tokenizer, w, a.loader_batches)
+                results[name].setdefault(f"loader, {w} workers", []).append(s["samples_per_s"])
+        print(f"run {r + 1}/{a.repeat} done", file=sys.stderr)
+
+    print(f"\n### verified reads vs {a.baseline} (median of {a.repeat}, alternating)\n")
+    print("| path | unit | ours (checked) | baseline (unchecked) | ours / baseline | overhead per batch |")
+    print("|---|---|---:|---:|---:|---:|")
+    for key in results["ours"]:
+        ours, base = statistics.median(results["ours"][key]), statistics.median(results["baseline"][key])
+        unit = "batches of 64 rows/s" if key == "gather" else "samples/s"
+        print(f"| {key} | {unit} | {ours:,.1f} | {base:,.1f} | {ours / base:.3f} | {100 * (base / ours - 1):+.1f}% |")
+    print("\nper run:", json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()
