@@ -24,7 +24,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import zlib
 
 import numpy as np
 
@@ -61,13 +60,11 @@ def make_sparse_cache(dataset: str, frames: int) -> None:
     writer = _core.FeatureWriter(dataset, "bench", json.dumps(spec), block_frames=frames)
     del writer
     # Mark every frame valid (bench only: the rows stay sparse zeros, read through the page cache),
-    # with the checksum of a zero row (CRC-32, what the core computes) where the cache keeps them.
+    # with the checksum of a zero row (the core's record checksum).
     cache = os.path.join(dataset, "features", "bench")
-    checks = os.path.join(cache, "checks.npy")
-    if os.path.exists(checks):
-        table = np.load(checks, mmap_mode="r+")
-        table[:] = zlib.crc32(bytes(DIM * 2))
-        table.flush()
+    checks = np.load(os.path.join(cache, "checks.npy"), mmap_mode="r+")
+    checks[:] = _core.record_checksum(bytes(DIM * 2))
+    checks.flush()
     valid = np.load(os.path.join(cache, "valid.npy"), mmap_mode="r+")
     valid[:] = 1
     valid.flush()

@@ -9,9 +9,14 @@ compiled ``_core`` (e.g. a ``git worktree`` of an earlier commit, with the ``_co
 datasets from the same generated sources (the formats differ).
 
 - gather: random batches of 64 rows from a 2.43M x 2048 float16 feature cache (a sparse file,
-  every row valid; page cache warm), as ``FutureNavDataset`` reads next-frame targets.
+  every row valid), as ``FutureNavDataset`` reads next-frame targets. "first touch": a fresh
+  process, so most rows are mapped into it as they are read (page faults dominate, as in the
+  first epoch); "every row mapped": a 200k-row cache (800 MB, far larger than the CPU caches)
+  read once whole before the timed batches, as in later epochs of a long run.
 - loader: ``FutureNavDataset`` + ``make_dataloader`` (batch 4, 9 frames of 640x480 JPEG per
-  sample, a 2048-d cache) at 0 and 2 DataLoader workers, samples/s after a warm-up.
+  sample, a 2048-d cache) at 0 and 2 DataLoader workers, samples/s after a warm-up; and the reads
+  alone (what verification touches: each sample's index entry, record and frames, and its
+  next-frame target row), in microseconds per batch of 4, beside the whole batch's time.
 
 Reported: the median of ``--repeat`` runs per build and the ratio; the verified-read overhead is
 ``baseline / ours - 1`` of the time per batch.
@@ -30,32 +35,33 @@ import tempfile
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 PREPARE = r"""
-import json, os, sys, zlib
+import json, os, sys
 import numpy as np
 import fnav_data
 from fnav_data import _core, encoders, synth
 from fnav_data.features import encode_features
-work, frames, src_root = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+work, frames, hot_frames, src_root = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 DIM = 2048
-# gather: a dataset whose manifest claims `frames` frames, with a sparse cache of that size.
 small = synth.write_streamvln(os.path.join(work, "tiny-src"), n_videos=1, instructions_per_video=1,
                               size=(32, 24), episode_len=(3, 3))
-store = os.path.join(work, "store")
-fnav_data.build_shards([f"streamvln:{small.dataset_root}"], store, overwrite=True)
-manifest = json.load(open(os.path.join(store, "manifest.json")))
-manifest["counts"]["frames"] = frames
-json.dump(manifest, open(os.path.join(store, "manifest.json"), "w"))
-spec = {"encoder": "bench", "layer": "", "input": {}, "pooling": "mean", "dim": DIM}
-writer = _core.FeatureWriter(store, "bench", json.dumps(spec), block_frames=frames, overwrite=True)
-del writer
-cache = os.path.join(store, "features", "bench")
-if os.path.exists(os.path.join(cache, "checks.npy")):  # rows stay zeros: the checksum of a zero row
-    checks = np.load(os.path.join(cache, "checks.npy"), mmap_mode="r+")
-    checks[:] = zlib.crc32(bytes(DIM * 2))
-    checks.flush()
-valid = np.load(os.path.join(cache, "valid.npy"), mmap_mode="r+")
-valid[:] = 1
-valid.flush()
+# gather: datasets whose manifest claims `n` frames, each with a sparse cache of that size.
+for name, n in (("store", frames), ("store-hot", hot_frames)):
+    store = os.path.join(work, name)
+    fnav_data.build_shards([f"streamvln:{small.dataset_root}"], store, overwrite=True)
+    manifest = json.load(open(os.path.join(store, "manifest.json")))
+    manifest["counts"]["frames"] = n
+    json.dump(manifest, open(os.path.join(store, "manifest.json"), "w"))
+    spec = {"encoder": "bench", "layer": "", "input": {}, "pooling": "mean", "dim": DIM}
+    writer = _core.FeatureWriter(store, "bench", json.dumps(spec), block_frames=n, overwrite=True)
+    del writer
+    cache = os.path.join(store, "features", "bench")
+    if os.path.exists(os.path.join(cache, "checks.npy")):  # rows stay zeros: the checksum of a zero row
+        checks = np.load(os.path.join(cache, "checks.npy"), mmap_mode="r+")
+        checks[:] = _core.record_checksum(bytes(DIM * 2))
+        checks.flush()
+    valid = np.load(os.path.join(cache, "valid.npy"), mmap_mode="r+")
+    valid[:] = 1
+    valid.flush()
 # loader: the generated VLN-CE slice, built by this build, with a 2048-d cache.
 fx = json.load(open(os.path.join(src_root, "fixture.json")))
 loader_ds = os.path.join(work, "loader")
@@ -69,15 +75,37 @@ GATHER = r"""
 import json, sys, time
 import numpy as np
 from fnav_data.features import open_features
-path, frames, batches = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+path, frames, batches, touch_all = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1"
 cache = open_features(path, "bench")
 ids = np.random.default_rng(0).integers(0, frames, size=(batches, 64))
 for row in ids[:500]:
     cache.gather(row.tolist())
+if touch_all:  # map every row into this process first
+    for start in range(0, frames, 4096):
+        cache.gather(list(range(start, min(start + 4096, frames))))
 t0 = time.perf_counter()
 for row in ids:
     cache.gather(row.tolist())
 print(json.dumps({"batches_per_s": batches / (time.perf_counter() - t0)}))
+"""
+
+READS = r"""
+import json, sys, time
+import numpy as np
+import fnav_data
+from fnav_data.features import open_features
+path, batches = sys.argv[1], int(sys.argv[2])
+ds, cache = fnav_data.open_dataset(path), open_features(path, "targets")
+ids = np.random.default_rng(1).integers(0, len(ds), size=(batches, 4)).tolist()
+def batch(rows):
+    samples = [ds.sample(i) for i in rows]
+    cache.gather([s["next_frame_id"] or 0 for s in samples])
+for rows in ids[:50]:
+    batch(rows)
+t0 = time.perf_counter()
+for rows in ids:
+    batch(rows)
+print(json.dumps({"us_per_batch": 1e6 * (time.perf_counter() - t0) / batches}))
 """
 
 LOADER = r"""
@@ -112,9 +140,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baseline", required=True, help="PYTHONPATH entry of the build to compare against")
     p.add_argument("--frames", type=int, default=2_430_000)
+    p.add_argument("--hot-frames", type=int, default=200_000)
     p.add_argument("--batches", type=int, default=20_000, help="gather batches per run")
     p.add_argument("--loader-batches", type=int, default=15)
-    p.add_argument("--workers", default="0,2")
+    p.add_argument("--workers", default="0,2", help="loader worker counts ('' for no loader rows)")
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--work", default="/tmp/fnav-bench-verified")
     a = p.parse_args()
@@ -132,14 +161,19 @@ def main() -> None:
                   open(os.path.join(src, "fixture.json"), "w"))
     builds = {"ours": None, "baseline": a.baseline}
     for name, path in builds.items():
-        run(path, PREPARE, os.path.join(a.work, name), a.frames, src)
+        run(path, PREPARE, os.path.join(a.work, name), a.frames, a.hot_frames, src)
     results: dict[str, dict[str, list[float]]] = {name: {} for name in builds}
-    workers = [int(w) for w in a.workers.split(",")]
+    workers = [int(w) for w in a.workers.split(",") if w]
     for r in range(a.repeat):
         order = list(builds.items()) if r % 2 == 0 else list(reversed(builds.items()))
         for name, path in order:
-            g = run(path, GATHER, os.path.join(a.work, name, "store"), a.frames, a.batches)
-            results[name].setdefault("gather", []).append(g["batches_per_s"])
+            g = run(path, GATHER, os.path.join(a.work, name, "store"), a.frames, a.batches, 0)
+            results[name].setdefault("gather, first touch", []).append(g["batches_per_s"])
+            g = run(path, GATHER, os.path.join(a.work, name, "store-hot"), a.hot_frames, a.batches, 1)
+            results[name].setdefault("gather, every row mapped", []).append(g["batches_per_s"])
+            if workers:
+                t = run(path, READS, os.path.join(a.work, name, "loader"), 2000)
+                results[name].setdefault("reads of a batch of 4", []).append(t["us_per_batch"])
             for w in workers:
                 s = run(path, LOADER, os.path.join(a.work, name, "loader"), tokenizer, w, a.loader_batches)
                 results[name].setdefault(f"loader, {w} workers", []).append(s["samples_per_s"])
@@ -148,10 +182,19 @@ def main() -> None:
     print(f"\n### verified reads vs {a.baseline} (median of {a.repeat}, alternating)\n")
     print("| path | unit | ours (checked) | baseline (unchecked) | ours / baseline | overhead per batch |")
     print("|---|---|---:|---:|---:|---:|")
+    med = {name: {k: statistics.median(v) for k, v in runs.items()} for name, runs in results.items()}
     for key in results["ours"]:
-        ours, base = statistics.median(results["ours"][key]), statistics.median(results["baseline"][key])
-        unit = "batches of 64 rows/s" if key == "gather" else "samples/s"
+        ours, base = med["ours"][key], med["baseline"][key]
+        if key.startswith("reads"):
+            print(f"| {key} | µs | {ours:,.0f} | {base:,.0f} | {ours / base:.3f} | {100 * (ours / base - 1):+.1f}% |")
+            continue
+        unit = "batches of 64 rows/s" if key.startswith("gather") else "samples/s"
         print(f"| {key} | {unit} | {ours:,.1f} | {base:,.1f} | {ours / base:.3f} | {100 * (base / ours - 1):+.1f}% |")
+    if "reads of a batch of 4" in med["ours"] and "loader, 0 workers" in med["ours"]:
+        extra = med["ours"]["reads of a batch of 4"] - med["baseline"]["reads of a batch of 4"]
+        whole = 4e6 / med["ours"]["loader, 0 workers"]
+        print(f"\nverification's share of a loader batch (0 workers): {extra:,.0f} µs of {whole:,.0f} µs = "
+              f"{100 * extra / whole:.3f}%")
     print("\nper run:", json.dumps(results))
 
 

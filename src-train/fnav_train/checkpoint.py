@@ -21,11 +21,14 @@ class LoadReport:
     loaded: list[str] = field(default_factory=list)
     ignored: list[str] = field(default_factory=list)
     absent_optional: list[str] = field(default_factory=list)
+    #: Settings in force that the weights depend on, and where each came from.
+    notes: list[str] = field(default_factory=list)
 
     def __str__(self) -> str:
         return (
             f"{self.source}: loaded {len(self.loaded)} tensors, ignored {len(self.ignored)}"
             + (f" ({_preview(self.ignored)})" if self.ignored else "")
+            + "".join(f"; {note}" for note in self.notes)
         )
 
 

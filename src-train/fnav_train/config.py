@@ -8,6 +8,10 @@ from .spatial.config import VGGTConfig
 
 OBJECTIVES = ("policy", "forward", "inverse", "gen")
 FUSION_MODES = ("per_frame", "released")
+#: Which frame the spatial encoder treats as its reference (VGGT's first frame): ``"last"`` (the
+#: released training default) reverses each sample's frames so the current one leads; ``"first"``
+#: keeps them in time order, as the released agent streams them at evaluation.
+REFERENCE_FRAMES = ("last", "first")
 
 
 @dataclass
@@ -43,13 +47,25 @@ class FutureNavConfig:
     fusion_mode:
       * ``"per_frame"`` (default): each image token block is fused with the spatial features
         of its own frame, resampled (bilinear, 2-D) to that image's merged-token grid.
-      * ``"released"``: as the released code, only the last frame of each sample is encoded
-        into merged tokens, the batch's tokens are concatenated and stretched linearly over all
-        image tokens of the batch. Use it to reproduce released checkpoints.
+      * ``"released"``: as the released code, only the last frame the spatial encoder streams is
+        merged into tokens, which are stretched linearly over the image tokens (of each sample
+        on its own: identical to the release at batch size 1; the release stretches over the
+        whole batch, which leaks one sample's frames into another's). Use it to reproduce
+        released checkpoints.
+    reference_frame: ``"last"`` (the released training default: each sample's frames are
+      streamed newest first, so in ``released`` fusion the kept "last streamed" frame is the
+      *oldest* one) or ``"first"`` (time order: the kept frame is the current one, as the
+      released agent streams at evaluation). ``per_frame`` fusion maps features back to their
+      own frames either way.
+    train_visual_merger: train Qwen3-VL's multimodal merger (``visual.merger`` and the deepstack
+      mergers ``visual.deepstack_merger_list``), as the paper does ("the language model,
+      multimodal merger, and four world-action heads"); False freezes it with the vision tower.
     """
 
     fusion_alpha: float = 0.2
     fusion_mode: str = "per_frame"
+    reference_frame: str = "last"
+    train_visual_merger: bool = True
     merger_hidden_dim: int = 4096
     # Tokens that close the assistant's answer (Qwen's ``<|im_end|>`` = 151645). The loader
     # labels it by default; it is policy-supervised but never taken as the "last action
@@ -62,6 +78,8 @@ class FutureNavConfig:
         self.answer_end_token_ids = tuple(int(i) for i in self.answer_end_token_ids)
         if self.fusion_mode not in FUSION_MODES:
             raise ValueError(f"fusion_mode must be one of {FUSION_MODES}, got {self.fusion_mode!r}")
+        if self.reference_frame not in REFERENCE_FRAMES:
+            raise ValueError(f"reference_frame must be one of {REFERENCE_FRAMES}, got {self.reference_frame!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)

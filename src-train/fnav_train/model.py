@@ -7,7 +7,7 @@ State-dict names equal the released FutureNav checkpoint's: ``model.*`` and ``lm
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -43,9 +43,11 @@ class FutureNavModel(nn.Module):
 
     ``forward(**batch)`` takes the data loader's batch unchanged (keys in
     ``fnav_train.batch.BATCH_KEYS``) and returns a :class:`FutureNavOutput`.
-    Trainable: language model, LM head, merger, heads of enabled objectives.
-    Frozen (no grads, eval mode): the Qwen3-VL vision tower, the spatial encoder and
-    ``inverse_next_proj`` (no objective uses it).
+    Trainable (the paper: "the language model, multimodal merger, and four world-action heads"):
+    language model, LM head, Qwen3-VL's multimodal merger (``visual.merger`` and the deepstack
+    mergers; ``train_visual_merger=False`` freezes them), ``merger_vggt`` and the heads of
+    enabled objectives. Frozen (no grads, eval mode): the rest of the Qwen3-VL vision tower, the
+    spatial encoder and ``inverse_next_proj`` (no objective uses it).
     """
 
     def __init__(
@@ -89,10 +91,23 @@ class FutureNavModel(nn.Module):
         path: str | Path,
         config: FutureNavConfig | None = None,
         spatial_weights: str | Path | None = None,
+        *,
+        allow_random_spatial_encoder: bool = False,
         **from_pretrained_kwargs,
     ) -> FutureNavModel:
-        """Start from a local Qwen3-VL checkpoint directory (no hub access) and, optionally,
-        local VGGT-1B weights. Merger and heads start from explicit random init."""
+        """Start from a local Qwen3-VL checkpoint directory (no hub access) and local VGGT-1B
+        weights (``spatial_weights``). Merger and heads start from explicit random init.
+
+        Without ``spatial_weights`` this refuses: a random spatial encoder trains and evaluates
+        without complaint but means nothing. ``allow_random_spatial_encoder=True`` (tests and
+        benchmarks only) keeps random weights.
+        """
+        if spatial_weights is None and not allow_random_spatial_encoder:
+            raise ValueError(
+                "from_qwen3vl needs spatial_weights (the VGGT-1B weights file, e.g. "
+                "/models/VGGT-1B/model.safetensors); random spatial weights are allowed only with "
+                "allow_random_spatial_encoder=True, for tests"
+            )
         from_pretrained_kwargs.setdefault("local_files_only", True)
         backbone = Qwen3VLForConditionalGeneration.from_pretrained(str(path), **from_pretrained_kwargs)
         model = cls(backbone, config)
@@ -114,19 +129,45 @@ class FutureNavModel(nn.Module):
         The backbone comes through ``from_pretrained``; the spatial encoder, merger and heads
         are then loaded strictly from the same files. ``fusion_mode`` defaults to ``"released"``
         here, because that is how released weights were trained, and ``fusion_alpha`` /
-        ``merger_hidden_dim`` come from the checkpoint config's ``lam`` /
-        ``vggt_merger_hidden_dim`` when it has them (released defaults 0.2 / 4096).
+        ``merger_hidden_dim`` / ``reference_frame`` come from the checkpoint config's ``lam`` /
+        ``vggt_merger_hidden_dim`` / ``reference_frame`` when it has them (released defaults
+        0.2 / 4096 / "last"). The report says which reference frame is in force and why.
         """
         if config is None:
-            released = Qwen3VLConfig.from_pretrained(str(path), local_files_only=True)
-            config = FutureNavConfig(
-                fusion_mode="released",
-                fusion_alpha=float(getattr(released, "lam", 0.2)),
-                merger_hidden_dim=int(getattr(released, "vggt_merger_hidden_dim", 4096)),
-            )
-        model = cls.from_qwen3vl(path, config, **from_pretrained_kwargs)
+            config, notes = cls.released_config(path)
+        else:
+            notes = [f"reference_frame {config.reference_frame!r}: from the config given"]
+        # The spatial weights are in the checkpoint itself, loaded strictly just below.
+        model = cls.from_qwen3vl(path, config, allow_random_spatial_encoder=True, **from_pretrained_kwargs)
         state = _read_tensors_with_prefixes(Path(path), FUTURENAV_PREFIXES)
-        return model, model.load_futurenav_state_dict(state, source=str(path))
+        report = model.load_futurenav_state_dict(state, source=str(path))
+        report.notes.extend(notes)
+        return model, report
+
+    @staticmethod
+    def released_config(path: str | Path, base: FutureNavConfig | None = None) -> tuple[FutureNavConfig, list[str]]:
+        """The settings a released checkpoint was trained with: ``base`` (default
+        ``FutureNavConfig()``) with ``fusion_mode="released"`` and ``fusion_alpha``,
+        ``merger_hidden_dim`` and ``reference_frame`` from its config.json (``lam``,
+        ``vggt_merger_hidden_dim``, ``reference_frame``; absent ones keep the released defaults),
+        and a note per setting saying where it came from."""
+        released = Qwen3VLConfig.from_pretrained(str(path), local_files_only=True)
+        base = base or FutureNavConfig()
+        reference = getattr(released, "reference_frame", None)
+        if reference is None:
+            notes = [f"reference_frame {base.reference_frame!r}: config.json does not say; the released training "
+                     "default assumed"]
+            reference = base.reference_frame
+        else:
+            notes = [f"reference_frame {reference!r}: from config.json"]
+        values = {**base.to_dict(), "spatial": base.spatial.to_dict(), "objectives": asdict(base.objectives)}
+        values.update(
+            fusion_mode="released",
+            fusion_alpha=float(getattr(released, "lam", base.fusion_alpha)),
+            merger_hidden_dim=int(getattr(released, "vggt_merger_hidden_dim", base.merger_hidden_dim)),
+            reference_frame=str(reference),
+        )
+        return FutureNavConfig.from_dict(values), notes
 
     def load_futurenav_state_dict(self, state: dict[str, torch.Tensor], source: str = "state dict") -> LoadReport:
         """Strictly load the FutureNav parts (spatial encoder, merger, heads) of a released
@@ -149,6 +190,9 @@ class FutureNavModel(nn.Module):
     def apply_trainable_policy(self) -> None:
         self.requires_grad_(True)
         self.model.visual.requires_grad_(False)
+        if self.config.train_visual_merger:
+            for merger in self.visual_mergers():
+                merger.requires_grad_(True)
         self.vggt.requires_grad_(False)
         self.inverse_next_proj.requires_grad_(False)
         for objective, head in HEAD_OF_OBJECTIVE.items():
@@ -161,6 +205,11 @@ class FutureNavModel(nn.Module):
         self.model.visual.eval()
         self.vggt.eval()
         return self
+
+    def visual_mergers(self) -> list[nn.Module]:
+        """Qwen3-VL's multimodal merger: ``visual.merger`` and the deepstack mergers."""
+        visual = self.model.visual
+        return [visual.merger, *getattr(visual, "deepstack_merger_list", [])]
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         """What the optimizer should get."""
@@ -296,9 +345,10 @@ class FutureNavModel(nn.Module):
         images_vggt: torch.Tensor | None,
         layout: SequenceLayout,
     ) -> BaseModelOutputWithDeepstackFeatures:
-        """Qwen3-VL image embeddings (frozen tower) plus ``alpha * merger_vggt(spatial)``."""
-        with torch.no_grad():
-            vision = self.model.get_image_features(pixel_values, image_grid_thw, return_dict=True)
+        """Qwen3-VL image embeddings plus ``alpha * merger_vggt(spatial)``. The tower is frozen
+        (its parameters need no grad, so autograd records nothing before the merger); the
+        merger trains unless ``train_visual_merger`` is off."""
+        vision = self.model.get_image_features(pixel_values, image_grid_thw, return_dict=True)
         image_embeds = list(vision.pooler_output)
         if images_vggt is not None:
             spatial = self._spatial_embeddings(images_vggt, image_grid_thw, layout, image_embeds)
@@ -321,28 +371,41 @@ class FutureNavModel(nn.Module):
             )
         patch = self.vggt.config.patch_size
         rows, columns = images_vggt.shape[-2] // patch, images_vggt.shape[-1] // patch
-        features = self.vggt.encode(images_vggt)  # [B, S, P, D], no grad
+        counts = layout.images_per_sample
+        # streamed[b, j] is the frame the encoder streams j-th for sample b: newest first with
+        # reference_frame "last", in time order with "first". Padding frames stay after a
+        # sample's own; the encoder is causal over frames, so they change nothing before them.
+        order = torch.arange(frames, device=images_vggt.device).repeat(batch, 1)
+        if self.config.reference_frame == "last":
+            for b, count in enumerate(counts):
+                order[b, :count] = torch.arange(count - 1, -1, -1, device=images_vggt.device)
+        rows_index = torch.arange(batch, device=images_vggt.device)[:, None]
+        features = self.vggt.encode(images_vggt[rows_index, order])  # [B, S, P, D] in streamed order, no grad
         features = features.to(self.merger_vggt.mlp[0].weight.dtype)
         token_counts = [embed.shape[0] for embed in image_embeds]
 
         if self.config.fusion_mode == "released":
-            # Each sample's current frame, concatenated, stretched over all image tokens
-            # (a sample without images contributes nothing, as in the released code).
-            current = torch.stack(
-                [features[b, count - 1] for b, count in enumerate(layout.images_per_sample) if count > 0]
-            )
-            merged = self.merger_vggt(current, rows, columns).flatten(0, 1)
-            total = sum(token_counts)
-            if merged.shape[0] != total:
-                merged = F.interpolate(
-                    merged.T[None], size=total, mode="linear", align_corners=False
-                )[0].T
-            return list(torch.split(merged, token_counts))
+            # The last frame each sample streams, merged and stretched over that sample's own
+            # image tokens (the release stretches over the whole batch's; at batch size 1 the
+            # two are the same). A sample without images contributes nothing.
+            outputs, start = [], 0
+            for b, count in enumerate(counts):
+                own = token_counts[start : start + count]
+                start += count
+                if count == 0:
+                    continue
+                merged = self.merger_vggt(features[b, count - 1][None], rows, columns)[0]
+                total = sum(own)
+                if merged.shape[0] != total:
+                    merged = F.interpolate(merged.T[None], size=total, mode="linear", align_corners=False)[0].T
+                outputs.extend(torch.split(merged, own))
+            return outputs
 
-        # per_frame: image k of a sample uses that sample's frame k.
+        # per_frame: image k of a sample uses that sample's frame k (wherever it was streamed).
         frame_of_image = []
-        for b, count in enumerate(layout.images_per_sample):
-            frame_of_image.extend((b, k) for k in range(count))
+        for b, count in enumerate(counts):
+            streamed = {int(order[b, j]): j for j in range(count)}
+            frame_of_image.extend((b, streamed[k]) for k in range(count))
         selected = torch.stack([features[b, k] for b, k in frame_of_image])
         merged = self.merger_vggt(selected, rows, columns)
         merged_rows, merged_columns = self.merger_vggt.merged_grid(rows, columns)

@@ -153,7 +153,7 @@ def test_from_qwen3vl_initialises_the_new_modules_explicitly(tmp_path, qwen_conf
     from fnav_train.tiny import tiny_futurenav_config
 
     Qwen3VLForConditionalGeneration(qwen_config).save_pretrained(tmp_path)
-    model = FutureNavModel.from_qwen3vl(tmp_path, tiny_futurenav_config())
+    model = FutureNavModel.from_qwen3vl(tmp_path, tiny_futurenav_config(), allow_random_spatial_encoder=True)
     for name in ("merger_vggt", "forward_head", "inverse_head", "gen_head", "inverse_next_proj"):
         for key, tensor in getattr(model, name).state_dict().items():
             assert torch.isfinite(tensor).all(), (name, key)

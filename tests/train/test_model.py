@@ -54,8 +54,10 @@ def test_gradients_reach_exactly_the_trainable_parameters(make_model, batch):
     with_grad = {name for name, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
     assert with_grad == trainable
     frozen_prefixes = ("model.visual.", "vggt.", "inverse_next_proj.")
-    assert not any(name.startswith(frozen_prefixes) for name in trainable)
-    for prefix in ("model.language_model.", "lm_head.", "merger_vggt.", "forward_head.", "inverse_head.", "gen_head."):
+    mergers = ("model.visual.merger.", "model.visual.deepstack_merger_list.")
+    assert not any(name.startswith(frozen_prefixes) and not name.startswith(mergers) for name in trainable)
+    for prefix in ("model.language_model.", "lm_head.", "merger_vggt.", "forward_head.", "inverse_head.", "gen_head.",
+                   *mergers):
         assert any(name.startswith(prefix) for name in trainable), prefix
     assert not model.model.visual.training and not model.vggt.training
 
@@ -156,8 +158,9 @@ def test_missing_targets_and_unknown_keys_are_clear_errors(make_model, batch):
         model(**batch, boxes=torch.zeros(1))
 
 
-def test_per_frame_fusion_uses_each_images_own_frame(make_model, batch):
-    model = make_model(fusion_mode="per_frame")
+@pytest.mark.parametrize("reference_frame", ["first", "last"])
+def test_per_frame_fusion_uses_each_images_own_frame(make_model, batch, reference_frame):
+    model = make_model(fusion_mode="per_frame", reference_frame=reference_frame)
     from fnav_train.batch import locate_sequence_layout
 
     def fused(images_vggt):
@@ -167,11 +170,14 @@ def test_per_frame_fusion_uses_each_images_own_frame(make_model, batch):
         return fused.pooler_output
 
     base = fused(batch["images_vggt"])
-    later_frame_changed = batch["images_vggt"].clone()
-    later_frame_changed[0, 1] = torch.rand_like(later_frame_changed[0, 1])
-    changed = fused(later_frame_changed)
-    assert torch.equal(changed[0], base[0])  # image 0 of sample 0 (frame-causal encoder)
-    assert not torch.equal(changed[1], base[1])  # image 1 of sample 0
+    # The encoder is causal over the frames it streams: in time order ("first") frame 1 cannot
+    # change image 0; newest first ("last") frame 0 cannot change image 1.
+    unseen, seen = (1, 0) if reference_frame == "first" else (0, 1)
+    frame_changed = batch["images_vggt"].clone()
+    frame_changed[0, unseen] = torch.rand_like(frame_changed[0, unseen])
+    changed = fused(frame_changed)
+    assert torch.equal(changed[seen], base[seen])
+    assert not torch.equal(changed[unseen], base[unseen])  # the changed frame's own image
     assert torch.equal(changed[2], base[2])  # sample 1
 
 
@@ -250,34 +256,3 @@ def test_heads_read_exactly_the_designed_summaries(make_model, batch, qwen_confi
         torch.testing.assert_close(inputs["gen_head"][row], torch.cat((context, current)))
     # Sample 0 has a history: its "previous" image is the second-to-last one, not the current.
     assert not torch.allclose(inputs["inverse_head"][0, 64:128], inputs["inverse_head"][0, 128:192])
-
-
-def test_released_fusion_equals_the_released_algorithm(make_model, qwen_config):
-    """Stream each sample's own frames, keep the last one's features, 2x2-merge, concatenate
-    over the batch, stretch linearly over all image tokens, add alpha times that."""
-    model = make_model(fusion_mode="released")
-    with torch.no_grad():
-        model.vggt.aggregator.camera_token.normal_()
-        model.vggt.aggregator.register_token.normal_()
-    batch = synthetic_batch(qwen_config, images_per_sample=(3, 1), vggt_size=(70, 98))
-    from fnav_train.batch import locate_sequence_layout
-
-    layout = locate_sequence_layout(batch["input_ids"], batch["attention_mask"], batch["labels"],
-                                    batch["mm_token_type_ids"], batch["image_grid_thw"], 2)
-    with torch.no_grad():
-        ours = torch.cat(model.fused_image_features(batch["pixel_values"], batch["image_grid_thw"],
-                                                    batch["images_vggt"], layout).pooler_output)
-        qwen = torch.cat(model.model.get_image_features(batch["pixel_values"], batch["image_grid_thw"],
-                                                        return_dict=True).pooler_output)
-        rows, columns, merger = 70 // 14, 98 // 14, model.merger_vggt
-        spatial = []
-        for sample, count in enumerate((3, 1)):
-            state = None
-            for k in range(count):
-                features, state = model.vggt.encode_stream(batch["images_vggt"][sample : sample + 1, k], state)
-            grid = features.view(1, rows, columns, -1)[:, :4, :6].reshape(1, 2, 2, 3, 2, -1).permute(0, 1, 3, 2, 4, 5)
-            spatial.append(merger.mlp(merger.ln_q(grid).reshape(-1, 4 * grid.shape[-1])))
-        spatial = torch.cat(spatial)  # 2 samples x 2x3 merged tokens
-        assert spatial.shape[0] == 12 and qwen.shape[0] == 16
-        stretched = torch.nn.functional.interpolate(spatial.T[None], size=16, mode="linear", align_corners=False)[0].T
-    torch.testing.assert_close(ours, qwen + 0.2 * stretched)

@@ -240,6 +240,13 @@ fn export_futurenav_json(py: Python<'_>, path: PathBuf, out: PathBuf, progress: 
     py.detach(|| fnav_core::export::export_futurenav_json(&path, &out, &progress)).map_err(to_py)
 }
 
+/// The checksum the core records for every stored record (frames, records, index records,
+/// feature rows), for tools that write or check them.
+#[pyfunction]
+fn record_checksum(data: &[u8]) -> u32 {
+    fnav_core::checksum::of(data)
+}
+
 /// A built dataset: O(1) access to samples, episodes and frames through the mapped index.
 #[pyclass(module = "fnav_data._core", frozen)]
 struct Dataset {
@@ -426,6 +433,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(verify, m)?)?;
     m.add_function(wrap_pyfunction!(inspect, m)?)?;
     m.add_function(wrap_pyfunction!(export_futurenav_json, m)?)?;
+    m.add_function(wrap_pyfunction!(record_checksum, m)?)?;
     m.add_class::<Dataset>()?;
     features::register(m)?;
     pixels::register(m)?;
