@@ -44,6 +44,7 @@ __all__ = [
     "verify",
     "inspect",
     "export_futurenav_json",
+    "record_checksum",
     "Dataset",
     "FeatureWriter",
     "FeatureStore",
@@ -119,6 +120,9 @@ def inspect(path: _Path) -> str:
     """Returns the inspection as JSON."""
 
 def export_futurenav_json(path: _Path, out: _Path, *, progress: _Progress | None = None) -> int: ...
+
+def record_checksum(data: bytes) -> int:
+    """The checksum the core records for every stored record (low 32 bits of xxh3-64)."""
 
 # The classes are PyO3 classes: built by __new__ (no __init__), not subclassable (@final).
 
