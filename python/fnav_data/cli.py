@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 import textwrap
+import time
 
 from fnav_data import _core, errors
 from fnav_data.encoders import DEFAULT_DEVICE
@@ -241,8 +242,6 @@ def _cmd_encode(args) -> int:
 
 
 def _cmd_feature_stats(args) -> int:
-    import time
-
     from fnav_data.features import feature_stats
 
     progress = _TqdmProgress(not args.quiet)
@@ -277,6 +276,43 @@ def _cmd_make_sample(args) -> int:
     return 0
 
 
+def _split_counts(text: str) -> dict[str, int]:
+    """``train=160,val_seen=24,val_unseen=40`` (a split left out gets no episodes)."""
+    counts = {}
+    for part in text.split(","):
+        name, sep, value = part.partition("=")
+        if not sep or not value.strip().isdigit():
+            raise argparse.ArgumentTypeError(f"expected SPLIT=N[,SPLIT=N...], got {part!r}")
+        counts[name.strip()] = int(value)
+    return counts
+
+
+def _pair(kind):
+    def parse(text: str):
+        parts = text.lower().replace("x", ",").split(",")
+        try:
+            a, b = (kind(v) for v in parts)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected two numbers as AxB or A,B, got {text!r}") from None
+        return a, b
+    return parse
+
+
+def _cmd_synth_world(args) -> int:
+    from fnav_data.world.generate import WorldOptions, synth_world, world_sources
+
+    options = WorldOptions(seed=args.seed, train_houses=args.train_houses, unseen_houses=args.unseen_houses,
+                           episodes=args.episodes, rooms=args.rooms, width=args.size[0], height=args.size[1],
+                           image_format=args.image_format, path_m=args.path_m, streamvln=not args.no_streamvln)
+    started = time.perf_counter()
+    summary = synth_world(args.out, options, overwrite=args.overwrite, workers=args.workers,
+                          progress=False if args.quiet else None, report=print)
+    print(f"wrote the world to {args.out} in {time.perf_counter() - started:.1f} s; build shards with e.g.:")
+    for split, spec in world_sources(args.out, summary).items():
+        print(f"  fnav-data build-shards --source {spec} --out DATASETS/{split}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fnav-data",
@@ -285,6 +321,7 @@ def _parser() -> argparse.ArgumentParser:
         epilog=textwrap.dedent("""\
             typical flow:
               fnav-data make-sample /tmp/fnav-sample            # synthetic inputs in the real layouts
+              fnav-data synth-world /tmp/fnav-world             # a navigable world with expert episodes
               fnav-data build-shards --source ... --out DIR     # shards + index + manifest
               fnav-data inspect DIR                             # what is in it
               fnav-data encode-features DIR --encoder NAME      # pooled spatial-feature targets
@@ -392,6 +429,43 @@ def _parser() -> argparse.ArgumentParser:
                    help="threads (default %(default)s: one per core); output is identical at any count")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     s.set_defaults(run=_cmd_feature_stats)
+
+    w = sub.add_parser(
+        "synth-world", help="a procedural indoor world: expert episodes in the VLN-CE and StreamVLN layouts",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=textwrap.dedent("""\
+            Generate houses (rooms off a hallway, doors, coloured walls, landmark objects), expert
+            routes on the free-space grid with VLN-CE's actions (0.25 m forward, 15 degree turns,
+            collisions), templated instructions that name rooms, landmarks and turns, and the
+            frames along each route, rendered by ray casting. Written in the real VLN-CE layout
+            (episodes json.gz, _gt.json.gz, step_NNNN_ACTION frames) and, for the train split, the
+            StreamVLN layout; world.json lets fnav_data.world.WorldEnvironment (closed loop) and
+            `fnav-train eval --world` replay it. Deterministic by --seed at any --workers.
+            val_unseen episodes are in held-out houses."""),
+        epilog=textwrap.dedent("""\
+            example:
+              fnav-data synth-world worlds/w0 --episodes train=160,val_seen=24,val_unseen=40
+              fnav-data build-shards --source vlnce:worlds/w0/vlnce/train/train.json.gz,frames=worlds/w0/frames/train \\
+                  --out datasets/w0-train"""))
+    w.add_argument("out", help="the directory to write (empty or absent, unless --overwrite)")
+    w.add_argument("--episodes", type=_split_counts, default={"train": 160, "val_seen": 24, "val_unseen": 40},
+                   metavar="SPLIT=N,...", help="episodes per split: train, val_seen, val_unseen "
+                   "(default train=160,val_seen=24,val_unseen=40)")
+    w.add_argument("--seed", type=int, default=0, help="the world's seed (default %(default)s)")
+    w.add_argument("--train-houses", type=int, default=6, help="houses of train and val_seen (default %(default)s)")
+    w.add_argument("--unseen-houses", type=int, default=2, help="held-out houses of val_unseen (default %(default)s)")
+    w.add_argument("--rooms", type=_pair(int), default=(2, 3), metavar="ROWSxCOLUMNS",
+                   help="rooms per house: 1 or 2 rows off the hallway (default 2x3)")
+    w.add_argument("--size", type=_pair(int), default=(64, 64), metavar="WxH", help="frame size (default 64x64)")
+    w.add_argument("--path-m", type=_pair(float), default=(3.0, 9.0), metavar="LO,HI",
+                   help="geodesic start-goal distance in metres (default 3,9)")
+    w.add_argument("--image-format", choices=("png", "jpeg"), default="png",
+                   help="frame files (default png: the closed loop renders the same pixels)")
+    w.add_argument("--no-streamvln", action="store_true", help="do not write the StreamVLN copy of the train split")
+    w.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    w.add_argument("--overwrite", action="store_true", help="replace OUT if it holds files")
+    w.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    w.set_defaults(run=_cmd_synth_world)
 
     m = sub.add_parser("make-sample", help="write the built-in synthetic sample sources (VLN-CE, StreamVLN, chat)")
     m.add_argument("out")

@@ -55,7 +55,7 @@ BATCH_KEYS = (
     "images_vggt", "action_labels", "prev_action_labels", "next_targets", "next_target_mask",
 )
 #: Keys a batch has only when asked for (``current_targets=True``).
-OPTIONAL_BATCH_KEYS = ("current_targets", "current_target_mask")
+OPTIONAL_BATCH_KEYS = ("current_targets", "current_target_mask", "previous_frame_gap")
 
 
 # Slots made in this process, by key; forked workers inherit the table and the mappings.
@@ -89,7 +89,9 @@ class FutureNavDataset(torch.utils.data.Dataset):
         current_targets: also give each sample's *current* frame's cached feature,
             ``current_targets [B, dim]`` and ``current_target_mask [B]`` (False where the row is
             not encoded): the copy-the-current-frame baseline of open-loop evaluation. Read in
-            the same gather as the next-frame targets.
+            the same gather as the next-frame targets. Also ``previous_frame_gap [B]``: steps
+            from the previous shown frame to the current one (1 = frame t-1; more once the
+            history is spread; 0 without history), what inverse-dynamics accuracy is split by.
         dtype: ``"float32"`` (transformers' processor output) or ``"bfloat16"`` (the same values
             as a bfloat16 model sees them after its first cast; half the bytes) for
             ``pixel_values`` and ``images_vggt``.
@@ -204,6 +206,12 @@ class FutureNavDataset(torch.utils.data.Dataset):
         batch["action_labels"] = torch.tensor([s["action"] for s in samples], dtype=torch.long)
         batch["prev_action_labels"] = torch.tensor([s["prev_action"] for s in samples], dtype=torch.long)
         batch.update(self._targets(samples))
+        if self.current_targets:
+            # Steps between the current frame and the one shown before it: 1 while the history
+            # shows every frame, more once it is spread by linspace (0: no history frame).
+            batch["previous_frame_gap"] = torch.tensor(
+                [s["frame_ids"][-1] - s["frame_ids"][-2] if len(s["frame_ids"]) > 1 else 0 for s in samples],
+                dtype=torch.long)
         return batch
 
     def __getstate__(self) -> dict[str, Any]:

@@ -27,6 +27,7 @@ BATCH_KEYS = {
     # evaluation. The model accepts and ignores them (no objective reads the current frame's target).
     "current_targets": "[B, D] float, pooled spatial feature of frame t (optional, evaluation)",
     "current_target_mask": "[B] bool, False where frame t has no cached feature (optional)",
+    "previous_frame_gap": "[B] long, steps from the previous shown frame to frame t (optional, evaluation)",
     # Not produced by the loader; lets the frozen encoder compute targets online.
     "next_images_vggt": "[B, 3, H, W] float in [0, 1], frame t+1 (optional, online targets)",
 }

@@ -168,7 +168,15 @@ pixel limits, pixel dtype), but in dataset order, without shuffling, with the cu
 feature for the copy baseline; samples without a cached target are counted as left out. Without
 --dataset the run's own data.datasets are evaluated (its training data, so not held out: the
 output says so). The table is printed and the results written to RUN/eval/open_loop.json
-(atomically; --out elsewhere)."""
+(atomically; --out elsewhere).
+
+With --world DIR (a world from `fnav-data synth-world`) the evaluation is closed loop instead:
+the checkpoint drives the released-style agent (fnav_train.agent) through the world's --split
+episodes, scored with the VLN-CE metrics (NE, OS, SR, SPL, nDTW, SDTW; fastdtw's DTW, as VLN-CE),
+beside VLN-CE's random agent and forward-then-stop agent. Per-episode results go to
+RUN/eval/closed_loop/SPLIT/AGENT/ as they finish (a rerun resumes), then table.md, summary.json
+and maps.png (top-down maps of the first --maps episodes). Under torchrun the episodes are
+shared among the ranks."""
 
 EVAL_EXAMPLES = """\
 examples:
@@ -181,6 +189,9 @@ examples:
 
   # a quick check on the run's own training data
   fnav-train eval runs/smoke --max-batches 5
+
+  # closed loop in the built-in world: 40 held-out-house episodes, with the two baselines
+  fnav-train eval runs/world --world worlds/w0 --split val_unseen --episodes 40
 """
 
 
@@ -204,11 +215,23 @@ def add_eval_command(subcommands) -> None:
                         help="DataLoader worker processes (default: the run's data.num_workers)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                         help="where the model runs (auto: the first GPU if there is one)")
-    parser.add_argument("--out", metavar="JSON", help="where to write the results (default: RUN/eval/open_loop.json)")
+    parser.add_argument("--out", metavar="PATH", help="where to write the results (default: RUN/eval/open_loop.json; "
+                        "closed loop: the directory RUN/eval/closed_loop/SPLIT)")
+    closed = parser.add_argument_group("closed loop (the built-in world)")
+    closed.add_argument("--world", metavar="DIR", help="evaluate closed loop in this world (fnav-data synth-world)")
+    closed.add_argument("--split", default="val_unseen", help="the world's split (default %(default)s)")
+    closed.add_argument("--episodes", type=_positive_int, metavar="N", help="its first N episodes (default: all)")
+    closed.add_argument("--max-steps", type=_positive_int, default=500, metavar="N",
+                        help="end an episode after N actions (default %(default)s, VLN-CE's limit)")
+    closed.add_argument("--no-baselines", action="store_true", help="leave out the random and forward-then-stop rows")
+    closed.add_argument("--maps", type=int, default=4, metavar="K", help="top-down maps of the first K episodes "
+                        "(default %(default)s; 0: none)")
     parser.set_defaults(handler=run_eval)
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    if args.world is not None:
+        return run_closed_loop_eval(args)
     import dataclasses
 
     import torch
@@ -277,6 +300,57 @@ def run_eval(args: argparse.Namespace) -> int:
     write_open_loop(results, out)
     _print(f"wrote {out}")
     return 0
+
+
+def run_closed_loop_eval(args: argparse.Namespace) -> int:
+    from fnav_data.world import WorldError, load_world
+
+    from .agent import FutureNavAgent
+    from .loop import build_tokenizer
+    from .run_model import RunError, load_run_model
+    from .world_eval import evaluate_in_world, reference_agents
+
+    if args.datasets or args.features or args.max_batches:
+        raise RunError("--world evaluates closed loop; --dataset, --features and --max-batches are open-loop options")
+    run = Path(args.run)
+    try:
+        load_world(args.world)
+        baselines = {} if args.no_baselines else reference_agents(args.world)
+    except (WorldError, ValueError) as e:
+        raise RunError(f"--world: {e}") from None
+    device = _eval_device(args.device)
+    model, config, step = load_run_model(run, args.step)
+    data = config.data
+    agent = FutureNavAgent(model.to(device), build_tokenizer(config), device=device, max_steps=args.max_steps,
+                           qwen_source=data.qwen_source,
+                           min_pixels=data.min_pixels, max_pixels=data.max_pixels, vggt_width=data.vggt_width)
+    out = Path(args.out) if args.out else run / "eval" / "closed_loop" / args.split
+    rank, world_size, barrier = _closed_loop_ranks()
+    if rank == 0:
+        _print(f"{PROG} eval: {run}, checkpoint {_step_name(step)} (step {step}), closed loop in {args.world} "
+               f"({args.split}{f', first {args.episodes} episodes' if args.episodes else ''}) on {device}")
+    try:
+        result = evaluate_in_world({f"FutureNav step {step}": agent, **baselines}, args.world, args.split, out,
+                                   episodes=args.episodes, max_steps=args.max_steps, maps=args.maps, rank=rank,
+                                   world_size=world_size,
+                                   barrier=barrier, report=_print)
+    except WorldError as e:
+        raise RunError(f"--world: {e}") from None
+    if result is not None:
+        _print(result["table"])
+        _print(f"wrote {out}/table.md, summary.json" + (", maps.png" if args.maps > 0 else ""))
+    return 0
+
+
+def _closed_loop_ranks():
+    """(rank, world size, barrier) under torchrun; one process otherwise."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return 0, 1, None
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return dist.get_rank(), dist.get_world_size(), dist.barrier
 
 
 def _step_name(step: int) -> str:
@@ -426,6 +500,47 @@ examples:
 """
 
 
+# ------------------------------------------------------------------------------ spatial-weights
+SPATIAL_HELP = """\
+Write random weights of the VGGT-architecture spatial encoder to OUT (safetensors, the names
+VGGT-1B's file uses). FutureNav uses one frozen VGGT twice: as the model's spatial encoder and
+to make the forward/generation targets. For a model trained from scratch (kind tiny: the
+built-in world, tests) this file is that one encoder: encode the targets with it and give it to
+the run as model.spatial_weights. Real runs use VGGT-1B's own weights instead."""
+
+SPATIAL_EXAMPLES = """\
+example:
+  fnav-train spatial-weights runs/vggt-tiny.safetensors --size tiny --seed 0
+  fnav-data encode-features datasets/world-train --encoder vggt --name targets \\
+      --option weights=runs/vggt-tiny.safetensors --option size=tiny
+  fnav-train train --config src-train/configs/world-cpu.yaml --out runs/world \\
+      --set 'data.datasets=[datasets/world-train]' --set model.spatial_weights=runs/vggt-tiny.safetensors
+"""
+
+
+def add_spatial_weights_command(subcommands) -> None:
+    parser = subcommands.add_parser("spatial-weights", help="write random spatial-encoder weights (tiny runs)",
+                                    description=SPATIAL_HELP, epilog=SPATIAL_EXAMPLES,
+                                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("out", metavar="OUT", help="the .safetensors file to write")
+    parser.add_argument("--size", choices=("tiny", "1b"), default="tiny", help="the architecture (default tiny)")
+    parser.add_argument("--seed", type=int, default=0, help="the initialisation seed (default 0)")
+    parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    parser.set_defaults(handler=run_spatial_weights)
+
+
+def run_spatial_weights(args: argparse.Namespace) -> int:
+    from .run_model import RunError
+    from .spatial.registry import write_random_weights
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise RunError(f"{out} exists (pass --overwrite to replace it)")
+    write_random_weights(out, args.size, args.seed)
+    _print(f"wrote random VGGT-{args.size} weights (seed {args.seed}) to {out}")
+    return 0
+
+
 def add_plot_command(subcommands) -> None:
     parser = subcommands.add_parser("plot", help="plot a run's losses and learning rates to a PNG",
                                     description=PLOT_HELP, epilog=PLOT_EXAMPLES,
@@ -545,6 +660,7 @@ def run_plot(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------ entry point
 #: Every subcommand's registration, in the order --help lists them.
 COMMANDS: list[Callable] = [add_train_command, add_resume_command, add_eval_command, add_export_command,
+                            add_spatial_weights_command,
                             add_plot_command]
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,18 +147,24 @@ def evaluate_closed_loop(
     dtw_variant: str = DTW_FASTDTW,
     barrier: Callable[[], None] | None = None,
     report: Callable[[str], None] = print,
+    progress: str | None = None,
 ) -> dict | None:
     """Runs this rank's unfinished episodes, then (``barrier``, e.g. ``torch.distributed.barrier``,
     between the ranks) rank 0 summarises every episode; returns the summary on rank 0, else None.
     The summary: ``aggregate_metrics`` of all episodes, ``table`` (Markdown) and how many episodes
-    rank 0 ran and skipped in this call."""
+    rank 0 ran and skipped in this call. ``progress``: a label for a progress bar on stderr (shown
+    when it is a terminal)."""
+    from tqdm import tqdm
+
     if not 0 <= rank < world_size:
         raise ValueError(f"rank {rank} is not in a world of {world_size}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     episodes = _unique_episodes(env)
     ran = skipped = 0
-    for episode in episodes[rank::world_size]:
+    mine = episodes[rank::world_size]
+    for episode in tqdm(mine, desc=progress, unit="episode", file=sys.stderr, dynamic_ncols=True,
+                        disable=True if progress is None else None):
         path = episode_file(out, episode.episode_id)
         if path.exists():
             record = _read_record(path, episode.episode_id)

@@ -179,6 +179,8 @@ def build_model(config: RunConfig, chat) -> nn.Module:
         qwen = tiny_qwen3vl_config(settings.tiny.hidden_size, settings.tiny.layers, settings.tiny.vision_depth)
         qwen.vision_config.patch_size = LOADER_PATCH_SIZE
         model = FutureNavModel.from_qwen_config(qwen, futurenav)
+        if settings.spatial_weights is not None:  # e.g. from `fnav-train spatial-weights --size tiny`
+            model.vggt.load_weights(settings.spatial_weights)
     else:
         model = FutureNavModel.from_qwen3vl(settings.path, futurenav, spatial_weights=settings.spatial_weights,
                                             dtype=getattr(torch, settings.dtype))

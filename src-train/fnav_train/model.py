@@ -251,6 +251,7 @@ class FutureNavModel(nn.Module):
         next_images_vggt: torch.Tensor | None = None,
         current_targets: torch.Tensor | None = None,
         current_target_mask: torch.Tensor | None = None,
+        previous_frame_gap: torch.Tensor | None = None,
         **unknown,
     ) -> FutureNavOutput:
         """One training step's forward over a loader batch.
@@ -261,7 +262,7 @@ class FutureNavModel(nn.Module):
         ``action_labels [B]`` (action at t; not used by a loss), ``prev_action_labels [B]``
         (-1 at episode start), ``next_targets [B,D]`` + ``next_target_mask [B]`` (cached
         targets) or ``next_images_vggt [B,3,H,W]`` (targets computed online);
-        ``current_targets``/``current_target_mask`` (evaluation baselines) are accepted, unused.
+        ``current_targets``/``current_target_mask``/``previous_frame_gap`` (evaluation) are accepted, unused.
         An unknown key is an error, never silently dropped.
         """
         check_batch_keys(unknown)

@@ -123,6 +123,9 @@ class OpenLoopAccumulator:
         self.samples = 0
         self.policy = _ClassCounts(len(ACTION_NAMES))
         self.inverse = _ClassCounts(len(ACTION_NAMES))
+        # The samples whose previous shown frame is frame t-1 (the label's own pair of frames).
+        self.inverse_adjacent = _ClassCounts(len(ACTION_NAMES))
+        self.frame_gaps_given = False
         self.world: dict[str, dict[str, Any]] = {
             name: {"model": _FeatureError(), "head_space": _FeatureError(), "paired_model": _FeatureError(),
                    "paired_head_space": _FeatureError(), "copy_current": _FeatureError(),
@@ -137,6 +140,7 @@ class OpenLoopAccumulator:
         batch = dict(batch)
         current_targets = batch.pop("current_targets", None)
         current_mask = batch.pop("current_target_mask", None)
+        frame_gaps = batch.pop("previous_frame_gap", None)
         check_batch_keys(batch)
         for key in ("input_ids", "labels", "action_labels"):
             if batch.get(key) is None:
@@ -174,7 +178,7 @@ class OpenLoopAccumulator:
         needs_summary = self.evaluate_inverse or self.heads
         summary = _Summaries(hidden, layout) if needs_summary else None
         if self.evaluate_inverse:
-            self._add_inverse(summary, batch.get("prev_action_labels"))
+            self._add_inverse(summary, batch.get("prev_action_labels"), frame_gaps)
         if self.heads:
             self._add_world(summary, layout.has_action, batch, current_targets, current_mask)
 
@@ -202,12 +206,19 @@ class OpenLoopAccumulator:
         self.policy.add(truth[has_answer].cpu(), correct[has_answer].cpu())
         self.policy.excluded += int((~has_answer).sum())
 
-    def _add_inverse(self, summary: _Summaries, prev_action_labels: torch.Tensor) -> None:
+    def _add_inverse(self, summary: _Summaries, prev_action_labels: torch.Tensor,
+                     frame_gaps: torch.Tensor | None) -> None:
         logits = self.model.inverse_head(summary.inverse_input())
         previous = prev_action_labels.to(logits.device)
         known = previous != NO_PREVIOUS_ACTION
-        self.inverse.add(previous[known].cpu(), (logits.argmax(dim=-1) == previous)[known].cpu())
+        correct = logits.argmax(dim=-1) == previous
+        self.inverse.add(previous[known].cpu(), correct[known].cpu())
         self.inverse.excluded += int((~known).sum())
+        if frame_gaps is not None:
+            self.frame_gaps_given = True
+            adjacent = known & (frame_gaps.to(logits.device) == 1)
+            self.inverse_adjacent.add(previous[adjacent].cpu(), correct[adjacent].cpu())
+            self.inverse_adjacent.excluded += int((known & ~adjacent).sum())
 
     def _add_world(self, summary, has_action, batch, current_targets, current_mask) -> None:
         model = self.model
@@ -258,6 +269,8 @@ class OpenLoopAccumulator:
             "samples": self.samples,
             "policy": self.policy.raw(),
             "inverse": self.inverse.raw() if self.evaluate_inverse else None,
+            "inverse_adjacent": (self.inverse_adjacent.raw() if self.evaluate_inverse and self.frame_gaps_given
+                                 else None),
             **{
                 name: ({key: (value.raw() if isinstance(value, _FeatureError) else value)
                         for key, value in self.world[name].items()}
@@ -352,6 +365,8 @@ def _derive(raw: Mapping[str, Any], target_norm: str) -> dict[str, Any]:
         "target_norm": target_norm,
         "policy": {"method": POLICY_METHOD, **_accuracy(raw["policy"])},
         "inverse": _accuracy(raw["inverse"], chance=INVERSE_CHANCE) if raw["inverse"] is not None else None,
+        "inverse_adjacent": (_accuracy(raw["inverse_adjacent"], chance=INVERSE_CHANCE)
+                             if raw.get("inverse_adjacent") is not None else None),
         **{name: _world(raw[name]) if raw[name] is not None else None for name in WORLD_HEADS},
     }
 
@@ -362,6 +377,8 @@ def _raw_of(results: Mapping[str, Any]) -> dict[str, Any]:
         "samples": results["samples"],
         "policy": results["policy"]["raw"],
         "inverse": results["inverse"]["raw"] if results["inverse"] is not None else None,
+        "inverse_adjacent": (results["inverse_adjacent"]["raw"] if results.get("inverse_adjacent") is not None
+                             else None),
         **{name: results[name]["raw"] if results[name] is not None else None for name in WORLD_HEADS},
     }
 
@@ -458,6 +475,12 @@ def format_open_loop(results: Mapping[str, Any]) -> str:
         lines += _accuracy_table(
             f"inverse dynamics (previous action; {inverse['excluded']} at an episode start left out)", inverse,
             [f", chance {_number(inverse['chance'], 2)}"])
+    adjacent = results.get("inverse_adjacent")
+    if adjacent is not None:
+        lines += _accuracy_table(
+            f"inverse dynamics where the previous shown frame is frame t-1 (the label's own pair; "
+            f"{adjacent['excluded']} with a linspace-spread history left out)", adjacent,
+            [f", chance {_number(adjacent['chance'], 2)}"])
     world = [(name, results[name]) for name in WORLD_HEADS if results[name] is not None]
     if world:
         normalised = results["target_norm"] != "none"

@@ -88,7 +88,9 @@ class TinyModelConfig:
 @dataclass
 class ModelConfig:
     """What to train. ``kind: qwen3vl`` starts from a local Qwen3-VL checkpoint (``path``) and the
-    local VGGT-1B weights (``spatial_weights``); ``kind: tiny`` is a random tiny model (tests).
+    local VGGT-1B weights (``spatial_weights``); ``kind: tiny`` is a random tiny model (tests, the
+    built-in world), whose spatial encoder loads ``spatial_weights`` when given (a file from
+    ``fnav-train spatial-weights --size tiny``, the same the feature cache was encoded with).
     The remaining fields are :class:`fnav_train.FutureNavConfig`'s (see its docstring)."""
 
     kind: str = field(default="qwen3vl", metadata=_choices("qwen3vl", "tiny"))

@@ -29,9 +29,11 @@ class VGGTFeatureEncoder:
     preprocess = "vggt"
     vggt_width = RELEASED_WIDTH
 
-    def __init__(self, encoder: VGGTSpatialEncoder, device: str | torch.device = "cpu"):
+    def __init__(self, encoder: VGGTSpatialEncoder, device: str | torch.device = "cpu", vggt_width: int | None = None):
         self.encoder = encoder.to(device)
         self.device = torch.device(device)
+        if vggt_width is not None:
+            self.vggt_width = int(vggt_width)
 
     @property
     def feature_dim(self) -> int:
@@ -64,9 +66,13 @@ def build_vggt_feature_encoder(
     device: str = "cpu",
     dtype: torch.dtype | str | None = None,
     config: VGGTConfig | None = None,
+    size: str = "1b",
+    vggt_width: int | None = None,
 ) -> VGGTFeatureEncoder:
-    """VGGT-1B from a local weights file (``weights=None`` gives random weights, for tests).
+    """VGGT from a local weights file (``weights=None`` gives random weights, for tests).
 
+    ``size``: ``1b`` (VGGT-1B, frames ``vggt_width`` 518 wide) or ``tiny`` (the tiny model's
+    encoder, 56 wide; its weights from ``fnav-train spatial-weights``), unless ``config`` is given.
     Weights stay float32; ``dtype`` is the autocast dtype (default: bfloat16 on a CUDA device
     that supports it, as the release runs VGGT, else float32)."""
     if isinstance(dtype, str):
@@ -74,10 +80,45 @@ def build_vggt_feature_encoder(
     if dtype is None:
         cuda = str(device).startswith("cuda") and torch.cuda.is_available()
         dtype = torch.bfloat16 if cuda and torch.cuda.is_bf16_supported() else torch.float32
+    if config is None:
+        config = spatial_config(size)
     encoder = VGGTSpatialEncoder(config, compute_dtype=dtype)
     if weights is not None:
         encoder.load_weights(weights)
-    return VGGTFeatureEncoder(encoder, device)
+    if vggt_width is None and size == "tiny":
+        vggt_width = config.img_size
+    return VGGTFeatureEncoder(encoder, device, vggt_width)
+
+
+SPATIAL_SIZES = ("1b", "tiny")
+
+
+def spatial_config(size: str) -> VGGTConfig:
+    """The spatial encoder's architecture by name: ``1b`` (VGGT-1B) or ``tiny``."""
+    if size == "1b":
+        return VGGTConfig.vggt_1b()
+    if size == "tiny":
+        return VGGTConfig.tiny()
+    raise ValueError(f"size must be one of {', '.join(SPATIAL_SIZES)}, got {size!r}")
+
+
+def write_random_weights(path: str | Path, size: str = "tiny", seed: int = 0) -> Path:
+    """Random VGGT-architecture weights (``aggregator.*``, what ``load_weights`` reads) from
+    ``seed``: one frozen spatial encoder that both ``encode-features --encoder vggt`` (the
+    targets) and the model (``model.spatial_weights``) load, as FutureNav shares VGGT-1B."""
+    from safetensors.torch import save_file
+
+    generator_state = torch.random.get_rng_state()
+    try:
+        torch.manual_seed(seed)
+        encoder = VGGTSpatialEncoder(spatial_config(size))
+    finally:
+        torch.random.set_rng_state(generator_state)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in encoder.state_dict().items()}, str(path),
+              metadata={"fnav": f"random VGGT-{size} weights, seed {seed}"})
+    return path
 
 
 FEATURE_ENCODERS: dict[str, Callable[..., VGGTFeatureEncoder]] = {"vggt": build_vggt_feature_encoder}

@@ -1,0 +1,209 @@
+"""The paper's component ablation, in miniature, in the built-in world (CPU; not CI).
+
+    python bench/bench_world_ablation.py --work /tmp/ablation [--seeds 3] [--steps 300]
+        [--episodes 8] [--max-steps 100] [--norms] [--curve 100,200]
+
+One world (6 training houses, 2 held-out ones), its shards and one frozen random tiny-VGGT
+feature cache are made once under --work (reused when present). Then, for each row of the
+paper's component table (policy only; + inverse; + forward; + generation; all four) and each
+seed, a tiny FutureNav is trained from scratch for --steps steps (src-train/configs/world-cpu.yaml,
+the objectives switched per row, model.init_seed and data.seed = the seed) and evaluated on the
+held-out houses: open loop (the first 960 samples; policy accuracy, inverse-dynamics accuracy overall and on adjacent
+frames, forward/gen MSE relative to copying the current frame's feature) and closed loop
+(--episodes val_unseen episodes, at most --max-steps actions: SR, SPL, NE). --norms adds the
+all-four row with target_norm standardise and whiten. --curve adds the training-efficiency
+curve: SR and SPL of policy only vs all four at the given intermediate steps (and --steps),
+as curve.png. Prints a table of means ± standard deviations over the seeds and writes
+results.json, table.md (and curve.png) into --work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+WORLD_CPU = ROOT / "src-train" / "configs" / "world-cpu.yaml"
+OPEN_LOOP_BATCHES = 120  # of 8 samples: 960 of the ~2000 held-out samples, in dataset order
+ROWS = {
+    "policy only": {"inverse": False, "forward": False, "gen": False},
+    "+ inverse": {"inverse": True, "forward": False, "gen": False},
+    "+ forward": {"inverse": False, "forward": True, "gen": False},
+    "+ generation": {"inverse": False, "forward": False, "gen": True},
+    "all four": {"inverse": True, "forward": True, "gen": True},
+}
+
+
+def prepare(work: Path) -> dict:
+    import fnav_data
+    from fnav_data.features import encode_features, feature_stats
+    from fnav_data.world import WorldOptions, load_world, synth_world, world_sources
+    from fnav_train.spatial.registry import build_vggt_feature_encoder, write_random_weights
+
+    world, weights = work / "world", work / "vggt-tiny.safetensors"
+    if not (world / "world.json").exists():
+        synth_world(world, WorldOptions(episodes={"train": 160, "val_unseen": 40}), overwrite=True, progress=False)
+    sources = world_sources(world, load_world(world)["summary"])
+    if not weights.exists():
+        write_random_weights(weights, "tiny", seed=0)
+    for split in ("train", "val_unseen"):
+        if not (work / split / "manifest.json").exists():
+            fnav_data.build_shards([sources[split]], work / split, overwrite=True)
+        if not (work / split / "features" / "targets" / "meta.json").exists():
+            encode_features(work / split, build_vggt_feature_encoder(weights, size="tiny"), name="targets",
+                            overwrite=True)
+    if not (work / "train" / "features" / "targets" / "whitening.npy").exists():
+        feature_stats(work / "train", "targets")
+    return {"world": world, "weights": weights}
+
+
+def train_and_evaluate(work: Path, paths: dict, label: str, objectives: dict, seed: int, steps: int,
+                       episodes: int, max_steps: int, target_norm: str, curve: list[int]) -> dict:
+    from fnav_train import cli
+
+    run = work / "runs" / f"{label.replace(' ', '_').replace('+', 'plus')}-{target_norm}-seed{seed}"
+    settings = [f"data.datasets=[{work / 'train'}]", f"model.spatial_weights={paths['weights']}",
+                f"schedule.total_steps={steps}", f"model.init_seed={seed}", f"data.seed={seed}",
+                f"model.target_norm={target_norm}", "logging.tensorboard=false", "logging.progress_bar=false",
+                f"checkpoint.every={min(curve) if curve else steps}", f"checkpoint.keep_last={len(curve) + 1}",
+                *[f"objectives.{name}={str(on).lower()}" for name, on in objectives.items()]]
+    started = time.perf_counter()
+    if not (run / "checkpoints" / "latest").exists():
+        code = cli.main(["train", "--config", str(WORLD_CPU), "--out", str(run),
+                         *[part for setting in settings for part in ("--set", setting)]])
+        if code != 0:
+            raise SystemExit(f"training {run} failed ({code})")
+    train_seconds = time.perf_counter() - started
+    result = {"label": label, "seed": seed, "target_norm": target_norm, "train_seconds": train_seconds}
+    open_loop = run / "eval" / "open_loop.json"
+    if not open_loop.exists():
+        assert cli.main(["eval", str(run), "--dataset", str(work / "val_unseen"), "--max-batches",
+                         str(OPEN_LOOP_BATCHES)]) == 0
+    results = json.loads(open_loop.read_text())
+    result["policy"] = results["policy"]["accuracy"]
+    result["policy_majority"] = results["policy"]["majority_baseline"]["accuracy"]
+    result["inverse"] = results["inverse"]["accuracy"] if results["inverse"] else None
+    adjacent = results.get("inverse_adjacent")
+    result["inverse_adjacent"] = adjacent["accuracy"] if adjacent else None
+    for head in ("forward", "gen"):
+        paired = results[head]["copy_current"] if results.get(head) else None
+        result[f"{head}_mse_vs_copy"] = paired["model_mse"] / paired["mse"] if paired else None
+    result["closed_loop"] = {}
+    for step in sorted({*curve, steps}):
+        out = run / "eval" / "closed_loop" / f"step-{step}"
+        if not (out / "summary.json").exists():
+            assert cli.main(["eval", str(run), "--step", str(step), "--world", str(paths["world"]), "--split",
+                             "val_unseen", "--episodes", str(episodes), "--max-steps", str(max_steps), "--no-baselines",
+                             "--maps", "0", "--out", str(out)]) == 0
+        summary = next(iter(json.loads((out / "summary.json").read_text()).values()))
+        result["closed_loop"][step] = {key: summary[key] for key in ("success", "spl", "distance_to_goal",
+                                                                      "oracle_success", "ndtw")}
+    return result
+
+
+def _spread(values: list[float | None], scale: float = 1.0, digits: int = 3) -> str:
+    values = [v * scale for v in values if v is not None]
+    if not values:
+        return "-"
+    mean = statistics.fmean(values)
+    sd = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{mean:.{digits}f} ± {sd:.{digits}f}"
+
+
+def table(results: list[dict], steps: int) -> str:
+    header = ["row", "seeds", "policy acc", "majority", "inverse acc", "inverse acc (t-1)", "forward MSE / copy",
+              "gen MSE / copy", "SR", "SPL", "NE (m)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["label"], r["target_norm"]), []).append(r)
+    for (label, norm), rows in groups.items():
+        name = label if norm == "none" else f"{label}, target_norm {norm}"
+        final = [r["closed_loop"][steps] for r in rows]
+        lines.append("| " + " | ".join([
+            name, str(len(rows)), _spread([r["policy"] for r in rows]), _spread([r["policy_majority"] for r in rows]),
+            _spread([r["inverse"] for r in rows]), _spread([r["inverse_adjacent"] for r in rows]),
+            _spread([r["forward_mse_vs_copy"] for r in rows]), _spread([r["gen_mse_vs_copy"] for r in rows]),
+            _spread([f["success"] for f in final]), _spread([f["spl"] for f in final]),
+            _spread([f["distance_to_goal"] for f in final], digits=2),
+        ]) + " |")
+    return "\n".join(lines)
+
+
+def plot_curve(results: list[dict], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for label in ("policy only", "all four"):
+        rows = [r for r in results if r["label"] == label and r["target_norm"] == "none"]
+        if not rows:
+            continue
+        steps = sorted({int(s) for r in rows for s in r["closed_loop"]})
+        for axis, key in zip(axes, ("success", "spl")):
+            means = [statistics.fmean(r["closed_loop"][s][key] for r in rows) for s in steps]
+            axis.plot(steps, means, marker="o", label=label)
+            axis.set_xlabel("training steps")
+            axis.set_ylabel(key.upper())
+    for axis in axes:
+        axis.legend()
+        axis.grid(alpha=0.3)
+    figure.suptitle("closed loop on held-out houses (mean over seeds)")
+    figure.tight_layout()
+    figure.savefig(out, dpi=120)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work", type=Path, required=True)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--max-steps", type=int, default=100)
+    parser.add_argument("--norms", action="store_true", help="add the all-four rows with standardise and whiten")
+    parser.add_argument("--curve", default="", help="intermediate steps for the efficiency curve, e.g. 100,200")
+    parser.add_argument("--table-only", action="store_true",
+                        help="print the table (and curve) of the runs in --work/results.json, training nothing")
+    args = parser.parse_args()
+    curve = [int(s) for s in args.curve.split(",") if s]
+    if any(s >= args.steps or s <= 0 for s in curve) or any(args.steps % s for s in curve[:1]):
+        raise SystemExit("--curve steps must lie in (0, --steps), and --steps must be a multiple of the first")
+    if args.table_only:
+        results = json.loads((args.work / "results.json").read_text())
+        for result in results:  # JSON keys are strings
+            result["closed_loop"] = {int(step): value for step, value in result["closed_loop"].items()}
+        print(table(results, args.steps))
+        if curve:
+            plot_curve(results, args.work / "curve.png")
+        return
+    args.work.mkdir(parents=True, exist_ok=True)
+    paths = prepare(args.work)
+    jobs = [(label, objectives, "none") for label, objectives in ROWS.items()]
+    if args.norms:
+        jobs += [("all four", ROWS["all four"], norm) for norm in ("standardise", "whiten")]
+    results = []
+    for label, objectives, norm in jobs:
+        for seed in range(args.seeds):
+            wants_curve = curve if label in ("policy only", "all four") and norm == "none" else []
+            result = train_and_evaluate(args.work, paths, label, objectives, seed, args.steps, args.episodes,
+                                        args.max_steps, norm, wants_curve)
+            results.append(result)
+            print(f"[{label}, {norm}, seed {seed}] policy {result['policy']:.3f} inverse {result['inverse']} "
+                  f"SR {result['closed_loop'][args.steps]['success']:.2f}", file=sys.stderr)
+            (args.work / "results.json").write_text(json.dumps(results, indent=1))
+    text = table(results, args.steps)
+    (args.work / "table.md").write_text(text + "\n")
+    print(text)
+    if curve:
+        plot_curve(results, args.work / "curve.png")
+        print(f"wrote {args.work / 'curve.png'}")
+
+
+if __name__ == "__main__":
+    main()

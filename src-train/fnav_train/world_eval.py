@@ -1,0 +1,98 @@
+"""Closed-loop evaluation in the built-in world (``fnav-data synth-world``): agents driven through
+:class:`fnav_data.world.WorldEnvironment` by :func:`fnav_train.closed_loop.evaluate_closed_loop`,
+one table with VLN-CE's reference agents beside them, and top-down maps.
+
+Output (``OUT``, e.g. ``RUN/eval/closed_loop/val_unseen``)::
+
+    {label}/{episode_id}.json, {label}/summary.json   per agent (resumable, see closed_loop)
+    table.md                                          the metrics table, one row per agent
+    summary.json                                      every agent's summary
+    maps.png                                          the first agent's first episodes, top down
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+from .atomic import replace_file, write_text
+from .baselines import ForwardThenStopAgent, RandomAgent
+from .closed_loop import MAX_EPISODE_STEPS, Agent, episode_file, evaluate_closed_loop
+from .metrics import DTW_FASTDTW, format_metrics_table
+
+RANDOM_LABEL = "random"
+FORWARD_LABEL = "forward-then-stop"
+
+
+def reference_agents(world_dir: str | os.PathLike, seed: int = 0) -> dict[str, Agent]:
+    """VLN-CE's random agent (the train split's action shares) and the forward-then-stop agent
+    (the train split's mean number of forward steps), from the world's own statistics."""
+    from fnav_data.world import load_world
+    from fnav_data.world.generate import mean_forward_steps
+
+    summary = load_world(world_dir)["summary"]
+    if "train" not in summary["splits"]:
+        raise ValueError(f"{world_dir}: the world has no train split to take the baselines' statistics from")
+    return {RANDOM_LABEL: RandomAgent(summary["splits"]["train"]["action_share"], seed=seed),
+            FORWARD_LABEL: ForwardThenStopAgent(mean_forward_steps(summary))}
+
+
+def evaluate_in_world(
+    agents: Mapping[str, Agent],
+    world_dir: str | os.PathLike,
+    split: str,
+    out_dir: str | os.PathLike,
+    *,
+    episodes: int | None = None,
+    max_steps: int = MAX_EPISODE_STEPS,
+    maps: int = 4,
+    rank: int = 0,
+    world_size: int = 1,
+    barrier: Callable[[], None] | None = None,
+    dtw_variant: str = DTW_FASTDTW,
+    report: Callable[[str], None] = print,
+    progress: bool = True,
+) -> dict | None:
+    """Runs every agent over the split's first ``episodes`` episodes; on rank 0 returns
+    ``{"summaries": {label: summary}, "table": markdown}`` and writes the files above. An episode
+    ends at STOP or after ``max_steps`` actions (VLN-CE: 500)."""
+    from fnav_data.world import WorldEnvironment
+
+    env = WorldEnvironment(world_dir, split, max_episodes=episodes, max_steps=max_steps)
+    out = Path(out_dir)
+    summaries = {}
+    for label, agent in agents.items():
+        summary = evaluate_closed_loop(agent, env, out / label, rank=rank, world_size=world_size, barrier=barrier,
+                                       max_steps=max_steps,
+                                       dtw_variant=dtw_variant, report=report,
+                                       progress=f"closed loop {label}" if progress else None)
+        if summary is not None:
+            summary.pop("table", None)
+            summaries[label] = summary
+    if rank != 0:
+        return None
+    table = format_metrics_table(summaries)
+    write_text(out / "table.md", table + "\n")
+    write_text(out / "summary.json", json.dumps(summaries, indent=1))
+    if maps > 0 and agents:
+        write_maps(env, out / next(iter(agents)), out / "maps.png", maps)
+    return {"summaries": summaries, "table": table}
+
+
+def write_maps(env, records_dir: Path, out: Path, count: int) -> Path:
+    """Top-down maps of the first ``count`` episodes of ``env`` from their result files."""
+    from fnav_data.world.topdown import draw_map, tile
+
+    images = []
+    for episode in env.episodes()[:count]:
+        record = json.loads(episode_file(records_dir, episode.episode_id).read_text(encoding="utf-8"))
+        metrics = record["metrics"]
+        title = (f"episode {episode.episode_id}: NE {metrics['distance_to_goal']:.2f} m, "
+                 f"SR {metrics['success']:.0f}, SPL {metrics['spl']:.2f}")
+        images.append(draw_map(env.houses[episode.house], reference=episode.reference_path,
+                               agent=record["trajectory"]["positions"], start=episode.start, goal=episode.goal,
+                               title=title))
+    sheet = tile(images, columns=2)
+    return replace_file(out, lambda path: sheet.save(path, "PNG"))

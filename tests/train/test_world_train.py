@@ -1,0 +1,139 @@
+"""The built-in world through the trainer: baselines, closed-loop evaluation from the command line
+(resumable, with the table and maps), on a tiny world and a 2-step run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fnav_data
+from fnav_data import _core
+from fnav_data.features import encode_features
+from fnav_data.world import WorldOptions, load_world, synth_world, world_sources
+from fnav_train import cli
+from fnav_train.baselines import ForwardThenStopAgent, RandomAgent
+from fnav_train.spatial.registry import build_vggt_feature_encoder, write_random_weights
+from fnav_train.world_eval import FORWARD_LABEL, RANDOM_LABEL, evaluate_in_world, reference_agents
+
+SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def test_forward_then_stop_walks_then_stops():
+    agent = ForwardThenStopAgent(3)
+    for _ in range(2):
+        agent.reset("go", episode_id=1)
+        assert [agent.act(None) for _ in range(5)] == [_core.MOVE_FORWARD] * 3 + [_core.STOP] * 2
+
+
+def test_random_agent_follows_the_shares_and_repeats_per_episode():
+    agent = RandomAgent({"STOP": 0.0, "MOVE_FORWARD": 0.75, "TURN_LEFT": 0.25, "TURN_RIGHT": 0.0}, seed=1)
+    agent.reset("go", episode_id=7)
+    first = [agent.act(None) for _ in range(400)]
+    agent.reset("go", episode_id=7)
+    assert [agent.act(None) for _ in range(400)] == first
+    counts = np.bincount(first, minlength=4)
+    assert counts[_core.STOP] == counts[_core.TURN_RIGHT] == 0
+    assert 0.65 < counts[_core.MOVE_FORWARD] / 400 < 0.85
+    with pytest.raises(ValueError, match="unknown action"):
+        RandomAgent({"JUMP": 1.0})
+
+
+@pytest.fixture(scope="module")
+def world_run(tmp_path_factory):
+    """A world of a few episodes, its shards with tiny-VGGT targets, and a 2-step run on them."""
+    root = tmp_path_factory.mktemp("world-run")
+    world = root / "world"
+    synth_world(world, WorldOptions(seed=5, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 2},
+                                    rooms=(1, 2), path_m=(2.0, 4.0)), workers=1, progress=False)
+    sources = world_sources(world, load_world(world)["summary"])
+    fnav_data.build_shards([sources["train"]], root / "train", workers=1)
+    weights = write_random_weights(root / "vggt-tiny.safetensors", "tiny", seed=0)
+    encode_features(root / "train", build_vggt_feature_encoder(weights, size="tiny"), name="targets")
+    run = root / "run"
+    settings = [f"data.datasets=[{root / 'train'}]", f"model.spatial_weights={weights}", "schedule.total_steps=2",
+                "schedule.warmup_steps=1", "checkpoint.every=2", "data.num_workers=0", "logging.tensorboard=false",
+                "logging.progress_bar=false"]
+    assert cli.main(["train", "--config", str(SMOKE), "--out", str(run),
+                     *[part for setting in settings for part in ("--set", setting)]]) == 0
+    return world, run
+
+
+def test_closed_loop_eval_from_the_command_line(world_run, capsys):
+    world, run = world_run
+    args = ["eval", str(run), "--world", str(world), "--split", "val_unseen", "--max-steps", "6", "--maps", "2"]
+    assert cli.main(args) == 0
+    printed = capsys.readouterr().out
+    out = run / "eval" / "closed_loop" / "val_unseen"
+    table = (out / "table.md").read_text()
+    for label in ("FutureNav step 2", RANDOM_LABEL, FORWARD_LABEL):
+        assert f"| {label}" in table and f"| {label}" in printed
+    summaries = json.loads((out / "summary.json").read_text())
+    assert {s["episodes"] for s in summaries.values()} == {2}
+    assert all(0.0 <= s["success"] <= 1.0 and s["dtw_variant"] == "fastdtw" for s in summaries.values())
+    assert (out / "maps.png").read_bytes()[:8] == PNG_MAGIC
+    records = sorted((out / "FutureNav step 2").glob("2*.json"))
+    assert len(records) == 2 and all(len(json.loads(r.read_text())["actions"]) <= 6 for r in records)
+    # A rerun finds every episode done and runs none again.
+    assert cli.main(args) == 0
+    again = json.loads((out / "FutureNav step 2" / "summary.json").read_text())
+    assert (again["ran"], again["skipped"]) == (0, 2)
+
+
+def test_closed_loop_eval_refuses_open_loop_options_and_bad_worlds(world_run, tmp_path, capsys):
+    world, run = world_run
+    assert cli.main(["eval", str(run), "--world", str(world), "--max-batches", "2"]) == 1
+    assert "open-loop options" in capsys.readouterr().err
+    assert cli.main(["eval", str(run), "--world", str(tmp_path)]) == 1
+    assert "synth-world" in capsys.readouterr().err
+
+
+def test_baselines_score_in_the_world(world_run, tmp_path):
+    world, _ = world_run
+    result = evaluate_in_world(reference_agents(world), world, "train", tmp_path / "out", maps=1, progress=False,
+                               report=lambda message: None)
+    summaries = result["summaries"]
+    assert set(summaries) == {RANDOM_LABEL, FORWARD_LABEL}
+    forward = summaries[FORWARD_LABEL]
+    # Forward-then-stop always calls STOP, so its steps are its forward count plus one.
+    records = (tmp_path / "out" / FORWARD_LABEL).glob("[0-9]*.json")
+    steps = [json.loads(path.read_text())["metrics"]["steps_taken"] for path in records]
+    assert len(set(steps)) == 1 and forward["episodes"] == 3
+
+
+def test_loader_gives_each_samples_previous_frame_gap(world_run):
+    """With current_targets=True the batch says how far back the previous shown frame is: 1 while
+    the history shows every frame, the linspace spacing after step 8, 0 at an episode's start."""
+    from fnav_data.dataset import Dataset
+    from fnav_data.text import ChatTokenizer
+    from fnav_data.torch import FutureNavDataset
+    from fnav_train.tiny import tiny_chat_tokenizer
+
+    shards = world_run[1].parent / "train"
+    loader = FutureNavDataset(shards, ChatTokenizer(tiny_chat_tokenizer()), features="targets", current_targets=True,
+                              min_pixels=4096, max_pixels=4096, vggt_width=56)
+    batch = loader.__getitems__(list(range(len(loader))))
+    steps = [Dataset(shards)[i]["step"] for i in range(len(loader))]
+    expected = []
+    for step in steps:
+        shown = _core.history_frames(step, _core.DEFAULT_MAX_HISTORY)
+        expected.append(shown[-1] - shown[-2] if len(shown) > 1 else 0)
+    assert batch["previous_frame_gap"].tolist() == expected
+    assert {gap for step, gap in zip(steps, expected) if 0 < step <= _core.DEFAULT_MAX_HISTORY} == {1}
+    assert max(expected) > 1  # the world's episodes are longer than the history
+    plain = FutureNavDataset(shards, ChatTokenizer(tiny_chat_tokenizer()), features="targets", min_pixels=4096,
+                             max_pixels=4096, vggt_width=56)
+    assert "previous_frame_gap" not in plain.__getitems__([0])
+
+
+def test_open_loop_splits_inverse_dynamics_by_frame_gap(world_run, capsys):
+    _, run = world_run
+    assert cli.main(["eval", str(run)]) == 0
+    assert "previous shown frame is frame t-1" in capsys.readouterr().out
+    results = json.loads((run / "eval" / "open_loop.json").read_text())
+    overall, adjacent = results["inverse"], results["inverse_adjacent"]
+    assert 0 < adjacent["samples"] < overall["samples"]
+    assert adjacent["samples"] + adjacent["excluded"] == overall["samples"]
