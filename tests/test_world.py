@@ -191,3 +191,24 @@ def test_renderer_draws_walls_floor_and_ceiling(world):
     frame = renderer.render(2.0, 2.0, 0.3)
     assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8
     assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 8  # walls, floor tiles, ceiling
+
+
+def test_environment_names_a_damaged_episode_file(world, tmp_path):
+    import shutil
+
+    copy = tmp_path / "w"
+    shutil.copytree(world, copy)
+    gt = copy / "vlnce/val_unseen/val_unseen_gt.json.gz"
+    gt.write_bytes(gt.read_bytes()[:40])
+    with pytest.raises(WorldError, match="val_unseen_gt.json.gz: not gzipped JSON"):
+        WorldEnvironment(copy, "val_unseen")
+    gt.unlink()
+    with pytest.raises(WorldError, match="val_unseen_gt.json.gz: no such file"):
+        WorldEnvironment(copy, "val_unseen")
+    episodes = copy / "vlnce/val_unseen/val_unseen.json.gz"
+    data = json.loads(gzip.decompress(episodes.read_bytes()))
+    del data["episodes"][1]["goals"]
+    episodes.write_bytes(gzip.compress(json.dumps(data).encode()))
+    shutil.copy(world / "vlnce/val_unseen/val_unseen_gt.json.gz", gt)
+    with pytest.raises(WorldError, match=r"episode 200002: missing or malformed field 'goals'"):
+        WorldEnvironment(copy, "val_unseen")

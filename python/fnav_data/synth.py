@@ -83,6 +83,7 @@ __all__ = [
 FORWARD_STEP_M = 0.25
 TURN_ANGLE_DEG = 15.0
 GOAL_RADIUS_M = 3.0
+MAX_EPISODE_STEPS = 500  # VLN-CE ends an episode after 500 actions (MAX_EPISODE_STEPS)
 R2R_TOKEN_PAD = 200  # instruction_tokens are padded to 200 in R2R_VLNCE_v1-3_preprocessed
 
 #: The evaluation prompt of the released agent (user turn after the images).

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from fnav_data.synth import MAX_EPISODE_STEPS
+
 from .actions import STOP
 from .inference import MAX_NEW_TOKENS, ActionVocabulary, predict_action
 from .model import FutureNavModel
@@ -36,7 +38,7 @@ from .model import FutureNavModel
 #: The released agent's spatial cache: the first 8 and the last 48 frames.
 RELEASED_SPATIAL_CACHE = (8, 48)
 #: VLN-CE ends an episode after 500 steps; the released agent stops itself there.
-MAX_STEPS = 500
+MAX_STEPS = MAX_EPISODE_STEPS
 
 
 @dataclass

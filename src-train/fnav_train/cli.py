@@ -321,9 +321,10 @@ def run_closed_loop_eval(args: argparse.Namespace) -> int:
     device = _eval_device(args.device)
     model, config, step = load_run_model(run, args.step)
     data = config.data
+    # The run's own pixel settings, so the agent's images are the ones training saw.
     agent = FutureNavAgent(model.to(device), build_tokenizer(config), device=device, max_steps=args.max_steps,
-                           qwen_source=data.qwen_source,
-                           min_pixels=data.min_pixels, max_pixels=data.max_pixels, vggt_width=data.vggt_width)
+                           qwen_source=data.qwen_source, min_pixels=data.min_pixels, max_pixels=data.max_pixels,
+                           vggt_width=data.vggt_width)
     out = Path(args.out) if args.out else run / "eval" / "closed_loop" / args.split
     rank, world_size, barrier = _closed_loop_ranks()
     if rank == 0:
@@ -332,8 +333,7 @@ def run_closed_loop_eval(args: argparse.Namespace) -> int:
     try:
         result = evaluate_in_world({f"FutureNav step {step}": agent, **baselines}, args.world, args.split, out,
                                    episodes=args.episodes, max_steps=args.max_steps, maps=args.maps, rank=rank,
-                                   world_size=world_size,
-                                   barrier=barrier, report=_print)
+                                   world_size=world_size, barrier=barrier, report=_print)
     except WorldError as e:
         raise RunError(f"--world: {e}") from None
     if result is not None:

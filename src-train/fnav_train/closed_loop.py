@@ -29,6 +29,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from fnav_data.synth import MAX_EPISODE_STEPS  # VLN-CE's episode limit, 500
+
 from .actions import ACTION_NAMES, STOP
 from .atomic import write_text
 from .metrics import (
@@ -40,8 +42,6 @@ from .metrics import (
 )
 from .metrics import EpisodeMetrics as _EpisodeMetrics
 
-#: VLN-CE's episode limit (``MAX_EPISODE_STEPS: 500``).
-MAX_EPISODE_STEPS = 500
 SUMMARY_FILE = "summary.json"
 
 

@@ -4,7 +4,8 @@ one table with VLN-CE's reference agents beside them, and top-down maps.
 
 Output (``OUT``, e.g. ``RUN/eval/closed_loop/val_unseen``)::
 
-    {label}/{episode_id}.json, {label}/summary.json   per agent (resumable, see closed_loop)
+    {agent}/{episode_id}.json, {agent}/summary.json   per agent (resumable, see closed_loop); the
+                                                      directory is the label, [^A-Za-z0-9._-] -> "-"
     table.md                                          the metrics table, one row per agent
     summary.json                                      every agent's summary
     maps.png                                          the first agent's first episodes, top down
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -64,8 +66,8 @@ def evaluate_in_world(
     out = Path(out_dir)
     summaries = {}
     for label, agent in agents.items():
-        summary = evaluate_closed_loop(agent, env, out / label, rank=rank, world_size=world_size, barrier=barrier,
-                                       max_steps=max_steps,
+        summary = evaluate_closed_loop(agent, env, agent_dir(out, label), rank=rank, world_size=world_size,
+                                       barrier=barrier, max_steps=max_steps,
                                        dtw_variant=dtw_variant, report=report,
                                        progress=f"closed loop {label}" if progress else None)
         if summary is not None:
@@ -77,8 +79,14 @@ def evaluate_in_world(
     write_text(out / "table.md", table + "\n")
     write_text(out / "summary.json", json.dumps(summaries, indent=1))
     if maps > 0 and agents:
-        write_maps(env, out / next(iter(agents)), out / "maps.png", maps)
+        write_maps(env, agent_dir(out, next(iter(agents))), out / "maps.png", maps)
     return {"summaries": summaries, "table": table}
+
+
+def agent_dir(out: Path, label: str) -> Path:
+    """Where an agent's per-episode results go: its label with characters a path would not
+    want replaced by ``-`` ("FutureNav step 600" -> "FutureNav-step-600")."""
+    return Path(out) / re.sub(r"[^A-Za-z0-9._-]", "-", label)
 
 
 def write_maps(env, records_dir: Path, out: Path, count: int) -> Path:

@@ -20,13 +20,14 @@ GLOBAL_BATCH, GPUS = 512, 64
 def test_every_recipe_is_listed():
     assert {"futurenav-4b-0k.yaml", "futurenav-4b-full.yaml", "futurenav-8b-0k.yaml", "futurenav-8b-full.yaml",
             "ablation-policy-only.yaml", "ablation-inverse.yaml", "ablation-forward.yaml", "ablation-gen.yaml",
-            "smoke-cpu.yaml"} <= set(RECIPES)
+            "smoke-cpu.yaml", "world-cpu.yaml"} <= set(RECIPES)
 
 
 @pytest.mark.parametrize("name", RECIPES)
 def test_each_recipe_loads_and_validates(name):
-    # The smoke recipe names its dataset on the command line.
-    config = load_run_config(CONFIGS / name, ["data.datasets=[datasets/mini]"] if name == "smoke-cpu.yaml" else [])
+    # The CPU recipes name their dataset on the command line.
+    on_command_line = name in ("smoke-cpu.yaml", "world-cpu.yaml")
+    config = load_run_config(CONFIGS / name, ["data.datasets=[datasets/mini]"] if on_command_line else [])
     assert config.schedule.total_steps > 0
 
 

@@ -75,11 +75,11 @@ def test_closed_loop_eval_from_the_command_line(world_run, capsys):
     assert {s["episodes"] for s in summaries.values()} == {2}
     assert all(0.0 <= s["success"] <= 1.0 and s["dtw_variant"] == "fastdtw" for s in summaries.values())
     assert (out / "maps.png").read_bytes()[:8] == PNG_MAGIC
-    records = sorted((out / "FutureNav step 2").glob("2*.json"))
+    records = sorted((out / "FutureNav-step-2").glob("2*.json"))
     assert len(records) == 2 and all(len(json.loads(r.read_text())["actions"]) <= 6 for r in records)
     # A rerun finds every episode done and runs none again.
     assert cli.main(args) == 0
-    again = json.loads((out / "FutureNav step 2" / "summary.json").read_text())
+    again = json.loads((out / "FutureNav-step-2" / "summary.json").read_text())
     assert (again["ran"], again["skipped"]) == (0, 2)
 
 

@@ -22,13 +22,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from fnav_data._core import STOP
+from fnav_data.synth import MAX_EPISODE_STEPS
 
 from .generate import WORLD_FILE, WORLD_FORMAT, WORLD_VERSION
 from .layout import House
 from .navigation import HEADINGS, TURN_DEG, Navigator, Pose
 from .render import Renderer
 
-MAX_EPISODE_STEPS = 500
 
 
 class WorldError(ValueError):
@@ -78,6 +78,19 @@ def _yaw_of(rotation, where: str) -> int:
     return int(round(heading)) % HEADINGS
 
 
+def _read_json_gz(path: str) -> dict:
+    try:
+        with gzip.open(path, "rt", encoding="utf-8") as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise WorldError(f"{path}: no such file") from None
+    except (OSError, EOFError, ValueError) as e:
+        raise WorldError(f"{path}: not gzipped JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise WorldError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    return data
+
+
 class WorldEnvironment:
     def __init__(self, world_dir: str | os.PathLike, split: str = "val_unseen", *, max_episodes: int | None = None,
                  max_steps: int = MAX_EPISODE_STEPS):
@@ -102,10 +115,10 @@ class WorldEnvironment:
             have = sorted(os.listdir(os.path.join(self.world_dir, "vlnce"))) if os.path.isdir(
                 os.path.join(self.world_dir, "vlnce")) else []
             raise WorldError(f"{episodes_path}: no such file; this world has the splits {have}")
-        with gzip.open(episodes_path, "rt", encoding="utf-8") as f:
-            records = json.load(f)["episodes"]
-        with gzip.open(gt_path, "rt", encoding="utf-8") as f:
-            gt = json.load(f)
+        records = _read_json_gz(episodes_path).get("episodes")
+        if not isinstance(records, list):
+            raise WorldError(f"{episodes_path}: no 'episodes' list")
+        gt = _read_json_gz(gt_path)
         episodes = []
         for i, record in enumerate(records):
             where = f"{episodes_path}: episode {record.get('episode_id', f'#{i}')}"

@@ -151,7 +151,7 @@ def plan_episode(options: WorldOptions, split: str, index: int, houses: list[Hou
                                      poses, actions, goal)
         episode_id = EPISODE_ID_BASE[split] + index + 1
         return Episode(episode_id, house_index, start_pose, goal, actions, poses, instruction, geodesic), rejected
-    raise RuntimeError(f"{split} episode {index}: no route of {options.path_m[0]}-{options.path_m[1]} m found in "
+    raise ValueError(f"{split} episode {index}: no route of {options.path_m[0]}-{options.path_m[1]} m found in "
                        f"{house.name} after {_DRAWS_PER_EPISODE} draws (rooms too small for path_m?)")
 
 

@@ -24,11 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from fnav_data._core import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from fnav_data.synth import FORWARD_STEP_M, TURN_ANGLE_DEG
 
 from .layout import CELL_M, House
 
-FORWARD_STEP_M = 0.25
-TURN_DEG = 15.0
+TURN_DEG = TURN_ANGLE_DEG
 HEADINGS = int(round(360 / TURN_DEG))
 AGENT_RADIUS_M = 0.1
 EXPERT_CLEARANCE_M = 0.3
