@@ -39,6 +39,19 @@ def build(tmp_path, *sources, out=None, **opts):
     return out, manifest
 
 
+def build_with_targets(root, *, n_videos: int, seed: int, episode_len: tuple[int, int]) -> Path:
+    """A StreamVLN dataset (two instructions per video) under ``root`` with a 64-d ``targets``
+    feature cache: the tiny spatial encoder's width, what the trainer's CPU tests train on."""
+    from fnav_data import encoders
+    from fnav_data.features import encode_features
+
+    fx = synth.write_streamvln(Path(root) / "src", n_videos=n_videos, instructions_per_video=2, size=SIZE,
+                               seed=seed, episode_len=episode_len)
+    out, _ = build(root, streamvln_spec(fx))
+    encode_features(out, encoders.RandomPatchProjection(dim=64), name="targets")
+    return out
+
+
 def vlnce_spec(fx, **options):
     return source_spec("vlnce", fx.episodes_path, gt=fx.gt_path, frames=fx.frames_root, **options)
 

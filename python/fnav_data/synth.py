@@ -72,6 +72,7 @@ __all__ = [
     "write_streamvln",
     "write_chat",
     "write_sample",
+    "instruction_vocab",
     "source_spec",
     "main",
 ]
@@ -373,7 +374,12 @@ def _vocab() -> dict:
     for s in _EN["obj"] + _EN["place"]:
         words.update(_tokenize(s))
     words.update(["and", ".", ","])
-    word_list = ["<pad>", "<unk>"] + sorted(words)
+    return instruction_vocab(words)
+
+
+def instruction_vocab(words: Iterable[str]) -> dict:
+    """R2R's ``instruction_vocab`` layout over ``words`` (sorted, after ``<pad>`` and ``<unk>``)."""
+    word_list = ["<pad>", "<unk>"] + sorted(set(words))
     w2i = {w: i for i, w in enumerate(word_list)}
     return {
         "word_list": word_list,

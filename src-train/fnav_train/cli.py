@@ -90,9 +90,20 @@ def _add_until_step(parser: argparse.ArgumentParser) -> None:
 
 
 # ------------------------------------------------------------------------------ train
+def _add_command(subcommands, name: str, summary: str, description: str,
+                 epilog: str) -> argparse.ArgumentParser:
+    """A subcommand's parser: a one-line ``summary`` for ``fnav-train --help``, then its own help
+    text and examples, kept as written."""
+    return subcommands.add_parser(name, help=summary, description=description, epilog=epilog,
+                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def _add_run(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", metavar="RUN", help="a run directory made by `fnav-train train`")
+
+
 def add_train_command(subcommands) -> None:
-    parser = subcommands.add_parser("train", help="train a model from a run config", description=TRAIN_HELP,
-                                    epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = _add_command(subcommands, "train", "train a model from a run config", TRAIN_HELP, EXAMPLES)
     parser.add_argument("--config", required=True, metavar="YAML", help="the run config (a recipe)")
     parser.add_argument("--out", required=True, metavar="RUN", help="the run directory to create")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
@@ -122,10 +133,9 @@ def run_train(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------------ resume
 def add_resume_command(subcommands) -> None:
-    parser = subcommands.add_parser("resume", help="continue a run from its latest valid checkpoint",
-                                    description=RESUME_HELP, epilog=EXAMPLES,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run", metavar="RUN", help="a run directory made by `fnav-train train`")
+    parser = _add_command(subcommands, "resume", "continue a run from its latest valid checkpoint",
+                          RESUME_HELP, EXAMPLES)
+    _add_run(parser)
     _add_until_step(parser)
     parser.set_defaults(handler=run_resume)
 
@@ -196,10 +206,9 @@ examples:
 
 
 def add_eval_command(subcommands) -> None:
-    parser = subcommands.add_parser("eval", help="open-loop metrics of a checkpoint on dataset shards",
-                                    description=EVAL_HELP, epilog=EVAL_EXAMPLES,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run", metavar="RUN", help="a run directory made by `fnav-train train`")
+    parser = _add_command(subcommands, "eval", "open-loop metrics on shards, or closed loop in a world",
+                          EVAL_HELP, EVAL_EXAMPLES)
+    _add_run(parser)
     _add_step(parser)
     parser.add_argument("--dataset", action="append", metavar="DIR", dest="datasets",
                         help="a dataset made by fnav-data build-shards (repeatable: evaluated as one); default: "
@@ -419,10 +428,9 @@ def _shard_size(text: str) -> str:
 
 
 def add_export_command(subcommands) -> None:
-    parser = subcommands.add_parser("export", help="write a checkpoint as a released-style model directory",
-                                    description=EXPORT_HELP, epilog=EXPORT_EXAMPLES,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run", metavar="RUN", help="a run directory made by `fnav-train train`")
+    parser = _add_command(subcommands, "export", "write a checkpoint as a released-style model directory",
+                          EXPORT_HELP, EXPORT_EXAMPLES)
+    _add_run(parser)
     parser.add_argument("out", metavar="OUT", help="the model directory to write (absent or empty, unless --overwrite)")
     _add_step(parser)
     parser.add_argument("--dtype", choices=("bfloat16", "float32"),
@@ -519,9 +527,8 @@ example:
 
 
 def add_spatial_weights_command(subcommands) -> None:
-    parser = subcommands.add_parser("spatial-weights", help="write random spatial-encoder weights (tiny runs)",
-                                    description=SPATIAL_HELP, epilog=SPATIAL_EXAMPLES,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = _add_command(subcommands, "spatial-weights", "write random spatial-encoder weights (tiny runs)",
+                          SPATIAL_HELP, SPATIAL_EXAMPLES)
     parser.add_argument("out", metavar="OUT", help="the .safetensors file to write")
     parser.add_argument("--size", choices=("tiny", "1b"), default="tiny", help="the architecture (default tiny)")
     parser.add_argument("--seed", type=int, default=0, help="the initialisation seed (default 0)")
@@ -542,10 +549,9 @@ def run_spatial_weights(args: argparse.Namespace) -> int:
 
 
 def add_plot_command(subcommands) -> None:
-    parser = subcommands.add_parser("plot", help="plot a run's losses and learning rates to a PNG",
-                                    description=PLOT_HELP, epilog=PLOT_EXAMPLES,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run", metavar="RUN", help="a run directory made by `fnav-train train`")
+    parser = _add_command(subcommands, "plot", "plot a run's losses and learning rates to a PNG",
+                          PLOT_HELP, PLOT_EXAMPLES)
+    _add_run(parser)
     parser.add_argument("--out", metavar="PNG", help="the image to write (default: RUN/plots/losses.png)")
     parser.set_defaults(handler=run_plot)
 

@@ -16,10 +16,8 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from fnav_data import encoders, synth
-from fnav_data.features import encode_features
 from fnav_data.torch import FutureNavDataset, identity
-from fnav_helpers import SIZE, build, streamvln_spec
+from fnav_helpers import build_with_targets
 from fnav_train import cli
 from fnav_train.checkpointing import CheckpointError, CheckpointManager, ModelOptimizerState
 from fnav_train.export import load_exported
@@ -34,12 +32,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("eval-data")
-    fx = synth.write_streamvln(root / "src", n_videos=2, instructions_per_video=2, size=SIZE, seed=3,
-                               episode_len=(4, 7))
-    out, _ = build(root, streamvln_spec(fx))
-    encode_features(out, encoders.RandomPatchProjection(dim=64), name="targets")  # the tiny encoder's width
-    return out
+    return build_with_targets(tmp_path_factory.mktemp("eval-data"), n_videos=2, seed=3, episode_len=(4, 7))
 
 
 @pytest.fixture(scope="module")

@@ -20,9 +20,8 @@ import torch
 import torch.multiprocessing as mp
 import yaml
 
-from fnav_data import encoders, open_dataset, synth
-from fnav_data.features import encode_features
-from fnav_helpers import SIZE, build, streamvln_spec
+from fnav_data import open_dataset
+from fnav_helpers import build_with_targets
 from fnav_train import cli
 from fnav_train.checkpointing import CheckpointError, CheckpointManager, ObjectState, checkpoint_problem
 from fnav_train.loop import build_model, build_optimizer, build_tokenizer, compile_decoder_layers, lr_factor
@@ -37,12 +36,7 @@ SAMPLES, STEPS, PER_STEP = 36, 12, 4
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train-data")
-    fx = synth.write_streamvln(root / "src", n_videos=3, instructions_per_video=2, size=SIZE, seed=7,
-                               episode_len=(4, 11))
-    out, _ = build(root, streamvln_spec(fx))
-    encode_features(out, encoders.RandomPatchProjection(dim=64), name="targets")  # the tiny encoder's width
-    return out
+    return build_with_targets(tmp_path_factory.mktemp("train-data"), n_videos=3, seed=7, episode_len=(4, 11))
 
 
 def smoke_args(dataset, out, *extra):

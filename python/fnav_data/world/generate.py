@@ -44,6 +44,7 @@ from fnav_data.synth import (
     _tokenize,
     _write_json_gz,
     _yaw_quat,
+    instruction_vocab,
     source_spec,
 )
 
@@ -163,10 +164,7 @@ def _vocab() -> dict:
             words.update(_tokenize(text.replace("{", " ").replace("}", " ")))
     for name, *_ in ROOM_KINDS + OBJECT_KINDS:
         words.update(_tokenize(name))
-    word_list = ["<pad>", "<unk>"] + sorted(words)
-    index = {w: i for i, w in enumerate(word_list)}
-    return {"word_list": word_list, "word2idx_dict": index, "stoi": dict(index), "itos": list(word_list),
-            "num_vocab": len(word_list), "UNK_INDEX": 1, "PAD_INDEX": 0}
+    return instruction_vocab(words)
 
 
 def _position(x: float, z: float) -> list[float]:
@@ -279,10 +277,11 @@ def synth_world(out: str | os.PathLike, options: WorldOptions | None = None, *, 
         shutil.rmtree(out)
     os.makedirs(out, exist_ok=True)
     workers = max(1, int(workers if workers is not None else (os.cpu_count() or 1)))
-    builder = _Builder(options)
-    houses = builder.houses
     jobs = [(split, index) for split in SPLITS for index in range(int(options.episodes.get(split, 0)))]
-    pool = ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(options,)) if workers > 1 else None
+    # With workers, each builds its own navigators and renderers; this process needs the houses only.
+    builder = _Builder(options) if workers == 1 else None
+    houses = builder.houses if builder is not None else houses_for(options)
+    pool = ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(options,)) if builder is None else None
     try:
         made = (pool.map(_worker_episode, jobs, chunksize=4) if pool is not None
                 else (builder.episode(*job) for job in jobs))

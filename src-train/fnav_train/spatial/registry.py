@@ -108,12 +108,9 @@ def write_random_weights(path: str | Path, size: str = "tiny", seed: int = 0) ->
     targets) and the model (``model.spatial_weights``) load, as FutureNav shares VGGT-1B."""
     from safetensors.torch import save_file
 
-    generator_state = torch.random.get_rng_state()
-    try:
+    with torch.random.fork_rng(devices=[]):  # the caller's random stream is left as it was
         torch.manual_seed(seed)
         encoder = VGGTSpatialEncoder(spatial_config(size))
-    finally:
-        torch.random.set_rng_state(generator_state)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in encoder.state_dict().items()}, str(path),
