@@ -8,7 +8,8 @@
 //!
 //! Tables: (1) ns per call and GB/s at record sizes with the data in cache, and for 4 KiB rows
 //! picked at random from a 512 MiB buffer; (2) a feature-cache gather of 64 random 4 KiB rows
-//! into a 256 KiB batch: copy only, copy then checksum the copy, checksum the source then copy.
+//! into a 256 KiB batch: copy only, copy then checksum the copy, checksum the source then copy;
+//! (3) that gather as fnav reads it (`fnav_core::checksum::copy_of`) against unchecked copies.
 //!
 //! The host has 2 cores and may be busy, so every figure is the median over many samples, the
 //! candidates are interleaved (each round runs every kernel once, starting from a different one
@@ -415,6 +416,74 @@ fn main() {
     println!(
         "\nOverhead = median over the {ROUNDS_GATHER} rounds of the ratio to the copy-only batch of the same round, minus 1."
     );
+
+    // -- Table 3: what fnav ships (fnav_core::checksum::copy_of: copy and xxh3 in one pass, the
+    // next row requested a line per line copied) against unchecked copies prefetching the way
+    // fnav's gather does (the first lines of the next row, before the row is copied).
+    let mut kernels: Vec<Kernel> = Vec::new();
+    for (k, variant) in ["copy", "copy, next row prefetched", "fnav copy_of"].into_iter().enumerate() {
+        let mut r = Rng(5000 + k as u64);
+        let (mut idx, mut out) = (Vec::new(), vec![0u8; BATCH * ROW]);
+        let exp = &expected[cands.iter().position(|c| c.name.contains("twox-hash")).expect("twox-hash candidate")];
+        kernels.push(Box::new(move || {
+            r.rows(&mut idx, BATCH);
+            let t = Instant::now();
+            let bad = gather_fnav_style(variant, big, &idx, &mut out, exp);
+            let s = t.elapsed().as_secs_f64();
+            assert_eq!(bad, 0);
+            s
+        }));
+    }
+    let samples = interleaved(&mut kernels, ROUNDS_GATHER);
+    let overhead = |s: &[f64], base: &[f64]| {
+        let ratios: Vec<f64> = s.iter().zip(base).map(|(a, b)| a / b - 1.0).collect();
+        stat(&ratios).median * 100.0
+    };
+    println!("\n### 3. The same gather as fnav reads it: µs per batch ±noise\n");
+    println!("| kernel | µs per batch | vs copy | vs copy, next row prefetched |");
+    println!("|---|---:|---:|---:|");
+    for (k, name) in
+        ["(a) copy only", "(a') copy, next row's first lines prefetched", "(d) fnav: copy_of, next row streamed"]
+            .into_iter()
+            .enumerate()
+    {
+        println!(
+            "| {name} | {} | {:+.1}% | {:+.1}% |",
+            us(stat(&samples[k])),
+            overhead(&samples[k], &samples[0]),
+            overhead(&samples[k], &samples[1])
+        );
+    }
+}
+
+/// Gather (a), (a') and (d) of table 3.
+fn gather_fnav_style(variant: &str, big: &[u8], idx: &[u32], out: &mut [u8], expected: &[u64]) -> usize {
+    let row_ptr = |j: usize| idx.get(j).map(|&r| big.as_ptr().wrapping_add(r as usize * ROW));
+    let mut bad = 0;
+    for (j, (dst, &r)) in out.chunks_exact_mut(ROW).zip(idx).enumerate() {
+        let src = &big[r as usize * ROW..][..ROW];
+        if variant != "copy" {
+            if let Some(next) = row_ptr(j + 1) {
+                for line in 0..4 {
+                    // SAFETY: a prefetch never faults and reads nothing the program sees.
+                    unsafe {
+                        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                            next.wrapping_add(64 * line) as *const i8,
+                        )
+                    };
+                }
+            }
+        }
+        if variant == "fnav copy_of" {
+            // SAFETY: `src` is a live slice of ROW bytes apart from `dst`.
+            let sum = unsafe { fnav_core::checksum::copy_of(src.as_ptr(), dst, row_ptr(j + 1)) };
+            bad += (sum as u64 != expected[r as usize] & 0xFFFF_FFFF) as usize;
+        } else {
+            dst.copy_from_slice(src);
+        }
+    }
+    black_box(out);
+    bad
 }
 
 /// The CPU features found at run time and the xxhash-rust path picked at compile time.

@@ -219,7 +219,7 @@ fn read_rows(store: &FeatureStore, frames: &[u64], rows: &mut [f32]) -> Result<(
             let mut bytes = vec![0u8; dim * 2];
             let mut halfs = vec![f16::ZERO; dim];
             for (row, &frame) in out.chunks_exact_mut(dim).zip(frames) {
-                store.read_row(frame, &mut bytes)?;
+                store.read_row(frame, &mut bytes, None)?;
                 for (h, pair) in halfs.iter_mut().zip(bytes.chunks_exact(2)) {
                     *h = f16::from_le_bytes([pair[0], pair[1]]);
                 }

@@ -494,6 +494,14 @@ impl RawFile {
             std::ptr::copy_nonoverlapping(self.map.as_ptr().add(self.header + offset), out.as_mut_ptr(), out.len())
         }
     }
+
+    /// [`RawFile::copy_out`] that also returns the checksum of the bytes copied, reading them once.
+    fn copy_checked(&self, offset: usize, out: &mut [u8], ahead: Option<*const u8>) -> u32 {
+        assert!(self.header + offset + out.len() <= self.map.len(), "read past the mapped file");
+        // SAFETY: as in `copy_out`: inside the mapping (asserted), apart from `out`, not written
+        // while we copy (the caller's guarantee).
+        unsafe { checksum::copy_of(self.map.as_ptr().add(self.header + offset), out, ahead) }
+    }
 }
 
 /// Read access to a cache: checked rows from the mapped `targets.npy`, the validity mask, and
@@ -588,15 +596,16 @@ impl FeatureStore {
         &self.dir
     }
 
-    /// Copies valid frame `frame`'s row into `out` and checks it against its checksum.
-    pub(crate) fn read_row(&self, frame: u64, out: &mut [u8]) -> Result<()> {
+    /// Copies valid frame `frame`'s row into `out` and checks it against its checksum. `ahead`:
+    /// the frame read next, whose row is prefetched a line per line copied (a hint only).
+    pub(crate) fn read_row(&self, frame: u64, out: &mut [u8], ahead: Option<u64>) -> Result<()> {
         let row = self.row_bytes();
         let offset = frame as usize * row;
-        self.targets.copy_out(offset, out);
+        let ahead = ahead.filter(|&f| f < self.meta.frames).map(|f| self.row_ptr(f));
+        let have = self.targets.copy_checked(offset, out, ahead);
         let mut check = [0u8; 4];
         self.checks.copy_out(frame as usize * 4, &mut check);
         let want = u32::from_le_bytes(check);
-        let have = checksum::of(out);
         if have != want {
             let c = Corruption::new(
                 CorruptProblem::Checksum,
@@ -608,22 +617,28 @@ impl FeatureStore {
         Ok(())
     }
 
-    /// Asks the CPU to start loading a row (and its checksum) into cache; a hint only. The first
-    /// lines are enough to set the hardware prefetcher streaming the rest of the row; asking for
-    /// every line fills the line-fill buffers and was slower (measured: +7% over an unchecked
-    /// copy with 4 lines, +13% with all 64, +24% without prefetching).
+    /// Where frame `frame`'s row is mapped (for prefetching; not dereferenced as is).
+    fn row_ptr(&self, frame: u64) -> *const u8 {
+        self.targets.map.as_ptr().wrapping_add(self.targets.header + frame as usize * self.row_bytes())
+    }
+
+    /// Asks the CPU to start loading the first lines of a row and its checksum into cache; a
+    /// hint only. The rest of the row is requested while the row before it is copied (see
+    /// [`FeatureStore::read_row`]): spread out like that, the requests never fill the line-fill
+    /// buffers, and the next row is in cache when its turn comes (measured on 64 random 4 KiB
+    /// rows: as fast as an unchecked copy prefetching the same way, within 4%, and 12-27% faster
+    /// than an unchecked copy without prefetching).
     fn prefetch_row(&self, frame: u64) {
         const LINES: usize = 4;
         #[cfg(target_arch = "x86_64")]
         if frame < self.meta.frames {
             use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-            let row = self.row_bytes();
-            let base = self.targets.map.as_ptr().wrapping_add(self.targets.header + frame as usize * row);
+            let base = self.row_ptr(frame);
             let check = self.checks.map.as_ptr().wrapping_add(self.checks.header + frame as usize * 4);
             // SAFETY: SSE is part of x86_64; a prefetch reads nothing the program sees and never
             // faults, whatever the address (these lie inside the mapping anyway).
             unsafe {
-                for line in (0..row.min(LINES * 64)).step_by(64) {
+                for line in (0..self.row_bytes().min(LINES * 64)).step_by(64) {
                     _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(line) as *const i8);
                 }
                 _mm_prefetch::<_MM_HINT_T0>(check as *const i8);
@@ -642,7 +657,7 @@ impl FeatureStore {
     /// Checks every valid row against its checksum; the first bad one is the error.
     pub fn check_rows(&self) -> Result<()> {
         let mut buf = vec![0u8; self.row_bytes()];
-        (0..self.meta.frames).filter(|&f| self.is_valid(f)).try_for_each(|f| self.read_row(f, &mut buf))
+        (0..self.meta.frames).filter(|&f| self.is_valid(f)).try_for_each(|f| self.read_row(f, &mut buf, None))
     }
 
     /// Copies the rows of `frames` into `out` (`frames.len() * dim` float16 values as bytes),
@@ -661,15 +676,16 @@ impl FeatureStore {
             self.prefetch_row(first);
         }
         for (k, (dst, &frame)) in out.chunks_exact_mut(row).zip(frames).enumerate() {
-            // The next row comes from memory while this one is copied and checked from cache.
-            if let Some(&next) = frames.get(k + 1) {
+            let next = frames.get(k + 1).copied();
+            if let Some(next) = next {
                 self.prefetch_row(next);
             }
             if frame >= self.meta.frames {
                 return Err(FnavError::OutOfRange { what: "frames", index: frame, len: self.meta.frames });
             }
             if self.is_valid(frame) {
-                self.read_row(frame, dst)?;
+                // The next row streams in from memory while this one is copied and checked.
+                self.read_row(frame, dst, next)?;
                 mask.push(true);
             } else {
                 dst.fill(0);
@@ -690,7 +706,7 @@ impl FeatureStore {
             if !self.is_valid(frame) {
                 continue;
             }
-            self.read_row(frame, &mut row)?;
+            self.read_row(frame, &mut row, None)?;
             for (k, pair) in row.chunks_exact(2).enumerate() {
                 let v = f16::from_le_bytes([pair[0], pair[1]]).to_f64();
                 sum[k] += v;
@@ -744,7 +760,7 @@ impl FeatureStore {
         for frame in 0..self.meta.frames {
             if self.is_valid(frame) {
                 valid += 1;
-                if let Err(e) = self.read_row(frame, &mut buf) {
+                if let Err(e) = self.read_row(frame, &mut buf, None) {
                     problems.push(e.to_string());
                 }
             }
