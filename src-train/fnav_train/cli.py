@@ -311,6 +311,23 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _training_history(config) -> tuple[int | None, str]:
+    """The history length the run's prompts had: ``data.max_history``, else what its first
+    dataset was built with; (None, why) when neither is known (the agent's default applies)."""
+    import fnav_data
+
+    if config.data.max_history is not None:
+        return config.data.max_history, "the run's data.max_history"
+    for directory in config.data.datasets[:1]:
+        try:
+            built = fnav_data.open_dataset(directory).manifest.get("options", {}).get("max_history")
+        except fnav_data.FnavError as e:
+            return None, f"the default: the run's dataset cannot be read to learn its max_history: {e}"
+        if built is not None:
+            return int(built), f"what {directory} was built with"
+    return None, "the default: the run names no dataset that records its max_history"
+
+
 def run_closed_loop_eval(args: argparse.Namespace) -> int:
     from fnav_data.world import WorldError, load_world
 
@@ -330,15 +347,17 @@ def run_closed_loop_eval(args: argparse.Namespace) -> int:
     device = _eval_device(args.device)
     model, config, step = load_run_model(run, args.step)
     data = config.data
-    # The run's own pixel settings, so the agent's images are the ones training saw.
+    max_history, history_from = _training_history(config)
+    # The run's own pixel settings and history length, so the agent's prompts are the ones training saw.
     agent = FutureNavAgent(model.to(device), build_tokenizer(config), device=device, max_steps=args.max_steps,
-                           qwen_source=data.qwen_source, min_pixels=data.min_pixels, max_pixels=data.max_pixels,
-                           vggt_width=data.vggt_width)
+                           max_history=max_history, qwen_source=data.qwen_source, min_pixels=data.min_pixels,
+                           max_pixels=data.max_pixels, vggt_width=data.vggt_width)
     out = Path(args.out) if args.out else run / "eval" / "closed_loop" / args.split
     rank, world_size, barrier = _closed_loop_ranks()
     if rank == 0:
         _print(f"{PROG} eval: {run}, checkpoint {_step_name(step)} (step {step}), closed loop in {args.world} "
-               f"({args.split}{f', first {args.episodes} episodes' if args.episodes else ''}) on {device}")
+               f"({args.split}{f', first {args.episodes} episodes' if args.episodes else ''}) on {device}; "
+               f"prompts hold at most {agent.max_history} history frames ({history_from})")
     try:
         result = evaluate_in_world({f"FutureNav step {step}": agent, **baselines}, args.world, args.split, out,
                                    episodes=args.episodes, max_steps=args.max_steps, maps=args.maps, rank=rank,

@@ -82,6 +82,10 @@ class FutureNavConfig:
     train_visual_merger: train Qwen3-VL's multimodal merger (``visual.merger`` and the deepstack
       mergers ``visual.deepstack_merger_list``), as the paper does ("the language model,
       multimodal merger, and four world-action heads"); False freezes it with the vision tower.
+    train_vision_tower: train the rest of Qwen3-VL's vision tower too (patch embedding, blocks).
+      Off by default: the paper freezes it, a pretrained tower being the point. On is for models
+      trained from scratch (the tiny model on the built-in world), whose random tower would
+      otherwise stay a fixed random projection of the pixels.
     """
 
     fusion_alpha: float = 0.2
@@ -89,6 +93,7 @@ class FutureNavConfig:
     reference_frame: str = "last"
     target_norm: str = "none"
     train_visual_merger: bool = True
+    train_vision_tower: bool = False
     merger_hidden_dim: int = 4096
     # Tokens that close the assistant's answer (Qwen's ``<|im_end|>`` = 151645). The loader
     # labels it by default; it is policy-supervised but never taken as the "last action

@@ -66,7 +66,7 @@ __all__ = [
     "train",
 ]
 
-PARAM_GROUPS = ("language_model", "merger", "heads")
+PARAM_GROUPS = ("language_model", "merger", "heads", "vision")
 #: The data loader patchifies at Qwen3-VL's patch size (pixel_values rows are 3 x 2 x 16 x 16).
 LOADER_PATCH_SIZE = 16
 
@@ -167,7 +167,8 @@ def build_model(config: RunConfig, chat) -> nn.Module:
     futurenav = FutureNavConfig(
         fusion_alpha=settings.fusion_alpha, fusion_mode=settings.fusion_mode,
         reference_frame=settings.reference_frame, target_norm=settings.target_norm,
-        train_visual_merger=settings.train_visual_merger, merger_hidden_dim=settings.merger_hidden_dim,
+        train_visual_merger=settings.train_visual_merger, train_vision_tower=settings.train_vision_tower,
+        merger_hidden_dim=settings.merger_hidden_dim,
         answer_end_token_ids=(chat.im_end_id,),
         spatial=VGGTConfig.tiny() if settings.kind == "tiny" else VGGTConfig.vggt_1b(),
         objectives=config.objectives,
@@ -257,16 +258,18 @@ def param_group_of(name: str) -> str | None:
     """The parameter group a (trainable) parameter belongs to, by its name in FutureNavModel."""
     if name.startswith(("model.language_model.", "lm_head.")):
         return "language_model"
-    if name.startswith(("model.visual.", "merger_vggt.")):
+    if name.startswith(("model.visual.merger.", "model.visual.deepstack_merger_list.", "merger_vggt.")):
         return "merger"
+    if name.startswith("model.visual."):
+        return "vision"
     if name.startswith(("forward_head.", "inverse_head.", "gen_head.")):
         return "heads"
     return None
 
 
 def build_optimizer(model: nn.Module, config: RunConfig) -> torch.optim.AdamW:
-    """AdamW over the trainable parameters in the groups ``language_model``, ``merger``, ``heads``
-    (each split into decayed and, unless ``optim.decay_norms_and_biases``, undecayed 1-D
+    """AdamW over the trainable parameters in the groups ``language_model``, ``merger``, ``heads``,
+    ``vision`` (each split into decayed and, unless ``optim.decay_norms_and_biases``, undecayed 1-D
     parameters). Each group's ``name`` is ``<group>`` or ``<group>.no_decay``."""
     optim = config.optim
     buckets: dict[str, list[nn.Parameter]] = {}

@@ -203,7 +203,7 @@ class FutureNavModel(nn.Module):
 
     def apply_trainable_policy(self) -> None:
         self.requires_grad_(True)
-        self.model.visual.requires_grad_(False)
+        self.model.visual.requires_grad_(self.config.train_vision_tower)
         if self.config.train_visual_merger:
             for merger in self.visual_mergers():
                 merger.requires_grad_(True)
@@ -216,7 +216,8 @@ class FutureNavModel(nn.Module):
     def train(self, mode: bool = True) -> FutureNavModel:
         super().train(mode)
         # Frozen parts stay in eval mode (no dropout, fixed statistics).
-        self.model.visual.eval()
+        if not self.config.train_vision_tower:
+            self.model.visual.eval()
         self.vggt.eval()
         return self
 

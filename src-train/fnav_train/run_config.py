@@ -106,6 +106,7 @@ class ModelConfig:
     reference_frame: str = field(default="last", metadata=_choices(*REFERENCE_FRAMES))
     target_norm: str = field(default="none", metadata=_choices(*TARGET_NORMS))
     train_visual_merger: bool = True
+    train_vision_tower: bool = False
     merger_hidden_dim: int = 4096
     tiny: TinyModelConfig = field(default_factory=TinyModelConfig)
 
@@ -158,11 +159,14 @@ class ParamGroupConfig:
 @dataclass
 class ParamGroupsConfig:
     """``language_model``: the LM and its head; ``merger``: Qwen3-VL's multimodal merger (visual
-    merger + deepstack mergers) and ``merger_vggt``; ``heads``: the world-action heads."""
+    merger + deepstack mergers) and ``merger_vggt``; ``heads``: the world-action heads;
+    ``vision``: the rest of Qwen3-VL's vision tower (trained only with
+    ``model.train_vision_tower``)."""
 
     language_model: ParamGroupConfig = field(default_factory=ParamGroupConfig)
     merger: ParamGroupConfig = field(default_factory=ParamGroupConfig)
     heads: ParamGroupConfig = field(default_factory=ParamGroupConfig)
+    vision: ParamGroupConfig = field(default_factory=ParamGroupConfig)
 
 
 @dataclass

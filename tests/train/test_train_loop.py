@@ -243,6 +243,21 @@ def test_parameter_groups_cover_every_trainable_parameter_and_compile_wraps_deco
     assert all(layer._compiled_call_impl is not None for layer in model.model.language_model.layers)
 
 
+def test_the_vision_tower_trains_in_its_own_group_only_when_asked():
+    for train_tower in (False, True):
+        config = load_run_config(SMOKE, ["data.datasets=[x]", f"model.train_vision_tower={str(train_tower).lower()}",
+                                         "optim.groups.vision.lr=0.5"])
+        model = build_model(config, build_tokenizer(config))
+        optimizer = build_optimizer(model, config)
+        tower = [p for n, p in model.model.visual.named_parameters() if "merger" not in n]
+        assert tower and all(p.requires_grad == train_tower for p in tower)
+        vision = [g for g in optimizer.param_groups if g["name"].startswith("vision")]
+        assert {id(p) for g in vision for p in g["params"]} == ({id(p) for p in tower} if train_tower else set())
+        assert all(g["lr"] == 0.5 for g in vision)
+        model.train()
+        assert model.model.visual.training == train_tower, "a frozen tower stays in eval mode"
+
+
 # ------------------------------------------------------------------------------ config
 @pytest.mark.parametrize(("yaml_text", "overrides", "message"), [
     ("optim:\n  lrr: 1.0\n", [], r"bad\.yaml: unknown key 'optim\.lrr'; did you mean 'lr'\?"),

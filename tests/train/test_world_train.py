@@ -42,6 +42,11 @@ def test_random_agent_follows_the_shares_and_repeats_per_episode():
         RandomAgent({"JUMP": 1.0})
 
 
+#: The training shards' history length: not the default, so closed-loop evaluation must take it
+#: from the dataset the run trained on.
+TRAIN_HISTORY = 5
+
+
 @pytest.fixture(scope="module")
 def world_run(tmp_path_factory):
     """A world of a few episodes, its shards with tiny-VGGT targets, and a 2-step run on them."""
@@ -50,7 +55,7 @@ def world_run(tmp_path_factory):
     synth_world(world, WorldOptions(seed=5, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 2},
                                     rooms=(1, 2), path_m=(2.0, 4.0)), workers=1, progress=False)
     sources = world_sources(world, load_world(world)["summary"])
-    fnav_data.build_shards([sources["train"]], root / "train", workers=1)
+    fnav_data.build_shards([sources["train"]], root / "train", workers=1, max_history=TRAIN_HISTORY)
     weights = write_random_weights(root / "vggt-tiny.safetensors", "tiny", seed=0)
     encode_features(root / "train", build_vggt_feature_encoder(weights, size="tiny"), name="targets")
     run = root / "run"
@@ -67,6 +72,8 @@ def test_closed_loop_eval_from_the_command_line(world_run, capsys):
     args = ["eval", str(run), "--world", str(world), "--split", "val_unseen", "--max-steps", "6", "--maps", "2"]
     assert cli.main(args) == 0
     printed = capsys.readouterr().out
+    history = f"prompts hold at most {TRAIN_HISTORY} history frames (what {run.parent / 'train'} was built with)"
+    assert history in printed
     out = run / "eval" / "closed_loop" / "val_unseen"
     table = (out / "table.md").read_text()
     for label in ("FutureNav step 2", RANDOM_LABEL, FORWARD_LABEL):
@@ -119,10 +126,10 @@ def test_loader_gives_each_samples_previous_frame_gap(world_run):
     steps = [Dataset(shards)[i]["step"] for i in range(len(loader))]
     expected = []
     for step in steps:
-        shown = _core.history_frames(step, _core.DEFAULT_MAX_HISTORY)
+        shown = _core.history_frames(step, TRAIN_HISTORY)
         expected.append(shown[-1] - shown[-2] if len(shown) > 1 else 0)
     assert batch["previous_frame_gap"].tolist() == expected
-    assert {gap for step, gap in zip(steps, expected) if 0 < step <= _core.DEFAULT_MAX_HISTORY} == {1}
+    assert {gap for step, gap in zip(steps, expected) if 0 < step <= TRAIN_HISTORY} == {1}
     assert max(expected) > 1  # the world's episodes are longer than the history
     plain = FutureNavDataset(shards, ChatTokenizer(tiny_chat_tokenizer()), features="targets", min_pixels=4096,
                              max_pixels=4096, vggt_width=56)

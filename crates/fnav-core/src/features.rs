@@ -624,10 +624,11 @@ impl FeatureStore {
 
     /// Asks the CPU to start loading the first lines of a row and its checksum into cache; a
     /// hint only. The rest of the row is requested while the row before it is copied (see
-    /// [`FeatureStore::read_row`]): spread out like that, the requests never fill the line-fill
-    /// buffers, and the next row is in cache when its turn comes (measured on 64 random 4 KiB
-    /// rows: as fast as an unchecked copy prefetching the same way, within 4%, and 12-27% faster
-    /// than an unchecked copy without prefetching).
+    /// [`FeatureStore::read_row`]): spread out like that, the requests do not pile up in the
+    /// line-fill buffers, and the next row is in cache when its turn comes. Measured on batches
+    /// of 64 random 4 KiB rows of a mapped file: 3-4% slower than an unchecked copy that
+    /// prefetches the first lines of the next row, 13% faster than one that does not
+    /// (bench/README.md, `bench_verified_reads.py`).
     fn prefetch_row(&self, frame: u64) {
         const LINES: usize = 4;
         #[cfg(target_arch = "x86_64")]
