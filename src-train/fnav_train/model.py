@@ -204,9 +204,8 @@ class FutureNavModel(nn.Module):
     def apply_trainable_policy(self) -> None:
         self.requires_grad_(True)
         self.model.visual.requires_grad_(self.config.train_vision_tower)
-        if self.config.train_visual_merger:
-            for merger in self.visual_mergers():
-                merger.requires_grad_(True)
+        for merger in self.visual_mergers():  # its own switch, whatever the tower's
+            merger.requires_grad_(self.config.train_visual_merger)
         self.vggt.requires_grad_(False)
         self.inverse_next_proj.requires_grad_(False)
         for objective, head in HEAD_OF_OBJECTIVE.items():

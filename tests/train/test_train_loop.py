@@ -244,13 +244,15 @@ def test_parameter_groups_cover_every_trainable_parameter_and_compile_wraps_deco
 
 
 def test_the_vision_tower_trains_in_its_own_group_only_when_asked():
-    for train_tower in (False, True):
+    for train_tower, train_merger in ((False, True), (True, True), (True, False)):
         config = load_run_config(SMOKE, ["data.datasets=[x]", f"model.train_vision_tower={str(train_tower).lower()}",
+                                         f"model.train_visual_merger={str(train_merger).lower()}",
                                          "optim.groups.vision.lr=0.5"])
         model = build_model(config, build_tokenizer(config))
         optimizer = build_optimizer(model, config)
         tower = [p for n, p in model.model.visual.named_parameters() if "merger" not in n]
         assert tower and all(p.requires_grad == train_tower for p in tower)
+        assert all(p.requires_grad == train_merger for m in model.visual_mergers() for p in m.parameters())
         vision = [g for g in optimizer.param_groups if g["name"].startswith("vision")]
         assert {id(p) for g in vision for p in g["params"]} == ({id(p) for p in tower} if train_tower else set())
         assert all(g["lr"] == 0.5 for g in vision)
