@@ -316,15 +316,17 @@ def _training_history(config) -> tuple[int | None, str]:
     dataset was built with; (None, why) when neither is known (the agent's default applies)."""
     import fnav_data
 
+    from .run_config import built_max_history
+
     if config.data.max_history is not None:
         return config.data.max_history, "the run's data.max_history"
     for directory in config.data.datasets[:1]:
         try:
-            built = fnav_data.open_dataset(directory).manifest.get("options", {}).get("max_history")
+            built = built_max_history(fnav_data.open_dataset(directory))
         except fnav_data.FnavError as e:
             return None, f"the default: the run's dataset cannot be read to learn its max_history: {e}"
         if built is not None:
-            return int(built), f"what {directory} was built with"
+            return built, f"what {directory} was built with"
     return None, "the default: the run names no dataset that records its max_history"
 
 

@@ -71,6 +71,12 @@ class ConfigError(ValueError):
     """A run configuration that cannot be used; the message names the source and the key."""
 
 
+def built_max_history(dataset) -> int | None:
+    """The ``max_history`` an open dataset was built with (a build option in its manifest)."""
+    built = dataset.manifest.get("options", {}).get("max_history")
+    return None if built is None else int(built)
+
+
 def _choices(*values: str) -> dict:
     return {"choices": tuple(values)}
 
@@ -647,7 +653,7 @@ def _check_paths(config: RunConfig, source: str, origins: _Origins | None) -> No
             continue
         if len(dataset) == 0:
             problems.append((key, f"{directory}: the dataset has no samples"))
-        built_with = dataset.manifest.get("options", {}).get("max_history")
+        built_with = built_max_history(dataset)
         wanted = config.data.max_history
         if wanted is not None and built_with is not None and built_with != wanted:
             problems.append(("data.max_history", f"{wanted}, but {directory} was built with max_history {built_with} "

@@ -76,7 +76,8 @@ mod xxh3_long {
     const LAST_STRIPE_AT: usize = SECRET.len() - STRIPE - 7;
     const MERGE_AT: usize = 11;
 
-    /// Folds the 64-byte stripe at `src` into `acc` (and stores it at `dst` when given).
+    /// Folds the 64-byte stripe at `src` into `acc` and stores it at `dst`; asks for the line at
+    /// `ahead` (unless null).
     #[inline(always)]
     unsafe fn stripe(acc: &mut [__m256i; 2], src: *const u8, dst: *mut u8, secret: *const u8, ahead: *const u8) {
         if !ahead.is_null() {
