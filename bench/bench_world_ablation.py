@@ -3,18 +3,26 @@
     python bench/bench_world_ablation.py --work /tmp/ablation [--seeds 3] [--steps 300]
         [--episodes 8] [--max-steps 100] [--norms] [--curve 100,200]
 
-One world (6 training houses, 2 held-out ones), its shards and one frozen random tiny-VGGT
-feature cache are made once under --work (reused when present). Then, for each row of the
+The world, shards and frozen random tiny-VGGT feature cache are the learning-signal test's
+(fnav_train.learning_world: 6 training houses, 2 held-out ones, 2-5 m paths, 16-frame history),
+made once under --work (reused when present). Then, for each row of the
 paper's component table (policy only; + inverse; + forward; + generation; all four) and each
 seed, a tiny FutureNav is trained from scratch for --steps steps (src-train/configs/world-cpu.yaml,
 the objectives switched per row, model.init_seed and data.seed = the seed) and evaluated on the
-held-out houses: open loop (the first 960 samples; policy accuracy, inverse-dynamics accuracy overall and on adjacent
-frames, forward/gen MSE relative to copying the current frame's feature) and closed loop
+held-out houses: open loop (every held-out sample, as the learning-signal test: policy accuracy,
+inverse-dynamics accuracy overall and on adjacent frames, forward/gen MSE relative to copying
+the current frame's feature) and closed loop
 (--episodes val_unseen episodes, at most --max-steps actions: SR, SPL, NE). --norms adds the
 all-four row with target_norm standardise and whiten. --curve adds the training-efficiency
 curve: SR and SPL of policy only vs all four at the given intermediate steps (and --steps),
-as curve.png. Prints a table of means ± standard deviations over the seeds and writes
-results.json, table.md (and curve.png) into --work.
+as curve.png. The reference agents (random, forward-then-stop) are evaluated once, on the
+same episodes, and listed under the rows. Prints a table of means ± standard deviations over
+the seeds and writes results.json, table.md (and curve.png) into --work. Issue 12's note ran
+
+    python bench/bench_world_ablation.py --work /tmp/abl --seeds 3 --steps 600 --episodes 10 \
+        --max-steps 70 --curve 200,400
+
+(about 6 minutes a run on 2 cores; runs, evaluations and episodes already in --work are reused).
 """
 
 from __future__ import annotations
@@ -28,7 +36,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 WORLD_CPU = ROOT / "src-train" / "configs" / "world-cpu.yaml"
-OPEN_LOOP_BATCHES = 120  # of 8 samples: 960 of the ~2000 held-out samples, in dataset order
 ROWS = {
     "policy only": {"inverse": False, "forward": False, "gen": False},
     "+ inverse": {"inverse": True, "forward": False, "gen": False},
@@ -38,36 +45,15 @@ ROWS = {
 }
 
 
-def prepare(work: Path) -> dict:
-    import fnav_data
-    from fnav_data.features import encode_features, feature_stats
-    from fnav_data.world import WorldOptions, load_world, synth_world, world_sources
-    from fnav_train.spatial.registry import build_vggt_feature_encoder, write_random_weights
-
-    world, weights = work / "world", work / "vggt-tiny.safetensors"
-    if not (world / "world.json").exists():
-        synth_world(world, WorldOptions(episodes={"train": 160, "val_unseen": 40}), overwrite=True, progress=False)
-    sources = world_sources(world, load_world(world)["summary"])
-    if not weights.exists():
-        write_random_weights(weights, "tiny", seed=0)
-    for split in ("train", "val_unseen"):
-        if not (work / split / "manifest.json").exists():
-            fnav_data.build_shards([sources[split]], work / split, overwrite=True)
-        if not (work / split / "features" / "targets" / "meta.json").exists():
-            encode_features(work / split, build_vggt_feature_encoder(weights, size="tiny"), name="targets",
-                            overwrite=True)
-    if not (work / "train" / "features" / "targets" / "whitening.npy").exists():
-        feature_stats(work / "train", "targets")
-    return {"world": world, "weights": weights}
-
-
-def train_and_evaluate(work: Path, paths: dict, label: str, objectives: dict, seed: int, steps: int,
-                       episodes: int, max_steps: int, target_norm: str, curve: list[int]) -> dict:
+def train_and_evaluate(work: Path, prepared, label: str, objectives: dict, seed: int, steps: int,
+                       episodes: int, max_steps: int, target_norm: str, curve: list[int],
+                       baselines: bool = False) -> dict:
     from fnav_train import cli
 
     run = work / "runs" / f"{label.replace(' ', '_').replace('+', 'plus')}-{target_norm}-seed{seed}"
-    settings = [f"data.datasets=[{work / 'train'}]", f"model.spatial_weights={paths['weights']}",
-                f"schedule.total_steps={steps}", f"model.init_seed={seed}", f"data.seed={seed}",
+    settings = [f"data.datasets=[{prepared.train}]", f"model.spatial_weights={prepared.weights}",
+                f"schedule.total_steps={steps}", f"schedule.warmup_steps={min(20, steps // 10)}",
+                f"model.init_seed={seed}", f"data.seed={seed}",
                 f"model.target_norm={target_norm}", "logging.tensorboard=false", "logging.progress_bar=false",
                 f"checkpoint.every={min(curve) if curve else steps}", f"checkpoint.keep_last={len(curve) + 1}",
                 *[f"objectives.{name}={str(on).lower()}" for name, on in objectives.items()]]
@@ -81,8 +67,7 @@ def train_and_evaluate(work: Path, paths: dict, label: str, objectives: dict, se
     result = {"label": label, "seed": seed, "target_norm": target_norm, "train_seconds": train_seconds}
     open_loop = run / "eval" / "open_loop.json"
     if not open_loop.exists():
-        assert cli.main(["eval", str(run), "--dataset", str(work / "val_unseen"), "--max-batches",
-                         str(OPEN_LOOP_BATCHES)]) == 0
+        assert cli.main(["eval", str(run), "--dataset", str(prepared.val_unseen)]) == 0
     results = json.loads(open_loop.read_text())
     result["policy"] = results["policy"]["accuracy"]
     result["policy_majority"] = results["policy"]["majority_baseline"]["accuracy"]
@@ -95,14 +80,21 @@ def train_and_evaluate(work: Path, paths: dict, label: str, objectives: dict, se
     result["closed_loop"] = {}
     for step in sorted({*curve, steps}):
         out = run / "eval" / "closed_loop" / f"step-{step}"
+        with_baselines = baselines and step == steps
         if not (out / "summary.json").exists():
-            assert cli.main(["eval", str(run), "--step", str(step), "--world", str(paths["world"]), "--split",
-                             "val_unseen", "--episodes", str(episodes), "--max-steps", str(max_steps), "--no-baselines",
-                             "--maps", "0", "--out", str(out)]) == 0
-        summary = next(iter(json.loads((out / "summary.json").read_text()).values()))
-        result["closed_loop"][step] = {key: summary[key] for key in ("success", "spl", "distance_to_goal",
-                                                                      "oracle_success", "ndtw")}
+            assert cli.main(["eval", str(run), "--step", str(step), "--world", str(prepared.world), "--split",
+                             "val_unseen", "--episodes", str(episodes), "--max-steps", str(max_steps),
+                             *([] if with_baselines else ["--no-baselines"]), "--maps", "0", "--out", str(out)]) == 0
+        summaries = json.loads((out / "summary.json").read_text())
+        model, *others = summaries
+        result["closed_loop"][step] = _closed_loop_figures(summaries[model])
+        if with_baselines:  # the reference agents do not depend on the run: one evaluation serves the table
+            result["baselines"] = {name: _closed_loop_figures(summaries[name]) for name in others}
     return result
+
+
+def _closed_loop_figures(summary: dict) -> dict:
+    return {key: summary[key] for key in ("success", "spl", "distance_to_goal", "oracle_success", "ndtw")}
 
 
 def _spread(values: list[float | None], scale: float = 1.0, digits: int = 3) -> str:
@@ -121,7 +113,8 @@ def table(results: list[dict], steps: int) -> str:
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in results:
         groups.setdefault((r["label"], r["target_norm"]), []).append(r)
-    for (label, norm), rows in groups.items():
+    norms = ("none", "standardise", "whiten")
+    for (label, norm), rows in sorted(groups.items(), key=lambda g: (list(ROWS).index(g[0][0]), norms.index(g[0][1]))):
         name = label if norm == "none" else f"{label}, target_norm {norm}"
         final = [r["closed_loop"][steps] for r in rows]
         lines.append("| " + " | ".join([
@@ -131,6 +124,10 @@ def table(results: list[dict], steps: int) -> str:
             _spread([f["success"] for f in final]), _spread([f["spl"] for f in final]),
             _spread([f["distance_to_goal"] for f in final], digits=2),
         ]) + " |")
+    for name, figures in next((r["baselines"] for r in results if "baselines" in r), {}).items():
+        cells = [f"{name} (reference agent)", "-", *["-"] * 6, f"{figures['success']:.3f}", f"{figures['spl']:.3f}",
+                 f"{figures['distance_to_goal']:.2f}"]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -183,16 +180,20 @@ def main() -> None:
             plot_curve(results, args.work / "curve.png")
         return
     args.work.mkdir(parents=True, exist_ok=True)
-    paths = prepare(args.work)
-    jobs = [(label, objectives, "none") for label, objectives in ROWS.items()]
+    from fnav_train.learning_world import prepare_learning_world
+
+    prepared = prepare_learning_world(args.work, whitening=args.norms)
+    # The two rows of the efficiency curve first, so a run cut short still has it.
+    order = ["policy only", "all four", *[label for label in ROWS if label not in ("policy only", "all four")]]
+    jobs = [(label, ROWS[label], "none") for label in order]
     if args.norms:
         jobs += [("all four", ROWS["all four"], norm) for norm in ("standardise", "whiten")]
     results = []
     for label, objectives, norm in jobs:
         for seed in range(args.seeds):
             wants_curve = curve if label in ("policy only", "all four") and norm == "none" else []
-            result = train_and_evaluate(args.work, paths, label, objectives, seed, args.steps, args.episodes,
-                                        args.max_steps, norm, wants_curve)
+            result = train_and_evaluate(args.work, prepared, label, objectives, seed, args.steps, args.episodes,
+                                        args.max_steps, norm, wants_curve, baselines=not results)
             results.append(result)
             print(f"[{label}, {norm}, seed {seed}] policy {result['policy']:.3f} inverse {result['inverse']} "
                   f"SR {result['closed_loop'][args.steps]['success']:.2f}", file=sys.stderr)
