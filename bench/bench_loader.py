@@ -30,8 +30,11 @@ Loaders (same 9-frame samples, same shuffled order, batch ``--batch``, each run 
   threads=1)`` + ``make_dataloader`` (``ElasticSampler``, ``collate_fn=identity``; one native image
   call per batch); the default ``qwen_source="frame"`` and, at 0 workers, ``qwen_source="vggt"`` (the
   released geometry: Qwen pixels from the VGGT tensor).
-  Also ``dtype="bfloat16"`` (what a bf16 model casts the pixels to; half the bytes) and, with
-  workers, ``shared_slots=0`` (no shared slots: torch copies each batch into fresh shared memory).
+  Also ``dtype="bfloat16"`` (what a bf16 model casts the pixels to; half the bytes),
+  ``dtype="uint8"`` (8-bit frames cross from the workers; ``to_model_inputs`` makes the floats on
+  the training device, which this loader-only figure leaves out: its CPU cost is reported beside
+  the host bytes) and, with workers, ``shared_slots=0`` (no shared slots: torch copies each
+  batch into fresh shared memory).
 - ``decode-only ceiling``: Pillow ``Image.open`` + ``load()`` of the 9 JPEG files, nothing else.
 
 Data (cached under ``--work``, default /tmp/fnav-bench-loader): a VLN-CE R2R-like slice from
@@ -628,8 +631,32 @@ def child_released_stages(cfg: dict) -> dict:
     return {k: statistics.median(v) for k, v in acc.items()}
 
 
+def child_host_bytes(cfg: dict) -> dict:
+    """Bytes of tensors per batch (what a worker hands over) for each pixel dtype, and the CPU
+    time of ``to_model_inputs`` on the uint8 batch (on a GPU that work is the device's)."""
+    from fnav_data.torch import FutureNavDataset
+
+    info = json.loads(Path(cfg["info"]).read_text())
+    rng = np.random.default_rng(2)
+    idx = [int(x) for x in rng.choice(np.asarray(info["eligible"]), cfg["batch"], replace=False)]
+    out: dict = {"mib": {}}
+    for dtype in ("float32", "bfloat16", "uint8"):
+        ds = FutureNavDataset(info["dataset"], str(tokenizer_json()), features="vggt", vggt=True,
+                              vggt_width=VGGT_WIDTH, threads=1, dtype=dtype, shared_slots=0)
+        b = ds.__getitems__(idx)
+        out["mib"][dtype] = sum(v.numel() * v.element_size() for v in b.values() if isinstance(v, torch.Tensor)) / 2**20
+        if dtype == "uint8":
+            times = []
+            for _ in range(cfg["repeat"]):
+                t = time.perf_counter()
+                ds.to_model_inputs(b, "cpu")
+                times.append(time.perf_counter() - t)
+            out["to_model_inputs_cpu_s"] = statistics.median(times)
+    return out
+
+
 CHILDREN = {"throughput": child_throughput, "first_batch": child_first_batch, "profile": child_profile,
-            "released_stages": child_released_stages}
+            "released_stages": child_released_stages, "host_bytes": child_host_bytes}
 
 
 def run_child(cfg: dict, timeout: float = 600) -> dict:
@@ -697,6 +724,7 @@ def main() -> None:
         for kind in ("released", "ours", "ceiling"):
             res["throughput"][f"{kind}/{w}"] = thr(kind, w)
         res["throughput"][f"ours-bf16/{w}"] = thr("ours", w, dtype="bfloat16")
+        res["throughput"][f"ours-u8/{w}"] = thr("ours", w, dtype="uint8")
         if w > 0:
             res["throughput"][f"ours-noslots/{w}"] = thr("ours", w, shared_slots=0)
     if 0 in workers:
@@ -717,6 +745,7 @@ def main() -> None:
         r["median"] = statistics.median(r["rates"])
         res["rss_scale"]["2.43M"] = r
         print(f"[run] ours workers=2 on 2.43M: {r['median']:.2f} samples/s", file=sys.stderr)
+    res["host_bytes"] = run_child(dict(mode="host_bytes", info=small_info, batch=B, repeat=3))
     if not args.skip_profile:
         res["profile"] = run_child(dict(mode="profile", info=small_info, batch=B, batches=5))
         res["released_stages"] = run_child(dict(mode="released_stages", info=small_info, samples=2))
@@ -733,7 +762,7 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     T = res["throughput"]
     for kind, label in (("released", "released FutureNav path"), ("ours", "fnav FutureNavDataset (float32)"),
-                        ("ours-bf16", "fnav, dtype=bfloat16"),
+                        ("ours-bf16", "fnav, dtype=bfloat16"), ("ours-u8", "fnav, dtype=uint8 (8-bit frames)"),
                         ("ours-noslots", "fnav float32, shared_slots=0 (torch's copy)"),
                         ("ours-vggt", "fnav, qwen_source=vggt"), ("ceiling", "decode-only ceiling (Pillow)")):
         for w in workers:
@@ -746,6 +775,14 @@ def main() -> None:
             frac = f"{r['median'] / ceil['median']:.2f}" if ceil else "–"
             print(f"| {label} | {w} | {r['median']:.2f} | {ratio} | {frac} | {fmt_rss(rss, 'VmRSS')} | "
                   f"{fmt_rss(rss, 'RssAnon')} | {fmt_rss(rss, 'RssShmem')} |")
+
+    h = res["host_bytes"]
+    print(f"\n### Host bytes per batch of {B} (tensors a worker hands over)\n")
+    print("| pixel dtype | MiB / batch | of float32 |\n|---|---:|---:|")
+    for dtype, mib in h["mib"].items():
+        print(f"| {dtype} | {mib:.1f} | {mib / h['mib']['float32']:.3f} |")
+    print(f"\nto_model_inputs of the uint8 batch on this CPU (the device's work on a GPU): "
+          f"{h['to_model_inputs_cpu_s'] * 1e3:.0f} ms (median of 3)")
 
     if res["first_batch"]:
         print(f"\n### Time to first batch (batch {B}; page cache warm; imports not counted)\n")
@@ -789,22 +826,35 @@ def main() -> None:
         for k, v in rs.items():
             print(f"| {k} | {v * 1e3:.0f} |")
 
-    print("\n### Targets\n")
+    print("\n### Targets (issue 13)\n")
     print("| target | measured | met |\n|---|---|---|")
+
+    def target(label: str, value: float | None, shown: str, met: bool) -> None:
+        if value is not None:
+            print(f"| {label} | {shown} | {'yes' if met else 'no'} |")
+
+    def rate(key: str) -> float | None:
+        return T[key]["median"] if key in T else None
+
     for w in workers:
-        for kind, label in (("ours", "float32"), ("ours-bf16", "bfloat16")):
-            o, b, c = T.get(f"{kind}/{w}"), T.get(f"released/{w}"), T.get(f"ceiling/{w}")
-            if o and b:
-                x = o["median"] / b["median"]
-                print(f"| ≥ 15× released, {w} workers, {label} | {x:.1f}× | {'yes' if x >= 15 else 'no'} |")
+        for kind, label in (("ours", "float32"), ("ours-bf16", "bfloat16"), ("ours-u8", "uint8")):
+            o, c, b = rate(f"{kind}/{w}"), rate(f"ceiling/{w}"), rate(f"released/{w}")
             if o and c:
-                x = o["median"] / c["median"]
-                print(f"| ≥ 0.6 of ceiling, {w} workers, {label} | {x:.2f} | {'yes' if x >= 0.6 else 'no'} |")
+                target(f"≥ 0.7 of the decode-only ceiling, {w} workers, {label}", o / c, f"{o / c:.2f}", o / c >= 0.7)
+            if o and b and w == 2:
+                target(f"≥ 50× released, 2 workers, {label}", o / b, f"{o / b:.1f}×", o / b >= 50)
+    share = h["mib"]["uint8"] / h["mib"]["float32"]
+    target("host bytes per batch ≤ 1/5 of float32 (uint8)", share, f"{share:.3f}", share <= 0.2)
     for r in res["first_batch"]:
         if r["name"] == "2.43M":
-            print(f"| first batch < 1 s at 2.43M, {r['workers']} workers | {r['total']:.3f} s "
-                  f"({r['total'] - r['tokenizer']:.3f} s with the tokenizer loaded) | "
-                  f"{'yes' if r['total'] < 1 else 'no'} |")
+            target(f"first batch < 0.5 s at 2.43M, {r['workers']} workers", r["total"], f"{r['total']:.3f} s",
+                   r["total"] < 0.5)
+    if res["rss_scale"] and rate("ours/2"):
+        x = res["rss_scale"]["2.43M"]["median"] / rate("ours/2")
+        target("2.43M set vs small slice, 2 workers, ≥ 0.9", x, f"{x:.2f}", x >= 0.9)
+    if rate("ours-vggt/0") and rate("ours/0"):
+        x = rate("ours-vggt/0") / rate("ours/0")
+        target("qwen_source=vggt vs default, 0 workers, ≥ 0.8", x, f"{x:.2f}", x >= 0.8)
     if res["rss_scale"] and T.get("ours/2"):
         a = statistics.mean(x["RssAnon"] for x in T["ours/2"]["workers_rss"])
         b = statistics.mean(x["RssAnon"] for x in res["rss_scale"]["2.43M"]["workers_rss"])

@@ -58,6 +58,8 @@ __all__ = [
     "decode_rgb",
     "output_buffer",
     "smart_resize",
+    "sample_tables",
+    "float_resample_taps",
     "Permutation",
     "_permutation",
     "permute",
@@ -240,6 +242,9 @@ class ImagePlan:
     @property
     def images_vggt_shape(self) -> list[int]: ...
     @property
+    def qwen_frame_sizes(self) -> list[tuple[int, int]]:
+        """Each image's 8-bit Qwen frame (height, width) for ``dtype="uint8"``."""
+    @property
     def pixel_values_nbytes(self) -> int: ...
     @property
     def images_vggt_nbytes(self) -> int: ...
@@ -307,6 +312,10 @@ def smart_resize(
     height: int, width: int, factor: int = ..., min_pixels: int = ..., max_pixels: int = ...
 ) -> tuple[int, int]: ...
 def decode_rgb(image: bytes) -> tuple[bytes, int, int]: ...
+def sample_tables(image_mean: Sequence[float] = ..., image_std: Sequence[float] = ...) -> tuple[bytes, bytes]:
+    """float32 bytes of the Frame source's [3, 256] pixel_values table and images_vggt's [256] one."""
+def float_resample_taps(in_size: int, out_size: int) -> tuple[list[int], list[int], int, bytes]:
+    """(starts, counts, ksize, float32 weights [out_size, ksize]) of the float resample of one axis."""
 
 @final
 class Permutation:

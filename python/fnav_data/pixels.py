@@ -32,6 +32,19 @@ FutureNav's width 644: a 640x480 frame becomes ``[3, 490, 644]`` in ``[0, 1]``.
 ``qwen_source="vggt"`` builds ``pixel_values`` the way the released FutureNav training and
 evaluation code does: from the VGGT tensor cropped to multiples of 32 (a 640x480 frame: 490x644
 resampled to 480x640), not from the frame itself.
+
+8-bit frames
+------------
+``dtype="uint8"`` stops before the float conversion: the frames are decoded and resized (the
+same Pillow-exact resampling) but not rescaled, normalised or patchified. Instead of
+``pixel_values`` and ``images_vggt`` the batch has ``qwen_frames`` (uint8, every image's
+``[3, h, w]`` planes one after another, ``(h, w)`` in ``qwen_frame_sizes`` int64 ``[n, 2]``),
+``image_grid_thw`` as before, and ``vggt_frames`` (uint8, ``images_vggt``'s shape, 255 for its
+padding 1.0): a sixth of the float32 bytes for 640x480 frames, for what crosses from DataLoader
+workers. :func:`fnav_data.torch.to_model_inputs` makes exactly the float tensors from them on the
+training device. With ``qwen_source="vggt"`` the Qwen frames are the VGGT image's crop to the
+patch grid, and the float resample to the grid's size (where ``smart_resize`` asks for one) is
+done there too.
 """
 
 from __future__ import annotations
@@ -74,9 +87,10 @@ def process_images(
     Returns ``pixel_values`` ``[sum of patches, C*T*P*P]`` and ``image_grid_thw`` int64
     ``[n, 3]`` (when ``qwen``), ``images_vggt`` ``[n, 3, H, W]`` (when ``vggt``; mixed shapes are
     centred on white padding, as the released code does). ``dtype``: ``"float32"`` (what
-    transformers' processor returns) or ``"bfloat16"`` (the same values rounded to nearest even,
+    transformers' processor returns), ``"bfloat16"`` (the same values rounded to nearest even,
     which is what a bfloat16 model casts them to first; half the bytes; needs
-    ``return_tensors="pt"``). ``return_tensors="pt"`` gives torch tensors (zero copy).
+    ``return_tensors="pt"``) or ``"uint8"`` (the module doc's 8-bit frames instead).
+    ``return_tensors="pt"`` gives torch tensors (zero copy).
 
     ``into(nbytes)`` may return fnav output memory of at least ``nbytes`` to write into (a
     shared slot's lease; ``None``: reused private memory). Unreadable bytes raise
@@ -84,6 +98,7 @@ def process_images(
     """
     if return_tensors not in ("np", "pt"):
         raise OptionError.invalid("return_tensors", f"'np' or 'pt', not {return_tensors!r}")
+    frames = dtype == "uint8"
     if dtype == "bfloat16" and return_tensors != "pt":
         raise OptionError.invalid("dtype", "'bfloat16' needs return_tensors='pt' (numpy has no bfloat16)")
     images = list(images)
@@ -109,24 +124,32 @@ def process_images(
     plan.fill(images, memory)  # before any view of the memory exists
     view = memoryview(memory)
     grid = np.frombuffer(plan.image_grid_thw, dtype=np.int64).reshape(-1, 3).copy()
+    sizes = np.array(plan.qwen_frame_sizes, dtype=np.int64).reshape(-1, 2)
     if return_tensors == "pt":
         import torch
 
-        tdtype = torch.float32 if dtype == "float32" else torch.bfloat16
+        tdtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "uint8": torch.uint8}[dtype]
 
         def wrap(at: int, nbytes: int, shape: Sequence[int]) -> Any:
             return _tensor(view[at:at + nbytes], tdtype, shape)
 
-        grid = torch.from_numpy(grid)
+        grid, sizes = torch.from_numpy(grid), torch.from_numpy(sizes)
     else:
+        npdtype = np.uint8 if frames else np.float32
+
         def wrap(at: int, nbytes: int, shape: Sequence[int]) -> Any:
-            return np.frombuffer(view[at:at + nbytes], dtype=np.float32).reshape(shape)
+            return np.frombuffer(view[at:at + nbytes], dtype=npdtype).reshape(shape)
     out: dict[str, Any] = {}
     if qwen:
-        out["pixel_values"] = wrap(0, plan.pixel_values_nbytes, plan.pixel_values_shape)
+        if frames:
+            out["qwen_frames"] = wrap(0, plan.pixel_values_nbytes, (plan.pixel_values_nbytes,))
+            out["qwen_frame_sizes"] = sizes
+        else:
+            out["pixel_values"] = wrap(0, plan.pixel_values_nbytes, plan.pixel_values_shape)
         out["image_grid_thw"] = grid
     if vggt:
-        out["images_vggt"] = wrap(plan.images_vggt_at, plan.images_vggt_nbytes, tuple(plan.images_vggt_shape))
+        key = "vggt_frames" if frames else "images_vggt"
+        out[key] = wrap(plan.images_vggt_at, plan.images_vggt_nbytes, tuple(plan.images_vggt_shape))
     return out
 
 

@@ -10,7 +10,10 @@ Batch keys (``BATCH_KEYS``): ``input_ids``, ``attention_mask``, ``labels`` (-100
 answer), ``mm_token_type_ids`` ``[B, L]``; ``pixel_values`` ``[sum patches, 3*2*16*16]`` and
 ``image_grid_thw`` ``[n_images, 3]`` (Qwen3-VL); ``images_vggt`` ``[B, S, 3, H, W]`` in [0, 1]
 (sample b's k-th image at ``[b, k]``, zeros after its last image; left out with ``vggt=False``);
-``pixel_values`` and ``images_vggt`` are float32, or bfloat16 with ``dtype="bfloat16"``;
+``pixel_values`` and ``images_vggt`` are float32, or bfloat16 with ``dtype="bfloat16"``; with
+``dtype="uint8"`` the batch has the 8-bit frames instead (``qwen_frames``, ``qwen_frame_sizes``,
+``vggt_frames`` ``[B, S, 3, H, W]``; see ``fnav_data.pixels``), a sixth of the bytes to cross from
+the workers, and :func:`to_model_inputs` makes the float tensors from them on the device;
 ``action_labels``, ``prev_action_labels`` ``[B]`` (-1 at an episode's start); ``next_targets``
 ``[B, dim]`` float32 and ``next_target_mask`` ``[B]`` (False where there is no next frame or no
 valid cached target; all False without a feature cache).
@@ -46,6 +49,7 @@ from fnav_data import _core
 from fnav_data.dataset import open_dataset
 from fnav_data.errors import CorruptDatasetError, ImageError, LostSlotError, MissingTargetError, OptionError
 from fnav_data.features import open_features
+from fnav_data.model_inputs import to_model_inputs
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS, process_images
 from fnav_data.sampler import ElasticSampler
 from fnav_data.text import ChatTokenizer, image_token_counts
@@ -61,7 +65,7 @@ OPTIONAL_BATCH_KEYS = ("current_targets", "current_target_mask", "previous_frame
 # Slots made in this process, by key; forked workers inherit the table and the mappings.
 _SHARED_SLOTS: dict[str, _core.SharedSlots] = {}
 _SLOT_KEYS = itertools.count()
-SHARED_KEYS = ("pixel_values", "images_vggt")
+SHARED_KEYS = ("pixel_values", "images_vggt", "qwen_frames", "vggt_frames")
 #: Shared-memory slots per dataset, and the address space each reserves (memory is taken only
 #: as slots are used).
 DEFAULT_SHARED_SLOTS = 16
@@ -94,7 +98,8 @@ class FutureNavDataset(torch.utils.data.Dataset):
             history is spread; 0 without history), what inverse-dynamics accuracy is split by.
         dtype: ``"float32"`` (transformers' processor output) or ``"bfloat16"`` (the same values
             as a bfloat16 model sees them after its first cast; half the bytes) for
-            ``pixel_values`` and ``images_vggt``.
+            ``pixel_values`` and ``images_vggt``; ``"uint8"``: the 8-bit frames instead, for
+            :meth:`to_model_inputs` to make those on the training device.
         shared_slots / slot_bytes: shared-memory slots for batches made in DataLoader workers
             (see the module doc); address space is reserved, memory is taken only as slots are
             used. At least ``num_workers * prefetch_factor + 2`` slots keep every batch on the
@@ -149,6 +154,11 @@ class FutureNavDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.data)
 
+    def to_model_inputs(self, batch: dict[str, Any], device: torch.device | str,
+                        dtype: torch.dtype = torch.float32) -> dict[str, Any]:
+        """:func:`fnav_data.torch.to_model_inputs` with this dataset's image options."""
+        return to_model_inputs(batch, device, dtype, qwen_source=self.image_options["qwen_source"])
+
     def _instruction(self, episode: int) -> str:
         text = self._episodes.get(episode)
         if text is None:
@@ -199,10 +209,12 @@ class FutureNavDataset(torch.utils.data.Dataset):
             ))
             start += n
         batch = self.chat.collate(encoded)
-        batch["pixel_values"] = pixels["pixel_values"]
-        batch["image_grid_thw"] = pixels["image_grid_thw"]
-        if self.vggt:
-            batch["images_vggt"] = self._per_sample_frames(pixels["images_vggt"], [len(s["frames"]) for s in samples])
+        for key in ("pixel_values", "qwen_frames", "qwen_frame_sizes", "image_grid_thw"):
+            if key in pixels:
+                batch[key] = pixels[key]
+        for key in ("images_vggt", "vggt_frames"):
+            if key in pixels:
+                batch[key] = self._per_sample_frames(pixels[key], [len(s["frames"]) for s in samples])
         batch["action_labels"] = torch.tensor([s["action"] for s in samples], dtype=torch.long)
         batch["prev_action_labels"] = torch.tensor([s["prev_action"] for s in samples], dtype=torch.long)
         batch.update(self._targets(samples))

@@ -245,7 +245,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
     import torch
 
-    from fnav_data.torch import FutureNavDataset, identity
+    from fnav_data.torch import FutureNavDataset, identity, to_model_inputs
 
     from .loop import ConcatenatedDatasets, _autocast, build_tokenizer
     from .open_loop import evaluate_open_loop, format_open_loop, write_open_loop
@@ -298,7 +298,8 @@ def run_eval(args: argparse.Namespace) -> int:
 
     model.to(device)
     with _autocast(config, device):
-        results = evaluate_open_loop(model, _progress(loader, total), max_batches=args.max_batches)
+        batches = (to_model_inputs(batch, device, qwen_source=data.qwen_source) for batch in _progress(loader, total))
+        results = evaluate_open_loop(model, batches, max_batches=args.max_batches)
     results["evaluated"] = {
         "run": str(run), "step": step, "checkpoint": str(run / "checkpoints" / _step_name(step)),
         "datasets": datasets, "datasets_from": "--dataset" if args.datasets else "run config",

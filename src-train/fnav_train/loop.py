@@ -46,6 +46,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from fnav_data.model_inputs import to_model_inputs
+
 from .mfu import language_model_parameters, model_flops_utilisation, peak_tflops
 from .checkpointing import CheckpointManager, ModelOptimizerState, ObjectState, saved_keys, step_dir_name
 from .run_config import TINY_TOKENIZER, ConfigError, RunConfig, run_config_to_dict, save_run_config, tokenizer_path
@@ -587,10 +589,6 @@ def _gradient_sync(module: nn.Module, sync: bool):
     return contextlib.nullcontext()
 
 
-def _to_device(batch: dict, device: torch.device) -> dict:
-    if device.type == "cpu":
-        return batch
-    return {key: value.to(device, non_blocking=True) for key, value in batch.items()}
 
 
 def train(config: RunConfig, run_dir: str | Path, *, resume: bool = False,
@@ -758,7 +756,8 @@ class _Trainer:
             batch, batch_indices = self.stream.next_batch()
             indices.extend(batch_indices)
             tokens += int(batch["attention_mask"].sum())
-            batch = _to_device(batch, context.device)
+            # Float batches are moved; 8-bit ones (data.pixel_dtype uint8) become the float inputs there.
+            batch = to_model_inputs(batch, context.device, qwen_source=config.data.qwen_source)
             with _gradient_sync(self.module, micro == accumulation - 1):
                 with _autocast(config, context.device):
                     output = self.module(**batch)

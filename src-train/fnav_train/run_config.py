@@ -128,7 +128,10 @@ class DataConfig:
     ``batch_size`` is per rank and micro-batch (global batch = batch_size x world size x
     train.grad_accumulation). ``max_history``, when set, must equal what the datasets were built
     with (a build option: ``fnav-data build-shards --max-history``). With ``target_norm`` other than
-    ``none`` the statistics come from the first dataset's cache."""
+    ``none`` the statistics come from the first dataset's cache. ``pixel_dtype``: what the loader's
+    workers hand over: float32 / bfloat16 image tensors, or ``uint8`` frames (a sixth of float32's
+    bytes in shared memory) that ``fnav_data.torch.to_model_inputs`` turns into the same float32
+    tensors on the training device."""
 
     datasets: list[str] = field(default_factory=list)
     features: str | None = None
@@ -142,7 +145,7 @@ class DataConfig:
     drop_last: bool = False
     max_history: int | None = None
     missing_targets: str = field(default="error", metadata=_choices("error", "mask"))
-    pixel_dtype: str = field(default="float32", metadata=_choices("float32", "bfloat16"))
+    pixel_dtype: str = field(default="float32", metadata=_choices("float32", "bfloat16", "uint8"))
     qwen_source: str = field(default="frame", metadata=_choices("frame", "vggt"))
     min_pixels: int = QWEN3_VL_MIN_PIXELS
     max_pixels: int = QWEN3_VL_MAX_PIXELS

@@ -372,3 +372,17 @@ def test_mfu_is_logged_against_the_peak_given(dataset, tmp_path):
     assert peak_tflops("NVIDIA H200") == 989.4 and peak_tflops("some CPU") is None
     with pytest.raises(ConfigError, match="logging.peak_tflops"):
         load_run_config(SMOKE, [f"data.datasets=[{dataset}]", "logging.peak_tflops=0"])
+
+
+def test_uint8_frames_from_workers_train_exactly_as_float32_batches(dataset, tmp_path):
+    """data.pixel_dtype uint8: the workers hand over 8-bit frames and the loop makes the float
+    inputs on the device (fnav_data.torch.to_model_inputs); the losses are the float32 run's."""
+    sets = ["schedule.total_steps=3", "schedule.warmup_steps=0", "checkpoint.every=5", "data.num_workers=1",
+            "logging.tensorboard=false"]
+    logs = {}
+    for dtype in ("float32", "uint8"):
+        run = tmp_path / dtype
+        extra = [*sets, f"data.pixel_dtype={dtype}"]
+        assert cli.main(smoke_args(dataset, run, *[part for s in extra for part in ("--set", s)])) == 0
+        logs[dtype] = [(line["step"], line["loss"], line["losses"]) for line in read_log(run)]
+    assert len(logs["uint8"]) == 3 and logs["uint8"] == logs["float32"]

@@ -135,6 +135,9 @@ pub struct ImageGeometry {
     pub height: usize,
     /// Qwen: the resized height and width, the grid (t, h, w) and the first row in pixel_values.
     pub qwen_size: (usize, usize),
+    /// Qwen: the (height, width) `smart_resize` starts from: the frame's, or with the VGGT source
+    /// the VGGT image cropped to multiples of `patch·merge`.
+    pub qwen_source_size: (usize, usize),
     pub grid_thw: [i64; 3],
     pub qwen_row: usize,
     /// VGGT: the resized (height, width) before cropping, and the crop's first row.
@@ -192,6 +195,17 @@ impl Sample for half::bf16 {
         let bits = v.to_bits();
         half::bf16::from_bits(((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16)
     }
+}
+
+/// `out` cut into consecutive slices of the given lengths (which sum to at most its length).
+fn split_by<T>(mut out: &mut [T], lengths: impl IntoIterator<Item = usize>) -> Vec<&mut [T]> {
+    let mut parts = Vec::new();
+    for n in lengths {
+        let (head, tail) = out.split_at_mut(n);
+        parts.push(head);
+        out = tail;
+    }
+    parts
 }
 
 fn bad_image(index: usize, message: impl Into<String>) -> FnavError {
@@ -511,13 +525,12 @@ pub fn resize_planar_f32(src: &[f32], channels: usize, h: usize, w: usize, out_h
     let mut cur = src.to_vec();
     let (mut ch, mut cw) = (h, w);
     if out_w != w {
-        let c = coeffs(w, out_w);
-        let k: Vec<f32> = c.weights.iter().map(|&x| x as f32).collect();
+        let (bounds, ksize, k) = float_resample_taps(w, out_w);
         let mut next = vec![0f32; channels * ch * out_w];
         for (src_row, dst_row) in cur.chunks_exact(cw).zip(next.chunks_exact_mut(out_w)) {
             for (xx, d) in dst_row.iter_mut().enumerate() {
-                let (xmin, xn) = c.bounds[xx];
-                let kk = &k[xx * c.ksize..xx * c.ksize + xn];
+                let (xmin, xn) = bounds[xx];
+                let kk = &k[xx * ksize..xx * ksize + xn];
                 *d = kk.iter().zip(&src_row[xmin..xmin + xn]).map(|(a, b)| a * b).sum();
             }
         }
@@ -525,14 +538,13 @@ pub fn resize_planar_f32(src: &[f32], channels: usize, h: usize, w: usize, out_h
         cw = out_w;
     }
     if out_h != h {
-        let c = coeffs(h, out_h);
-        let k: Vec<f32> = c.weights.iter().map(|&x| x as f32).collect();
+        let (bounds, ksize, k) = float_resample_taps(h, out_h);
         let mut next = vec![0f32; channels * out_h * cw];
         for (plane, dst) in cur.chunks_exact(ch * cw).zip(next.chunks_exact_mut(out_h * cw)) {
             for yy in 0..out_h {
-                let (ymin, yn) = c.bounds[yy];
+                let (ymin, yn) = bounds[yy];
                 let out_row = &mut dst[yy * cw..(yy + 1) * cw];
-                for (y, &ky) in k[yy * c.ksize..yy * c.ksize + yn].iter().enumerate() {
+                for (y, &ky) in k[yy * ksize..yy * ksize + yn].iter().enumerate() {
                     let row = &plane[(ymin + y) * cw..(ymin + y + 1) * cw];
                     for (o, &p) in out_row.iter_mut().zip(row) {
                         *o += ky * p;
@@ -549,6 +561,31 @@ pub fn resize_planar_f32(src: &[f32], channels: usize, h: usize, w: usize, out_h
 
 // ---------------------------------------------------------------------------------------------
 // Patchify
+
+/// Each 8-bit sample's `pixel_values` value per channel, for the Frame source: transformers'
+/// rescale and normalise, `float32(float64(v) * (1/255))`, then `(x - mean) / std` in f32.
+pub fn qwen_frame_table(q: &QwenOptions) -> [[f32; 256]; 3] {
+    let mut lut = [[0f32; 256]; 3];
+    for (c, table) in lut.iter_mut().enumerate() {
+        for (v, e) in table.iter_mut().enumerate() {
+            *e = ((v as f64 * (1.0 / 255.0)) as f32 - q.mean[c]) / q.std[c];
+        }
+    }
+    lut
+}
+
+/// Each 8-bit sample's `images_vggt` value: torchvision's ToTensor, `float32(v) / 255`.
+pub fn unit_table() -> [f32; 256] {
+    std::array::from_fn(|v| v as f32 / 255.0)
+}
+
+/// The taps of the float resample ([`resize_planar_f32`]) of one dimension, `in_size` to
+/// `out_size`: per output index the first input index and the tap count, and `ksize` f32 weights
+/// per output index (zeros after its count), applied in order.
+pub fn float_resample_taps(in_size: usize, out_size: usize) -> (Vec<(usize, usize)>, usize, Vec<f32>) {
+    let c = coeffs(in_size, out_size);
+    (c.bounds, c.ksize, c.weights.iter().map(|&x| x as f32).collect())
+}
 
 /// Writes one image's rows of pixel_values from a planar (`[3][h][w]`) normalised image:
 /// each row copies `patch` runs of `patch` floats per channel, then repeats the slab in time.
@@ -678,6 +715,7 @@ impl BatchPlan {
                 width,
                 height,
                 qwen_size: (0, 0),
+                qwen_source_size: (0, 0),
                 grid_thw: [0; 3],
                 qwen_row: qwen_rows,
                 vggt_resized: (vh, vw),
@@ -708,6 +746,7 @@ impl BatchPlan {
                 })?;
                 let (gh, gw) = (rh / q.patch_size, rw / q.patch_size);
                 g.qwen_size = (rh, rw);
+                g.qwen_source_size = (sh, sw);
                 g.grid_thw = [1, gh as i64, gw as i64];
                 qwen_rows += gh * gw;
             }
@@ -741,9 +780,72 @@ impl BatchPlan {
         }
     }
 
+    /// Bytes of the 8-bit Qwen frames [`BatchPlan::fill_frames`] writes: each image's planes
+    /// `[3][h][w]` at [`BatchPlan::qwen_frame_size`], one image after another (0 without Qwen).
+    pub fn qwen_frames_len(&self) -> usize {
+        self.qwen_frame_lengths().iter().sum()
+    }
+
+    /// The (height, width) of an image's 8-bit Qwen frame: the resized frame (`qwen_size`), or
+    /// with the VGGT source the cropped VGGT image (`qwen_source_size`), whose float resample to
+    /// `qwen_size`, when `smart_resize` asks for one, is left to the consumer.
+    pub fn qwen_frame_size(&self, g: &ImageGeometry) -> (usize, usize) {
+        match &self.options.qwen {
+            Some(q) if q.source == QwenSource::Vggt => g.qwen_source_size,
+            Some(_) => g.qwen_size,
+            None => (0, 0),
+        }
+    }
+
+    fn qwen_frame_lengths(&self) -> Vec<usize> {
+        self.images.iter().map(|g| self.qwen_frame_size(g)).map(|(h, w)| 3 * h * w).collect()
+    }
+
     /// Decodes and writes every image into `qwen_out` (`qwen_len()` samples) and `vggt_out`
     /// (`vggt_len()` samples). The images must be those the plan was made from.
     pub fn fill<T: Sample>(&self, images: &[&[u8]], qwen_out: &mut [T], vggt_out: &mut [T]) -> Result<()> {
+        if qwen_out.len() != self.qwen_len() || vggt_out.len() != self.vggt_len() {
+            return Err(FnavError::Misuse("output buffers do not match the plan".into()));
+        }
+        let rows: Vec<usize> = self.images.iter().map(|g| (g.grid_thw[1] * g.grid_thw[2]) as usize).collect();
+        let qwen_parts = split_by(qwen_out, rows.iter().map(|r| r * self.qwen_row_len));
+        self.per_image(images, qwen_parts, self.vggt_parts(vggt_out), |bytes, g, q, v| self.fill_one(bytes, g, q, v))
+    }
+
+    /// The frames as 8-bit samples, resized on the CPU but not rescaled, normalised or
+    /// patchified: what crosses a DataLoader's process boundary with `dtype="uint8"` (an eighth
+    /// of `pixel_values`' float32 bytes, a quarter of `images_vggt`'s), the model's inputs then
+    /// being made from them on the training device. `qwen_out` (`qwen_frames_len()` bytes) holds
+    /// each image's planes `[3][h][w]` at [`BatchPlan::qwen_frame_size`]; `vggt_out` has
+    /// `images_vggt`'s shape and layout, `v` where `images_vggt` has `v / 255` (padding 255).
+    pub fn fill_frames(&self, images: &[&[u8]], qwen_out: &mut [u8], vggt_out: &mut [u8]) -> Result<()> {
+        if qwen_out.len() != self.qwen_frames_len() || vggt_out.len() != self.vggt_len() {
+            return Err(FnavError::Misuse("output buffers do not match the plan".into()));
+        }
+        let qwen_parts = split_by(qwen_out, self.qwen_frame_lengths());
+        self.per_image(images, qwen_parts, self.vggt_parts(vggt_out), |bytes, g, q, v| {
+            SCRATCH.with(|s| self.fill_frames_one(bytes, g, q, v, &mut s.borrow_mut()))
+        })
+    }
+
+    /// `images_vggt`'s per-image slices (empty slices without VGGT).
+    fn vggt_parts<'a, T>(&self, vggt_out: &'a mut [T]) -> Vec<&'a mut [T]> {
+        let per_image = if self.images.is_empty() { 0 } else { self.vggt_len() / self.images.len() };
+        let mut parts: Vec<&mut [T]> =
+            if per_image > 0 { vggt_out.chunks_mut(per_image).collect() } else { Vec::new() };
+        parts.resize_with(self.images.len(), Default::default);
+        parts
+    }
+
+    /// Runs `one` on every image with its disjoint output slices, on this thread or a pool of
+    /// `threads` made for the call; the first failing image (lowest index) is the one reported.
+    fn per_image<A: Send, B: Send>(
+        &self,
+        images: &[&[u8]],
+        qwen_parts: Vec<&mut [A]>,
+        vggt_parts: Vec<&mut [B]>,
+        one: impl Fn(&[u8], &ImageGeometry, &mut [A], &mut [B]) -> std::result::Result<(), String> + Sync,
+    ) -> Result<()> {
         if images.len() != self.images.len() {
             return Err(FnavError::Misuse(format!(
                 "the plan is for {} images, fill got {}",
@@ -751,27 +853,11 @@ impl BatchPlan {
                 images.len()
             )));
         }
-        if qwen_out.len() != self.qwen_len() || vggt_out.len() != self.vggt_len() {
-            return Err(FnavError::Misuse("output buffers do not match the plan".into()));
-        }
-        // Split the outputs into disjoint per-image slices.
-        let mut qwen_parts = Vec::with_capacity(images.len());
-        let mut rest = qwen_out;
-        for g in &self.images {
-            let n = (g.grid_thw[1] * g.grid_thw[2]) as usize * self.qwen_row_len;
-            let (head, tail) = rest.split_at_mut(n);
-            qwen_parts.push(head);
-            rest = tail;
-        }
-        let per_vggt = if self.images.is_empty() { 0 } else { self.vggt_len() / self.images.len() };
-        let mut vggt_parts: Vec<&mut [T]> =
-            if per_vggt > 0 { vggt_out.chunks_mut(per_vggt).collect() } else { Vec::new() };
-        vggt_parts.resize_with(images.len(), Default::default);
         let jobs: Vec<_> =
             images.iter().zip(&self.images).zip(qwen_parts.into_iter().zip(vggt_parts)).enumerate().collect();
         #[allow(clippy::type_complexity)]
-        let run = |(i, ((bytes, g), (q, v))): (usize, ((&&[u8], &ImageGeometry), (&mut [T], &mut [T])))| {
-            self.fill_one(bytes, g, q, v).map_err(|e| bad_image(i, e))
+        let run = |(i, ((bytes, g), (q, v))): (usize, ((&&[u8], &ImageGeometry), (&mut [A], &mut [B])))| {
+            one(bytes, g, q, v).map_err(|e| bad_image(i, e))
         };
         if self.options.threads <= 1 || images.len() <= 1 {
             jobs.into_iter().try_for_each(run)
@@ -784,10 +870,84 @@ impl BatchPlan {
                     message: format!("cannot start {} image threads", self.options.threads),
                     source: std::io::Error::other(e),
                 })?;
-            // Collect all results so the first failing image (lowest index) is the one reported.
             let results: Vec<Result<()>> = pool.install(|| jobs.into_par_iter().map(run).collect());
             results.into_iter().collect()
         }
+    }
+
+    /// One image's 8-bit frames: the resized planes the float path would convert, copied out.
+    fn fill_frames_one(
+        &self,
+        bytes: &[u8],
+        g: &ImageGeometry,
+        qwen_out: &mut [u8],
+        vggt_out: &mut [u8],
+        s: &mut Scratch,
+    ) -> std::result::Result<(), String> {
+        let (w, h) = self.decode_planes(bytes, g, s)?;
+        let qwen_vggt = self.options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt);
+        if self.options.vggt.is_some() || qwen_vggt {
+            self.resize_vggt(g, h, w, s);
+        }
+        if self.options.vggt.is_some() {
+            let [_, _, bh, bw] = self.vggt_shape;
+            let (ch, vw) = (g.vggt_size.0, g.vggt_resized.1);
+            if (ch, vw) == (bh, bw) {
+                vggt_out.copy_from_slice(&s.resized[..3 * ch * vw]);
+            } else {
+                vggt_out.fill(255); // the float path's white padding, 1.0
+                let (pt, pl) = ((bh - ch) / 2, (bw - vw) / 2);
+                for c in 0..3 {
+                    for y in 0..ch {
+                        let d = (c * bh + pt + y) * bw + pl;
+                        let src = (c * ch + y) * vw;
+                        vggt_out[d..d + vw].copy_from_slice(&s.resized[src..src + vw]);
+                    }
+                }
+            }
+        }
+        if qwen_vggt {
+            // The VGGT image's top-left crop to the patch grid (the float path's `qwen_from_vggt`).
+            let ((sh, sw), (ch, vw)) = (g.qwen_source_size, (g.vggt_size.0, g.vggt_resized.1));
+            for c in 0..3 {
+                for y in 0..sh {
+                    let src = (c * ch + y) * vw;
+                    qwen_out[(c * sh + y) * sw..(c * sh + y + 1) * sw].copy_from_slice(&s.resized[src..src + sw]);
+                }
+            }
+        } else if self.options.qwen.is_some() {
+            let (rh, rw) = g.qwen_size;
+            if (rh, rw) == (h, w) {
+                qwen_out.copy_from_slice(&s.planes[..3 * h * w]);
+            } else {
+                kernels::resize_planes(&s.planes, h, w, rh, rw, 0..rh, &mut s.qwen, &mut s.tmp);
+                qwen_out.copy_from_slice(&s.qwen[..3 * rh * rw]);
+            }
+        }
+        Ok(())
+    }
+
+    /// Decodes into scratch and splits into u8 planes (`s.planes`, `[3][h][w]`); (width, height).
+    fn decode_planes(
+        &self,
+        bytes: &[u8],
+        g: &ImageGeometry,
+        s: &mut Scratch,
+    ) -> std::result::Result<(usize, usize), String> {
+        let (width, height) = decode_rgb_into(bytes, &mut s.rgb)?;
+        if (width, height) != (g.width, g.height) {
+            return Err(format!("decoded {width}x{height}, header said {}x{}", g.width, g.height));
+        }
+        s.planes.resize(3 * width * height, 0);
+        kernels::deinterleave(&s.rgb[..3 * width * height], &mut s.planes);
+        Ok((width, height))
+    }
+
+    /// The VGGT frame's kept rows, resized from `s.planes` into `s.resized` (`[3][crop h][vw]`).
+    fn resize_vggt(&self, g: &ImageGeometry, h: usize, w: usize, s: &mut Scratch) {
+        let (vh, vw) = g.vggt_resized;
+        let (ch, top) = (g.vggt_size.0, g.vggt_crop_top);
+        kernels::resize_planes(&s.planes, h, w, vh, vw, top..top + ch, &mut s.resized, &mut s.tmp);
     }
 
     /// One image: decode into reused scratch, split into u8 planes, resize each output's rows
@@ -814,18 +974,11 @@ impl BatchPlan {
         vggt_out: &mut [T],
         s: &mut Scratch,
     ) -> std::result::Result<(), String> {
-        let (width, height) = decode_rgb_into(bytes, &mut s.rgb)?;
-        if (width, height) != (g.width, g.height) {
-            return Err(format!("decoded {width}x{height}, header said {}x{}", g.width, g.height));
-        }
-        let (w, h) = (width, height);
-        s.planes.resize(3 * w * h, 0);
-        kernels::deinterleave(&s.rgb[..3 * w * h], &mut s.planes);
+        let (w, h) = self.decode_planes(bytes, g, s)?;
         let qwen_vggt = self.options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt);
         if self.options.vggt.is_some() || qwen_vggt {
-            let (vh, vw) = g.vggt_resized;
-            let (ch, top) = (g.vggt_size.0, g.vggt_crop_top);
-            kernels::resize_planes(&s.planes, h, w, vh, vw, top..top + ch, &mut s.resized, &mut s.tmp);
+            self.resize_vggt(g, h, w, s);
+            let (ch, vw) = (g.vggt_size.0, g.vggt_resized.1);
             if self.options.vggt.is_some() {
                 let [_, _, bh, bw] = self.vggt_shape;
                 if (ch, vw) != (bh, bw) {
@@ -850,13 +1003,7 @@ impl BatchPlan {
             let (rh, rw) = g.qwen_size;
             match q.source {
                 QwenSource::Frame => {
-                    // transformers: float64(u8) * (1/255) -> float32, then (x - mean) / std in f32.
-                    let mut lut = [[T::ONE; 256]; 3];
-                    for (c, table) in lut.iter_mut().enumerate() {
-                        for (v, e) in table.iter_mut().enumerate() {
-                            *e = T::from_f32(((v as f64 * (1.0 / 255.0)) as f32 - q.mean[c]) / q.std[c]);
-                        }
-                    }
+                    let lut = qwen_frame_table(q).map(|table| table.map(T::from_f32));
                     let planes: &[u8] = if (rh, rw) == (h, w) {
                         &s.planes
                     } else {
@@ -1169,6 +1316,61 @@ mod tests {
             let bits = |v: &[half::bf16]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&q16), round(&q32), "{source:?}");
             assert_eq!(bits(&v16), round(&v32), "{source:?}");
+        }
+    }
+
+    #[test]
+    fn eight_bit_frames_are_the_float_outputs_before_conversion() {
+        // Mixed sizes (so images_vggt is padded), a resized and a kept Qwen size, two threads.
+        let a = png_bytes(70, 50, png::ColorType::Rgb, &noisy(70, 50, 5));
+        let b = png_bytes(64, 64, png::ColorType::Rgb, &noisy(64, 64, 6));
+        let imgs: Vec<&[u8]> = vec![&a, &b, &a];
+        // min_pixels 8192 makes smart_resize scale every image up: the VGGT source's float resample.
+        for (source, min_pixels) in
+            [(QwenSource::Frame, 784), (QwenSource::Frame, 8192), (QwenSource::Vggt, 784), (QwenSource::Vggt, 8192)]
+        {
+            let q = QwenOptions { min_pixels, source, ..Default::default() };
+            let opts = BatchOptions {
+                qwen: Some(q.clone()),
+                vggt: Some(VggtOptions { width: 84, ..Default::default() }),
+                threads: 2,
+            };
+            let plan = BatchPlan::new(&imgs, &opts).unwrap();
+            let (mut q32, mut v32) = (vec![0f32; plan.qwen_len()], vec![0f32; plan.vggt_len()]);
+            plan.fill(&imgs, &mut q32, &mut v32).unwrap();
+            let (mut q8, mut v8) = (vec![7u8; plan.qwen_frames_len()], vec![7u8; plan.vggt_len()]);
+            plan.fill_frames(&imgs, &mut q8, &mut v8).unwrap();
+            let table = unit_table();
+            let unit: Vec<u32> = v8.iter().map(|&v| table[v as usize].to_bits()).collect();
+            assert!(unit == v32.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), "{source:?}: images_vggt");
+            // Rescale, normalise and patchify the planes as transformers does (the VGGT source:
+            // ToTensor, the float resample, normalise): pixel_values.
+            let (mut at, mut expect) = (0, Vec::new());
+            for g in &plan.images {
+                let (fh, fw) = plan.qwen_frame_size(g);
+                let frame = &q8[at..at + 3 * fh * fw];
+                let mut rows = vec![0f32; (g.grid_thw[1] * g.grid_thw[2]) as usize * plan.qwen_row_len];
+                if source == QwenSource::Vggt {
+                    let unit: Vec<f32> = frame.iter().map(|&v| table[v as usize]).collect();
+                    let (rh, rw) = g.qwen_size;
+                    assert!((rh, rw) != (fh, fw) || min_pixels == 784, "the float resample is exercised");
+                    qwen_from_vggt(&mut rows, &unit, fh, fw, rh, rw, &q);
+                } else {
+                    assert_eq!((fh, fw), g.qwen_size);
+                    let plane: Vec<f32> = frame
+                        .iter()
+                        .enumerate()
+                        .map(|(i, &v)| {
+                            ((v as f64 * (1.0 / 255.0)) as f32 - q.mean[i / (fh * fw)]) / q.std[i / (fh * fw)]
+                        })
+                        .collect();
+                    patchify(&mut rows, &plane, fh, fw, &q);
+                }
+                expect.extend(rows);
+                at += 3 * fh * fw;
+            }
+            assert_eq!(at, q8.len());
+            assert!(expect.iter().map(|x| x.to_bits()).eq(q32.iter().map(|x| x.to_bits())), "pixel_values");
         }
     }
 

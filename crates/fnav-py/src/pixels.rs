@@ -382,6 +382,8 @@ impl SlotMemory {
 enum Dtype {
     Float32,
     BFloat16,
+    /// 8-bit frames, resized but not converted (`BatchPlan::fill_frames`).
+    Uint8,
 }
 
 impl Dtype {
@@ -389,7 +391,10 @@ impl Dtype {
         match s {
             "float32" => Ok(Dtype::Float32),
             "bfloat16" => Ok(Dtype::BFloat16),
-            other => Err(to_py(FnavError::option("dtype", format!("\"float32\" or \"bfloat16\", not {other:?}")))),
+            "uint8" => Ok(Dtype::Uint8),
+            other => {
+                Err(to_py(FnavError::option("dtype", format!("\"float32\", \"bfloat16\" or \"uint8\", not {other:?}"))))
+            }
         }
     }
 
@@ -397,6 +402,7 @@ impl Dtype {
         match self {
             Dtype::Float32 => 4,
             Dtype::BFloat16 => 2,
+            Dtype::Uint8 => 1,
         }
     }
 }
@@ -522,9 +528,26 @@ impl ImagePlan {
         self.plan.vggt_shape.to_vec()
     }
 
+    /// Each image's 8-bit Qwen frame `(height, width)` (`dtype="uint8"`; empty without Qwen): the
+    /// resized frame, or with the VGGT source the cropped VGGT image (a float resample to the
+    /// grid's size, where that differs, is left to the consumer).
+    #[getter]
+    fn qwen_frame_sizes(&self) -> Vec<(usize, usize)> {
+        if self.plan.options.qwen.is_some() {
+            self.plan.images.iter().map(|g| self.plan.qwen_frame_size(g)).collect()
+        } else {
+            Vec::new()
+        }
+    }
+
+    /// Bytes of the first output: `pixel_values`, or with `dtype="uint8"` the Qwen frames
+    /// (none with the VGGT source: they are made from the VGGT frames).
     #[getter]
     fn pixel_values_nbytes(&self) -> usize {
-        self.plan.qwen_len() * self.dtype.itemsize()
+        match self.dtype {
+            Dtype::Uint8 => self.plan.qwen_frames_len(),
+            _ => self.plan.qwen_len() * self.dtype.itemsize(),
+        }
     }
 
     #[getter]
@@ -590,11 +613,44 @@ impl ImagePlan {
                 match dtype {
                     Dtype::Float32 => plan.fill::<f32>(&frames, out(q, qn), out(v, vn)),
                     Dtype::BFloat16 => plan.fill::<half::bf16>(&frames, out(q, qn), out(v, vn)),
+                    Dtype::Uint8 => plan.fill_frames(&frames, out(q, plan.qwen_frames_len()), out(v, vn)),
                 }
             }
         })
         .map_err(to_py)
     }
+}
+
+/// Each 8-bit sample's model input value as float32 bytes: `(qwen_frame, unit)`, the Frame
+/// source's `pixel_values` per channel (`[3, 256]`) and `images_vggt`'s (`[256]`), what
+/// `fnav_data.torch.to_model_inputs` indexes on the device.
+#[pyfunction]
+#[pyo3(signature = (image_mean=px::IMAGE_MEAN, image_std=px::IMAGE_STD))]
+fn sample_tables<'py>(
+    py: Python<'py>,
+    image_mean: [f32; 3],
+    image_std: [f32; 3],
+) -> (Bound<'py, PyBytes>, Bound<'py, PyBytes>) {
+    let q = QwenOptions { mean: image_mean, std: image_std, ..Default::default() };
+    let qwen: Vec<u8> = px::qwen_frame_table(&q).iter().flatten().flat_map(|v| v.to_ne_bytes()).collect();
+    let unit: Vec<u8> = px::unit_table().iter().flat_map(|v| v.to_ne_bytes()).collect();
+    (PyBytes::new(py, &qwen), PyBytes::new(py, &unit))
+}
+
+/// The float resample's taps of one dimension (`in_size` to `out_size`): `(starts, counts,
+/// ksize, weights)`, weights float32 bytes of `[out_size, ksize]`, applied in order.
+#[pyfunction]
+fn float_resample_taps<'py>(
+    py: Python<'py>,
+    in_size: usize,
+    out_size: usize,
+) -> PyResult<(Vec<usize>, Vec<usize>, usize, Bound<'py, PyBytes>)> {
+    if in_size == 0 || out_size == 0 {
+        return Err(PyValueError::new_err(format!("cannot resample {in_size} samples to {out_size}")));
+    }
+    let (bounds, ksize, weights) = px::float_resample_taps(in_size, out_size);
+    let bytes: Vec<u8> = weights.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    Ok((bounds.iter().map(|b| b.0).collect(), bounds.iter().map(|b| b.1).collect(), ksize, PyBytes::new(py, &bytes)))
 }
 
 /// transformers' `smart_resize(height, width, factor, min_pixels, max_pixels)`.
@@ -628,5 +684,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(decode_rgb, m)?)?;
     m.add_function(wrap_pyfunction!(output_buffer, m)?)?;
     m.add_function(wrap_pyfunction!(smart_resize, m)?)?;
+    m.add_function(wrap_pyfunction!(sample_tables, m)?)?;
+    m.add_function(wrap_pyfunction!(float_resample_taps, m)?)?;
     Ok(())
 }
