@@ -22,14 +22,14 @@ from fnav_train.presets import qwen3vl_4b_config
 from fnav_train.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tiny", action="store_true", help="tiny configs on CPU (checks the code path)")
-    parser.add_argument("--steps", type=int, default=3)
-    args = parser.parse_args()
-    if args.tiny:
+def build(tiny: bool, qwen_vocabulary: bool = False):
+    """(model, qwen config, device, dtype, geometry): the real-size model in bf16 on CUDA with
+    gradient checkpointing, or the tiny configs on CPU (the same code path; ``qwen_vocabulary``:
+    the real vocabulary and 16-pixel patches, for batches from the loader)."""
+    if tiny:
         device, dtype = torch.device("cpu"), torch.float32
-        qwen_config, config = tiny_qwen3vl_config(), tiny_futurenav_config()
+        qwen_config = tiny_qwen3vl_config(**(dict(qwen_vocabulary=True, patch_size=16) if qwen_vocabulary else {}))
+        config = tiny_futurenav_config()
         geometry = dict(image_grid=(4, 4), vggt_size=(56, 84), target_dim=64)
     else:
         if not torch.cuda.is_available():
@@ -37,16 +37,24 @@ def main():
         device, dtype = torch.device("cuda"), torch.bfloat16
         qwen_config, config = qwen3vl_4b_config(), FutureNavConfig()
         geometry = dict(image_grid=(30, 40), vggt_size=(490, 644), target_dim=2048)
-
     torch.manual_seed(0)
     start = time.perf_counter()
     with torch.device(device):
         model = FutureNavModel.from_qwen_config(qwen_config, config)
     model.to(dtype)
-    if not args.tiny:
+    if not tiny:
         model.model.language_model.gradient_checkpointing_enable()
     print(f"built in {time.perf_counter() - start:.1f}s; trainable params "
           f"{sum(p.numel() for p in model.trainable_parameters()) / 1e9:.3f}B")
+    return model, qwen_config, device, dtype, geometry
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tiny", action="store_true", help="tiny configs on CPU (checks the code path)")
+    parser.add_argument("--steps", type=int, default=3)
+    args = parser.parse_args()
+    model, qwen_config, device, dtype, geometry = build(args.tiny)
     batch = synthetic_batch(qwen_config, images_per_sample=(9,), actions=(1,), prev_actions=(2,), prompt_tokens=96,
                             **geometry)
     batch = {k: (v.to(device, dtype) if v.is_floating_point() else v.to(device)) for k, v in batch.items()}
