@@ -131,27 +131,34 @@ def table(results: list[dict], steps: int) -> str:
     return "\n".join(lines)
 
 
+CURVE_PANELS = (("success", "SR"), ("spl", "SPL"), ("oracle_success", "OS"), ("distance_to_goal", "NE (m)"))
+
+
 def plot_curve(results: list[dict], out: Path) -> None:
+    """The training-efficiency curve: SR and SPL (the paper's), with OS and NE beside them (they
+    still move where no agent stops at the goal), against training steps, mean ± sd over seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    figure, axes = plt.subplots(1, len(CURVE_PANELS), figsize=(13, 3.3))
     for label in ("policy only", "all four"):
         rows = [r for r in results if r["label"] == label and r["target_norm"] == "none"]
         if not rows:
             continue
         steps = sorted({int(s) for r in rows for s in r["closed_loop"]})
-        for axis, key in zip(axes, ("success", "spl")):
-            means = [statistics.fmean(r["closed_loop"][s][key] for r in rows) for s in steps]
-            axis.plot(steps, means, marker="o", label=label)
+        for axis, (key, name) in zip(axes, CURVE_PANELS):
+            values = [[r["closed_loop"][s][key] for r in rows if s in r["closed_loop"]] for s in steps]
+            means = [statistics.fmean(v) for v in values]
+            spread = [statistics.stdev(v) if len(v) > 1 else 0.0 for v in values]
+            axis.errorbar(steps, means, yerr=spread, marker="o", capsize=3, label=f"{label} ({len(rows)} seeds)")
             axis.set_xlabel("training steps")
-            axis.set_ylabel(key.upper())
+            axis.set_ylabel(name)
     for axis in axes:
-        axis.legend()
+        axis.legend(fontsize=7)
         axis.grid(alpha=0.3)
-    figure.suptitle("closed loop on held-out houses (mean over seeds)")
+    figure.suptitle("closed loop on held-out houses (mean ± sd over seeds)")
     figure.tight_layout()
     figure.savefig(out, dpi=120)
 
