@@ -589,8 +589,6 @@ def _gradient_sync(module: nn.Module, sync: bool):
     return contextlib.nullcontext()
 
 
-
-
 def train(config: RunConfig, run_dir: str | Path, *, resume: bool = False,
           until_step: int | None = None) -> TrainResult:
     """Trains to ``schedule.total_steps`` (or ``until_step``), writing the run directory.
