@@ -637,14 +637,13 @@ fn sample_tables<'py>(
     (PyBytes::new(py, &qwen), PyBytes::new(py, &unit))
 }
 
+/// `(starts, counts, ksize, weights)` of one axis of the float resample.
+type ResampleTaps<'py> = (Vec<usize>, Vec<usize>, usize, Bound<'py, PyBytes>);
+
 /// The float resample's taps of one dimension (`in_size` to `out_size`): `(starts, counts,
 /// ksize, weights)`, weights float32 bytes of `[out_size, ksize]`, applied in order.
 #[pyfunction]
-fn float_resample_taps<'py>(
-    py: Python<'py>,
-    in_size: usize,
-    out_size: usize,
-) -> PyResult<(Vec<usize>, Vec<usize>, usize, Bound<'py, PyBytes>)> {
+fn float_resample_taps<'py>(py: Python<'py>, in_size: usize, out_size: usize) -> PyResult<ResampleTaps<'py>> {
     if in_size == 0 || out_size == 0 {
         return Err(PyValueError::new_err(format!("cannot resample {in_size} samples to {out_size}")));
     }
