@@ -890,21 +890,8 @@ impl BatchPlan {
             self.resize_vggt(g, h, w, s);
         }
         if self.options.vggt.is_some() {
-            let [_, _, bh, bw] = self.vggt_shape;
-            let (ch, vw) = (g.vggt_size.0, g.vggt_resized.1);
-            if (ch, vw) == (bh, bw) {
-                vggt_out.copy_from_slice(&s.resized[..3 * ch * vw]);
-            } else {
-                vggt_out.fill(255); // the float path's white padding, 1.0
-                let (pt, pl) = ((bh - ch) / 2, (bw - vw) / 2);
-                for c in 0..3 {
-                    for y in 0..ch {
-                        let d = (c * bh + pt + y) * bw + pl;
-                        let src = (c * ch + y) * vw;
-                        vggt_out[d..d + vw].copy_from_slice(&s.resized[src..src + vw]);
-                    }
-                }
-            }
+            // 255: the float path's white padding, 1.0.
+            self.place_vggt(g, &s.resized, vggt_out, 255, |src, dst| dst.copy_from_slice(src));
         }
         if qwen_vggt {
             // The VGGT image's top-left crop to the patch grid (the float path's `qwen_from_vggt`).
@@ -943,6 +930,33 @@ impl BatchPlan {
         Ok((width, height))
     }
 
+    /// Writes the VGGT frame's kept rows (`resized`, `[3][crop h][vw]`) into its slice of
+    /// `images_vggt` through `convert`; a frame smaller than the batch's largest is centred on
+    /// `pad` (white), as the released code does for mixed shapes.
+    fn place_vggt<T: Copy>(
+        &self,
+        g: &ImageGeometry,
+        resized: &[u8],
+        out: &mut [T],
+        pad: T,
+        convert: impl Fn(&[u8], &mut [T]),
+    ) {
+        let [_, _, bh, bw] = self.vggt_shape;
+        let (ch, vw) = (g.vggt_size.0, g.vggt_resized.1);
+        if (ch, vw) == (bh, bw) {
+            convert(&resized[..3 * ch * vw], out);
+            return;
+        }
+        out.fill(pad);
+        let (pt, pl) = ((bh - ch) / 2, (bw - vw) / 2);
+        for c in 0..3 {
+            for y in 0..ch {
+                let (d, src) = ((c * bh + pt + y) * bw + pl, (c * ch + y) * vw);
+                convert(&resized[src..src + vw], &mut out[d..d + vw]);
+            }
+        }
+    }
+
     /// The VGGT frame's kept rows, resized from `s.planes` into `s.resized` (`[3][crop h][vw]`).
     fn resize_vggt(&self, g: &ImageGeometry, h: usize, w: usize, s: &mut Scratch) {
         let (vh, vw) = g.vggt_resized;
@@ -978,26 +992,9 @@ impl BatchPlan {
         let qwen_vggt = self.options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt);
         if self.options.vggt.is_some() || qwen_vggt {
             self.resize_vggt(g, h, w, s);
-            let (ch, vw) = (g.vggt_size.0, g.vggt_resized.1);
-            if self.options.vggt.is_some() {
-                let [_, _, bh, bw] = self.vggt_shape;
-                if (ch, vw) != (bh, bw) {
-                    // Centred white padding, as the released code does for mixed shapes.
-                    vggt_out.fill(T::ONE);
-                }
-                let (pt, pl) = ((bh - ch) / 2, (bw - vw) / 2);
-                for c in 0..3 {
-                    let src = &s.resized[c * ch * vw..(c + 1) * ch * vw];
-                    if (ch, vw) == (bh, bw) {
-                        kernels::to_unit(src, &mut vggt_out[c * ch * vw..(c + 1) * ch * vw]);
-                    } else {
-                        for y in 0..ch {
-                            let d = (c * bh + pt + y) * bw + pl;
-                            kernels::to_unit(&src[y * vw..(y + 1) * vw], &mut vggt_out[d..d + vw]);
-                        }
-                    }
-                }
-            }
+        }
+        if self.options.vggt.is_some() {
+            self.place_vggt(g, &s.resized, vggt_out, T::ONE, kernels::to_unit);
         }
         if let Some(q) = &self.options.qwen {
             let (rh, rw) = g.qwen_size;
