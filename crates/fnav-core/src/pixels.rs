@@ -522,41 +522,91 @@ pub fn resize_rgb8(src: &Rgb8, out_w: usize, out_h: usize) -> Rgb8 {
 /// torch's `interpolate(mode="bicubic", antialias=True, align_corners=False)` (Pillow's filter,
 /// `a = -0.5`), width first, then height.
 pub fn resize_planar_f32(src: &[f32], channels: usize, h: usize, w: usize, out_h: usize, out_w: usize) -> Vec<f32> {
-    let mut cur = src.to_vec();
-    let (mut ch, mut cw) = (h, w);
-    if out_w != w {
-        let (bounds, ksize, k) = float_resample_taps(w, out_w);
-        let mut next = vec![0f32; channels * ch * out_w];
-        for (src_row, dst_row) in cur.chunks_exact(cw).zip(next.chunks_exact_mut(out_w)) {
-            for (xx, d) in dst_row.iter_mut().enumerate() {
-                let (xmin, xn) = bounds[xx];
-                let kk = &k[xx * ksize..xx * ksize + xn];
-                *d = kk.iter().zip(&src_row[xmin..xmin + xn]).map(|(a, b)| a * b).sum();
+    let (mut pass, mut out) = (Vec::new(), Vec::new());
+    resize_planar_f32_into(src, channels, (h, w), (out_h, out_w), &mut pass, &mut out);
+    out
+}
+
+/// [`resize_planar_f32`] into `out`, with `pass` holding the width pass: buffers a caller reuses
+/// across images (fresh multi-MB buffers per image cost more in page faults than the arithmetic).
+///
+/// Each output is its taps' products added in tap order from zero, as a per-pixel loop does. The
+/// width pass takes eight rows at a time, transposed in a small tile, through [`resample_rows`],
+/// so that eight independent outputs share each vector operation (a sum of only zero products may
+/// differ in the sign of that zero, which the normalisation after it removes).
+fn resize_planar_f32_into(
+    src: &[f32],
+    channels: usize,
+    (h, w): (usize, usize),
+    (out_h, out_w): (usize, usize),
+    pass: &mut Vec<f32>,
+    out: &mut Vec<f32>,
+) {
+    let mid: &[f32] = if out_w != w {
+        let taps = float_resample_taps(w, out_w);
+        pass.resize(channels * h * out_w, 0.0); // every element is written below
+        let (mut tile_in, mut tile_out) = (vec![[0f32; ROW_BLOCK]; w], vec![[0f32; ROW_BLOCK]; out_w]);
+        for (src_rows, dst_rows) in src.chunks(w * ROW_BLOCK).zip(pass.chunks_mut(out_w * ROW_BLOCK)) {
+            let rows = src_rows.len() / w;
+            for (r, row) in src_rows.chunks_exact(w).enumerate() {
+                for (column, &v) in tile_in.iter_mut().zip(row) {
+                    column[r] = v;
+                }
             }
-        }
-        cur = next;
-        cw = out_w;
-    }
-    if out_h != h {
-        let (bounds, ksize, k) = float_resample_taps(h, out_h);
-        let mut next = vec![0f32; channels * out_h * cw];
-        for (plane, dst) in cur.chunks_exact(ch * cw).zip(next.chunks_exact_mut(out_h * cw)) {
-            for yy in 0..out_h {
-                let (ymin, yn) = bounds[yy];
-                let out_row = &mut dst[yy * cw..(yy + 1) * cw];
-                for (y, &ky) in k[yy * ksize..yy * ksize + yn].iter().enumerate() {
-                    let row = &plane[(ymin + y) * cw..(ymin + y + 1) * cw];
-                    for (o, &p) in out_row.iter_mut().zip(row) {
-                        *o += ky * p;
-                    }
+            resample_columns(&tile_in, &taps, &mut tile_out);
+            for (r, row) in dst_rows.chunks_exact_mut(out_w).enumerate().take(rows) {
+                for (o, column) in row.iter_mut().zip(&tile_out) {
+                    *o = column[r];
                 }
             }
         }
-        cur = next;
-        ch = out_h;
+        pass
+    } else {
+        src
+    };
+    if out_h == h {
+        out.clear();
+        out.extend_from_slice(mid);
+        return;
     }
-    debug_assert_eq!(cur.len(), channels * ch * cw);
-    cur
+    let taps = float_resample_taps(h, out_h);
+    out.resize(channels * out_h * out_w, 0.0); // resample_rows zeroes what it writes
+    for (plane, dst) in mid.chunks_exact(h * out_w).zip(out.chunks_exact_mut(out_h * out_w)) {
+        resample_rows(plane, out_w, &taps, dst);
+    }
+}
+
+/// Rows the width pass resamples together (one AVX register of f32).
+const ROW_BLOCK: usize = 8;
+
+/// The width pass of [`ROW_BLOCK`] rows held as columns: output column `xx` is the taps of `xx`
+/// applied, in order, to the input columns from the tap's first, in a register per column.
+fn resample_columns(columns: &[[f32; ROW_BLOCK]], (bounds, ksize, k): &ResampleTaps, out: &mut [[f32; ROW_BLOCK]]) {
+    for (xx, o) in out.iter_mut().enumerate() {
+        let (xmin, xn) = bounds[xx];
+        let mut acc = [0f32; ROW_BLOCK];
+        for (&weight, column) in k[xx * ksize..xx * ksize + xn].iter().zip(&columns[xmin..xmin + xn]) {
+            for (a, &v) in acc.iter_mut().zip(column) {
+                *a += weight * v;
+            }
+        }
+        *o = acc;
+    }
+}
+
+/// One plane's rows resampled: `dst` row `yy` is the taps of `yy` applied, in order, to the
+/// source rows from the tap's first (`dst` is zeroed here).
+fn resample_rows(plane: &[f32], width: usize, (bounds, ksize, k): &ResampleTaps, dst: &mut [f32]) {
+    dst.fill(0.0);
+    for (yy, out_row) in dst.chunks_exact_mut(width).enumerate() {
+        let (ymin, yn) = bounds[yy];
+        for (y, &ky) in k[yy * ksize..yy * ksize + yn].iter().enumerate() {
+            let row = &plane[(ymin + y) * width..(ymin + y + 1) * width];
+            for (o, &p) in out_row.iter_mut().zip(row) {
+                *o += ky * p;
+            }
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -579,10 +629,13 @@ pub fn unit_table() -> [f32; 256] {
     std::array::from_fn(|v| v as f32 / 255.0)
 }
 
+/// Per output index (first input index, tap count), the taps per index, the weights.
+pub type ResampleTaps = (Vec<(usize, usize)>, usize, Vec<f32>);
+
 /// The taps of the float resample ([`resize_planar_f32`]) of one dimension, `in_size` to
 /// `out_size`: per output index the first input index and the tap count, and `ksize` f32 weights
 /// per output index (zeros after its count), applied in order.
-pub fn float_resample_taps(in_size: usize, out_size: usize) -> (Vec<(usize, usize)>, usize, Vec<f32>) {
+pub fn float_resample_taps(in_size: usize, out_size: usize) -> ResampleTaps {
     let c = coeffs(in_size, out_size);
     (c.bounds, c.ksize, c.weights.iter().map(|&x| x as f32).collect())
 }
@@ -637,6 +690,7 @@ fn planar_lut(rgb: &Rgb8, rows: std::ops::Range<usize>, lut: &[[f32; 256]; 3]) -
 
 /// The released FutureNav path: the VGGT image (planar f32 `[3][vh][vw]`) cropped to multiples of
 /// `patch·merge`, resampled in f32 if `smart_resize` asks for another size, normalised, patchified.
+#[cfg(test)]
 fn qwen_from_vggt<T: Sample>(
     qwen_out: &mut [T],
     planar: &[f32],
@@ -646,22 +700,46 @@ fn qwen_from_vggt<T: Sample>(
     rw: usize,
     q: &QwenOptions,
 ) {
+    qwen_from_vggt_with(&mut FloatScratch::default(), qwen_out, planar, (vh, vw), (rh, rw), q);
+}
+
+/// Buffers of the float (VGGT-source) Qwen path, reused across images.
+#[derive(Default)]
+struct FloatScratch {
+    unit: Vec<f32>,
+    crop: Vec<f32>,
+    pass: Vec<f32>,
+    out: Vec<f32>,
+}
+
+fn qwen_from_vggt_with<T: Sample>(
+    f: &mut FloatScratch,
+    qwen_out: &mut [T],
+    planar: &[f32],
+    (vh, vw): (usize, usize),
+    (rh, rw): (usize, usize),
+    q: &QwenOptions,
+) {
     let p = q.patch_size;
     let (sh, sw) = (vh - (vh / p) % q.merge_size * p, vw - (vw / p) % q.merge_size * p);
-    let mut crop = vec![0f32; 3 * sh * sw];
-    for c in 0..3 {
-        for y in 0..sh {
-            crop[(c * sh + y) * sw..(c * sh + y + 1) * sw]
-                .copy_from_slice(&planar[(c * vh + y) * vw..(c * vh + y) * vw + sw]);
+    let crop: &[f32] = if (sh, sw) == (vh, vw) {
+        &planar[..3 * vh * vw]
+    } else {
+        f.crop.clear();
+        for c in 0..3 {
+            for y in 0..sh {
+                f.crop.extend_from_slice(&planar[(c * vh + y) * vw..(c * vh + y) * vw + sw]);
+            }
         }
-    }
-    let mut img = if (sh, sw) == (rh, rw) { crop } else { resize_planar_f32(&crop, 3, sh, sw, rh, rw) };
-    for (c, plane) in img.chunks_exact_mut(rh * rw).enumerate() {
+        &f.crop
+    };
+    resize_planar_f32_into(crop, 3, (sh, sw), (rh, rw), &mut f.pass, &mut f.out);
+    for (c, plane) in f.out.chunks_exact_mut(rh * rw).enumerate() {
         for v in plane.iter_mut() {
             *v = (*v - q.mean[c]) / q.std[c];
         }
     }
-    patchify(qwen_out, &img, rh, rw, q);
+    patchify(qwen_out, &f.out, rh, rw, q);
 }
 
 /// Per-thread buffers reused across images and calls.
@@ -672,6 +750,7 @@ struct Scratch {
     resized: Vec<u8>,
     qwen: Vec<u8>,
     tmp: Vec<u8>,
+    float: FloatScratch,
 }
 
 thread_local! {
@@ -1020,9 +1099,11 @@ impl BatchPlan {
                 }
                 QwenSource::Vggt => {
                     let (vh, vw) = g.vggt_size;
-                    let mut planar = vec![0f32; 3 * vh * vw];
-                    kernels::to_unit(&s.resized[..3 * vh * vw], &mut planar);
-                    qwen_from_vggt(qwen_out, &planar, vh, vw, rh, rw, q);
+                    let mut unit = std::mem::take(&mut s.float.unit);
+                    unit.resize(3 * vh * vw, 0.0);
+                    kernels::to_unit(&s.resized[..3 * vh * vw], &mut unit);
+                    qwen_from_vggt_with(&mut s.float, qwen_out, &unit, (vh, vw), (rh, rw), q);
+                    s.float.unit = unit;
                 }
             }
         }
@@ -1181,6 +1262,57 @@ mod tests {
         }
         let f = resize_planar_f32(&vec![0.25; 3 * 30 * 50], 3, 30, 50, 48, 64);
         assert!(f.iter().all(|v| (v - 0.25).abs() < 1e-6));
+    }
+
+    /// The float resample one output pixel at a time: the plain loops the blocked passes of
+    /// `resize_planar_f32` must equal.
+    fn resize_planar_f32_per_pixel(src: &[f32], h: usize, w: usize, out_h: usize, out_w: usize) -> Vec<f32> {
+        let (bx, kx, wx) = float_resample_taps(w, out_w);
+        let (by, ky, wy) = float_resample_taps(h, out_h);
+        let mut across = vec![0f32; 3 * h * out_w];
+        for (row, dst) in src.chunks_exact(w).zip(across.chunks_exact_mut(out_w)) {
+            for (xx, d) in dst.iter_mut().enumerate() {
+                let (x0, n) = bx[xx];
+                *d = (0..n).fold(0.0, |a, j| a + wx[xx * kx + j] * row[x0 + j]);
+            }
+        }
+        let mut out = vec![0f32; 3 * out_h * out_w];
+        for (plane, dst) in across.chunks_exact(h * out_w).zip(out.chunks_exact_mut(out_h * out_w)) {
+            for yy in 0..out_h {
+                let (y0, n) = by[yy];
+                for x in 0..out_w {
+                    dst[yy * out_w + x] = (0..n).fold(0.0, |a, j| a + wy[yy * ky + j] * plane[(y0 + j) * out_w + x]);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_blocked_float_resample_equals_the_per_pixel_loops() {
+        let mut seed = 7u32;
+        for ((h, w), (out_h, out_w)) in [
+            ((490, 644), (480, 640)),
+            ((29, 37), (64, 48)),
+            ((17, 9), (17, 30)),
+            ((61, 50), (20, 50)),
+            ((3, 5), (2, 1)),
+        ] {
+            let src: Vec<f32> = (0..3 * h * w)
+                .map(|_| {
+                    seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                    (seed >> 24) as f32 / 255.0
+                })
+                .collect();
+            let fast = resize_planar_f32(&src, 3, h, w, out_h, out_w);
+            let slow = if (h, w) == (out_h, out_w) {
+                src.clone()
+            } else {
+                resize_planar_f32_per_pixel(&src, h, w, out_h, out_w)
+            };
+            // Equal values; a sum of only zero products may differ in the sign of that zero.
+            assert!(fast.iter().zip(&slow).all(|(a, b)| a == b), "{h}x{w} -> {out_h}x{out_w}");
+        }
     }
 
     #[test]
