@@ -2,8 +2,9 @@
 
 Subcommands: ``train``, ``resume`` (the loop, :mod:`fnav_train.loop`), ``eval`` (open-loop
 metrics of a checkpoint, :mod:`fnav_train.open_loop`), ``export`` (a checkpoint as a released-style
-model directory, :mod:`fnav_train.export`) and ``plot`` (the losses and learning rates of
-``RUN/log.jsonl``). ``eval`` and ``export`` rebuild the model of a checkpoint with
+model directory, :mod:`fnav_train.export`), ``serve`` (an exported model to robots over HTTP,
+:mod:`fnav_train.serve`) and ``plot`` (the losses and learning rates of ``RUN/log.jsonl``).
+``eval`` and ``export`` rebuild the model of a checkpoint with
 :func:`fnav_train.run_model.load_run_model`, on one process.
 
 Each subcommand lives in one ``add_<name>_command(subcommands)`` function that registers its
@@ -19,6 +20,8 @@ import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
+
+from .actions import ACTION_NAMES  # a plain module: cheap to import
 
 PROG = "fnav-train"
 
@@ -46,6 +49,9 @@ examples:
 
   # the checkpoint as a model directory the agent / released code loads (config.json + safetensors)
   fnav-train export runs/r1 models/futurenav-r1 --dtype bfloat16
+
+  # serve the export to robots over HTTP (one agent session per robot; see fnav-train serve --help)
+  fnav-train serve models/futurenav-r1 --host 0.0.0.0 --device cuda
 
   # loss and learning-rate curves (-> runs/r1/plots/losses.png)
   fnav-train plot runs/r1
@@ -530,6 +536,119 @@ examples:
 """
 
 
+# ------------------------------------------------------------------------------ serve
+SERVE_HELP = """\
+Serve the exported model MODEL_DIR (fnav-train export: config.json + safetensors + tokenizer.json)
+over HTTP to robots: one FutureNav agent session per robot and episode, each with its own frame
+history and streamed spatial cache, as the released agent keeps them (fnav_train.agent). The
+robot starts an episode with its instruction, posts one camera frame per step and gets the action
+back, then ends the episode. One model answers every session, one step at a time.
+
+endpoints (JSON, except the frame bodies):
+  POST   /sessions              {"instruction": "...", "episode_id": "..." (optional)}
+                                -> 201 {"session": ID, "step": 0, "episode_id", "max_steps"}
+  POST   /sessions/ID/frames    body: one RGB frame as JPEG or PNG bytes (Content-Type image/jpeg
+                                or image/png) -> 200 {"action": 0..3, "action_name": "MOVE_FORWARD",
+                                "step": frames seen so far, "done": true at STOP, "latency_ms",
+                                "text": the policy's raw answer}
+  DELETE /sessions/ID           -> 200 {"session": ID, "steps": n}
+  GET    /health                -> 200 {"model", "device", "sessions", "max_sessions", ...}
+
+  actions: {actions} (VLN-CE's: forward 0.25 m, turns 15 deg).
+  Past --max-steps frames the agent says STOP. Errors are JSON {"error": "..."}: 400 no instruction,
+  an empty or undecodable frame; 404 an unknown session, or one idle longer than
+  --session-timeout (it says it expired); 409 a frame after STOP, or before the previous frame's
+  answer; 413 a frame over --max-frame-bytes; 415 a body that is declared as something other
+  than an image; 503 all --max-sessions sessions open.""".replace(
+    "{actions}", ", ".join(f"{index} {name}" for index, name in enumerate(ACTION_NAMES)))
+
+SERVE_EXAMPLES = """\
+examples:
+  # on the GPU machine, reachable from the robot's network
+  fnav-train serve models/futurenav-r1 --host 0.0.0.0 --port 8765 --device cuda
+
+  # a tiny run's export has no tokenizer.json: use the built-in tiny tokenizer and its pixels
+  fnav-train serve models/world-tiny --tokenizer tiny --min-pixels 4096 --max-pixels 4096 --vggt-width 56
+
+  # by hand with curl
+  curl -s -X POST localhost:8765/sessions -H 'Content-Type: application/json' \\
+      -d '{"instruction": "Walk past the sofa and stop at the door."}'      # -> {"session": "9f2c...", ...}
+  curl -s -X POST localhost:8765/sessions/9f2c.../frames -H 'Content-Type: image/jpeg' \\
+      --data-binary @frame.jpg                                              # -> {"action": 1, ...}
+  curl -s -X DELETE localhost:8765/sessions/9f2c...
+
+  # the robot's loop in Python (the standard library only; camera and robot are yours)
+  import json, urllib.request
+  def call(method, path, body=b"", kind="application/json"):
+      request = urllib.request.Request("http://gpu-server:8765" + path, body, {"Content-Type": kind},
+                                       method=method)
+      with urllib.request.urlopen(request) as reply:
+          return json.load(reply)
+  session = call("POST", "/sessions", json.dumps({"instruction": "Go to the kitchen."}).encode())["session"]
+  while True:
+      reply = call("POST", f"/sessions/{session}/frames", camera.jpeg(), "image/jpeg")
+      if reply["done"]:
+          break
+      robot.execute(reply["action_name"])
+  call("DELETE", f"/sessions/{session}")
+"""
+
+
+def add_serve_command(subcommands) -> None:
+    parser = _add_command(subcommands, "serve", "serve an exported model to robots over HTTP",
+                          SERVE_HELP, SERVE_EXAMPLES)
+    parser.add_argument("model_dir", metavar="MODEL_DIR", help="an exported model directory (fnav-train export)")
+    # The defaults are fnav_train.serve's (DEFAULT_*); that module is not imported here, to keep --help fast.
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="the address to listen on (default %(default)s; 0.0.0.0 for every interface)")
+    parser.add_argument("--port", type=int, default=8765, help="the TCP port (default %(default)s)")
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                        help="where the model runs (auto: the first GPU if there is one)")
+    parser.add_argument("--tokenizer", metavar="FILE",
+                        help="the tokenizer.json (default: MODEL_DIR/tokenizer.json; 'tiny': the built-in one of "
+                             "model.kind tiny runs)")
+    parser.add_argument("--max-frame-bytes", type=_positive_int, default=8 * 2**20, metavar="N",
+                        help="largest frame body accepted, in bytes (default %(default)s, 8 MiB)")
+    parser.add_argument("--session-timeout", type=float, default=300.0, metavar="SECONDS",
+                        help="a session idle this long expires (default %(default)s)")
+    parser.add_argument("--max-sessions", type=_positive_int, default=64, metavar="N",
+                        help="sessions open at once; more are refused with 503 (default %(default)s)")
+    parser.add_argument("--max-steps", type=_positive_int, metavar="N",
+                        help="the agent says STOP past N frames (default: the released agent's 500)")
+    prompt = parser.add_argument_group("the agent's prompt (default: the released agent's; set them as the model "
+                                       "trained, e.g. a tiny run's data.min_pixels)")
+    prompt.add_argument("--max-history", type=_positive_int, metavar="N", help="history frames shown per step")
+    prompt.add_argument("--min-pixels", type=_positive_int, metavar="N", help="Qwen image pixels, at least")
+    prompt.add_argument("--max-pixels", type=_positive_int, metavar="N", help="Qwen image pixels, at most")
+    prompt.add_argument("--vggt-width", type=_positive_int, metavar="N", help="the spatial encoder's image width")
+    parser.set_defaults(handler=run_serve)
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    from .run_config import ConfigError
+    from .run_model import RunError
+
+    if not args.session_timeout > 0:
+        raise ConfigError(f"--session-timeout must be > 0, got {args.session_timeout}")
+    if not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port must be 0..65535, got {args.port}")
+    from .checkpoint import CheckpointMismatchError
+    from .serve import serve
+
+    device = _eval_device(args.device)
+    settings = {name: getattr(args, name) for name in ("max_steps", "max_history", "min_pixels", "max_pixels",
+                                                       "vggt_width") if getattr(args, name) is not None}
+    try:
+        serve(args.model_dir, args.host, args.port, device, tokenizer=args.tokenizer,
+              max_frame_bytes=args.max_frame_bytes, session_timeout=args.session_timeout,
+              max_sessions=args.max_sessions, report=_print, **settings)
+    except (FileNotFoundError, ValueError, CheckpointMismatchError) as e:
+        raise RunError(f"{PROG} serve {args.model_dir}: {e}") from None
+    except OSError as e:  # the address is in use, or not ours
+        raise RunError(f"{PROG} serve: cannot listen on {args.host}:{args.port}: {e}") from None
+    return 0
+
+
 # ------------------------------------------------------------------------------ spatial-weights
 SPATIAL_HELP = """\
 Write random weights of the VGGT-architecture spatial encoder to OUT (safetensors, the names
@@ -688,7 +807,7 @@ def run_plot(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------ entry point
 #: Every subcommand's registration, in the order --help lists them.
 COMMANDS: list[Callable] = [add_train_command, add_resume_command, add_eval_command, add_export_command,
-                            add_spatial_weights_command,
+                            add_serve_command, add_spatial_weights_command,
                             add_plot_command]
 
 

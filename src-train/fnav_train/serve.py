@@ -1,0 +1,460 @@
+"""The robot inference server (``fnav-train serve MODEL_DIR``): FutureNav over HTTP, one agent per robot.
+
+The paper deploys the policy on a legged robot whose camera streams to a GPU server; this is that
+server. It loads one exported model (``fnav-train export``: ``config.json`` + safetensors +
+``tokenizer.json``, read with :func:`fnav_train.export.load_exported`) and keeps one
+:class:`fnav_train.agent.FutureNavAgent` per episode (a *session*), so each robot has its own
+frame history and streamed spatial cache. The protocol, all JSON except the frames::
+
+    POST   /sessions               {"instruction": str, "episode_id"?: str|int}
+                                   -> 201 {"session": id, "step": 0, "episode_id", "max_steps"}
+    POST   /sessions/{id}/frames   body: one RGB frame, JPEG or PNG bytes (Content-Type image/jpeg|png)
+                                   -> 200 {"action": 0..3, "action_name", "step", "done", "latency_ms", "text"}
+    DELETE /sessions/{id}          -> 200 {"session": id, "steps": n}
+    GET    /health                 -> 200 {"model", "device", "sessions", "max_sessions", ...}
+
+``step`` counts the frames the episode has seen; ``done`` is true when the action is STOP (past
+``max_steps`` frames the agent always says STOP, as the released agent does); ``latency_ms`` is
+the server's time from the whole frame received to the action (decoding, waiting for the model
+behind other robots' steps, the step); ``text`` is the policy's raw answer. Every error is
+JSON ``{"error": message}``: 400 a bad request (no instruction, an empty or undecodable frame),
+404 an unknown or expired session, 409 a frame after STOP or while the session's previous frame
+is still being answered, 413 a frame over ``max_frame_bytes``, 415 a body that declares a
+non-image type, 503 all ``max_sessions`` sessions in use.
+
+The model runs in one worker thread (:class:`concurrent.futures.ThreadPoolExecutor` with one
+worker): steps of all sessions are serialised on the one model, and the event loop keeps
+accepting requests meanwhile. Frames are decoded (Pillow) in the loop's default thread pool.
+Sessions idle for ``session_timeout`` seconds expire: a periodic sweep drops them, and a session
+found idle too long on access is dropped there too; either way it then answers 404 "expired".
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import logging
+import secrets
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from aiohttp import web
+
+from .actions import ACTION_NAMES, STOP
+from .agent import MAX_STEPS, FutureNavAgent
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8765
+DEFAULT_MAX_FRAME_BYTES = 8 * 2**20
+DEFAULT_SESSION_TIMEOUT = 300.0
+DEFAULT_MAX_SESSIONS = 64
+#: Larger frames are refused before decoding (a small JPEG can claim a huge size); 4096x4096.
+MAX_FRAME_PIXELS = 4096 * 4096
+#: Content types a frame may declare (the bytes decide the format; these only rule out mistakes).
+FRAME_CONTENT_TYPES = ("image/jpeg", "image/png", "application/octet-stream")
+#: Remembered ids of expired sessions, so they answer "expired" rather than "unknown".
+_EXPIRED_IDS_KEPT = 4096
+#: The built-in tokenizer of ``model.kind: tiny`` runs (their exports carry no tokenizer.json).
+TINY_TOKENIZER = "tiny"
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- errors
+class ServeError(Exception):
+    """A request the server refuses; ``status`` is the HTTP status it answers with."""
+
+    status = 400
+
+
+class BadRequest(ServeError):
+    status = 400
+
+
+class SessionNotFound(ServeError):
+    status = 404
+
+
+class SessionConflict(ServeError):
+    status = 409
+
+
+class FrameTooLarge(ServeError):
+    status = 413
+
+
+class UnsupportedMediaType(ServeError):
+    status = 415
+
+
+class ServerFull(ServeError):
+    status = 503
+
+
+# ----------------------------------------------------------------------------- frames
+def decode_frame(data: bytes, *, max_pixels: int = MAX_FRAME_PIXELS) -> np.ndarray:
+    """One JPEG or PNG frame as RGB uint8 ``[H, W, 3]`` (grey or RGBA frames are converted).
+    Raises :class:`BadRequest` naming what is wrong with the bytes."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not data:
+        raise BadRequest("the body is empty: send one frame as JPEG or PNG bytes")
+    try:
+        with Image.open(io.BytesIO(data), formats=("JPEG", "PNG")) as image:
+            width, height = image.size
+            if width * height > max_pixels:
+                raise BadRequest(f"the frame is {width}x{height}, more than {max_pixels} pixels")
+            rgb = image.convert("RGB")  # decodes; a truncated file fails here
+    except UnidentifiedImageError:
+        raise BadRequest(f"the body ({len(data)} bytes, starting {data[:8]!r}) is not a JPEG or PNG image") from None
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as error:
+        raise BadRequest(f"the image ({len(data)} bytes) could not be decoded: {error}") from None
+    return np.array(rgb, dtype=np.uint8)
+
+
+# ----------------------------------------------------------------------------- sessions
+@dataclass
+class RobotSession:
+    """One robot's episode: its agent and when it was last used (``time.monotonic``)."""
+
+    id: str
+    agent: FutureNavAgent
+    instruction: str
+    episode_id: str | int | None
+    last_used: float
+    busy: bool = False  # a frame is being answered
+    stopped_at: int | None = None  # the step that returned STOP
+
+    @property
+    def steps(self) -> int:
+        return self.agent.step
+
+
+class RobotServer:
+    """One loaded model, one shared prompt tokenizer and action vocabulary, and a session per robot.
+
+    Args:
+        model: a :class:`fnav_train.model.FutureNavModel`, already on its device.
+        tokenizer: a ``fnav_data.text.ChatTokenizer`` (or what it takes: a ``tokenizer.json``
+            path, a ``tokenizers.Tokenizer``); built once and shared by every session's agent.
+        vocabulary: the :class:`fnav_train.inference.ActionVocabulary` (default: from ``tokenizer``).
+        model_dir: where the model came from (reported by ``/health``).
+        session_timeout: seconds a session may sit idle before it expires.
+        max_sessions: sessions open at once; more are refused (503).
+        max_steps: the agent's step limit (STOP from that many frames on).
+        agent_options: more :class:`FutureNavAgent` settings (``max_history``, ``min_pixels``,
+            ``max_pixels``, ``vggt_width``, ``max_new_tokens``, ...).
+    """
+
+    def __init__(
+        self,
+        model,
+        tokenizer,
+        *,
+        vocabulary=None,
+        model_dir: str | Path | None = None,
+        session_timeout: float = DEFAULT_SESSION_TIMEOUT,
+        max_sessions: int = DEFAULT_MAX_SESSIONS,
+        max_steps: int = MAX_STEPS,
+        clock: Callable[[], float] = time.monotonic,
+        **agent_options,
+    ) -> None:
+        from fnav_data.text import ChatTokenizer
+
+        from .inference import ActionVocabulary
+
+        if session_timeout <= 0 or max_sessions < 1 or max_steps < 0:
+            raise ValueError(f"need session_timeout > 0, max_sessions >= 1 and max_steps >= 0; got {session_timeout}, "
+                             f"{max_sessions}, {max_steps}")
+        self.model = model.eval()
+        self.chat = tokenizer if isinstance(tokenizer, ChatTokenizer) else ChatTokenizer(tokenizer)
+        if vocabulary is None:
+            from transformers import PreTrainedTokenizerFast
+
+            vocabulary = ActionVocabulary.from_tokenizer(PreTrainedTokenizerFast(tokenizer_object=self.chat.tokenizer))
+        self.vocabulary = vocabulary
+        self.model_dir = None if model_dir is None else str(model_dir)
+        self.device = next(model.parameters()).device
+        self.session_timeout = float(session_timeout)
+        self.max_sessions = int(max_sessions)
+        self.max_steps = int(max_steps)
+        self.agent_options = agent_options
+        self.clock = clock
+        self.sessions: dict[str, RobotSession] = {}
+        self._expired: OrderedDict[str, float] = OrderedDict()  # id -> idle seconds when it expired
+        # One worker: one model, so steps are serialised; the event loop never runs the model.
+        self.model_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fnav-model")
+
+    @classmethod
+    def from_model_dir(cls, model_dir: str | Path, *, device="cpu", tokenizer: str | Path | None = None,
+                       **settings) -> RobotServer:
+        """Loads an exported model directory onto ``device``. ``tokenizer``: a ``tokenizer.json``
+        (default: the one in ``model_dir``) or ``"tiny"`` for the tiny runs' built-in one."""
+        import torch
+
+        from .export import load_exported
+
+        model_dir = Path(model_dir)
+        if not model_dir.is_dir():
+            raise FileNotFoundError(f"{model_dir} is not a directory (an export: fnav-train export RUN OUT)")
+        if tokenizer is None:
+            tokenizer = model_dir / "tokenizer.json"
+            if not tokenizer.is_file():
+                raise FileNotFoundError(f"no tokenizer.json in {model_dir}: export with --assets-from DIR, or name "
+                                        f"one with --tokenizer FILE ('{TINY_TOKENIZER}' for a tiny run's export)")
+        elif str(tokenizer) == TINY_TOKENIZER:
+            from .tiny import tiny_chat_tokenizer
+
+            tokenizer = tiny_chat_tokenizer()
+        elif not Path(tokenizer).is_file():
+            raise FileNotFoundError(f"tokenizer {tokenizer} does not exist")
+        model, _ = load_exported(model_dir)
+        model = model.to(torch.device(device))
+        return cls(model, tokenizer if not isinstance(tokenizer, Path) else str(tokenizer), model_dir=model_dir,
+                   **settings)
+
+    def close(self) -> None:
+        """Drops every session and stops the model thread (after the step it is running)."""
+        self.sessions.clear()
+        self.model_executor.shutdown(wait=True)
+
+    # -- sessions -----------------------------------------------------------------------------
+
+    def open_session(self, instruction: str, episode_id: str | int | None = None) -> RobotSession:
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise BadRequest('"instruction" must be a non-empty string (the navigation instruction)')
+        if episode_id is not None and (not isinstance(episode_id, str | int) or isinstance(episode_id, bool)):
+            raise BadRequest(f'"episode_id" must be a string or an integer, got {type(episode_id).__name__}')
+        if len(self.sessions) >= self.max_sessions:
+            self.expire_idle()
+        if len(self.sessions) >= self.max_sessions:
+            raise ServerFull(f"all {self.max_sessions} sessions are in use; DELETE a finished one or retry later "
+                             f"(idle sessions expire after {self.session_timeout:g} s)")
+        agent = FutureNavAgent(self.model, self.chat, vocabulary=self.vocabulary, max_steps=self.max_steps,
+                               device=self.device, **self.agent_options)
+        agent.reset(instruction, episode_id=episode_id)
+        session_id = secrets.token_hex(8)
+        session = RobotSession(session_id, agent, instruction, episode_id, last_used=self.clock())
+        self.sessions[session_id] = session
+        return session
+
+    def session(self, session_id: str) -> RobotSession:
+        """The open session ``session_id``; one idle past the timeout expires here."""
+        session = self.sessions.get(session_id)
+        if session is not None and self._idle_too_long(session, self.clock()):
+            self._expire(session, self.clock())
+            session = None
+        if session is None:
+            idle = self._expired.get(session_id)
+            if idle is not None:
+                raise SessionNotFound(f"session {session_id} expired after {idle:.1f} s idle (the limit is "
+                                      f"{self.session_timeout:g} s); POST /sessions to start again")
+            raise SessionNotFound(f"no session {session_id}; POST /sessions to start one")
+        return session
+
+    def close_session(self, session_id: str) -> RobotSession:
+        session = self.session(session_id)
+        del self.sessions[session_id]
+        return session
+
+    def expire_idle(self) -> list[str]:
+        """Drops the sessions idle past the timeout; returns their ids."""
+        now = self.clock()
+        stale = [s for s in self.sessions.values() if self._idle_too_long(s, now)]
+        for session in stale:
+            self._expire(session, now)
+        return [s.id for s in stale]
+
+    def _idle_too_long(self, session: RobotSession, now: float) -> bool:
+        return not session.busy and now - session.last_used > self.session_timeout
+
+    def _expire(self, session: RobotSession, now: float) -> None:
+        del self.sessions[session.id]
+        self._expired[session.id] = now - session.last_used
+        while len(self._expired) > _EXPIRED_IDS_KEPT:
+            self._expired.popitem(last=False)
+        log.info("session %s expired after %.1f s idle (%d steps)", session.id, now - session.last_used, session.steps)
+
+    # -- one step -----------------------------------------------------------------------------
+
+    def act(self, session: RobotSession, rgb: np.ndarray) -> int:
+        """The session's action for ``rgb`` (blocking: run it on :attr:`model_executor`)."""
+        import torch
+
+        with torch.no_grad():
+            action = session.agent.act(rgb)
+        if action == STOP:
+            session.stopped_at = session.steps
+        return action
+
+
+# ----------------------------------------------------------------------------- HTTP
+SERVER_KEY = web.AppKey("fnav_server", RobotServer)
+MAX_FRAME_BYTES_KEY = web.AppKey("fnav_max_frame_bytes", int)
+
+
+def _error(status: int, message: str, headers=None) -> web.Response:
+    return web.json_response({"error": message}, status=status, headers=headers)
+
+
+@web.middleware
+async def _json_errors(request: web.Request, handler):
+    """Every refusal as JSON ``{"error": ...}``, aiohttp's own (404 route, 405, 413) included."""
+    try:
+        return await handler(request)
+    except ServeError as error:
+        return _error(error.status, str(error))
+    except web.HTTPException as error:
+        if error.status < 400:
+            raise
+        text = error.text or ""
+        message = text if text and not text.startswith(f"{error.status}:") else f"{error.reason}"
+        allow = {"Allow": error.headers["Allow"]} if "Allow" in error.headers else None
+        return _error(error.status, f"{message} ({request.method} {request.path})", headers=allow)
+    except Exception as error:  # answer, and keep serving the other robots
+        log.exception("%s %s failed", request.method, request.path)
+        return _error(500, f"internal error: {type(error).__name__}: {error}")
+
+
+async def _create_session(request: web.Request) -> web.Response:
+    server = request.app[SERVER_KEY]
+    try:
+        body = await request.json()
+    except ValueError as error:  # json.JSONDecodeError, or undecodable text
+        raise BadRequest(f'the body must be JSON {{"instruction": "..."}}: {error}') from None
+    if not isinstance(body, dict):
+        raise BadRequest(f'the body must be a JSON object {{"instruction": "..."}}, got {type(body).__name__}')
+    session = server.open_session(body.get("instruction"), body.get("episode_id"))
+    log.info("session %s opened (%d open): %r", session.id, len(server.sessions), session.instruction)
+    return web.json_response({"session": session.id, "step": 0, "episode_id": session.episode_id,
+                              "max_steps": server.max_steps}, status=201)
+
+
+async def _post_frame(request: web.Request) -> web.Response:
+    server = request.app[SERVER_KEY]
+    max_bytes = request.app[MAX_FRAME_BYTES_KEY]
+    session = server.session(request.match_info["session"])
+    if session.stopped_at is not None:
+        raise SessionConflict(f"session {session.id} already ended with STOP at step {session.stopped_at}; "
+                              "DELETE it and POST /sessions for a new episode")
+    if session.busy:
+        raise SessionConflict(f"session {session.id} is still answering its previous frame; send one frame at a "
+                              "time and wait for the action")
+    if request.content_type not in FRAME_CONTENT_TYPES and request.body_exists:
+        # aiohttp reports application/octet-stream when no type is sent.
+        raise UnsupportedMediaType(f"a frame is JPEG or PNG bytes (Content-Type image/jpeg or image/png), "
+                                   f"not {request.content_type}")
+    if request.content_length is not None and request.content_length > max_bytes:
+        raise FrameTooLarge(f"the frame is {request.content_length} bytes, more than the limit of {max_bytes}")
+    session.busy = True  # before the first await: a second frame meanwhile is refused, not interleaved
+    try:
+        try:
+            body = await request.read()
+        except web.HTTPRequestEntityTooLarge:  # a chunked body without Content-Length
+            raise FrameTooLarge(f"the frame is more than the limit of {max_bytes} bytes") from None
+        started = time.perf_counter()  # the frame is here: decoding, waiting for the model, the step
+        loop = asyncio.get_running_loop()
+        rgb = await loop.run_in_executor(None, decode_frame, body)
+        action = await loop.run_in_executor(server.model_executor, server.act, session, rgb)
+        latency_ms = (time.perf_counter() - started) * 1000
+    finally:
+        session.busy = False
+        session.last_used = server.clock()
+    texts = session.agent.texts
+    return web.json_response({"action": action, "action_name": ACTION_NAMES[action], "step": session.steps,
+                              "done": action == STOP, "latency_ms": round(latency_ms, 3),
+                              "text": texts[-1] if texts else ""})
+
+
+async def _delete_session(request: web.Request) -> web.Response:
+    server = request.app[SERVER_KEY]
+    session = server.close_session(request.match_info["session"])
+    log.info("session %s closed after %d steps (%d open)", session.id, session.steps, len(server.sessions))
+    return web.json_response({"session": session.id, "steps": session.steps})
+
+
+async def _health(request: web.Request) -> web.Response:
+    server = request.app[SERVER_KEY]
+    return web.json_response({
+        "model": server.model_dir, "device": str(server.device), "sessions": len(server.sessions),
+        "max_sessions": server.max_sessions, "session_timeout_s": server.session_timeout,
+        "max_steps": server.max_steps, "max_frame_bytes": request.app[MAX_FRAME_BYTES_KEY],
+    })
+
+
+def make_app(server: RobotServer, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
+             cleanup_interval: float | None = None) -> web.Application:
+    """The aiohttp application serving ``server`` (routes in the module doc). ``cleanup_interval``:
+    seconds between sweeps of idle sessions (default: a tenth of the timeout, at most 30 s). The
+    caller owns ``server``: :meth:`RobotServer.close` it after the app is done."""
+    if max_frame_bytes < 1:
+        raise ValueError(f"max_frame_bytes must be >= 1, got {max_frame_bytes}")
+    interval = min(server.session_timeout / 10, 30.0) if cleanup_interval is None else float(cleanup_interval)
+    # JSON bodies are tiny; frames are the largest thing a client may send.
+    app = web.Application(client_max_size=max_frame_bytes, middlewares=[_json_errors])
+    app[SERVER_KEY] = server
+    app[MAX_FRAME_BYTES_KEY] = int(max_frame_bytes)
+    app.router.add_post("/sessions", _create_session)
+    app.router.add_post("/sessions/{session}/frames", _post_frame)
+    app.router.add_delete("/sessions/{session}", _delete_session)
+    app.router.add_get("/health", _health)
+
+    async def sweep_idle_sessions(app: web.Application):
+        async def sweep():
+            while True:
+                await asyncio.sleep(interval)
+                server.expire_idle()
+
+        task = asyncio.create_task(sweep())
+        yield
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+    app.cleanup_ctx.append(sweep_idle_sessions)
+    return app
+
+
+def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, device="cpu", *,
+          tokenizer: str | Path | None = None, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
+          session_timeout: float = DEFAULT_SESSION_TIMEOUT, max_sessions: int = DEFAULT_MAX_SESSIONS,
+          max_steps: int = MAX_STEPS, report: Callable[[str], None] = print, **agent_options) -> None:
+    """Loads ``model_dir`` onto ``device`` and serves it on ``host:port`` until interrupted."""
+    if not logging.getLogger().handlers:  # sessions opened, closed and expired; not every frame
+        logging.basicConfig(format="%(asctime)s %(levelname)s %(message)s")
+        log.setLevel(logging.INFO)
+    started = time.perf_counter()
+    server = RobotServer.from_model_dir(model_dir, device=device, tokenizer=tokenizer,
+                                        session_timeout=session_timeout, max_sessions=max_sessions,
+                                        max_steps=max_steps, **agent_options)
+    parameters = sum(p.numel() for p in server.model.parameters())
+    dtype = next(server.model.parameters()).dtype
+    report(f"fnav-train serve: loaded {model_dir} ({parameters / 1e6:.1f}M parameters, {dtype}) on {server.device} "
+           f"in {time.perf_counter() - started:.1f} s; up to {max_sessions} sessions, {session_timeout:g} s idle "
+           f"timeout, STOP after {max_steps} steps, frames up to {max_frame_bytes} bytes")
+    report(f"endpoints: POST http://{host}:{port}/sessions, POST .../sessions/ID/frames, DELETE .../sessions/ID, "
+           f"GET .../health")
+    try:
+        web.run_app(make_app(server, max_frame_bytes=max_frame_bytes), host=host, port=port, print=report)
+    finally:
+        server.close()
+
+
+__all__ = [
+    "DEFAULT_MAX_FRAME_BYTES",
+    "DEFAULT_MAX_SESSIONS",
+    "DEFAULT_PORT",
+    "DEFAULT_SESSION_TIMEOUT",
+    "RobotServer",
+    "RobotSession",
+    "ServeError",
+    "decode_frame",
+    "make_app",
+    "serve",
+]

@@ -1,0 +1,376 @@
+"""`fnav-train serve`: the robot inference server, driven over real loopback HTTP with aiohttp's
+client, on a tiny random-weight model exported to a temporary directory."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("fnav_data")
+aiohttp = pytest.importorskip("aiohttp")
+from aiohttp import web  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from fnav_train import FutureNavModel, cli  # noqa: E402
+from fnav_train.actions import ACTION_NAMES, STOP  # noqa: E402
+from fnav_train.agent import FutureNavAgent  # noqa: E402
+from fnav_train.export import export_released, load_exported  # noqa: E402
+from fnav_train.serve import SERVER_KEY, RobotServer, decode_frame, make_app  # noqa: E402
+from fnav_train.tiny import tiny_chat_tokenizer, tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
+
+# Small prompt images and answers, so a step takes milliseconds on a CPU.
+AGENT_OPTIONS = dict(min_pixels=32 * 32, max_pixels=64 * 64, vggt_width=56, max_new_tokens=4)
+MAX_STEPS = 4  # the agent says STOP at frame MAX_STEPS + 1
+INSTRUCTION = "walk past the sofa and stop at the door"
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    """What `fnav-train export` writes for a tiny run, plus a tokenizer.json (here the tiny one)."""
+    qwen = tiny_qwen3vl_config(vision_depth=1, patch_size=16)  # 16: the loader's patch size
+    torch.manual_seed(0)
+    model = FutureNavModel.from_qwen_config(qwen, tiny_futurenav_config())
+    out = tmp_path_factory.mktemp("serve") / "model"
+    export_released(model, out)
+    tiny_chat_tokenizer().save(str(out / "tokenizer.json"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def loaded(model_dir):
+    """The export loaded once, with its tokenizer: shared by the servers of most tests."""
+    from fnav_data.text import ChatTokenizer
+
+    model, _ = load_exported(model_dir)
+    return model.eval(), ChatTokenizer(str(model_dir / "tokenizer.json"))
+
+
+@pytest.fixture
+def make_server(loaded, model_dir):
+    servers = []
+
+    def build(**settings) -> RobotServer:
+        model, chat = loaded
+        server = RobotServer(model, chat, model_dir=model_dir, **{"max_steps": MAX_STEPS, **AGENT_OPTIONS, **settings})
+        servers.append(server)
+        return server
+
+    yield build
+    for server in servers:
+        server.close()
+
+
+def jpeg_frames(count: int, seed: int, size=(64, 48)) -> list[bytes]:
+    """Camera-like frames: a smooth gradient with noise, as JPEG bytes."""
+    rng = np.random.default_rng(seed)
+    width, height = size
+    frames = []
+    for _ in range(count):
+        ramp = np.linspace(0, 255, width)[None, :, None] * rng.uniform(0.2, 1.0, (1, 1, 3))
+        rgb = np.clip(ramp + rng.normal(0, 40, (height, width, 3)), 0, 255).astype(np.uint8)
+        data = io.BytesIO()
+        Image.fromarray(rgb).save(data, "JPEG", quality=90)
+        frames.append(data.getvalue())
+    return frames
+
+
+def reference_run(model, model_dir, instruction: str, frames: list[bytes], episode_id=None):
+    """A FutureNavAgent run directly (no server) on the same decoded frames: (actions, texts)."""
+    agent = FutureNavAgent(model, str(model_dir / "tokenizer.json"), max_steps=MAX_STEPS, **AGENT_OPTIONS)
+    agent.reset(instruction, episode_id=episode_id)
+    actions = []
+    for frame in frames:
+        actions.append(agent.act(np.asarray(Image.open(io.BytesIO(frame)).convert("RGB"))))
+        if actions[-1] == STOP:
+            break
+    return actions, agent.texts
+
+
+def over_http(server: RobotServer, scenario, **app_options):
+    """Serves ``server`` on 127.0.0.1 (a free port) and runs ``scenario(client)`` against it."""
+
+    async def main():
+        runner = web.AppRunner(make_app(server, **app_options))
+        await runner.setup()
+        site = web.TCPSite(runner, "127.0.0.1", 0)
+        await site.start()
+        port = runner.addresses[0][1]
+        try:
+            async with aiohttp.ClientSession(f"http://127.0.0.1:{port}") as client:
+                return await scenario(client)
+        finally:
+            await runner.cleanup()
+
+    return asyncio.run(main())
+
+
+async def call(client, method: str, path: str, **kwargs) -> tuple[int, dict]:
+    async with client.request(method, path, **kwargs) as reply:
+        assert reply.content_type == "application/json", (method, path, await reply.text())
+        return reply.status, await reply.json()
+
+
+async def open_session(client, instruction: str = INSTRUCTION, **extra) -> str:
+    status, body = await call(client, "POST", "/sessions", json={"instruction": instruction, **extra})
+    assert status == 201 and body["step"] == 0, body
+    return body["session"]
+
+
+async def post_frame(client, session: str, frame: bytes, content_type: str = "image/jpeg") -> tuple[int, dict]:
+    return await call(client, "POST", f"/sessions/{session}/frames", data=frame,
+                      headers={"Content-Type": content_type})
+
+
+# ----------------------------------------------------------------------------- frames
+def test_decode_frame_gives_the_pixels_pillow_decodes_as_rgb_uint8():
+    jpeg = jpeg_frames(1, seed=3)[0]
+    rgb = decode_frame(jpeg)
+    assert rgb.dtype == np.uint8 and rgb.shape == (48, 64, 3)
+    np.testing.assert_array_equal(rgb, np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB")))
+    grey = np.arange(12 * 10, dtype=np.uint8).reshape(10, 12)
+    png = io.BytesIO()
+    Image.fromarray(grey).save(png, "PNG")
+    np.testing.assert_array_equal(decode_frame(png.getvalue()), np.repeat(grey[..., None], 3, axis=-1))
+
+
+# ----------------------------------------------------------------------------- an episode
+def test_an_episode_over_http_acts_exactly_like_the_agent_run_directly(model_dir):
+    server = RobotServer.from_model_dir(model_dir, device="cpu", max_steps=MAX_STEPS, **AGENT_OPTIONS)
+    frames = jpeg_frames(MAX_STEPS + 2, seed=0)
+
+    async def scenario(client):
+        status, health = await call(client, "GET", "/health")
+        assert status == 200 and health["model"] == str(model_dir) and health["device"] == "cpu"
+        assert health["sessions"] == 0
+        session = await open_session(client, episode_id="ep-7")
+        assert (await call(client, "GET", "/health"))[1]["sessions"] == 1
+        replies = []
+        for frame in frames:
+            status, reply = await post_frame(client, session, frame)
+            assert status == 200, reply
+            replies.append(reply)
+            if reply["done"]:
+                break
+        status, after_stop = await post_frame(client, session, frames[-1])
+        assert status == 409 and "STOP" in after_stop["error"], after_stop
+        status, closed = await call(client, "DELETE", f"/sessions/{session}")
+        assert status == 200 and closed == {"session": session, "steps": len(replies)}
+        for method, path in (("POST", f"/sessions/{session}/frames"), ("DELETE", f"/sessions/{session}")):
+            status, gone = await call(client, method, path, data=frames[0])
+            assert status == 404 and session in gone["error"], gone
+        assert (await call(client, "GET", "/health"))[1]["sessions"] == 0
+        return replies
+
+    try:
+        replies = over_http(server, scenario)
+    finally:
+        server.close()
+    assert [r["step"] for r in replies] == list(range(1, len(replies) + 1))
+    assert len(replies) <= MAX_STEPS + 1 and replies[-1]["action"] == STOP  # the step limit forces STOP at 5
+    for reply in replies:
+        assert 0 <= reply["action"] <= 3 and reply["action_name"] == ACTION_NAMES[reply["action"]]
+        assert reply["done"] == (reply["action"] == STOP) and reply["latency_ms"] > 0
+    # The server's path (HTTP, Pillow decoding, the worker thread) changes nothing: the same
+    # actions and the same raw answers as the agent fed the decoded frames directly.
+    reference_model, _ = load_exported(model_dir)
+    actions, texts = reference_run(reference_model, model_dir, INSTRUCTION, frames, episode_id="ep-7")
+    assert [r["action"] for r in replies] == actions
+    assert [r["text"] for r in replies] == texts
+    assert any(texts), "the tiny model answered nothing: the comparison of texts would be empty"
+
+
+def test_interleaved_sessions_are_independent(make_server, loaded, model_dir):
+    server = make_server()
+    episodes = {"a": ("go left at the table", jpeg_frames(MAX_STEPS, seed=1)),
+                "b": ("turn right and wait by the window", jpeg_frames(MAX_STEPS, seed=2))}
+
+    async def scenario(client):
+        sessions = {name: await open_session(client, instruction) for name, (instruction, _) in episodes.items()}
+        replies = {name: [] for name in episodes}
+        for step in range(MAX_STEPS):
+            for name, (_, frames) in episodes.items():
+                status, reply = await post_frame(client, sessions[name], frames[step])
+                assert status == 200, reply
+                replies[name].append(reply)
+        return replies
+
+    replies = over_http(server, scenario)
+    for name, (instruction, frames) in episodes.items():
+        assert [r["step"] for r in replies[name]] == list(range(1, MAX_STEPS + 1)), name
+        actions, texts = reference_run(loaded[0], model_dir, instruction, frames)
+        assert [r["action"] for r in replies[name]] == actions[:MAX_STEPS], name
+        assert [r["text"] for r in replies[name]] == texts[:MAX_STEPS], name
+
+
+# ----------------------------------------------------------------------------- refusals
+def test_bad_requests_are_refused_with_json_errors_and_count_no_frame(make_server):
+    server = make_server()
+    good = jpeg_frames(1, seed=4)[0]
+    limit = len(good) + 100
+
+    async def chunks():  # a body without Content-Length, over the limit
+        for _ in range(4):
+            yield b"\xff" * limit
+
+    async def scenario(client):
+        for body in ({}, {"instruction": "   "}, {"instruction": 3}, ["go"]):
+            status, error = await call(client, "POST", "/sessions", json=body)
+            assert status == 400 and "instruction" in error["error"], (body, error)
+        status, error = await call(client, "POST", "/sessions", data=b"{not json",
+                                   headers={"Content-Type": "application/json"})
+        assert status == 400 and "JSON" in error["error"], error
+        session = await open_session(client)
+
+        status, error = await post_frame(client, session, b"these bytes are not an image" * 4)
+        assert status == 400 and "not a JPEG or PNG" in error["error"], error
+        status, error = await post_frame(client, session, good[: len(good) // 2])  # a truncated JPEG
+        assert status == 400 and "could not be decoded" in error["error"], error
+        status, error = await post_frame(client, session, b"")
+        assert status == 400 and "empty" in error["error"], error
+        status, error = await post_frame(client, session, good + b"\0" * 200)
+        assert status == 413 and str(limit) in error["error"], error
+        status, error = await post_frame(client, session, chunks())
+        assert status == 413 and str(limit) in error["error"], error
+        status, error = await post_frame(client, session, good, content_type="text/plain")
+        assert status == 415 and "image/jpeg" in error["error"], error
+        status, error = await post_frame(client, "0123456789abcdef", good)
+        assert status == 404 and "no session 0123456789abcdef" in error["error"], error
+        status, error = await call(client, "GET", "/nowhere")
+        assert status == 404 and "/nowhere" in error["error"], error
+        status, error = await call(client, "GET", "/sessions")
+        assert status == 405 and error["error"], error
+        # None of that counted as a frame: the episode starts at step 1.
+        status, reply = await post_frame(client, session, good)
+        assert status == 200 and reply["step"] == 1, reply
+
+    over_http(server, scenario, max_frame_bytes=limit)
+
+
+def test_a_frame_while_the_previous_one_is_answered_is_refused_and_the_loop_keeps_serving(make_server):
+    server = make_server()
+    frame = jpeg_frames(1, seed=5)[0]
+    model_free = threading.Event()
+
+    async def scenario(client):
+        session = await open_session(client)
+        server.model_executor.submit(model_free.wait)  # the model thread is busy with another robot's step
+        first = asyncio.create_task(post_frame(client, session, frame))
+        while not server.sessions[session].busy:
+            await asyncio.sleep(0.005)
+        status, health = await call(client, "GET", "/health")  # answered while the model is occupied
+        assert status == 200 and health["sessions"] == 1
+        status, error = await post_frame(client, session, frame)
+        assert status == 409 and "previous frame" in error["error"], error
+        model_free.set()
+        status, reply = await first
+        assert status == 200 and reply["step"] == 1, reply
+
+    try:
+        over_http(server, scenario)
+    finally:
+        model_free.set()
+
+
+def test_the_session_limit_answers_503_until_one_is_closed(make_server):
+    server = make_server(max_sessions=2)
+
+    async def scenario(client):
+        first = await open_session(client)
+        await open_session(client)
+        status, error = await call(client, "POST", "/sessions", json={"instruction": INSTRUCTION})
+        assert status == 503 and "all 2 sessions" in error["error"], error
+        assert (await call(client, "DELETE", f"/sessions/{first}"))[0] == 200
+        await open_session(client)
+
+    over_http(server, scenario)
+
+
+# ----------------------------------------------------------------------------- expiry
+def test_a_session_idle_past_the_timeout_expires_on_access(make_server):
+    server = make_server(session_timeout=0.2)
+    frame = jpeg_frames(1, seed=6)[0]
+
+    async def scenario(client):
+        session = await open_session(client)
+        await asyncio.sleep(0.35)
+        status, error = await post_frame(client, session, frame)
+        assert status == 404 and "expired" in error["error"] and session in error["error"], error
+        status, error = await call(client, "DELETE", f"/sessions/{session}")
+        assert status == 404 and "expired" in error["error"], error
+
+    over_http(server, scenario, cleanup_interval=60)  # no sweep in time: the access finds it idle
+
+
+def test_the_sweep_drops_idle_sessions_but_not_ones_in_use(make_server):
+    server = make_server(session_timeout=0.4)
+    frames = jpeg_frames(3, seed=7)
+
+    async def scenario(client):
+        idle = await open_session(client)
+        used = await open_session(client)
+        start = time.monotonic()
+        for frame in frames:  # never idle for 0.4 s, though the whole takes longer
+            await asyncio.sleep(0.15)
+            status, reply = await post_frame(client, used, frame)
+            assert status == 200, reply
+        assert time.monotonic() - start > 0.4
+        status, health = await call(client, "GET", "/health")
+        assert health["sessions"] == 1 and idle not in server.sessions and used in server.sessions
+        status, error = await post_frame(client, idle, frames[0])
+        assert status == 404 and "expired" in error["error"], error
+
+    over_http(server, scenario, cleanup_interval=0.05)
+
+
+# ----------------------------------------------------------------------------- the command
+def test_serve_help_teaches_the_endpoints(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["serve", "--help"])
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    for needed in ("POST   /sessions", "/sessions/ID/frames", "DELETE /sessions/ID", "GET    /health", "curl",
+                   "urllib", "--max-frame-bytes", "--session-timeout", "409", "413", *ACTION_NAMES):
+        assert needed in text, needed
+
+
+def test_serve_command_defaults_are_the_servers():
+    from fnav_train import serve
+
+    args = cli.build_parser().parse_args(["serve", "models/m"])
+    assert (args.host, args.port, args.max_frame_bytes, args.session_timeout, args.max_sessions) == (
+        serve.DEFAULT_HOST, serve.DEFAULT_PORT, serve.DEFAULT_MAX_FRAME_BYTES, serve.DEFAULT_SESSION_TIMEOUT,
+        serve.DEFAULT_MAX_SESSIONS)
+
+
+def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatch, capsys):
+    from fnav_train import serve
+
+    started = {}
+
+    def fake_run_app(app, *, host, port, print):  # records instead of serving forever
+        server = app[SERVER_KEY]
+        started.update(host=host, port=port, max_steps=server.max_steps, timeout=server.session_timeout,
+                       sessions=server.max_sessions, options=dict(server.agent_options))
+
+    monkeypatch.setattr(serve.web, "run_app", fake_run_app)
+    assert cli.main(["serve", str(model_dir), "--device", "cpu", "--port", "9001", "--max-steps", "3",
+                     "--session-timeout", "30", "--max-sessions", "5", "--min-pixels", "1024", "--max-pixels",
+                     "4096", "--vggt-width", "56"]) == 0
+    assert started == dict(host="127.0.0.1", port=9001, max_steps=3, timeout=30.0, sessions=5,
+                           options=dict(min_pixels=1024, max_pixels=4096, vggt_width=56))
+    printed = capsys.readouterr().out
+    assert f"loaded {model_dir}" in printed and "/sessions" in printed
+
+
+def test_serve_command_names_a_missing_model_or_tokenizer(tmp_path, capsys):
+    assert cli.main(["serve", str(tmp_path / "missing"), "--device", "cpu"]) == 1
+    assert "is not a directory" in capsys.readouterr().err
+    (tmp_path / "export").mkdir()
+    assert cli.main(["serve", str(tmp_path / "export"), "--device", "cpu"]) == 1
+    assert "no tokenizer.json" in capsys.readouterr().err
