@@ -24,6 +24,17 @@ sources (repeat --source; KIND:PATH[,key=value...]):
   chat:TRAIN.json|TRAIN.jsonl[,images=DIR]
                              per-step JanusVLN/FutureNav chat records, regrouped into episodes;
                              image paths are relative to DIR (default: the file's folder).
+  ros2:BAG.mcap|DIR[,camera=TOPIC][,pose=TOPIC][,segments=TOPIC][,instructions=FILE.json]
+       [,forward=0.25][,turn=15][,time=header|log][,max_pose_gap=1.0][,max_frame_gap=0.5][,jpeg_quality=90]
+      ROS 2 recordings (MCAP, CDR; no ROS needed), one episode per file (ids: paths under DIR
+      without .mcap), or per segment of a std_msgs/msg/String topic (ids FILE/0, FILE/1, ...).
+      Camera: sensor_msgs/msg/CompressedImage (stored as is) or Image (rgb8/bgr8/mono8, stored as
+      JPEG); pose: nav_msgs/msg/Odometry or geometry_msgs PoseStamped; found by schema. The pose
+      becomes forward-metres / turn-degrees steps ending in STOP, each with its nearest camera frame;
+      each episode's `ros2` field says how far the steps stray from the recorded path. Instruction:
+      the instructions= file ({"ID": "text"}), else the segment marker's text, else the bag's `fnav`
+      metadata record (mcap add metadata BAG.mcap --name fnav -k instruction="...").
+      A pose gap over max_pose_gap seconds, or a step with no frame within max_frame_gap, is an error.
   every kind also takes name=LABEL (reports, manifest) and prefix=STR (prepended to episode ids).
 
 examples:
@@ -31,6 +42,8 @@ examples:
       --out data/r2r-train --workers 16
   fnav-data build-shards --source streamvln:trajectory_data/ScaleVLN,prefix=scalevln/ \\
       --source streamvln:trajectory_data/R2R,prefix=r2r/ --out data/mix --on-error skip
+  fnav-data build-shards --source ros2:recordings/go2,camera=/camera/color/image_raw/compressed,prefix=go2/ \
+      --out data/go2 --on-error skip
 """.replace("{languages}", _core.DEFAULT_RXR_LANGUAGES)
 
 
@@ -118,7 +131,22 @@ def _cmd_build(args) -> int:
     for s in manifest["sources"]:
         if s["filtered"]:
             print(f"source {s['name']}: {s['filtered']} episode(s) left out by the language filter")
+    if any(s["kind"] == "ros2" for s in manifest["sources"]):
+        _print_discretisation(args.out)
     return 0
+
+
+def _print_discretisation(out) -> None:
+    """Per recorded episode: how far its discrete steps stray from the recorded path."""
+    from fnav_data.dataset import open_dataset
+
+    rows = [(e["episode_id"], len(e["actions"]), e["extra"]["ros2"]) for e in open_dataset(out).episodes()
+            if "ros2" in e.get("extra", {})]
+    print("recorded episodes (path deviation of the discrete steps from the recording):")
+    print(f"  {'episode':<32} {'steps':>5} {'max m':>7} {'mean m':>7} {'frame lag s':>11} {'reordered':>9}")
+    for name, steps, r in rows:
+        print(f"  {name:<32} {steps:>5} {r['deviation_max_m']:>7.3f} {r['deviation_mean_m']:>7.3f} "
+              f"{r['frame_lag_max_s']:>11.3f} {r['reordered_messages']:>9}")
 
 
 def _print_inspection(info: dict) -> None:

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use crate::episode::{action_name, Episode, Skipped, Trajectory};
+use crate::episode::{action_name, Episode, FrameData, Skipped, Trajectory};
 use crate::error::{FnavError, InputProblem, IoContext, Location, Result};
 use crate::image::{self, FrameInfo};
 use crate::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
@@ -117,7 +117,8 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     progress.stage("reading sources", opts.sources.len() as u64);
     let mut read = Vec::with_capacity(opts.sources.len());
     for spec in &opts.sources {
-        read.push(readers::read_source(spec, opts.on_error)?);
+        // In the build's pool: a reader that works in parallel (ros2) keeps to --workers.
+        read.push(pool.install(|| readers::read_source(spec, opts.on_error))?);
         progress.advance(1);
     }
     let mut skipped: Vec<Skipped> = read.iter().flat_map(|r| r.skipped.iter().cloned()).collect();
@@ -164,9 +165,8 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         live.par_iter()
             .map(|&(s, t)| {
                 let trajectory = &read[s].trajectories[t];
-                let infos = (0..trajectory.frames.len())
-                    .map(|k| image::check_file(&trajectory.frame_path(k)))
-                    .collect::<Result<Vec<_>>>();
+                let infos =
+                    (0..trajectory.frames.len()).map(|k| check_frame(trajectory, k)).collect::<Result<Vec<_>>>();
                 progress.advance(trajectory.frames.len() as u64);
                 infos
             })
@@ -331,6 +331,15 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     Ok(manifest)
 }
 
+fn check_frame(trajectory: &Trajectory, k: usize) -> Result<FrameInfo> {
+    match trajectory.frame_data(k) {
+        FrameData::File(path) => image::check_file(&path),
+        FrameData::Bytes(bytes) => image::check_bytes(&bytes).map_err(|message| {
+            FnavError::input(InputProblem::UnreadableImage, Location::file(&trajectory.frames[k].name), message)
+        }),
+    }
+}
+
 fn skip_or_fail(
     opts: &BuildOptions,
     skipped: &mut Vec<Skipped>,
@@ -409,7 +418,7 @@ fn write_planned_shard(
     let items = plan.trajectories.iter().flat_map(|t| {
         let frames = (0..t.trajectory.frames.len()).map(move |k| {
             progress.advance(1);
-            ShardItem::Frame { id: t.first_frame + k as u32, path: t.trajectory.frame_path(k) }
+            ShardItem::Frame { id: t.first_frame + k as u32, data: t.trajectory.frame_data(k) }
         });
         let text = t.episodes.iter().flat_map(move |p| {
             let episode = episode_json(t, p, source_names);

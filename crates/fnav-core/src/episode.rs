@@ -25,12 +25,31 @@ pub fn action_name(action: u8) -> &'static str {
 /// than parsed values).
 pub type Extra = std::collections::BTreeMap<String, Box<serde_json::value::RawValue>>;
 
-/// One encoded frame file on disk.
+/// One encoded frame: a file on disk, or bytes a reader took out of a container (a ROS 2 bag).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FrameFile {
     /// The path as the dataset refers to it, relative to its trajectory's root, kept verbatim
     /// so that exports reproduce the input's image paths.
     pub name: String,
+    /// The encoded bytes, when they are not in a file of their own.
+    pub bytes: Option<Arc<[u8]>>,
+}
+
+impl FrameFile {
+    pub fn on_disk(name: String) -> Self {
+        FrameFile { name, bytes: None }
+    }
+
+    pub fn in_memory(name: String, bytes: Arc<[u8]>) -> Self {
+        FrameFile { name, bytes: Some(bytes) }
+    }
+}
+
+/// Where a frame's encoded bytes are.
+#[derive(Debug, Clone)]
+pub enum FrameData {
+    File(PathBuf),
+    Bytes(Arc<[u8]>),
 }
 
 /// A sequence of frames stored once in a shard. StreamVLN entries with several instructions
@@ -45,8 +64,12 @@ pub struct Trajectory {
 
 impl Trajectory {
     /// Where frame `k`'s bytes are read from.
-    pub fn frame_path(&self, k: usize) -> PathBuf {
-        self.root.join(&self.frames[k].name)
+    pub fn frame_data(&self, k: usize) -> FrameData {
+        let frame = &self.frames[k];
+        match &frame.bytes {
+            Some(bytes) => FrameData::Bytes(bytes.clone()),
+            None => FrameData::File(self.root.join(&frame.name)),
+        }
     }
 }
 

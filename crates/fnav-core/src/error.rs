@@ -62,6 +62,12 @@ pub enum InputProblem {
     PathEscapesRoot,
     InconsistentRecords,
     BadSourceSpec,
+    /// A recording (ROS 2 bag) that cannot be read: a corrupt chunk, an undecodable message.
+    BadRecording,
+    /// A recording without a topic it needs (camera, pose), or with several to choose from.
+    MissingTopic,
+    /// A recording with a gap in time longer than allowed (pose, or camera at a step).
+    TimeGap,
 }
 
 impl InputProblem {
@@ -80,6 +86,9 @@ impl InputProblem {
             InputProblem::PathEscapesRoot => "path_escapes_root",
             InputProblem::InconsistentRecords => "inconsistent_records",
             InputProblem::BadSourceSpec => "bad_source_spec",
+            InputProblem::BadRecording => "bad_recording",
+            InputProblem::MissingTopic => "missing_topic",
+            InputProblem::TimeGap => "time_gap",
         }
     }
 }

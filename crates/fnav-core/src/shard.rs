@@ -12,6 +12,7 @@ use mcap::records::MessageHeader;
 use serde::Serialize;
 
 use crate::checksum;
+use crate::episode::FrameData;
 use crate::error::{CorruptProblem, FnavError, IoContext, Result};
 
 pub const EPISODE_TOPIC: &str = "/fnav/episodes";
@@ -74,7 +75,7 @@ pub struct Span {
 
 /// One message to write, in order. Frames name their file; text is already serialised.
 pub enum ShardItem {
-    Frame { id: u32, path: PathBuf },
+    Frame { id: u32, data: FrameData },
     Episode { index: u32, json: Vec<u8> },
     Sample { id: u32, json: Vec<u8> },
 }
@@ -129,11 +130,15 @@ pub fn write_shard(dir: &Path, file: &str, items: impl IntoIterator<Item = Shard
     // log_time counts messages in write order, so log-time order is file order.
     for (log_time, item) in (0u64..).zip(items) {
         let (channel_id, sequence, data): (u16, u32, &[u8]) = match &item {
-            ShardItem::Frame { id, path } => {
+            ShardItem::Frame { id, data: FrameData::File(path) } => {
                 frame_buf.clear();
                 File::open(path).and_then(|mut f| f.read_to_end(&mut frame_buf)).at(path)?;
                 shard.frame_bytes += frame_buf.len() as u64;
-                (channels.frames, *id, &frame_buf)
+                (channels.frames, *id, &frame_buf[..])
+            }
+            ShardItem::Frame { id, data: FrameData::Bytes(bytes) } => {
+                shard.frame_bytes += bytes.len() as u64;
+                (channels.frames, *id, &bytes[..])
             }
             ShardItem::Episode { index, json } => {
                 shard.text_bytes += json.len() as u64;

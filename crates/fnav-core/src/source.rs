@@ -14,6 +14,8 @@ pub enum SourceKind {
     Streamvln,
     /// Per-step chat JSON/JSONL training files (JanusVLN / FutureNav).
     Chat,
+    /// ROS 2 recordings (MCAP bags): camera and pose topics, discretised into VLN-CE actions.
+    Ros2,
 }
 
 impl SourceKind {
@@ -22,6 +24,7 @@ impl SourceKind {
             SourceKind::Vlnce => "vlnce",
             SourceKind::Streamvln => "streamvln",
             SourceKind::Chat => "chat",
+            SourceKind::Ros2 => "ros2",
         }
     }
 
@@ -31,6 +34,7 @@ impl SourceKind {
             SourceKind::Vlnce => &["gt", "frames", "layout", "languages"],
             SourceKind::Streamvln => &[],
             SourceKind::Chat => &["images"],
+            SourceKind::Ros2 => &crate::readers::ros2::OPTIONS,
         }
     }
 }
@@ -82,13 +86,14 @@ impl SourceSpec {
     pub fn parse(spec: &str) -> Result<Self> {
         let bad = |message: String| FnavError::input(InputProblem::BadSourceSpec, Location::file(spec), message);
         let (kind_text, rest) = spec.split_once(':').ok_or_else(|| {
-            bad("a source is KIND:PATH[,key=value...] with KIND one of vlnce, streamvln, chat".into())
+            bad("a source is KIND:PATH[,key=value...] with KIND one of vlnce, streamvln, chat, ros2".into())
         })?;
         let kind = match kind_text {
             "vlnce" => SourceKind::Vlnce,
             "streamvln" => SourceKind::Streamvln,
             "chat" => SourceKind::Chat,
-            other => return Err(bad(format!("unknown source kind `{other}` (vlnce, streamvln, chat)"))),
+            "ros2" => SourceKind::Ros2,
+            other => return Err(bad(format!("unknown source kind `{other}` (vlnce, streamvln, chat, ros2)"))),
         };
         let mut parts = rest.split(',');
         let path = parts.next().unwrap_or_default();
@@ -128,7 +133,12 @@ impl SourceSpec {
 /// `val_seen` for `.../val_seen.json.gz`, `R2R` for a StreamVLN dataset folder.
 fn default_name(kind: SourceKind, path: &std::path::Path) -> String {
     let file = path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
-    let stem = file.trim_end_matches(".gz").trim_end_matches(".jsonl").trim_end_matches(".json").to_string();
+    let stem = file
+        .trim_end_matches(".gz")
+        .trim_end_matches(".jsonl")
+        .trim_end_matches(".json")
+        .trim_end_matches(".mcap")
+        .to_string();
     if stem.is_empty() {
         kind.as_str().to_string()
     } else {

@@ -174,7 +174,7 @@ fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Arc<Path>) -
                 format!("current frame `{current}` is also the current frame of an earlier step"),
             ));
         }
-        frames.push(FrameFile { name: current.clone() });
+        frames.push(FrameFile::on_disk(current.clone()));
     }
     let mut chat = Vec::with_capacity(steps.len());
     for (k, step) in steps.iter().enumerate() {

@@ -2,6 +2,7 @@
 
 pub mod chat;
 pub mod common;
+pub mod ros2;
 pub mod streamvln;
 pub mod vlnce;
 
@@ -16,6 +17,7 @@ pub fn read_source(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisode
         SourceKind::Vlnce => vlnce::read(spec, on_error)?,
         SourceKind::Streamvln => streamvln::read(spec, on_error)?,
         SourceKind::Chat => chat::read(spec, on_error)?,
+        SourceKind::Ros2 => ros2::read(spec, on_error)?,
     };
     for episode in &mut out.episodes {
         episode.id = format!("{}{}", spec.prefix, episode.id);

@@ -55,7 +55,7 @@ fn entry(record: &Record, root: &Arc<Path>, collector: &mut Collector) -> Result
     }
     let files = common::list_frames(&rgb)?;
     let frames: Vec<FrameFile> =
-        files.iter().map(|(name, _)| FrameFile { name: format!("{video}/rgb/{name}") }).collect();
+        files.iter().map(|(name, _)| FrameFile::on_disk(format!("{video}/rgb/{name}"))).collect();
 
     let raw = record.actions("actions")?;
     if raw.len() != frames.len() {

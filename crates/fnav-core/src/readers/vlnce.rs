@@ -238,7 +238,7 @@ fn gt_actions(gt: &GroundTruth, id: &str) -> Result<Vec<u8>> {
 }
 
 fn frame_files(files: &[(String, PathBuf)], prefix: &str) -> Vec<FrameFile> {
-    files.iter().map(|(name, _)| FrameFile { name: format!("{prefix}/{name}") }).collect()
+    files.iter().map(|(name, _)| FrameFile::on_disk(format!("{prefix}/{name}"))).collect()
 }
 
 /// Actions from `step_NNNN_ACTION.ext` names; every frame must carry one.
