@@ -31,7 +31,7 @@ Loaders (same 9-frame samples, same shuffled order, batch ``--batch``, each run 
   call per batch); the default ``qwen_source="frame"`` and, at 0 workers, ``qwen_source="vggt"`` (the
   released geometry: Qwen pixels from the VGGT tensor).
   Also ``dtype="bfloat16"`` (what a bf16 model casts the pixels to; half the bytes),
-  ``dtype="uint8"`` (8-bit frames cross from the workers; ``to_model_inputs`` makes the floats on
+  ``dtype="uint8"`` (the decoded 8-bit frames cross from the workers; ``to_model_inputs`` makes the floats on
   the training device, which this loader-only figure leaves out: its CPU cost is reported beside
   the host bytes) and, with workers, ``shared_slots=0`` (no shared slots: torch copies each
   batch into fresh shared memory).
@@ -526,6 +526,7 @@ def child_first_batch(cfg: dict) -> dict:
 
 
 def child_profile(cfg: dict) -> dict:
+    from fnav_data.model_inputs import per_sample_images
     from fnav_data.pixels import process_images
     from fnav_data.text import image_token_counts
     from fnav_data.torch import FutureNavDataset
@@ -564,7 +565,7 @@ def child_profile(cfg: dict) -> dict:
         t = time.perf_counter()
         out["pixel_values"] = px["pixel_values"]
         out["image_grid_thw"] = px["image_grid_thw"]
-        out["images_vggt"] = ds._per_sample_frames(px["images_vggt"], [len(s["frames"]) for s in samples])
+        out["images_vggt"] = per_sample_images(px["images_vggt"], [len(s["frames"]) for s in samples])
         out["action_labels"] = torch.tensor([s["action"] for s in samples])
         stages["assemble tensors"].append(time.perf_counter() - t)
         t = time.perf_counter()

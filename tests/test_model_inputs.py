@@ -1,7 +1,8 @@
 """8-bit frames across the worker boundary (loader v2): ``dtype="uint8"`` batches carry the
-decoded, resized frames, and ``to_model_inputs`` makes from them, on the device, exactly the
+decoded frames, and ``to_model_inputs`` makes from them, on the device, exactly the
 ``pixel_values`` and ``images_vggt`` the float path makes on the CPU (float32 bit for bit,
-bfloat16 = float32 rounded), for both Qwen sources, with and without the float resample."""
+bfloat16 = float32 rounded): Pillow's resample in integers, for both Qwen sources, with and
+without the float resample, downscaling and upscaling."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from PIL import Image
 
 from fnav_data import encoders, synth
 from fnav_data.features import encode_features
-from fnav_data.pixels import process_images
+from fnav_data.pixels import decode_rgb, process_images
 from fnav_data.torch import BATCH_KEYS, FutureNavDataset, make_dataloader, to_model_inputs
 from fnav_helpers import build, qwen_tokenizer_json, streamvln_spec
 
@@ -30,8 +31,10 @@ def scene(width, height, seed):
     return buf.getvalue()
 
 
-# Mixed sizes (images_vggt padded, runs of equal shapes broken up), one kept by smart_resize.
-FRAMES = [scene(64, 48, 0), scene(64, 48, 1), scene(70, 50, 2), scene(96, 64, 3), scene(64, 48, 4)]
+# Mixed sizes (images_vggt padded, runs of equal shapes broken up), one kept by smart_resize, one
+# taller than wide (the VGGT crop keeps middle rows).
+FRAMES = [scene(64, 48, 0), scene(64, 48, 1), scene(70, 50, 2), scene(96, 64, 3), scene(64, 48, 4),
+          scene(40, 100, 5)]
 
 
 def bits(t: torch.Tensor) -> torch.Tensor:
@@ -39,16 +42,22 @@ def bits(t: torch.Tensor) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("qwen_source", ["frame", "vggt"])
-@pytest.mark.parametrize("min_pixels", [784, 16384], ids=["kept-size", "scaled-up"])
+@pytest.mark.parametrize("pixels", [(784, 1 << 20), (16384, 1 << 20), (784, 1024)],
+                         ids=["kept-size", "scaled-up", "scaled-down"])
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_device_inputs_from_8_bit_frames_equal_the_float_path(qwen_source, min_pixels, dtype):
-    options = dict(qwen_source=qwen_source, min_pixels=min_pixels, vggt_width=84, return_tensors="pt")
+def test_device_inputs_from_decoded_frames_equal_the_float_path(qwen_source, pixels, dtype):
+    min_pixels, max_pixels = pixels
+    options = dict(qwen_source=qwen_source, min_pixels=min_pixels, max_pixels=max_pixels, vggt_width=84,
+                   return_tensors="pt")
     floats = process_images(FRAMES, dtype=dtype, **options)
     frames = process_images(FRAMES, dtype="uint8", **options)
-    assert frames["qwen_frames"].dtype == frames["vggt_frames"].dtype == torch.uint8
-    if qwen_source == "vggt" and min_pixels > 784:  # the float resample runs on the device
-        grid_sizes = (frames["image_grid_thw"][:, 1:] * 16).tolist()
-        assert frames["qwen_frame_sizes"].tolist() != grid_sizes
+    decoded = torch.cat([torch.from_numpy(decode_rgb(f).copy()).reshape(-1) for f in FRAMES])
+    assert torch.equal(frames["frames"], decoded)
+    assert frames["images_vggt_shape"].tolist() == list(floats["images_vggt"].shape)
+    sizes = frames["frame_geometry"][:, :2].tolist()
+    grid_sizes = (frames["image_grid_thw"][:, 1:] * 16).tolist()
+    if min_pixels > 784 or max_pixels < 1 << 20:  # the resample runs on the device
+        assert sizes != grid_sizes
     made = to_model_inputs(frames, "cpu", getattr(torch, dtype), qwen_source=qwen_source)
     assert set(made) == {"pixel_values", "image_grid_thw", "images_vggt"}
     for key in ("pixel_values", "images_vggt"):
@@ -57,13 +66,34 @@ def test_device_inputs_from_8_bit_frames_equal_the_float_path(qwen_source, min_p
     assert torch.equal(made["image_grid_thw"], floats["image_grid_thw"])
 
 
+@pytest.mark.parametrize("size", [(640, 480), (517, 389), (200, 96), (1280, 720), (96, 200)])
+def test_the_device_resample_is_pillows_bicubic_bit_for_bit(size):
+    """Pillow's own ``resize(BICUBIC)`` against the device's integer passes, across scale factors
+    (up, down, one axis only) on a frame with hard edges and noise. Width pass first, as the core
+    and every Pillow before 13 do; Pillow 13 runs the height pass first where the height shrinks
+    as much as the width or more on a tall frame (python-pillow/Pillow#9549), which these sizes
+    leave out: the float path (the core) is what the device must equal, tested above."""
+    from fnav_data.model_inputs import _pillow_resize
+
+    rgb = np.asarray(Image.open(io.BytesIO(scene(*size, seed=11))).convert("RGB"))
+    planes = torch.from_numpy(rgb.copy()).permute(2, 0, 1).unsqueeze(0)
+    w, h = size
+    targets = [(644, 490), (w, h * 2 + 1), (w + 7, h)]
+    if w > h:
+        targets += [(w // 2, h // 2), (2 * w // 3, h), (w // 3, h // 2), (31, 17)]
+    for out_w, out_h in targets:
+        expected = np.asarray(Image.fromarray(rgb).resize((out_w, out_h), Image.BICUBIC))
+        got = _pillow_resize(planes, out_h, out_w)[0].permute(1, 2, 0).numpy()
+        assert np.array_equal(got, expected), (size, out_w, out_h)
+
+
 def test_a_batch_of_floats_is_only_moved_and_bad_frames_are_refused():
     floats = process_images(FRAMES[:2], vggt_width=84, return_tensors="pt")
     moved = to_model_inputs(floats, "cpu")
     assert all(torch.equal(moved[k], floats[k]) for k in floats)
     frames = process_images(FRAMES[:2], dtype="uint8", vggt_width=84, return_tensors="pt")
-    frames["qwen_frames"] = frames["qwen_frames"][:-3]
-    with pytest.raises(ValueError, match="qwen_frames has"):
+    frames["frames"] = frames["frames"][:-3]
+    with pytest.raises(ValueError, match="frames has"):
         to_model_inputs(frames, "cpu")
 
 
@@ -79,11 +109,10 @@ def test_uint8_batches_through_workers_become_the_float32_batches(tmp_path):
     frames = list(make_dataloader(data, batch_size=3, num_workers=2, seed=3, prefetch_factor=2))
     assert len(frames) == len(floats)
     for got, expected in zip(frames, floats):
-        assert got["qwen_frames"].dtype == torch.uint8 and got["vggt_frames"].dim() == 5
+        assert got["frames"].dtype == torch.uint8 and got["images_per_sample"].sum() == len(got["image_grid_thw"])
         made = data.to_model_inputs(got, "cpu")
         assert set(made) == set(BATCH_KEYS)
         for key in BATCH_KEYS:
             assert made[key].dtype == expected[key].dtype and made[key].shape == expected[key].shape, key
             assert torch.equal(made[key], expected[key]), key
-        eight_bit = got["qwen_frames"].numel() + got["vggt_frames"].numel()
-        assert eight_bit * 5 <= expected["pixel_values"].nbytes + expected["images_vggt"].nbytes
+        assert got["frames"].numel() * 5 <= expected["pixel_values"].nbytes + expected["images_vggt"].nbytes

@@ -42,6 +42,8 @@ __all__ = [
     "DEFAULT_QWEN_SOURCE",
     "VGGT_WIDTH",
     "VGGT_MULTIPLE",
+    "FRAME_GEOMETRY_COLUMNS",
+    "RESAMPLE_PRECISION_BITS",
     "build_shards",
     "verify",
     "inspect",
@@ -60,6 +62,7 @@ __all__ = [
     "smart_resize",
     "sample_tables",
     "float_resample_taps",
+    "fixed_resample_taps",
     "Permutation",
     "_permutation",
     "permute",
@@ -101,6 +104,8 @@ IMAGE_STD: tuple[float, float, float]
 DEFAULT_QWEN_SOURCE: str
 VGGT_WIDTH: int
 VGGT_MULTIPLE: int
+FRAME_GEOMETRY_COLUMNS: tuple[str, ...]
+RESAMPLE_PRECISION_BITS: int
 
 # Exceptions are defined in fnav_data.errors; the core raises those classes.
 
@@ -242,8 +247,8 @@ class ImagePlan:
     @property
     def images_vggt_shape(self) -> list[int]: ...
     @property
-    def qwen_frame_sizes(self) -> list[tuple[int, int]]:
-        """Each image's 8-bit Qwen frame (height, width) for ``dtype="uint8"``."""
+    def frame_geometry(self) -> bytes:
+        """Per image, FRAME_GEOMETRY_COLUMNS as int64 bytes (``[n, 8]``), for ``dtype="uint8"``."""
     @property
     def pixel_values_nbytes(self) -> int: ...
     @property
@@ -314,6 +319,9 @@ def smart_resize(
 def decode_rgb(image: bytes) -> tuple[bytes, int, int]: ...
 def sample_tables(image_mean: Sequence[float] = ..., image_std: Sequence[float] = ...) -> tuple[bytes, bytes]:
     """float32 bytes of the Frame source's [3, 256] pixel_values table and images_vggt's [256] one."""
+def fixed_resample_taps(in_size: int, out_size: int) -> tuple[list[int], list[int], int, bytes]:
+    """Pillow's 8-bit resample taps: (starts, counts, ksize, int32 weights [out_size, ksize])."""
+
 def float_resample_taps(in_size: int, out_size: int) -> tuple[list[int], list[int], int, bytes]:
     """(starts, counts, ksize, float32 weights [out_size, ksize]) of the float resample of one axis."""
 

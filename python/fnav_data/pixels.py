@@ -35,16 +35,15 @@ resampled to 480x640), not from the frame itself.
 
 8-bit frames
 ------------
-``dtype="uint8"`` stops before the float conversion: the frames are decoded and resized (the
-same Pillow-exact resampling) but not rescaled, normalised or patchified. Instead of
-``pixel_values`` and ``images_vggt`` the batch has ``qwen_frames`` (uint8, every image's
-``[3, h, w]`` planes one after another, ``(h, w)`` in ``qwen_frame_sizes`` int64 ``[n, 2]``),
-``image_grid_thw`` as before, and ``vggt_frames`` (uint8, ``images_vggt``'s shape, 255 for its
-padding 1.0): a sixth of the float32 bytes for 640x480 frames, for what crosses from DataLoader
-workers. :func:`fnav_data.torch.to_model_inputs` makes exactly the float tensors from them on the
-training device. With ``qwen_source="vggt"`` the Qwen frames are the VGGT image's crop to the
-patch grid, and the float resample to the grid's size (where ``smart_resize`` asks for one) is
-done there too.
+``dtype="uint8"`` stops after the decode: instead of ``pixel_values`` and ``images_vggt`` the
+batch has ``frames`` (uint8, every image's ``[h, w, 3]`` RGB bytes one after another),
+``frame_geometry`` (int64 ``[n, 8]``, the columns of ``_core.FRAME_GEOMETRY_COLUMNS``: each
+image's size, its VGGT resize and crop, the size Qwen's pixels start from), ``image_grid_thw`` as
+before, and ``images_vggt_shape`` (int64 ``[4]``, the shape ``images_vggt`` would have): a twelfth
+of the float32 bytes for 640x480 frames, for what crosses from DataLoader workers, and the CPU's
+work is the decode alone. :func:`fnav_data.torch.to_model_inputs` makes exactly the float tensors
+from them on the training device, the resampling included (Pillow's fixed-point filter is exact
+in integers).
 """
 
 from __future__ import annotations
@@ -124,7 +123,9 @@ def process_images(
     plan.fill(images, memory)  # before any view of the memory exists
     view = memoryview(memory)
     grid = np.frombuffer(plan.image_grid_thw, dtype=np.int64).reshape(-1, 3).copy()
-    sizes = np.array(plan.qwen_frame_sizes, dtype=np.int64).reshape(-1, 2)
+    columns = len(_core.FRAME_GEOMETRY_COLUMNS)
+    geometry = np.frombuffer(plan.frame_geometry, dtype=np.int64).reshape(-1, columns).copy()
+    vggt_shape = np.array(plan.images_vggt_shape, dtype=np.int64)
     if return_tensors == "pt":
         import torch
 
@@ -133,23 +134,25 @@ def process_images(
         def wrap(at: int, nbytes: int, shape: Sequence[int]) -> Any:
             return _tensor(view[at:at + nbytes], tdtype, shape)
 
-        grid, sizes = torch.from_numpy(grid), torch.from_numpy(sizes)
+        grid, geometry, vggt_shape = torch.from_numpy(grid), torch.from_numpy(geometry), torch.from_numpy(vggt_shape)
     else:
         npdtype = np.uint8 if frames else np.float32
 
         def wrap(at: int, nbytes: int, shape: Sequence[int]) -> Any:
             return np.frombuffer(view[at:at + nbytes], dtype=npdtype).reshape(shape)
     out: dict[str, Any] = {}
+    if frames:
+        out["frames"] = wrap(0, plan.pixel_values_nbytes, (plan.pixel_values_nbytes,))
+        out["frame_geometry"] = geometry
+    elif qwen:
+        out["pixel_values"] = wrap(0, plan.pixel_values_nbytes, plan.pixel_values_shape)
     if qwen:
-        if frames:
-            out["qwen_frames"] = wrap(0, plan.pixel_values_nbytes, (plan.pixel_values_nbytes,))
-            out["qwen_frame_sizes"] = sizes
-        else:
-            out["pixel_values"] = wrap(0, plan.pixel_values_nbytes, plan.pixel_values_shape)
         out["image_grid_thw"] = grid
     if vggt:
-        key = "vggt_frames" if frames else "images_vggt"
-        out[key] = wrap(plan.images_vggt_at, plan.images_vggt_nbytes, tuple(plan.images_vggt_shape))
+        if frames:
+            out["images_vggt_shape"] = vggt_shape
+        else:
+            out["images_vggt"] = wrap(plan.images_vggt_at, plan.images_vggt_nbytes, tuple(plan.images_vggt_shape))
     return out
 
 

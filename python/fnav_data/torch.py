@@ -11,9 +11,10 @@ answer), ``mm_token_type_ids`` ``[B, L]``; ``pixel_values`` ``[sum patches, 3*2*
 ``image_grid_thw`` ``[n_images, 3]`` (Qwen3-VL); ``images_vggt`` ``[B, S, 3, H, W]`` in [0, 1]
 (sample b's k-th image at ``[b, k]``, zeros after its last image; left out with ``vggt=False``);
 ``pixel_values`` and ``images_vggt`` are float32, or bfloat16 with ``dtype="bfloat16"``; with
-``dtype="uint8"`` the batch has the 8-bit frames instead (``qwen_frames``, ``qwen_frame_sizes``,
-``vggt_frames`` ``[B, S, 3, H, W]``; see ``fnav_data.pixels``), a sixth of the bytes to cross from
-the workers, and :func:`to_model_inputs` makes the float tensors from them on the device;
+``dtype="uint8"`` the batch has the decoded 8-bit frames instead (``frames``, ``frame_geometry``,
+``images_vggt_shape``, ``images_per_sample``; see ``fnav_data.pixels``), a twelfth of the bytes to
+cross from the workers, and :func:`to_model_inputs` makes the float tensors from them on the
+device;
 ``action_labels``, ``prev_action_labels`` ``[B]`` (-1 at an episode's start); ``next_targets``
 ``[B, dim]`` float32 and ``next_target_mask`` ``[B]`` (False where there is no next frame or no
 valid cached target; all False without a feature cache).
@@ -49,7 +50,7 @@ from fnav_data import _core
 from fnav_data.dataset import open_dataset
 from fnav_data.errors import CorruptDatasetError, ImageError, LostSlotError, MissingTargetError, OptionError
 from fnav_data.features import open_features
-from fnav_data.model_inputs import to_model_inputs
+from fnav_data.model_inputs import per_sample_images, to_model_inputs
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS, process_images
 from fnav_data.sampler import ElasticSampler
 from fnav_data.text import ChatTokenizer, image_token_counts
@@ -65,7 +66,7 @@ OPTIONAL_BATCH_KEYS = ("current_targets", "current_target_mask", "previous_frame
 # Slots made in this process, by key; forked workers inherit the table and the mappings.
 _SHARED_SLOTS: dict[str, _core.SharedSlots] = {}
 _SLOT_KEYS = itertools.count()
-SHARED_KEYS = ("pixel_values", "images_vggt", "qwen_frames", "vggt_frames")
+SHARED_KEYS = ("pixel_values", "images_vggt", "frames")
 #: Shared-memory slots per dataset, and the address space each reserves (memory is taken only
 #: as slots are used).
 DEFAULT_SHARED_SLOTS = 16
@@ -209,12 +210,14 @@ class FutureNavDataset(torch.utils.data.Dataset):
             ))
             start += n
         batch = self.chat.collate(encoded)
-        for key in ("pixel_values", "qwen_frames", "qwen_frame_sizes", "image_grid_thw"):
+        for key in ("pixel_values", "frames", "frame_geometry", "image_grid_thw", "images_vggt_shape"):
             if key in pixels:
                 batch[key] = pixels[key]
-        for key in ("images_vggt", "vggt_frames"):
-            if key in pixels:
-                batch[key] = self._per_sample_frames(pixels[key], [len(s["frames"]) for s in samples])
+        per_sample = [len(s["frames"]) for s in samples]
+        if "images_vggt" in pixels:
+            batch["images_vggt"] = per_sample_images(pixels["images_vggt"], per_sample)
+        if "images_vggt_shape" in pixels:  # 8-bit frames: images_vggt is made on the device
+            batch["images_per_sample"] = torch.tensor(per_sample, dtype=torch.long)
         batch["action_labels"] = torch.tensor([s["action"] for s in samples], dtype=torch.long)
         batch["prev_action_labels"] = torch.tensor([s["prev_action"] for s in samples], dtype=torch.long)
         batch.update(self._targets(samples))
@@ -243,17 +246,6 @@ class FutureNavDataset(torch.utils.data.Dataset):
                 )
             k -= len(s["frames"])
         raise AssertionError(f"image {error.image} is not in this batch of {len(samples)} samples") from error
-
-    @staticmethod
-    def _per_sample_frames(frames: torch.Tensor, per_sample: list[int]) -> torch.Tensor:
-        if len(set(per_sample)) == 1:  # the common case (9 frames each): a view, no copy
-            return frames.view(len(per_sample), per_sample[0], *frames.shape[1:])
-        out = torch.zeros((len(per_sample), max(per_sample), *frames.shape[1:]), dtype=frames.dtype)
-        start = 0
-        for b, n in enumerate(per_sample):
-            out[b, :n] = frames[start:start + n]
-            start += n
-        return out
 
     def _targets(self, samples: list[dict]) -> dict[str, torch.Tensor]:
         """``next_targets``/``next_target_mask`` (and the current frame's, when asked for)."""

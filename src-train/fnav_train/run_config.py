@@ -129,9 +129,9 @@ class DataConfig:
     train.grad_accumulation). ``max_history``, when set, must equal what the datasets were built
     with (a build option: ``fnav-data build-shards --max-history``). With ``target_norm`` other than
     ``none`` the statistics come from the first dataset's cache. ``pixel_dtype``: what the loader's
-    workers hand over: float32 / bfloat16 image tensors, or ``uint8`` frames (a sixth of float32's
-    bytes in shared memory) that ``fnav_data.torch.to_model_inputs`` turns into the same float32
-    tensors on the training device."""
+    workers hand over: float32 / bfloat16 image tensors, or the decoded ``uint8`` frames (a twelfth
+    of float32's bytes in shared memory, and only the decode on the workers' CPUs) that
+    ``fnav_data.torch.to_model_inputs`` turns into the same float32 tensors on the training device."""
 
     datasets: list[str] = field(default_factory=list)
     features: str | None = None

@@ -69,6 +69,12 @@ pub const DEFAULT_QWEN_SOURCE: &str = "frame";
 /// multiple heights are rounded to.
 pub const VGGT_WIDTH: usize = 644;
 pub const VGGT_MULTIPLE: usize = 14;
+/// The columns of [`BatchPlan::frame_geometry`], per image: the frame's size; the VGGT image's
+/// size after the resize, the first row its crop keeps and the rows kept; and the size Qwen's
+/// pixels start from (the frame's, or with the VGGT source the VGGT image's top-left crop to the
+/// patch grid), resampled to `image_grid_thw · patch_size`.
+pub const FRAME_GEOMETRY_COLUMNS: [&str; 8] =
+    ["height", "width", "vggt_height", "vggt_width", "vggt_top", "vggt_rows", "qwen_height", "qwen_width"];
 
 impl Default for QwenOptions {
     fn default() -> Self {
@@ -291,6 +297,28 @@ pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<Rgb8, String> {
 
 /// [`decode_rgb`] into a reused buffer (`out` becomes `3·w·h` bytes): `(width, height)`.
 pub fn decode_rgb_into(bytes: &[u8], out: &mut Vec<u8>) -> std::result::Result<(usize, usize), String> {
+    decode_rgb_with(bytes, move |size| {
+        out.resize(size, 0);
+        Ok(out.as_mut_slice())
+    })
+}
+
+/// [`decode_rgb`] into `out`, which must be exactly the image's `3·w·h` bytes: `(width, height)`.
+pub fn decode_rgb_to(bytes: &[u8], out: &mut [u8]) -> std::result::Result<(usize, usize), String> {
+    decode_rgb_with(bytes, move |size| {
+        if size == out.len() {
+            Ok(out)
+        } else {
+            Err(format!("{size} decoded bytes for an output of {}", out.len()))
+        }
+    })
+}
+
+/// Decodes into the buffer `out(3·w·h)` gives once the header is read.
+fn decode_rgb_with<'a>(
+    bytes: &[u8],
+    out: impl FnOnce(usize) -> std::result::Result<&'a mut [u8], String>,
+) -> std::result::Result<(usize, usize), String> {
     match ImageFormat::sniff(bytes) {
         Some(ImageFormat::Jpeg) => {
             let options = zune_core::options::DecoderOptions::default()
@@ -305,13 +333,12 @@ pub fn decode_rgb_into(bytes: &[u8], out: &mut Vec<u8>) -> std::result::Result<(
             if size != width * height * 3 {
                 return Err(format!("bad JPEG: {size} output bytes for {width}x{height} RGB"));
             }
-            out.resize(size, 0);
-            d.decode_into(out).map_err(|e| format!("bad JPEG: {e}"))?;
+            d.decode_into(out(size)?).map_err(|e| format!("bad JPEG: {e}"))?;
             Ok((width, height))
         }
         Some(ImageFormat::Png) => {
             let rgb = decode_png(bytes)?;
-            *out = rgb.data;
+            out(rgb.data.len())?.copy_from_slice(&rgb.data);
             Ok((rgb.width, rgb.height))
         }
         None => Err("not a JPEG or PNG (unknown magic bytes)".into()),
@@ -423,7 +450,9 @@ fn coeffs(in_size: usize, out_size: usize) -> Coeffs {
     Coeffs { ksize, bounds, weights }
 }
 
-const PRECISION_BITS: u32 = 32 - 8 - 2;
+/// Fraction bits of Pillow's fixed-point weights: a sum `s` of `weight · sample` products from
+/// `1 << (PRECISION_BITS - 1)` becomes the 8-bit `clamp(s >> PRECISION_BITS, 0, 255)`.
+pub const PRECISION_BITS: u32 = 32 - 8 - 2;
 
 fn fixed_point(c: &Coeffs) -> Vec<i32> {
     c.weights
@@ -627,6 +656,15 @@ pub fn qwen_frame_table(q: &QwenOptions) -> [[f32; 256]; 3] {
 /// Each 8-bit sample's `images_vggt` value: torchvision's ToTensor, `float32(v) / 255`.
 pub fn unit_table() -> [f32; 256] {
     std::array::from_fn(|v| v as f32 / 255.0)
+}
+
+/// The taps of Pillow's 8-bit resample ([`resize_rgb8`]) of one dimension, `in_size` to
+/// `out_size`: per output index the first input index and the tap count, and `ksize` integer
+/// weights per output index (zeros after its count) of [`PRECISION_BITS`] fraction bits.
+pub fn fixed_resample_taps(in_size: usize, out_size: usize) -> (Vec<(usize, usize)>, usize, Vec<i32>) {
+    let c = coeffs(in_size, out_size);
+    let weights = fixed_point(&c);
+    (c.bounds, c.ksize, weights)
 }
 
 /// Per output index (first input index, tap count), the taps per index, the weights.
@@ -859,25 +897,28 @@ impl BatchPlan {
         }
     }
 
-    /// Bytes of the 8-bit Qwen frames [`BatchPlan::fill_frames`] writes: each image's planes
-    /// `[3][h][w]` at [`BatchPlan::qwen_frame_size`], one image after another (0 without Qwen).
-    pub fn qwen_frames_len(&self) -> usize {
-        self.qwen_frame_lengths().iter().sum()
+    /// Bytes of the decoded frames [`BatchPlan::fill_frames`] writes: each image's `3·h·w`.
+    pub fn frames_len(&self) -> usize {
+        self.frame_lengths().iter().sum()
     }
 
-    /// The (height, width) of an image's 8-bit Qwen frame: the resized frame (`qwen_size`), or
-    /// with the VGGT source the cropped VGGT image (`qwen_source_size`), whose float resample to
-    /// `qwen_size`, when `smart_resize` asks for one, is left to the consumer.
-    pub fn qwen_frame_size(&self, g: &ImageGeometry) -> (usize, usize) {
-        match &self.options.qwen {
-            Some(q) if q.source == QwenSource::Vggt => g.qwen_source_size,
-            Some(_) => g.qwen_size,
-            None => (0, 0),
-        }
+    fn frame_lengths(&self) -> Vec<usize> {
+        self.images.iter().map(|g| 3 * g.height * g.width).collect()
     }
 
-    fn qwen_frame_lengths(&self) -> Vec<usize> {
-        self.images.iter().map(|g| self.qwen_frame_size(g)).map(|(h, w)| 3 * h * w).collect()
+    /// Per image, what a consumer of the decoded frames needs to make the model's inputs from
+    /// them: [`FRAME_GEOMETRY_COLUMNS`] (the VGGT columns are those of the default VGGT options
+    /// when the plan has none; the Qwen ones 0 without Qwen).
+    pub fn frame_geometry(&self) -> Vec<[i64; FRAME_GEOMETRY_COLUMNS.len()]> {
+        let qwen = self.options.qwen.is_some();
+        self.images
+            .iter()
+            .map(|g| {
+                let (qh, qw) = if qwen { g.qwen_source_size } else { (0, 0) };
+                [g.height, g.width, g.vggt_resized.0, g.vggt_resized.1, g.vggt_crop_top, g.vggt_size.0, qh, qw]
+                    .map(|v| v as i64)
+            })
+            .collect()
     }
 
     /// Decodes and writes every image into `qwen_out` (`qwen_len()` samples) and `vggt_out`
@@ -891,19 +932,25 @@ impl BatchPlan {
         self.per_image(images, qwen_parts, self.vggt_parts(vggt_out), |bytes, g, q, v| self.fill_one(bytes, g, q, v))
     }
 
-    /// The frames as 8-bit samples, resized on the CPU but not rescaled, normalised or
-    /// patchified: what crosses a DataLoader's process boundary with `dtype="uint8"` (an eighth
-    /// of `pixel_values`' float32 bytes, a quarter of `images_vggt`'s), the model's inputs then
-    /// being made from them on the training device. `qwen_out` (`qwen_frames_len()` bytes) holds
-    /// each image's planes `[3][h][w]` at [`BatchPlan::qwen_frame_size`]; `vggt_out` has
-    /// `images_vggt`'s shape and layout, `v` where `images_vggt` has `v / 255` (padding 255).
-    pub fn fill_frames(&self, images: &[&[u8]], qwen_out: &mut [u8], vggt_out: &mut [u8]) -> Result<()> {
-        if qwen_out.len() != self.qwen_frames_len() || vggt_out.len() != self.vggt_len() {
+    /// The frames decoded and nothing more: each image's `[h][w][3]` RGB bytes, one image after
+    /// another (`frames_len()` bytes). What crosses a DataLoader's process boundary with
+    /// `dtype="uint8"`: about a twelfth of `pixel_values` and `images_vggt` in float32 for
+    /// 640x480 frames, and the CPU's work is the decode alone; the resampling (Pillow's, exact in
+    /// integers), the rescale, normalisation and patch layout are done from them on the training
+    /// device, with [`BatchPlan::frame_geometry`] and the taps of [`fixed_resample_taps`] and
+    /// [`float_resample_taps`].
+    pub fn fill_frames(&self, images: &[&[u8]], out: &mut [u8]) -> Result<()> {
+        if out.len() != self.frames_len() {
             return Err(FnavError::Misuse("output buffers do not match the plan".into()));
         }
-        let qwen_parts = split_by(qwen_out, self.qwen_frame_lengths());
-        self.per_image(images, qwen_parts, self.vggt_parts(vggt_out), |bytes, g, q, v| {
-            SCRATCH.with(|s| self.fill_frames_one(bytes, g, q, v, &mut s.borrow_mut()))
+        let parts = split_by(out, self.frame_lengths());
+        let none: Vec<&mut [u8]> = (0..self.images.len()).map(|_| Default::default()).collect();
+        self.per_image(images, parts, none, |bytes, g, frame, _| {
+            let (width, height) = decode_rgb_to(bytes, frame)?;
+            if (width, height) != (g.width, g.height) {
+                return Err(format!("decoded {width}x{height}, header said {}x{}", g.width, g.height));
+            }
+            Ok(())
         })
     }
 
@@ -952,45 +999,6 @@ impl BatchPlan {
             let results: Vec<Result<()>> = pool.install(|| jobs.into_par_iter().map(run).collect());
             results.into_iter().collect()
         }
-    }
-
-    /// One image's 8-bit frames: the resized planes the float path would convert, copied out.
-    fn fill_frames_one(
-        &self,
-        bytes: &[u8],
-        g: &ImageGeometry,
-        qwen_out: &mut [u8],
-        vggt_out: &mut [u8],
-        s: &mut Scratch,
-    ) -> std::result::Result<(), String> {
-        let (w, h) = self.decode_planes(bytes, g, s)?;
-        let qwen_vggt = self.options.qwen.as_ref().is_some_and(|q| q.source == QwenSource::Vggt);
-        if self.options.vggt.is_some() || qwen_vggt {
-            self.resize_vggt(g, h, w, s);
-        }
-        if self.options.vggt.is_some() {
-            // 255: the float path's white padding, 1.0.
-            self.place_vggt(g, &s.resized, vggt_out, 255, |src, dst| dst.copy_from_slice(src));
-        }
-        if qwen_vggt {
-            // The VGGT image's top-left crop to the patch grid (the float path's `qwen_from_vggt`).
-            let ((sh, sw), (ch, vw)) = (g.qwen_source_size, (g.vggt_size.0, g.vggt_resized.1));
-            for c in 0..3 {
-                for y in 0..sh {
-                    let src = (c * ch + y) * vw;
-                    qwen_out[(c * sh + y) * sw..(c * sh + y + 1) * sw].copy_from_slice(&s.resized[src..src + sw]);
-                }
-            }
-        } else if self.options.qwen.is_some() {
-            let (rh, rw) = g.qwen_size;
-            if (rh, rw) == (h, w) {
-                qwen_out.copy_from_slice(&s.planes[..3 * h * w]);
-            } else {
-                kernels::resize_planes(&s.planes, h, w, rh, rw, 0..rh, &mut s.qwen, &mut s.tmp);
-                qwen_out.copy_from_slice(&s.qwen[..3 * rh * rw]);
-            }
-        }
-        Ok(())
     }
 
     /// Decodes into scratch and splits into u8 planes (`s.planes`, `[3][h][w]`); (width, height).
@@ -1449,58 +1457,43 @@ mod tests {
     }
 
     #[test]
-    fn eight_bit_frames_are_the_float_outputs_before_conversion() {
-        // Mixed sizes (so images_vggt is padded), a resized and a kept Qwen size, two threads.
+    fn decoded_frames_and_their_geometry_give_the_float_paths_images() {
+        // Mixed sizes (so images_vggt is padded), two threads, both Qwen sources.
         let a = png_bytes(70, 50, png::ColorType::Rgb, &noisy(70, 50, 5));
         let b = png_bytes(64, 64, png::ColorType::Rgb, &noisy(64, 64, 6));
         let imgs: Vec<&[u8]> = vec![&a, &b, &a];
-        // min_pixels 8192 makes smart_resize scale every image up: the VGGT source's float resample.
-        for (source, min_pixels) in
-            [(QwenSource::Frame, 784), (QwenSource::Frame, 8192), (QwenSource::Vggt, 784), (QwenSource::Vggt, 8192)]
-        {
-            let q = QwenOptions { min_pixels, source, ..Default::default() };
-            let opts = BatchOptions {
-                qwen: Some(q.clone()),
-                vggt: Some(VggtOptions { width: 84, ..Default::default() }),
-                threads: 2,
-            };
+        for source in [QwenSource::Frame, QwenSource::Vggt] {
+            let q = QwenOptions { min_pixels: 784, source, ..Default::default() };
+            let vggt = VggtOptions { width: 84, ..Default::default() };
+            let opts = BatchOptions { qwen: Some(q.clone()), vggt: Some(vggt), threads: 2 };
             let plan = BatchPlan::new(&imgs, &opts).unwrap();
+            let mut frames = vec![7u8; plan.frames_len()];
+            plan.fill_frames(&imgs, &mut frames).unwrap();
+            let decoded: Vec<u8> = imgs.iter().flat_map(|i| decode_rgb(i).unwrap().data).collect();
+            assert!(frames == decoded, "{source:?}: the frames are the decoded images");
+            // The geometry's VGGT columns: Pillow's resize of the frame, those rows, is the image
+            // images_vggt holds (the 64x64 one unpadded: the batch's largest).
             let (mut q32, mut v32) = (vec![0f32; plan.qwen_len()], vec![0f32; plan.vggt_len()]);
             plan.fill(&imgs, &mut q32, &mut v32).unwrap();
-            let (mut q8, mut v8) = (vec![7u8; plan.qwen_frames_len()], vec![7u8; plan.vggt_len()]);
-            plan.fill_frames(&imgs, &mut q8, &mut v8).unwrap();
-            let table = unit_table();
-            let unit: Vec<u32> = v8.iter().map(|&v| table[v as usize].to_bits()).collect();
-            assert!(unit == v32.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), "{source:?}: images_vggt");
-            // Rescale, normalise and patchify the planes as transformers does (the VGGT source:
-            // ToTensor, the float resample, normalise): pixel_values.
-            let (mut at, mut expect) = (0, Vec::new());
-            for g in &plan.images {
-                let (fh, fw) = plan.qwen_frame_size(g);
-                let frame = &q8[at..at + 3 * fh * fw];
-                let mut rows = vec![0f32; (g.grid_thw[1] * g.grid_thw[2]) as usize * plan.qwen_row_len];
-                if source == QwenSource::Vggt {
-                    let unit: Vec<f32> = frame.iter().map(|&v| table[v as usize]).collect();
-                    let (rh, rw) = g.qwen_size;
-                    assert!((rh, rw) != (fh, fw) || min_pixels == 784, "the float resample is exercised");
-                    qwen_from_vggt(&mut rows, &unit, fh, fw, rh, rw, &q);
-                } else {
-                    assert_eq!((fh, fw), g.qwen_size);
-                    let plane: Vec<f32> = frame
-                        .iter()
-                        .enumerate()
-                        .map(|(i, &v)| {
-                            ((v as f64 * (1.0 / 255.0)) as f32 - q.mean[i / (fh * fw)]) / q.std[i / (fh * fw)]
-                        })
-                        .collect();
-                    patchify(&mut rows, &plane, fh, fw, &q);
-                }
-                expect.extend(rows);
-                at += 3 * fh * fw;
-            }
-            assert_eq!(at, q8.len());
-            assert!(expect.iter().map(|x| x.to_bits()).eq(q32.iter().map(|x| x.to_bits())), "pixel_values");
+            let geometry = plan.frame_geometry();
+            let [h, w, vh, vw, top, rows, qh, qw] = geometry[1].map(|v| v as usize);
+            let rgb = decode_rgb(&b).unwrap();
+            assert_eq!((h, w), (64, 64));
+            let resized = resize_rgb8(&rgb, vw, vh);
+            let unit = unit_table();
+            let expect = planar_lut(&resized, top..top + rows, &[unit; 3]);
+            let per_image = plan.vggt_len() / 3;
+            assert_eq!([rows, vw], [plan.vggt_shape[2], plan.vggt_shape[3]]);
+            assert!(expect.iter().map(|x| x.to_bits()).eq(v32[per_image..2 * per_image].iter().map(|x| x.to_bits())));
+            // The Qwen columns: the frame's size, or the VGGT crop's to the patch grid.
+            let g = &plan.images[1];
+            let want = if source == QwenSource::Frame { (h, w) } else { g.qwen_source_size };
+            assert_eq!((qh, qw), want);
+            assert!(qh <= rows.max(h) && qw <= vw.max(w));
         }
+        let bad = BatchPlan::new(&imgs, &BatchOptions::default()).unwrap();
+        let err = bad.fill_frames(&imgs, &mut [0u8; 5]).unwrap_err();
+        assert!(matches!(err, FnavError::Misuse(_)), "{err}");
     }
 
     #[test]

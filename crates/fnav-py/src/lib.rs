@@ -432,6 +432,8 @@ fn add_constants(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("DEFAULT_QWEN_SOURCE", pixels::DEFAULT_QWEN_SOURCE)?;
     m.add("VGGT_WIDTH", pixels::VGGT_WIDTH)?;
     m.add("VGGT_MULTIPLE", pixels::VGGT_MULTIPLE)?;
+    m.add("FRAME_GEOMETRY_COLUMNS", PyTuple::new(m.py(), pixels::FRAME_GEOMETRY_COLUMNS)?)?;
+    m.add("RESAMPLE_PRECISION_BITS", pixels::PRECISION_BITS)?;
     Ok(())
 }
 

@@ -382,7 +382,7 @@ impl SlotMemory {
 enum Dtype {
     Float32,
     BFloat16,
-    /// 8-bit frames, resized but not converted (`BatchPlan::fill_frames`).
+    /// The decoded 8-bit frames alone (`BatchPlan::fill_frames`).
     Uint8,
 }
 
@@ -528,31 +528,30 @@ impl ImagePlan {
         self.plan.vggt_shape.to_vec()
     }
 
-    /// Each image's 8-bit Qwen frame `(height, width)` (`dtype="uint8"`; empty without Qwen): the
-    /// resized frame, or with the VGGT source the cropped VGGT image (a float resample to the
-    /// grid's size, where that differs, is left to the consumer).
+    /// Per image, [`px::FRAME_GEOMETRY_COLUMNS`] as native-order int64 bytes (`[n, 8]`): what
+    /// the decoded frames of `dtype="uint8"` are made into the model's inputs with.
     #[getter]
-    fn qwen_frame_sizes(&self) -> Vec<(usize, usize)> {
-        if self.plan.options.qwen.is_some() {
-            self.plan.images.iter().map(|g| self.plan.qwen_frame_size(g)).collect()
-        } else {
-            Vec::new()
-        }
+    fn frame_geometry<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
+        let rows: Vec<u8> = self.plan.frame_geometry().iter().flatten().flat_map(|v| v.to_ne_bytes()).collect();
+        PyBytes::new(py, &rows)
     }
 
-    /// Bytes of the first output: `pixel_values`, or with `dtype="uint8"` the Qwen frames
-    /// (none with the VGGT source: they are made from the VGGT frames).
+    /// Bytes of the first output: `pixel_values`, or with `dtype="uint8"` the decoded frames.
     #[getter]
     fn pixel_values_nbytes(&self) -> usize {
         match self.dtype {
-            Dtype::Uint8 => self.plan.qwen_frames_len(),
+            Dtype::Uint8 => self.plan.frames_len(),
             _ => self.plan.qwen_len() * self.dtype.itemsize(),
         }
     }
 
+    /// Bytes of `images_vggt` (none with `dtype="uint8"`: it is made from the frames).
     #[getter]
     fn images_vggt_nbytes(&self) -> usize {
-        self.plan.vggt_len() * self.dtype.itemsize()
+        match self.dtype {
+            Dtype::Uint8 => 0,
+            _ => self.plan.vggt_len() * self.dtype.itemsize(),
+        }
     }
 
     /// `image_grid_thw` as native-order int64 bytes (`[n, 3]`; empty without Qwen).
@@ -613,7 +612,7 @@ impl ImagePlan {
                 match dtype {
                     Dtype::Float32 => plan.fill::<f32>(&frames, out(q, qn), out(v, vn)),
                     Dtype::BFloat16 => plan.fill::<half::bf16>(&frames, out(q, qn), out(v, vn)),
-                    Dtype::Uint8 => plan.fill_frames(&frames, out(q, plan.qwen_frames_len()), out(v, vn)),
+                    Dtype::Uint8 => plan.fill_frames(&frames, out(q, plan.frames_len())),
                 }
             }
         })
@@ -652,6 +651,18 @@ fn float_resample_taps<'py>(py: Python<'py>, in_size: usize, out_size: usize) ->
     Ok((bounds.iter().map(|b| b.0).collect(), bounds.iter().map(|b| b.1).collect(), ksize, PyBytes::new(py, &bytes)))
 }
 
+/// Pillow's 8-bit resample's taps of one dimension (`in_size` to `out_size`): `(starts, counts,
+/// ksize, weights)`, weights int32 bytes of `[out_size, ksize]` with `PRECISION_BITS` fraction bits.
+#[pyfunction]
+fn fixed_resample_taps<'py>(py: Python<'py>, in_size: usize, out_size: usize) -> PyResult<ResampleTaps<'py>> {
+    if in_size == 0 || out_size == 0 {
+        return Err(PyValueError::new_err(format!("cannot resample {in_size} samples to {out_size}")));
+    }
+    let (bounds, ksize, weights) = px::fixed_resample_taps(in_size, out_size);
+    let bytes: Vec<u8> = weights.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    Ok((bounds.iter().map(|b| b.0).collect(), bounds.iter().map(|b| b.1).collect(), ksize, PyBytes::new(py, &bytes)))
+}
+
 /// transformers' `smart_resize(height, width, factor, min_pixels, max_pixels)`.
 #[pyfunction]
 #[pyo3(signature = (height, width, factor=px::PATCH_SIZE * px::MERGE_SIZE, min_pixels=px::QWEN3_VL_MIN_PIXELS,
@@ -685,5 +696,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(smart_resize, m)?)?;
     m.add_function(wrap_pyfunction!(sample_tables, m)?)?;
     m.add_function(wrap_pyfunction!(float_resample_taps, m)?)?;
+    m.add_function(wrap_pyfunction!(fixed_resample_taps, m)?)?;
     Ok(())
 }
