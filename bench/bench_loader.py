@@ -730,6 +730,7 @@ def main() -> None:
             res["throughput"][f"ours-noslots/{w}"] = thr("ours", w, shared_slots=0)
     if 0 in workers:
         res["throughput"]["ours-vggt/0"] = thr("ours", 0, qwen_source="vggt")
+        res["throughput"]["ours-u8-vggt/0"] = thr("ours", 0, qwen_source="vggt", dtype="uint8")
 
     for name, ds in (("small slice", small), ("2.43M", big)):
         if ds is None:
@@ -765,7 +766,8 @@ def main() -> None:
     for kind, label in (("released", "released FutureNav path"), ("ours", "fnav FutureNavDataset (float32)"),
                         ("ours-bf16", "fnav, dtype=bfloat16"), ("ours-u8", "fnav, dtype=uint8 (8-bit frames)"),
                         ("ours-noslots", "fnav float32, shared_slots=0 (torch's copy)"),
-                        ("ours-vggt", "fnav, qwen_source=vggt"), ("ceiling", "decode-only ceiling (Pillow)")):
+                        ("ours-vggt", "fnav, qwen_source=vggt"), ("ours-u8-vggt", "fnav, qwen_source=vggt, uint8"),
+                        ("ceiling", "decode-only ceiling (Pillow)")):
         for w in workers:
             r = T.get(f"{kind}/{w}")
             if r is None:
@@ -853,9 +855,10 @@ def main() -> None:
     if res["rss_scale"] and rate("ours/2"):
         x = res["rss_scale"]["2.43M"]["median"] / rate("ours/2")
         target("2.43M set vs small slice, 2 workers, ≥ 0.9", x, f"{x:.2f}", x >= 0.9)
-    if rate("ours-vggt/0") and rate("ours/0"):
-        x = rate("ours-vggt/0") / rate("ours/0")
-        target("qwen_source=vggt vs default, 0 workers, ≥ 0.8", x, f"{x:.2f}", x >= 0.8)
+    for kind, base, label in (("ours-vggt", "ours", "float32"), ("ours-u8-vggt", "ours-u8", "uint8")):
+        if rate(f"{kind}/0") and rate(f"{base}/0"):
+            x = rate(f"{kind}/0") / rate(f"{base}/0")
+            target(f"qwen_source=vggt vs default, 0 workers, {label}, ≥ 0.8", x, f"{x:.2f}", x >= 0.8)
     if res["rss_scale"] and T.get("ours/2"):
         a = statistics.mean(x["RssAnon"] for x in T["ours/2"]["workers_rss"])
         b = statistics.mean(x["RssAnon"] for x in res["rss_scale"]["2.43M"]["workers_rss"])
