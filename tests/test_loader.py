@@ -154,6 +154,27 @@ def test_a_missing_target_names_the_shard_and_sample_unless_masked(tmp_path):
     assert batch["next_target_mask"].tolist() == [True, False]
 
 
+def test_the_loader_reads_a_samples_stored_record_only_for_prompts_made_from_it(dataset):
+    """The prompt comes from the episode's instruction unless use_human_text: the sample's chat
+    record (most of a large set's shard bytes) is then not read, so damage to it does not stop
+    training; reading the record still finds the damage, naming the sample."""
+    ds = fnav_data.open_dataset(dataset)
+    expected = make(dataset).__getitems__([0, 1, 2])
+    shard = Path(dataset) / "shards" / ds.manifest["shards"][0]["file"]
+    record = ds._core.sample(1)["json"]
+    data = bytearray(shard.read_bytes())
+    offset = data.find(record)
+    assert offset > 0 and data.find(record, offset + 1) == -1
+    data[offset + len(record) // 2] ^= 0x01
+    shard.write_bytes(bytes(data))
+    _same_batches(make(dataset).__getitems__([0, 1, 2]), expected)
+    with pytest.raises(fnav_data.CorruptDatasetError, match="sample 1") as e:
+        fnav_data.open_dataset(dataset).sample(1)
+    assert (e.value.problem, e.value.sample) == ("checksum", 1)
+    with pytest.raises(fnav_data.CorruptDatasetError, match="sample 1"):
+        make(dataset, use_human_text=True).__getitems__([1])
+
+
 def _same_batches(a: dict, b: dict) -> None:
     assert list(a) == list(b)
     for k in a:

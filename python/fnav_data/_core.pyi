@@ -151,9 +151,9 @@ class Dataset:
     @property
     def num_frames(self) -> int: ...
     def manifest_json(self) -> str: ...
-    def sample(self, i: int, *, frames: bool = False) -> dict[str, Any]:
-        """index, episode, step, action, prev_action, frame_ids, next_frame_id, shard, json (bytes),
-        and with ``frames`` the frames' bytes (``frames``); every byte checked."""
+    def sample(self, i: int, *, frames: bool = False, record: bool = True) -> dict[str, Any]:
+        """index, episode, step, action, prev_action, frame_ids, next_frame_id, shard, with
+        ``record`` json (bytes), with ``frames`` the frames' bytes (``frames``); every byte read checked."""
     def episode(self, i: int) -> dict[str, Any]:
         """index, shard, source, first_frame, num_frames, first_sample, num_samples, json (bytes)."""
     def frame(self, id: int) -> bytes: ...

@@ -47,18 +47,19 @@ class Dataset:
             raise OutOfRangeError(f"{what} {i} is out of range (the dataset has {n})", what=what + "s", index=i, len=n)
         return i
 
-    def sample(self, i: int, *, frames: bool = True) -> dict:
-        """Sample ``i``: its chat record (``id``, ``images``, ``conversations``), ``action``
-        (the label) and ``label`` (its name), ``prev_action``, ``frame_ids`` (history, the
-        current frame last), ``next_frame_id``, and with ``frames=True`` the encoded bytes of
-        its frames (``frames``) in ``frame_ids`` order. Every byte is checked against its checksum
-        first: a mismatch raises :class:`fnav_data.CorruptDatasetError` naming the file, offset,
-        sample and frame."""
-        raw = self._core.sample(self._index(i, len(self), "sample"), frames=frames)
-        record = json.loads(raw.pop("json"))
-        record.update(raw)
-        record["label"] = _core.ACTION_NAMES[record["action"]]
-        return record
+    def sample(self, i: int, *, frames: bool = True, record: bool = True) -> dict:
+        """Sample ``i``: its chat record (``id``, ``images``, ``conversations``; left unread with
+        ``record=False``, which a loader that builds its prompts from the episode's instruction
+        does: the records are most of a large set's shard bytes), ``action`` (the label) and
+        ``label`` (its name), ``prev_action``, ``frame_ids`` (history, the current frame last),
+        ``next_frame_id``, and with ``frames=True`` the encoded bytes of its frames (``frames``)
+        in ``frame_ids`` order. Every byte read is checked against its checksum first: a mismatch
+        raises :class:`fnav_data.CorruptDatasetError` naming the file, offset, sample and frame."""
+        raw = self._core.sample(self._index(i, len(self), "sample"), frames=frames, record=record)
+        out = json.loads(raw.pop("json")) if record else {}
+        out.update(raw)
+        out["label"] = _core.ACTION_NAMES[out["action"]]
+        return out
 
     def __getitem__(self, i: int) -> dict:
         return self.sample(i)

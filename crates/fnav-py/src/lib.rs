@@ -261,7 +261,7 @@ struct Dataset {
     inner: CoreDataset,
 }
 
-fn sample_dict<'py>(py: Python<'py>, i: u64, sample: Sample, json: &[u8]) -> PyResult<Bound<'py, PyDict>> {
+fn sample_dict<'py>(py: Python<'py>, i: u64, sample: Sample, json: Option<&[u8]>) -> PyResult<Bound<'py, PyDict>> {
     let Sample { entry, history } = sample;
     let d = PyDict::new(py);
     d.set_item("index", i)?;
@@ -272,7 +272,9 @@ fn sample_dict<'py>(py: Python<'py>, i: u64, sample: Sample, json: &[u8]) -> PyR
     d.set_item("frame_ids", history)?;
     d.set_item("next_frame_id", (entry.next_frame != NO_FRAME).then_some(entry.next_frame))?;
     d.set_item("shard", entry.shard)?;
-    d.set_item("json", PyBytes::new(py, json))?;
+    if let Some(json) = json {
+        d.set_item("json", PyBytes::new(py, json))?;
+    }
     Ok(d)
 }
 
@@ -302,13 +304,14 @@ impl Dataset {
         serde_json::to_string(self.inner.manifest()).expect("manifest serialises")
     }
 
-    /// Index fields of sample `i` plus its stored JSON record (`json`, bytes) and, with
-    /// `frames`, the encoded bytes of its frames (`frames`, in `frame_ids` order). Everything is
-    /// checked against its checksum; a failure names the sample (and the frame).
-    #[pyo3(signature = (i, *, frames=false))]
-    fn sample<'py>(&self, py: Python<'py>, i: u64, frames: bool) -> PyResult<Bound<'py, PyDict>> {
+    /// Index fields of sample `i`, with `record` its stored JSON record (`json`, bytes) and with
+    /// `frames` the encoded bytes of its frames (`frames`, in `frame_ids` order). Everything read
+    /// is checked against its checksum; a failure names the sample (and the frame). A loader that
+    /// needs no record leaves it unread: on large sets the records are most of the shard bytes.
+    #[pyo3(signature = (i, *, frames=false, record=true))]
+    fn sample<'py>(&self, py: Python<'py>, i: u64, frames: bool, record: bool) -> PyResult<Bound<'py, PyDict>> {
         let sample = self.inner.sample(i).map_err(to_py)?;
-        let json = self.inner.sample_json(i, &sample.entry).map_err(to_py)?;
+        let json = if record { Some(self.inner.sample_json(i, &sample.entry).map_err(to_py)?) } else { None };
         let images = if frames { Some(self.inner.sample_frames(i, &sample.history).map_err(to_py)?) } else { None };
         let d = sample_dict(py, i, sample, json)?;
         if let Some(images) = images {
