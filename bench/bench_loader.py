@@ -130,7 +130,9 @@ def prepare_small(work: Path) -> dict:
               "v": fnav_data.__version__}
     info_path = root / "info.json"
     if _cached(marker, params):
-        return json.loads(info_path.read_text())
+        info = json.loads(info_path.read_text())
+        ensure_text_cache(Path(info["dataset"]))
+        return info
     import shutil
 
     shutil.rmtree(root, ignore_errors=True)
@@ -153,6 +155,7 @@ def prepare_small(work: Path) -> dict:
         last_frame[records[i]["images"][-1]] = s["frame_ids"][-1]
     info = {"dataset": str(ds_path), "json": str(json_path), "data_path": fx.frames_root, "eligible": eligible,
             "last_frame": last_frame, "samples": len(ds), "frames": ds.num_frames}
+    ensure_text_cache(ds_path)
     info_path.write_text(json.dumps(info))
     marker.write_text(json.dumps(params))
     print(f"[prepare] small slice: {len(ds):,} samples ({len(eligible):,} with 9 frames), {ds.num_frames:,} frames, "
@@ -180,8 +183,18 @@ def prepare_big(work: Path) -> dict:
         shutil.rmtree(root / "src")  # frames live in the shards now
         marker.write_text(json.dumps(params))
         print(f"[prepare] 2.43M dataset built in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    ensure_text_cache(ds_path)
     ds = fnav_data.open_dataset(ds_path)
     return {"dataset": str(ds_path), "samples": len(ds), "frames": ds.num_frames}
+
+
+def ensure_text_cache(ds_path: Path) -> None:
+    """The dataset's text cache for the default prompt (``fnav-data tokenize``), for the first-batch rows."""
+    from fnav_data.text import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
+    from fnav_data.text_cache import find_text_cache, write_text_cache
+
+    if find_text_cache(ds_path, tokenizer_json(), DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE) is None:
+        write_text_cache(ds_path, tokenizer_json())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -510,9 +523,13 @@ def child_first_batch(cfg: dict) -> dict:
 
     t_imports = time.perf_counter() - T_START
     t0 = time.perf_counter()
-    chat = ChatTokenizer(str(tokenizer_json()))  # what FutureNavDataset(path, "tokenizer.json") does first
+    # With the text cache: the path, as a user gives it (the dataset's cache spares the parse);
+    # without: ChatTokenizer(path) parses tokenizer.json, what the path alone does without a cache.
+    tokenizer = str(tokenizer_json()) if cfg["text_cache"] else ChatTokenizer(str(tokenizer_json()))
     tt = time.perf_counter()
-    data = FutureNavDataset(cfg["dataset"], chat, features="vggt", vggt=True, vggt_width=VGGT_WIDTH, threads=1)
+    data = FutureNavDataset(cfg["dataset"], tokenizer, features="vggt", vggt=True, vggt_width=VGGT_WIDTH, threads=1,
+                            dtype=cfg["dtype"])
+    assert (data.chat._text_cache is not None) == cfg["text_cache"]
     t1 = time.perf_counter()
     loader = make_dataloader(data, batch_size=cfg["batch"], num_workers=cfg["workers"], seed=0)
     t2 = time.perf_counter()
@@ -546,7 +563,7 @@ def child_profile(cfg: dict) -> dict:
     nbytes = 0
     for idx in batches[2:]:
         t = time.perf_counter()
-        samples = [ds.data.sample(i) for i in idx]
+        samples = [ds.data.sample(i, record=ds.chat.use_human_text) for i in idx]
         stages["sample read"].append(time.perf_counter() - t)
         t = time.perf_counter()
         images = [f for s in samples for f in s["frames"]]
@@ -558,7 +575,7 @@ def child_profile(cfg: dict) -> dict:
         for s in samples:
             n = len(s["frames"])
             enc.append(ds.chat.encode(ds._instruction(s["episode"]), counts[start:start + n], s["label"],
-                                      instruction_key=s["episode"], human_text=s["conversations"][0]["value"]))
+                                      instruction_key=s["episode"], human_text=None))
             start += n
         out = ds.chat.collate(enc)
         stages["text"].append(time.perf_counter() - t)
@@ -735,11 +752,14 @@ def main() -> None:
     for name, ds in (("small slice", small), ("2.43M", big)):
         if ds is None:
             continue
-        for w in (0, 2):
-            r = run_child(dict(mode="first_batch", dataset=ds["dataset"], workers=w, batch=B))
-            r.update(name=name, workers=w)
-            res["first_batch"].append(r)
-            print(f"[run] first batch {name} workers={w}: {r['total']:.3f} s", file=sys.stderr)
+        for dtype, text_cache in (("float32", False), ("uint8", False), ("uint8", True)):
+            for w in (0, 2):
+                r = run_child(dict(mode="first_batch", dataset=ds["dataset"], workers=w, batch=B, dtype=dtype,
+                                   text_cache=text_cache))
+                r.update(name=name, workers=w, dtype=dtype, text_cache=text_cache)
+                res["first_batch"].append(r)
+                print(f"[run] first batch {name} {dtype} text cache {text_cache} workers={w}: {r['total']:.3f} s",
+                      file=sys.stderr)
     if big is not None:
         warm, window = window_batches("ours", 2)
         r = run_child(dict(mode="throughput", kind="ours", workers=2, batch=B, warm=warm, window=window,
@@ -789,16 +809,16 @@ def main() -> None:
 
     if res["first_batch"]:
         print(f"\n### Time to first batch (batch {B}; page cache warm; imports not counted)\n")
-        print("total = tokenizer.json load (ChatTokenizer) + FutureNavDataset() over it + make_dataloader() + "
-              "next(iter(loader)); the last includes starting the workers and one batch's work\n")
-        print("| dataset | samples | workers | tokenizer.json load | FutureNavDataset() | make_dataloader() | "
-              "next(iter(loader)) | total | without tokenizer load | imports |")
-        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        print("total = tokenizer.json load (ChatTokenizer; none with the dataset's text cache) + FutureNavDataset() + "
+              "make_dataloader() + next(iter(loader)); the last includes starting the workers and one batch's work\n")
+        print("| dataset | samples | pixel dtype | text cache | workers | tokenizer.json load | FutureNavDataset() | "
+              "make_dataloader() | next(iter(loader)) | total | imports |")
+        print("|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|")
         for r in res["first_batch"]:
-            print(f"| {r['name']} | {r['samples']:,} | {r['workers']} | {r['tokenizer'] * 1e3:.0f} ms | "
+            print(f"| {r['name']} | {r['samples']:,} | {r['dtype']} | {'yes' if r['text_cache'] else 'no'} | "
+                  f"{r['workers']} | {r['tokenizer'] * 1e3:.0f} ms | "
                   f"{r['dataset'] * 1e3:.1f} ms | {r['loader'] * 1e3:.1f} ms | {r['first'] * 1e3:.0f} ms | "
-                  f"**{r['total']:.3f} s** | "
-                  f"{r['total'] - r['tokenizer']:.3f} s | {r['imports']:.1f} s |")
+                  f"**{r['total']:.3f} s** | {r['imports']:.1f} s |")
 
     if res["rss_scale"]:
         s, b = T.get("ours/2"), res["rss_scale"]["2.43M"]
@@ -850,8 +870,9 @@ def main() -> None:
     target("host bytes per batch ≤ 1/5 of float32 (uint8)", share, f"{share:.3f}", share <= 0.2)
     for r in res["first_batch"]:
         if r["name"] == "2.43M":
-            target(f"first batch < 0.5 s at 2.43M, {r['workers']} workers", r["total"], f"{r['total']:.3f} s",
-                   r["total"] < 0.5)
+            cache = ", text cache" if r["text_cache"] else ""
+            target(f"first batch < 0.5 s at 2.43M, {r['dtype']}{cache}, {r['workers']} workers", r["total"],
+                   f"{r['total']:.3f} s", r["total"] < 0.5)
     if res["rss_scale"] and rate("ours/2"):
         x = res["rss_scale"]["2.43M"]["median"] / rate("ours/2")
         target("2.43M set vs small slice, 2 workers, ≥ 0.9", x, f"{x:.2f}", x >= 0.9)

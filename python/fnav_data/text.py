@@ -126,6 +126,10 @@ class ChatTokenizer:
             vision block, instead of images + ``user_template``.
         label_im_end: also train on the ``<|im_end|>`` closing the answer (default True).
         cache_size: entries of the per-episode user-text LRU.
+        dataset: a dataset directory: where it has a text cache (``fnav_data.text_cache``,
+            ``fnav-data tokenize``) for this ``tokenizer.json`` file and these prompt options, the
+            ids come from it and the tokenizer file is parsed only for a text the cache does not
+            hold (the same ids either way). Only for a ``tokenizer`` given as a path.
     """
 
     def __init__(
@@ -138,8 +142,13 @@ class ChatTokenizer:
         label_im_end: bool = True,
         cache_size: int = 4096,
         image_placeholder: str = IMAGE_PLACEHOLDER,
+        dataset: str | os.PathLike | None = None,
     ) -> None:
-        self.tokenizer = _backend(tokenizer)
+        from fnav_data.text_cache import TextCache, find_text_cache
+
+        is_path = isinstance(tokenizer, (str, os.PathLike))
+        self._source = os.fspath(tokenizer) if is_path else None
+        self._tokenizer = None if is_path else _backend(tokenizer)  # a path is parsed on first use
         self.system_prompt = system_prompt
         self.user_template = user_template
         self.use_human_text = use_human_text
@@ -148,30 +157,59 @@ class ChatTokenizer:
         self.image_placeholder = image_placeholder
         if self.cache_size < 1:
             raise ValueError(f"cache_size must be >= 1, got {cache_size}")
+        self._user_cache: OrderedDict[Hashable, tuple[str, np.ndarray]] = OrderedDict()
+        self._run_cache: OrderedDict[Hashable, tuple[str, np.ndarray]] = OrderedDict()
+        self._answer_cache: dict[str, tuple[np.ndarray, int]] = {}
+        self.cache_hits = 0
+        self.cache_misses = 0
+        self._text_cache = None
+        if dataset is not None and self._source is not None and not use_human_text:
+            found = find_text_cache(dataset, self._source, system_prompt, user_template)
+            self._text_cache = TextCache(found) if found is not None else None
+        if self._text_cache is not None:
+            meta = self._text_cache.meta
+            ids, pieces = meta["tokens"], meta["pieces"]
+            for answer, entry in meta["answers"].items():
+                self._answer_cache[answer] = (np.asarray(entry["ids"], dtype=np.int64), int(entry["labels_from"]))
+        else:
+            ids, pieces = self._token_ids(), self._piece_texts()
+            pieces = {name: self._tok(text) for name, text in pieces.items()}
+        self.im_start_id, self.im_end_id = ids[IM_START], ids[IM_END]
+        self.vision_start_id, self.vision_end_id = ids[VISION_START], ids[VISION_END]
+        self.image_pad_id, self.pad_id = ids[IMAGE_PAD], ids[PAD_TOKEN]
+        # Fixed pieces. Each ends at an added token (or the end of the text), see module doc.
+        as_ids = lambda name: np.asarray(pieces[name], dtype=np.int64)  # noqa: E731
+        self._head = as_ids("head")        # ... <|im_start|>
+        self._user_nl = as_ids("user_nl")  # before the 1st image
+        self._mid = as_ids("mid")          # end of user turn
+        self._gen = as_ids("gen")          # generation prompt
+        self._nl = as_ids("nl")            # after the answer's <|im_end|>
 
+    @property
+    def tokenizer(self) -> Any:
+        """The tokenizer (a ``tokenizers.Tokenizer``); a path is parsed on first use."""
+        if self._tokenizer is None:
+            self._tokenizer = _backend(self._source)
+        return self._tokenizer
+
+    def _token_ids(self) -> dict[str, int]:
         def tid(tok: str) -> int:
             i = self.tokenizer.token_to_id(tok)
             if i is None:
                 raise ValueError(f"tokenizer has no {tok!r} token: not a Qwen3-VL tokenizer")
             return int(i)
 
-        self.im_start_id, self.im_end_id = tid(IM_START), tid(IM_END)
-        self.vision_start_id, self.vision_end_id = tid(VISION_START), tid(VISION_END)
-        self.image_pad_id = tid(IMAGE_PAD)
-        self.pad_id = tid(PAD_TOKEN)
+        return {tok: tid(tok) for tok in (IM_START, IM_END, VISION_START, VISION_END, IMAGE_PAD, PAD_TOKEN)}
 
-        # Fixed pieces. Each ends at an added token (or the end of the text), see module doc.
-        head = "" if system_prompt is None else f"{IM_START}system\n{system_prompt}{IM_END}\n"
-        self._head = self._tok(head + IM_START)                          # ... <|im_start|>
-        self._user_nl = self._tok("user\n")                              # before the 1st image
-        self._mid = self._tok(f"{IM_END}\n{IM_START}")                  # end of user turn
-        self._gen = self._tok("assistant\n")                            # generation prompt
-        self._nl = self._tok("\n")                                      # after the answer's <|im_end|>
-        self._user_cache: OrderedDict[Hashable, tuple[str, np.ndarray]] = OrderedDict()
-        self._run_cache: OrderedDict[Hashable, tuple[str, np.ndarray]] = OrderedDict()
-        self._answer_cache: dict[str, tuple[np.ndarray, int]] = {}
-        self.cache_hits = 0
-        self.cache_misses = 0
+    def _piece_texts(self) -> dict[str, str]:
+        head = "" if self.system_prompt is None else f"{IM_START}system\n{self.system_prompt}{IM_END}\n"
+        return {"head": head + IM_START, "user_nl": "user\n", "mid": f"{IM_END}\n{IM_START}", "gen": "assistant\n",
+                "nl": "\n"}
+
+    def fixed_pieces(self) -> dict[str, Any]:
+        """The special tokens' ids and the fixed pieces' ids (what a text cache stores)."""
+        return {"tokens": self._token_ids(),
+                "pieces": {name: [int(t) for t in self._tok(text)] for name, text in self._piece_texts().items()}}
 
     # -- tokenising pieces --------------------------------------------------------------------
 
@@ -236,7 +274,9 @@ class ChatTokenizer:
         text = self.user_text(instruction)
         if n == 0:
             return [self._lru(self._user_cache, ("u", instruction if key is None else key), "user\n" + text)]
-        last = self._lru(self._user_cache, instruction if key is None else key, text)
+        last = self._text_cache.user_ids(key, instruction) if self._text_cache is not None else None
+        if last is None:
+            last = self._lru(self._user_cache, instruction if key is None else key, text)
         empty = np.empty(0, dtype=np.int64)
         return [self._user_nl] + [empty] * (n - 1) + [last]
 
@@ -343,10 +383,10 @@ class ChatTokenizer:
         return collate_text(samples, self.pad_id, padding_side=padding_side)
 
     def __getstate__(self) -> dict[str, Any]:
-        # caches are per process: a pickled copy (DataLoader spawn workers) starts empty
+        # the LRUs are per process: a pickled copy (DataLoader spawn workers) starts them empty (the
+        # answers' few ids travel: with a text cache, they are what spares the tokenizer's parse)
         state = self.__dict__.copy()
         state["_user_cache"], state["_run_cache"] = OrderedDict(), OrderedDict()
-        state["_answer_cache"] = {}
         return state
 
 

@@ -82,7 +82,9 @@ class FutureNavDataset(torch.utils.data.Dataset):
         path: a dataset made by ``fnav-data build-shards``.
         tokenizer: a :class:`fnav_data.text.ChatTokenizer`, or what it takes (a ``tokenizer.json``
             path, a ``tokenizers.Tokenizer``, a transformers fast tokenizer); prompt options
-            (``system_prompt``, ``user_template``, ``use_human_text``) go to it.
+            (``system_prompt``, ``user_template``, ``use_human_text``) go to it. With a path, the
+            dataset's text cache (``fnav-data tokenize``) for that file and those options, where
+            there is one, gives the ids without parsing the file (0.5-0.8 s of the first batch).
         features: the feature cache (``features/<name>``) holding next-frame targets, or None.
         vggt: also build ``images_vggt`` (the released 644-wide geometry) for spatial fusion.
         qwen_source: ``"frame"`` (the processor on each frame) or ``"vggt"`` (as the released code:
@@ -135,7 +137,9 @@ class FutureNavDataset(torch.utils.data.Dataset):
             raise OptionError.invalid("current_targets", "needs a feature cache (features=NAME)")
         self.current_targets = bool(current_targets)
         self.data = open_dataset(self.path)
-        self.chat = tokenizer if isinstance(tokenizer, ChatTokenizer) else ChatTokenizer(tokenizer, **prompt_options)
+        # A tokenizer.json path: the dataset's text cache, where there is one, spares parsing it.
+        self.chat = (tokenizer if isinstance(tokenizer, ChatTokenizer)
+                     else ChatTokenizer(tokenizer, dataset=self.path, **prompt_options))
         self.features = open_features(self.path, features) if features else None
         self.vggt = vggt
         self.image_options = dict(
@@ -181,7 +185,10 @@ class FutureNavDataset(torch.utils.data.Dataset):
     def __getitems__(self, indices: Sequence[int]) -> dict[str, Any]:
         """One whole batch: read the samples (every byte checked), decode every frame in one native
         call, tokenise."""
-        samples = [self.data.sample(int(i)) for i in indices]  # errors name file, sample, frame
+        # Errors name file, sample, frame. The stored chat record is read only for prompts made
+        # from it (use_human_text): on a large set the records are most of the shard bytes.
+        record = self.chat.use_human_text
+        samples = [self.data.sample(int(i), record=record) for i in indices]
         images = [frame for s in samples for frame in s["frames"]]
         slot = _WorkerSlot.open(self._slots_key)
         try:
@@ -204,9 +211,10 @@ class FutureNavDataset(torch.utils.data.Dataset):
         encoded, start = [], 0
         for s in samples:
             n = len(s["frames"])
+            human_text = s["conversations"][0]["value"] if "conversations" in s else None
             encoded.append(self.chat.encode(
                 self._instruction(s["episode"]), counts[start:start + n], s["label"],
-                instruction_key=s["episode"], human_text=s["conversations"][0]["value"],
+                instruction_key=s["episode"], human_text=human_text,
             ))
             start += n
         batch = self.chat.collate(encoded)

@@ -153,8 +153,9 @@ def build_tokenizer(config: RunConfig):
     path = tokenizer_path(config)
     tokenizer = tiny_chat_tokenizer() if path == TINY_TOKENIZER else path
     data = config.data
+    # The first dataset's text cache (fnav-data tokenize), where it has one, spares the parse.
     return ChatTokenizer(tokenizer, system_prompt=data.system_prompt, user_template=data.user_template,
-                         use_human_text=data.use_human_text)
+                         use_human_text=data.use_human_text, dataset=data.datasets[0] if data.datasets else None)
 
 
 # ============================================================================ model

@@ -1,0 +1,139 @@
+"""A dataset's prompts tokenised once, so that a loader starts without parsing ``tokenizer.json``.
+
+Loading Qwen3's 11 MB ``tokenizer.json`` takes 0.5-0.8 s, most of the time to a loader's first
+batch. A loader needs the tokenizer for only a few things: the special tokens' ids, the prompt's
+fixed pieces, the four answers and each episode's user text (the template with the
+instruction). :func:`write_text_cache` tokenises those once into ``DATASET/text/<key>/`` (``key``
+names the tokenizer file's bytes and the prompt options), and
+:class:`fnav_data.text.ChatTokenizer` given that directory takes them from there, loading the
+tokenizer only for a text the cache does not hold (a changed instruction, a new answer): the
+ids are the tokenizer's either way.
+
+    fnav-data tokenize DATASET --tokenizer Qwen3-VL-4B/tokenizer.json
+
+``fnav_data.torch.FutureNavDataset(path, "tokenizer.json")`` finds the cache by itself
+(``ChatTokenizer(path, dataset=DIR)``); a dataset without one loads as before.
+
+Files: ``meta.json`` (format, tokenizer digest, prompt options, special ids, fixed pieces,
+answers, episode count), ``user_ids.npy`` (int32, every episode's user text's ids one after
+another), ``user_offsets.npy`` (int64 ``[episodes + 1]``) and ``instruction_digest.npy``
+(uint64, a 64-bit BLAKE2b digest of each episode's instruction, checked before an entry is used:
+a cache consulted for another dataset's episode, or an instruction changed since, is a miss).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = 1
+TEXT_DIR = "text"
+
+
+def tokenizer_digest(path: str | os.PathLike) -> str:
+    """A digest of the tokenizer file's bytes (what a cache's ids are valid for)."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def cache_key(digest: str, system_prompt: str | None, user_template: str) -> str:
+    """The directory name of a cache for this tokenizer and these prompt options."""
+    h = hashlib.blake2b(json.dumps([FORMAT, digest, system_prompt, user_template]).encode(), digest_size=12)
+    return h.hexdigest()
+
+
+def instruction_digest(instruction: str) -> int:
+    return int.from_bytes(hashlib.blake2b(instruction.encode("utf-8"), digest_size=8).digest(), "little")
+
+
+class TextCache:
+    """An opened cache: its ``meta`` and, per episode, the user text's ids (memory-mapped)."""
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+        self.meta: dict[str, Any] = json.loads((self.root / "meta.json").read_text())
+        if self.meta.get("format") != FORMAT:
+            raise ValueError(f"{self.root}: text cache format {self.meta.get('format')!r}, this fnav reads {FORMAT}")
+        self.ids = np.load(self.root / "user_ids.npy", mmap_mode="r")
+        self.offsets = np.load(self.root / "user_offsets.npy", mmap_mode="r")
+        self.digest = np.load(self.root / "instruction_digest.npy", mmap_mode="r")
+        if len(self.offsets) != len(self.digest) + 1 or len(self.digest) != self.meta["episodes"]:
+            raise ValueError(f"{self.root}: the text cache's arrays disagree with its meta.json")
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"root": self.root}  # reopened (mapped again) where it is unpickled
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["root"])
+
+    def user_ids(self, episode: Any, instruction: str) -> np.ndarray | None:
+        """Episode ``episode``'s user-text ids, or None where the cache does not hold this
+        instruction for it."""
+        if not isinstance(episode, (int, np.integer)) or not 0 <= episode < len(self.digest):
+            return None
+        if int(self.digest[episode]) != instruction_digest(instruction):
+            return None
+        return np.asarray(self.ids[self.offsets[episode]:self.offsets[episode + 1]], dtype=np.int64)
+
+
+def find_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, system_prompt: str | None,
+                    user_template: str) -> Path | None:
+    """The dataset's cache for this tokenizer file and prompt options, if one was written."""
+    root = Path(dataset) / TEXT_DIR / cache_key(tokenizer_digest(tokenizer), system_prompt, user_template)
+    return root if (root / "meta.json").is_file() else None
+
+
+def write_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, *, progress: bool = False,
+                     **prompt_options: Any) -> Path:
+    """Tokenises the dataset's prompts for ``tokenizer`` (a ``tokenizer.json`` path) and the
+    prompt options (``system_prompt``, ``user_template``, as :class:`~fnav_data.text.ChatTokenizer`
+    takes them) into ``DATASET/text/<key>/``, written whole or not at all; returns the directory."""
+    from fnav_data.dataset import open_dataset
+    from fnav_data.text import ACTIONS, ChatTokenizer
+
+    chat = ChatTokenizer(os.fspath(tokenizer), **prompt_options)
+    if chat.use_human_text:
+        raise ValueError("a text cache holds prompts made from instructions; use_human_text prompts are per sample")
+    digest = tokenizer_digest(tokenizer)
+    ds = open_dataset(dataset)
+    n = ds.num_episodes
+    instructions = []
+    episodes = range(n)
+    if progress:
+        from tqdm import tqdm
+
+        episodes = tqdm(episodes, desc="instructions", unit=" episodes")
+    for e in episodes:
+        instructions.append(json.loads(ds._core.episode(e)["json"])["instruction"])
+    texts = [chat.user_text(i) for i in instructions]
+    encoded = chat.tokenizer.encode_batch(texts, add_special_tokens=False) if texts else []
+    lengths = np.array([len(x.ids) for x in encoded], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    ids = np.fromiter((t for x in encoded for t in x.ids), dtype=np.int32, count=int(offsets[-1]))
+    digests = np.array([instruction_digest(i) for i in instructions], dtype=np.uint64)
+    meta = {
+        "format": FORMAT, "tokenizer": digest, "system_prompt": chat.system_prompt,
+        "user_template": chat.user_template, "episodes": n, **chat.fixed_pieces(),
+        "answers": {a: {"ids": [int(t) for t in chat._answer(a)[0]], "labels_from": chat._answer(a)[1]}
+                    for a in ACTIONS},
+    }
+    root = Path(dataset) / TEXT_DIR / cache_key(digest, chat.system_prompt, chat.user_template)
+    tmp = root.with_name(root.name + f".tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    np.save(tmp / "user_ids.npy", ids)
+    np.save(tmp / "user_offsets.npy", offsets)
+    np.save(tmp / "instruction_digest.npy", digests)
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+    shutil.rmtree(root, ignore_errors=True)
+    os.replace(tmp, root)
+    return root
