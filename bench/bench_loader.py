@@ -762,11 +762,12 @@ def main() -> None:
                       file=sys.stderr)
     if big is not None:
         warm, window = window_batches("ours", 2)
-        r = run_child(dict(mode="throughput", kind="ours", workers=2, batch=B, warm=warm, window=window,
-                           repeat=args.repeat, info_inline={"dataset": big["dataset"]}))
-        r["median"] = statistics.median(r["rates"])
-        res["rss_scale"]["2.43M"] = r
-        print(f"[run] ours workers=2 on 2.43M: {r['median']:.2f} samples/s", file=sys.stderr)
+        for key, dtype in (("2.43M", "float32"), ("2.43M-u8", "uint8")):
+            r = run_child(dict(mode="throughput", kind="ours", workers=2, batch=B, warm=warm, window=window,
+                               repeat=args.repeat, dtype=dtype, info_inline={"dataset": big["dataset"]}))
+            r["median"] = statistics.median(r["rates"])
+            res["rss_scale"][key] = r
+            print(f"[run] ours workers=2 {dtype} on 2.43M: {r['median']:.2f} samples/s", file=sys.stderr)
     res["host_bytes"] = run_child(dict(mode="host_bytes", info=small_info, batch=B, repeat=3))
     if not args.skip_profile:
         res["profile"] = run_child(dict(mode="profile", info=small_info, batch=B, batches=5))
@@ -830,6 +831,11 @@ def main() -> None:
                   f"{fmt_rss(s['workers_rss'], 'RssAnon')} | {fmt_rss(s['workers_rss_first'], 'RssAnon')} |")
         print(f"| 2.43M | {big['samples']:,} | {b['median']:.2f} | {fmt_rss(b['workers_rss'], 'VmRSS')} | "
               f"{fmt_rss(b['workers_rss'], 'RssAnon')} | {fmt_rss(b['workers_rss_first'], 'RssAnon')} |")
+        s8, b8 = T.get("ours-u8/2"), res["rss_scale"].get("2.43M-u8")
+        for name, n, r in (("small slice, uint8", small["samples"], s8), ("2.43M, uint8", big["samples"], b8)):
+            if r:
+                print(f"| {name} | {n:,} | {r['median']:.2f} | {fmt_rss(r['workers_rss'], 'VmRSS')} | "
+                      f"{fmt_rss(r['workers_rss'], 'RssAnon')} | {fmt_rss(r['workers_rss_first'], 'RssAnon')} |")
 
     if "profile" in res:
         p = res["profile"]
@@ -873,9 +879,10 @@ def main() -> None:
             cache = ", text cache" if r["text_cache"] else ""
             target(f"first batch < 0.5 s at 2.43M, {r['dtype']}{cache}, {r['workers']} workers", r["total"],
                    f"{r['total']:.3f} s", r["total"] < 0.5)
-    if res["rss_scale"] and rate("ours/2"):
-        x = res["rss_scale"]["2.43M"]["median"] / rate("ours/2")
-        target("2.43M set vs small slice, 2 workers, ≥ 0.9", x, f"{x:.2f}", x >= 0.9)
+    for key, base, label in (("2.43M", "ours/2", "float32"), ("2.43M-u8", "ours-u8/2", "uint8")):
+        if key in res["rss_scale"] and rate(base):
+            x = res["rss_scale"][key]["median"] / rate(base)
+            target(f"2.43M set vs small slice, 2 workers, {label}, ≥ 0.9", x, f"{x:.2f}", x >= 0.9)
     for kind, base, label in (("ours-vggt", "ours", "float32"), ("ours-u8-vggt", "ours-u8", "uint8")):
         if rate(f"{kind}/0") and rate(f"{base}/0"):
             x = rate(f"{kind}/0") / rate(f"{base}/0")
