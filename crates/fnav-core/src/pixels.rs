@@ -661,14 +661,14 @@ pub fn unit_table() -> [f32; 256] {
 /// The taps of Pillow's 8-bit resample ([`resize_rgb8`]) of one dimension, `in_size` to
 /// `out_size`: per output index the first input index and the tap count, and `ksize` integer
 /// weights per output index (zeros after its count) of [`PRECISION_BITS`] fraction bits.
-pub fn fixed_resample_taps(in_size: usize, out_size: usize) -> (Vec<(usize, usize)>, usize, Vec<i32>) {
+pub fn fixed_resample_taps(in_size: usize, out_size: usize) -> ResampleTaps<i32> {
     let c = coeffs(in_size, out_size);
     let weights = fixed_point(&c);
     (c.bounds, c.ksize, weights)
 }
 
 /// Per output index (first input index, tap count), the taps per index, the weights.
-pub type ResampleTaps = (Vec<(usize, usize)>, usize, Vec<f32>);
+pub type ResampleTaps<W = f32> = (Vec<(usize, usize)>, usize, Vec<W>);
 
 /// The taps of the float resample ([`resize_planar_f32`]) of one dimension, `in_size` to
 /// `out_size`: per output index the first input index and the tap count, and `ksize` f32 weights

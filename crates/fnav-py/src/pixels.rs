@@ -636,31 +636,37 @@ fn sample_tables<'py>(
     (PyBytes::new(py, &qwen), PyBytes::new(py, &unit))
 }
 
-/// `(starts, counts, ksize, weights)` of one axis of the float resample.
+/// `(starts, counts, ksize, weights)` of one axis of a resample.
 type ResampleTaps<'py> = (Vec<usize>, Vec<usize>, usize, Bound<'py, PyBytes>);
+
+/// A resample's taps (`taps(in_size, out_size)`) as Python values, weights as native bytes.
+fn taps_to_py<'py, W, const N: usize>(
+    py: Python<'py>,
+    in_size: usize,
+    out_size: usize,
+    taps: fn(usize, usize) -> px::ResampleTaps<W>,
+    to_bytes: fn(&W) -> [u8; N],
+) -> PyResult<ResampleTaps<'py>> {
+    if in_size == 0 || out_size == 0 {
+        return Err(PyValueError::new_err(format!("cannot resample {in_size} samples to {out_size}")));
+    }
+    let (bounds, ksize, weights) = taps(in_size, out_size);
+    let bytes: Vec<u8> = weights.iter().flat_map(to_bytes).collect();
+    Ok((bounds.iter().map(|b| b.0).collect(), bounds.iter().map(|b| b.1).collect(), ksize, PyBytes::new(py, &bytes)))
+}
 
 /// The float resample's taps of one dimension (`in_size` to `out_size`): `(starts, counts,
 /// ksize, weights)`, weights float32 bytes of `[out_size, ksize]`, applied in order.
 #[pyfunction]
 fn float_resample_taps<'py>(py: Python<'py>, in_size: usize, out_size: usize) -> PyResult<ResampleTaps<'py>> {
-    if in_size == 0 || out_size == 0 {
-        return Err(PyValueError::new_err(format!("cannot resample {in_size} samples to {out_size}")));
-    }
-    let (bounds, ksize, weights) = px::float_resample_taps(in_size, out_size);
-    let bytes: Vec<u8> = weights.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    Ok((bounds.iter().map(|b| b.0).collect(), bounds.iter().map(|b| b.1).collect(), ksize, PyBytes::new(py, &bytes)))
+    taps_to_py(py, in_size, out_size, px::float_resample_taps, |w: &f32| w.to_ne_bytes())
 }
 
 /// Pillow's 8-bit resample's taps of one dimension (`in_size` to `out_size`): `(starts, counts,
 /// ksize, weights)`, weights int32 bytes of `[out_size, ksize]` with `PRECISION_BITS` fraction bits.
 #[pyfunction]
 fn fixed_resample_taps<'py>(py: Python<'py>, in_size: usize, out_size: usize) -> PyResult<ResampleTaps<'py>> {
-    if in_size == 0 || out_size == 0 {
-        return Err(PyValueError::new_err(format!("cannot resample {in_size} samples to {out_size}")));
-    }
-    let (bounds, ksize, weights) = px::fixed_resample_taps(in_size, out_size);
-    let bytes: Vec<u8> = weights.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    Ok((bounds.iter().map(|b| b.0).collect(), bounds.iter().map(|b| b.1).collect(), ksize, PyBytes::new(py, &bytes)))
+    taps_to_py(py, in_size, out_size, px::fixed_resample_taps, |w: &i32| w.to_ne_bytes())
 }
 
 /// transformers' `smart_resize(height, width, factor, min_pixels, max_pixels)`.
