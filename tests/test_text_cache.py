@@ -9,6 +9,7 @@ import shutil
 import pytest
 import torch
 
+import fnav_data
 from fnav_data import synth
 from fnav_data.cli import main
 from fnav_data.text import ChatTokenizer
@@ -79,3 +80,11 @@ def test_fnav_data_tokenize_writes_the_cache_the_loader_finds(dataset, capsys):
     assert FutureNavDataset(dataset, str(TOKENIZER)).chat._text_cache is not None
     assert main(["tokenize", str(dataset), "--tokenizer", str(TOKENIZER), "--no-system-prompt", "-q"]) == 0
     assert FutureNavDataset(dataset, str(TOKENIZER), system_prompt=None).chat._text_cache is not None
+
+
+def test_a_damaged_text_cache_names_its_directory(dataset):
+    root = write_text_cache(dataset, TOKENIZER)
+    (root / "user_offsets.npy").write_bytes(b"not an array")
+    with pytest.raises(fnav_data.CorruptDatasetError, match="text cache is damaged.*rerun fnav-data tokenize") as e:
+        FutureNavDataset(dataset, str(TOKENIZER))
+    assert (e.value.problem, e.value.file) == ("format", str(root))

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from fnav_data.errors import CorruptDatasetError
+
 FORMAT = 1
 TEXT_DIR = "text"
 
@@ -60,14 +62,20 @@ class TextCache:
 
     def __init__(self, root: str | os.PathLike) -> None:
         self.root = Path(root)
-        self.meta: dict[str, Any] = json.loads((self.root / "meta.json").read_text())
-        if self.meta.get("format") != FORMAT:
-            raise ValueError(f"{self.root}: text cache format {self.meta.get('format')!r}, this fnav reads {FORMAT}")
-        self.ids = np.load(self.root / "user_ids.npy", mmap_mode="r")
-        self.offsets = np.load(self.root / "user_offsets.npy", mmap_mode="r")
-        self.digest = np.load(self.root / "instruction_digest.npy", mmap_mode="r")
-        if len(self.offsets) != len(self.digest) + 1 or len(self.digest) != self.meta["episodes"]:
-            raise ValueError(f"{self.root}: the text cache's arrays disagree with its meta.json")
+        try:
+            self.meta: dict[str, Any] = json.loads((self.root / "meta.json").read_text())
+            if self.meta.get("format") != FORMAT:
+                raise ValueError(f"format {self.meta.get('format')!r}, this fnav reads {FORMAT}")
+            self.ids = np.load(self.root / "user_ids.npy", mmap_mode="r")
+            self.offsets = np.load(self.root / "user_offsets.npy", mmap_mode="r")
+            self.digest = np.load(self.root / "instruction_digest.npy", mmap_mode="r")
+            if len(self.offsets) != len(self.digest) + 1 or len(self.digest) != self.meta["episodes"]:
+                raise ValueError("its arrays disagree with its meta.json")
+            if self.offsets[-1] != len(self.ids):
+                raise ValueError("its offsets do not end at its ids' length")
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise CorruptDatasetError(f"{self.root}: the text cache is damaged ({e}); rerun fnav-data tokenize",
+                                      problem="format", file=str(self.root)) from e
 
     def __getstate__(self) -> dict[str, Any]:
         return {"root": self.root}  # reopened (mapped again) where it is unpickled
