@@ -1018,28 +1018,21 @@ impl BatchPlan {
     }
 
     /// Writes the VGGT frame's kept rows (`resized`, `[3][crop h][vw]`) into its slice of
-    /// `images_vggt` through `convert`; a frame smaller than the batch's largest is centred on
-    /// `pad` (white), as the released code does for mixed shapes.
-    fn place_vggt<T: Copy>(
-        &self,
-        g: &ImageGeometry,
-        resized: &[u8],
-        out: &mut [T],
-        pad: T,
-        convert: impl Fn(&[u8], &mut [T]),
-    ) {
+    /// `images_vggt` as `v / 255`; a frame smaller than the batch's largest is centred on white
+    /// (1.0), as the released code does for mixed shapes.
+    fn place_vggt<T: Sample>(&self, g: &ImageGeometry, resized: &[u8], out: &mut [T]) {
         let [_, _, bh, bw] = self.vggt_shape;
         let (ch, vw) = (g.vggt_size.0, g.vggt_resized.1);
         if (ch, vw) == (bh, bw) {
-            convert(&resized[..3 * ch * vw], out);
+            kernels::to_unit(&resized[..3 * ch * vw], out);
             return;
         }
-        out.fill(pad);
+        out.fill(T::ONE);
         let (pt, pl) = ((bh - ch) / 2, (bw - vw) / 2);
         for c in 0..3 {
             for y in 0..ch {
                 let (d, src) = ((c * bh + pt + y) * bw + pl, (c * ch + y) * vw);
-                convert(&resized[src..src + vw], &mut out[d..d + vw]);
+                kernels::to_unit(&resized[src..src + vw], &mut out[d..d + vw]);
             }
         }
     }
@@ -1081,7 +1074,7 @@ impl BatchPlan {
             self.resize_vggt(g, h, w, s);
         }
         if self.options.vggt.is_some() {
-            self.place_vggt(g, &s.resized, vggt_out, T::ONE, kernels::to_unit);
+            self.place_vggt(g, &s.resized, vggt_out);
         }
         if let Some(q) = &self.options.qwen {
             let (rh, rw) = g.qwen_size;
