@@ -82,9 +82,28 @@ def test_fnav_data_tokenize_writes_the_cache_the_loader_finds(dataset, capsys):
     assert FutureNavDataset(dataset, str(TOKENIZER), system_prompt=None).chat._text_cache is not None
 
 
-def test_a_damaged_text_cache_names_its_directory(dataset):
+def test_a_damaged_text_cache_names_its_file_and_is_never_read_unchecked(dataset):
     root = write_text_cache(dataset, TOKENIZER)
+    meta = (root / "meta.json").read_text()
+    # A file that is not an array: at open, naming the file.
+    offsets = (root / "user_offsets.npy").read_bytes()
     (root / "user_offsets.npy").write_bytes(b"not an array")
     with pytest.raises(fnav_data.CorruptDatasetError, match="text cache is damaged.*rerun fnav-data tokenize") as e:
         FutureNavDataset(dataset, str(TOKENIZER))
-    assert (e.value.problem, e.value.file) == ("format", str(root))
+    assert (e.value.problem, e.value.file) == ("format", str(root / "user_offsets.npy"))
+    (root / "user_offsets.npy").write_bytes(offsets)
+    # A changed id in meta.json (still valid JSON): its checksum, at open.
+    (root / "meta.json").write_text(meta.replace('"labels_from": ', '"labels_from": 1', 1))
+    with pytest.raises(fnav_data.CorruptDatasetError) as e:
+        FutureNavDataset(dataset, str(TOKENIZER))
+    assert (e.value.problem, e.value.file) == ("checksum", str(root / "meta.json"))
+    (root / "meta.json").write_text(meta)
+    # A flipped bit in an episode's ids: refused when that entry is read, naming the episode.
+    ids = bytearray((root / "user_ids.npy").read_bytes())
+    ids[-1] ^= 0x01
+    (root / "user_ids.npy").write_bytes(bytes(ids))
+    data = FutureNavDataset(dataset, str(TOKENIZER), vggt_width=56)
+    last = len(data) - 1
+    with pytest.raises(fnav_data.CorruptDatasetError, match="ids do not match their digest") as e:
+        data.__getitems__([last])
+    assert (e.value.problem, e.value.file) == ("checksum", str(root / "user_ids.npy"))

@@ -18,7 +18,10 @@ Files: ``meta.json`` (format, tokenizer digest, prompt options, special ids, fix
 answers, episode count), ``user_ids.npy`` (int32, every episode's user text's ids one after
 another), ``user_offsets.npy`` (int64 ``[episodes + 1]``) and ``instruction_digest.npy``
 (uint64, a 64-bit BLAKE2b digest of each episode's instruction, checked before an entry is used:
-a cache consulted for another dataset's episode, or an instruction changed since, is a miss).
+a cache consulted for another dataset's episode, or an instruction changed since, is a miss) and
+``ids_digest.npy`` (uint64, the digest of each entry's ids, checked on every read: a mismatch is a
+:class:`fnav_data.CorruptDatasetError`, never ids used unchecked). ``meta.json`` carries the
+digest of its own content (``checksum``), checked at open.
 """
 
 from __future__ import annotations
@@ -53,8 +56,22 @@ def cache_key(digest: str, system_prompt: str | None, user_template: str) -> str
     return h.hexdigest()
 
 
+def _digest64(data: bytes) -> int:
+    return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little")
+
+
 def instruction_digest(instruction: str) -> int:
-    return int.from_bytes(hashlib.blake2b(instruction.encode("utf-8"), digest_size=8).digest(), "little")
+    return _digest64(instruction.encode("utf-8"))
+
+
+def _meta_checksum(meta: dict[str, Any]) -> str:
+    body = {k: v for k, v in meta.items() if k != "checksum"}
+    return hashlib.blake2b(json.dumps(body, sort_keys=True).encode(), digest_size=16).hexdigest()
+
+
+def _damaged(root: Path, file: str, detail: str, problem: str = "format") -> CorruptDatasetError:
+    return CorruptDatasetError(f"{root / file}: the text cache is damaged ({detail}); rerun fnav-data tokenize",
+                               problem=problem, file=str(root / file))
 
 
 class TextCache:
@@ -62,20 +79,27 @@ class TextCache:
 
     def __init__(self, root: str | os.PathLike) -> None:
         self.root = Path(root)
+        file = "meta.json"
         try:
-            self.meta: dict[str, Any] = json.loads((self.root / "meta.json").read_text())
+            self.meta: dict[str, Any] = json.loads((self.root / file).read_text())
             if self.meta.get("format") != FORMAT:
                 raise ValueError(f"format {self.meta.get('format')!r}, this fnav reads {FORMAT}")
-            self.ids = np.load(self.root / "user_ids.npy", mmap_mode="r")
-            self.offsets = np.load(self.root / "user_offsets.npy", mmap_mode="r")
-            self.digest = np.load(self.root / "instruction_digest.npy", mmap_mode="r")
-            if len(self.offsets) != len(self.digest) + 1 or len(self.digest) != self.meta["episodes"]:
+            if self.meta.get("checksum") != _meta_checksum(self.meta):
+                raise _damaged(self.root, file, "its content does not match its checksum", "checksum")
+            arrays = {}
+            for name in ("user_ids", "user_offsets", "instruction_digest", "ids_digest"):
+                file = f"{name}.npy"
+                arrays[name] = np.load(self.root / file, mmap_mode="r")
+            file = "meta.json"
+            self.ids, self.offsets = arrays["user_ids"], arrays["user_offsets"]
+            self.digest, self.ids_digest = arrays["instruction_digest"], arrays["ids_digest"]
+            n = self.meta["episodes"]
+            if (len(self.offsets), len(self.digest), len(self.ids_digest)) != (n + 1, n, n):
                 raise ValueError("its arrays disagree with its meta.json")
             if self.offsets[-1] != len(self.ids):
                 raise ValueError("its offsets do not end at its ids' length")
         except (OSError, ValueError, KeyError, TypeError) as e:
-            raise CorruptDatasetError(f"{self.root}: the text cache is damaged ({e}); rerun fnav-data tokenize",
-                                      problem="format", file=str(self.root)) from e
+            raise _damaged(self.root, file, str(e)) from e
 
     def __getstate__(self) -> dict[str, Any]:
         return {"root": self.root}  # reopened (mapped again) where it is unpickled
@@ -90,7 +114,10 @@ class TextCache:
             return None
         if int(self.digest[episode]) != instruction_digest(instruction):
             return None
-        return np.asarray(self.ids[self.offsets[episode]:self.offsets[episode + 1]], dtype=np.int64)
+        ids = np.asarray(self.ids[self.offsets[episode]:self.offsets[episode + 1]])
+        if _digest64(ids.tobytes()) != int(self.ids_digest[episode]):
+            raise _damaged(self.root, "user_ids.npy", f"episode {episode}'s ids do not match their digest", "checksum")
+        return ids.astype(np.int64)
 
 
 def find_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, system_prompt: str | None,
@@ -128,12 +155,14 @@ def write_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, *
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     ids = np.fromiter((t for x in encoded for t in x.ids), dtype=np.int32, count=int(offsets[-1]))
     digests = np.array([instruction_digest(i) for i in instructions], dtype=np.uint64)
+    ids_digests = np.array([_digest64(ids[offsets[e]:offsets[e + 1]].tobytes()) for e in range(n)], dtype=np.uint64)
     meta = {
         "format": FORMAT, "tokenizer": digest, "system_prompt": chat.system_prompt,
         "user_template": chat.user_template, "episodes": n, **chat.fixed_pieces(),
         "answers": {a: {"ids": [int(t) for t in chat._answer(a)[0]], "labels_from": chat._answer(a)[1]}
                     for a in ACTIONS},
     }
+    meta["checksum"] = _meta_checksum(meta)
     root = Path(dataset) / TEXT_DIR / cache_key(digest, chat.system_prompt, chat.user_template)
     tmp = root.with_name(root.name + f".tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -141,6 +170,7 @@ def write_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, *
     np.save(tmp / "user_ids.npy", ids)
     np.save(tmp / "user_offsets.npy", offsets)
     np.save(tmp / "instruction_digest.npy", digests)
+    np.save(tmp / "ids_digest.npy", ids_digests)
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
     shutil.rmtree(root, ignore_errors=True)
     os.replace(tmp, root)
