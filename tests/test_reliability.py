@@ -5,6 +5,7 @@ checksum, the native output memory cannot be misused, and a dead worker is an er
 from __future__ import annotations
 
 import importlib
+import json
 import os
 import pickle
 import signal
@@ -179,10 +180,13 @@ def test_a_flipped_bit_in_a_feature_row_is_refused_by_gather_naming_the_file_and
     assert any("targets.npy" in p and f"frame {frame}" in p for p in problems(built))
 
 
-def test_a_dataset_built_without_checksums_is_refused_with_a_message_to_rebuild(built):
+@pytest.mark.parametrize(("version", "why"), [(1, "no checksums"), (2, "cannot be merged")])
+def test_a_dataset_of_an_older_format_is_refused_with_a_message_to_rebuild(built, version, why):
     manifest = Path(built) / "manifest.json"
-    manifest.write_text(manifest.read_text().replace('"version": 2', '"version": 1', 1))
-    with pytest.raises(fnav_data.NotADatasetError, match="rebuild"):
+    doc = json.loads(manifest.read_text())
+    doc["version"] = version
+    manifest.write_text(json.dumps(doc))
+    with pytest.raises(fnav_data.NotADatasetError, match=f"{why}.*rebuild"):
         fnav_data.open_dataset(built)
 
 

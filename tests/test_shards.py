@@ -64,7 +64,7 @@ def test_samples_decode_as_released_chat_records(sample, shards):
             assert human["value"].count("<image>") == len(rec["images"])
             assert gpt["value"] in synth.ACTION_NAMES
             assert synth.ACTION_NAMES.index(gpt["value"]) == rec["action"]
-            assert len(rec["frame_ids"]) == len(rec["images"])
+            assert len(rec["history"]) == len(rec["images"]) and rec["history"][-1] == rec["step"]
             n += 1
     assert n == sample.manifest["counts"]["samples"]
 
@@ -80,24 +80,57 @@ def test_chat_samples_in_shards_are_the_input_records(sample, shards):
     assert found == given
 
 
+def trajectories(messages):
+    """An MCAP-only reader's view of a shard: per trajectory, its frames (in sequence order) and
+    the episode and sample records after them, as written."""
+    out = []
+    for topic, encoding, seq, data in messages:
+        if topic == TOPICS["frames"]:
+            assert encoding == "fnav.encoded-image"
+            if not out or out[-1]["episodes"]:
+                out.append({"frames": [], "episodes": [], "samples": []})
+            assert seq == len(out[-1]["frames"])  # sequence = the frame's index in its trajectory
+            out[-1]["frames"].append(data)
+        elif topic == TOPICS["episodes"]:
+            assert seq == len(out[-1]["episodes"])
+            out[-1]["episodes"].append(json.loads(data))
+        else:
+            rec = json.loads(data)
+            assert seq == rec["step"]
+            out[-1]["samples"].append(rec)
+    return out
+
+
 def test_frame_payloads_are_the_original_file_bytes(sample, shards):
-    frames = {}
-    episodes = []
-    for messages, _ in shards.values():
-        for topic, encoding, seq, data in messages:
-            if topic == TOPICS["frames"]:
-                assert encoding == "fnav.encoded-image"
-                frames[seq] = data  # sequence = dataset frame id
-            elif topic == TOPICS["episodes"]:
-                episodes.append(json.loads(data))
-    assert sorted(frames) == list(range(sample.manifest["counts"]["frames"]))
     roots = {"r2r": Path(sample.vlnce.frames_root), "svln": Path(sample.streamvln.dataset_root),
              "chat": Path(sample.chat.path).parent}
-    for e in episodes:
-        first, count = e["frame_ids"]
-        assert count == len(e["frames"])
-        for k, name in enumerate(e["frames"]):
-            assert frames[first + k] == file_bytes(roots[e["source"]] / name), (e["episode_id"], name)
+    n_frames = 0
+    for messages, _ in shards.values():
+        for t in trajectories(messages):
+            n_frames += len(t["frames"])
+            for e in t["episodes"]:
+                assert len(e["frames"]) == len(t["frames"])
+                for k, name in enumerate(e["frames"]):
+                    assert t["frames"][k] == file_bytes(roots[e["source"]] / name), (e["episode_id"], name)
+    assert n_frames == sample.manifest["counts"]["frames"]
+
+
+def test_sample_records_name_their_frames_within_the_episode(sample, shards):
+    """The index's dataset-wide frame ids are the episode's first frame plus the record's
+    trajectory-relative history (what lets merge link shards unchanged)."""
+    ds = fnav_data.open_dataset(sample.out)
+    by_id = {e["episode_id"]: e for e in ds.episodes()}
+    checked = 0
+    for messages, _ in shards.values():
+        for t in trajectories(messages):
+            for rec in t["samples"]:
+                e = by_id[rec["episode_id"]]
+                indexed = ds.sample(e["first_sample"] + rec["step"], record=False)
+                assert indexed["frame_ids"] == [e["first_frame"] + k for k in rec["history"]]
+                want_next = None if rec["next_frame"] is None else e["first_frame"] + rec["next_frame"]
+                assert indexed["next_frame_id"] == want_next
+                checked += 1
+    assert checked == len(ds)
 
 
 def test_frames_sit_verbatim_in_the_file_so_one_frame_reads_without_decompression(sample):
@@ -109,18 +142,13 @@ def test_frames_sit_verbatim_in_the_file_so_one_frame_reads_without_decompressio
 
 def test_episode_records_name_their_samples(sample, shards):
     for messages, _ in shards.values():
-        samples = {}
-        for topic, _, _seq, data in messages:
-            if topic == TOPICS["samples"]:
-                rec = json.loads(data)
-                samples[(rec["episode"], rec["step"])] = rec
-        for topic, _, seq, data in messages:
-            if topic == TOPICS["episodes"]:
-                e = json.loads(data)
-                assert seq == e["index"]
-                # Whole episodes per shard: all of its samples are in this shard.
-                for t in range(e["num_samples"]):
-                    assert samples[(e["index"], t)]["episode_id"] == e["episode_id"]
+        for t in trajectories(messages):
+            samples = {(r["episode_id"], r["step"]): r for r in t["samples"]}
+            # Whole episodes per shard: all of its samples follow it in this shard.
+            for e in t["episodes"]:
+                for step in range(e["num_samples"]):
+                    assert (e["episode_id"], step) in samples
+            assert len(samples) == sum(e["num_samples"] for e in t["episodes"])
 
 
 def test_small_shard_size_writes_several_shards_of_whole_episodes(tmp_path):

@@ -36,7 +36,7 @@ from fnav_data.errors import (
     ResourceError,
     UsageError,
 )
-from fnav_data.ops import build_shards, export_futurenav_json, inspect, verify
+from fnav_data.ops import build_shards, export_futurenav_json, inspect, merge, verify
 
 __all__ = [
     "ACTION_NAMES",
@@ -62,6 +62,7 @@ __all__ = [
     "UsageError",
     "__version__",
     "build_shards",
+    "merge",
     "export_futurenav_json",
     "inspect",
     "open_dataset",

@@ -26,6 +26,7 @@ __all__ = [
     "DEFAULT_WORKERS",
     "DEFAULT_ON_ERROR",
     "ON_ERROR_CHOICES",
+    "SHARD_TRANSFER_CHOICES",
     "DEFAULT_RXR_LANGUAGES",
     "DEFAULT_BLOCK_FRAMES",
     "DEFAULT_POOL_THREADS",
@@ -45,6 +46,7 @@ __all__ = [
     "FRAME_GEOMETRY_COLUMNS",
     "RESAMPLE_PRECISION_BITS",
     "build_shards",
+    "merge",
     "verify",
     "inspect",
     "export_futurenav_json",
@@ -88,6 +90,7 @@ DEFAULT_SHARD_BYTES: int
 DEFAULT_WORKERS: int
 DEFAULT_ON_ERROR: str
 ON_ERROR_CHOICES: tuple[str, ...]
+SHARD_TRANSFER_CHOICES: tuple[str, ...]
 DEFAULT_RXR_LANGUAGES: str
 DEFAULT_BLOCK_FRAMES: int
 DEFAULT_POOL_THREADS: int
@@ -122,9 +125,20 @@ def build_shards(
     max_history: int = ...,
     on_error: str = ...,
     overwrite: bool = False,
+    part: str | None = None,
     progress: _Progress | None = None,
 ) -> str:
-    """Builds a dataset; returns manifest.json's text."""
+    """Builds a dataset (or part ``"i/N"`` of one); returns manifest.json's text."""
+
+def merge(
+    parts: Sequence[_Path],
+    out: _Path,
+    *,
+    shards: str = ...,
+    overwrite: bool = False,
+    progress: _Progress | None = None,
+) -> str:
+    """Joins the parts of a partitioned build; returns the merged manifest.json's text."""
 
 def verify(path: _Path, *, progress: _Progress | None = None) -> str:
     """Returns the verify report as JSON (``problems`` empty when sound)."""

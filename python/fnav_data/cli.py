@@ -44,6 +44,12 @@ examples:
       --source streamvln:trajectory_data/R2R,prefix=r2r/ --out data/mix --on-error skip
   fnav-data build-shards --source ros2:recordings/go2,camera=/camera/color/image_raw/compressed,prefix=go2/ \
       --out data/go2 --on-error skip
+
+partitioned builds (one machine per part, e.g. a Slurm array; then merge):
+  fnav-data build-shards --source ... --part $SLURM_ARRAY_TASK_ID/16 --out parts/$SLURM_ARRAY_TASK_ID
+  fnav-data merge parts/* --out data/full
+  Every part reads all the inputs and writes its own run of whole trajectories, balanced by
+  frames; each part is a dataset of its own. The merge is the dataset one build would make.
 """.replace("{languages}", _core.DEFAULT_RXR_LANGUAGES)
 
 
@@ -113,13 +119,20 @@ def _cmd_build(args) -> int:
             max_history=args.max_history,
             on_error=args.on_error,
             overwrite=args.overwrite,
+            part=args.part,
             progress=progress,
         )
     finally:
         progress.close()
     c = manifest["counts"]
+    what = args.out
+    if manifest.get("part"):
+        part = manifest["part"]
+        first, n = part["trajectories"]
+        held = f"trajectories {first}..{first + n - 1}" if n else "no trajectories"
+        what = f"part {part['index']}/{part['count']} in {args.out} ({held} of {part['total_trajectories']})"
     print(
-        f"built {args.out}: {c['episodes']} episodes, {c['samples']} samples, {c['frames']} frames "
+        f"built {what}: {c['episodes']} episodes, {c['samples']} samples, {c['frames']} frames "
         f"in {c['shards']} shard(s), {_human(c['frame_bytes'] + c['text_bytes'])}"
     )
     if manifest["skipped"]:
@@ -133,6 +146,23 @@ def _cmd_build(args) -> int:
             print(f"source {s['name']}: {s['filtered']} episode(s) left out by the language filter")
     if any(s["kind"] == "ros2" for s in manifest["sources"]):
         _print_discretisation(args.out)
+    return 0
+
+
+def _cmd_merge(args) -> int:
+    from fnav_data.ops import merge
+
+    progress = _TqdmProgress(not args.quiet)
+    try:
+        manifest = merge(args.parts, args.out, shards=args.shards, overwrite=args.overwrite, progress=progress)
+    finally:
+        progress.close()
+    c = manifest["counts"]
+    how = "hard-linked" if args.shards == "link" else "copied"
+    print(
+        f"merged {len(args.parts)} part(s) into {args.out}: {c['episodes']} episodes, {c['samples']} samples, "
+        f"{c['frames']} frames in {c['shards']} shard(s) ({how}), {c['skipped']} skipped"
+    )
     return 0
 
 
@@ -364,6 +394,7 @@ def _parser() -> argparse.ArgumentParser:
               fnav-data make-sample /tmp/fnav-sample            # synthetic inputs in the real layouts
               fnav-data synth-world /tmp/fnav-world             # a navigable world with expert episodes
               fnav-data build-shards --source ... --out DIR     # shards + index + manifest
+              fnav-data merge PART... --out DIR                 # join a partitioned build (--part I/N)
               fnav-data inspect DIR                             # what is in it
               fnav-data encode-features DIR --encoder NAME      # pooled spatial-feature targets
               fnav-data feature-stats DIR NAME                  # their covariance and whitening
@@ -389,9 +420,32 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--on-error", choices=_core.ON_ERROR_CHOICES, default=_core.DEFAULT_ON_ERROR,
                    help="fail: stop at the first bad episode, naming file, record and field; "
                         "skip: leave it out and list it in the manifest (default %(default)s)")
+    b.add_argument("--part", metavar="I/N",
+                   help="build only part I of N (0-based; e.g. $SLURM_ARRAY_TASK_ID/16): whole trajectories, "
+                        "balanced by frames; join the parts with `fnav-data merge`")
     b.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     b.set_defaults(run=_cmd_build)
+
+    g = sub.add_parser(
+        "merge", help="join the parts of a partitioned build (build-shards --part) into one dataset",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=textwrap.dedent("""\
+            The result holds the same samples, in the same order, with the same frames and records,
+            as one build of all the inputs. Parts may be given in any order (a shell glob is fine);
+            all N parts of one build must be there, once each. Shards are hard-linked under their
+            new names (no frame bytes are copied; delete the parts afterwards if you like) and only
+            the index is rewritten, each record checked as it is read.
+
+            example:
+              fnav-data merge parts/* --out data/full"""))
+    g.add_argument("parts", nargs="+", metavar="PART", help="a part dataset (build-shards --part I/N --out PART)")
+    g.add_argument("--out", required=True, help="output dataset directory")
+    g.add_argument("--shards", choices=_core.SHARD_TRANSFER_CHOICES, default=_core.SHARD_TRANSFER_CHOICES[0],
+                   help="link: hard links, same file system (default); copy: for another file system")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+    g.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    g.set_defaults(run=_cmd_merge)
 
     i = sub.add_parser("inspect", help="sources, counts, bytes, actions, episode lengths, shards, skipped episodes")
     i.add_argument("path")

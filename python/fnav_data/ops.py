@@ -20,6 +20,7 @@ def build_shards(
     max_history: int = _core.DEFAULT_MAX_HISTORY,
     on_error: str = _core.DEFAULT_ON_ERROR,
     overwrite: bool = False,
+    part: str | None = None,
     progress: Any = None,
 ) -> dict:
     """Builds a dataset from ``KIND:PATH[,key=value...]`` sources; returns its manifest.
@@ -27,6 +28,9 @@ def build_shards(
     ``workers=0`` uses one thread per core; the output is byte-identical at any worker count.
     An existing dataset in ``out`` is refused (:class:`fnav_data.DatasetExistsError`) unless
     ``overwrite=True``.
+    ``part="i/N"`` builds part ``i`` of ``N`` (0-based): every part reads all the inputs, then
+    checks and writes only its own run of whole trajectories (balanced by frames). Each part is a
+    dataset of its own; :func:`merge` joins all ``N`` into the dataset one build would make.
     ``progress`` is an object with ``stage(name, total)`` and ``advance(n)`` (see the CLI).
     """
     manifest = _core.build_shards(
@@ -37,8 +41,29 @@ def build_shards(
         max_history=max_history,
         on_error=on_error,
         overwrite=overwrite,
+        part=part,
         progress=progress,
     )
+    return json.loads(manifest)
+
+
+def merge(
+    parts: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    *,
+    shards: str = _core.SHARD_TRANSFER_CHOICES[0],
+    overwrite: bool = False,
+    progress: Any = None,
+) -> dict:
+    """Joins the parts of a partitioned build (``build_shards(..., part="i/N")``, given in any
+    order) into one dataset; returns its manifest. It holds the same samples in the same order,
+    with the same frames and records, as one build of all the inputs. Shards are hard-linked
+    (``shards="link"``, no bytes copied; the parts may be deleted afterwards) or copied
+    (``shards="copy"``, for another file system); only the index is rewritten. Parts of other
+    builds, a missing or repeated part, or a whole dataset raise :class:`fnav_data.OptionError`.
+    """
+    manifest = _core.merge([os.fspath(p) for p in parts], os.fspath(out), shards=shards,
+                           overwrite=overwrite, progress=progress)
     return json.loads(manifest)
 
 

@@ -12,6 +12,7 @@ use crate::error::{FnavError, InputProblem, IoContext, Location, Result};
 use crate::image::{self, FrameInfo};
 use crate::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
 use crate::manifest::{self, BuildRecord, Counts, FileRecord, Manifest, ShardRecord, SourceRecord};
+use crate::part::{Part, PartRecord};
 use crate::planner::{self, PlannedStep};
 use crate::readers;
 use crate::shard::{self, EpisodeMessage, SampleMessage, ShardItem, Turn, WrittenShard};
@@ -33,6 +34,8 @@ pub struct BuildOptions {
     pub on_error: OnError,
     pub overwrite: bool,
     pub prompt: String,
+    /// Write only this part of the inputs (`merge` joins the parts); `None` writes them all.
+    pub part: Option<Part>,
 }
 
 impl BuildOptions {
@@ -46,6 +49,7 @@ impl BuildOptions {
             on_error: OnError::Fail,
             overwrite: false,
             prompt: planner::DEFAULT_PROMPT.to_string(),
+            part: None,
         }
     }
 }
@@ -155,10 +159,23 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             }
         }
     }
-    let live: Vec<(usize, usize)> = (0..read.len())
+    let mut live: Vec<(usize, usize)> = (0..read.len())
         .flat_map(|s| (0..read[s].trajectories.len()).map(move |t| (s, t)))
         .filter(|&(s, t)| !users[s][t].is_empty())
         .collect();
+    let part_record = match opts.part {
+        Some(part) => {
+            let record = select_part(part, &mut live, &read, &users, opts)?;
+            // What reading found (reader skips, duplicate ids, filtered episodes) every part
+            // found alike; part 0 reports it, so that merged counts are sums.
+            if part.index != 0 {
+                skipped.clear();
+                skipped_per_source.iter_mut().for_each(|n| *n = 0);
+            }
+            Some(record)
+        }
+        None => None,
+    };
     let total_frames: u64 = live.iter().map(|&(s, t)| read[s].trajectories[t].frames.len() as u64).sum();
     progress.stage("checking frames", total_frames);
     let checked: Vec<Result<Vec<FrameInfo>>> = pool.install(|| {
@@ -230,7 +247,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     if !current.trajectories.is_empty() {
         shards.push(current);
     }
-    if next_episode == 0 {
+    if next_episode == 0 && opts.part.is_none() {
         return Err(FnavError::option(
             "sources",
             format!("no episodes left to write ({} skipped); nothing to build", skipped.len()),
@@ -276,7 +293,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             options: spec.options.clone(),
             episodes: episodes_per_source[s],
             skipped: skipped_per_source[s],
-            filtered: read[s].filtered as u64,
+            filtered: if opts.part.is_some_and(|p| p.index != 0) { 0 } else { read[s].filtered as u64 },
         })
         .collect();
     let shard_records: Vec<ShardRecord> = written
@@ -291,15 +308,10 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             samples: w.samples.len() as u64,
         })
         .collect();
-    let digest_parts: Vec<String> = shard_records
-        .iter()
-        .map(|s| format!("{}:{}:{}", s.file, s.bytes, s.crc32))
-        .chain(index_files.iter().map(|(n, f)| format!("{n}:{}:{}", f.bytes, f.crc32)))
-        .collect();
     let manifest = Manifest {
         format: manifest::FORMAT.to_string(),
         version: manifest::FORMAT_VERSION,
-        dataset_id: manifest::digest(digest_parts.iter().map(|p| p.as_bytes())),
+        dataset_id: manifest::dataset_id(&shard_records, &index_files),
         options: BuildRecord {
             max_history: opts.max_history as u32,
             shard_bytes: opts.shard_bytes,
@@ -326,9 +338,43 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         shards: shard_records,
         index: index_files,
         skipped,
+        part: part_record,
     };
     manifest.write(&opts.out)?;
     Ok(manifest)
+}
+
+/// Keeps in `live` only the part's own trajectories, and records which they are and a digest of
+/// the whole input as this part read it.
+fn select_part(
+    part: Part,
+    live: &mut Vec<(usize, usize)>,
+    read: &[crate::episode::SourceEpisodes],
+    users: &[Vec<Vec<usize>>],
+    opts: &BuildOptions,
+) -> Result<PartRecord> {
+    let frames = |&(s, t): &(usize, usize)| read[s].trajectories[t].frames.len() as u64;
+    let mut plan: Vec<Vec<u8>> = vec![format!("parts {}", part.count).into_bytes()];
+    for &(s, t) in live.iter() {
+        plan.push(format!("{} {}", opts.sources[s].name, frames(&(s, t))).into_bytes());
+        for &e in &users[s][t] {
+            let episode = &read[s].episodes[e];
+            plan.push(format!("{} {}", episode.id, episode.actions.len()).into_bytes());
+        }
+    }
+    // A part may hold nothing (more parts than the frames balance over): it is an empty dataset,
+    // so that every task of a scheduler's array succeeds and the merge needs no special case.
+    let run = part.select(live.iter().map(frames));
+    let total = live.len() as u64;
+    let record = PartRecord {
+        index: part.index,
+        count: part.count,
+        plan: manifest::digest(plan.iter().map(Vec::as_slice)),
+        trajectories: [run.start as u64, run.len() as u64],
+        total_trajectories: total,
+    };
+    *live = live[run].to_vec();
+    Ok(record)
 }
 
 fn check_frame(trajectory: &Trajectory, k: usize) -> Result<FrameInfo> {
@@ -380,7 +426,7 @@ fn check_source_names(sources: &[SourceSpec]) -> Result<()> {
 }
 
 /// Refuses an existing dataset unless `overwrite`; nothing is written yet.
-fn check_output(out: &Path, overwrite: bool) -> Result<()> {
+pub(crate) fn check_output(out: &Path, overwrite: bool) -> Result<()> {
     if out.join(manifest::MANIFEST_FILE).exists() && !overwrite {
         return Err(FnavError::DatasetExists { path: out.to_path_buf() });
     }
@@ -392,7 +438,7 @@ fn check_output(out: &Path, overwrite: bool) -> Result<()> {
 
 /// Removes the old manifest first (so a failed rebuild is never mistaken for a dataset), then
 /// the old shards and index. Anything else in the directory is left alone.
-fn prepare_output(out: &Path) -> Result<()> {
+pub(crate) fn prepare_output(out: &Path) -> Result<()> {
     let manifest_path = out.join(manifest::MANIFEST_FILE);
     if manifest_path.exists() {
         std::fs::remove_file(&manifest_path).at(&manifest_path)?;
@@ -418,15 +464,15 @@ fn write_planned_shard(
     let items = plan.trajectories.iter().flat_map(|t| {
         let frames = (0..t.trajectory.frames.len()).map(move |k| {
             progress.advance(1);
-            ShardItem::Frame { id: t.first_frame + k as u32, data: t.trajectory.frame_data(k) }
+            ShardItem::Frame { index: k as u32, data: t.trajectory.frame_data(k) }
         });
-        let text = t.episodes.iter().flat_map(move |p| {
+        let text = t.episodes.iter().enumerate().flat_map(move |(e, p)| {
             let episode = episode_json(t, p, source_names);
-            let samples = p.steps(t.trajectory, opts.max_history).into_iter().map(move |step| ShardItem::Sample {
-                id: p.first_sample + step.step,
-                json: sample_json(t, p, &step, prompt),
-            });
-            std::iter::once(ShardItem::Episode { index: p.index, json: episode }).chain(samples)
+            let samples = p
+                .steps(t.trajectory, opts.max_history)
+                .into_iter()
+                .map(move |step| ShardItem::Sample { step: step.step, json: sample_json(t, p, &step, prompt) });
+            std::iter::once(ShardItem::Episode { index: e as u32, json: episode }).chain(samples)
         });
         frames.chain(text)
     });
@@ -437,13 +483,10 @@ fn episode_json(t: &PlacedTrajectory, p: &Placed, source_names: &[&str]) -> Vec<
     let e = p.episode;
     let message = EpisodeMessage {
         episode_id: &e.id,
-        index: p.index,
         source: source_names[p.source as usize],
         instruction: &e.instruction,
         actions: &e.actions,
-        frame_ids: [t.first_frame, t.trajectory.frames.len() as u32],
         frames: t.trajectory.frames.iter().map(|f| f.name.as_str()).collect(),
-        first_sample: p.first_sample,
         num_samples: p.num_samples(),
         scene_id: e.scene_id.as_deref(),
         trajectory_id: e.trajectory_id.as_deref(),
@@ -477,12 +520,11 @@ fn sample_json(t: &PlacedTrajectory, p: &Placed, step: &PlannedStep, prompt: &st
         images,
         conversations: [Turn { from: "human", value: human }, Turn { from: "gpt", value: action_name(step.action) }],
         episode_id: &e.id,
-        episode: p.index,
         step: step.step,
         action: step.action,
         prev_action: step.prev_action,
-        frame_ids: step.history.iter().map(|&k| t.first_frame + k).collect(),
-        next_frame_id: step.next_frame.map(|k| t.first_frame + k),
+        history: &step.history,
+        next_frame: step.next_frame,
     };
     serde_json::to_vec(&message).expect("sample serialises")
 }
@@ -549,16 +591,5 @@ fn write_index(
             }
         }
     }
-    let mut files = BTreeMap::new();
-    for (name, writer) in [
-        (index::FRAMES_FILE, frames),
-        (index::EPISODES_FILE, episodes),
-        (index::SAMPLES_FILE, samples),
-        (index::HISTORY_FILE, history),
-    ] {
-        let records = writer.finish()?;
-        let (bytes, crc) = shard::file_crc32(&dir.join(name))?;
-        files.insert(name.to_string(), FileRecord { records, bytes, crc32: manifest::crc_hex(crc) });
-    }
-    Ok(files)
+    index::finish_files(dir, [frames, episodes, samples, history])
 }

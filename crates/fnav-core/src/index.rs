@@ -185,8 +185,25 @@ impl IndexRecord for u32 {
     }
 }
 
+/// Finishes the writers of one index and records each file's record count, size and CRC for
+/// the manifest.
+pub fn finish_files(
+    dir: &Path,
+    writers: impl IntoIterator<Item = IndexWriter>,
+) -> Result<std::collections::BTreeMap<String, crate::manifest::FileRecord>> {
+    let mut files = std::collections::BTreeMap::new();
+    for writer in writers {
+        let name = writer.name.clone();
+        let records = writer.finish()?;
+        let (bytes, crc) = crate::shard::file_crc32(&dir.join(&name))?;
+        files.insert(name, crate::manifest::FileRecord { records, bytes, crc32: crate::manifest::crc_hex(crc) });
+    }
+    Ok(files)
+}
+
 /// Streams records to `dir/name` through a temporary file; `finish` renames it into place.
 pub struct IndexWriter {
+    name: String,
     tmp: PathBuf,
     path: PathBuf,
     out: BufWriter<File>,
@@ -204,7 +221,7 @@ impl IndexWriter {
         header.extend(VERSION.to_le_bytes());
         header.extend((R::SIZE as u32).to_le_bytes());
         out.write_all(&header).at(&tmp)?;
-        Ok(IndexWriter { tmp, path, out, buf: Vec::with_capacity(64), count: 0 })
+        Ok(IndexWriter { name: name.to_string(), tmp, path, out, buf: Vec::with_capacity(64), count: 0 })
     }
 
     /// Appends a record; a checked record gets its checksum over its body followed by `covered`

@@ -12,7 +12,9 @@ use crate::error::{CorruptProblem, FnavError, IoContext, Result};
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const FORMAT: &str = "fnav-dataset";
 /// 2: index records and stored messages carry checksums, checked on every read.
-pub const FORMAT_VERSION: u32 = 2;
+/// 3: messages name frames by their place in the trajectory, not by dataset-wide ids, so that
+/// separately built parts merge by linking their shards.
+pub const FORMAT_VERSION: u32 = 3;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
@@ -27,6 +29,9 @@ pub struct Manifest {
     pub shards: Vec<ShardRecord>,
     pub index: BTreeMap<String, FileRecord>,
     pub skipped: Vec<Skipped>,
+    /// Set on one part of a partitioned build (`build-shards --part`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub part: Option<crate::part::PartRecord>,
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -100,11 +105,15 @@ impl Manifest {
         let manifest: Manifest = serde_json::from_slice(&bytes)
             .map_err(|e| FnavError::corrupt(CorruptProblem::Format, &path, format!("unreadable manifest: {e}")))?;
         if manifest.format == FORMAT && manifest.version < FORMAT_VERSION {
+            let why = match manifest.version {
+                1 => "kept no checksums, so its reads cannot be verified",
+                _ => "numbered frames dataset-wide inside its shards, which cannot be merged",
+            };
             return Err(FnavError::NotADataset {
                 path: root.to_path_buf(),
                 reason: format!(
-                    "format v{} was written by an older fnav that kept no checksums, so its reads cannot be \
-                     verified; rebuild it (build-shards) with this fnav, which reads v{FORMAT_VERSION}",
+                    "format v{} was written by an older fnav that {why}; rebuild it (build-shards) with this \
+                     fnav, which reads v{FORMAT_VERSION}",
                     manifest.version
                 ),
             });
@@ -131,6 +140,16 @@ impl Manifest {
         std::fs::File::open(&tmp).and_then(|f| f.sync_all()).at(&tmp)?;
         std::fs::rename(&tmp, &path).at(&path)
     }
+}
+
+/// The dataset id: a digest of every shard's and index file's name, size and CRC.
+pub fn dataset_id(shards: &[ShardRecord], index: &BTreeMap<String, FileRecord>) -> String {
+    let parts: Vec<String> = shards
+        .iter()
+        .map(|s| format!("{}:{}:{}", s.file, s.bytes, s.crc32))
+        .chain(index.iter().map(|(n, f)| format!("{n}:{}:{}", f.bytes, f.crc32)))
+        .collect();
+    digest(parts.iter().map(|p| p.as_bytes()))
 }
 
 /// FNV-1a over the given parts: a stable digest that needs no extra dependency.

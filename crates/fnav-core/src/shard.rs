@@ -2,6 +2,10 @@
 //! original encoded bytes), then for each episode over it one episode record and its per-step
 //! chat samples. Chunks are uncompressed, so a frame's bytes sit verbatim at a known file offset
 //! and one frame is read without touching anything else; every chunk carries its CRC.
+//!
+//! Messages name frames by their place in the trajectory, never by dataset-wide ids, so a shard
+//! means the same wherever it sits: `merge` joins separately built parts by linking their shards
+//! and renumbering only the index.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -25,8 +29,8 @@ pub const LIBRARY: &str = concat!("fnav-core ", env!("CARGO_PKG_VERSION"));
 /// granularity that `verify` and MCAP readers check.
 pub const CHUNK_BYTES: u64 = 4 << 20;
 
-const EPISODE_SCHEMA: &str = r#"{"type":"object","title":"fnav.Episode","properties":{"episode_id":{"type":"string"},"index":{"type":"integer"},"source":{"type":"string"},"instruction":{"type":"string"},"actions":{"type":"array","items":{"type":"integer"}},"frame_ids":{"type":"array","items":{"type":"integer"},"description":"[first, count] of the dataset frame ids (the sequence numbers on /fnav/frames)"},"frames":{"type":"array","items":{"type":"string"}},"first_sample":{"type":"integer"},"num_samples":{"type":"integer"},"scene_id":{"type":["string","null"]},"trajectory_id":{"type":["string","null"]},"extra":{"type":"object"}}}"#;
-const SAMPLE_SCHEMA: &str = r#"{"type":"object","title":"fnav.ChatSample","properties":{"id":{"type":"string"},"images":{"type":"array","items":{"type":"string"}},"conversations":{"type":"array","items":{"type":"object","properties":{"from":{"type":"string"},"value":{"type":"string"}}}},"episode_id":{"type":"string"},"episode":{"type":"integer"},"step":{"type":"integer"},"action":{"type":"integer"},"prev_action":{"type":"integer"},"frame_ids":{"type":"array","items":{"type":"integer"}},"next_frame_id":{"type":["integer","null"]}}}"#;
+const EPISODE_SCHEMA: &str = r#"{"type":"object","title":"fnav.Episode","properties":{"episode_id":{"type":"string"},"source":{"type":"string"},"instruction":{"type":"string"},"actions":{"type":"array","items":{"type":"integer"}},"frames":{"type":"array","items":{"type":"string"},"description":"the trajectory's frame files, in the order of the /fnav/frames messages written just before this record"},"num_samples":{"type":"integer"},"scene_id":{"type":["string","null"]},"trajectory_id":{"type":["string","null"]},"extra":{"type":"object"}}}"#;
+const SAMPLE_SCHEMA: &str = r#"{"type":"object","title":"fnav.ChatSample","properties":{"id":{"type":"string"},"images":{"type":"array","items":{"type":"string"}},"conversations":{"type":"array","items":{"type":"object","properties":{"from":{"type":"string"},"value":{"type":"string"}}}},"episode_id":{"type":"string"},"step":{"type":"integer"},"action":{"type":"integer"},"prev_action":{"type":"integer"},"history":{"type":"array","items":{"type":"integer"},"description":"indexes into the episode's frames, the current frame last"},"next_frame":{"type":["integer","null"],"description":"index into the episode's frames of the frame after this step"}}}"#;
 
 #[derive(Debug, Serialize)]
 pub struct Turn<'a> {
@@ -41,24 +45,21 @@ pub struct SampleMessage<'a> {
     pub images: Vec<&'a str>,
     pub conversations: [Turn<'a>; 2],
     pub episode_id: &'a str,
-    pub episode: u32,
     pub step: u32,
     pub action: u8,
     pub prev_action: i8,
-    pub frame_ids: Vec<u32>,
-    pub next_frame_id: Option<u32>,
+    /// Indexes into the episode's trajectory frames, the current frame last.
+    pub history: &'a [u32],
+    pub next_frame: Option<u32>,
 }
 
 #[derive(Debug, Serialize)]
 pub struct EpisodeMessage<'a> {
     pub episode_id: &'a str,
-    pub index: u32,
     pub source: &'a str,
     pub instruction: &'a str,
     pub actions: &'a [u8],
-    pub frame_ids: [u32; 2],
     pub frames: Vec<&'a str>,
-    pub first_sample: u32,
     pub num_samples: u32,
     pub scene_id: Option<&'a str>,
     pub trajectory_id: Option<&'a str>,
@@ -73,11 +74,13 @@ pub struct Span {
     pub crc: u32,
 }
 
-/// One message to write, in order. Frames name their file; text is already serialised.
+/// One message to write, in order, with its MCAP sequence number: a frame's index in its
+/// trajectory, an episode's index among the trajectory's episodes, a sample's step. Frames name
+/// their file; text is already serialised.
 pub enum ShardItem {
-    Frame { id: u32, data: FrameData },
+    Frame { index: u32, data: FrameData },
     Episode { index: u32, json: Vec<u8> },
-    Sample { id: u32, json: Vec<u8> },
+    Sample { step: u32, json: Vec<u8> },
 }
 
 /// What a written shard holds, with every message's span, in write order per channel.
@@ -130,23 +133,23 @@ pub fn write_shard(dir: &Path, file: &str, items: impl IntoIterator<Item = Shard
     // log_time counts messages in write order, so log-time order is file order.
     for (log_time, item) in (0u64..).zip(items) {
         let (channel_id, sequence, data): (u16, u32, &[u8]) = match &item {
-            ShardItem::Frame { id, data: FrameData::File(path) } => {
+            ShardItem::Frame { index, data: FrameData::File(path) } => {
                 frame_buf.clear();
                 File::open(path).and_then(|mut f| f.read_to_end(&mut frame_buf)).at(path)?;
                 shard.frame_bytes += frame_buf.len() as u64;
-                (channels.frames, *id, &frame_buf[..])
+                (channels.frames, *index, &frame_buf[..])
             }
-            ShardItem::Frame { id, data: FrameData::Bytes(bytes) } => {
+            ShardItem::Frame { index, data: FrameData::Bytes(bytes) } => {
                 shard.frame_bytes += bytes.len() as u64;
-                (channels.frames, *id, &bytes[..])
+                (channels.frames, *index, &bytes[..])
             }
             ShardItem::Episode { index, json } => {
                 shard.text_bytes += json.len() as u64;
                 (channels.episodes, *index, json)
             }
-            ShardItem::Sample { id, json } => {
+            ShardItem::Sample { step, json } => {
                 shard.text_bytes += json.len() as u64;
-                (channels.samples, *id, json)
+                (channels.samples, *step, json)
             }
         };
         let header = MessageHeader { channel_id, sequence, log_time, publish_time: log_time };
@@ -184,7 +187,7 @@ fn add_channels<W: std::io::Write + std::io::Seek>(writer: &mut mcap::Writer<W>)
     let samples = writer.add_channel(sample_schema, SAMPLE_TOPIC, "json", &BTreeMap::new())?;
     let frame_meta = BTreeMap::from([(
         "content".to_string(),
-        "the frame file's original bytes (JPEG or PNG); sequence = dataset frame id".to_string(),
+        "the frame file's original bytes (JPEG or PNG); sequence = the frame's index in its trajectory".to_string(),
     )]);
     let frames = writer.add_channel(0, FRAME_TOPIC, FRAME_ENCODING, &frame_meta)?;
     Ok(Channels { episodes, samples, frames })

@@ -150,13 +150,18 @@ fn check_index(dataset: &Dataset, report: &mut Report, progress: &dyn Progress) 
         report.frames += 1;
         progress.advance(1);
     }
+    let mut episode_ids = Vec::with_capacity(dataset.num_episodes() as usize);
     for e in 0..dataset.num_episodes() {
-        if let Err(problem) = check_episode(dataset, e) {
-            report.problems.push(problem);
+        match check_episode(dataset, e) {
+            Ok(id) => episode_ids.push(Some(id)),
+            Err(problem) => {
+                report.problems.push(problem);
+                episode_ids.push(None);
+            }
         }
     }
     for i in 0..dataset.num_samples() {
-        if let Err(problem) = check_sample(dataset, i, n_frames) {
+        if let Err(problem) = check_sample(dataset, i, n_frames, &episode_ids) {
             report.problems.push(problem);
         }
         report.samples += 1;
@@ -168,30 +173,53 @@ fn shard_of(dataset: &Dataset, id: u64) -> String {
     dataset.frame_entry(id).map(|e| dataset.shard_path(e.shard).display().to_string()).unwrap_or_default()
 }
 
-fn check_episode(dataset: &Dataset, e: u64) -> std::result::Result<(), String> {
+#[derive(serde::Deserialize)]
+struct StoredEpisode {
+    episode_id: String,
+    frames: Vec<serde::de::IgnoredAny>,
+    num_samples: u32,
+}
+
+#[derive(serde::Deserialize)]
+struct StoredSample {
+    episode_id: String,
+    step: u32,
+    history: Vec<u32>,
+    next_frame: Option<u32>,
+}
+
+/// Checks episode `e`'s index entry against its stored record; returns the record's episode id.
+fn check_episode(dataset: &Dataset, e: u64) -> std::result::Result<String, String> {
     let entry = dataset.episode(e).map_err(|err| err.to_string())?;
     let json = dataset.episode_json(e).map_err(|err| err.to_string())?;
-    let value: serde_json::Value =
-        serde_json::from_slice(json).map_err(|err| format!("episode {e}: its record is not JSON: {err}"))?;
-    if value.get("index").and_then(|v| v.as_u64()) != Some(e) {
-        return Err(format!("episode {e}: the index points at the record of another episode"));
+    let stored: StoredEpisode =
+        serde_json::from_slice(json).map_err(|err| format!("episode {e}: its record is not valid: {err}"))?;
+    if stored.frames.len() as u64 != entry.num_frames as u64 || stored.num_samples != entry.num_samples {
+        return Err(format!(
+            "episode {e}: the index points at the record of another episode ({} frames and {} samples, the record \
+             has {} and {})",
+            entry.num_frames,
+            entry.num_samples,
+            stored.frames.len(),
+            stored.num_samples
+        ));
     }
     if entry.first_frame as u64 + entry.num_frames as u64 > dataset.num_frames() {
         return Err(format!("episode {e}: frames past the end of the frame index"));
     }
-    Ok(())
+    Ok(stored.episode_id)
 }
 
-fn check_sample(dataset: &Dataset, i: u64, n_frames: u64) -> std::result::Result<(), String> {
+fn check_sample(
+    dataset: &Dataset,
+    i: u64,
+    n_frames: u64,
+    episode_ids: &[Option<String>],
+) -> std::result::Result<(), String> {
     let sample = dataset.sample(i).map_err(|e| e.to_string())?;
     let entry = sample.entry;
-    let json = dataset.sample_json(i, &entry).map_err(|e| e.to_string())?;
-    let value: serde_json::Value =
-        serde_json::from_slice(json).map_err(|e| format!("sample {i}: its record is not JSON: {e}"))?;
-    if value.get("step").and_then(|v| v.as_u64()) != Some(entry.step as u64)
-        || value.get("episode").and_then(|v| v.as_u64()) != Some(entry.episode as u64)
-    {
-        return Err(format!("sample {i}: the index points at the record of another sample"));
+    if entry.episode as u64 >= dataset.num_episodes() {
+        return Err(format!("sample {i}: episode {} does not exist", entry.episode));
     }
     if let Some(bad) = sample.history.iter().find(|&&f| f as u64 >= n_frames) {
         return Err(format!("sample {i}: history frame {bad} is past the last frame"));
@@ -199,8 +227,16 @@ fn check_sample(dataset: &Dataset, i: u64, n_frames: u64) -> std::result::Result
     if entry.next_frame != NO_FRAME && entry.next_frame as u64 >= n_frames {
         return Err(format!("sample {i}: next frame {} is past the last frame", entry.next_frame));
     }
-    if entry.episode as u64 >= dataset.num_episodes() {
-        return Err(format!("sample {i}: episode {} does not exist", entry.episode));
+    let json = dataset.sample_json(i, &entry).map_err(|e| e.to_string())?;
+    let stored: StoredSample =
+        serde_json::from_slice(json).map_err(|e| format!("sample {i}: its record is not valid: {e}"))?;
+    // The record names frames within its episode; the index, dataset-wide.
+    let first = dataset.episode(entry.episode as u64).map_err(|e| e.to_string())?.first_frame;
+    let history: Vec<u32> = stored.history.iter().map(|k| first + k).collect();
+    let next = stored.next_frame.map_or(NO_FRAME, |k| first + k);
+    let same_episode = episode_ids[entry.episode as usize].as_ref().is_none_or(|id| *id == stored.episode_id);
+    if stored.step != entry.step || !same_episode || history != sample.history || next != entry.next_frame {
+        return Err(format!("sample {i}: the index points at the record of another sample"));
     }
     Ok(())
 }

@@ -181,3 +181,36 @@ fn every_read_checks_what_it_returns() {
     let report = fnav_core::verify::verify(&out, &NoProgress).unwrap();
     assert!(report.problems.iter().any(|p| p.contains("history.bin")), "{:?}", report.problems);
 }
+
+fn build_part(src: &Path, out: &Path, part: Option<&str>) -> fnav_core::manifest::Manifest {
+    let spec = SourceSpec::parse(&format!("streamvln:{}", src.display())).unwrap();
+    let mut opts = BuildOptions::new(vec![spec], out);
+    opts.shard_bytes = 1; // one shard per trajectory, so that shard boundaries coincide
+    opts.part = part.map(|p| fnav_core::part::Part::parse(p).unwrap());
+    build(&opts, &NoProgress).unwrap()
+}
+
+#[test]
+fn merged_parts_are_the_one_build_byte_for_byte() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("R2R");
+    write_streamvln(&src, &[(1, 4), (2, 9), (3, 3), (4, 7), (5, 6)]);
+    let whole = build_part(&src, &tmp.path().join("whole"), None);
+    for n in [1u32, 2, 3] {
+        let parts: Vec<_> = (0..n)
+            .rev() // any order
+            .map(|i| {
+                let dir = tmp.path().join(format!("n{n}/part{i}"));
+                let m = build_part(&src, &dir, Some(&format!("{i}/{n}")));
+                assert_eq!(m.part.as_ref().unwrap().index, i);
+                dir
+            })
+            .collect();
+        let out = tmp.path().join(format!("merged{n}"));
+        let opts =
+            fnav_core::merge::MergeOptions { parts, out: out.clone(), transfer: Default::default(), overwrite: false };
+        let merged = fnav_core::merge::merge(&opts, &NoProgress).unwrap();
+        assert_eq!(merged, whole, "{n} parts");
+        assert_eq!(dataset_bytes(&out), dataset_bytes(&tmp.path().join("whole")), "{n} parts");
+    }
+}

@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 use fnav_core::build::{BuildOptions, Progress};
 use fnav_core::dataset::{Dataset as CoreDataset, Sample};
 use fnav_core::index::NO_FRAME;
+use fnav_core::merge::{MergeOptions, ShardTransfer};
+use fnav_core::part::Part;
 use fnav_core::source::{OnError, SourceSpec};
 use fnav_core::FnavError;
 use pyo3::exceptions::{
@@ -191,7 +193,7 @@ impl Drop for PyProgress {
 #[pyfunction]
 #[pyo3(signature = (sources, out, *, workers=fnav_core::build::DEFAULT_WORKERS,
     shard_bytes=fnav_core::build::DEFAULT_SHARD_BYTES, max_history=fnav_core::planner::DEFAULT_MAX_HISTORY,
-    on_error=OnError::default().as_str(), overwrite=false, progress=None))]
+    on_error=OnError::default().as_str(), overwrite=false, part=None, progress=None))]
 #[allow(clippy::too_many_arguments)]
 fn build_shards(
     py: Python<'_>,
@@ -202,6 +204,7 @@ fn build_shards(
     max_history: usize,
     on_error: &str,
     overwrite: bool,
+    part: Option<&str>,
     progress: Option<Py<PyAny>>,
 ) -> PyResult<String> {
     let specs = sources.iter().map(|s| SourceSpec::parse(s)).collect::<Result<Vec<_>, _>>().map_err(to_py)?;
@@ -211,8 +214,26 @@ fn build_shards(
     opts.max_history = max_history;
     opts.on_error = OnError::parse(on_error).map_err(to_py)?;
     opts.overwrite = overwrite;
+    opts.part = part.map(Part::parse).transpose().map_err(to_py)?;
     let progress = PyProgress::new(progress);
     let manifest = py.detach(|| fnav_core::build::build(&opts, &progress)).map_err(to_py)?;
+    Ok(serde_json::to_string(&manifest).expect("manifest serialises"))
+}
+
+/// Joins the parts of a partitioned build; returns the merged manifest as JSON.
+#[pyfunction]
+#[pyo3(signature = (parts, out, *, shards=ShardTransfer::CHOICES[0], overwrite=false, progress=None))]
+fn merge(
+    py: Python<'_>,
+    parts: Vec<PathBuf>,
+    out: PathBuf,
+    shards: &str,
+    overwrite: bool,
+    progress: Option<Py<PyAny>>,
+) -> PyResult<String> {
+    let opts = MergeOptions { parts, out, transfer: ShardTransfer::parse(shards).map_err(to_py)?, overwrite };
+    let progress = PyProgress::new(progress);
+    let manifest = py.detach(|| fnav_core::merge::merge(&opts, &progress)).map_err(to_py)?;
     Ok(serde_json::to_string(&manifest).expect("manifest serialises"))
 }
 
@@ -419,6 +440,7 @@ fn add_constants(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("DEFAULT_WORKERS", build::DEFAULT_WORKERS)?;
     m.add("DEFAULT_ON_ERROR", OnError::default().as_str())?;
     m.add("ON_ERROR_CHOICES", PyTuple::new(m.py(), OnError::CHOICES)?)?;
+    m.add("SHARD_TRANSFER_CHOICES", PyTuple::new(m.py(), ShardTransfer::CHOICES)?)?;
     m.add("DEFAULT_RXR_LANGUAGES", readers::vlnce::DEFAULT_LANGUAGES)?;
     m.add("DEFAULT_BLOCK_FRAMES", features::DEFAULT_BLOCK_FRAMES)?;
     m.add("DEFAULT_POOL_THREADS", features::DEFAULT_THREADS)?;
@@ -445,6 +467,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     add_constants(m)?;
     m.add_function(wrap_pyfunction!(build_shards, m)?)?;
+    m.add_function(wrap_pyfunction!(merge, m)?)?;
     m.add_function(wrap_pyfunction!(verify, m)?)?;
     m.add_function(wrap_pyfunction!(inspect, m)?)?;
     m.add_function(wrap_pyfunction!(export_futurenav_json, m)?)?;

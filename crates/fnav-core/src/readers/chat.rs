@@ -32,40 +32,18 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
         Some(dir) => Path::new(dir).into(),
         None => path.parent().unwrap_or(Path::new(".")).into(),
     };
-    let values: Vec<(Location, Value)> = if is_json_lines(path) {
-        common::read_json_lines(path)?
-            .into_iter()
-            .map(|(line, v)| (Location::file(path).record(format!("line {line}")), v))
-            .collect()
-    } else {
-        match common::read_json(path)? {
-            Value::Array(items) => {
-                items.into_iter().enumerate().map(|(i, v)| (Location::file(path).record(format!("[{i}]")), v)).collect()
-            }
-            other => {
-                return Err(FnavError::input(
-                    InputProblem::WrongType,
-                    Location::file(path),
-                    format!("expected a JSON list of per-step records, found {}", common::type_name(&other)),
-                ))
-            }
-        }
-    };
-
     let mut collector = Collector::new(spec, on_error);
     // Group by episode in order of first appearance; a bad record spoils its whole episode.
+    // Records are streamed, each parsed and dropped before the next: only the kept fields stay.
     let mut order: Vec<String> = Vec::new();
     let mut groups: HashMap<String, Result<Vec<StepRecord>>> = HashMap::new();
-    for (location, value) in &values {
-        let parsed = Record::new(value, location.clone()).and_then(|r| step_record(&r));
+    let mut add = |location: Location, value: Value| -> Result<()> {
+        let parsed = Record::new(&value, location.clone()).and_then(|r| step_record(&r));
         let episode = match &parsed {
             Ok(step) => episode_of(&step.id).to_string(),
             Err(_) => match value.get("id").and_then(Value::as_str) {
                 Some(id) => episode_of(id).to_string(),
-                None => {
-                    collector.skip(location.record.as_deref(), parsed.err().unwrap())?;
-                    continue;
-                }
+                None => return collector.skip(location.record.as_deref(), parsed.err().unwrap()),
             },
         };
         let group = groups.entry(episode.clone()).or_insert_with(|| {
@@ -77,6 +55,15 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
             (Ok(_), Err(e)) => *group = Err(e),
             (Err(_), _) => {}
         }
+        Ok(())
+    };
+    if is_json_lines(path) {
+        common::stream_json_lines(path, |line, value| add(Location::file(path).record(format!("line {line}")), value))?;
+    } else {
+        common::stream_json_list(path, None, |i, raw| {
+            let value: Value = serde_json::from_str(raw.get()).expect("raw JSON parses");
+            add(Location::file(path).record(format!("[{i}]")), value)
+        })?;
     }
     for episode in order {
         let steps = groups.remove(&episode).unwrap();

@@ -42,6 +42,176 @@ fn json_error(path: &Path, line_offset: usize, err: &serde_json::Error) -> FnavE
     )
 }
 
+/// Opens a file for streaming, gunzipping it when its name ends in `.gz`.
+fn open_maybe_gzipped(path: &Path) -> Result<Box<dyn std::io::BufRead>> {
+    let file = std::io::BufReader::with_capacity(1 << 16, std::fs::File::open(path).at(path)?);
+    if path.extension().is_some_and(|e| e == "gz") {
+        Ok(Box::new(std::io::BufReader::with_capacity(1 << 16, flate2::bufread::MultiGzDecoder::new(file))))
+    } else {
+        Ok(Box::new(file))
+    }
+}
+
+/// Streams the elements of a JSON list (the whole document, or the member `key` of a top-level
+/// object, whose other members are skipped) to `each`, one raw element at a time, so memory
+/// does not grow with the file: ScaleVLN's and DAgger's annotation files run to hundreds of MB.
+/// An error from `each` stops the stream and is returned as it is.
+pub fn stream_json_list(
+    path: &Path,
+    key: Option<&str>,
+    each: impl FnMut(usize, &serde_json::value::RawValue) -> Result<()>,
+) -> Result<()> {
+    use serde::de::DeserializeSeed;
+
+    let reader = open_maybe_gzipped(path)?;
+    let mut de = serde_json::Deserializer::from_reader(reader);
+    let mut stream = ListStream { each, key, found: key.is_none(), failed: None };
+    let parsed = match key {
+        None => (&mut stream).deserialize(&mut de),
+        Some(_) => ObjectMember(&mut stream).deserialize(&mut de),
+    };
+    let parsed = parsed.and_then(|_| de.end());
+    if let Some(err) = stream.failed {
+        return Err(err);
+    }
+    parsed.map_err(|e| stream_error(path, &e))?;
+    if !stream.found {
+        return Err(FnavError::input(
+            InputProblem::MissingField,
+            Location::file(path).field(key.unwrap_or_default()),
+            format!("no `{}` list in the file", key.unwrap_or_default()),
+        ));
+    }
+    Ok(())
+}
+
+/// A gzip failure surfaces through serde_json as an I/O error; name it as one.
+fn stream_error(path: &Path, err: &serde_json::Error) -> FnavError {
+    if err.is_io() {
+        return FnavError::input(
+            InputProblem::Gzip,
+            Location::file(path),
+            format!("cannot read the file ({err}); if it is gzipped, it is truncated or corrupt: re-download it"),
+        );
+    }
+    if err.is_eof() {
+        return FnavError::input(
+            InputProblem::Json,
+            Location::file(path).record(format!("line {}", err.line())),
+            format!("the JSON ends early, at line {}, column {}: the file is truncated", err.line(), err.column()),
+        );
+    }
+    json_error(path, 0, err)
+}
+
+struct ListStream<'k, F> {
+    each: F,
+    key: Option<&'k str>,
+    found: bool,
+    /// The reader's own error, kept whole while serde unwinds with a placeholder.
+    failed: Option<FnavError>,
+}
+
+impl<'de, F> serde::de::DeserializeSeed<'de> for &mut ListStream<'_, F>
+where
+    F: FnMut(usize, &serde_json::value::RawValue) -> Result<()>,
+{
+    type Value = ();
+
+    fn deserialize<D: serde::Deserializer<'de>>(self, de: D) -> std::result::Result<(), D::Error> {
+        de.deserialize_seq(self)
+    }
+}
+
+impl<'de, F> serde::de::Visitor<'de> for &mut ListStream<'_, F>
+where
+    F: FnMut(usize, &serde_json::value::RawValue) -> Result<()>,
+{
+    type Value = ();
+
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        match self.key {
+            Some(key) => write!(f, "a list under `{key}`"),
+            None => f.write_str("a JSON list"),
+        }
+    }
+
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> std::result::Result<(), A::Error> {
+        let mut i = 0;
+        while let Some(raw) = seq.next_element::<Box<serde_json::value::RawValue>>()? {
+            if let Err(err) = (self.each)(i, &raw) {
+                self.failed = Some(err);
+                return Err(serde::de::Error::custom("stopped by the reader"));
+            }
+            i += 1;
+        }
+        Ok(())
+    }
+}
+
+/// A top-level object whose member `key` is streamed and whose other members are skipped.
+struct ObjectMember<'s, 'k, F>(&'s mut ListStream<'k, F>);
+
+impl<'de, F> serde::de::DeserializeSeed<'de> for ObjectMember<'_, '_, F>
+where
+    F: FnMut(usize, &serde_json::value::RawValue) -> Result<()>,
+{
+    type Value = ();
+
+    fn deserialize<D: serde::Deserializer<'de>>(self, de: D) -> std::result::Result<(), D::Error> {
+        de.deserialize_map(self)
+    }
+}
+
+impl<'de, F> serde::de::Visitor<'de> for ObjectMember<'_, '_, F>
+where
+    F: FnMut(usize, &serde_json::value::RawValue) -> Result<()>,
+{
+    type Value = ();
+
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(f, "an object with a `{}` list", self.0.key.unwrap_or_default())
+    }
+
+    fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> std::result::Result<(), A::Error> {
+        while let Some(name) = map.next_key::<String>()? {
+            if Some(name.as_str()) == self.0.key && !self.0.found {
+                self.0.found = true;
+                map.next_value_seed(&mut *self.0)?;
+            } else {
+                map.next_value::<serde::de::IgnoredAny>()?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Streams JSON Lines to `each`: one value per non-empty line, with its 1-based line number.
+pub fn stream_json_lines(path: &Path, mut each: impl FnMut(usize, Value) -> Result<()>) -> Result<()> {
+    use std::io::BufRead;
+
+    let mut reader = open_maybe_gzipped(path)?;
+    let mut line = Vec::new();
+    let mut number = 0;
+    loop {
+        line.clear();
+        let n = reader.read_until(b'\n', &mut line).map_err(|e| {
+            let err = serde_json::Error::io(e);
+            stream_error(path, &err)
+        })?;
+        if n == 0 {
+            return Ok(());
+        }
+        number += 1;
+        if line.iter().all(u8::is_ascii_whitespace) {
+            continue;
+        }
+        let text = line.strip_suffix(b"\n").unwrap_or(&line);
+        let value = serde_json::from_slice(text).map_err(|e| json_error(path, number - 1, &e))?;
+        each(number, value)?;
+    }
+}
+
 /// Parses a whole JSON document (gzipped or not).
 pub fn read_json(path: &Path) -> Result<Value> {
     read_json_as(path)
@@ -57,20 +227,6 @@ pub fn read_json_as<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 /// A JSON value as raw text (for kept fields made up by a reader).
 pub fn raw(value: &Value) -> Box<serde_json::value::RawValue> {
     serde_json::value::to_raw_value(value).expect("a JSON value serialises")
-}
-
-/// Parses JSON Lines: one value per non-empty line, with its 1-based line number.
-pub fn read_json_lines(path: &Path) -> Result<Vec<(usize, Value)>> {
-    let bytes = read_maybe_gzipped(path)?;
-    let mut out = Vec::new();
-    for (i, line) in bytes.split(|b| *b == b'\n').enumerate() {
-        if line.iter().all(u8::is_ascii_whitespace) {
-            continue;
-        }
-        let value = serde_json::from_slice(line).map_err(|e| json_error(path, i, &e))?;
-        out.push((i + 1, value));
-    }
-    Ok(out)
 }
 
 /// Typed access to the fields of one JSON record, naming the file, record and field on error.
@@ -247,6 +403,58 @@ pub fn list_frames(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn streamed(path: &Path, key: Option<&str>) -> Result<Vec<String>> {
+        let mut got = Vec::new();
+        stream_json_list(path, key, |i, raw| {
+            got.push(format!("{i}:{}", raw.get()));
+            Ok(())
+        })?;
+        Ok(got)
+    }
+
+    #[test]
+    fn lists_stream_element_by_element_from_plain_gzipped_and_keyed_files() {
+        use std::io::Write;
+        let dir = tempfile::tempdir().unwrap();
+        let plain = dir.path().join("a.json");
+        std::fs::write(&plain, br#"[{"id": 1}, [2, 3], "four"]"#).unwrap();
+        assert_eq!(streamed(&plain, None).unwrap(), ["0:{\"id\": 1}", "1:[2, 3]", "2:\"four\""]);
+        let keyed = dir.path().join("b.json.gz");
+        let mut gz = flate2::write::GzEncoder::new(std::fs::File::create(&keyed).unwrap(), Default::default());
+        gz.write_all(br#"{"instruction_vocab": {"word_list": ["a"]}, "episodes": [{"episode_id": 7}], "x": 1}"#)
+            .unwrap();
+        gz.finish().unwrap();
+        assert_eq!(streamed(&keyed, Some("episodes")).unwrap(), ["0:{\"episode_id\": 7}"]);
+        let e = streamed(&keyed, Some("missing")).unwrap_err();
+        assert_eq!(e.problem(), Some(InputProblem::MissingField), "{e}");
+    }
+
+    #[test]
+    fn a_bad_stream_names_what_is_wrong_and_a_reader_error_comes_back_whole() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.json");
+        std::fs::write(&path, b"[1, 2,\n 3").unwrap();
+        let e = streamed(&path, None).unwrap_err();
+        assert_eq!(e.problem(), Some(InputProblem::Json));
+        assert!(e.to_string().contains("truncated") && e.to_string().contains("line 2"), "{e}");
+        std::fs::write(&path, b"{\"a\": 1}").unwrap();
+        assert_eq!(streamed(&path, None).unwrap_err().problem(), Some(InputProblem::WrongType));
+        std::fs::write(&path, b"[1, 2, 3]").unwrap();
+        let mut seen = 0;
+        let e = stream_json_list(&path, None, |i, _| {
+            seen += 1;
+            if i == 1 {
+                return Err(FnavError::input(InputProblem::BadAction, Location::file("x").record("[1]"), "no"));
+            }
+            Ok(())
+        })
+        .unwrap_err();
+        assert_eq!((e.problem(), seen), (Some(InputProblem::BadAction), 2));
+        let gz = dir.path().join("b.json.gz");
+        std::fs::write(&gz, b"not gzip").unwrap();
+        assert_eq!(streamed(&gz, None).unwrap_err().problem(), Some(InputProblem::Gzip));
+    }
 
     #[test]
     fn frame_numbers_from_both_naming_schemes() {

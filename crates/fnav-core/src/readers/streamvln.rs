@@ -18,16 +18,15 @@ use crate::source::{OnError, SourceSpec};
 pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
     let (root, annotations_path) = locate(&spec.path);
     let root: Arc<Path> = root.into();
-    // The list is held as raw text; one entry's value tree at a time.
-    let entries: Vec<Box<serde_json::value::RawValue>> = common::read_json_as(&annotations_path)?;
     let mut collector = Collector::new(spec, on_error);
-    for (i, raw) in entries.iter().enumerate() {
+    // Streamed, one entry at a time: ScaleVLN's and DAgger's files run to hundreds of MB.
+    common::stream_json_list(&annotations_path, None, |i, raw| {
         let value: Value = serde_json::from_str(raw.get()).expect("raw JSON parses");
         let label = format!("annotations[{i}]");
         let location = Location::file(&annotations_path).record(&label);
         let made = Record::new(&value, location).and_then(|r| entry(&r, &root, &mut collector));
-        collector.add(&label, made)?;
-    }
+        collector.add(&label, made)
+    })?;
     Ok(collector.out)
 }
 

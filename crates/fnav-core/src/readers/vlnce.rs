@@ -56,50 +56,38 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
     let languages: Vec<&str> =
         spec.option("languages").unwrap_or(DEFAULT_LANGUAGES).split('+').filter(|l| !l.is_empty()).collect();
 
-    let file: EpisodeFile = common::read_json_as(episodes_path)?;
     let gt = read_ground_truth(spec, episodes_path)?;
 
     let mut collector = Collector::new(spec, on_error);
-    for (i, raw) in file.episodes.iter().enumerate() {
-        // One episode's value tree at a time; the file is held as raw text.
+    // One episode at a time, streamed: the file is never held whole (`instruction_vocab` is
+    // skipped unread).
+    common::stream_json_list(episodes_path, Some("episodes"), |i, raw| {
         let value: Value = serde_json::from_str(raw.get()).expect("raw JSON parses");
         let value = &value;
         let location = Location::file(episodes_path).record(format!("episodes[{i}]"));
         let record = match Record::new(value, location) {
             Ok(r) => r,
-            Err(e) => {
-                collector.skip(Some(&format!("episodes[{i}]")), e)?;
-                continue;
-            }
+            Err(e) => return collector.skip(Some(&format!("episodes[{i}]")), e),
         };
         let id = match record.id("episode_id") {
             Ok(id) => id,
-            Err(e) => {
-                collector.skip(Some(&format!("episodes[{i}]")), e)?;
-                continue;
-            }
+            Err(e) => return collector.skip(Some(&format!("episodes[{i}]")), e),
         };
         if let Some(language) = language_of(&record) {
             if !languages.iter().any(|l| *l == language) {
                 collector.out.filtered += 1;
-                continue;
+                return Ok(());
             }
         }
         let record = Record { object: record.object, location: Location::file(episodes_path).record(&id) };
         let made = episode(&record, raw.get(), &id, gt.as_ref(), &frames_root, layout);
-        collector.add(&id, made)?;
-    }
+        collector.add(&id, made)
+    })?;
     Ok(collector.out)
 }
 
 fn language_of(record: &Record) -> Option<String> {
     record.get("instruction")?.get("language")?.as_str().map(str::to_string)
-}
-
-/// `{split}.json.gz`: the episodes as raw text (`instruction_vocab` is skipped unread).
-#[derive(serde::Deserialize)]
-struct EpisodeFile {
-    episodes: Vec<Box<serde_json::value::RawValue>>,
 }
 
 /// One ground-truth entry; `locations` and `forward_steps` are skipped unread.
