@@ -35,10 +35,11 @@ def file_size(root: Path) -> int:
 
 def peak_rss_mib(source: Path, out: Path) -> float:
     """Peak RSS of a fresh interpreter that imports fnav_data and builds ``source``."""
+    # VmHWM, not ru_maxrss: Linux carries the forking parent's (pytest's) RSS into a child's ru_maxrss.
     program = (
-        "import resource, sys, fnav_data\n"
+        "import sys, fnav_data\n"
         "fnav_data.build_shards([f'streamvln:{sys.argv[1]}'], sys.argv[2], workers=1)\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+        "print(next(line.split()[1] for line in open('/proc/self/status') if line.startswith('VmHWM:')))\n"
     )
     done = subprocess.run([sys.executable, "-c", program, str(source), str(out)], capture_output=True, text=True,
                           timeout=300, check=True)

@@ -4,19 +4,21 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use rayon::prelude::*;
 
-use crate::episode::{action_name, Episode, FrameData, Skipped, Trajectory};
+use crate::episode::{action_name, Episode, FrameData, Skipped, SourceSummary, Trajectory};
 use crate::error::{FnavError, InputProblem, IoContext, Location, Result};
 use crate::image::{self, FrameInfo};
 use crate::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
-use crate::manifest::{self, BuildRecord, Counts, FileRecord, Manifest, ShardRecord, SourceRecord};
+use crate::manifest::{self, BuildRecord, Counts, Manifest, ShardRecord, SourceRecord};
 use crate::part::{Part, PartRecord};
 use crate::planner::{self, PlannedStep};
 use crate::readers;
 use crate::shard::{self, EpisodeMessage, SampleMessage, ShardItem, Turn, WrittenShard};
 use crate::source::{OnError, SourceSpec};
+use crate::spill::{ScratchDir, SpillRef, SpillWriter, Spilled};
 
 pub const DEFAULT_SHARD_BYTES: u64 = 1 << 30;
 /// Build threads: 0 means one per core.
@@ -68,35 +70,43 @@ impl Progress for NoProgress {
     fn advance(&self, _: u64) {}
 }
 
-/// An episode placed in the dataset. Its steps are planned again where they are needed
-/// (writing the shard, then the index) rather than held for the whole build, so memory does not
-/// grow with the sample count.
-struct Placed<'a> {
+/// An episode placed in the dataset: where it sits among its trajectory's spilled episodes and
+/// the numbers it takes. Its steps are planned again where they are needed (writing the shard,
+/// then its index) rather than held, so memory does not grow with the sample count.
+struct Placed {
     source: u32,
-    episode: &'a Episode,
+    /// Its position among the episodes spilled with its trajectory.
+    slot: u32,
     index: u32,
     first_sample: u32,
-}
-
-impl Placed<'_> {
-    fn steps(&self, trajectory: &Trajectory, max_history: usize) -> Vec<PlannedStep> {
-        planner::plan_episode(self.episode, trajectory.frames.len(), max_history)
-    }
-
-    fn num_samples(&self) -> u32 {
-        self.episode.actions.len() as u32
-    }
+    num_samples: u32,
+    /// Where its samples' history entries start in `history.bin`.
+    history_start: u64,
 }
 
 /// A trajectory placed in a shard, with its first frame id.
-struct PlacedTrajectory<'a> {
-    trajectory: &'a Trajectory,
+struct PlacedTrajectory {
+    at: SpillRef,
     first_frame: u32,
-    episodes: Vec<Placed<'a>>,
+    num_frames: u32,
+    episodes: Vec<Placed>,
 }
 
-struct ShardPlan<'a> {
-    trajectories: Vec<PlacedTrajectory<'a>>,
+struct ShardPlan {
+    trajectories: Vec<PlacedTrajectory>,
+}
+
+/// What a written shard reports once its index segment is written and its spans dropped.
+struct ShardDone {
+    file: String,
+    bytes: u64,
+    crc32: u32,
+    chunks: u64,
+    frame_bytes: u64,
+    text_bytes: u64,
+    frames: u64,
+    episodes: u64,
+    samples: u64,
 }
 
 pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
@@ -116,15 +126,18 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             message: format!("cannot start {} build threads", opts.workers),
             source: std::io::Error::other(e),
         })?;
+    let scratch = ScratchDir::create()?;
 
-    // 1. Read every source.
+    // 1. Read every source, spilling each trajectory as it is read.
     progress.stage("reading sources", opts.sources.len() as u64);
+    let mut spill = SpillWriter::create(&scratch)?;
     let mut read = Vec::with_capacity(opts.sources.len());
     for spec in &opts.sources {
         // In the build's pool: a reader that works in parallel (ros2) keeps to --workers.
-        read.push(pool.install(|| readers::read_source(spec, opts.on_error))?);
+        read.push(pool.install(|| readers::read_source_spilled(spec, opts.on_error, &mut spill))?);
         progress.advance(1);
     }
+    let spilled = spill.finish()?;
     let mut skipped: Vec<Skipped> = read.iter().flat_map(|r| r.skipped.iter().cloned()).collect();
     let mut skipped_per_source: Vec<u64> = read.iter().map(|r| r.skipped.len() as u64).collect();
 
@@ -133,10 +146,10 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     let mut seen: HashMap<&str, usize> = HashMap::new();
     for (s, source) in read.iter().enumerate() {
         for (e, episode) in source.episodes.iter().enumerate() {
-            if let Some(&first) = seen.get(episode.id.as_str()) {
+            if let Some(&first) = seen.get(&*episode.id) {
                 let err = FnavError::input(
                     InputProblem::DuplicateEpisode,
-                    Location::file(&opts.sources[s].path).record(&episode.id),
+                    Location::file(&opts.sources[s].path).record(&*episode.id),
                     format!(
                         "episode id `{}` also comes from source `{}`; give one of them a prefix= (e.g. prefix={}/)",
                         episode.id, opts.sources[first].name, opts.sources[s].name
@@ -149,16 +162,18 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             }
         }
     }
+    drop(seen);
 
-    // 3. Check every frame that a kept episode uses, in parallel.
-    let mut users: Vec<Vec<Vec<usize>>> = read.iter().map(|r| vec![Vec::new(); r.trajectories.len()]).collect();
+    // 3. Check every frame that a kept episode uses, in parallel, one trajectory at a time.
+    let mut users: Vec<Vec<Vec<u32>>> = read.iter().map(|r| vec![Vec::new(); r.trajectories.len()]).collect();
     for (s, source) in read.iter().enumerate() {
         for (e, episode) in source.episodes.iter().enumerate() {
             if keep[s][e] {
-                users[s][episode.trajectory].push(e);
+                users[s][episode.trajectory as usize].push(e as u32);
             }
         }
     }
+    drop(keep);
     let mut live: Vec<(usize, usize)> = (0..read.len())
         .flat_map(|s| (0..read[s].trajectories.len()).map(move |t| (s, t)))
         .filter(|&(s, t)| !users[s][t].is_empty())
@@ -176,68 +191,76 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         }
         None => None,
     };
-    let total_frames: u64 = live.iter().map(|&(s, t)| read[s].trajectories[t].frames.len() as u64).sum();
+    let total_frames: u64 = live.iter().map(|&(s, t)| read[s].trajectories[t].frames as u64).sum();
     progress.stage("checking frames", total_frames);
-    let checked: Vec<Result<Vec<FrameInfo>>> = pool.install(|| {
+    let checked: Vec<Result<u64>> = pool.install(|| {
         live.par_iter()
             .map(|&(s, t)| {
-                let trajectory = &read[s].trajectories[t];
-                let infos =
-                    (0..trajectory.frames.len()).map(|k| check_frame(trajectory, k)).collect::<Result<Vec<_>>>();
-                progress.advance(trajectory.frames.len() as u64);
-                infos
+                let summary = &read[s].trajectories[t];
+                let trajectory = spilled.load_trajectory(summary.at);
+                let bytes = (0..trajectory.frames.len())
+                    .map(|k| check_frame(&trajectory, k).map(|info| info.bytes))
+                    .sum::<Result<u64>>();
+                progress.advance(summary.frames as u64);
+                bytes
             })
             .collect()
     });
-    let mut frame_infos: HashMap<(usize, usize), Vec<FrameInfo>> = HashMap::new();
-    for (&(s, t), result) in live.iter().zip(checked) {
-        match result {
-            Ok(infos) => {
-                frame_infos.insert((s, t), infos);
-            }
-            Err(err) => {
-                for &e in &users[s][t] {
-                    let id = read[s].episodes[e].id.clone();
-                    let err = FnavError::input(
-                        err.problem().unwrap_or(InputProblem::UnreadableImage),
-                        Location::file(&opts.sources[s].path).record(&id).field("frames"),
-                        err.to_string(),
-                    );
-                    skip_or_fail(opts, &mut skipped, &mut skipped_per_source, s, &id, err)?;
-                    keep[s][e] = false;
-                }
-            }
-        }
-    }
 
-    // 4. Place: frame ids, episode indexes and sample numbers in input order; shards by size.
+    // 4. Place: frame ids, episode indexes, sample numbers and history spans in input order;
+    // shards by size.
     let mut shards: Vec<ShardPlan> = Vec::new();
     let mut current = ShardPlan { trajectories: Vec::new() };
     let mut current_bytes = 0u64;
-    let (mut next_frame, mut next_episode, mut next_sample) = (0u64, 0u64, 0u64);
-    for &(s, t) in &live {
-        let Some(infos) = frame_infos.get(&(s, t)) else { continue };
-        let trajectory = &read[s].trajectories[t];
-        let mut placed = PlacedTrajectory { trajectory, first_frame: next_frame as u32, episodes: Vec::new() };
+    let (mut next_frame, mut next_episode, mut next_sample, mut next_history) = (0u64, 0u64, 0u64, 0u64);
+    for (&(s, t), result) in live.iter().zip(checked) {
+        let summary = &read[s].trajectories[t];
+        let bytes = match result {
+            Ok(bytes) => bytes,
+            Err(err) => {
+                for &e in &users[s][t] {
+                    let id = &read[s].episodes[e as usize].id;
+                    let err = FnavError::input(
+                        err.problem().unwrap_or(InputProblem::UnreadableImage),
+                        Location::file(&opts.sources[s].path).record(&**id).field("frames"),
+                        err.to_string(),
+                    );
+                    skip_or_fail(opts, &mut skipped, &mut skipped_per_source, s, id, err)?;
+                }
+                continue;
+            }
+        };
+        let mut placed = PlacedTrajectory {
+            at: summary.at,
+            first_frame: next_frame as u32,
+            num_frames: summary.frames,
+            episodes: Vec::new(),
+        };
         for &e in &users[s][t] {
-            let episode = &read[s].episodes[e];
+            let episode = &read[s].episodes[e as usize];
+            let history = episode
+                .chat_history
+                .unwrap_or_else(|| planner::history_entries(episode.samples as usize, opts.max_history));
             placed.episodes.push(Placed {
                 source: s as u32,
-                episode,
+                slot: e - summary.first_episode,
                 index: next_episode as u32,
                 first_sample: next_sample as u32,
+                num_samples: episode.samples,
+                history_start: next_history,
             });
             next_episode += 1;
-            next_sample += episode.actions.len() as u64;
+            next_sample += episode.samples as u64;
+            next_history += history;
         }
-        next_frame += trajectory.frames.len() as u64;
+        next_frame += summary.frames as u64;
         if next_frame > u32::MAX as u64 || next_sample > u32::MAX as u64 {
             return Err(FnavError::option(
                 "sources",
                 "more than 2^32 frames or samples in one dataset; split the build",
             ));
         }
-        current_bytes += infos.iter().map(|i| i.bytes).sum::<u64>();
+        current_bytes += bytes;
         current.trajectories.push(placed);
         if current_bytes >= opts.shard_bytes {
             shards.push(std::mem::replace(&mut current, ShardPlan { trajectories: Vec::new() }));
@@ -253,26 +276,6 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             format!("no episodes left to write ({} skipped); nothing to build", skipped.len()),
         ));
     }
-
-    // 5. Write shards in parallel.
-    prepare_output(&opts.out)?;
-    let shard_dir = shard::shards_dir(&opts.out);
-    progress.stage("writing shards", next_frame);
-    let names: Vec<&str> = opts.sources.iter().map(|s| s.name.as_str()).collect();
-    let written: Vec<WrittenShard> = pool.install(|| {
-        shards
-            .par_iter()
-            .enumerate()
-            .map(|(i, plan)| write_planned_shard(&shard_dir, i, plan, &names, opts, progress))
-            .collect::<Result<Vec<_>>>()
-    })?;
-
-    // 6. The index, in dataset order.
-    progress.stage("writing index", next_episode);
-    let index_dir = opts.out.join("index");
-    let index_files = write_index(&index_dir, &shards, &written, opts.max_history, progress)?;
-
-    // 7. The manifest, last.
     let mut episodes_per_source = vec![0u64; opts.sources.len()];
     for plan in &shards {
         for t in &plan.trajectories {
@@ -281,6 +284,53 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             }
         }
     }
+    let filtered: Vec<u64> = read.iter().map(|r| r.filtered as u64).collect();
+    drop(users);
+    drop(read);
+
+    // 5. Write shards in parallel, each with its part of the index (in the scratch directory).
+    prepare_output(&opts.out)?;
+    let shard_dir = shard::shards_dir(&opts.out);
+    progress.stage("writing shards", next_frame);
+    let names: Vec<&str> = opts.sources.iter().map(|s| s.name.as_str()).collect();
+    let written: Vec<ShardDone> = pool.install(|| {
+        shards
+            .par_iter()
+            .enumerate()
+            .map(|(i, plan)| {
+                let shard = write_planned_shard(&shard_dir, i, plan, &spilled, &names, opts, progress)?;
+                write_index_segment(&segment_dir(&scratch, i), i as u32, plan, &shard, &spilled, opts.max_history)?;
+                Ok(ShardDone {
+                    file: shard.file,
+                    bytes: shard.bytes,
+                    crc32: shard.crc32,
+                    chunks: shard.chunks,
+                    frame_bytes: shard.frame_bytes,
+                    text_bytes: shard.text_bytes,
+                    frames: shard.frames.len() as u64,
+                    episodes: shard.episodes.len() as u64,
+                    samples: shard.samples.len() as u64,
+                })
+            })
+            .collect::<Result<Vec<_>>>()
+    })?;
+
+    // 6. The index: the shards' segments, in dataset order.
+    progress.stage("writing index", written.len() as u64);
+    let index_dir = opts.out.join("index");
+    let mut writers = Vec::with_capacity(index::INDEX_FILES.len());
+    for name in index::INDEX_FILES {
+        let mut writer = IndexWriter::create_named(&index_dir, name)?;
+        for i in 0..written.len() {
+            writer.append_segment(&segment_dir(&scratch, i).join(name))?;
+        }
+        writers.push(writer);
+    }
+    progress.advance(written.len() as u64);
+    let index_files = index::finish_files(&index_dir, writers)?;
+    drop(scratch);
+
+    // 7. The manifest, last.
     let sources = opts
         .sources
         .iter()
@@ -293,7 +343,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             options: spec.options.clone(),
             episodes: episodes_per_source[s],
             skipped: skipped_per_source[s],
-            filtered: if opts.part.is_some_and(|p| p.index != 0) { 0 } else { read[s].filtered as u64 },
+            filtered: if opts.part.is_some_and(|p| p.index != 0) { 0 } else { filtered[s] },
         })
         .collect();
     let shard_records: Vec<ShardRecord> = written
@@ -303,9 +353,9 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             bytes: w.bytes,
             crc32: manifest::crc_hex(w.crc32),
             chunks: w.chunks,
-            episodes: w.episodes.len() as u64,
-            frames: w.frames.len() as u64,
-            samples: w.samples.len() as u64,
+            episodes: w.episodes,
+            frames: w.frames,
+            samples: w.samples,
         })
         .collect();
     let manifest = Manifest {
@@ -344,34 +394,37 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     Ok(manifest)
 }
 
+fn segment_dir(scratch: &ScratchDir, shard: usize) -> PathBuf {
+    scratch.path().join(format!("index-{shard:05}"))
+}
+
 /// Keeps in `live` only the part's own trajectories, and records which they are and a digest of
 /// the whole input as this part read it.
 fn select_part(
     part: Part,
     live: &mut Vec<(usize, usize)>,
-    read: &[crate::episode::SourceEpisodes],
-    users: &[Vec<Vec<usize>>],
+    read: &[SourceSummary],
+    users: &[Vec<Vec<u32>>],
     opts: &BuildOptions,
 ) -> Result<PartRecord> {
-    let frames = |&(s, t): &(usize, usize)| read[s].trajectories[t].frames.len() as u64;
+    let frames = |&(s, t): &(usize, usize)| read[s].trajectories[t].frames as u64;
     let mut plan: Vec<Vec<u8>> = vec![format!("parts {}", part.count).into_bytes()];
     for &(s, t) in live.iter() {
         plan.push(format!("{} {}", opts.sources[s].name, frames(&(s, t))).into_bytes());
         for &e in &users[s][t] {
-            let episode = &read[s].episodes[e];
-            plan.push(format!("{} {}", episode.id, episode.actions.len()).into_bytes());
+            let episode = &read[s].episodes[e as usize];
+            plan.push(format!("{} {}", episode.id, episode.samples).into_bytes());
         }
     }
     // A part may hold nothing (more parts than the frames balance over): it is an empty dataset,
     // so that every task of a scheduler's array succeeds and the merge needs no special case.
     let run = part.select(live.iter().map(frames));
-    let total = live.len() as u64;
     let record = PartRecord {
         index: part.index,
         count: part.count,
         plan: manifest::digest(plan.iter().map(Vec::as_slice)),
         trajectories: [run.start as u64, run.len() as u64],
-        total_trajectories: total,
+        total_trajectories: live.len() as u64,
     };
     *live = live[run].to_vec();
     Ok(record)
@@ -452,42 +505,53 @@ pub(crate) fn prepare_output(out: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The trajectory of `t` and the episodes over it, as spilled, with `t`'s placed episodes.
+type Loaded = Arc<(Trajectory, Vec<Episode>)>;
+
 fn write_planned_shard(
     dir: &Path,
     index: usize,
     plan: &ShardPlan,
+    spilled: &Spilled,
     source_names: &[&str],
     opts: &BuildOptions,
     progress: &dyn Progress,
 ) -> Result<WrittenShard> {
     let prompt = opts.prompt.as_str();
+    // One trajectory loaded at a time; its items are made as the writer takes them.
     let items = plan.trajectories.iter().flat_map(|t| {
-        let frames = (0..t.trajectory.frames.len()).map(move |k| {
-            progress.advance(1);
-            ShardItem::Frame { index: k as u32, data: t.trajectory.frame_data(k) }
-        });
+        let loaded: Loaded = Arc::new(spilled.load(t.at));
+        let frames = {
+            let loaded = loaded.clone();
+            (0..t.num_frames).map(move |k| {
+                progress.advance(1);
+                ShardItem::Frame { index: k, data: loaded.0.frame_data(k as usize) }
+            })
+        };
         let text = t.episodes.iter().enumerate().flat_map(move |(e, p)| {
-            let episode = episode_json(t, p, source_names);
-            let samples = p
-                .steps(t.trajectory, opts.max_history)
-                .into_iter()
-                .map(move |step| ShardItem::Sample { step: step.step, json: sample_json(t, p, &step, prompt) });
-            std::iter::once(ShardItem::Episode { index: e as u32, json: episode }).chain(samples)
+            let loaded = loaded.clone();
+            let episode = &loaded.1[p.slot as usize];
+            let json = episode_json(&loaded.0, episode, p, source_names);
+            let steps = planner::plan_episode(episode, loaded.0.frames.len(), opts.max_history);
+            let samples = steps.into_iter().map(move |step| {
+                let episode = &loaded.1[p.slot as usize];
+                ShardItem::Sample { step: step.step, json: sample_json(&loaded.0, episode, &step, prompt) }
+            });
+            std::iter::once(ShardItem::Episode { index: e as u32, json }).chain(samples)
         });
         frames.chain(text)
     });
     shard::write_shard(dir, &shard::shard_file_name(index), items)
 }
 
-fn episode_json(t: &PlacedTrajectory, p: &Placed, source_names: &[&str]) -> Vec<u8> {
-    let e = p.episode;
+fn episode_json(trajectory: &Trajectory, e: &Episode, p: &Placed, source_names: &[&str]) -> Vec<u8> {
     let message = EpisodeMessage {
         episode_id: &e.id,
         source: source_names[p.source as usize],
         instruction: &e.instruction,
         actions: &e.actions,
-        frames: t.trajectory.frames.iter().map(|f| f.name.as_str()).collect(),
-        num_samples: p.num_samples(),
+        frames: trajectory.frames.iter().map(|f| f.name.as_str()).collect(),
+        num_samples: p.num_samples,
         scene_id: e.scene_id.as_deref(),
         trajectory_id: e.trajectory_id.as_deref(),
         extra: &e.extra,
@@ -495,9 +559,8 @@ fn episode_json(t: &PlacedTrajectory, p: &Placed, source_names: &[&str]) -> Vec<
     serde_json::to_vec(&message).expect("episode serialises")
 }
 
-fn sample_json(t: &PlacedTrajectory, p: &Placed, step: &PlannedStep, prompt: &str) -> Vec<u8> {
-    let e = p.episode;
-    let frames = &t.trajectory.frames;
+fn sample_json(trajectory: &Trajectory, e: &Episode, step: &PlannedStep, prompt: &str) -> Vec<u8> {
+    let frames = &trajectory.frames;
     let rendered;
     let (id, images, human): (std::borrow::Cow<str>, Vec<&str>, &str) = match &e.chat {
         Some(chat) => {
@@ -529,67 +592,74 @@ fn sample_json(t: &PlacedTrajectory, p: &Placed, step: &PlannedStep, prompt: &st
     serde_json::to_vec(&message).expect("sample serialises")
 }
 
-fn write_index(
+/// Writes shard `shard`'s index records (dataset-wide ids, checksums included) to `dir`, to be
+/// joined in shard order into the dataset's index files.
+fn write_index_segment(
     dir: &Path,
-    shards: &[ShardPlan],
-    written: &[WrittenShard],
+    shard: u32,
+    plan: &ShardPlan,
+    written: &WrittenShard,
+    spilled: &Spilled,
     max_history: usize,
-    progress: &dyn Progress,
-) -> Result<BTreeMap<String, FileRecord>> {
+) -> Result<()> {
+    std::fs::create_dir_all(dir).at(dir)?;
     let mut frames = IndexWriter::create::<FrameEntry>(dir, index::FRAMES_FILE)?;
     let mut episodes = IndexWriter::create::<EpisodeEntry>(dir, index::EPISODES_FILE)?;
     let mut samples = IndexWriter::create::<SampleEntry>(dir, index::SAMPLES_FILE)?;
     let mut history = IndexWriter::create::<u32>(dir, index::HISTORY_FILE)?;
-    let mut history_len = 0u64;
-    for (s, (plan, w)) in shards.iter().zip(written).enumerate() {
-        let shard = s as u32;
-        for span in &w.frames {
-            frames.push(&FrameEntry { shard, len: span.len, offset: span.offset, crc: span.crc }, &[])?;
-        }
-        let mut episode_spans = w.episodes.iter();
-        let mut sample_spans = w.samples.iter();
-        for t in &plan.trajectories {
-            for p in &t.episodes {
-                let span = episode_spans.next().expect("one span per episode");
-                let episode = EpisodeEntry {
-                    shard,
-                    source: p.source,
-                    first_frame: t.first_frame,
-                    num_frames: t.trajectory.frames.len() as u32,
-                    first_sample: p.first_sample,
-                    num_samples: p.num_samples(),
-                    msg_len: span.len,
-                    msg_crc: span.crc,
-                    msg_offset: span.offset,
-                };
-                episodes.push(&episode, &[])?;
-                for step in &p.steps(t.trajectory, max_history) {
-                    let span = sample_spans.next().expect("one span per sample");
-                    let ids: Vec<u32> = step.history.iter().map(|&k| t.first_frame + k).collect();
-                    let ids_bytes: Vec<u8> = ids.iter().flat_map(|id| id.to_le_bytes()).collect();
-                    let sample = SampleEntry {
-                        episode: p.index,
-                        step: step.step,
-                        next_frame: step.next_frame.map_or(NO_FRAME, |k| t.first_frame + k),
-                        action: step.action,
-                        prev_action: step.prev_action,
-                        history_len: step.history.len() as u8,
-                        shard,
-                        msg_len: span.len,
-                        history_start: history_len,
-                        msg_offset: span.offset,
-                        msg_crc: span.crc,
-                    };
-                    // The sample's checksum covers its history entries too.
-                    samples.push(&sample, &ids_bytes)?;
-                    for id in &ids {
-                        history.push(id, &[])?;
-                    }
-                    history_len += ids.len() as u64;
+    for span in &written.frames {
+        frames.push(&FrameEntry { shard, len: span.len, offset: span.offset, crc: span.crc }, &[])?;
+    }
+    let mut episode_spans = written.episodes.iter();
+    let mut sample_spans = written.samples.iter();
+    let mut ids_bytes = Vec::new();
+    for t in &plan.trajectories {
+        let (trajectory, spilled_episodes) = spilled.load(t.at);
+        for p in &t.episodes {
+            let span = episode_spans.next().expect("one span per episode");
+            let episode = EpisodeEntry {
+                shard,
+                source: p.source,
+                first_frame: t.first_frame,
+                num_frames: t.num_frames,
+                first_sample: p.first_sample,
+                num_samples: p.num_samples,
+                msg_len: span.len,
+                msg_crc: span.crc,
+                msg_offset: span.offset,
+            };
+            episodes.push(&episode, &[])?;
+            let mut history_start = p.history_start;
+            let steps = planner::plan_episode(&spilled_episodes[p.slot as usize], trajectory.frames.len(), max_history);
+            for step in &steps {
+                let span = sample_spans.next().expect("one span per sample");
+                ids_bytes.clear();
+                for &k in &step.history {
+                    let id = t.first_frame + k;
+                    ids_bytes.extend(id.to_le_bytes());
+                    history.push(&id, &[])?;
                 }
-                progress.advance(1);
+                let sample = SampleEntry {
+                    episode: p.index,
+                    step: step.step,
+                    next_frame: step.next_frame.map_or(NO_FRAME, |k| t.first_frame + k),
+                    action: step.action,
+                    prev_action: step.prev_action,
+                    history_len: step.history.len() as u8,
+                    shard,
+                    msg_len: span.len,
+                    history_start,
+                    msg_offset: span.offset,
+                    msg_crc: span.crc,
+                };
+                // The sample's checksum covers its history entries too.
+                samples.push(&sample, &ids_bytes)?;
+                history_start += step.history.len() as u64;
             }
         }
     }
-    index::finish_files(dir, [frames, episodes, samples, history])
+    for writer in [frames, episodes, samples, history] {
+        writer.finish()?;
+    }
+    Ok(())
 }

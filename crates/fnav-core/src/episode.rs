@@ -122,3 +122,45 @@ pub struct SourceEpisodes {
     /// Episodes left out on purpose by an option (RxR's language filter), not by error.
     pub filtered: usize,
 }
+
+/// What a build keeps of a trajectory once it is spilled: where it is, and its frame count.
+#[derive(Debug, Clone, Copy)]
+pub struct TrajectorySummary {
+    pub at: crate::spill::SpillRef,
+    pub frames: u32,
+    /// Index of its first episode among the source's; its episodes follow in spill order.
+    pub first_episode: u32,
+}
+
+/// What a build keeps of an episode while its trajectory is spilled.
+#[derive(Debug, Clone)]
+pub struct EpisodeSummary {
+    /// Unique across the dataset (the prefix is applied).
+    pub id: Box<str>,
+    /// Index of its trajectory among the source's.
+    pub trajectory: u32,
+    pub samples: u32,
+    /// For chat episodes, their steps' history frames in all; others follow the planner's rule.
+    pub chat_history: Option<u64>,
+}
+
+impl EpisodeSummary {
+    pub fn of(episode: &Episode, trajectory: u32) -> Self {
+        EpisodeSummary {
+            id: episode.id.as_str().into(),
+            trajectory,
+            samples: episode.actions.len() as u32,
+            chat_history: episode.chat.as_ref().map(|steps| steps.iter().map(|s| s.history.len() as u64).sum()),
+        }
+    }
+}
+
+/// A source as a build holds it: trajectory and episode summaries (the trajectories themselves
+/// are spilled), what was skipped, and what an option filtered out.
+#[derive(Debug, Default)]
+pub struct SourceSummary {
+    pub trajectories: Vec<TrajectorySummary>,
+    pub episodes: Vec<EpisodeSummary>,
+    pub skipped: Vec<Skipped>,
+    pub filtered: usize,
+}

@@ -204,6 +204,7 @@ pub fn finish_files(
 /// Streams records to `dir/name` through a temporary file; `finish` renames it into place.
 pub struct IndexWriter {
     name: String,
+    record_size: usize,
     tmp: PathBuf,
     path: PathBuf,
     out: BufWriter<File>,
@@ -213,15 +214,46 @@ pub struct IndexWriter {
 
 impl IndexWriter {
     pub fn create<R: IndexRecord>(dir: &Path, name: &str) -> Result<Self> {
+        Self::with_record_size(dir, name, R::SIZE)
+    }
+
+    /// A writer for one of the dataset's index files, by its name.
+    pub fn create_named(dir: &Path, name: &str) -> Result<Self> {
+        let size = match name {
+            FRAMES_FILE => FrameEntry::SIZE,
+            EPISODES_FILE => EpisodeEntry::SIZE,
+            SAMPLES_FILE => SampleEntry::SIZE,
+            HISTORY_FILE => <u32 as IndexRecord>::SIZE,
+            other => return Err(FnavError::option("index", format!("no index file is named {other}"))),
+        };
+        Self::with_record_size(dir, name, size)
+    }
+
+    fn with_record_size(dir: &Path, name: &str, record_size: usize) -> Result<Self> {
         let path = dir.join(name);
         let tmp = dir.join(format!(".{name}.tmp"));
         let mut out = BufWriter::with_capacity(1 << 20, File::create(&tmp).at(&tmp)?);
         let mut header = Vec::with_capacity(HEADER_BYTES);
         header.extend(MAGIC);
         header.extend(VERSION.to_le_bytes());
-        header.extend((R::SIZE as u32).to_le_bytes());
+        header.extend((record_size as u32).to_le_bytes());
         out.write_all(&header).at(&tmp)?;
-        Ok(IndexWriter { name: name.to_string(), tmp, path, out, buf: Vec::with_capacity(64), count: 0 })
+        Ok(IndexWriter { name: name.to_string(), record_size, tmp, path, out, buf: Vec::with_capacity(64), count: 0 })
+    }
+
+    /// Appends the records of a finished index file of the same kind, as they are (a segment
+    /// written with dataset-wide ids).
+    pub fn append_segment(&mut self, segment: &Path) -> Result<()> {
+        let mut file = File::open(segment).at(segment)?;
+        let mut header = [0u8; HEADER_BYTES];
+        std::io::Read::read_exact(&mut file, &mut header).at(segment)?;
+        let body = file.metadata().at(segment)?.len() - HEADER_BYTES as u64;
+        if &header[..8] != MAGIC || u32_at(&header, 12) as usize != self.record_size {
+            return Err(FnavError::corrupt(CorruptProblem::Format, segment, "not a segment of this index file"));
+        }
+        std::io::copy(&mut file, &mut self.out).at(&self.tmp)?;
+        self.count += body / self.record_size as u64;
+        Ok(())
     }
 
     /// Appends a record; a checked record gets its checksum over its body followed by `covered`

@@ -24,6 +24,7 @@ pub mod readers;
 pub mod shard;
 pub mod shared_slots;
 pub mod source;
+pub mod spill;
 pub mod verify;
 
 pub use error::{CorruptProblem, Corruption, FnavError, InputProblem, Location, Result};

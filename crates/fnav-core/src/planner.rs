@@ -37,6 +37,17 @@ pub fn history_frames(t: usize, max_history: usize) -> Vec<u32> {
     frames
 }
 
+/// How many history entries an episode of `steps` steps writes (the sum of
+/// `history_frames(t, max_history).len()` over its steps), without planning it.
+pub fn history_entries(steps: usize, max_history: usize) -> u64 {
+    if max_history == 0 {
+        return steps as u64; // the current frame alone
+    }
+    let early = steps.min(max_history + 1) as u64; // step t <= max_history shows t + 1 frames
+    let later = steps.saturating_sub(max_history + 1) as u64; // the rest show max_history + 1
+    early * (early + 1) / 2 + later * (max_history as u64 + 1)
+}
+
 pub fn plan_episode(episode: &Episode, n_frames: usize, max_history: usize) -> Vec<PlannedStep> {
     let n = episode.actions.len();
     (0..n)
@@ -74,6 +85,16 @@ pub fn render_prompt(template: &str, instruction: &str, n_images: usize) -> Stri
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn history_entries_count_what_planning_writes() {
+        for max_history in [0, 1, 3, 8] {
+            for steps in 0..40 {
+                let planned: u64 = (0..steps).map(|t| history_frames(t, max_history).len() as u64).sum();
+                assert_eq!(history_entries(steps, max_history), planned, "{steps} steps, max_history {max_history}");
+            }
+        }
+    }
 
     #[test]
     fn history_follows_the_released_rule() {

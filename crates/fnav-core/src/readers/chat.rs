@@ -12,9 +12,9 @@ use serde_json::Value;
 
 use super::common::{self, Record};
 use super::{check_episode, Collector};
-use crate::episode::{action_from_name, ChatStep, Episode, FrameFile, SourceEpisodes, Trajectory};
+use crate::episode::{action_from_name, ChatStep, Episode, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, Location, Result};
-use crate::source::{OnError, SourceSpec};
+use crate::source::SourceSpec;
 
 /// One parsed record before regrouping.
 struct StepRecord {
@@ -26,13 +26,12 @@ struct StepRecord {
     action: u8,
 }
 
-pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
+pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
     let path = spec.path.as_path();
     let images_root: Arc<Path> = match spec.option("images") {
         Some(dir) => Path::new(dir).into(),
         None => path.parent().unwrap_or(Path::new(".")).into(),
     };
-    let mut collector = Collector::new(spec, on_error);
     // Group by episode in order of first appearance; a bad record spoils its whole episode.
     // Records are streamed, each parsed and dropped before the next: only the kept fields stay.
     let mut order: Vec<String> = Vec::new();
@@ -70,7 +69,7 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
         let made = steps.and_then(|steps| regroup(&episode, steps, &images_root));
         collector.add(&episode, made)?;
     }
-    Ok(collector.out)
+    Ok(())
 }
 
 fn is_json_lines(path: &Path) -> bool {

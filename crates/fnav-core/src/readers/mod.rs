@@ -6,47 +6,79 @@ pub mod ros2;
 pub mod streamvln;
 pub mod vlnce;
 
-use crate::episode::{Episode, SourceEpisodes, Trajectory, STOP};
+use crate::episode::{Episode, EpisodeSummary, SourceEpisodes, SourceSummary, Trajectory, TrajectorySummary, STOP};
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::source::{OnError, SourceKind, SourceSpec};
+use crate::spill::SpillWriter;
 
 /// Reads one source into episodes. File-level problems (unreadable or malformed files) always
 /// fail; episode-level problems fail or are skipped and listed, as `on_error` says.
 pub fn read_source(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
-    let mut out = match spec.kind {
-        SourceKind::Vlnce => vlnce::read(spec, on_error)?,
-        SourceKind::Streamvln => streamvln::read(spec, on_error)?,
-        SourceKind::Chat => chat::read(spec, on_error)?,
-        SourceKind::Ros2 => ros2::read(spec, on_error)?,
-    };
-    for episode in &mut out.episodes {
-        episode.id = format!("{}{}", spec.prefix, episode.id);
-    }
-    Ok(out)
+    let mut collector = Collector::new(spec, on_error, None);
+    read_into(spec, &mut collector)?;
+    Ok(collector.out)
 }
 
-/// Collects episodes as a reader makes them, applying the error policy in one place.
-pub(crate) struct Collector<'a> {
+/// Reads one source for a build: each trajectory goes to `spill` as it is made, and only its
+/// summary is kept (`out.trajectories` and `out.episodes` stay empty).
+pub fn read_source_spilled(spec: &SourceSpec, on_error: OnError, spill: &mut SpillWriter) -> Result<SourceSummary> {
+    let mut collector = Collector::new(spec, on_error, Some(spill));
+    read_into(spec, &mut collector)?;
+    let Collector { out, summary, .. } = collector;
+    Ok(SourceSummary { skipped: out.skipped, filtered: out.filtered, ..summary })
+}
+
+fn read_into(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
+    match spec.kind {
+        SourceKind::Vlnce => vlnce::read(spec, collector),
+        SourceKind::Streamvln => streamvln::read(spec, collector),
+        SourceKind::Chat => chat::read(spec, collector),
+        SourceKind::Ros2 => ros2::read(spec, collector),
+    }
+}
+
+/// Collects episodes as a reader makes them, applying the source's id prefix and the error
+/// policy in one place; in a build, it spills each trajectory and keeps its summary.
+pub struct Collector<'a> {
     source: &'a SourceSpec,
     on_error: OnError,
+    spill: Option<&'a mut SpillWriter>,
     pub out: SourceEpisodes,
+    summary: SourceSummary,
 }
 
 impl<'a> Collector<'a> {
-    pub fn new(source: &'a SourceSpec, on_error: OnError) -> Self {
-        Collector { source, on_error, out: SourceEpisodes::default() }
+    pub fn new(source: &'a SourceSpec, on_error: OnError, spill: Option<&'a mut SpillWriter>) -> Self {
+        Collector { source, on_error, spill, out: SourceEpisodes::default(), summary: SourceSummary::default() }
     }
 
     /// Adds a trajectory and the episodes over it, or records why they were skipped.
     pub fn add(&mut self, label: &str, made: Result<(Trajectory, Vec<Episode>)>) -> Result<()> {
         match made {
             Ok((trajectory, mut episodes)) => {
-                let index = self.out.trajectories.len();
-                self.out.trajectories.push(trajectory);
                 for episode in &mut episodes {
-                    episode.trajectory = index;
+                    episode.id.insert_str(0, &self.source.prefix);
                 }
-                self.out.episodes.extend(episodes);
+                match self.spill.as_deref_mut() {
+                    Some(spill) => {
+                        let index = self.summary.trajectories.len() as u32;
+                        let at = spill.push(&trajectory, &episodes)?;
+                        self.summary.trajectories.push(TrajectorySummary {
+                            at,
+                            frames: trajectory.frames.len() as u32,
+                            first_episode: self.summary.episodes.len() as u32,
+                        });
+                        self.summary.episodes.extend(episodes.iter().map(|e| EpisodeSummary::of(e, index)));
+                    }
+                    None => {
+                        let index = self.out.trajectories.len();
+                        self.out.trajectories.push(trajectory);
+                        for episode in &mut episodes {
+                            episode.trajectory = index;
+                        }
+                        self.out.episodes.extend(episodes);
+                    }
+                }
                 Ok(())
             }
             Err(err) => self.skip(Some(label), err),

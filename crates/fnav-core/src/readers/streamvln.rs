@@ -11,23 +11,22 @@ use serde_json::Value;
 
 use super::common::{self, Record};
 use super::{check_episode, Collector};
-use crate::episode::{Episode, Extra, FrameFile, SourceEpisodes, Trajectory, STOP};
+use crate::episode::{Episode, Extra, FrameFile, Trajectory, STOP};
 use crate::error::{FnavError, InputProblem, Location, Result};
-use crate::source::{OnError, SourceSpec};
+use crate::source::SourceSpec;
 
-pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
+pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
     let (root, annotations_path) = locate(&spec.path);
     let root: Arc<Path> = root.into();
-    let mut collector = Collector::new(spec, on_error);
     // Streamed, one entry at a time: ScaleVLN's and DAgger's files run to hundreds of MB.
     common::stream_json_list(&annotations_path, None, |i, raw| {
         let value: Value = serde_json::from_str(raw.get()).expect("raw JSON parses");
         let label = format!("annotations[{i}]");
         let location = Location::file(&annotations_path).record(&label);
-        let made = Record::new(&value, location).and_then(|r| entry(&r, &root, &mut collector));
+        let made = Record::new(&value, location).and_then(|r| entry(&r, &root, collector));
         collector.add(&label, made)
     })?;
-    Ok(collector.out)
+    Ok(())
 }
 
 /// Accepts the dataset folder or the annotations file itself.

@@ -11,9 +11,9 @@ use serde_json::Value;
 
 use super::common::{self, Record};
 use super::{check_episode, Collector};
-use crate::episode::{Episode, Extra, FrameFile, SourceEpisodes, Trajectory};
+use crate::episode::{Episode, Extra, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, Location, Result};
-use crate::source::{OnError, SourceSpec};
+use crate::source::SourceSpec;
 
 /// RxR's default language filter, as the VLN-CE RxR task uses it.
 pub const DEFAULT_LANGUAGES: &str = "en-US+en-IN";
@@ -28,7 +28,7 @@ enum Layout {
     Auto,
 }
 
-pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
+pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
     let episodes_path = spec.path.as_path();
     let frames_root: Arc<Path> = Path::new(spec.option("frames").ok_or_else(|| {
         FnavError::input(
@@ -58,7 +58,6 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
 
     let gt = read_ground_truth(spec, episodes_path)?;
 
-    let mut collector = Collector::new(spec, on_error);
     // One episode at a time, streamed: the file is never held whole (`instruction_vocab` is
     // skipped unread).
     common::stream_json_list(episodes_path, Some("episodes"), |i, raw| {
@@ -83,7 +82,7 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
         let made = episode(&record, raw.get(), &id, gt.as_ref(), &frames_root, layout);
         collector.add(&id, made)
     })?;
-    Ok(collector.out)
+    Ok(())
 }
 
 fn language_of(record: &Record) -> Option<String> {

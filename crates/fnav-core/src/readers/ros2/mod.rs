@@ -38,10 +38,10 @@ use self::bag::Scan;
 use self::cdr::{Picture, Pose2, IMAGE_SCHEMAS, POSE_SCHEMAS, TEXT_SCHEMA};
 use self::discretise::{discretise, StepSizes};
 use super::{check_episode, Collector};
-use crate::episode::{Episode, Extra, FrameFile, SourceEpisodes, Trajectory};
+use crate::episode::{Episode, Extra, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::image::ImageFormat;
-use crate::source::{OnError, SourceSpec};
+use crate::source::SourceSpec;
 
 /// The option names a `ros2:` source takes (besides `name` and `prefix`).
 pub const OPTIONS: [&str; 10] = [
@@ -115,7 +115,7 @@ impl Options {
     }
 }
 
-pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
+pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
     let options = Options::from_spec(spec)?;
     let (root, files) = recordings(&spec.path)?;
     let read: Vec<(String, Result<Vec<Made>>)> = files
@@ -126,7 +126,6 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
             (label, made)
         })
         .collect();
-    let mut collector = Collector::new(spec, on_error);
     let root: Arc<Path> = root.into();
     for (label, made) in read {
         match made {
@@ -142,7 +141,7 @@ pub fn read(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
             }
         }
     }
-    Ok(collector.out)
+    Ok(())
 }
 
 /// One segment's outcome: its episode id and the episode, or why it could not be made.
@@ -619,7 +618,7 @@ mod tests {
             let path = dir.path().join(format!("{name}.mcap"));
             write_bag(&path, compression);
             let spec = SourceSpec::parse(&format!("ros2:{}", path.display())).unwrap();
-            let out = read(&spec, OnError::Fail).unwrap();
+            let out = crate::readers::read_source(&spec, crate::source::OnError::Fail).unwrap();
             let episode = &out.episodes[0];
             assert_eq!(episode.id, name);
             assert_eq!(episode.instruction, "go ahead");

@@ -1,0 +1,300 @@
+//! The build's scratch space, outside the output directory (which a build leaves untouched until
+//! it writes shards): a private directory under the system temporary directory (`TMPDIR`),
+//! removed when the build ends. Readers' trajectories are spilled there as they are read, and the
+//! build keeps only a small summary of each, so its memory does not grow with the frame count;
+//! later stages load one trajectory at a time from the mapped file.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::os::unix::ffi::OsStrExt;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use crate::episode::{ChatStep, Episode, Extra, FrameFile, Trajectory};
+use crate::error::{FnavError, IoContext, Result};
+
+/// A private directory in the system temporary directory, removed with everything in it on drop.
+pub struct ScratchDir {
+    path: PathBuf,
+}
+
+impl ScratchDir {
+    pub fn create() -> Result<Self> {
+        let base = std::env::temp_dir();
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+        for attempt in 0..100u32 {
+            let path = base.join(format!("fnav-build-{}-{nanos:x}-{attempt}", std::process::id()));
+            match std::fs::create_dir(&path) {
+                Ok(()) => return Ok(ScratchDir { path }),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(e) => return Err(FnavError::io(&path, e)),
+            }
+        }
+        Err(FnavError::io(&base, std::io::Error::other("cannot make a scratch directory for the build")))
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.path);
+    }
+}
+
+/// Where one spilled trajectory sits in the spill file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SpillRef {
+    offset: u64,
+    len: u64,
+}
+
+/// Trajectories and their episodes, appended as readers make them.
+pub struct SpillWriter {
+    path: PathBuf,
+    out: BufWriter<File>,
+    len: u64,
+    buf: Vec<u8>,
+}
+
+impl SpillWriter {
+    pub fn create(dir: &ScratchDir) -> Result<Self> {
+        let path = dir.path().join("trajectories.spill");
+        let file = File::create(&path).at(&path)?;
+        Ok(SpillWriter { path, out: BufWriter::with_capacity(1 << 20, file), len: 0, buf: Vec::new() })
+    }
+
+    pub fn push(&mut self, trajectory: &Trajectory, episodes: &[Episode]) -> Result<SpillRef> {
+        self.buf.clear();
+        encode(&mut self.buf, trajectory, episodes);
+        self.out.write_all(&self.buf).at(&self.path)?;
+        let at = SpillRef { offset: self.len, len: self.buf.len() as u64 };
+        self.len += self.buf.len() as u64;
+        Ok(at)
+    }
+
+    /// Flushes and maps the file for reading.
+    pub fn finish(self) -> Result<Spilled> {
+        let file = self.out.into_inner().map_err(|e| FnavError::io(&self.path, e.into_error()))?;
+        drop(file);
+        let file = File::open(&self.path).at(&self.path)?;
+        let map = if self.len == 0 { None } else { Some(crate::mapped::map_immutable(&file, &self.path)?) };
+        Ok(Spilled { map })
+    }
+}
+
+/// The finished spill, mapped.
+pub struct Spilled {
+    map: Option<memmap2::Mmap>,
+}
+
+impl Spilled {
+    /// The trajectory and its episodes as a reader made them (episodes' `trajectory` is 0).
+    pub fn load(&self, at: SpillRef) -> (Trajectory, Vec<Episode>) {
+        let mut d = self.decoder(at);
+        let trajectory = decode_trajectory(&mut d);
+        (trajectory, decode_episodes(&mut d))
+    }
+
+    /// The trajectory alone (its frames), without decoding its episodes.
+    pub fn load_trajectory(&self, at: SpillRef) -> Trajectory {
+        decode_trajectory(&mut self.decoder(at))
+    }
+
+    fn decoder(&self, at: SpillRef) -> Decoder<'_> {
+        let map = self.map.as_ref().expect("a spill with trajectories is mapped");
+        Decoder { bytes: &map[at.offset as usize..(at.offset + at.len) as usize] }
+    }
+}
+
+// A length-prefixed little-endian encoding of exactly what the build uses. The file is written
+// and read by one process, so it needs no version or checksum.
+
+fn put_u32(out: &mut Vec<u8>, v: u32) {
+    out.extend(v.to_le_bytes());
+}
+
+fn put_bytes(out: &mut Vec<u8>, bytes: &[u8]) {
+    out.extend((bytes.len() as u64).to_le_bytes());
+    out.extend(bytes);
+}
+
+fn put_opt(out: &mut Vec<u8>, s: Option<&str>) {
+    match s {
+        Some(s) => {
+            out.push(1);
+            put_bytes(out, s.as_bytes());
+        }
+        None => out.push(0),
+    }
+}
+
+fn encode(out: &mut Vec<u8>, trajectory: &Trajectory, episodes: &[Episode]) {
+    put_bytes(out, trajectory.root.as_os_str().as_bytes());
+    put_u32(out, trajectory.frames.len() as u32);
+    for frame in &trajectory.frames {
+        put_bytes(out, frame.name.as_bytes());
+        match &frame.bytes {
+            Some(bytes) => {
+                out.push(1);
+                put_bytes(out, bytes);
+            }
+            None => out.push(0),
+        }
+    }
+    put_u32(out, episodes.len() as u32);
+    for e in episodes {
+        put_bytes(out, e.id.as_bytes());
+        put_bytes(out, e.instruction.as_bytes());
+        put_bytes(out, &e.actions);
+        put_opt(out, e.scene_id.as_deref());
+        put_opt(out, e.trajectory_id.as_deref());
+        put_u32(out, e.extra.len() as u32);
+        for (key, value) in &e.extra {
+            put_bytes(out, key.as_bytes());
+            put_bytes(out, value.get().as_bytes());
+        }
+        match &e.chat {
+            Some(steps) => {
+                out.push(1);
+                put_u32(out, steps.len() as u32);
+                for s in steps {
+                    put_bytes(out, s.prompt.as_bytes());
+                    put_u32(out, s.history.len() as u32);
+                    s.history.iter().for_each(|&k| put_u32(out, k));
+                    put_u32(out, s.images.len() as u32);
+                    s.images.iter().for_each(|i| put_bytes(out, i.as_bytes()));
+                    put_bytes(out, s.id.as_bytes());
+                }
+            }
+            None => out.push(0),
+        }
+    }
+}
+
+struct Decoder<'a> {
+    bytes: &'a [u8],
+}
+
+impl<'a> Decoder<'a> {
+    fn take(&mut self, n: usize) -> &'a [u8] {
+        let (head, rest) = self.bytes.split_at(n);
+        self.bytes = rest;
+        head
+    }
+
+    fn u8(&mut self) -> u8 {
+        self.take(1)[0]
+    }
+
+    fn u32(&mut self) -> u32 {
+        u32::from_le_bytes(self.take(4).try_into().unwrap())
+    }
+
+    fn bytes(&mut self) -> &'a [u8] {
+        let n = u64::from_le_bytes(self.take(8).try_into().unwrap()) as usize;
+        self.take(n)
+    }
+
+    fn string(&mut self) -> String {
+        String::from_utf8(self.bytes().to_vec()).expect("the spill holds the UTF-8 it was given")
+    }
+
+    fn opt(&mut self) -> Option<String> {
+        (self.u8() == 1).then(|| self.string())
+    }
+}
+
+fn decode_trajectory(d: &mut Decoder) -> Trajectory {
+    let root: Arc<Path> = Path::new(std::ffi::OsStr::from_bytes(d.bytes())).into();
+    let frames = (0..d.u32())
+        .map(|_| {
+            let name = d.string();
+            match d.u8() {
+                1 => FrameFile::in_memory(name, d.bytes().into()),
+                _ => FrameFile::on_disk(name),
+            }
+        })
+        .collect();
+    Trajectory { root, frames }
+}
+
+fn decode_episodes(d: &mut Decoder) -> Vec<Episode> {
+    (0..d.u32())
+        .map(|_| {
+            let id = d.string();
+            let instruction = d.string();
+            let actions = d.bytes().to_vec();
+            let scene_id = d.opt();
+            let trajectory_id = d.opt();
+            let extra: Extra = (0..d.u32())
+                .map(|_| {
+                    let key = d.string();
+                    let raw = serde_json::value::RawValue::from_string(d.string()).expect("kept fields are JSON");
+                    (key, raw)
+                })
+                .collect();
+            let chat = (d.u8() == 1).then(|| {
+                (0..d.u32())
+                    .map(|_| ChatStep {
+                        prompt: d.string(),
+                        history: (0..d.u32()).map(|_| d.u32()).collect(),
+                        images: (0..d.u32()).map(|_| d.string()).collect(),
+                        id: d.string(),
+                    })
+                    .collect()
+            });
+            Episode { id, trajectory: 0, instruction, actions, scene_id, trajectory_id, extra, chat }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trajectories_come_back_as_they_went_in_and_the_scratch_goes() {
+        let dir = ScratchDir::create().unwrap();
+        let path = dir.path().to_path_buf();
+        let mut spill = SpillWriter::create(&dir).unwrap();
+        let trajectory = Trajectory {
+            root: Path::new("/data/ScaleVLN").into(),
+            frames: vec![
+                FrameFile::on_disk("images/v/rgb/000.jpg".into()),
+                FrameFile::in_memory("b/1".into(), vec![1, 2, 3].into()),
+            ],
+        };
+        let episode = Episode {
+            id: "scalevln/7_0".into(),
+            trajectory: 0,
+            instruction: "walk past the sofa".into(),
+            actions: vec![1, 2, 0],
+            scene_id: Some("mp3d/x/x.glb".into()),
+            trajectory_id: None,
+            extra: Extra::from([(
+                "video".into(),
+                serde_json::value::RawValue::from_string("\"images/v\"".into()).unwrap(),
+            )]),
+            chat: Some(vec![ChatStep {
+                prompt: "p".into(),
+                history: vec![0, 1],
+                images: vec!["a.jpg".into()],
+                id: "7/001.jpg".into(),
+            }]),
+        };
+        let plain = Episode { chat: None, scene_id: None, extra: Extra::new(), ..episode.clone() };
+        let a = spill.push(&trajectory, &[episode.clone(), plain.clone()]).unwrap();
+        let b = spill.push(&Trajectory { root: Path::new("/r").into(), frames: vec![] }, &[]).unwrap();
+        let spilled = spill.finish().unwrap();
+        let (t, e) = spilled.load(a);
+        assert_eq!(t, trajectory);
+        assert_eq!(format!("{e:?}"), format!("{:?}", [episode, plain]));
+        assert_eq!(spilled.load(b).0.frames.len(), 0);
+        drop(spilled);
+        drop(dir);
+        assert!(!path.exists());
+    }
+}
