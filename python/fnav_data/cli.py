@@ -35,6 +35,12 @@ sources (repeat --source; KIND:PATH[,key=value...]):
       the instructions= file ({"ID": "text"}), else the segment marker's text, else the bag's `fnav`
       metadata record (mcap add metadata BAG.mcap --name fnav -k instruction="...").
       A pose gap over max_pose_gap seconds, or a step with no frame within max_frame_gap, is an error.
+  lerobot:ROOT|DIR[,camera=125cm_0deg]
+      InternData-N1 VLN-CE in the LeRobot v2.1 layout: a scene root (meta/info.json, meta/episodes.jsonl,
+      data/chunk-NNN/episode_NNNNNN.parquet, videos/chunk-NNN/observation.images.rgb.CAMERA/*.jpg) or a
+      folder of them (e.g. vln_ce/traj_data/r2r). One episode per instruction (tasks[0] split on
+      <INSTRUCTION_SEP>; ids SCENE/EPISODE_K), frames of the chosen camera stored once. Episodes with a
+      look-down step (action 5) are left out and counted as filtered: the agent has four actions.
   every kind also takes name=LABEL (reports, manifest) and prefix=STR (prepended to episode ids).
 
 examples:
@@ -143,7 +149,8 @@ def _cmd_build(args) -> int:
             print(f"  ... and {len(manifest['skipped']) - 10} more")
     for s in manifest["sources"]:
         if s["filtered"]:
-            print(f"source {s['name']}: {s['filtered']} episode(s) left out by the language filter")
+            why = "with a look-down step" if s["kind"] == "lerobot" else "by the language filter"
+            print(f"source {s['name']}: {s['filtered']} episode(s) left out {why}")
     if any(s["kind"] == "ros2" for s in manifest["sources"]):
         _print_discretisation(args.out)
     return 0
@@ -414,7 +421,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="threads (default %(default)s: one per core); output is identical at any count")
     b.add_argument("--shard-size", type=_parse_bytes, default=_core.DEFAULT_SHARD_BYTES, metavar="SIZE",
                    help=f"target shard size, e.g. 512M or 2G (default {_size(_core.DEFAULT_SHARD_BYTES)}); "
-                        "episodes are never split")
+                        "frames and records together; episodes are never split")
     b.add_argument("--max-history", type=int, default=_core.DEFAULT_MAX_HISTORY,
                    help="past frames per sample (default %(default)s, as released)")
     b.add_argument("--on-error", choices=_core.ON_ERROR_CHOICES, default=_core.DEFAULT_ON_ERROR,

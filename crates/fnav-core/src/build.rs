@@ -16,11 +16,15 @@ use crate::manifest::{self, BuildRecord, Counts, Manifest, ShardRecord, SourceRe
 use crate::part::{Part, PartRecord};
 use crate::planner::{self, PlannedStep};
 use crate::readers;
-use crate::shard::{self, EpisodeMessage, SampleMessage, ShardItem, Turn, WrittenShard};
+use crate::shard::{self, EpisodeMessage, Kind, SampleMessage, ShardItem, Turn, WrittenShard};
 use crate::source::{OnError, SourceSpec};
 use crate::spill::{ScratchDir, SpillRef, SpillWriter, Spilled};
 
 pub const DEFAULT_SHARD_BYTES: u64 = 1 << 30;
+/// A sample record's fixed JSON (field names, action, step numbers), for sizing shards.
+const RECORD_BYTES: u64 = 200;
+/// A history entry's bytes in a record besides its frame name (quotes, comma, index).
+const HISTORY_ENTRY_BYTES: u64 = 6;
 /// Build threads: 0 means one per core.
 pub const DEFAULT_WORKERS: usize = 0;
 
@@ -30,7 +34,8 @@ pub struct BuildOptions {
     pub out: PathBuf,
     /// Threads for checking frames and writing shards; 0 means one per core.
     pub workers: usize,
-    /// Target shard size; a shard closes after the trajectory that reaches it.
+    /// Target shard size, frames and records (estimated before writing) together; a shard closes
+    /// after the trajectory that reaches it.
     pub shard_bytes: u64,
     pub max_history: usize,
     pub on_error: OnError,
@@ -193,14 +198,14 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     };
     let total_frames: u64 = live.iter().map(|&(s, t)| read[s].trajectories[t].frames as u64).sum();
     progress.stage("checking frames", total_frames);
-    let checked: Vec<Result<u64>> = pool.install(|| {
+    let checked: Vec<Result<Result<u64>>> = pool.install(|| {
         live.par_iter()
             .map(|&(s, t)| {
                 let summary = &read[s].trajectories[t];
-                let trajectory = spilled.load_trajectory(summary.at);
-                let bytes = (0..trajectory.frames.len())
-                    .map(|k| check_frame(&trajectory, k).map(|info| info.bytes))
-                    .sum::<Result<u64>>();
+                // Outer: the scratch file (fatal); inner: the frames (an input problem).
+                let bytes = spilled.load_trajectory(summary.at).map(|trajectory| {
+                    (0..trajectory.frames.len()).map(|k| check_frame(&trajectory, k).map(|info| info.bytes)).sum()
+                });
                 progress.advance(summary.frames as u64);
                 bytes
             })
@@ -215,7 +220,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     let (mut next_frame, mut next_episode, mut next_sample, mut next_history) = (0u64, 0u64, 0u64, 0u64);
     for (&(s, t), result) in live.iter().zip(checked) {
         let summary = &read[s].trajectories[t];
-        let bytes = match result {
+        let bytes = match result? {
             Ok(bytes) => bytes,
             Err(err) => {
                 for &e in &users[s][t] {
@@ -230,6 +235,10 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
                 continue;
             }
         };
+        // The shard's size counts the records too (on sets of small frames they are most of it):
+        // each sample repeats its text and the prompt, and names its history frames.
+        let name_len = summary.name_bytes / summary.frames.max(1) as u64;
+        let mut text_bytes = 0u64;
         let mut placed = PlacedTrajectory {
             at: summary.at,
             first_frame: next_frame as u32,
@@ -252,6 +261,9 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             next_episode += 1;
             next_sample += episode.samples as u64;
             next_history += history;
+            text_bytes += episode.samples as u64
+                * (RECORD_BYTES + opts.prompt.len() as u64 + episode.text_per_sample as u64)
+                + history * (name_len + HISTORY_ENTRY_BYTES);
         }
         next_frame += summary.frames as u64;
         if next_frame > u32::MAX as u64 || next_sample > u32::MAX as u64 {
@@ -260,7 +272,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
                 "more than 2^32 frames or samples in one dataset; split the build",
             ));
         }
-        current_bytes += bytes;
+        current_bytes += bytes + text_bytes;
         current.trajectories.push(placed);
         if current_bytes >= opts.shard_bytes {
             shards.push(std::mem::replace(&mut current, ShardPlan { trajectories: Vec::new() }));
@@ -301,15 +313,15 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
                 let shard = write_planned_shard(&shard_dir, i, plan, &spilled, &names, opts, progress)?;
                 write_index_segment(&segment_dir(&scratch, i), i as u32, plan, &shard, &spilled, opts.max_history)?;
                 Ok(ShardDone {
+                    frames: shard.count(Kind::Frame),
+                    episodes: shard.count(Kind::Episode),
+                    samples: shard.count(Kind::Sample),
                     file: shard.file,
                     bytes: shard.bytes,
                     crc32: shard.crc32,
                     chunks: shard.chunks,
                     frame_bytes: shard.frame_bytes,
                     text_bytes: shard.text_bytes,
-                    frames: shard.frames.len() as u64,
-                    episodes: shard.episodes.len() as u64,
-                    samples: shard.samples.len() as u64,
                 })
             })
             .collect::<Result<Vec<_>>>()
@@ -518,9 +530,18 @@ fn write_planned_shard(
     progress: &dyn Progress,
 ) -> Result<WrittenShard> {
     let prompt = opts.prompt.as_str();
+    // A scratch read that fails ends the items; the error is returned once the writer stops.
+    let failed = std::cell::RefCell::new(None);
     // One trajectory loaded at a time; its items are made as the writer takes them.
-    let items = plan.trajectories.iter().flat_map(|t| {
-        let loaded: Loaded = Arc::new(spilled.load(t.at));
+    let items = plan.trajectories.iter().map_while(|t| match spilled.load(t.at) {
+        Ok(loaded) => Some((t, loaded)),
+        Err(err) => {
+            *failed.borrow_mut() = Some(err);
+            None
+        }
+    });
+    let items = items.flat_map(|(t, loaded)| {
+        let loaded: Loaded = Arc::new(loaded);
         let frames = {
             let loaded = loaded.clone();
             (0..t.num_frames).map(move |k| {
@@ -541,7 +562,16 @@ fn write_planned_shard(
         });
         frames.chain(text)
     });
-    shard::write_shard(dir, &shard::shard_file_name(index), items)
+    let messages: usize = plan
+        .trajectories
+        .iter()
+        .map(|t| t.num_frames as usize + t.episodes.iter().map(|p| 1 + p.num_samples as usize).sum::<usize>())
+        .sum();
+    let written = shard::write_shard(dir, &shard::shard_file_name(index), messages, items)?;
+    match failed.into_inner() {
+        Some(err) => Err(err),
+        None => Ok(written),
+    }
 }
 
 fn episode_json(trajectory: &Trajectory, e: &Episode, p: &Placed, source_names: &[&str]) -> Vec<u8> {
@@ -607,14 +637,14 @@ fn write_index_segment(
     let mut episodes = IndexWriter::create::<EpisodeEntry>(dir, index::EPISODES_FILE)?;
     let mut samples = IndexWriter::create::<SampleEntry>(dir, index::SAMPLES_FILE)?;
     let mut history = IndexWriter::create::<u32>(dir, index::HISTORY_FILE)?;
-    for span in &written.frames {
+    for span in written.spans(Kind::Frame) {
         frames.push(&FrameEntry { shard, len: span.len, offset: span.offset, crc: span.crc }, &[])?;
     }
-    let mut episode_spans = written.episodes.iter();
-    let mut sample_spans = written.samples.iter();
+    let mut episode_spans = written.spans(Kind::Episode);
+    let mut sample_spans = written.spans(Kind::Sample);
     let mut ids_bytes = Vec::new();
     for t in &plan.trajectories {
-        let (trajectory, spilled_episodes) = spilled.load(t.at);
+        let (trajectory, spilled_episodes) = spilled.load(t.at)?;
         for p in &t.episodes {
             let span = episode_spans.next().expect("one span per episode");
             let episode = EpisodeEntry {

@@ -119,7 +119,8 @@ pub struct SourceEpisodes {
     pub trajectories: Vec<Trajectory>,
     pub episodes: Vec<Episode>,
     pub skipped: Vec<Skipped>,
-    /// Episodes left out on purpose by an option (RxR's language filter), not by error.
+    /// Episodes left out on purpose, not by error: by an option (RxR's language filter) or a
+    /// reader's rule (LeRobot look-down episodes).
     pub filtered: usize,
 }
 
@@ -130,6 +131,8 @@ pub struct TrajectorySummary {
     pub frames: u32,
     /// Index of its first episode among the source's; its episodes follow in spill order.
     pub first_episode: u32,
+    /// The frame names' bytes in all (records name frames; shards are sized with them).
+    pub name_bytes: u64,
 }
 
 /// What a build keeps of an episode while its trajectory is spilled.
@@ -142,6 +145,9 @@ pub struct EpisodeSummary {
     pub samples: u32,
     /// For chat episodes, their steps' history frames in all; others follow the planner's rule.
     pub chat_history: Option<u64>,
+    /// The bytes of text every sample record repeats (instruction or chat prompt, and id), on
+    /// average: shards are sized with records as well as frames.
+    pub text_per_sample: u32,
 }
 
 impl EpisodeSummary {
@@ -151,6 +157,12 @@ impl EpisodeSummary {
             trajectory,
             samples: episode.actions.len() as u32,
             chat_history: episode.chat.as_ref().map(|steps| steps.iter().map(|s| s.history.len() as u64).sum()),
+            text_per_sample: match &episode.chat {
+                Some(steps) if !steps.is_empty() => {
+                    (steps.iter().map(|s| s.prompt.len() + s.id.len()).sum::<usize>() / steps.len()) as u32
+                }
+                _ => (episode.instruction.len() + 2 * episode.id.len()) as u32,
+            },
         }
     }
 }

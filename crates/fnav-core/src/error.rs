@@ -68,6 +68,10 @@ pub enum InputProblem {
     MissingTopic,
     /// A recording with a gap in time longer than allowed (pose, or camera at a step).
     TimeGap,
+    /// A table file (parquet) that cannot be read, or lacks a column it needs.
+    BadTable,
+    /// A file the layout requires is not there.
+    MissingFile,
 }
 
 impl InputProblem {
@@ -89,6 +93,8 @@ impl InputProblem {
             InputProblem::BadRecording => "bad_recording",
             InputProblem::MissingTopic => "missing_topic",
             InputProblem::TimeGap => "time_gap",
+            InputProblem::BadTable => "bad_table",
+            InputProblem::MissingFile => "missing_file",
         }
     }
 }

@@ -52,7 +52,8 @@ pub struct SourceRecord {
     pub options: BTreeMap<String, String>,
     pub episodes: u64,
     pub skipped: u64,
-    /// Left out by an option (RxR's language filter), not by error.
+    /// Left out on purpose, not by error: by an option (RxR's language filter) or a reader's rule
+    /// (LeRobot episodes with a look-down step).
     pub filtered: u64,
 }
 

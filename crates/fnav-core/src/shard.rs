@@ -83,18 +83,37 @@ pub enum ShardItem {
     Sample { step: u32, json: Vec<u8> },
 }
 
-/// What a written shard holds, with every message's span, in write order per channel.
+/// The channel a message was written to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    Frame,
+    Episode,
+    Sample,
+}
+
+/// What a written shard holds, with every message's span in write order (17 bytes a message:
+/// a shard of tiny frames holds about a million).
 #[derive(Debug, Default)]
 pub struct WrittenShard {
     pub file: String,
     pub bytes: u64,
     pub crc32: u32,
-    pub frames: Vec<Span>,
-    pub episodes: Vec<Span>,
-    pub samples: Vec<Span>,
+    spans: Vec<Span>,
+    kinds: Vec<Kind>,
     pub frame_bytes: u64,
     pub text_bytes: u64,
     pub chunks: u64,
+}
+
+impl WrittenShard {
+    /// The spans of one channel's messages, in write order.
+    pub fn spans(&self, kind: Kind) -> impl Iterator<Item = &Span> {
+        self.spans.iter().zip(&self.kinds).filter(move |(_, k)| **k == kind).map(|(s, _)| s)
+    }
+
+    pub fn count(&self, kind: Kind) -> u64 {
+        self.kinds.iter().filter(|k| **k == kind).count() as u64
+    }
 }
 
 struct Channels {
@@ -110,8 +129,14 @@ fn mcap_error(path: &Path, e: mcap::McapError) -> FnavError {
     }
 }
 
-/// Writes `items` to `dir/file` through a temporary file and a rename.
-pub fn write_shard(dir: &Path, file: &str, items: impl IntoIterator<Item = ShardItem>) -> Result<WrittenShard> {
+/// Writes `items` to `dir/file` through a temporary file and a rename. `messages` is how many
+/// items there are (to size the span list once; a shard of tiny frames holds a million).
+pub fn write_shard(
+    dir: &Path,
+    file: &str,
+    messages: usize,
+    items: impl IntoIterator<Item = ShardItem>,
+) -> Result<WrittenShard> {
     let final_path = dir.join(file);
     let tmp_path = dir.join(format!(".{file}.tmp"));
     let handle = File::create(&tmp_path).at(&tmp_path)?;
@@ -126,35 +151,40 @@ pub fn write_shard(dir: &Path, file: &str, items: impl IntoIterator<Item = Shard
         .map_err(|e| mcap_error(&tmp_path, e))?;
     let channels = add_channels(&mut writer).map_err(|e| mcap_error(&tmp_path, e))?;
 
-    // Channel, payload length and checksum of every message, by log time.
-    let mut written: Vec<(u16, u32, u32)> = Vec::new();
     let mut frame_buf = Vec::new();
-    let mut shard = WrittenShard { file: file.to_string(), ..Default::default() };
+    let mut shard = WrittenShard {
+        file: file.to_string(),
+        spans: Vec::with_capacity(messages),
+        kinds: Vec::with_capacity(messages),
+        ..Default::default()
+    };
     // log_time counts messages in write order, so log-time order is file order.
     for (log_time, item) in (0u64..).zip(items) {
-        let (channel_id, sequence, data): (u16, u32, &[u8]) = match &item {
+        let (kind, channel_id, sequence, data): (Kind, u16, u32, &[u8]) = match &item {
             ShardItem::Frame { index, data: FrameData::File(path) } => {
                 frame_buf.clear();
                 File::open(path).and_then(|mut f| f.read_to_end(&mut frame_buf)).at(path)?;
                 shard.frame_bytes += frame_buf.len() as u64;
-                (channels.frames, *index, &frame_buf[..])
+                (Kind::Frame, channels.frames, *index, &frame_buf[..])
             }
             ShardItem::Frame { index, data: FrameData::Bytes(bytes) } => {
                 shard.frame_bytes += bytes.len() as u64;
-                (channels.frames, *index, &bytes[..])
+                (Kind::Frame, channels.frames, *index, &bytes[..])
             }
             ShardItem::Episode { index, json } => {
                 shard.text_bytes += json.len() as u64;
-                (channels.episodes, *index, json)
+                (Kind::Episode, channels.episodes, *index, json)
             }
             ShardItem::Sample { step, json } => {
                 shard.text_bytes += json.len() as u64;
-                (channels.samples, *step, json)
+                (Kind::Sample, channels.samples, *step, json)
             }
         };
         let header = MessageHeader { channel_id, sequence, log_time, publish_time: log_time };
         writer.write_to_known_channel(&header, data).map_err(|e| mcap_error(&tmp_path, e))?;
-        written.push((channel_id, data.len() as u32, checksum::of(data)));
+        // The offset is filled in from the file's message indexes once it is finished.
+        shard.spans.push(Span { offset: u64::MAX, len: data.len() as u32, crc: checksum::of(data) });
+        shard.kinds.push(kind);
     }
     let summary = writer.finish().map_err(|e| mcap_error(&tmp_path, e))?;
     let mut inner = writer.into_inner();
@@ -163,15 +193,7 @@ pub fn write_shard(dir: &Path, file: &str, items: impl IntoIterator<Item = Shard
     handle.sync_all().at(&tmp_path)?;
     drop(handle);
 
-    let offsets = payload_offsets(&tmp_path, &summary, written.len())?;
-    for (&(channel, len, crc), offset) in written.iter().zip(offsets) {
-        let span = Span { offset, len, crc };
-        match channel {
-            c if c == channels.frames => shard.frames.push(span),
-            c if c == channels.episodes => shard.episodes.push(span),
-            _ => shard.samples.push(span),
-        }
-    }
+    fill_payload_offsets(&tmp_path, &summary, &mut shard.spans)?;
     shard.chunks = summary.chunk_indexes.len() as u64;
     let (bytes, crc32) = file_crc32(&tmp_path)?;
     shard.bytes = bytes;
@@ -193,39 +215,52 @@ fn add_channels<W: std::io::Write + std::io::Seek>(writer: &mut mcap::Writer<W>)
     Ok(Channels { episodes, samples, frames })
 }
 
-/// File offsets of every message payload, indexed by log time (= write order). Read from the
-/// file's own chunk and message indexes, which touch one small record per chunk; valid because
-/// chunks are uncompressed.
-fn payload_offsets(path: &Path, summary: &mcap::Summary, messages: usize) -> Result<Vec<u64>> {
+/// Fills in the file offset of every message payload (`spans` is indexed by log time = write
+/// order). Read from the file's own message indexes, one small region after each chunk, with
+/// positioned reads (a mapping would keep what it touched resident); valid because chunks are
+/// uncompressed.
+fn fill_payload_offsets(path: &Path, summary: &mcap::Summary, offsets: &mut [Span]) -> Result<()> {
+    use std::os::unix::fs::FileExt;
     let file = File::open(path).at(path)?;
-    // Finished, synced and not yet renamed: nothing writes it any more.
-    let map = crate::mapped::map_immutable(&file, path)?;
-    let mut offsets = vec![u64::MAX; messages];
+    let mut region = Vec::new();
     for chunk in &summary.chunk_indexes {
         if !chunk.compression.is_empty() {
             return Err(FnavError::corrupt(CorruptProblem::Format, path, "unexpected compressed chunk"));
         }
         let records_start = chunk.chunk_start_offset + CHUNK_HEADER_BYTES;
-        let indexes = summary.read_message_indexes(&map, chunk).map_err(|e| mcap_error(path, e))?;
-        for entry in indexes.values().flatten() {
-            let slot = offsets.get_mut(entry.log_time as usize).ok_or_else(|| {
-                FnavError::corrupt(
-                    CorruptProblem::Format,
-                    path,
-                    format!("message index names log time {}", entry.log_time),
-                )
-            })?;
-            *slot = records_start + entry.offset + RECORD_PREFIX + MESSAGE_HEADER_BYTES;
+        let base = chunk.chunk_start_offset + chunk.chunk_length;
+        region.resize(chunk.message_index_length as usize, 0);
+        file.read_exact_at(&mut region, base).at(path)?;
+        for &at in chunk.message_index_offsets.values() {
+            let start = at.checked_sub(base).filter(|&o| o < region.len() as u64);
+            let bad_index =
+                || FnavError::corrupt(CorruptProblem::Format, path, "a message index lies outside its region");
+            let mut reader = mcap::read::LinearReader::sans_magic(&region[start.ok_or_else(bad_index)? as usize..]);
+            let index = match reader.next() {
+                Some(Ok(mcap::records::Record::MessageIndex(index))) => index,
+                Some(Err(e)) => return Err(mcap_error(path, e)),
+                _ => return Err(bad_index()),
+            };
+            for entry in index.records {
+                let slot = offsets.get_mut(entry.log_time as usize).ok_or_else(|| {
+                    FnavError::corrupt(
+                        CorruptProblem::Format,
+                        path,
+                        format!("message index names log time {}", entry.log_time),
+                    )
+                })?;
+                slot.offset = records_start + entry.offset + RECORD_PREFIX + MESSAGE_HEADER_BYTES;
+            }
         }
     }
-    if let Some(missing) = offsets.iter().position(|&o| o == u64::MAX) {
+    if let Some(missing) = offsets.iter().position(|s| s.offset == u64::MAX) {
         return Err(FnavError::corrupt(
             CorruptProblem::Format,
             path,
             format!("message {missing} is missing from the message indexes"),
         ));
     }
-    Ok(offsets)
+    Ok(())
 }
 
 /// Opcode + record length.

@@ -16,6 +16,8 @@ pub enum SourceKind {
     Chat,
     /// ROS 2 recordings (MCAP bags): camera and pose topics, discretised into VLN-CE actions.
     Ros2,
+    /// LeRobot v2.1 roots (InternData-N1 VLN-CE): parquet actions, JPEG frames per camera.
+    Lerobot,
 }
 
 impl SourceKind {
@@ -25,6 +27,7 @@ impl SourceKind {
             SourceKind::Streamvln => "streamvln",
             SourceKind::Chat => "chat",
             SourceKind::Ros2 => "ros2",
+            SourceKind::Lerobot => "lerobot",
         }
     }
 
@@ -35,6 +38,7 @@ impl SourceKind {
             SourceKind::Streamvln => &[],
             SourceKind::Chat => &["images"],
             SourceKind::Ros2 => &crate::readers::ros2::OPTIONS,
+            SourceKind::Lerobot => &crate::readers::lerobot::OPTIONS,
         }
     }
 }
@@ -86,14 +90,15 @@ impl SourceSpec {
     pub fn parse(spec: &str) -> Result<Self> {
         let bad = |message: String| FnavError::input(InputProblem::BadSourceSpec, Location::file(spec), message);
         let (kind_text, rest) = spec.split_once(':').ok_or_else(|| {
-            bad("a source is KIND:PATH[,key=value...] with KIND one of vlnce, streamvln, chat, ros2".into())
+            bad("a source is KIND:PATH[,key=value...] with KIND one of vlnce, streamvln, chat, ros2, lerobot".into())
         })?;
         let kind = match kind_text {
             "vlnce" => SourceKind::Vlnce,
             "streamvln" => SourceKind::Streamvln,
             "chat" => SourceKind::Chat,
             "ros2" => SourceKind::Ros2,
-            other => return Err(bad(format!("unknown source kind `{other}` (vlnce, streamvln, chat, ros2)"))),
+            "lerobot" => SourceKind::Lerobot,
+            other => return Err(bad(format!("unknown source kind `{other}` (vlnce, streamvln, chat, ros2, lerobot)"))),
         };
         let mut parts = rest.split(',');
         let path = parts.next().unwrap_or_default();

@@ -62,7 +62,8 @@ pub struct SpillWriter {
 impl SpillWriter {
     pub fn create(dir: &ScratchDir) -> Result<Self> {
         let path = dir.path().join("trajectories.spill");
-        let file = File::create(&path).at(&path)?;
+        // Read back through the same handle: it is written, then read with positioned reads.
+        let file = std::fs::OpenOptions::new().read(true).write(true).create_new(true).open(&path).at(&path)?;
         Ok(SpillWriter { path, out: BufWriter::with_capacity(1 << 20, file), len: 0, buf: Vec::new() })
     }
 
@@ -75,37 +76,39 @@ impl SpillWriter {
         Ok(at)
     }
 
-    /// Flushes and maps the file for reading.
+    /// Flushes the file and opens it for reading.
     pub fn finish(self) -> Result<Spilled> {
         let file = self.out.into_inner().map_err(|e| FnavError::io(&self.path, e.into_error()))?;
-        drop(file);
-        let file = File::open(&self.path).at(&self.path)?;
-        let map = if self.len == 0 { None } else { Some(crate::mapped::map_immutable(&file, &self.path)?) };
-        Ok(Spilled { map })
+        Ok(Spilled { file, path: self.path })
     }
 }
 
-/// The finished spill, mapped.
+/// The finished spill. Read with positioned reads rather than mapped, so that what was read does
+/// not stay resident in the build's memory.
 pub struct Spilled {
-    map: Option<memmap2::Mmap>,
+    file: File,
+    path: PathBuf,
 }
 
 impl Spilled {
     /// The trajectory and its episodes as a reader made them (episodes' `trajectory` is 0).
-    pub fn load(&self, at: SpillRef) -> (Trajectory, Vec<Episode>) {
-        let mut d = self.decoder(at);
+    pub fn load(&self, at: SpillRef) -> Result<(Trajectory, Vec<Episode>)> {
+        let bytes = self.read(at)?;
+        let mut d = Decoder { bytes: &bytes };
         let trajectory = decode_trajectory(&mut d);
-        (trajectory, decode_episodes(&mut d))
+        Ok((trajectory, decode_episodes(&mut d)))
     }
 
     /// The trajectory alone (its frames), without decoding its episodes.
-    pub fn load_trajectory(&self, at: SpillRef) -> Trajectory {
-        decode_trajectory(&mut self.decoder(at))
+    pub fn load_trajectory(&self, at: SpillRef) -> Result<Trajectory> {
+        Ok(decode_trajectory(&mut Decoder { bytes: &self.read(at)? }))
     }
 
-    fn decoder(&self, at: SpillRef) -> Decoder<'_> {
-        let map = self.map.as_ref().expect("a spill with trajectories is mapped");
-        Decoder { bytes: &map[at.offset as usize..(at.offset + at.len) as usize] }
+    fn read(&self, at: SpillRef) -> Result<Vec<u8>> {
+        use std::os::unix::fs::FileExt;
+        let mut bytes = vec![0u8; at.len as usize];
+        self.file.read_exact_at(&mut bytes, at.offset).at(&self.path)?;
+        Ok(bytes)
     }
 }
 
@@ -289,10 +292,11 @@ mod tests {
         let a = spill.push(&trajectory, &[episode.clone(), plain.clone()]).unwrap();
         let b = spill.push(&Trajectory { root: Path::new("/r").into(), frames: vec![] }, &[]).unwrap();
         let spilled = spill.finish().unwrap();
-        let (t, e) = spilled.load(a);
+        let (t, e) = spilled.load(a).unwrap();
         assert_eq!(t, trajectory);
         assert_eq!(format!("{e:?}"), format!("{:?}", [episode, plain]));
-        assert_eq!(spilled.load(b).0.frames.len(), 0);
+        assert_eq!(spilled.load(b).unwrap().0.frames.len(), 0);
+        assert_eq!(spilled.load_trajectory(a).unwrap(), trajectory);
         drop(spilled);
         drop(dir);
         assert!(!path.exists());

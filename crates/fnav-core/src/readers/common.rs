@@ -335,6 +335,36 @@ pub fn check_action(value: i64, location: impl FnOnce() -> Location) -> Result<u
     }
 }
 
+/// Actions in the convention StreamVLN and LeRobot (InternData-N1) files share: one per frame,
+/// `raw[0]` a dummy −1 (no action leads to the first frame), `raw[k]` the action taken after
+/// frame k−1, and the STOP after the last frame implied. Returns the episode model's actions
+/// (`actions[k]` taken after frame k, STOP last). `at(field)` names a field's location;
+/// `writer` names the format in messages.
+pub fn dummy_first_actions(raw: &[i64], writer: &str, at: impl Fn(&str) -> Location) -> Result<Vec<u8>> {
+    if raw.first().is_some_and(|&a| a != -1) {
+        return Err(FnavError::input(
+            InputProblem::BadAction,
+            at("actions[0]"),
+            format!("{} where {writer} writes -1 (no action leads to the first frame)", raw[0]),
+        ));
+    }
+    let mut actions = Vec::with_capacity(raw.len());
+    for (k, a) in raw.iter().enumerate().skip(1) {
+        let field = format!("actions[{k}]");
+        let action = check_action(*a, || at(&field))?;
+        if action == crate::episode::STOP {
+            return Err(FnavError::input(
+                InputProblem::BadAction,
+                at(&field),
+                format!("STOP inside the actions list ({writer} implies the STOP after the last frame)"),
+            ));
+        }
+        actions.push(action);
+    }
+    actions.push(crate::episode::STOP);
+    Ok(actions)
+}
+
 /// Joins `relative` onto `root`, refusing absolute paths and `..` that climb out of `root`.
 pub fn resolve_under(root: &Path, relative: &str, location: impl FnOnce() -> Location) -> Result<PathBuf> {
     let rel = Path::new(relative);

@@ -2,6 +2,7 @@
 
 pub mod chat;
 pub mod common;
+pub mod lerobot;
 pub mod ros2;
 pub mod streamvln;
 pub mod vlnce;
@@ -34,6 +35,7 @@ fn read_into(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
         SourceKind::Streamvln => streamvln::read(spec, collector),
         SourceKind::Chat => chat::read(spec, collector),
         SourceKind::Ros2 => ros2::read(spec, collector),
+        SourceKind::Lerobot => lerobot::read(spec, collector),
     }
 }
 
@@ -67,6 +69,7 @@ impl<'a> Collector<'a> {
                             at,
                             frames: trajectory.frames.len() as u32,
                             first_episode: self.summary.episodes.len() as u32,
+                            name_bytes: trajectory.frames.iter().map(|f| f.name.len() as u64).sum(),
                         });
                         self.summary.episodes.extend(episodes.iter().map(|e| EpisodeSummary::of(e, index)));
                     }

@@ -11,7 +11,7 @@ use serde_json::Value;
 
 use super::common::{self, Record};
 use super::{check_episode, Collector};
-use crate::episode::{Episode, Extra, FrameFile, Trajectory, STOP};
+use crate::episode::{Episode, Extra, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::source::SourceSpec;
 
@@ -63,26 +63,7 @@ fn entry(record: &Record, root: &Arc<Path>, collector: &mut Collector) -> Result
             format!("{} actions but {} frames in {} (expected equal)", raw.len(), frames.len(), rgb.display()),
         ));
     }
-    if raw.first().is_some_and(|&a| a != -1) {
-        return Err(record.error(
-            InputProblem::BadAction,
-            "actions[0]",
-            format!("{} where StreamVLN writes -1 (no action leads to the first frame)", raw[0]),
-        ));
-    }
-    let mut actions = Vec::with_capacity(raw.len());
-    for (k, a) in raw.iter().enumerate().skip(1) {
-        let action = common::check_action(*a, || record.at(&format!("actions[{k}]")))?;
-        if action == STOP {
-            return Err(record.error(
-                InputProblem::BadAction,
-                &format!("actions[{k}]"),
-                "STOP inside the actions list (StreamVLN implies the STOP after the last frame)",
-            ));
-        }
-        actions.push(action);
-    }
-    actions.push(STOP);
+    let actions = common::dummy_first_actions(&raw, "StreamVLN", |field| record.at(field))?;
 
     let instructions = record.array("instructions")?;
     let mut episodes = Vec::new();
