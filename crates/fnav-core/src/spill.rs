@@ -18,12 +18,15 @@ pub struct ScratchDir {
     path: PathBuf,
 }
 
+const SCRATCH_PREFIX: &str = "fnav-build-";
+
 impl ScratchDir {
     pub fn create() -> Result<Self> {
         let base = std::env::temp_dir();
+        remove_abandoned(&base);
         let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
         for attempt in 0..100u32 {
-            let path = base.join(format!("fnav-build-{}-{nanos:x}-{attempt}", std::process::id()));
+            let path = base.join(format!("{SCRATCH_PREFIX}{}-{nanos:x}-{attempt}", std::process::id()));
             match std::fs::create_dir(&path) {
                 Ok(()) => return Ok(ScratchDir { path }),
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
@@ -35,6 +38,20 @@ impl ScratchDir {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+}
+
+/// Removes the scratch directories of builds that were killed (their process is gone), so that
+/// killed builds do not fill the temporary directory.
+fn remove_abandoned(base: &Path) {
+    let Ok(entries) = std::fs::read_dir(base) else { return };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let pid = name.to_str().and_then(|n| n.strip_prefix(SCRATCH_PREFIX)).and_then(|rest| rest.split('-').next());
+        let Some(pid) = pid.and_then(|p| p.parse::<u32>().ok()) else { continue };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
     }
 }
 
@@ -300,5 +317,19 @@ mod tests {
         drop(spilled);
         drop(dir);
         assert!(!path.exists());
+    }
+
+    #[test]
+    fn a_killed_build_s_scratch_is_removed_by_the_next_build() {
+        // No process has pid u32::MAX - 1; a live one (this) is left alone.
+        let base = std::env::temp_dir();
+        let abandoned = base.join(format!("{SCRATCH_PREFIX}{}-0-0", u32::MAX - 1));
+        let live = base.join(format!("{SCRATCH_PREFIX}{}-1-0", std::process::id()));
+        for dir in [&abandoned, &live] {
+            std::fs::create_dir_all(dir.join("index-00000")).unwrap();
+        }
+        let scratch = ScratchDir::create().unwrap();
+        assert!(!abandoned.exists() && live.exists() && scratch.path().exists());
+        std::fs::remove_dir_all(&live).unwrap();
     }
 }
