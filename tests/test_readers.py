@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -169,6 +170,44 @@ def test_streamvln_final_stop_is_implied(tmp_path, tiny_streamvln):
         assert raw[0] == -1 and synth.STOP not in raw[1:]
         assert e["actions"] == raw[1:] + [synth.STOP]
         assert len(e["actions"]) == len(raw) == e["num_frames"]
+
+
+def test_streamvln_taken_actions_give_previous_actions_and_cut_next_frames_where_not_the_label(tmp_path,
+                                                                                            tiny_streamvln):
+    """DAgger data (``taken_actions``, written by fnav-train dagger): the labels stay the
+    ``actions``; the previous action is what was taken; a step whose taken action is not its
+    label has no next frame (its next frame is the outcome of another action)."""
+    path = Path(tiny_streamvln.annotations_path)
+    entries = json.loads(path.read_text())
+    for entry in entries:
+        taken = list(entry["actions"])
+        taken[2] = 3 if taken[2] != 3 else 1  # the agent did something else after frame 1
+        entry["taken_actions"] = taken
+    path.write_text(json.dumps(entries))
+    out, _ = build(tmp_path, streamvln_spec(tiny_streamvln))
+    ds = fnav_data.open_dataset(out)
+    labels_seen = 0
+    for i in range(len(ds)):
+        sample = ds.sample(i, frames=False, record=False)
+        entry = next(e for e in entries if ds.episode(sample["episode"])["trajectory_id"] == str(e["id"]))
+        t = sample["step"]
+        labels = entry["actions"][1:] + [synth.STOP]
+        taken = entry["taken_actions"][1:] + [synth.STOP]
+        assert sample["action"] == labels[t]
+        assert sample["prev_action"] == (taken[t - 1] if t else -1)
+        assert (sample["next_frame_id"] is None) == (t == 1)
+        labels_seen += 1
+    assert labels_seen == len(ds)
+
+    entries[0]["taken_actions"] = entries[0]["taken_actions"][:-1]
+    path.write_text(json.dumps(entries))
+    with pytest.raises(fnav_data.InputError, match=r"taken_actions.*taken actions but .* actions") as info:
+        build(tmp_path, streamvln_spec(tiny_streamvln), out=tmp_path / "short")
+    assert info.value.problem == "frame_count_mismatch"
+    entries[0]["taken_actions"] = [-1] + [7] * (len(entries[0]["actions"]) - 1)
+    path.write_text(json.dumps(entries))
+    with pytest.raises(fnav_data.InputError, match=r"taken_actions\[1\]"):
+        build(tmp_path, streamvln_spec(tiny_streamvln), out=tmp_path / "bad")
 
 
 def test_streamvln_accepts_the_annotations_file_itself(tmp_path, tiny_streamvln):

@@ -95,6 +95,10 @@ pub struct Episode {
     pub instruction: String,
     /// `actions[k]` is the action taken after frame `k`; one per frame; the last is STOP.
     pub actions: Vec<u8>,
+    /// For data a policy collected and an expert labelled (DAgger): `taken[k]` is the action the
+    /// agent took after frame `k`, where `actions[k]` is the expert's label. Previous-action
+    /// labels and next-frame links follow what was taken. None: the labels are what was taken.
+    pub taken: Option<Vec<u8>>,
     pub scene_id: Option<String>,
     pub trajectory_id: Option<String>,
     /// Source fields kept for users (start pose, goals, reference path, language, ...), as

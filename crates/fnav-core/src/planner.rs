@@ -57,7 +57,12 @@ pub fn plan_episode(episode: &Episode, n_frames: usize, max_history: usize) -> V
                 Some(steps) => steps[t].history.clone(),
                 None => history_frames(t, max_history),
             };
-            let next_frame = if t + 1 < n_frames {
+            let taken = episode.taken.as_deref().unwrap_or(&episode.actions);
+            // Frame t+1 follows from the action taken; where that is not the label, the frame
+            // is no outcome of the labelled action (no forward target).
+            let next_frame = if taken[t] != action {
+                None
+            } else if t + 1 < n_frames {
                 Some(t as u32 + 1)
             } else if action == STOP {
                 Some(t as u32)
@@ -67,7 +72,7 @@ pub fn plan_episode(episode: &Episode, n_frames: usize, max_history: usize) -> V
             PlannedStep {
                 step: t as u32,
                 action,
-                prev_action: if t == 0 { NO_PREVIOUS_ACTION } else { episode.actions[t - 1] as i8 },
+                prev_action: if t == 0 { NO_PREVIOUS_ACTION } else { taken[t - 1] as i8 },
                 history,
                 next_frame,
             }
@@ -112,6 +117,7 @@ mod tests {
             trajectory: 0,
             instruction: "go".into(),
             actions,
+            taken: None,
             scene_id: None,
             trajectory_id: None,
             extra: Default::default(),
@@ -125,5 +131,15 @@ mod tests {
         assert_eq!(plan.iter().map(|s| s.prev_action).collect::<Vec<_>>(), vec![-1, 1, 2]);
         // The final STOP's next frame is the current one.
         assert_eq!(plan.iter().map(|s| s.next_frame).collect::<Vec<_>>(), vec![Some(1), Some(2), Some(2)]);
+    }
+
+    #[test]
+    fn taken_actions_give_the_previous_action_and_cut_the_next_frame_where_they_are_not_the_label() {
+        // The expert said LEFT at frame 1 but the policy went FORWARD: frame 2 is its outcome.
+        let dagger = Episode { taken: Some(vec![1, 1, 3, 0]), ..episode(vec![1, 2, 3, 0]) };
+        let plan = plan_episode(&dagger, 4, 8);
+        assert_eq!(plan.iter().map(|s| s.action).collect::<Vec<_>>(), vec![1, 2, 3, 0]);
+        assert_eq!(plan.iter().map(|s| s.prev_action).collect::<Vec<_>>(), vec![-1, 1, 1, 3]);
+        assert_eq!(plan.iter().map(|s| s.next_frame).collect::<Vec<_>>(), vec![Some(1), None, Some(3), Some(3)]);
     }
 }

@@ -169,6 +169,13 @@ fn encode(out: &mut Vec<u8>, trajectory: &Trajectory, episodes: &[Episode]) {
         put_bytes(out, e.id.as_bytes());
         put_bytes(out, e.instruction.as_bytes());
         put_bytes(out, &e.actions);
+        match &e.taken {
+            Some(taken) => {
+                out.push(1);
+                put_bytes(out, taken);
+            }
+            None => out.push(0),
+        }
         put_opt(out, e.scene_id.as_deref());
         put_opt(out, e.trajectory_id.as_deref());
         put_u32(out, e.extra.len() as u32);
@@ -247,6 +254,7 @@ fn decode_episodes(d: &mut Decoder) -> Vec<Episode> {
             let id = d.string();
             let instruction = d.string();
             let actions = d.bytes().to_vec();
+            let taken = (d.u8() == 1).then(|| d.bytes().to_vec());
             let scene_id = d.opt();
             let trajectory_id = d.opt();
             let extra: Extra = (0..d.u32())
@@ -266,7 +274,7 @@ fn decode_episodes(d: &mut Decoder) -> Vec<Episode> {
                     })
                     .collect()
             });
-            Episode { id, trajectory: 0, instruction, actions, scene_id, trajectory_id, extra, chat }
+            Episode { id, trajectory: 0, instruction, actions, taken, scene_id, trajectory_id, extra, chat }
         })
         .collect()
 }
@@ -292,6 +300,7 @@ mod tests {
             trajectory: 0,
             instruction: "walk past the sofa".into(),
             actions: vec![1, 2, 0],
+            taken: Some(vec![1, 1, 0]),
             scene_id: Some("mp3d/x/x.glb".into()),
             trajectory_id: None,
             extra: Extra::from([(
@@ -305,7 +314,7 @@ mod tests {
                 id: "7/001.jpg".into(),
             }]),
         };
-        let plain = Episode { chat: None, scene_id: None, extra: Extra::new(), ..episode.clone() };
+        let plain = Episode { chat: None, taken: None, scene_id: None, extra: Extra::new(), ..episode.clone() };
         let a = spill.push(&trajectory, &[episode.clone(), plain.clone()]).unwrap();
         let b = spill.push(&Trajectory { root: Path::new("/r").into(), frames: vec![] }, &[]).unwrap();
         let spilled = spill.finish().unwrap();

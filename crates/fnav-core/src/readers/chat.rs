@@ -188,6 +188,7 @@ fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Arc<Path>) -
         trajectory: 0,
         instruction,
         actions,
+        taken: None,
         scene_id: None,
         trajectory_id: None,
         extra: Default::default(),

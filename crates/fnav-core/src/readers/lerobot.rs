@@ -245,6 +245,7 @@ fn episode(
             trajectory: 0,
             instruction: text.clone(),
             actions: actions.clone(),
+            taken: None,
             scene_id: Some(scene.to_string()),
             trajectory_id: Some(format!("{scene}/{index}")),
             extra: Extra::from([

@@ -3,6 +3,10 @@
 //! `{dataset}/{video}/rgb/NNN.jpg`. `actions[k]` is the action taken after frame k−1, so
 //! `len(actions)` equals the number of frames and the STOP after the last frame is implied.
 //! Each instruction is its own episode; the frames are stored once.
+//!
+//! An entry may also carry `taken_actions` (ours, written by `fnav-train dagger`), in the same
+//! convention: where a policy drove and an expert labelled (DAgger), `actions` are the labels and
+//! `taken_actions` what the agent did, which previous-action labels and next-frame links follow.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -64,6 +68,21 @@ fn entry(record: &Record, root: &Arc<Path>, collector: &mut Collector) -> Result
         ));
     }
     let actions = common::dummy_first_actions(&raw, "StreamVLN", |field| record.at(field))?;
+    let taken = match record.get("taken_actions") {
+        None | Some(Value::Null) => None,
+        Some(_) => {
+            let raw_taken = record.actions("taken_actions")?;
+            if raw_taken.len() != raw.len() {
+                return Err(record.error(
+                    InputProblem::FrameCountMismatch,
+                    "taken_actions",
+                    format!("{} taken actions but {} actions (expected one per frame, as actions)", raw_taken.len(), raw.len()),
+                ));
+            }
+            let at = |field: &str| record.at(&field.replace("actions", "taken_actions"));
+            Some(common::dummy_first_actions(&raw_taken, "StreamVLN", at)?)
+        }
+    };
 
     let instructions = record.array("instructions")?;
     let mut episodes = Vec::new();
@@ -87,6 +106,7 @@ fn entry(record: &Record, root: &Arc<Path>, collector: &mut Collector) -> Result
                 trajectory: 0,
                 instruction: text,
                 actions: actions.clone(),
+                taken: taken.clone(),
                 scene_id: None,
                 trajectory_id: Some(id.clone()),
                 extra: Extra::from([

@@ -190,6 +190,7 @@ fn episode(
         trajectory: 0,
         instruction: text,
         actions,
+        taken: None,
         scene_id: record.get("scene_id").and_then(Value::as_str).map(str::to_string),
         trajectory_id: record.get("trajectory_id").map(|v| match v {
             Value::String(s) => s.clone(),

@@ -565,6 +565,7 @@ fn episode(
         trajectory: 0,
         instruction: plan.instruction,
         actions: plan.actions,
+        taken: None,
         scene_id: None,
         trajectory_id: None,
         extra,
