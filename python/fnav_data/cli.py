@@ -381,7 +381,8 @@ def _cmd_synth_world(args) -> int:
 
     options = WorldOptions(seed=args.seed, train_houses=args.train_houses, unseen_houses=args.unseen_houses,
                            episodes=args.episodes, rooms=args.rooms, width=args.size[0], height=args.size[1],
-                           image_format=args.image_format, path_m=args.path_m, streamvln=not args.no_streamvln)
+                           image_format=args.image_format, path_m=args.path_m, streamvln=not args.no_streamvln,
+                           sliding=not args.no_sliding)
     started = time.perf_counter()
     summary = synth_world(args.out, options, overwrite=args.overwrite, workers=args.workers,
                           progress=False if args.quiet else None, report=print)
@@ -573,20 +574,29 @@ def _parser() -> argparse.ArgumentParser:
               fnav-data build-shards --source vlnce:worlds/w0/vlnce/train/train.json.gz,frames=worlds/w0/frames/train \\
                   --out datasets/w0-train"""))
     w.add_argument("out", help="the directory to write (empty or absent, unless --overwrite)")
-    w.add_argument("--episodes", type=_split_counts, default={"train": 160, "val_seen": 24, "val_unseen": 40},
-                   metavar="SPLIT=N,...", help="episodes per split: train, val_seen, val_unseen "
-                   "(default train=160,val_seen=24,val_unseen=40)")
-    w.add_argument("--seed", type=int, default=0, help="the world's seed (default %(default)s)")
-    w.add_argument("--train-houses", type=int, default=6, help="houses of train and val_seen (default %(default)s)")
-    w.add_argument("--unseen-houses", type=int, default=2, help="held-out houses of val_unseen (default %(default)s)")
-    w.add_argument("--rooms", type=_pair(int), default=(2, 3), metavar="ROWSxCOLUMNS",
-                   help="rooms per house: 1 or 2 rows off the hallway (default 2x3)")
-    w.add_argument("--size", type=_pair(int), default=(64, 64), metavar="WxH", help="frame size (default 64x64)")
-    w.add_argument("--path-m", type=_pair(float), default=(3.0, 9.0), metavar="LO,HI",
-                   help="geodesic start-goal distance in metres (default 3,9)")
-    w.add_argument("--image-format", choices=("png", "jpeg"), default="png",
+    from fnav_data.world.generate import WorldOptions
+
+    world = WorldOptions()  # the defaults' one home
+    episodes = ",".join(f"{split}={n}" for split, n in world.episodes.items())
+    w.add_argument("--episodes", type=_split_counts, default=dict(world.episodes), metavar="SPLIT=N,...",
+                   help=f"episodes per split: train, val_seen, val_unseen (default {episodes})")
+    w.add_argument("--seed", type=int, default=world.seed, help="the world's seed (default %(default)s)")
+    w.add_argument("--train-houses", type=int, default=world.train_houses,
+                   help="houses of train and val_seen (default %(default)s)")
+    w.add_argument("--unseen-houses", type=int, default=world.unseen_houses,
+                   help="held-out houses of val_unseen (default %(default)s)")
+    w.add_argument("--rooms", type=_pair(int), default=world.rooms, metavar="ROWSxCOLUMNS",
+                   help="rooms per house: 1 or 2 rows off the hallway (default {}x{})".format(*world.rooms))
+    w.add_argument("--size", type=_pair(int), default=(world.width, world.height), metavar="WxH",
+                   help=f"frame size (default {world.width}x{world.height})")
+    w.add_argument("--path-m", type=_pair(float), default=world.path_m, metavar="LO,HI",
+                   help="geodesic start-goal distance in metres (default {:g},{:g})".format(*world.path_m))
+    w.add_argument("--image-format", choices=("png", "jpeg"), default=world.image_format,
                    help="frame files (default png: the closed loop renders the same pixels)")
     w.add_argument("--no-streamvln", action="store_true", help="do not write the StreamVLN copy of the train split")
+    w.add_argument("--no-sliding", action="store_true",
+                   help="a blocked forward step leaves the agent where it is (RxR-Habitat's rule) instead of "
+                        "sliding along the wall (Habitat's default, R2R-CE's)")
     w.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     w.add_argument("--overwrite", action="store_true", help="replace OUT if it holds files")
     w.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -67,6 +67,7 @@ __all__ = [
     "ChatTokenizer",
     "collate_text",
     "image_token_counts",
+    "instruction_donors",
 ]
 
 IGNORE_INDEX = -100
@@ -93,6 +94,19 @@ IMAGE_PLACEHOLDER = "<image>"
 IM_START, IM_END = "<|im_start|>", "<|im_end|>"
 VISION_START, VISION_END, IMAGE_PAD = "<|vision_start|>", "<|vision_end|>", "<|image_pad|>"
 PAD_TOKEN = "<|endoftext|>"
+
+
+def instruction_donors(count: int, seed: int = 0) -> list[int]:
+    """For an evaluation with instructions shuffled across episodes: ``donors[i]`` is the episode
+    whose instruction episode ``i`` is given instead of its own. A random cycle through every
+    episode (fixed by ``seed``), so no episode keeps its own and every instruction is used once."""
+    if count < 2:
+        raise ValueError(f"shuffling instructions needs at least 2 episodes, got {count}")
+    order = np.random.default_rng(seed).permutation(count)
+    donors = [0] * count
+    for k in range(count):
+        donors[int(order[(k + 1) % count])] = int(order[k])
+    return donors
 
 
 def image_token_counts(image_grid_thw: Any, merge_size: int = _core.MERGE_SIZE) -> list[int]:

@@ -53,7 +53,7 @@ from fnav_data.features import open_features
 from fnav_data.model_inputs import per_sample_images, to_model_inputs
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS, process_images
 from fnav_data.sampler import ElasticSampler
-from fnav_data.text import ChatTokenizer, image_token_counts
+from fnav_data.text import ChatTokenizer, image_token_counts, instruction_donors
 
 BATCH_KEYS = (
     "input_ids", "attention_mask", "labels", "mm_token_type_ids", "pixel_values", "image_grid_thw",
@@ -93,6 +93,9 @@ class FutureNavDataset(torch.utils.data.Dataset):
         missing_targets: ``"error"`` (default): a sample whose next frame has no valid cached
             target raises :class:`MissingTargetError` naming the shard and sample; ``"mask"``:
             its ``next_target_mask`` is False.
+        shuffle_instructions: an evaluation control: every episode's prompt holds another
+            episode's instruction (:func:`fnav_data.text.instruction_donors`), so a policy that
+            reads its instruction loses what it read (its labels stay its own).
         current_targets: also give each sample's *current* frame's cached feature,
             ``current_targets [B, dim]`` and ``current_target_mask [B]`` (False where the row is
             not encoded): the copy-the-current-frame baseline of open-loop evaluation. Read in
@@ -125,6 +128,7 @@ class FutureNavDataset(torch.utils.data.Dataset):
         missing_targets: str = "error",
         current_targets: bool = False,
         dtype: str = "float32",
+        shuffle_instructions: bool = False,
         shared_slots: int = DEFAULT_SHARED_SLOTS,
         slot_bytes: int = DEFAULT_SLOT_BYTES,
         **prompt_options: Any,
@@ -155,6 +159,7 @@ class FutureNavDataset(torch.utils.data.Dataset):
         self.target_dim = self.features.dim if self.features else DEFAULT_TARGET_DIM
         self._episodes: OrderedDict[int, str] = OrderedDict()
         self._episode_cache = episode_cache
+        self._donors = instruction_donors(self.data.num_episodes) if shuffle_instructions else None
 
     def __len__(self) -> int:
         return len(self.data)
@@ -212,9 +217,10 @@ class FutureNavDataset(torch.utils.data.Dataset):
         for s in samples:
             n = len(s["frames"])
             human_text = s["conversations"][0]["value"] if "conversations" in s else None
+            source = s["episode"] if self._donors is None else self._donors[s["episode"]]
             encoded.append(self.chat.encode(
-                self._instruction(s["episode"]), counts[start:start + n], s["label"],
-                instruction_key=s["episode"], human_text=human_text,
+                self._instruction(source), counts[start:start + n], s["label"],
+                instruction_key=source, human_text=human_text,
             ))
             start += n
         batch = self.chat.collate(encoded)

@@ -30,7 +30,6 @@ from .navigation import HEADINGS, TURN_DEG, Navigator, Pose
 from .render import Renderer
 
 
-
 class WorldError(ValueError):
     """A world directory or episode file that cannot be used: names the file and the field."""
 
@@ -93,13 +92,25 @@ def _read_json_gz(path: str) -> dict:
 
 class WorldEnvironment:
     def __init__(self, world_dir: str | os.PathLike, split: str = "val_unseen", *, max_episodes: int | None = None,
-                 max_steps: int = MAX_EPISODE_STEPS):
+                 max_steps: int = MAX_EPISODE_STEPS, shuffle_instructions: bool = False):
+        """``shuffle_instructions``: an evaluation control, every episode carries the instruction
+        of another of the (first ``max_episodes``) episodes (``fnav_data.text.instruction_donors``)."""
         self.world_dir = os.fspath(world_dir)
         world = load_world(world_dir)
         self.width, self.height = int(world["frame"]["width"]), int(world["frame"]["height"])
         self.houses = {h["name"]: House.from_dict(h) for h in world["houses"]}
+        # Worlds written before the option had no sliding.
+        self.sliding = bool(world.get("options", {}).get("sliding", False))
         self.max_steps = int(max_steps)
         self._episodes = self._read_split(split)[:max_episodes]
+        if shuffle_instructions:
+            from dataclasses import replace
+
+            from fnav_data.text import instruction_donors
+
+            donors = instruction_donors(len(self._episodes))
+            self._episodes = [replace(episode, instruction=self._episodes[donor].instruction)
+                              for episode, donor in zip(self._episodes, donors)]
         self._navs: dict[str, Navigator] = {}
         self._renderers: dict[str, Renderer] = {}
         self._episode: WorldEpisode | None = None
@@ -107,6 +118,21 @@ class WorldEnvironment:
         self._steps = 0
         self._trajectory: list[np.ndarray] = []
         self.collisions = 0
+
+    def fork(self) -> WorldEnvironment:
+        """Another environment over the same world and episodes, with an episode state of its own
+        (the houses, navigators and renderers are shared): for running episodes side by side."""
+        import copy
+
+        other = copy.copy(self)
+        other._episode, other._pose, other._steps, other._trajectory, other.collisions = None, None, 0, [], 0
+        return other
+
+    def parallel(self, count: int) -> list[WorldEnvironment]:
+        """This environment and ``count - 1`` forks of it."""
+        if count < 1:
+            raise ValueError(f"count must be >= 1, got {count}")
+        return [self] + [self.fork() for _ in range(count - 1)]
 
     def _read_split(self, split: str) -> list[WorldEpisode]:
         base = os.path.join(self.world_dir, "vlnce", split)
@@ -150,7 +176,7 @@ class WorldEnvironment:
     def navigator(self, house: str) -> Navigator:
         nav = self._navs.get(house)
         if nav is None:
-            nav = self._navs[house] = Navigator(self.houses[house])
+            nav = self._navs[house] = Navigator(self.houses[house], sliding=self.sliding)
         return nav
 
     def renderer(self, house: str) -> Renderer:
@@ -187,6 +213,15 @@ class WorldEnvironment:
         if self._pose is None:
             raise RuntimeError("call reset(episode) first")
         return self._pose
+
+    def expert_action(self, previous: int | None = None) -> int:
+        """The world expert's action from the current pose to the episode's goal (``previous``:
+        the action taken before, see :meth:`Navigator.expert_action`): what labels a state a
+        policy visits (DAgger)."""
+        if self._episode is None or self._pose is None:
+            raise RuntimeError("call reset(episode) first")
+        goal = np.array([self._episode.goal[0], self._episode.goal[2]])
+        return self.navigator(self._episode.house).expert_action(self._pose, goal, previous)
 
     def trajectory(self) -> np.ndarray:
         return np.stack(self._trajectory)

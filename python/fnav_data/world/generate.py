@@ -77,6 +77,10 @@ class WorldOptions:
     image_format: str = "png"
     path_m: tuple[float, float] = (3.0, 9.0)  # geodesic start-goal distance
     streamvln: bool = True
+    #: A blocked forward step slides along the wall (Habitat's default, R2R-CE's setting) rather
+    #: than leaving the agent where it is (RxR-Habitat's rule); the expert routes never collide,
+    #: so it changes only what a policy's collisions do.
+    sliding: bool = True
 
     def validate(self) -> None:
         unknown = set(self.episodes) - set(SPLITS)
@@ -228,7 +232,7 @@ class _Builder:
     def __init__(self, options: WorldOptions):
         self.options = options
         self.houses = houses_for(options)
-        self.navs = [Navigator(house) for house in self.houses]
+        self.navs = [Navigator(house, sliding=options.sliding) for house in self.houses]
         self.roomy = [_roomy_cells(nav) for nav in self.navs]
         self.renderers: dict[int, Renderer] = {}
 

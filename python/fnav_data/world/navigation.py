@@ -3,8 +3,11 @@ the shortest-path expert.
 
 * **Action model** (VLN-CE): ``MOVE_FORWARD`` 0.25 m along the heading, ``TURN_LEFT`` /
   ``TURN_RIGHT`` 15°, ``STOP``. The agent is a disc of radius 0.1 m; a forward step that would
-  bring it closer than that to a wall or object leaves it where it is (a collision; there is no
-  sliding along walls, unlike Habitat's default).
+  bring it closer than that to a wall or object is a collision. With ``sliding`` (Habitat's
+  default, which R2R-CE keeps: ``ALLOW_SLIDING: True``) the agent then slides along what it hit:
+  it takes the step's component along the wall (the walls are axis-aligned, so the component
+  along x or along z, the longer one that is clear); without (RxR-Habitat's rule) it stays where
+  it is.
 * **Geodesic distance**: two points in line of sight are their Euclidean distance apart; else a
   distance field over the free cells (16-neighbour moves, no corner cutting; within ~1.5% of the
   true shortest path on open floor) joins the cells within 1 m in sight of either end, whose
@@ -91,8 +94,9 @@ def _shift(array: np.ndarray, dr: int, dc: int, fill) -> np.ndarray:
 class Navigator:
     """Collision checks, geodesic distances and the expert for one house."""
 
-    def __init__(self, house: House, *, cached_fields: int = 64):
+    def __init__(self, house: House, *, cached_fields: int = 64, sliding: bool = False):
         self.house = house
+        self.sliding = sliding
         self.blocked = house.blocked()
         self.free = ~self.blocked
         self._fields: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
@@ -202,15 +206,27 @@ class Navigator:
             return Pose(pose.x, pose.z, (pose.heading - 1) % HEADINGS), False
         if action == MOVE_FORWARD:
             fx, fz = forward_vector(pose.heading)
-            new = np.array([[pose.x + FORWARD_STEP_M * fx, pose.z + FORWARD_STEP_M * fz],
-                            [pose.x + 0.5 * FORWARD_STEP_M * fx, pose.z + 0.5 * FORWARD_STEP_M * fz]])
-            if not (self._point_clear(*new[0]) and self._point_clear(*new[1])):
-                return pose, True
-            # float32, as positions are stored in the episode files
-            return Pose(float(np.float32(new[0, 0])), float(np.float32(new[0, 1])), pose.heading), False
+            moved = self._move(pose, FORWARD_STEP_M * fx, FORWARD_STEP_M * fz)
+            if moved is not None:
+                return moved, False
+            if self.sliding:  # along the wall: the longer clear axis component of the step
+                components = sorted(((abs(fx), FORWARD_STEP_M * fx, 0.0), (abs(fz), 0.0, FORWARD_STEP_M * fz)),
+                                    key=lambda c: -c[0])
+                for size, dx, dz in components:
+                    slid = self._move(pose, dx, dz) if size > 1e-9 else None
+                    if slid is not None:
+                        return slid, True
+            return pose, True
         if action == STOP:
             return pose, False
         raise ValueError(f"unknown action {action!r}")
+
+    def _move(self, pose: Pose, dx: float, dz: float) -> Pose | None:
+        """``pose`` moved by ``(dx, dz)`` if the end and the midpoint are clear, else None."""
+        if not (self._point_clear(pose.x + dx, pose.z + dz) and self._point_clear(pose.x + 0.5 * dx, pose.z + 0.5 * dz)):
+            return None
+        # float32, as positions are stored in the episode files
+        return Pose(float(np.float32(pose.x + dx)), float(np.float32(pose.z + dz)), pose.heading)
 
     # -- geodesic distance -------------------------------------------------------------------
 
@@ -371,6 +387,21 @@ class Navigator:
             self._last_path = (key, self.grid_path(start_cell, goal_cell))
         return self._last_path[1]
 
+    def expert_action(self, pose: Pose, goal, previous: int | None = None) -> int:
+        """The expert's next action from ``pose`` (``previous``: the action before it, which
+        decides whether a forward run keeps its heading): STOP within ``STOP_RADIUS_M`` of the
+        goal, else a turn towards the next waypoint of the shortest path, else forward. From any
+        pose, so it labels the states a policy visits (DAgger) as it drives the expert's routes."""
+        goal = _xz(goal)
+        here = np.array([pose.x, pose.z])
+        if float(np.hypot(*(goal - here))) < STOP_RADIUS_M:
+            return STOP
+        dx, dz = self.next_waypoint(here, goal) - here
+        turn = (heading_towards(dx, dz) - pose.heading + HEADINGS / 2) % HEADINGS - HEADINGS / 2
+        if abs(turn) < (_KEEP_HEADING if previous == MOVE_FORWARD else 0.5):
+            return MOVE_FORWARD
+        return TURN_LEFT if turn > 0 else TURN_RIGHT
+
     def expert(self, start: Pose, goal, max_actions: int = 400) -> tuple[list[int], list[Pose]]:
         """The expert's actions (ending in STOP) and the poses: the start, then one after each
         action (STOP included)."""
@@ -378,16 +409,11 @@ class Navigator:
         pose, poses, actions = start, [start], []
         while len(actions) < max_actions:
             here = np.array([pose.x, pose.z])
-            if float(np.hypot(*(goal - here))) < STOP_RADIUS_M:
+            action = self.expert_action(pose, goal, actions[-1] if actions else None)
+            if action == STOP:
                 actions.append(STOP)
                 poses.append(pose)
                 return actions, poses
-            dx, dz = self.next_waypoint(here, goal) - here
-            turn = (heading_towards(dx, dz) - pose.heading + HEADINGS / 2) % HEADINGS - HEADINGS / 2
-            if abs(turn) < (_KEEP_HEADING if actions and actions[-1] == MOVE_FORWARD else 0.5):
-                action = MOVE_FORWARD
-            else:
-                action = TURN_LEFT if turn > 0 else TURN_RIGHT
             pose, collided = self.step(pose, action)
             if collided:
                 raise ExpertFailure(f"collision at ({here[0]:.2f}, {here[1]:.2f})")
