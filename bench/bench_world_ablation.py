@@ -1,28 +1,31 @@
 """The paper's component ablation, in miniature, in the built-in world (CPU; not CI).
 
-    python bench/bench_world_ablation.py --work /tmp/ablation [--seeds 3] [--steps 300]
-        [--episodes 8] [--max-steps 100] [--norms] [--curve 100,200]
+    python bench/bench_world_ablation.py --work /tmp/ablation [--seeds 3] [--episodes 100]
+        [--rows all] [--dagger-seeds 1] [--out bench/results/world_ablation] [--table-only]
 
-The world, shards and frozen random tiny-VGGT feature cache are the learning-signal test's
-(fnav_train.learning_world: 6 training houses, 2 held-out ones, 2-5 m paths, 16-frame history),
-made once under --work (reused when present). Then, for each row of the
-paper's component table (policy only; + inverse; + forward; + generation; all four) and each
-seed, a tiny FutureNav is trained from scratch for --steps steps (src-train/configs/world-cpu.yaml,
-the objectives switched per row, model.init_seed and data.seed = the seed) and evaluated on the
-held-out houses: open loop (every held-out sample, as the learning-signal test: policy accuracy,
-inverse-dynamics accuracy overall and on adjacent frames, forward/gen MSE relative to copying
-the current frame's feature) and closed loop
-(--episodes val_unseen episodes, at most --max-steps actions: SR, SPL, NE). --norms adds the
-all-four row with target_norm standardise and whiten. --curve adds the training-efficiency
-curve: SR and SPL of policy only vs all four at the given intermediate steps (and --steps),
-as curve.png. The reference agents (random, forward-then-stop) are evaluated once, on the
-same episodes, and listed under the rows. Prints a table of means ± standard deviations over
-the seeds and writes results.json, table.md (and curve.png) into --work. Issue 12's note ran
+The world, shards and frozen random tiny-VGGT feature cache are the demo's
+(``fnav_train.learning_world.prepare_learning_world``: ``fnav-data synth-world``'s defaults), made
+once under --work. The recipe is the demo's, ``src-train/configs/world-cpu.yaml``, with the
+objectives switched per row and ``model.init_seed`` = ``data.seed`` = the seed:
 
-    python bench/bench_world_ablation.py --work /tmp/abl --seeds 3 --steps 600 --episodes 10 \
-        --max-steps 70 --curve 200,400
+* ``policy only``, ``all four``: --seeds seeds each, with the training-efficiency curve (the
+  closed loop at every checkpoint, ``checkpoint.every`` of the recipe);
+* ``+ inverse``, ``+ forward``, ``+ generation``: one seed each (seed 0);
+* ``all four + DAgger``: one DAgger round (``fnav-train dagger``, the recipe's steps again on the
+  expert data and the rollouts) from the all-four run of each of the first --dagger-seeds seeds,
+  and its control ``all four, same steps``: the same steps from the same checkpoint on the expert
+  data alone, so the two differ only in the DAgger data.
 
-(about 6 minutes a run on 2 cores; runs, evaluations and episodes already in --work are reused).
+Each run is evaluated on the first --episodes ``val_unseen`` episodes (held-out houses): closed
+loop (SR, SPL, nDTW, OS, NE) with instructions as given and shuffled across episodes, and open
+loop on every held-out sample (policy accuracy and recall per action, inverse-dynamics accuracy,
+forward/gen MSE relative to copying the current frame). A row's figures are the mean over its
+seeds with the 95% bootstrap interval over all its episodes (every seed's episodes pooled).
+The reference agents are evaluated once on the same episodes.
+
+Every run's result is kept in --work (``results/*.json``), so the bench resumes and can be filled
+in over several sittings; ``--table-only`` writes the table and curve from what is there.
+Writes ``table.md``, ``results.json`` and ``curve.png`` to --out.
 """
 
 from __future__ import annotations
@@ -30,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -43,122 +45,179 @@ ROWS = {
     "+ generation": {"inverse": False, "forward": False, "gen": True},
     "all four": {"inverse": True, "forward": True, "gen": True},
 }
+DAGGER_ROW, CONTROL_ROW = "all four + DAgger", "all four, same steps"
+ORDER = ["policy only", "+ inverse", "+ forward", "+ generation", "all four", CONTROL_ROW, DAGGER_ROW]
+CURVE_ROWS = ("policy only", "all four")
 
 
-def train_and_evaluate(work: Path, prepared, label: str, objectives: dict, seed: int, steps: int,
-                       episodes: int, max_steps: int, target_norm: str, curve: list[int],
-                       baselines: bool = False) -> dict:
+def _slug(label: str, seed: int) -> str:
+    return f"{label.replace(' ', '_').replace('+', 'plus').replace(',', '')}-seed{seed}"
+
+
+def _cli(*args: str) -> None:
     from fnav_train import cli
 
-    run = work / "runs" / f"{label.replace(' ', '_').replace('+', 'plus')}-{target_norm}-seed{seed}"
-    settings = [f"data.datasets=[{prepared.train}]", f"model.spatial_weights={prepared.weights}",
-                f"schedule.total_steps={steps}", f"schedule.warmup_steps={min(20, steps // 10)}",
-                f"model.init_seed={seed}", f"data.seed={seed}",
-                f"model.target_norm={target_norm}", "logging.tensorboard=false", "logging.progress_bar=false",
-                f"checkpoint.every={min(curve) if curve else steps}", f"checkpoint.keep_last={len(curve) + 1}",
-                *[f"objectives.{name}={str(on).lower()}" for name, on in objectives.items()]]
-    started = time.perf_counter()
-    if not (run / "checkpoints" / "latest").exists():
-        code = cli.main(["train", "--config", str(WORLD_CPU), "--out", str(run),
-                         *[part for setting in settings for part in ("--set", setting)]])
-        if code != 0:
-            raise SystemExit(f"training {run} failed ({code})")
-    train_seconds = time.perf_counter() - started
-    result = {"label": label, "seed": seed, "target_norm": target_norm, "train_seconds": train_seconds}
-    open_loop = run / "eval" / "open_loop.json"
-    if not open_loop.exists():
-        assert cli.main(["eval", str(run), "--dataset", str(prepared.val_unseen)]) == 0
-    results = json.loads(open_loop.read_text())
-    result["policy"] = results["policy"]["accuracy"]
-    result["policy_majority"] = results["policy"]["majority_baseline"]["accuracy"]
-    result["inverse"] = results["inverse"]["accuracy"] if results["inverse"] else None
-    adjacent = results.get("inverse_adjacent")
-    result["inverse_adjacent"] = adjacent["accuracy"] if adjacent else None
-    for head in ("forward", "gen"):
-        paired = results[head]["copy_current"] if results.get(head) else None
-        result[f"{head}_mse_vs_copy"] = paired["model_mse"] / paired["mse"] if paired else None
-    result["closed_loop"] = {}
-    for step in sorted({*curve, steps}):
-        out = run / "eval" / "closed_loop" / f"step-{step}"
-        with_baselines = baselines and step == steps
-        if not (out / "summary.json").exists():
-            assert cli.main(["eval", str(run), "--step", str(step), "--world", str(prepared.world), "--split",
-                             "val_unseen", "--episodes", str(episodes), "--max-steps", str(max_steps),
-                             *([] if with_baselines else ["--no-baselines"]), "--maps", "0", "--out", str(out)]) == 0
-        summaries = json.loads((out / "summary.json").read_text())
-        model, *others = summaries
-        result["closed_loop"][step] = _closed_loop_figures(summaries[model])
-        if with_baselines:  # the reference agents do not depend on the run: one evaluation serves the table
-            result["baselines"] = {name: _closed_loop_figures(summaries[name]) for name in others}
+    code = cli.main(list(args))
+    if code != 0:
+        raise SystemExit(f"fnav-train {' '.join(args[:2])} failed ({code})")
+
+
+def _closed_loop(run: Path, prepared, out: Path, episodes: int, max_steps: int, *, step: int | None = None,
+                 shuffled: bool = False, baselines: bool = False) -> dict:
+    """The run's summary (and the reference agents', when asked) and its per-episode figures."""
+    if not (out / "summary.json").exists():
+        _cli("eval", str(run), *(["--step", str(step)] if step else []), "--world", str(prepared.world), "--split",
+             "val_unseen", "--episodes", str(episodes), "--max-steps", str(max_steps), "--maps", "0", "--out",
+             str(out), *([] if baselines else ["--no-baselines"]), *(["--shuffle-instructions"] if shuffled else []))
+    summaries = json.loads((out / "summary.json").read_text())
+    result = {}
+    for label, summary in summaries.items():
+        directory = out / label.replace(" ", "-")
+        per_episode = [json.loads(p.read_text())["metrics"] for p in sorted(directory.glob("[0-9]*.json"))]
+        result[label] = {**{k: summary[k] for k in ("episodes", "success", "spl", "ndtw", "oracle_success",
+                                                     "distance_to_goal")},
+                         "per_episode": {k: [m[k] for m in per_episode] for k in ("success", "spl", "ndtw")}}
     return result
 
 
-def _closed_loop_figures(summary: dict) -> dict:
-    return {key: summary[key] for key in ("success", "spl", "distance_to_goal", "oracle_success", "ndtw")}
+def _open_loop(run: Path, prepared) -> dict:
+    out = run / "eval" / "open_loop.json"
+    if not out.exists():
+        _cli("eval", str(run), "--dataset", str(prepared.val_unseen), "--batch-size", "32")
+    results = json.loads(out.read_text())
+    figures = {"policy": results["policy"]["accuracy"], "majority": results["policy"]["majority_baseline"]["accuracy"],
+               "recall": {name: c["accuracy"] for name, c in results["policy"]["per_class"].items()},
+               "inverse": results["inverse"]["accuracy"] if results.get("inverse") else None}
+    for head in ("forward", "gen"):
+        paired = results[head]["copy_current"] if results.get(head) else None
+        figures[f"{head}_mse_vs_copy"] = paired["model_mse"] / paired["mse"] if paired else None
+    return figures
 
 
-def _spread(values: list[float | None], scale: float = 1.0, digits: int = 3) -> str:
-    values = [v * scale for v in values if v is not None]
-    if not values:
-        return "-"
-    mean = statistics.fmean(values)
-    sd = statistics.stdev(values) if len(values) > 1 else 0.0
-    return f"{mean:.{digits}f} ± {sd:.{digits}f}"
+def _train(run: Path, settings: list[str], config: Path = WORLD_CPU) -> float:
+    started = time.perf_counter()
+    if not (run / "checkpoints" / "latest").exists():
+        if (run / "config.yaml").exists():
+            _cli("resume", str(run))
+        else:
+            _cli("train", "--config", str(config), "--out", str(run),
+                 *[part for setting in settings for part in ("--set", setting)])
+    return time.perf_counter() - started
 
 
-def table(results: list[dict], steps: int) -> str:
-    header = ["row", "seeds", "policy acc", "majority", "inverse acc", "inverse acc (t-1)", "forward MSE / copy",
-              "gen MSE / copy", "SR", "SPL", "NE (m)"]
+def run_row(work: Path, prepared, label: str, seed: int, args, recipe) -> dict:
+    """Trains (or reuses) one run and evaluates it; the result is kept in work/results/."""
+    kept = work / "results" / f"{_slug(label, seed)}.json"
+    if kept.exists():
+        return json.loads(kept.read_text())
+    base = [f"data.datasets=[{prepared.train}]", f"model.spatial_weights={prepared.weights}",
+            f"model.init_seed={seed}", f"data.seed={seed}", "logging.tensorboard=false", "logging.progress_bar=false",
+            f"checkpoint.keep_last={recipe.schedule.total_steps // recipe.checkpoint.every + 1}"]
+    steps = recipe.schedule.total_steps
+    if label in ROWS:
+        run = work / "runs" / _slug(label, seed)
+        seconds = _train(run, base + [f"objectives.{name}={str(on).lower()}" for name, on in ROWS[label].items()])
+    else:  # the DAgger round and its control, from the all-four run of this seed
+        parent = work / "runs" / _slug("all four", seed)
+        run_row(work, prepared, "all four", seed, args, recipe)
+        started = time.perf_counter()
+        if label == DAGGER_ROW:
+            _cli("dagger", str(parent), "--world", str(prepared.world), "--rounds", "1", "--steps", str(steps))
+            run = parent / "dagger" / "round-1" / "run"
+        else:
+            run = work / "runs" / _slug(label, seed)
+            _train(run, [f"model.init_checkpoint={parent / 'checkpoints' / f'step-{steps:07d}'}",
+                         f"schedule.total_steps={steps}"], config=parent / "config.yaml")
+        seconds = time.perf_counter() - started
+    result = {"label": label, "seed": seed, "run": str(run), "train_seconds": seconds, "steps": steps,
+              "open_loop": _open_loop(run, prepared)}
+    evaluations = run / "eval" / "closed_loop"
+    result["closed_loop"] = _closed_loop(run, prepared, evaluations / f"bench-{args.episodes}", args.episodes,
+                                         args.max_steps)
+    result["shuffled"] = _closed_loop(run, prepared, evaluations / f"bench-{args.episodes}-shuffled",
+                                      args.episodes, args.max_steps, shuffled=True)
+    if label in CURVE_ROWS:
+        result["curve"] = {}
+        for step in range(recipe.checkpoint.every, steps, recipe.checkpoint.every):
+            figures = _closed_loop(run, prepared, evaluations / f"bench-{args.episodes}-step{step}", args.episodes,
+                                   args.max_steps, step=step)
+            result["curve"][step] = next(iter(figures.values()))
+        result["curve"][steps] = next(iter(result["closed_loop"].values()))
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    kept.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def _interval(values: list[float]) -> str:
+    from fnav_train.metrics import bootstrap_interval
+
+    low, high = bootstrap_interval(values)
+    return f"{100 * low:.1f}-{100 * high:.1f}"
+
+
+def table(results: list[dict], baselines: dict) -> str:
+    header = ["row", "seeds", "SR (%)", "SR 95% CI", "SPL (%)", "SPL 95% CI", "nDTW (%)", "nDTW 95% CI",
+              "SR shuffled (%)", "policy acc", "recall S/F/L/R", "inverse acc", "fwd MSE/copy", "gen MSE/copy"]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    groups: dict[tuple[str, str], list[dict]] = {}
-    for r in results:
-        groups.setdefault((r["label"], r["target_norm"]), []).append(r)
-    norms = ("none", "standardise", "whiten")
-    for (label, norm), rows in sorted(groups.items(), key=lambda g: (list(ROWS).index(g[0][0]), norms.index(g[0][1]))):
-        name = label if norm == "none" else f"{label}, target_norm {norm}"
-        final = [r["closed_loop"][steps] for r in rows]
+    groups: dict[str, list[dict]] = {}
+    for result in results:
+        groups.setdefault(result["label"], []).append(result)
+
+    def mean(values, scale=1.0, digits=1):
+        values = [v for v in values if v is not None]
+        return "-" if not values else f"{statistics.fmean(values) * scale:.{digits}f}"
+
+    for label in [label for label in ORDER if label in groups]:
+        rows = groups[label]
+        final = [next(iter(r["closed_loop"].values())) for r in rows]
+        shuffled = [next(iter(r["shuffled"].values())) for r in rows]
+        pooled = {k: [v for f in final for v in f["per_episode"][k]] for k in ("success", "spl", "ndtw")}
+        recall = "/".join(mean([r["open_loop"]["recall"][name] for r in rows], digits=2)
+                          for name in ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"))
         lines.append("| " + " | ".join([
-            name, str(len(rows)), _spread([r["policy"] for r in rows]), _spread([r["policy_majority"] for r in rows]),
-            _spread([r["inverse"] for r in rows]), _spread([r["inverse_adjacent"] for r in rows]),
-            _spread([r["forward_mse_vs_copy"] for r in rows]), _spread([r["gen_mse_vs_copy"] for r in rows]),
-            _spread([f["success"] for f in final]), _spread([f["spl"] for f in final]),
-            _spread([f["distance_to_goal"] for f in final], digits=2),
+            label, str(len(rows)),
+            mean([f["success"] for f in final], 100), _interval(pooled["success"]),
+            mean([f["spl"] for f in final], 100), _interval(pooled["spl"]),
+            mean([f["ndtw"] for f in final], 100), _interval(pooled["ndtw"]),
+            mean([s["success"] for s in shuffled], 100), mean([r["open_loop"]["policy"] for r in rows], digits=3),
+            recall, mean([r["open_loop"]["inverse"] for r in rows], digits=3),
+            mean([r["open_loop"]["forward_mse_vs_copy"] for r in rows], digits=3),
+            mean([r["open_loop"]["gen_mse_vs_copy"] for r in rows], digits=3),
         ]) + " |")
-    for name, figures in next((r["baselines"] for r in results if "baselines" in r), {}).items():
-        cells = [f"{name} (reference agent)", "-", *["-"] * 6, f"{figures['success']:.3f}", f"{figures['spl']:.3f}",
-                 f"{figures['distance_to_goal']:.2f}"]
-        lines.append("| " + " | ".join(cells) + " |")
+    for label, figures in baselines.items():
+        per = figures["per_episode"]
+        lines.append("| " + " | ".join([
+            f"{label} (reference agent)", "-", f"{100 * figures['success']:.1f}", _interval(per["success"]),
+            f"{100 * figures['spl']:.1f}", _interval(per["spl"]), f"{100 * figures['ndtw']:.1f}",
+            _interval(per["ndtw"]), *["-"] * 6]) + " |")
     return "\n".join(lines)
 
 
-CURVE_PANELS = (("success", "SR"), ("spl", "SPL"), ("oracle_success", "OS"), ("distance_to_goal", "NE (m)"))
-
-
 def plot_curve(results: list[dict], out: Path) -> None:
-    """The training-efficiency curve: SR and SPL (the paper's), with OS and NE beside them (they
-    still move where no agent stops at the goal), against training steps, mean ± sd over seeds."""
+    """SR and SPL on the held-out episodes against training steps, policy only vs all four (mean
+    over seeds, the bars their spread)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axes = plt.subplots(1, len(CURVE_PANELS), figsize=(13, 3.3))
-    for label in ("policy only", "all four"):
-        rows = [r for r in results if r["label"] == label and r["target_norm"] == "none"]
+    figure, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for label in CURVE_ROWS:
+        rows = [r for r in results if r["label"] == label and "curve" in r]
         if not rows:
             continue
-        steps = sorted({int(s) for r in rows for s in r["closed_loop"]})
-        for axis, (key, name) in zip(axes, CURVE_PANELS):
-            values = [[r["closed_loop"][s][key] for r in rows if s in r["closed_loop"]] for s in steps]
+        steps = sorted({int(s) for r in rows for s in r["curve"]})
+        for axis, (key, name) in zip(axes, (("success", "SR (%)"), ("spl", "SPL (%)"))):
+            values = [[100 * r["curve"][str(s) if str(s) in r["curve"] else s][key] for r in rows] for s in steps]
             means = [statistics.fmean(v) for v in values]
             spread = [statistics.stdev(v) if len(v) > 1 else 0.0 for v in values]
             axis.errorbar(steps, means, yerr=spread, marker="o", capsize=3, label=f"{label} ({len(rows)} seeds)")
             axis.set_xlabel("training steps")
             axis.set_ylabel(name)
-    for axis in axes:
-        axis.legend(fontsize=7)
-        axis.grid(alpha=0.3)
-    figure.suptitle("closed loop on held-out houses (mean ± sd over seeds)")
+            axis.grid(alpha=0.3)
+            axis.legend(fontsize=8)
+    episodes = next(iter(rows[0]["closed_loop"].values()))["episodes"] if rows else 0
+    figure.suptitle(f"closed loop on {episodes} held-out-house episodes (mean ± sd over seeds)")
     figure.tight_layout()
     figure.savefig(out, dpi=120)
 
@@ -166,51 +225,49 @@ def plot_curve(results: list[dict], out: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, required=True)
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "world_ablation")
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--episodes", type=int, default=8)
-    parser.add_argument("--max-steps", type=int, default=100)
-    parser.add_argument("--norms", action="store_true", help="add the all-four rows with standardise and whiten")
-    parser.add_argument("--curve", default="", help="intermediate steps for the efficiency curve, e.g. 100,200")
-    parser.add_argument("--table-only", action="store_true",
-                        help="print the table (and curve) of the runs in --work/results.json, training nothing")
+    parser.add_argument("--dagger-seeds", type=int, default=1)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--max-steps", type=int, default=120)
+    parser.add_argument("--rows", default="all", help="comma-separated rows to run (default all): "
+                        + ", ".join(ORDER))
+    parser.add_argument("--table-only", action="store_true", help="write the table and curve of what --work holds")
     args = parser.parse_args()
-    curve = [int(s) for s in args.curve.split(",") if s]
-    if any(s >= args.steps or s <= 0 for s in curve) or any(args.steps % s for s in curve[:1]):
-        raise SystemExit("--curve steps must lie in (0, --steps), and --steps must be a multiple of the first")
-    if args.table_only:
-        results = json.loads((args.work / "results.json").read_text())
-        for result in results:  # JSON keys are strings
-            result["closed_loop"] = {int(step): value for step, value in result["closed_loop"].items()}
-        print(table(results, args.steps))
-        if curve:
-            plot_curve(results, args.work / "curve.png")
-        return
-    args.work.mkdir(parents=True, exist_ok=True)
     from fnav_train.learning_world import prepare_learning_world
+    from fnav_train.run_config import load_run_config
 
-    prepared = prepare_learning_world(args.work, whitening=args.norms)
-    # The two rows of the efficiency curve first, so a run cut short still has it.
-    order = ["policy only", "all four", *[label for label in ROWS if label not in ("policy only", "all four")]]
-    jobs = [(label, ROWS[label], "none") for label in order]
-    if args.norms:
-        jobs += [("all four", ROWS["all four"], norm) for norm in ("standardise", "whiten")]
-    results = []
-    for label, objectives, norm in jobs:
-        for seed in range(args.seeds):
-            wants_curve = curve if label in ("policy only", "all four") and norm == "none" else []
-            result = train_and_evaluate(args.work, prepared, label, objectives, seed, args.steps, args.episodes,
-                                        args.max_steps, norm, wants_curve, baselines=not results)
-            results.append(result)
-            print(f"[{label}, {norm}, seed {seed}] policy {result['policy']:.3f} inverse {result['inverse']} "
-                  f"SR {result['closed_loop'][args.steps]['success']:.2f}", file=sys.stderr)
-            (args.work / "results.json").write_text(json.dumps(results, indent=1))
-    text = table(results, args.steps)
-    (args.work / "table.md").write_text(text + "\n")
+    args.work.mkdir(parents=True, exist_ok=True)
+    prepared = prepare_learning_world(args.work)
+    recipe = load_run_config(WORLD_CPU, [f"data.datasets=[{prepared.train}]"])
+    wanted = ORDER if args.rows == "all" else [row.strip() for row in args.rows.split(",")]
+    jobs = []
+    for label in wanted:
+        seeds = (range(args.seeds) if label in CURVE_ROWS else range(args.dagger_seeds)
+                 if label in (DAGGER_ROW, CONTROL_ROW) else range(1))
+        jobs += [(label, seed) for seed in seeds]
+    # The two rows of the efficiency curve first (seed by seed), so a bench cut short has them.
+    jobs.sort(key=lambda job: (job[0] not in CURVE_ROWS, job[1] if job[0] in CURVE_ROWS else 0, ORDER.index(job[0])))
+    if not args.table_only:
+        for label, seed in jobs:
+            result = run_row(args.work, prepared, label, seed, args, recipe)
+            final = next(iter(result["closed_loop"].values()))
+            print(f"[{label}, seed {seed}] SR {final['success']:.3f} SPL {final['spl']:.3f} "
+                  f"({final['episodes']} episodes), trained in {result['train_seconds']:.0f} s", flush=True)
+    results = [json.loads(p.read_text()) for p in sorted((args.work / "results").glob("*.json"))]
+    reference = args.work / "reference"
+    baselines_run = next((Path(r["run"]) for r in results if r["label"] == "all four"), None)
+    baselines = {}
+    if baselines_run is not None:
+        figures = _closed_loop(baselines_run, prepared, reference, args.episodes, args.max_steps, baselines=True)
+        baselines = {label: value for label, value in figures.items() if not label.startswith("FutureNav")}
+    args.out.mkdir(parents=True, exist_ok=True)
+    text = table(results, baselines)
+    (args.out / "table.md").write_text(text + "\n")
+    (args.out / "results.json").write_text(json.dumps({"results": results, "baselines": baselines}, indent=1))
+    plot_curve(results, args.out / "curve.png")
     print(text)
-    if curve:
-        plot_curve(results, args.work / "curve.png")
-        print(f"wrote {args.work / 'curve.png'}")
+    print(f"wrote {args.out / 'table.md'}, results.json, curve.png")
 
 
 if __name__ == "__main__":

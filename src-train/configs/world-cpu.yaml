@@ -12,6 +12,10 @@ model:
   # a fixed random projection of the pixels (issue 12's note: the inverse head then learns left
   # from right far more slowly).
   train_vision_tower: true
+  # Ours: each frame's spatial features from the frame alone, in training and in the agent, so the
+  # agent's inputs are the ones training saw (streamed, they would see the shown frames in training
+  # and the whole episode in the agent). The random tiny encoder learned no use for context anyway.
+  spatial_context: frame
 data:
   batch_size: 8
   # 0 on 2 cores: a worker process takes a core from the step's two threads (0.32-0.35 s a step

@@ -1,4 +1,4 @@
-"""An agent that behaves like the released FutureNav agent, one frame at a time.
+"""An agent that behaves like the released FutureNav agent, for one episode or many at once.
 
 Per step, as the released evaluation does:
 
@@ -7,18 +7,26 @@ Per step, as the released evaluation does:
   ``t <= max_history``, else ``linspace(0, t, max_history + 1)`` rounded down; the data core's
   rule, the same the training samples use);
 * the prompt is the released system prompt and user text (``fnav_data.text.ChatTokenizer``
-  defaults) with one vision block per image; the Qwen pixels of each image come from the
-  spatial-encoder geometry (``qwen_source="vggt"``, as the released agent crops the VGGT tensor)
-  unless told otherwise, through fnav-data's native image path;
+  defaults, or the run's own) with one vision block per image; the Qwen pixels of each image come
+  from the spatial-encoder geometry (``qwen_source="vggt"``, as the released agent crops the VGGT
+  tensor) unless told otherwise, through fnav-data's native image path;
 * the spatial encoder is given only the current frame and keeps its key/value cache over the
   episode, trimmed after each frame to the first 8 and the last 48 frames
-  (``StartRecentKVCache(start_size=8, recent_size=48)`` of the release);
+  (``StartRecentKVCache(start_size=8, recent_size=48)`` of the release); a model with
+  ``spatial_context="frame"`` encodes each frame on its own instead, as it trained;
 * the action text is decoded greedily (``max_new_tokens`` 24) and parsed like the released
   agent (the exact name, else the first name found in the text, else ``MOVE_FORWARD``);
 * from step ``max_steps`` on the agent says ``STOP`` (the release's step limit; VLN-CE episodes
   end at STOP or 500 steps).
 
-It knows nothing of a simulator: ``reset(instruction)`` then ``act(rgb) -> action`` per frame.
+Each frame is encoded once: its vision-tower output and its streamed spatial features are kept
+with the episode and reused by every later prompt that shows the frame (the tower sees each
+image on its own, so this is what encoding the shown frames again would give).
+
+One episode: ``reset(instruction)`` then ``act(rgb) -> action`` per frame. Many at once (a batched
+closed loop): ``start(instruction)`` gives an :class:`AgentEpisode` per environment, and
+``act_batch(episodes, frames)`` steps them all with one vision-tower call and one batched
+language-model call (left-padded prompts). It knows nothing of a simulator.
 """
 
 from __future__ import annotations
@@ -43,28 +51,40 @@ MAX_STEPS = MAX_EPISODE_STEPS
 
 @dataclass
 class _Frame:
-    pixel_values: torch.Tensor  # [patches, C*T*P*P]
+    png: bytes  # the frame as the native path decodes it (prompt() makes its pixels again)
     grid_thw: torch.Tensor  # [3]
+    image: torch.Tensor  # the vision tower's output [tokens, hidden]
+    deepstack: tuple[torch.Tensor, ...]  # per deepstack layer [tokens, hidden]
     spatial: torch.Tensor  # [rows, columns, D], as streamed at its step
 
 
 @dataclass
-class _Episode:
+class AgentEpisode:
+    """One episode's state: its instruction, the frames seen (encoded once), the spatial
+    encoder's stream and the policy's raw answers."""
+
     instruction: str
     episode_id: object = None
     frames: list[_Frame] = field(default_factory=list)
     stream: object = None
     texts: list[str] = field(default_factory=list)
 
+    @property
+    def step(self) -> int:
+        """Frames seen in this episode."""
+        return len(self.frames)
+
 
 class FutureNavAgent:
-    """``reset(instruction, episode_id=None)``, then ``act(rgb_uint8 [H, W, 3]) -> int`` (0..3).
+    """``reset(instruction, episode_id=None)``, then ``act(rgb_uint8 [H, W, 3]) -> int`` (0..3);
+    or, for many episodes at once, ``start`` and ``act_batch``.
 
     Args:
         model: a :class:`FutureNavModel` (e.g. ``from_released_checkpoint``); it is put in eval
             mode. Its ``fusion_mode`` decides which streamed features fuse with which image.
         tokenizer: what ``fnav_data.text.ChatTokenizer`` takes (a ``tokenizer.json`` path, a
-            ``tokenizers.Tokenizer``, a transformers fast tokenizer) or a ``ChatTokenizer``.
+            ``tokenizers.Tokenizer``, a transformers fast tokenizer) or a ``ChatTokenizer`` (with
+            the prompt the model was trained with).
         vocabulary: the action token ids and decoder (default: from ``tokenizer``).
         max_history, max_steps, max_new_tokens, spatial_cache: see the module doc (released values).
         image_options: for ``fnav_data.pixels.process_images`` (``qwen_source``, ``min_pixels``,
@@ -100,20 +120,18 @@ class FutureNavAgent:
         self.spatial_cache = spatial_cache
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.image_options = {"qwen_source": "vggt", **image_options}
-        self._episode: _Episode | None = None
+        self._episode: AgentEpisode | None = None
 
-    # -- the episode --------------------------------------------------------------------------
+    # -- one episode --------------------------------------------------------------------------
 
     def reset(self, instruction: str, episode_id=None) -> None:
         """Starts an episode: no frames, an empty spatial cache."""
-        if not instruction or not instruction.strip():
-            raise ValueError("the instruction is empty")
-        self._episode = _Episode(instruction=instruction, episode_id=episode_id)
+        self._episode = self.start(instruction, episode_id)
 
     @property
     def step(self) -> int:
         """Frames seen in this episode."""
-        return len(self._require().frames)
+        return self._require().step
 
     @property
     def texts(self) -> list[str]:
@@ -122,69 +140,154 @@ class FutureNavAgent:
 
     def act(self, rgb: np.ndarray) -> int:
         """The action (0..3) for the current frame ``rgb`` (uint8 ``[H, W, 3]``)."""
-        episode = self._require()
-        frame = self._add_frame(episode, rgb)
-        episode.frames.append(frame)
-        if len(episode.frames) - 1 >= self.max_steps:
-            episode.texts.append("")
-            return STOP
-        batch = self.prompt()
-        prediction = predict_action(self.model, batch, self.vocabulary, mode="greedy",
-                                    max_new_tokens=self.max_new_tokens)
-        episode.texts.append(prediction.texts[0])
-        return int(prediction.actions[0])
+        return self.act_batch([self._require()], [rgb])[0]
 
-    def _require(self) -> _Episode:
+    def shown_frames(self) -> list[int]:
+        """The frames the current step's prompt shows (the released history rule)."""
+        return self.shown_frames_of(self._require())
+
+    def prompt(self) -> dict[str, torch.Tensor]:
+        """The current step's model inputs: prompt tokens, the shown frames' pixels and their
+        streamed spatial features (what :meth:`act` gave the model, with the pixels instead of
+        the kept vision-tower output)."""
+        return self.prompt_of(self._require())
+
+    def _require(self) -> AgentEpisode:
         if self._episode is None:
             raise RuntimeError("call reset(instruction) before act(rgb)")
         return self._episode
 
+    # -- many episodes ------------------------------------------------------------------------
+
+    def start(self, instruction: str, episode_id=None) -> AgentEpisode:
+        """A new episode's state, for :meth:`act_batch`."""
+        if not instruction or not instruction.strip():
+            raise ValueError("the instruction is empty")
+        return AgentEpisode(instruction=instruction, episode_id=episode_id)
+
+    @torch.no_grad()
+    def act_batch(self, episodes: list[AgentEpisode], frames: list[np.ndarray]) -> list[int]:
+        """Each episode's action for its current frame: every new frame through the vision tower
+        in one call, every prompt through the language model in one batch."""
+        if len(episodes) != len(frames):
+            raise ValueError(f"{len(episodes)} episodes but {len(frames)} frames")
+        if len({id(episode) for episode in episodes}) != len(episodes):
+            raise ValueError("an episode is given twice in one batch")
+        for episode, frame in zip(episodes, self._encode_frames(episodes, frames)):
+            episode.frames.append(frame)
+        actions: list[int | None] = [None] * len(episodes)
+        asking = []
+        for index, episode in enumerate(episodes):
+            if episode.step - 1 >= self.max_steps:
+                episode.texts.append("")
+                actions[index] = STOP
+            else:
+                asking.append(index)
+        if asking:
+            batch, vision = self._prompt_batch([episodes[index] for index in asking])
+            prediction = predict_action(self.model, batch, self.vocabulary, mode="greedy",
+                                        max_new_tokens=self.max_new_tokens, vision=vision)
+            for row, index in enumerate(asking):
+                episodes[index].texts.append(prediction.texts[row])
+                actions[index] = int(prediction.actions[row])
+        return [int(action) for action in actions]
+
+    def shown_frames_of(self, episode: AgentEpisode) -> list[int]:
+        from fnav_data import _core
+
+        return _core.history_frames(episode.step - 1, self.max_history)
+
     # -- one step's inputs -------------------------------------------------------------------
 
-    def _add_frame(self, episode: _Episode, rgb: np.ndarray) -> _Frame:
+    def _png(self, rgb: np.ndarray) -> bytes:
         from PIL import Image
-
-        from fnav_data.pixels import process_images
 
         rgb = np.asarray(rgb)
         if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[-1] != 3:
             raise ValueError(f"act takes an RGB frame, uint8 [H, W, 3]; got {rgb.dtype} {tuple(rgb.shape)}")
         png = io.BytesIO()  # lossless: the native path decodes exactly these pixels
         Image.fromarray(rgb).save(png, "PNG", compress_level=1)
-        pixels = process_images([png.getvalue()], qwen=True, vggt=True, return_tensors="pt", **self.image_options)
-        images_vggt = pixels["images_vggt"].to(self.device)
-        features, episode.stream = self.model.vggt.encode_stream(images_vggt, episode.stream, keep=self.spatial_cache)
+        return png.getvalue()
+
+    def _pixels(self, pngs: list[bytes]) -> dict[str, torch.Tensor]:
+        from fnav_data.pixels import process_images
+
+        return process_images(pngs, qwen=True, vggt=True, return_tensors="pt", **self.image_options)
+
+    def _encode_frames(self, episodes: list[AgentEpisode], rgbs: list[np.ndarray]) -> list[_Frame]:
+        """The new frames' vision-tower outputs (one call per frame size) and their spatial
+        features, each streamed after its own episode's earlier frames."""
+        pngs = [self._png(rgb) for rgb in rgbs]
+        groups: dict[tuple, list[int]] = {}
+        for index, rgb in enumerate(rgbs):
+            groups.setdefault(np.asarray(rgb).shape, []).append(index)
+        encoded: list[_Frame | None] = [None] * len(rgbs)
         patch = self.model.vggt.config.patch_size
-        rows, columns = images_vggt.shape[-2] // patch, images_vggt.shape[-1] // patch
-        return _Frame(
-            pixel_values=pixels["pixel_values"].clone(),
-            grid_thw=pixels["image_grid_thw"][0].clone(),
-            spatial=features[0].reshape(rows, columns, -1),
-        )
+        for indices in groups.values():
+            pixels = self._pixels([pngs[index] for index in indices])
+            grid = pixels["image_grid_thw"]
+            vision = self.model.image_features(pixels["pixel_values"].to(self.device), grid.to(self.device))
+            images_vggt = pixels["images_vggt"].to(self.device)
+            rows, columns = images_vggt.shape[-2] // patch, images_vggt.shape[-1] // patch
+            if self.model.config.spatial_context == "frame":  # each frame on its own, as in training
+                features, streams = self.model.vggt.encode(images_vggt[:, None])[:, 0], [None] * len(indices)
+            else:
+                features, streams = self.model.vggt.encode_streams(
+                    images_vggt, [episodes[i].stream for i in indices], keep=self.spatial_cache)
+            for k, index in enumerate(indices):
+                episodes[index].stream = streams[k]
+                encoded[index] = _Frame(png=pngs[index], grid_thw=grid[k].clone(), image=vision.pooler_output[k],
+                                        deepstack=tuple(layer[k] for layer in vision.deepstack_features),
+                                        spatial=features[k].reshape(rows, columns, -1))
+        return encoded  # type: ignore[return-value]
 
-    def shown_frames(self) -> list[int]:
-        """The frames the current step's prompt shows (the released history rule)."""
-        from fnav_data import _core
-
-        return _core.history_frames(len(self._require().frames) - 1, self.max_history)
-
-    def prompt(self) -> dict[str, torch.Tensor]:
-        """The current step's model inputs: prompt tokens, the shown frames' pixels and their
-        streamed spatial features."""
+    def _prompt_text(self, episodes: list[AgentEpisode]) -> dict[str, torch.Tensor]:
         from fnav_data.text import image_token_counts
 
-        episode = self._require()
-        shown = [episode.frames[k] for k in self.shown_frames()]
-        grid = torch.stack([f.grid_thw for f in shown])
-        encoded = self.chat.encode(episode.instruction, image_token_counts(grid.numpy()), None,
-                                   instruction_key=episode.episode_id)
-        batch = self.chat.collate([encoded], padding_side="left")
+        encoded = []
+        for episode in episodes:
+            grid = torch.stack([episode.frames[k].grid_thw for k in self.shown_frames_of(episode)])
+            encoded.append(self.chat.encode(episode.instruction, image_token_counts(grid.numpy()), None,
+                                            instruction_key=episode.episode_id))
+        batch = self.chat.collate(encoded, padding_side="left")
         batch.pop("labels", None)
-        batch = {k: v.to(self.device) for k, v in batch.items()}
-        batch["pixel_values"] = torch.cat([f.pixel_values for f in shown]).to(self.device)
-        batch["image_grid_thw"] = grid.to(self.device)
-        batch["spatial_features"] = torch.stack([f.spatial for f in shown])[None]
+        return {key: value.to(self.device) for key, value in batch.items()}
+
+    def _prompt_batch(self, episodes: list[AgentEpisode]):
+        """The batch for the prompts of ``episodes`` (no pixels) and its kept vision output."""
+        from transformers.models.qwen3_vl.modeling_qwen3_vl import BaseModelOutputWithDeepstackFeatures
+
+        batch = self._prompt_text(episodes)
+        shown = [[episode.frames[k] for k in self.shown_frames_of(episode)] for episode in episodes]
+        images = [frame for frames in shown for frame in frames]
+        batch["pixel_values"] = None
+        batch["image_grid_thw"] = torch.stack([frame.grid_thw for frame in images]).to(self.device)
+        batch["spatial_features"] = _stack_padded([torch.stack([frame.spatial for frame in frames])
+                                                   for frames in shown])
+        layers = len(images[0].deepstack)
+        vision = BaseModelOutputWithDeepstackFeatures(
+            pooler_output=tuple(frame.image for frame in images),
+            deepstack_features=[tuple(frame.deepstack[layer] for frame in images) for layer in range(layers)])
+        return batch, vision
+
+    def prompt_of(self, episode: AgentEpisode) -> dict[str, torch.Tensor]:
+        """The prompt of ``episode``'s current step with the shown frames' pixels (see :meth:`prompt`)."""
+        batch = self._prompt_text([episode])
+        frames = [episode.frames[k] for k in self.shown_frames_of(episode)]
+        pixels = self._pixels([frame.png for frame in frames])
+        batch["pixel_values"] = pixels["pixel_values"].to(self.device)
+        batch["image_grid_thw"] = pixels["image_grid_thw"].to(self.device)
+        batch["spatial_features"] = torch.stack([frame.spatial for frame in frames])[None]
         return batch
 
 
-__all__ = ["FutureNavAgent", "MAX_NEW_TOKENS", "MAX_STEPS", "RELEASED_SPATIAL_CACHE"]
+def _stack_padded(per_sample: list[torch.Tensor]) -> torch.Tensor:
+    """``[B, S_max, ...]`` from per-sample ``[S_b, ...]`` tensors, zeros after a sample's own."""
+    longest = max(tensor.shape[0] for tensor in per_sample)
+    out = per_sample[0].new_zeros((len(per_sample), longest, *per_sample[0].shape[1:]))
+    for row, tensor in enumerate(per_sample):
+        out[row, : tensor.shape[0]] = tensor
+    return out
+
+
+__all__ = ["AgentEpisode", "FutureNavAgent", "MAX_NEW_TOKENS", "MAX_STEPS", "RELEASED_SPATIAL_CACHE"]

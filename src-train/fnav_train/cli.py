@@ -231,7 +231,11 @@ def add_eval_command(subcommands) -> None:
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                         help="where the model runs (auto: the first GPU if there is one)")
     parser.add_argument("--out", metavar="PATH", help="where to write the results (default: RUN/eval/open_loop.json; "
-                        "closed loop: the directory RUN/eval/closed_loop/SPLIT)")
+                        "closed loop: the directory RUN/eval/closed_loop/SPLIT; with --shuffle-instructions "
+                        "open_loop_shuffled.json and SPLIT-shuffled)")
+    parser.add_argument("--shuffle-instructions", action="store_true",
+                        help="the control for reading the instruction: every episode is given another episode's "
+                             "instruction (a fixed random cycle), open loop and closed loop alike")
     closed = parser.add_argument_group("closed loop (the built-in world)")
     closed.add_argument("--world", metavar="DIR", help="evaluate closed loop in this world (fnav-data synth-world)")
     closed.add_argument("--split", default="val_unseen", help="the world's split (default %(default)s)")
@@ -241,6 +245,10 @@ def add_eval_command(subcommands) -> None:
     closed.add_argument("--no-baselines", action="store_true", help="leave out the random and forward-then-stop rows")
     closed.add_argument("--maps", type=int, default=4, metavar="K", help="top-down maps of the first K episodes "
                         "(default %(default)s; 0: none)")
+    # fnav_train.world_eval.DEFAULT_PARALLEL; not imported here, to keep --help fast.
+    closed.add_argument("--parallel", type=_positive_int, default=16, metavar="N",
+                        help="episodes run side by side, one batched model call per step (default %(default)s; the "
+                             "records do not depend on it)")
     parser.set_defaults(handler=run_eval)
 
 
@@ -251,9 +259,9 @@ def run_eval(args: argparse.Namespace) -> int:
 
     import torch
 
-    from fnav_data.torch import FutureNavDataset, identity, to_model_inputs
+    from fnav_data.torch import identity, to_model_inputs
 
-    from .loop import ConcatenatedDatasets, _autocast, build_tokenizer
+    from .loop import ConcatenatedDatasets, _autocast, build_tokenizer, training_dataset
     from .open_loop import evaluate_open_loop, format_open_loop, write_open_loop
     from .run_config import ConfigError, check_run_paths
     from .run_model import load_run_model, read_run_config
@@ -273,12 +281,11 @@ def run_eval(args: argparse.Namespace) -> int:
         raise ConfigError(f"--num-workers {workers}: must be >= 0")
 
     model, config, step = load_run_model(run, args.step)
-    chat = build_tokenizer(config)
+    chat = build_tokenizer(config, run)
     slots = data.shared_slots if len(datasets) == 1 and workers > 0 else 0
-    parts = [FutureNavDataset(directory, chat, features=features, qwen_source=data.qwen_source,
-                              min_pixels=data.min_pixels, max_pixels=data.max_pixels, vggt_width=data.vggt_width,
-                              missing_targets="mask", current_targets=features is not None, dtype=data.pixel_dtype,
-                              shared_slots=slots)
+    parts = [training_dataset(config, chat, directory, features=features, missing_targets="mask",
+                              current_targets=features is not None, shared_slots=slots,
+                              shuffle_instructions=args.shuffle_instructions)
              for directory in datasets]
     dataset = parts[0] if len(parts) == 1 else ConcatenatedDatasets(parts, chat.pad_id)
     batch_size = args.batch_size or data.batch_size
@@ -293,8 +300,15 @@ def run_eval(args: argparse.Namespace) -> int:
     else:
         _print("  data     the run's data.datasets: its training data, not held out (--dataset DIR for held-out "
                "shards)")
+    from .word_tokenizer import RATE_SAMPLE_EPISODES, dataset_instructions, unknown_token_rate
+
+    if args.shuffle_instructions:
+        _print("  prompts  instructions shuffled across episodes (each prompt holds another episode's)")
     for directory, part in zip(datasets, parts):
         _print(f"  dataset  {directory} ({len(part)} samples)")
+        if not data.use_human_text:  # words the run's tokenizer cannot read count as one unknown token
+            rate = unknown_token_rate(chat.tokenizer, dataset_instructions(directory, RATE_SAMPLE_EPISODES))
+            _print(f"           its instructions: {rate.describe()}")
     if features is None:
         _print("  features none: the run trains without targets; forward/gen have nothing to compare")
     else:
@@ -310,39 +324,20 @@ def run_eval(args: argparse.Namespace) -> int:
         "run": str(run), "step": step, "checkpoint": str(run / "checkpoints" / _step_name(step)),
         "datasets": datasets, "datasets_from": "--dataset" if args.datasets else "run config",
         "features": features, "batch_size": batch_size, "max_batches": args.max_batches, "device": str(device),
+        "shuffled_instructions": args.shuffle_instructions,
     }
     _print(format_open_loop(results))
-    out = Path(args.out) if args.out else run / "eval" / "open_loop.json"
+    default = "open_loop_shuffled.json" if args.shuffle_instructions else "open_loop.json"
+    out = Path(args.out) if args.out else run / "eval" / default
     write_open_loop(results, out)
     _print(f"wrote {out}")
     return 0
 
 
-def _training_history(config) -> tuple[int | None, str]:
-    """The history length the run's prompts had: ``data.max_history``, else what its first
-    dataset was built with; (None, why) when neither is known (the agent's default applies)."""
-    import fnav_data
-
-    from .run_config import built_max_history
-
-    if config.data.max_history is not None:
-        return config.data.max_history, "the run's data.max_history"
-    for directory in config.data.datasets[:1]:
-        try:
-            built = built_max_history(fnav_data.open_dataset(directory))
-        except fnav_data.FnavError as e:
-            return None, f"the default: the run's dataset cannot be read to learn its max_history: {e}"
-        if built is not None:
-            return built, f"what {directory} was built with"
-    return None, "the default: the run names no dataset that records its max_history"
-
-
 def run_closed_loop_eval(args: argparse.Namespace) -> int:
     from fnav_data.world import WorldError, load_world
 
-    from .agent import FutureNavAgent
-    from .loop import build_tokenizer
-    from .run_model import RunError, load_run_model
+    from .run_model import RunError, load_run_model, run_agent
     from .world_eval import evaluate_in_world, reference_agents
 
     if args.datasets or args.features or args.max_batches:
@@ -355,13 +350,10 @@ def run_closed_loop_eval(args: argparse.Namespace) -> int:
         raise RunError(f"--world: {e}") from None
     device = _eval_device(args.device)
     model, config, step = load_run_model(run, args.step)
-    data = config.data
-    max_history, history_from = _training_history(config)
-    # The run's own pixel settings and history length, so the agent's prompts are the ones training saw.
-    agent = FutureNavAgent(model.to(device), build_tokenizer(config), device=device, max_steps=args.max_steps,
-                           max_history=max_history, qwen_source=data.qwen_source, min_pixels=data.min_pixels,
-                           max_pixels=data.max_pixels, vggt_width=data.vggt_width)
-    out = Path(args.out) if args.out else run / "eval" / "closed_loop" / args.split
+    # The run's own prompt, pixel settings and history length: the agent's prompts are the ones training saw.
+    agent, history_from = run_agent(model.to(device), config, run, device=device, max_steps=args.max_steps)
+    shuffled = "-shuffled" if args.shuffle_instructions else ""
+    out = Path(args.out) if args.out else run / "eval" / "closed_loop" / f"{args.split}{shuffled}"
     rank, world_size, barrier = _closed_loop_ranks()
     if rank == 0:
         _print(f"{PROG} eval: {run}, checkpoint {_step_name(step)} (step {step}), closed loop in {args.world} "
@@ -370,7 +362,8 @@ def run_closed_loop_eval(args: argparse.Namespace) -> int:
     try:
         result = evaluate_in_world({f"FutureNav step {step}": agent, **baselines}, args.world, args.split, out,
                                    episodes=args.episodes, max_steps=args.max_steps, maps=args.maps, rank=rank,
-                                   world_size=world_size, barrier=barrier, report=_print)
+                                   world_size=world_size, barrier=barrier, report=_print, parallel=args.parallel,
+                                   shuffle_instructions=args.shuffle_instructions)
     except WorldError as e:
         raise RunError(f"--world: {e}") from None
     if result is not None:
@@ -472,23 +465,22 @@ def add_export_command(subcommands) -> None:
     parser.set_defaults(handler=run_export)
 
 
-def export_assets_dir(config) -> Path | None:
+def export_assets_dir(config, run: Path) -> Path | None:
     """The directory whose tokenizer / processor files an export of ``config``'s model copies:
-    the run's tokenizer file's directory, when it is a ``tokenizer.json`` (None for the built-in
-    tiny tokenizer, or a tokenizer file of another name, which the released agent would not find)."""
-    from .run_config import TINY_TOKENIZER, tokenizer_path
+    the run's tokenizer file's directory (for ``data.tokenizer: tiny`` the run directory), when it
+    is a ``tokenizer.json`` (None for a tokenizer file of another name, which the released agent
+    would not find)."""
+    from .run_config import tokenizer_path
 
-    path = tokenizer_path(config)
-    if path == TINY_TOKENIZER or Path(path).name != "tokenizer.json":
-        return None
-    return Path(path).parent
+    path = Path(tokenizer_path(config, run))
+    return path.parent if path.name == "tokenizer.json" else None
 
 
 def run_export(args: argparse.Namespace) -> int:
     import torch
 
     from .export import ExportError, export_released
-    from .run_config import TINY_TOKENIZER, tokenizer_path
+    from .run_config import tokenizer_path
     from .run_model import RunError, load_run_model
 
     out = Path(args.out)
@@ -497,7 +489,7 @@ def run_export(args: argparse.Namespace) -> int:
     if out.is_dir() and any(out.iterdir()) and not args.overwrite:  # before the model is built
         raise RunError(f"{out} is not empty; pass --overwrite to replace it")
     model, config, step = load_run_model(args.run, args.step)
-    assets = Path(args.assets_from) if args.assets_from else export_assets_dir(config)
+    assets = Path(args.assets_from) if args.assets_from else export_assets_dir(config, Path(args.run))
     try:
         report = export_released(model, out, max_shard_size=args.max_shard_size,
                                  dtype=getattr(torch, args.dtype) if args.dtype else None, assets_from=assets,
@@ -512,10 +504,9 @@ def run_export(args: argparse.Namespace) -> int:
     _print("  config.json" + (f", {report.target_norm_file}" if report.target_norm_file else ""))
     if report.assets:
         _print(f"  tokenizer / processor files from {assets}: {', '.join(report.assets)}")
-    elif tokenizer_path(config) == TINY_TOKENIZER:
-        _print("  no tokenizer files: the run uses the built-in tiny tokenizer (fnav_train.tiny.tiny_chat_tokenizer)")
     else:
-        _print(f"  no tokenizer files: {tokenizer_path(config)} is not named tokenizer.json (pass --assets-from DIR)")
+        _print(f"  no tokenizer files: {tokenizer_path(config, args.run)} is not named tokenizer.json (pass "
+               "--assets-from DIR)")
     for note in report.notes:
         _print(f"  note: {note}")
     _print(f"load it with: fnav_train.load_exported({str(out)!r})")
@@ -567,8 +558,8 @@ examples:
   # on the GPU machine, reachable from the robot's network
   fnav-train serve models/futurenav-r1 --host 0.0.0.0 --port 8765 --device cuda
 
-  # a tiny run's export has no tokenizer.json: use the built-in tiny tokenizer and its pixels
-  fnav-train serve models/world-tiny --tokenizer tiny --min-pixels 4096 --max-pixels 4096 --vggt-width 56
+  # a tiny run's export (its tokenizer.json is the run's own word vocabulary), with the run's pixels
+  fnav-train serve models/world-tiny --min-pixels 4096 --max-pixels 4096 --vggt-width 56
 
   # by hand with curl
   curl -s -X POST localhost:8765/sessions -H 'Content-Type: application/json' \\
@@ -605,8 +596,8 @@ def add_serve_command(subcommands) -> None:
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                         help="where the model runs (auto: the first GPU if there is one)")
     parser.add_argument("--tokenizer", metavar="FILE",
-                        help="the tokenizer.json (default: MODEL_DIR/tokenizer.json; 'tiny': the built-in one of "
-                             "model.kind tiny runs)")
+                        help="the tokenizer.json (default: MODEL_DIR/tokenizer.json, which fnav-train export "
+                             "writes)")
     parser.add_argument("--max-frame-bytes", type=_positive_int, default=8 * 2**20, metavar="N",
                         help="largest frame body accepted, in bytes (default %(default)s, 8 MiB)")
     parser.add_argument("--session-timeout", type=float, default=300.0, metavar="SECONDS",
@@ -689,6 +680,131 @@ def run_spatial_weights(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------ dagger
+DAGGER_HELP = """\
+DAgger in the built-in world: RUN's policy drives the world's train episodes (the training
+houses), the world's exact expert labels every state it visits with its shortest-path action to
+the goal, and training continues on the expert data and those states together. Per round R:
+
+  1. rollouts of the newest model (round 1: RUN's newest checkpoint), --parallel at once; the
+     action taken is the expert's with probability beta**R, else the policy's (a STOP of the
+     policy away from the goal is not taken); past --max-steps the expert finishes the route;
+  2. the rollouts in the StreamVLN DAgger layout (RUN/dagger/round-R/rollouts/FnavDagger/:
+     annotations.json with each frame's label, images/NAME/rgb/NNN.png), their shards
+     (fnav-data build-shards, the run's history length) and feature cache (the run's spatial
+     encoder, model.spatial_weights, as its targets were made);
+  3. --steps optimizer steps of the run's recipe on the run's datasets plus every round's DAgger
+     shards so far, from the previous model's weights (model.init_checkpoint): a run of its own,
+     RUN/dagger/round-R/run, that eval, export and serve take like any other.
+
+Each stage is kept, so a rerun (after a stop, or with more --rounds) continues where it stopped;
+round.json marks a finished round. The same options give the same files. See fnav_train/dagger.py
+(what the labels mean for the inverse and forward heads)."""
+
+DAGGER_EXAMPLES = """\
+example:
+  fnav-train dagger runs/world --world worlds/w0 --rounds 1 --steps 600
+  fnav-train eval runs/world/dagger/round-1/run --world worlds/w0 --split val_unseen --episodes 100
+"""
+
+
+def add_dagger_command(subcommands) -> None:
+    from .dagger import DaggerOptions
+
+    defaults = DaggerOptions()
+    parser = _add_command(subcommands, "dagger", "DAgger rounds in the built-in world (expert-labelled rollouts)",
+                          DAGGER_HELP, DAGGER_EXAMPLES)
+    _add_run(parser)
+    parser.add_argument("--world", required=True, metavar="DIR", help="the world RUN trained in (fnav-data synth-world)")
+    parser.add_argument("--rounds", type=_positive_int, default=defaults.rounds,
+                        help="rounds to have done (default %(default)s)")
+    parser.add_argument("--steps", type=_positive_int, default=defaults.steps,
+                        help="optimizer steps per round (default %(default)s)")
+    parser.add_argument("--beta", type=float, default=defaults.beta,
+                        help="round R takes the expert's action with probability beta**R (default %(default)s)")
+    parser.add_argument("--episodes", type=_positive_int, metavar="N",
+                        help="roll out the first N train episodes (default: all)")
+    parser.add_argument("--max-steps", type=_positive_int, default=defaults.max_steps,
+                        help="policy steps per rollout before the expert finishes it (default %(default)s)")
+    parser.add_argument("--parallel", type=_positive_int, default=defaults.parallel,
+                        help="rollouts side by side, one batched model call per step (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="the mixing's seed (default %(default)s)")
+    parser.set_defaults(handler=run_dagger_command)
+
+
+def run_dagger_command(args: argparse.Namespace) -> int:
+    from .dagger import DaggerError, DaggerOptions, run_dagger
+    from .run_model import RunError
+
+    if not 0.0 <= args.beta <= 1.0:
+        raise RunError(f"--beta must be in [0, 1], got {args.beta}")
+    options = DaggerOptions(rounds=args.rounds, steps=args.steps, beta=args.beta, episodes=args.episodes,
+                            max_steps=args.max_steps, parallel=args.parallel, seed=args.seed)
+    try:
+        summaries = run_dagger(args.run, args.world, options, report=_print)
+    except DaggerError as e:
+        raise RunError(str(e)) from None
+    _print(f"DAgger done: {len(summaries)} round(s); the newest model: {summaries[-1].run}")
+    return 0
+
+
+# ------------------------------------------------------------------------------ tokenizer
+TOKENIZER_HELP = """\
+Write a word-level tokenizer.json for a model trained from scratch (model.kind: tiny): the words of
+the prompt (system prompt, user template, chat roles), the action names and every word of the
+instructions of DATASET..., each word one token, other words one unknown token; the chat
+template's special tokens kept, so the loader and the agent drive it as they drive Qwen's. The
+tiny model takes its vocabulary size and special-token ids from it. Then the unknown-token rate
+of each dataset's instructions is printed (0% for the datasets it was made from).
+
+A tiny run with data.tokenizer: tiny makes such a file from its own datasets when it starts
+(RUN/tokenizer.json); this command makes one to share between runs (e.g. over the training and
+the evaluation sets, so both read every word), given as data.tokenizer: FILE."""
+
+TOKENIZER_EXAMPLES = """\
+example:
+  fnav-train tokenizer datasets/world-train datasets/world-val --out runs/world-tokenizer.json
+  fnav-train train --config src-train/configs/world-cpu.yaml --out runs/world \\
+      --set 'data.datasets=[datasets/world-train]' --set data.tokenizer=runs/world-tokenizer.json
+"""
+
+
+def add_tokenizer_command(subcommands) -> None:
+    parser = _add_command(subcommands, "tokenizer", "write a word-level tokenizer covering datasets (tiny runs)",
+                          TOKENIZER_HELP, TOKENIZER_EXAMPLES)
+    parser.add_argument("datasets", nargs="+", metavar="DATASET", help="datasets made by fnav-data build-shards")
+    parser.add_argument("--out", required=True, metavar="FILE", help="the tokenizer.json to write")
+    parser.add_argument("--no-system-prompt", action="store_true",
+                        help="leave the released system prompt's words out (for runs with data.system_prompt: null)")
+    parser.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
+    parser.set_defaults(handler=run_tokenizer)
+
+
+def run_tokenizer(args: argparse.Namespace) -> int:
+    import fnav_data
+
+    from .atomic import write_text
+    from .run_model import RunError
+    from .word_tokenizer import build_word_tokenizer, dataset_instructions, unknown_token_rate
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise RunError(f"{out} exists (pass --overwrite to replace it)")
+    texts = {}
+    for directory in args.datasets:
+        try:
+            texts[directory] = dataset_instructions(directory)
+        except fnav_data.FnavError as e:
+            raise RunError(f"{directory}: {e}") from None
+    options = {"system_prompt": None} if args.no_system_prompt else {}
+    tokenizer = build_word_tokenizer([text for group in texts.values() for text in group], **options)
+    write_text(out, tokenizer.to_str(pretty=True))
+    _print(f"wrote {out}: {tokenizer.get_vocab_size()} tokens")
+    for directory, group in texts.items():
+        _print(f"  {directory}: {unknown_token_rate(tokenizer, group).describe()}")
+    return 0
+
+
 def add_plot_command(subcommands) -> None:
     parser = _add_command(subcommands, "plot", "plot a run's losses and learning rates to a PNG",
                           PLOT_HELP, PLOT_EXAMPLES)
@@ -752,9 +868,13 @@ def plot_log(records: list[dict], out: Path, title: str) -> None:
     losses.update({name: series(lambda record, name=name: record["losses"][name]) for name in objectives})
     lrs = {name: series(lambda record, name=name: record["lr"][name]) for name in groups}
 
-    figure = Figure(figsize=(10, 7.5), layout="constrained")
+    evaluated = [record for record in records if record.get("closed_loop")]
+    figure = Figure(figsize=(10, 10 if evaluated else 7.5), layout="constrained")
     FigureCanvasAgg(figure)
-    top, bottom = figure.subplots(2, 1, sharex=True, height_ratios=(2, 1))
+    if evaluated:
+        top, bottom, curve = figure.subplots(3, 1, sharex=True, height_ratios=(2, 1, 1.3))
+    else:
+        top, bottom = figure.subplots(2, 1, sharex=True, height_ratios=(2, 1))
     marker = "o" if len(steps) <= 30 else None
     for name, values in losses.items():
         top.plot(steps, values, label=name, marker=marker, markersize=3,
@@ -772,12 +892,24 @@ def plot_log(records: list[dict], out: Path, title: str) -> None:
         bottom.plot(steps, values, label=name, marker=marker, markersize=3, linestyle=styles[index % len(styles)],
                     linewidth=1.6)
     bottom.set_ylabel("learning rate")
-    bottom.set_xlabel("optimizer step")
     bottom.xaxis.set_major_locator(MaxNLocator(integer=True))
     bottom.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
     bottom.grid(True, alpha=0.3)
     if lrs:
         bottom.legend(loc="best", fontsize="small")
+    last = bottom
+    if evaluated:  # the learning curve: closed loop in the world (eval.world), while training
+        xs = [record["step"] for record in evaluated]
+        first = evaluated[-1]["closed_loop"]
+        for key, name in (("success", "SR"), ("spl", "SPL"), ("oracle_success", "OS")):
+            curve.plot(xs, [100 * record["closed_loop"][key] for record in evaluated], marker="o", markersize=4,
+                       label=name)
+        curve.set_ylabel(f"closed loop (%), {first['episodes']} {first['split']} episodes")
+        curve.set_ylim(0, 100)
+        curve.grid(True, alpha=0.3)
+        curve.legend(loc="best", fontsize="small")
+        last = curve
+    last.set_xlabel("optimizer step")
 
     from .atomic import replace_file
 
@@ -807,7 +939,7 @@ def run_plot(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------ entry point
 #: Every subcommand's registration, in the order --help lists them.
 COMMANDS: list[Callable] = [add_train_command, add_resume_command, add_eval_command, add_export_command,
-                            add_serve_command, add_spatial_weights_command,
+                            add_serve_command, add_spatial_weights_command, add_tokenizer_command, add_dagger_command,
                             add_plot_command]
 
 

@@ -76,35 +76,98 @@ class Agent(Protocol):
     def act(self, rgb: np.ndarray) -> int: ...
 
 
-def run_episode(agent: Agent, env: Environment, episode: NavigationEpisode, *,
-                max_steps: int = MAX_EPISODE_STEPS, dtw_variant: str = DTW_FASTDTW) -> dict:
-    """Runs one episode; returns its record: the actions, the trajectory and the metrics."""
-    rgb = env.reset(episode)
-    agent.reset(episode.instruction, episode_id=episode.episode_id)
-    positions = [np.asarray(env.position(), dtype=np.float64)]
-    actions: list[int] = []
-    stopped = False
-    while len(actions) < max_steps:
-        action = agent.act(rgb)
-        if isinstance(action, bool) or not isinstance(action, int | np.integer) or not 0 <= action < len(ACTION_NAMES):
-            raise ClosedLoopError(f"episode {episode.episode_id!r}, step {len(actions)}: the agent returned "
-                                  f"{action!r}, not an action id 0..{len(ACTION_NAMES) - 1} {ACTION_NAMES}")
-        actions.append(int(action))
-        rgb, done = env.step(int(action))
-        positions.append(np.asarray(env.position(), dtype=np.float64))
-        if action == STOP:
-            stopped = True
-            break
-        if done:
-            break
+class _Running:
+    """An episode in progress on one environment."""
+
+    def __init__(self, episode: NavigationEpisode, env: Environment, state: Any, rgb: np.ndarray):
+        self.episode, self.env, self.state, self.rgb = episode, env, state, rgb
+        self.positions = [np.asarray(env.position(), dtype=np.float64)]
+        self.actions: list[int] = []
+        self.stopped = False
+
+
+class _PlainAgents:
+    """Many episodes of an agent that has only ``reset`` and ``act``: a copy per episode."""
+
+    def __init__(self, agent: Agent):
+        self.agent = agent
+
+    def start(self, instruction: str, episode_id: Any = None) -> Agent:
+        import copy
+
+        own = copy.deepcopy(self.agent)
+        own.reset(instruction, episode_id=episode_id)
+        return own
+
+    def act_batch(self, agents: list[Agent], frames: list[np.ndarray]) -> list[int]:
+        return [agent.act(rgb) for agent, rgb in zip(agents, frames)]
+
+
+def batched(agent: Agent) -> Any:
+    """The agent's many-episode interface (``start``, ``act_batch``): its own (FutureNavAgent's),
+    else a copy of the agent per episode."""
+    return agent if hasattr(agent, "act_batch") and hasattr(agent, "start") else _PlainAgents(agent)
+
+
+def run_episodes(agent: Agent, envs: Sequence[Environment], episodes: Sequence[NavigationEpisode], *,
+                 max_steps: int = MAX_EPISODE_STEPS, dtw_variant: str = DTW_FASTDTW,
+                 done: Callable[[dict], None] | None = None) -> list[dict]:
+    """Runs ``episodes`` on the environments ``envs`` at once: each environment holds one episode
+    at a time and takes the next when its episode ends; every step, the agent acts for all of
+    them together (one batched model call for a FutureNavAgent). An episode's record does not
+    depend on how many run beside it. ``done`` gets each record as its episode ends; the records
+    are returned in the order of ``episodes``."""
+    if not envs:
+        raise ValueError("run_episodes needs at least one environment")
+    many = batched(agent)
+    waiting = list(enumerate(episodes))
+    records: dict[int, dict] = {}
+    slots: list[tuple[int, _Running] | None] = [None] * len(envs)
+    while waiting or any(slot is not None for slot in slots):
+        for k, env in enumerate(envs):
+            if slots[k] is None and waiting:
+                index, episode = waiting.pop(0)
+                rgb = env.reset(episode)
+                slots[k] = (index, _Running(episode, env, many.start(episode.instruction,
+                                                                        episode_id=episode.episode_id), rgb))
+        active = [slot for slot in slots if slot is not None]
+        actions = many.act_batch([running.state for _, running in active], [running.rgb for _, running in active])
+        for (index, running), action in zip(active, actions):
+            episode = running.episode
+            if isinstance(action, bool) or not isinstance(action, int | np.integer) or \
+                    not 0 <= action < len(ACTION_NAMES):
+                raise ClosedLoopError(f"episode {episode.episode_id!r}, step {len(running.actions)}: the agent "
+                                      f"returned {action!r}, not an action id 0..{len(ACTION_NAMES) - 1} "
+                                      f"{ACTION_NAMES}")
+            running.actions.append(int(action))
+            running.rgb, env_done = running.env.step(int(action))
+            running.positions.append(np.asarray(running.env.position(), dtype=np.float64))
+            running.stopped = action == STOP
+            if running.stopped or env_done or len(running.actions) >= max_steps:
+                record = _episode_record(running, dtw_variant)
+                records[index] = record
+                if done is not None:
+                    done(record)
+                slots[slots.index((index, running))] = None
+    return [records[index] for index in range(len(episodes))]
+
+
+def _episode_record(running: _Running, dtw_variant: str) -> dict:
+    episode, env = running.episode, running.env
     trajectory = EpisodeTrajectory.from_step_positions(
-        episode.episode_id, np.stack(positions), stop_called=stopped, goal=episode.goal,
+        episode.episode_id, np.stack(running.positions), stop_called=running.stopped, goal=episode.goal,
         reference_path=episode.reference_path, shortest_path_length=episode.shortest_path_length,
     )
     metrics = compute_episode_metrics(trajectory, distance=env.geodesic, dtw_variant=dtw_variant)
     return {"episode_id": episode.episode_id, "instruction": episode.instruction,
-            "actions": [ACTION_NAMES[a] for a in actions], "trajectory": trajectory.to_dict(),
+            "actions": [ACTION_NAMES[a] for a in running.actions], "trajectory": trajectory.to_dict(),
             "metrics": metrics.to_dict()}
+
+
+def run_episode(agent: Agent, env: Environment, episode: NavigationEpisode, *,
+                max_steps: int = MAX_EPISODE_STEPS, dtw_variant: str = DTW_FASTDTW) -> dict:
+    """Runs one episode; returns its record: the actions, the trajectory and the metrics."""
+    return run_episodes(agent, [env], [episode], max_steps=max_steps, dtw_variant=dtw_variant)[0]
 
 
 def episode_file(out_dir: Path, episode_id: str | int) -> Path:
@@ -138,7 +201,7 @@ def _unique_episodes(env: Environment) -> list[NavigationEpisode]:
 
 def evaluate_closed_loop(
     agent: Agent,
-    env: Environment,
+    env: Environment | Sequence[Environment],
     out_dir: str | os.PathLike,
     *,
     rank: int = 0,
@@ -151,6 +214,8 @@ def evaluate_closed_loop(
 ) -> dict | None:
     """Runs this rank's unfinished episodes, then (``barrier``, e.g. ``torch.distributed.barrier``,
     between the ranks) rank 0 summarises every episode; returns the summary on rank 0, else None.
+    ``env``: one environment, or several that run episodes side by side (:func:`run_episodes`;
+    the episodes come from the first).
     The summary: ``aggregate_metrics`` of all episodes, ``table`` (Markdown) and how many episodes
     rank 0 ran and skipped in this call. ``progress``: a label for a progress bar on stderr (shown
     when it is a terminal)."""
@@ -160,11 +225,11 @@ def evaluate_closed_loop(
         raise ValueError(f"rank {rank} is not in a world of {world_size}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    episodes = _unique_episodes(env)
-    ran = skipped = 0
-    mine = episodes[rank::world_size]
-    for episode in tqdm(mine, desc=progress, unit="episode", file=sys.stderr, dynamic_ncols=True,
-                        disable=True if progress is None else None):
+    envs = list(env) if isinstance(env, Sequence) else [env]
+    episodes = _unique_episodes(envs[0])
+    skipped = 0
+    todo = []
+    for episode in episodes[rank::world_size]:
         path = episode_file(out, episode.episode_id)
         if path.exists():
             record = _read_record(path, episode.episode_id)
@@ -172,9 +237,15 @@ def evaluate_closed_loop(
                 skipped += 1
                 continue
             report(f"{record}; running episode {episode.episode_id!r} again")
-        write_text(path, json.dumps(run_episode(agent, env, episode, max_steps=max_steps, dtw_variant=dtw_variant),
-                                    indent=1))
-        ran += 1
+        todo.append(episode)
+    with tqdm(total=len(todo), desc=progress, unit="episode", file=sys.stderr, dynamic_ncols=True,
+              disable=True if progress is None else None) as bar:
+        def finished(record: dict) -> None:
+            write_text(episode_file(out, record["episode_id"]), json.dumps(record, indent=1))
+            bar.update(1)
+
+        run_episodes(agent, envs, todo, max_steps=max_steps, dtw_variant=dtw_variant, done=finished)
+    ran = len(todo)
     if barrier is not None:
         barrier()
     if rank != 0:

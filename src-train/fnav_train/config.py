@@ -12,6 +12,11 @@ FUSION_MODES = ("per_frame", "released")
 #: released training default) reverses each sample's frames so the current one leads; ``"first"``
 #: keeps them in time order, as the released agent streams them at evaluation.
 REFERENCE_FRAMES = ("last", "first")
+#: What each frame's spatial features see: ``"stream"`` (the release) the frames streamed before
+#: it (a sample's shown frames in training, the whole episode in the agent); ``"frame"`` the frame
+#: alone, so a frame's features are the same in training and in the agent, and the same as its
+#: forward/gen target's (the feature cache encodes each frame on its own).
+SPATIAL_CONTEXTS = ("stream", "frame")
 #: What the released model code assumes when a checkpoint's config.json has no reference_frame
 #: (its training arguments write one; "last" is their default).
 RELEASED_MODEL_REFERENCE_FRAME = "first"
@@ -25,6 +30,7 @@ class ObjectiveConfig:
     """Which objectives run and their weights: L = sum(weight * loss) over enabled ones.
 
     Defaults follow the paper: ``L_policy + 0.1 L_forward + 0.1 L_inverse + 0.1 L_gen``.
+    ``policy_class_weights`` (ours) weighs the policy loss's samples by their action.
     A disabled objective's head is not run and is frozen (so DDP sees no unused parameter).
 
     The scale of λ: the paper writes the forward and generation losses as a squared L2 norm,
@@ -43,6 +49,10 @@ class ObjectiveConfig:
     forward_weight: float = 0.1
     inverse_weight: float = 0.1
     gen_weight: float = 0.1
+    #: Per action class (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT), how much a sample of that
+    #: action counts in the policy loss (a weighted mean over the answer tokens); null: all alike
+    #: (the paper). Ours, for imbalanced data: STOP is one step of an episode of ~50.
+    policy_class_weights: tuple[float, float, float, float] | None = None
 
     def enabled(self, name: str) -> bool:
         if name not in OBJECTIVES:
@@ -70,6 +80,12 @@ class FutureNavConfig:
       *oldest* one) or ``"first"`` (time order: the kept frame is the current one, as the
       released agent streams at evaluation). ``per_frame`` fusion maps features back to their
       own frames either way.
+    spatial_context: what a frame's spatial features are computed from (``SPATIAL_CONTEXTS``):
+      ``"stream"`` (default, the release: in training the sample's shown frames streamed in
+      ``reference_frame`` order; the agent streams the whole episode, with the released cache
+      rule, so the two differ once a frame has earlier frames) or ``"frame"`` (ours: each frame
+      encoded on its own, in training and in the agent alike; what a model trained from scratch
+      in the built-in world uses, so that its inputs at inference are the ones it trained on).
     target_norm: the space the forward and generation heads predict in (``TARGET_NORMS``):
       ``"none"`` (default, the paper: the cached features as they are), ``"standardise"``
       (``(s - mean) / std`` per dimension, from the cache's stats.npy) or ``"whiten"``
@@ -91,6 +107,7 @@ class FutureNavConfig:
     fusion_alpha: float = 0.2
     fusion_mode: str = "per_frame"
     reference_frame: str = "last"
+    spatial_context: str = "stream"
     target_norm: str = "none"
     train_visual_merger: bool = True
     train_vision_tower: bool = False
@@ -108,6 +125,8 @@ class FutureNavConfig:
             raise ValueError(f"fusion_mode must be one of {FUSION_MODES}, got {self.fusion_mode!r}")
         if self.reference_frame not in REFERENCE_FRAMES:
             raise ValueError(f"reference_frame must be one of {REFERENCE_FRAMES}, got {self.reference_frame!r}")
+        if self.spatial_context not in SPATIAL_CONTEXTS:
+            raise ValueError(f"spatial_context must be one of {SPATIAL_CONTEXTS}, got {self.spatial_context!r}")
         if self.target_norm not in TARGET_NORMS:
             raise ValueError(f"target_norm must be one of {TARGET_NORMS}, got {self.target_norm!r}")
 

@@ -69,7 +69,7 @@ def _prompt(batch: dict) -> dict:
 
 
 @torch.no_grad()
-def _prefill(model: FutureNavModel, prompt: dict):
+def _prefill(model: FutureNavModel, prompt: dict, vision=None):
     """Runs the prompt once; returns last-token logits, the cache and next text positions."""
     input_ids = prompt["input_ids"]
     attention_mask = prompt["attention_mask"]
@@ -88,7 +88,7 @@ def _prefill(model: FutureNavModel, prompt: dict):
     hidden, cache = model._hidden_states(
         input_ids, attention_mask, prompt["mm_token_type_ids"], prompt["pixel_values"],
         prompt["image_grid_thw"], prompt["images_vggt"], layout, position_ids=positions, use_cache=True,
-        spatial_features=prompt["spatial_features"],
+        spatial_features=prompt["spatial_features"], vision=vision,
     )
     next_position = positions.amax(dim=(0, 2)) + 1  # [B]
     return model.lm_head(hidden[:, -1]).float(), cache, next_position, attention_mask
@@ -111,23 +111,28 @@ def predict_action(
     vocabulary: ActionVocabulary,
     mode: str = "greedy",
     max_new_tokens: int = MAX_NEW_TOKENS,
+    vision=None,
 ) -> ActionPrediction:
-    """Policy-only action for each prompt in ``batch`` (see module docstring for modes)."""
+    """Policy-only action for each prompt in ``batch`` (see module docstring for modes).
+    ``vision``: the images' vision-tower output (``FutureNavModel.image_features``), when the
+    caller has it, instead of the batch's ``pixel_values``."""
     was_training = model.training
-    model.eval()
+    if was_training:  # switching walks every module: not once per step of an agent in eval mode
+        model.eval()
     try:
         prompt = _prompt(batch)
         if mode == "greedy":
-            return _greedy(model, prompt, vocabulary, max_new_tokens)
+            return _greedy(model, prompt, vocabulary, max_new_tokens, vision)
         if mode == "score":
-            return _score(model, prompt, vocabulary)
+            return _score(model, prompt, vocabulary, vision)
         raise ValueError(f"mode must be 'greedy' or 'score', got {mode!r}")
     finally:
-        model.train(was_training)
+        if was_training:
+            model.train(True)
 
 
-def _greedy(model, prompt, vocabulary, max_new_tokens) -> ActionPrediction:
-    logits, cache, position, mask = _prefill(model, prompt)
+def _greedy(model, prompt, vocabulary, max_new_tokens, vision=None) -> ActionPrediction:
+    logits, cache, position, mask = _prefill(model, prompt, vision)
     batch = logits.shape[0]
     generated: list[list[int]] = [[] for _ in range(batch)]
     finished = torch.zeros(batch, dtype=torch.bool, device=logits.device)
@@ -148,8 +153,8 @@ def _greedy(model, prompt, vocabulary, max_new_tokens) -> ActionPrediction:
     return ActionPrediction(actions=actions, texts=texts)
 
 
-def _score(model, prompt, vocabulary) -> ActionPrediction:
-    logits, cache, position, mask = _prefill(model, prompt)
+def _score(model, prompt, vocabulary, vision=None) -> ActionPrediction:
+    logits, cache, position, mask = _prefill(model, prompt, vision)
     batch, device = logits.shape[0], logits.device
     candidates = [vocabulary.token_ids[name] for name in ACTION_NAMES]
     n_actions = len(candidates)

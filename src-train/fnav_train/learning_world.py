@@ -1,13 +1,11 @@
-"""The built-in world at the settings where the objectives' learning shows (issue 12's
-learning-signal test and the miniature ablation in ``bench/bench_world_ablation.py`` use it, so
-the two measure the same thing).
+"""The built-in world prepared for training: the world, the frozen random tiny-VGGT weights, the
+train and val_unseen shards and their ``targets`` feature caches, made step by step (what is
+already complete under the root is reused).
 
-Start-goal paths of 2-5 m (the world's default is 3-9 m) and shards with a 16-frame history
-(the release's is 8): the inverse head sees the last two images of the prompt and its label is
-the action between frames t-1 and t, so only where the history's last frame is t-1 is the label
-a function of what it sees. With 8 frames over the default paths that holds for 16% of samples
-(a rule that knows the actions and answers the direction of the net rotation between the two
-shown frames scores 0.664); here for 54% (that rule: 0.903).
+``scripts/demo.sh`` does the same with the command line; the miniature ablation
+(``bench/bench_world_ablation.py``) and the learning test (``tests/train/test_learning_signal.py``)
+use this function, the first with the demo's world (``fnav-data synth-world``'s defaults), the
+second with a smaller one, and both with the demo's recipe (``src-train/configs/world-cpu.yaml``).
 """
 
 from __future__ import annotations
@@ -17,8 +15,6 @@ from pathlib import Path
 
 from fnav_data.world import WorldOptions
 
-LEARNING_WORLD = WorldOptions(episodes={"train": 160, "val_unseen": 40}, path_m=(2.0, 5.0))
-LEARNING_HISTORY = 16
 FEATURES = "targets"  # the cache name world-cpu.yaml's model reads its targets from
 
 
@@ -30,11 +26,13 @@ class LearningWorld:
     val_unseen: Path
 
 
-def prepare_learning_world(root: str | Path, *, whitening: bool = False) -> LearningWorld:
-    """Makes (or reuses, step by step, what is already complete under ``root``) the world, the
-    random tiny-VGGT weights, the train and val_unseen shards and their ``targets`` feature
-    caches; ``whitening`` adds the train split's feature statistics (``model.target_norm``
-    standardise / whiten need them)."""
+def prepare_learning_world(root: str | Path, options: WorldOptions | None = None, *,
+                           whitening: bool = False) -> LearningWorld:
+    """Makes (or reuses, step by step, what is already complete under ``root``) the world of
+    ``options`` (default: the demo's, ``WorldOptions()``), the random tiny-VGGT weights, the train
+    and val_unseen shards (the release's 8-frame history) and their ``targets`` feature caches;
+    ``whitening`` adds the train split's feature statistics (``model.target_norm`` standardise /
+    whiten need them)."""
     import fnav_data
     from fnav_data.features import encode_features, feature_stats
     from fnav_data.world import load_world, synth_world, world_sources
@@ -44,13 +42,13 @@ def prepare_learning_world(root: str | Path, *, whitening: bool = False) -> Lear
     root = Path(root)
     prepared = LearningWorld(root / "world", root / "vggt-tiny.safetensors", root / "train", root / "val_unseen")
     if not (prepared.world / "world.json").exists():
-        synth_world(prepared.world, LEARNING_WORLD, overwrite=True, progress=False)
+        synth_world(prepared.world, options or WorldOptions(), overwrite=True, progress=False)
     sources = world_sources(prepared.world, load_world(prepared.world)["summary"])
     if not prepared.weights.exists():
         write_random_weights(prepared.weights, "tiny", seed=0)
     for split, dataset in (("train", prepared.train), ("val_unseen", prepared.val_unseen)):
         if not (dataset / "manifest.json").exists():
-            fnav_data.build_shards([sources[split]], dataset, max_history=LEARNING_HISTORY, overwrite=True)
+            fnav_data.build_shards([sources[split]], dataset, overwrite=True)
         if not (dataset / "features" / FEATURES / "meta.json").exists():
             encode_features(dataset, build_vggt_feature_encoder(prepared.weights, size="tiny"), name=FEATURES,
                             overwrite=True)

@@ -50,8 +50,15 @@ from fnav_data.model_inputs import to_model_inputs
 
 from .mfu import language_model_parameters, model_flops_utilisation, peak_tflops
 from .checkpointing import CheckpointManager, ModelOptimizerState, ObjectState, saved_keys, step_dir_name
-from .run_config import TINY_TOKENIZER, ConfigError, RunConfig, run_config_to_dict, save_run_config, tokenizer_path
-from .tiny import tiny_chat_tokenizer  # re-exported: its home is fnav_train.tiny
+from .run_config import (
+    RUN_TOKENIZER,
+    TINY_TOKENIZER,
+    ConfigError,
+    RunConfig,
+    run_config_to_dict,
+    save_run_config,
+    tokenizer_path,
+)
 
 __all__ = [
     "PARAM_GROUPS",
@@ -64,7 +71,6 @@ __all__ = [
     "compile_decoder_layers",
     "lr_factor",
     "param_group_of",
-    "tiny_chat_tokenizer",
     "train",
 ]
 
@@ -146,16 +152,57 @@ def _all_reduce_mean(values: torch.Tensor, context: DistributedContext) -> torch
 
 
 # ============================================================================ tokenizer
-def build_tokenizer(config: RunConfig):
-    """The :class:`fnav_data.text.ChatTokenizer` with the configured prompt."""
+def build_tokenizer(config: RunConfig, run_dir: str | Path):
+    """The :class:`fnav_data.text.ChatTokenizer` of the run in ``run_dir``, with the configured
+    prompt (``data.tokenizer: tiny``: the run's own ``RUN/tokenizer.json``)."""
     from fnav_data.text import ChatTokenizer
 
-    path = tokenizer_path(config)
-    tokenizer = tiny_chat_tokenizer() if path == TINY_TOKENIZER else path
+    path = tokenizer_path(config, run_dir)
+    if config.data.tokenizer == TINY_TOKENIZER and not Path(path).is_file():
+        raise ConfigError(f"{run_dir}: the run's tokenizer {path} is missing (data.tokenizer: {TINY_TOKENIZER}: "
+                          "a run writes it when it starts)")
     data = config.data
     # The first dataset's text cache (fnav-data tokenize), where it has one, spares the parse.
-    return ChatTokenizer(tokenizer, system_prompt=data.system_prompt, user_template=data.user_template,
+    return ChatTokenizer(path, system_prompt=data.system_prompt, user_template=data.user_template,
                          use_human_text=data.use_human_text, dataset=data.datasets[0] if data.datasets else None)
+
+
+def write_run_tokenizer(config: RunConfig, run_dir: Path) -> Path | None:
+    """For ``data.tokenizer: tiny``: the word vocabulary of every dataset's instructions and the
+    run's prompt, written to ``RUN/tokenizer.json`` unless a resumed run has it already."""
+    if config.data.tokenizer != TINY_TOKENIZER:
+        return None
+    from .atomic import write_text
+    from .word_tokenizer import build_word_tokenizer, dataset_instructions
+
+    path = run_dir / RUN_TOKENIZER
+    if not path.exists():
+        texts = [text for directory in config.data.datasets for text in dataset_instructions(directory)]
+        tokenizer = build_word_tokenizer(texts, system_prompt=config.data.system_prompt,
+                                         user_template=config.data.user_template)
+        write_text(path, tokenizer.to_str(pretty=True))
+    return path
+
+
+def check_instructions_readable(config: RunConfig, chat, say) -> None:
+    """Reports the share of unknown tokens in every dataset's instructions (a sample of
+    ``RATE_SAMPLE_EPISODES`` each) and refuses the run above ``data.max_unknown_rate``."""
+    from .word_tokenizer import RATE_SAMPLE_EPISODES, dataset_instructions, unknown_token_rate
+
+    if config.data.use_human_text:
+        return  # the prompts are the stored human turns, not instructions in a template
+    problems = []
+    for directory in config.data.datasets:
+        rate = unknown_token_rate(chat.tokenizer, dataset_instructions(directory, RATE_SAMPLE_EPISODES))
+        say(f"instructions of {directory}: {rate.describe()}")
+        if rate.rate > config.data.max_unknown_rate:
+            problems.append(f"{directory}: {rate.describe()}")
+    if problems:
+        raise ConfigError(
+            f"data.tokenizer: {tokenizer_path(config)} cannot read the instructions (more than data.max_unknown_rate "
+            f"= {100 * config.data.max_unknown_rate:g}% unknown tokens): " + "; ".join(problems) + ". A model "
+            "that cannot read its instruction learns the action prior and nothing else: use the model's own "
+            f"tokenizer, data.tokenizer: {TINY_TOKENIZER} for a tiny model, or raise data.max_unknown_rate")
 
 
 # ============================================================================ model
@@ -169,7 +216,8 @@ def build_model(config: RunConfig, chat) -> nn.Module:
     settings = config.model
     futurenav = FutureNavConfig(
         fusion_alpha=settings.fusion_alpha, fusion_mode=settings.fusion_mode,
-        reference_frame=settings.reference_frame, target_norm=settings.target_norm,
+        reference_frame=settings.reference_frame, spatial_context=settings.spatial_context,
+        target_norm=settings.target_norm,
         train_visual_merger=settings.train_visual_merger, train_vision_tower=settings.train_vision_tower,
         merger_hidden_dim=settings.merger_hidden_dim,
         answer_end_token_ids=(chat.im_end_id,),
@@ -178,9 +226,14 @@ def build_model(config: RunConfig, chat) -> nn.Module:
     )
     torch.manual_seed(settings.init_seed)
     if settings.kind == "tiny":
-        from .tiny import tiny_qwen3vl_config
+        from .tiny import tiny_qwen3vl_config, tiny_vocabulary
 
-        qwen = tiny_qwen3vl_config(settings.tiny.hidden_size, settings.tiny.layers, settings.tiny.vision_depth)
+        try:
+            vocabulary = tiny_vocabulary(chat.tokenizer)
+        except ValueError as e:
+            raise ConfigError(f"data.tokenizer: {e}") from None
+        qwen = tiny_qwen3vl_config(settings.tiny.hidden_size, settings.tiny.layers, settings.tiny.vision_depth,
+                                   vocabulary=vocabulary, vision_hidden=settings.tiny.vision_hidden_size)
         qwen.vision_config.patch_size = LOADER_PATCH_SIZE
         model = FutureNavModel.from_qwen_config(qwen, futurenav)
         if settings.spatial_weights is not None:  # e.g. from `fnav-train spatial-weights --size tiny`
@@ -204,6 +257,10 @@ def build_model(config: RunConfig, chat) -> nn.Module:
         from fnav_data.features import open_features
 
         model.set_target_statistics(open_features(config.data.datasets[0], config.data.features))
+    if settings.init_checkpoint is not None:
+        from .run_model import load_checkpoint_weights
+
+        load_checkpoint_weights(model, Path(settings.init_checkpoint))
     return model
 
 
@@ -361,6 +418,19 @@ def _leave_launcher_process_group(worker_id: int) -> None:
     os.setpgrp()
 
 
+def training_dataset(config: RunConfig, chat, directory: str, **overrides):
+    """The :class:`fnav_data.torch.FutureNavDataset` of one of the run's datasets, made as training
+    makes it (the run's features, pixel settings, pixel dtype and prompt); ``overrides`` change
+    its other options (evaluation asks for the current frame's targets, say)."""
+    from fnav_data.torch import FutureNavDataset
+
+    data = config.data
+    options = dict(features=data.features, qwen_source=data.qwen_source, min_pixels=data.min_pixels,
+                   max_pixels=data.max_pixels, vggt_width=data.vggt_width, missing_targets=data.missing_targets,
+                   dtype=data.pixel_dtype, shared_slots=data.shared_slots)
+    return FutureNavDataset(directory, chat, **{**options, **overrides})
+
+
 class DataStream:
     """Micro-batches for this rank, epoch after epoch, and the position to resume from.
 
@@ -370,15 +440,12 @@ class DataStream:
 
     def __init__(self, config: RunConfig, chat, context: DistributedContext):
         from fnav_data.sampler import ElasticSampler
-        from fnav_data.torch import FutureNavDataset, identity
+        from fnav_data.torch import identity
 
         data = config.data
         # Joined batches are copies: shared-memory slots would only be claimed and never sent.
         slots = data.shared_slots if len(data.datasets) == 1 else 0
-        parts = [FutureNavDataset(directory, chat, features=data.features, qwen_source=data.qwen_source,
-                                  min_pixels=data.min_pixels, max_pixels=data.max_pixels, vggt_width=data.vggt_width,
-                                  missing_targets=data.missing_targets, dtype=data.pixel_dtype, shared_slots=slots)
-                 for directory in data.datasets]
+        parts = [training_dataset(config, chat, directory, shared_slots=slots) for directory in data.datasets]
         self.dataset = parts[0] if len(parts) == 1 else ConcatenatedDatasets(parts, chat.pad_id)
         self.sampler = ElasticSampler(len(self.dataset), seed=data.seed, shuffle=data.shuffle,
                                       num_replicas=context.world_size, rank=context.rank,
@@ -487,6 +554,9 @@ class RunLogger:
             self.writer.add_scalar("throughput/tokens_per_s", record["tokens_per_s"], step)
             if "mfu" in record:
                 self.writer.add_scalar("throughput/mfu", record["mfu"], step)
+            for name, value in (record.get("closed_loop") or {}).items():
+                if name not in ("split", "episodes"):
+                    self.writer.add_scalar(f"closed_loop/{name}", value, step)
         if self.bar is not None:
             postfix = {"loss": f"{record['loss']:.4g}"}
             postfix.update({name: f"{value:.4g}" for name, value in record["losses"].items()})
@@ -614,6 +684,7 @@ def _train(config: RunConfig, run_dir: Path, context: DistributedContext, *, res
         run_dir.mkdir(parents=True, exist_ok=True)
         if not resume:
             save_run_config(config, run_dir / "config.yaml")
+        write_run_tokenizer(config, run_dir)
     context.barrier()
 
     trainer = _Trainer(config, run_dir, context)
@@ -635,8 +706,13 @@ def _train(config: RunConfig, run_dir: Path, context: DistributedContext, *, res
             step = trainer.progress["step"]
             throughput.add(result.global_samples, result.global_tokens)
             logger.step_done()
-            if step % config.logging.every == 0 or step == last_step:
-                logger.log(trainer.log_record(result, throughput.rates()))
+            evaluate = config.eval.world is not None and (step % config.eval.every == 0 or step == last_step)
+            if step % config.logging.every == 0 or step == last_step or evaluate:
+                record = trainer.log_record(result, throughput.rates())
+                if evaluate:
+                    record["closed_loop"] = trainer.closed_loop(step)
+                    throughput.rates()  # the evaluation's time is not training time
+                logger.log(record)
             stopping = stop.agreed(context)
             if step % config.checkpoint.every == 0 or step == last_step or stopping:
                 trainer.save()
@@ -689,7 +765,8 @@ class _Trainer:
 
     def __init__(self, config: RunConfig, run_dir: Path, context: DistributedContext):
         self.config, self.run_dir, self.context = config, run_dir, context
-        chat = build_tokenizer(config)
+        chat = build_tokenizer(config, run_dir)
+        check_instructions_readable(config, chat, context.print)
         self.stream = DataStream(config, chat, context)
         self.model = build_model(config, chat)
         seed_everything(config.train.seed + context.rank)
@@ -776,6 +853,32 @@ class _Trainer:
         self.progress["samples_seen"] += int(counts[0])
         return _StepResult(sums, indices, int(counts[0]), int(counts[1]), grad_norm, lrs)
 
+    def closed_loop(self, step: int) -> dict | None:
+        """``eval``'s closed-loop figures of the model as it is at ``step`` (rank 0 evaluates, the
+        other ranks wait; None there). Uses no random state, so a resumed run is unchanged."""
+        from .checkpointing import step_dir_name
+        from .run_model import run_agent
+        from .world_eval import evaluate_in_world
+
+        settings, figures = self.config.eval, None
+        if self.context.is_main:
+            agent, _ = run_agent(self.model, self.config, self.run_dir, device=self.context.device,
+                                 max_steps=settings.max_steps)
+            out = self.run_dir / "eval" / DURING_TRAINING_DIR / step_dir_name(step)
+            with _autocast(self.config, self.context.device):
+                result = evaluate_in_world({"model": agent}, settings.world, settings.split, out,
+                                           episodes=settings.episodes, max_steps=settings.max_steps, maps=0,
+                                           progress=False, parallel=settings.parallel, report=self.context.print)
+            self.model.train()
+            summary = result["summaries"]["model"]
+            figures = {"split": settings.split, "episodes": summary["episodes"],
+                       **{key: summary[key] for key in ("success", "spl", "oracle_success", "distance_to_goal")}}
+            self.context.print(f"step {step}: closed loop on {summary['episodes']} {settings.split} episodes: "
+                               f"SR {summary['success']:.3f}, SPL {summary['spl']:.3f}, "
+                               f"NE {summary['distance_to_goal']:.2f} m")
+        self.context.barrier()
+        return figures
+
     def log_record(self, result: _StepResult, rates: tuple[float, float]) -> dict:
         """The log line of a step: losses averaged over micro-batches and ranks. Collective."""
         names = list(result.loss_sums)
@@ -800,6 +903,10 @@ class _Trainer:
         if self.config.logging.sample_indices:
             record["sample_indices"] = _gather_indices(result.indices, self.context)
         return record
+
+
+#: Where a run's closed-loop evaluations while training go (``eval.world``).
+DURING_TRAINING_DIR = "during_training"
 
 
 def _group_lrs(optimizer: torch.optim.Optimizer) -> dict[str, float]:

@@ -541,8 +541,10 @@ def compute_episode_metrics(
 
 
 def aggregate_metrics(results: Iterable[EpisodeMetrics]) -> dict[str, Any]:
-    """Mean of each of ``AVERAGED_METRICS`` over the episodes, with ``episodes`` (the count) and
-    ``dtw_variant``. Sums are exact (``math.fsum``), so the order of episodes does not matter."""
+    """Mean of each of ``AVERAGED_METRICS`` over the episodes, with ``episodes`` (the count),
+    ``dtw_variant`` and ``intervals`` (the 95% bootstrap interval of each of ``INTERVAL_METRICS``).
+    Sums are exact (``math.fsum``) and the bootstrap resamples in episode-id order, so the order
+    of episodes does not matter."""
     results = list(results)
     if not results:
         raise ValueError("no episode results to aggregate")
@@ -558,7 +560,32 @@ def aggregate_metrics(results: Iterable[EpisodeMetrics]) -> dict[str, Any]:
     summary: dict[str, Any] = {"episodes": count, "dtw_variant": variants[0]}
     for name in AVERAGED_METRICS:
         summary[name] = math.fsum(float(getattr(result, name)) for result in results) / count
+    # In episode-id order, so the resampling does not depend on the order results came in.
+    ordered = sorted(results, key=lambda result: (type(result.episode_id).__name__, str(result.episode_id)))
+    summary["intervals"] = {name: bootstrap_interval([float(getattr(result, name)) for result in ordered])
+                            for name in INTERVAL_METRICS}
     return summary
+
+
+#: Metrics whose 95% bootstrap interval a summary carries (``summary["intervals"][name]``).
+INTERVAL_METRICS = ("success", "spl", "ndtw")
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def bootstrap_interval(values: list[float], level: float = 0.95, resamples: int = BOOTSTRAP_RESAMPLES,
+                       seed: int = 0) -> list[float]:
+    """The percentile bootstrap interval of the mean of ``values`` (episodes resampled with
+    replacement, ``resamples`` times, from a fixed seed: the same values give the same interval)."""
+    import numpy as np
+
+    data = np.asarray(values, dtype=np.float64)
+    if data.size == 0:
+        raise ValueError("no values to bootstrap")
+    rng = np.random.default_rng(seed)
+    means = data[rng.integers(0, data.size, size=(resamples, data.size))].mean(axis=1)
+    tail = (1.0 - level) / 2.0
+    low, high = np.quantile(means, [tail, 1.0 - tail])
+    return [float(low), float(high)]
 
 
 # (summary key, column header, scale, decimals): rates as percentages, as VLN papers print them.
@@ -579,7 +606,10 @@ def format_metrics_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
     ``aggregate_metrics``, e.g. ``format_metrics_table({"val_unseen": summary})``."""
     if not summaries:
         raise ValueError("no summaries to format")
+    intervals = all("intervals" in summary for summary in summaries.values())
     header = ["", "Episodes", *(title for _, title, _, _ in _TABLE_COLUMNS), "DTW"]
+    if intervals:
+        header += ["SR 95% CI (%)", "SPL 95% CI (%)"]
     rows = []
     for label, summary in summaries.items():
         missing = [key for key in ("episodes", "dtw_variant", *AVERAGED_METRICS) if key not in summary]
@@ -588,6 +618,8 @@ def format_metrics_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
         cells = [str(label), str(summary["episodes"])]
         cells += [f"{float(summary[key]) * scale:.{decimals}f}" for key, _, scale, decimals in _TABLE_COLUMNS]
         cells.append(str(summary["dtw_variant"]))
+        if intervals:
+            cells += ["{:.1f}-{:.1f}".format(*(100 * v for v in summary["intervals"][key])) for key in ("success", "spl")]
         rows.append(cells)
     widths = [max(len(row[k]) for row in (header, *rows)) for k in range(len(header))]
 

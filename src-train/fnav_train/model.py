@@ -293,7 +293,13 @@ class FutureNavModel(nn.Module):
             # Not a training batch: return next-token logits, run no head.
             return FutureNavOutput(loss=None, losses=losses, logits=self.lm_head(hidden))
         if objectives.policy:
-            losses["policy"] = policy_loss(hidden, labels, self.lm_head)
+            weights = None
+            if objectives.policy_class_weights is not None:
+                if action_labels is None:
+                    raise BatchContractError("objectives.policy_class_weights needs the batch's action_labels")
+                classes = torch.tensor(objectives.policy_class_weights, device=hidden.device)
+                weights = classes[action_labels.to(hidden.device)]
+            losses["policy"] = policy_loss(hidden, labels, self.lm_head, weights)
         needs_targets = objectives.forward or objectives.gen
         if needs_targets or objectives.inverse:
             summary = _Summaries(hidden, layout)
@@ -359,12 +365,12 @@ class FutureNavModel(nn.Module):
     # --------------------------------------------------------------------- internals
     def _hidden_states(
         self, input_ids, attention_mask, mm_token_type_ids, pixel_values, image_grid_thw, images_vggt, layout,
-        cache=None, position_ids=None, use_cache: bool = False, spatial_features=None,
+        cache=None, position_ids=None, use_cache: bool = False, spatial_features=None, vision=None,
     ):
         encoder_outputs = None
-        if pixel_values is not None:
+        if pixel_values is not None or vision is not None:
             encoder_outputs = {"image": self.fused_image_features(
-                pixel_values, image_grid_thw, images_vggt, layout, spatial_features=spatial_features)}
+                pixel_values, image_grid_thw, images_vggt, layout, spatial_features=spatial_features, vision=vision)}
         if position_ids is None and cache is None and image_grid_thw is not None:
             position_ids = self.position_ids(input_ids, mm_token_type_ids, image_grid_thw, attention_mask)
         outputs = self.model(
@@ -381,13 +387,23 @@ class FutureNavModel(nn.Module):
             return outputs.last_hidden_state, outputs.cache
         return outputs.last_hidden_state
 
+    def image_features(self, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor
+                       ) -> BaseModelOutputWithDeepstackFeatures:
+        """The Qwen3-VL vision tower's output per image (``pooler_output``: one tensor per image;
+        ``deepstack_features``: per deepstack layer, one per image), before spatial fusion. The
+        tower sees each image on its own, so an image's output does not depend on the others."""
+        return self.model.get_image_features(
+            pixel_values, image_grid_thw, return_dict=True, **self._vision_grid_inputs(image_grid_thw)
+        )
+
     def fused_image_features(
         self,
-        pixel_values: torch.Tensor,
+        pixel_values: torch.Tensor | None,
         image_grid_thw: torch.Tensor,
         images_vggt: torch.Tensor | None,
         layout: SequenceLayout,
         spatial_features: torch.Tensor | None = None,
+        vision: BaseModelOutputWithDeepstackFeatures | None = None,
     ) -> BaseModelOutputWithDeepstackFeatures:
         """Qwen3-VL image embeddings plus ``alpha * merger_vggt(spatial)``. The tower is frozen
         (its parameters need no grad, so autograd records nothing before the merger); the
@@ -395,10 +411,11 @@ class FutureNavModel(nn.Module):
 
         ``spatial_features [B, S, rows, columns, D]`` instead of ``images_vggt``: features already
         computed, frame k of sample b at ``[b, k]``, streamed in time order (what an agent that
-        streams one frame per step has; in ``released`` fusion the current frame's is kept)."""
-        vision = self.model.get_image_features(
-            pixel_values, image_grid_thw, return_dict=True, **self._vision_grid_inputs(image_grid_thw)
-        )
+        streams one frame per step has; in ``released`` fusion the current frame's is kept).
+        ``vision``: :meth:`image_features` already computed (an agent keeps each frame's), instead
+        of ``pixel_values``."""
+        if vision is None:
+            vision = self.image_features(pixel_values, image_grid_thw)
         image_embeds = list(vision.pooler_output)
         if images_vggt is not None or spatial_features is not None:
             spatial = self._spatial_embeddings(image_grid_thw, layout, image_embeds, images_vggt, spatial_features)
@@ -432,14 +449,18 @@ class FutureNavModel(nn.Module):
         else:
             patch = self.vggt.config.patch_size
             rows, columns = images_vggt.shape[-2] // patch, images_vggt.shape[-1] // patch
-            # order[b, j] is the frame the encoder streams j-th for sample b: newest first with
-            # reference_frame "last", in time order with "first". Padding frames stay after a
-            # sample's own; the encoder is causal over frames, so they change nothing before them.
-            if self.config.reference_frame == "last":
-                for b, count in enumerate(counts):
-                    order[b, :count] = torch.arange(count - 1, -1, -1, device=images_vggt.device)
-            rows_index = torch.arange(batch, device=images_vggt.device)[:, None]
-            features = self.vggt.encode(images_vggt[rows_index, order])  # [B, S, P, D] in streamed order, no grad
+            if self.config.spatial_context == "frame":
+                # Each frame on its own: the order is the frames' own (nothing is streamed).
+                features = self.vggt.encode(images_vggt.flatten(0, 1)[:, None])[:, 0].unflatten(0, (batch, frames))
+            else:
+                # order[b, j] is the frame the encoder streams j-th for sample b: newest first with
+                # reference_frame "last", in time order with "first". Padding frames stay after a
+                # sample's own; the encoder is causal over frames, so they change nothing before them.
+                if self.config.reference_frame == "last":
+                    for b, count in enumerate(counts):
+                        order[b, :count] = torch.arange(count - 1, -1, -1, device=images_vggt.device)
+                rows_index = torch.arange(batch, device=images_vggt.device)[:, None]
+                features = self.vggt.encode(images_vggt[rows_index, order])  # [B, S, P, D] streamed order, no grad
         features = features.to(self.merger_vggt.mlp[0].weight.dtype)
         token_counts = [embed.shape[0] for embed in image_embeds]
 

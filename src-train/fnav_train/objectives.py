@@ -12,14 +12,21 @@ from .batch import IGNORE_INDEX
 NO_PREVIOUS_ACTION = -1
 
 
-def policy_loss(hidden: torch.Tensor, labels: torch.Tensor, lm_head: nn.Module) -> torch.Tensor:
-    """Next-token CE on the labelled (action) tokens; the LM head runs only where needed."""
+def policy_loss(hidden: torch.Tensor, labels: torch.Tensor, lm_head: nn.Module,
+                sample_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Next-token CE on the labelled (action) tokens; the LM head runs only where needed.
+    ``sample_weights [B]``: each sample's tokens count this much (a weighted mean over the
+    supervised tokens); None weighs every token alike."""
     shifted_labels = labels[:, 1:]
     supervised = shifted_labels != IGNORE_INDEX
     if not supervised.any():
         return lm_head(hidden[:, :1]).sum() * 0.0
     logits = lm_head(hidden[:, :-1][supervised]).float()
-    return F.cross_entropy(logits, shifted_labels[supervised])
+    if sample_weights is None:
+        return F.cross_entropy(logits, shifted_labels[supervised])
+    per_token = F.cross_entropy(logits, shifted_labels[supervised], reduction="none")
+    weights = sample_weights.to(per_token.device, per_token.dtype)[:, None].expand_as(supervised)[supervised]
+    return (per_token * weights).sum() / weights.sum().clamp(min=torch.finfo(per_token.dtype).tiny)
 
 
 def inverse_loss(logits: torch.Tensor, previous_actions: torch.Tensor) -> torch.Tensor:

@@ -5,7 +5,7 @@
 >>> save_run_config(config, "runs/smoke/config.yaml")                                          # doctest: +SKIP
 
 Sections: ``model``, ``objectives`` (:class:`fnav_train.config.ObjectiveConfig`), ``data``,
-``optim``, ``schedule``, ``train``, ``distributed``, ``logging``, ``checkpoint``. Every field has a
+``optim``, ``schedule``, ``train``, ``distributed``, ``logging``, ``checkpoint``, ``eval``. Every field has a
 default, so a recipe only names what it changes. Rules:
 
 * an unknown key is an error naming its path (``optim.lrr``) and the keys that section knows;
@@ -38,7 +38,7 @@ from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
 
 from .atomic import write_text
-from .config import FUSION_MODES, REFERENCE_FRAMES, TARGET_NORMS, ObjectiveConfig
+from .config import FUSION_MODES, REFERENCE_FRAMES, SPATIAL_CONTEXTS, TARGET_NORMS, ObjectiveConfig
 from .spatial.config import VGGTConfig
 
 __all__ = [
@@ -46,6 +46,7 @@ __all__ = [
     "ConfigError",
     "DataConfig",
     "DistributedConfig",
+    "EvalConfig",
     "LoggingConfig",
     "ModelConfig",
     "OptimConfig",
@@ -63,8 +64,11 @@ __all__ = [
     "save_run_config",
 ]
 
-#: ``data.tokenizer`` value selecting the built-in word-level tokenizer of the tiny model.
+#: ``data.tokenizer`` value of the tiny model's own tokenizer: a word-level vocabulary of the run's
+#: datasets' instructions, made when the run starts and kept as ``RUN/tokenizer.json``.
 TINY_TOKENIZER = "tiny"
+#: Where a run keeps its own tokenizer (``data.tokenizer: tiny``).
+RUN_TOKENIZER = "tokenizer.json"
 
 
 class ConfigError(ValueError):
@@ -89,6 +93,7 @@ class TinyModelConfig:
     hidden_size: int = 64
     layers: int = 2
     vision_depth: int = 1
+    vision_hidden_size: int = 32
 
 
 @dataclass
@@ -107,9 +112,14 @@ class ModelConfig:
     #: Seed of every random initialisation (merger_vggt, heads; the whole tiny model): the same on
     #: every rank, so all ranks start from the same weights.
     init_seed: int = 0
+    #: A checkpoint of an earlier run of this model (``RUN/checkpoints/step-NNNNNNN``): the model
+    #: starts from its weights (not its optimizer or data position), e.g. a DAgger round's run from
+    #: the round before.
+    init_checkpoint: str | None = None
     fusion_alpha: float = 0.2
     fusion_mode: str = field(default="per_frame", metadata=_choices(*FUSION_MODES))
     reference_frame: str = field(default="last", metadata=_choices(*REFERENCE_FRAMES))
+    spatial_context: str = field(default="stream", metadata=_choices(*SPATIAL_CONTEXTS))
     target_norm: str = field(default="none", metadata=_choices(*TARGET_NORMS))
     train_visual_merger: bool = True
     train_vision_tower: bool = False
@@ -136,6 +146,7 @@ class DataConfig:
     datasets: list[str] = field(default_factory=list)
     features: str | None = None
     tokenizer: str | None = None
+    max_unknown_rate: float = 0.05
     batch_size: int = 1
     num_workers: int = 2
     prefetch_factor: int = 2
@@ -257,6 +268,24 @@ class CheckpointConfig:
 
 
 @dataclass
+class EvalConfig:
+    """Closed-loop evaluation while training, in a built-in world (``fnav-data synth-world``):
+    every ``every`` optimizer steps and at the end, rank 0 drives the model through the first
+    ``episodes`` episodes of the world's ``split`` (at most ``max_steps`` actions each, ``parallel``
+    side by side) and logs their SR, SPL, OS and NE with the step (``closed_loop`` in log.jsonl: the
+    learning curve ``fnav-train plot`` draws); the episodes' records go to
+    ``RUN/eval/during_training/step-NNNNNNN/``. ``world: null`` (the default): none. Not with
+    FSDP (rank 0 alone holds no whole model there)."""
+
+    world: str | None = None
+    split: str = "val_unseen"
+    episodes: int = 24
+    every: int = 500
+    max_steps: int = 120
+    parallel: int = 16
+
+
+@dataclass
 class RunConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     objectives: ObjectiveConfig = field(default_factory=ObjectiveConfig)
@@ -267,6 +296,7 @@ class RunConfig:
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
 
 # ------------------------------------------------------------------------- typed conversion
@@ -568,11 +598,14 @@ def check_run_config(config: RunConfig) -> list[tuple[str, str]]:
         need(model.spatial_weights is not None, "model.spatial_weights",
              "kind qwen3vl needs the local VGGT-1B weights file (e.g. /models/VGGT-1B/model.safetensors)")
     else:
-        need(data.tokenizer == TINY_TOKENIZER, "data.tokenizer",
-             f"kind tiny has its own vocabulary: set data.tokenizer: {TINY_TOKENIZER}")
-        for name in ("hidden_size", "layers", "vision_depth"):
+        need(data.tokenizer is not None, "data.tokenizer",
+             f"kind tiny has no checkpoint to take a tokenizer from: set data.tokenizer: {TINY_TOKENIZER} (a word "
+             "vocabulary of the datasets, made at the start) or a word-level tokenizer.json (fnav-train tokenizer)")
+        for name in ("hidden_size", "layers", "vision_depth", "vision_hidden_size"):
             need(getattr(model.tiny, name) >= 1, f"model.tiny.{name}", "must be >= 1")
         need(model.tiny.hidden_size % 16 == 0, "model.tiny.hidden_size", "must be a multiple of 16 (head size)")
+        need(model.tiny.vision_hidden_size % 16 == 0, "model.tiny.vision_hidden_size",
+             "must be a multiple of 16 (head size)")
     if data.tokenizer == TINY_TOKENIZER:
         need(model.kind == "tiny", "data.tokenizer", "the built-in tiny tokenizer only fits model.kind tiny")
     need(model.merger_hidden_dim >= 1, "model.merger_hidden_dim", "must be >= 1")
@@ -583,6 +616,7 @@ def check_run_config(config: RunConfig) -> list[tuple[str, str]]:
     need(data.shared_slots >= 0, "data.shared_slots", "must be >= 0")
     need(data.max_pixels >= data.min_pixels, "data.max_pixels", f"must be >= data.min_pixels ({data.min_pixels})")
     need(data.max_history is None or data.max_history >= 0, "data.max_history", "must be >= 0")
+    need(0 <= data.max_unknown_rate <= 1, "data.max_unknown_rate", "must be in [0, 1] (1: no check)")
     need("{instruction}" in data.user_template or data.use_human_text, "data.user_template",
          "has no {instruction} placeholder: the instruction would never reach the model")
     need(optim.lr >= 0, "optim.lr", "must be >= 0")
@@ -605,19 +639,35 @@ def check_run_config(config: RunConfig) -> list[tuple[str, str]]:
     need(config.logging.peak_tflops is None or config.logging.peak_tflops > 0, "logging.peak_tflops",
          "must be > 0 (TFLOP/s per device), or null for the device table")
     need(config.checkpoint.every >= 1, "checkpoint.every", "must be >= 1")
+    evaluation = config.eval
+    if evaluation.world is not None:
+        for name in ("episodes", "every", "max_steps", "parallel"):
+            need(getattr(evaluation, name) >= 1, f"eval.{name}", "must be >= 1")
+        need(evaluation.every % config.logging.every == 0, "eval.every",
+             f"must be a multiple of logging.every ({config.logging.every}): the figures go into that step's log line")
+        need(config.distributed.strategy != "fsdp", "eval.world",
+             "closed-loop evaluation while training needs the whole model on rank 0 (ddp); evaluate FSDP runs' "
+             "checkpoints with fnav-train eval --world")
     need(config.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be >= 1")
     objectives = config.objectives
     enabled = [name for name in ("policy", "forward", "inverse", "gen") if getattr(objectives, name)]
     need(bool(enabled), "objectives", "enable at least one objective")
     for name in ("policy", "forward", "inverse", "gen"):
         need(objectives.weight(name) >= 0, f"objectives.{name}_weight", "must be >= 0")
+    weights = objectives.policy_class_weights
+    need(weights is None or (all(w >= 0 for w in weights) and any(w > 0 for w in weights)),
+         "objectives.policy_class_weights", "must be 4 weights >= 0 (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT), "
+         "not all 0; or null")
     need(config.model.target_norm == "none" or data.features is not None, "model.target_norm",
          f"{config.model.target_norm!r} needs statistics from a feature cache: set data.features")
     return problems
 
 
-def tokenizer_path(config: RunConfig) -> str:
-    """The tokenizer the run uses (``tiny`` for the built-in one)."""
+def tokenizer_path(config: RunConfig, run_dir: str | Path | None = None) -> str:
+    """The tokenizer file the run uses; for ``tiny``, ``RUN/tokenizer.json`` (or ``tiny`` when no
+    run directory is given)."""
+    if config.data.tokenizer == TINY_TOKENIZER:
+        return TINY_TOKENIZER if run_dir is None else str(Path(run_dir) / RUN_TOKENIZER)
     if config.data.tokenizer is not None:
         return config.data.tokenizer
     return str(Path(config.model.path or ".") / "tokenizer.json")
@@ -636,6 +686,11 @@ def _check_paths(config: RunConfig, source: str, origins: _Origins | None) -> No
 
     problems: list[tuple[str, str]] = []
     model = config.model
+    if config.eval.world is not None and not (Path(config.eval.world) / "world.json").is_file():
+        problems.append(("eval.world", f"{config.eval.world}: not a world (no world.json; fnav-data synth-world)"))
+    if model.init_checkpoint is not None and not (Path(model.init_checkpoint) / ".metadata").is_file():
+        problems.append(("model.init_checkpoint", f"{model.init_checkpoint}: not a checkpoint directory (no .metadata; "
+                         "a run's RUN/checkpoints/step-NNNNNNN)"))
     if model.kind == "qwen3vl":
         if model.path is not None and not (Path(model.path) / "config.json").is_file():
             problems.append(("model.path", f"{model.path}: not a Qwen3-VL checkpoint directory (no config.json)"))

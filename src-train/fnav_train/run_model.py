@@ -42,7 +42,7 @@ from .checkpointing import (
 )
 from .run_config import ConfigError, RunConfig, check_run_paths, load_run_config
 
-__all__ = ["RunError", "checkpoint_path", "load_run_model", "read_run_config"]
+__all__ = ["RunError", "checkpoint_path", "load_run_model", "read_run_config", "run_agent", "training_history"]
 
 #: The app-state key training saves the model (and optimizer) under (``fnav_train.loop``).
 WEIGHTS_KEY = "weights"
@@ -97,18 +97,20 @@ class _ModelWeights(Stateful):
         set_model_state_dict(self.model, state_dict["model"], options=self.options)
 
 
-def _saved_model_keys(path: Path) -> set[str]:
-    """FQNs of the model tensors in checkpoint ``path`` (``weights.model.<fqn>`` in DCP's
-    flattened metadata)."""
+def _saved_model_shapes(path: Path) -> dict[str, tuple[int, ...] | None]:
+    """FQN -> shape of the model tensors in checkpoint ``path`` (``weights.model.<fqn>`` in DCP's
+    flattened metadata; None for an entry that is not a tensor)."""
     metadata = dcp.FileSystemReader(str(path)).read_metadata()
     prefix = f"{WEIGHTS_KEY}.model."
-    return {name[len(prefix):] for name in metadata.state_dict_metadata if name.startswith(prefix)}
+    return {name[len(prefix):]: (tuple(entry.size) if hasattr(entry, "size") else None)
+            for name, entry in metadata.state_dict_metadata.items() if name.startswith(prefix)}
 
 
-def _load_weights(model: nn.Module, path: Path) -> tuple[int, int]:
+def load_checkpoint_weights(model: nn.Module, path: Path) -> tuple[int, int]:
     """Loads checkpoint ``path``'s model tensors into ``model``; (tensors loaded, frozen tensors
     kept from the build). Raises :class:`CheckpointError` naming the checkpoint."""
-    saved = _saved_model_keys(path)
+    shapes = _saved_model_shapes(path)
+    saved = set(shapes)
     if not saved:
         raise CheckpointError(f"checkpoint {path} holds no model weights ({WEIGHTS_KEY}.model.*)")
     state = get_model_state_dict(model, options=StateDictOptions(ignore_frozen_params=False))
@@ -121,6 +123,12 @@ def _load_weights(model: nn.Module, path: Path) -> tuple[int, int]:
     if unknown:
         raise CheckpointError(f"checkpoint {path} holds tensors the model of the run's config does not have: "
                               f"{len(unknown)}, e.g. {unknown[:3]}")
+    resized = [f"{key} {list(shapes[key])} vs {list(state[key].shape)}" for key in sorted(saved)
+               if shapes[key] is not None and tuple(state[key].shape) != shapes[key]]
+    if resized:
+        raise CheckpointError(f"checkpoint {path} does not fit the model of the run's config: {len(resized)} tensors "
+                              f"have other shapes (checkpoint vs model), e.g. {'; '.join(resized[:3])} (another "
+                              "vocabulary or model size?)")
     with _single_process_quiet():
         dcp.load({WEIGHTS_KEY: _ModelWeights(model, saved)}, checkpoint_id=str(path), no_dist=True)
     return len(saved), len(set(state) - saved)
@@ -153,11 +161,11 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
                       "or on stop)")
             raise CheckpointError(f"{run}: no usable checkpoint in {manager.directory}: {detail}")
     check_model_paths(config, str(run / CONFIG_NAME))
-    model = build_model(config, build_tokenizer(config))
+    model = build_model(config, build_tokenizer(config, run))
     skipped = list(notes)
     for found, path in candidates:
         try:
-            loaded, rebuilt = _load_weights(model, path)
+            loaded, rebuilt = load_checkpoint_weights(model, path)
         except Exception as e:  # a damaged file: report it and take the one before, as resume does
             if step is not None:
                 raise CheckpointError(f"{run}: loading checkpoint {path.name} failed: {type(e).__name__}: "
@@ -173,3 +181,37 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
         return model, config, found
     raise CheckpointError(f"{run}: no checkpoint in {manager.directory} loads:\n  " + "\n  ".join(skipped))
 
+
+def training_history(config: RunConfig) -> tuple[int | None, str]:
+    """The history length the run's prompts had: ``data.max_history``, else what its first
+    dataset was built with; (None, why) when neither is known (the agent's default applies)."""
+    import fnav_data
+
+    from .run_config import built_max_history
+
+    if config.data.max_history is not None:
+        return config.data.max_history, "the run's data.max_history"
+    for directory in config.data.datasets[:1]:
+        try:
+            built = built_max_history(fnav_data.open_dataset(directory))
+        except fnav_data.FnavError as e:
+            return None, f"the default: the run's dataset cannot be read to learn its max_history: {e}"
+        if built is not None:
+            return built, f"what {directory} was built with"
+    return None, "the default: the run names no dataset that records its max_history"
+
+
+def run_agent(model: nn.Module, config: RunConfig, run_dir: str | Path, *, device=None, max_steps: int | None = None):
+    """The agent of a run's model: the run's tokenizer and prompt, pixel settings and history
+    length, so that its prompts are the ones training saw (``tests/train/test_parity.py``).
+    Returns ``(agent, where the history length came from)``."""
+    from .agent import MAX_STEPS, FutureNavAgent
+    from .loop import build_tokenizer
+
+    data = config.data
+    max_history, history_from = training_history(config)
+    agent = FutureNavAgent(model, build_tokenizer(config, run_dir), device=device,
+                           max_steps=MAX_STEPS if max_steps is None else max_steps, max_history=max_history,
+                           qwen_source=data.qwen_source, min_pixels=data.min_pixels, max_pixels=data.max_pixels,
+                           vggt_width=data.vggt_width)
+    return agent, history_from

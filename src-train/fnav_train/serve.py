@@ -60,8 +60,6 @@ MAX_FRAME_PIXELS = 4096 * 4096
 FRAME_CONTENT_TYPES = ("image/jpeg", "image/png", "application/octet-stream")
 #: Remembered ids of expired sessions, so they answer "expired" rather than "unknown".
 _EXPIRED_IDS_KEPT = 4096
-#: The built-in tokenizer of ``model.kind: tiny`` runs (their exports carry no tokenizer.json).
-TINY_TOKENIZER = "tiny"
 
 log = logging.getLogger(__name__)
 
@@ -195,7 +193,7 @@ class RobotServer:
     def from_model_dir(cls, model_dir: str | Path, *, device="cpu", tokenizer: str | Path | None = None,
                        **settings) -> RobotServer:
         """Loads an exported model directory onto ``device``. ``tokenizer``: a ``tokenizer.json``
-        (default: the one in ``model_dir``) or ``"tiny"`` for the tiny runs' built-in one."""
+        (default: the one in ``model_dir``, which ``fnav-train export`` writes)."""
         import torch
 
         from .export import load_exported
@@ -207,11 +205,7 @@ class RobotServer:
             tokenizer = model_dir / "tokenizer.json"
             if not tokenizer.is_file():
                 raise FileNotFoundError(f"no tokenizer.json in {model_dir}: export with --assets-from DIR, or name "
-                                        f"one with --tokenizer FILE ('{TINY_TOKENIZER}' for a tiny run's export)")
-        elif str(tokenizer) == TINY_TOKENIZER:
-            from .tiny import tiny_chat_tokenizer
-
-            tokenizer = tiny_chat_tokenizer()
+                                        "one with --tokenizer FILE")
         elif not Path(tokenizer).is_file():
             raise FileNotFoundError(f"tokenizer {tokenizer} does not exist")
         model, _ = load_exported(model_dir)

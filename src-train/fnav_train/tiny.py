@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import re
-
 import torch
 from transformers import Qwen3VLConfig
 
@@ -23,17 +21,22 @@ QWEN_VOCAB_SIZE = 151936
 
 
 def tiny_qwen3vl_config(hidden: int = 64, layers: int = 2, vision_depth: int = 2, *, qwen_vocabulary: bool = False,
-                        patch_size: int = 8, max_positions: int = 2048) -> Qwen3VLConfig:
-    """A tiny random Qwen3-VL: the 512-token test vocabulary of this module by default, or the
-    real Qwen3 vocabulary and token ids (``qwen_vocabulary``; use ``patch_size=16``, the loader's)."""
+                        patch_size: int = 8, max_positions: int = 2048, vocabulary: tuple[int, dict] | None = None,
+                        vision_hidden: int = 32) -> Qwen3VLConfig:
+    """A tiny random Qwen3-VL: the 512-token test vocabulary of this module by default, the real
+    Qwen3 vocabulary and token ids (``qwen_vocabulary``; use ``patch_size=16``, the loader's), or
+    ``vocabulary = (size, special ids)`` of a tokenizer (:func:`tiny_vocabulary`)."""
     heads = max(2, hidden // 16)
+    vocab_size = QWEN_VOCAB_SIZE if qwen_vocabulary else 512
     tokens = {} if qwen_vocabulary else dict(
         image_token_id=IMAGE_TOKEN, video_token_id=VIDEO_TOKEN,
         vision_start_token_id=VISION_START, vision_end_token_id=VISION_END,
     )
+    if vocabulary is not None:
+        vocab_size, tokens = vocabulary[0], dict(vocabulary[1])
     return Qwen3VLConfig(
         text_config=dict(
-            vocab_size=QWEN_VOCAB_SIZE if qwen_vocabulary else 512,
+            vocab_size=vocab_size,
             hidden_size=hidden,
             intermediate_size=2 * hidden,
             num_hidden_layers=layers,
@@ -45,7 +48,8 @@ def tiny_qwen3vl_config(hidden: int = 64, layers: int = 2, vision_depth: int = 2
                              "mrope_interleaved": True},
         ),
         vision_config=dict(
-            depth=vision_depth, hidden_size=32, intermediate_size=64, num_heads=2, out_hidden_size=hidden,
+            depth=vision_depth, hidden_size=vision_hidden, intermediate_size=2 * vision_hidden,
+            num_heads=max(2, vision_hidden // 16), out_hidden_size=hidden,
             patch_size=patch_size, spatial_merge_size=2, temporal_patch_size=2, num_position_embeddings=16,
             deepstack_visual_indexes=[0],
         ),
@@ -54,26 +58,27 @@ def tiny_qwen3vl_config(hidden: int = 64, layers: int = 2, vision_depth: int = 2
 
 
 def tiny_chat_tokenizer():
-    """A word-level tokenizer whose special-token ids are the tiny Qwen3-VL's (the constants
-    above): the released prompt's words and the action names are in the vocabulary, other words
-    map to one unknown token. For tests and smoke runs of ``model.kind: tiny`` (``data.tokenizer:
-    tiny``)."""
-    from fnav_data.text import ACTIONS, DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
-    from tokenizers import AddedToken, Tokenizer, models, pre_tokenizers
+    """The word-level tokenizer of :mod:`fnav_train.word_tokenizer` over the prompt's words alone
+    (every instruction word is unknown to it), with the special-token ids above: for tests of
+    random models that read no instruction. A run of ``model.kind: tiny`` makes its own, covering
+    its datasets' instructions (``data.tokenizer: tiny``)."""
+    from .word_tokenizer import build_word_tokenizer
 
-    specials = {"<|endoftext|>": PAD, "<|image_pad|>": IMAGE_TOKEN, "<|video_pad|>": VIDEO_TOKEN,
-                "<|vision_start|>": VISION_START, "<|vision_end|>": VISION_END,
-                "<|im_end|>": IM_END, "<|im_start|>": IM_END + 1}
-    text = " ".join([DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE, "system user assistant", *ACTIONS])
-    words = sorted(set(re.findall(r"\w+|[^\w\s]+", text)))
-    first = 20  # ids below stay free (0 = pad, 1 = unknown)
-    if first + len(words) > IMAGE_TOKEN:
-        raise AssertionError("the tiny vocabulary overflows into the special tokens")
-    vocab = {"[UNK]": 1, **{word: first + i for i, word in enumerate(words)}, **specials}
-    tokenizer = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
-    tokenizer.pre_tokenizer = pre_tokenizers.Whitespace()
-    tokenizer.add_special_tokens([AddedToken(token, special=True, normalized=False) for token in specials])
-    return tokenizer
+    return build_word_tokenizer()
+
+
+def tiny_vocabulary(tokenizer) -> tuple[int, dict]:
+    """``(vocabulary size, the Qwen3-VL config's special-token ids)`` of a ``tokenizers.Tokenizer``
+    (the size covers its largest id)."""
+    names = {"image_token_id": "<|image_pad|>", "video_token_id": "<|video_pad|>",
+             "vision_start_token_id": "<|vision_start|>", "vision_end_token_id": "<|vision_end|>"}
+    ids = {}
+    for key, token in names.items():
+        found = tokenizer.token_to_id(token)
+        if found is None:
+            raise ValueError(f"the tokenizer has no {token!r} token: not a chat tokenizer for Qwen3-VL")
+        ids[key] = int(found)
+    return max(tokenizer.get_vocab(with_added_tokens=True).values()) + 1, ids
 
 
 def tiny_futurenav_config(**overrides) -> FutureNavConfig:

@@ -25,6 +25,8 @@ from .closed_loop import MAX_EPISODE_STEPS, Agent, episode_file, evaluate_closed
 from .metrics import DTW_FASTDTW, format_metrics_table
 
 RANDOM_LABEL = "random"
+#: Episodes run side by side by default (measured by bench/bench_closed_loop.py).
+DEFAULT_PARALLEL = 16
 FORWARD_LABEL = "forward-then-stop"
 
 
@@ -56,17 +58,23 @@ def evaluate_in_world(
     dtw_variant: str = DTW_FASTDTW,
     report: Callable[[str], None] = print,
     progress: bool = True,
+    parallel: int = DEFAULT_PARALLEL,
+    shuffle_instructions: bool = False,
 ) -> dict | None:
-    """Runs every agent over the split's first ``episodes`` episodes; on rank 0 returns
-    ``{"summaries": {label: summary}, "table": markdown}`` and writes the files above. An episode
-    ends at STOP or after ``max_steps`` actions (VLN-CE: 500)."""
+    """Runs every agent over the split's first ``episodes`` episodes, ``parallel`` of them side
+    by side (one batched model call per step); on rank 0 returns ``{"summaries": {label:
+    summary}, "table": markdown}`` and writes the files above. An episode ends at STOP or after
+    ``max_steps`` actions (VLN-CE: 500). ``shuffle_instructions``: every episode is given another
+    episode's instruction (the control that tells whether an agent reads its instruction)."""
     from fnav_data.world import WorldEnvironment
 
-    env = WorldEnvironment(world_dir, split, max_episodes=episodes, max_steps=max_steps)
+    env = WorldEnvironment(world_dir, split, max_episodes=episodes, max_steps=max_steps,
+                           shuffle_instructions=shuffle_instructions)
+    envs = env.parallel(parallel)
     out = Path(out_dir)
     summaries = {}
     for label, agent in agents.items():
-        summary = evaluate_closed_loop(agent, env, agent_dir(out, label), rank=rank, world_size=world_size,
+        summary = evaluate_closed_loop(agent, envs, agent_dir(out, label), rank=rank, world_size=world_size,
                                        barrier=barrier, max_steps=max_steps,
                                        dtw_variant=dtw_variant, report=report,
                                        progress=f"closed loop {label}" if progress else None)

@@ -48,7 +48,7 @@ def run(dataset, tmp_path_factory):
 def checkpoint_model(run: Path) -> torch.nn.Module:
     """The newest checkpoint's model as training's resume loads it."""
     config = load_run_config(run / "config.yaml")
-    model = build_model(config, build_tokenizer(config))
+    model = build_model(config, build_tokenizer(config, run))
     state = {"weights": ModelOptimizerState(model, build_optimizer(model, config))}
     loaded = CheckpointManager(run / "checkpoints", keep_last=3, report=lambda message: None).load(state)
     assert loaded is not None
@@ -64,7 +64,7 @@ def eval_batches(run: Path, dataset: Path, batch_size: int, count: int) -> list[
     """The first ``count`` batches in dataset order, with the copy baseline's current targets."""
     config = load_run_config(run / "config.yaml")
     data = config.data
-    part = FutureNavDataset(dataset, build_tokenizer(config), features=data.features, min_pixels=data.min_pixels,
+    part = FutureNavDataset(dataset, build_tokenizer(config, run), features=data.features, min_pixels=data.min_pixels,
                             max_pixels=data.max_pixels, vggt_width=data.vggt_width, missing_targets="mask",
                             current_targets=True, shared_slots=0)
     loader = torch.utils.data.DataLoader(part, batch_size=batch_size, collate_fn=identity)
@@ -120,7 +120,9 @@ def test_export_loads_back_with_the_checkpoints_tensors_and_predictions(run, dat
     assert cli.main(["export", str(run), str(out)]) == 0
     printed = capsys.readouterr().out
     assert f"checkpoint step-0000002 (step 2), to {out}" in printed
-    assert "model.safetensors" in printed and "no tokenizer files: the run uses the built-in tiny tokenizer" in printed
+    assert "model.safetensors" in printed and f"tokenizer / processor files from {run}: tokenizer.json" in printed
+    # The run's own word vocabulary travels with the model: serve and the released agent read it.
+    assert (out / "tokenizer.json").read_bytes() == (run / "tokenizer.json").read_bytes()
 
     exported, _ = load_exported(out)
     exported.eval()
@@ -155,14 +157,17 @@ def test_export_loads_back_with_the_checkpoints_tensors_and_predictions(run, dat
 
 def test_export_copies_the_tokenizer_files_of_a_real_tokenizer(tmp_path):
     config = load_run_config(SMOKE, ["data.datasets=[x]"])
-    assert cli.export_assets_dir(config) is None  # the built-in tiny tokenizer
+    run = tmp_path / "run"
+    assert cli.export_assets_dir(config, run) == run  # the tiny run's own RUN/tokenizer.json
     model_dir = tmp_path / "Qwen3-VL"
     qwen = dataclasses.replace(config, model=dataclasses.replace(config.model, kind="qwen3vl", path=str(model_dir)),
                                data=dataclasses.replace(config.data, tokenizer=None))
-    assert cli.export_assets_dir(qwen) == model_dir  # <model.path>/tokenizer.json
+    assert cli.export_assets_dir(qwen, run) == model_dir  # <model.path>/tokenizer.json
     own = dataclasses.replace(qwen, data=dataclasses.replace(qwen.data,
                                                              tokenizer=str(tmp_path / "t" / "tokenizer.json")))
-    assert cli.export_assets_dir(own) == tmp_path / "t"
+    assert cli.export_assets_dir(own, run) == tmp_path / "t"
+    other = dataclasses.replace(qwen, data=dataclasses.replace(qwen.data, tokenizer=str(tmp_path / "vocab.json")))
+    assert cli.export_assets_dir(other, run) is None  # the released agent would not find it
 
 
 # ------------------------------------------------------------------------------ eval

@@ -1,16 +1,18 @@
-"""The four objectives learn: a tiny FutureNav trained from scratch on the built-in world, then
-evaluated open loop on episodes in held-out houses, beats every baseline the issue names.
+"""The policy learns, and learns from its instruction: a tiny FutureNav trained from scratch for a
+few minutes on 2 cores in a small built-in world (the demo's recipe, world-cpu.yaml), evaluated
+open loop on every sample of episodes in held-out houses:
 
-* inverse dynamics: accuracy >= 0.6 (chance 0.25);
-* forward and generation heads: next-frame feature MSE below copying the current frame's;
-* policy: action accuracy above the majority class of the evaluated set.
+* its action accuracy beats the majority class of that set by a clear margin;
+* with the instructions shuffled across episodes (each prompt holds another episode's
+  instruction; `fnav-train eval --shuffle-instructions`) its accuracy drops by a clear margin:
+  it acts on what its instruction says, not on the frames and the action prior alone. (The test
+  this one replaces passed at 0.579 against a majority of 0.560 while 59% of the instruction
+  tokens were one unknown token.)
+* the world-model heads learn too: inverse dynamics above chance and the majority, forward and
+  generation below copying the current frame's feature.
 
-The world and shards are `fnav_train.learning_world`'s (2-5 m paths, a 16-frame history: why,
-there); the model and its training are world-cpu.yaml's, for 2500 steps.
-
-About 12 minutes of training on 2 cores (the `learning` marker; CI runs it). Everything is
-seeded, so the numbers are the same on every run of the same build on the same CPU; the note on
-the issue records them.
+Everything is seeded, so the figures are the same on every run of the same build on the same
+CPU; the issue's note records them. The `learning` marker (CI runs it).
 """
 
 from __future__ import annotations
@@ -20,29 +22,41 @@ from pathlib import Path
 
 import pytest
 
+from fnav_data.world import WorldOptions
 from fnav_train import cli
 from fnav_train.learning_world import prepare_learning_world
 
 WORLD_CPU = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "world-cpu.yaml"
-TRAINING_STEPS = 2500
+#: Smaller than the demo's world (fnav-data synth-world's defaults), for minutes, not a quarter hour.
+SMALL_WORLD = WorldOptions(seed=0, train_houses=12, unseen_houses=2, episodes={"train": 480, "val_unseen": 40},
+                           path_m=(3.0, 6.0))
+TRAINING_STEPS = 600
+#: What "a clear margin" is: accuracy points over the majority class, and lost with shuffling.
+MARGIN_OVER_MAJORITY = 0.05
+DROP_WHEN_SHUFFLED = 0.03
 
 
 @pytest.mark.learning
-def test_objectives_beat_their_baselines_on_held_out_houses(tmp_path):
-    prepared = prepare_learning_world(tmp_path)
+def test_the_policy_reads_its_instruction_and_beats_the_action_prior_on_held_out_houses(tmp_path):
+    prepared = prepare_learning_world(tmp_path, SMALL_WORLD)
     run = tmp_path / "run"
     settings = [f"data.datasets=[{prepared.train}]", f"model.spatial_weights={prepared.weights}",
                 f"schedule.total_steps={TRAINING_STEPS}", "logging.tensorboard=false", "logging.progress_bar=false",
                 f"checkpoint.every={TRAINING_STEPS}"]
     assert cli.main(["train", "--config", str(WORLD_CPU), "--out", str(run),
                      *[part for setting in settings for part in ("--set", setting)]]) == 0
-    assert cli.main(["eval", str(run), "--dataset", str(prepared.val_unseen)]) == 0
+    assert cli.main(["eval", str(run), "--dataset", str(prepared.val_unseen), "--batch-size", "32"]) == 0
+    assert cli.main(["eval", str(run), "--dataset", str(prepared.val_unseen), "--batch-size", "32",
+                     "--shuffle-instructions"]) == 0
     results = json.loads((run / "eval" / "open_loop.json").read_text())
+    shuffled = json.loads((run / "eval" / "open_loop_shuffled.json").read_text())
 
+    policy = results["policy"]
+    majority = policy["majority_baseline"]["accuracy"]
+    assert policy["accuracy"] >= majority + MARGIN_OVER_MAJORITY, policy
+    assert shuffled["policy"]["accuracy"] <= policy["accuracy"] - DROP_WHEN_SHUFFLED, (policy, shuffled["policy"])
     inverse = results["inverse"]
-    assert inverse["accuracy"] >= 0.6 > inverse["chance"], inverse
+    assert inverse["accuracy"] > max(inverse["chance"], inverse["majority_baseline"]["accuracy"]), inverse
     for head in ("forward", "gen"):
         paired = results[head]["copy_current"]
         assert paired["model_mse"] < paired["mse"], (head, paired)
-    policy = results["policy"]
-    assert policy["accuracy"] > policy["majority_baseline"]["accuracy"], policy

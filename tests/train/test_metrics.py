@@ -442,7 +442,20 @@ def test_aggregation_averages_each_metric_over_episodes():
         "SDTW (%)": "66.67",
         "Steps": "42.0",
         "DTW": DTW_FASTDTW,
+        # Three episodes: any of them may be drawn three times over.
+        "SR 95% CI (%)": "0.0-100.0",
+        "SPL 95% CI (%)": "0.0-100.0",
     }
+
+
+def test_the_bootstrap_interval_of_a_rate_is_about_the_binomial_one_and_repeats():
+    from fnav_train.metrics import bootstrap_interval
+
+    values = [1.0] * 40 + [0.0] * 60
+    low, high = bootstrap_interval(values)
+    half = 1.96 * (0.4 * 0.6 / 100) ** 0.5  # the normal approximation: 0.096
+    assert low == pytest.approx(0.4 - half, abs=0.02) and high == pytest.approx(0.4 + half, abs=0.02)
+    assert bootstrap_interval(values) == [low, high] and bootstrap_interval([0.5]) == [0.5, 0.5]
 
 
 def test_aggregation_refuses_mixed_variants_duplicates_and_nothing():

@@ -25,7 +25,8 @@ from fnav_helpers import build_with_targets
 from fnav_train import cli
 from fnav_train.checkpointing import CheckpointError, CheckpointManager, ObjectState, checkpoint_problem
 from fnav_train.loop import build_model, build_optimizer, build_tokenizer, compile_decoder_layers, lr_factor
-from fnav_train.run_config import ConfigError, load_run_config, run_config_to_dict, save_run_config
+from fnav_train.run_config import RUN_TOKENIZER, ConfigError, load_run_config, run_config_to_dict, save_run_config
+from fnav_train.tiny import tiny_chat_tokenizer
 
 SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
 LOSSES = ("policy", "forward", "inverse", "gen")
@@ -257,9 +258,16 @@ def test_warmup_then_cosine():
     assert factors[-1] > 0.1 and lr_factor(10, config) == pytest.approx(0.1)
 
 
-def test_parameter_groups_cover_every_trainable_parameter_and_compile_wraps_decoder_layers():
+def prompt_only_tokenizer(config, directory: Path):
+    """The run's chat tokenizer with the prompt-only tiny vocabulary, for tests of model structure
+    that need no dataset (a run writes its own covering one)."""
+    tiny_chat_tokenizer().save(str(directory / RUN_TOKENIZER))
+    return build_tokenizer(config, directory)
+
+
+def test_parameter_groups_cover_every_trainable_parameter_and_compile_wraps_decoder_layers(tmp_path):
     config = load_run_config(SMOKE, ["data.datasets=[x]"])
-    model = build_model(config, build_tokenizer(config))
+    model = build_model(config, prompt_only_tokenizer(config, tmp_path))
     optimizer = build_optimizer(model, config)
     names = [group["name"] for group in optimizer.param_groups]
     assert names == ["language_model", "language_model.no_decay", "merger", "merger.no_decay", "heads",
@@ -271,12 +279,12 @@ def test_parameter_groups_cover_every_trainable_parameter_and_compile_wraps_deco
     assert all(layer._compiled_call_impl is not None for layer in model.model.language_model.layers)
 
 
-def test_the_vision_tower_trains_in_its_own_group_only_when_asked():
+def test_the_vision_tower_trains_in_its_own_group_only_when_asked(tmp_path):
     for train_tower, train_merger in ((False, True), (True, True), (True, False)):
         config = load_run_config(SMOKE, ["data.datasets=[x]", f"model.train_vision_tower={str(train_tower).lower()}",
                                          f"model.train_visual_merger={str(train_merger).lower()}",
                                          "optim.groups.vision.lr=0.5"])
-        model = build_model(config, build_tokenizer(config))
+        model = build_model(config, prompt_only_tokenizer(config, tmp_path))
         optimizer = build_optimizer(model, config)
         tower = [p for n, p in model.model.visual.named_parameters() if "merger" not in n]
         assert tower and all(p.requires_grad == train_tower for p in tower)
@@ -365,7 +373,7 @@ def test_mfu_is_logged_against_the_peak_given(dataset, tmp_path):
             "logging.tensorboard=false", "logging.peak_tflops=1.0e-6"]
     assert cli.main(smoke_args(dataset, run, *[part for s in sets for part in ("--set", s)])) == 0
     config = load_run_config(run / "config.yaml")
-    parameters = language_model_parameters(build_model(config, build_tokenizer(config)))
+    parameters = language_model_parameters(build_model(config, build_tokenizer(config, run)))
     for line in read_log(run):
         assert line["mfu"] == pytest.approx(6 * parameters * line["tokens_per_s"] / (1.0e-6 * 1e12), rel=1e-12)
     assert peak_tflops("NVIDIA H100 80GB HBM3") == 989.4 and peak_tflops("NVIDIA H100 PCIe") == 756.0

@@ -144,3 +144,53 @@ def test_open_loop_splits_inverse_dynamics_by_frame_gap(world_run, capsys):
     overall, adjacent = results["inverse"], results["inverse_adjacent"]
     assert 0 < adjacent["samples"] < overall["samples"]
     assert adjacent["samples"] + adjacent["excluded"] == overall["samples"]
+
+
+def test_episodes_side_by_side_give_each_episode_what_it_gets_alone(world_run, tmp_path):
+    """The batched closed loop (episodes on several environments, one model call per step, each
+    frame encoded once) writes every episode's record exactly as the one-at-a-time loop does, for
+    the trained agent and for the reference agents."""
+    from fnav_train.run_model import load_run_model, run_agent
+
+    world, run = world_run
+    model, config, _ = load_run_model(run, report=None)
+    agent, _ = run_agent(model, config, run, max_steps=12)
+    agents = {"model": agent, **reference_agents(world)}
+    records = {}
+    for parallel in (1, 3):
+        out = tmp_path / f"parallel-{parallel}"
+        evaluate_in_world(agents, world, "train", out, max_steps=12, maps=0, progress=False, parallel=parallel,
+                          report=lambda message: None)
+        records[parallel] = {path.relative_to(out): json.loads(path.read_text())
+                             for path in sorted(out.glob("*/[0-9]*.json"))}
+    assert len(records[1]) == 9 and records[1] == records[3]
+    actions = [record["actions"] for name, record in records[1].items() if name.parts[0] == "model"]
+    assert len({tuple(a) for a in actions}) > 1 or len(actions[0]) > 1  # the model acted, not a constant
+
+
+def test_closed_loop_while_training_logs_the_learning_curve_and_leaves_resume_exact(world_run, tmp_path, capsys):
+    """eval.world: every eval.every steps the model drives the world's episodes and the log line
+    of that step carries SR/SPL/OS/NE; plot draws the curve. The evaluation draws on no random
+    state, so a run stopped after an evaluation and resumed logs the losses of one that was not."""
+    world, run = world_run
+    train = run.parent / "train"
+    weights = run.parent / "vggt-tiny.safetensors"
+    settings = [f"data.datasets=[{train}]", f"model.spatial_weights={weights}", "schedule.total_steps=4",
+                "schedule.warmup_steps=1", "checkpoint.every=2", "data.num_workers=0", "logging.tensorboard=false",
+                "logging.progress_bar=false", "logging.every=1", f"eval.world={world}", "eval.split=val_unseen",
+                "eval.episodes=2", "eval.every=2", "eval.max_steps=5"]
+    flags = [part for setting in settings for part in ("--set", setting)]
+    whole, stopped = tmp_path / "whole", tmp_path / "stopped"
+    assert cli.main(["train", "--config", str(SMOKE), "--out", str(whole), *flags]) == 0
+    records = [json.loads(line) for line in (whole / "log.jsonl").read_text().splitlines()]
+    curve = {r["step"]: r["closed_loop"] for r in records if "closed_loop" in r}
+    assert sorted(curve) == [2, 4] and all(c["episodes"] == 2 and 0 <= c["success"] <= 1 for c in curve.values())
+    assert "step 2: closed loop on 2 val_unseen episodes" in capsys.readouterr().err
+    assert len(list((whole / "eval" / "during_training" / "step-0000004" / "model").glob("2*.json"))) == 2
+    assert cli.main(["plot", str(whole)]) == 0 and (whole / "plots" / "losses.png").read_bytes()[:8] == PNG_MAGIC
+
+    assert cli.main(["train", "--config", str(SMOKE), "--out", str(stopped), *flags, "--until-step", "2"]) == 0
+    assert cli.main(["resume", str(stopped)]) == 0
+    resumed = [json.loads(line) for line in (stopped / "log.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["losses"]) for r in resumed] == [(r["step"], r["losses"]) for r in records]
+    assert [r.get("closed_loop") for r in resumed] == [r.get("closed_loop") for r in records]

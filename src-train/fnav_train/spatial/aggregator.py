@@ -159,3 +159,33 @@ class VGGTAggregator(nn.Module):
             ]
             state.frames = state.frames[:start] + state.frames[len(state.frames) - recent :]
         return torch.cat((frame_out, global_out), dim=-1)[:, self.config.patch_start_idx :]
+
+    def stream_many(self, frames: torch.Tensor, states: list[StreamState]) -> torch.Tensor:
+        """frames: [N, 3, H, W], the next frame of N streams of one sequence each (``states``,
+        updated in place, as :meth:`stream` updates one). Streams whose caches hold as many frames
+        (and agree on being new) run as one batch. Returns [N, patches, 2 * embed_dim]."""
+        if frames.shape[0] != len(states):
+            raise ValueError(f"{frames.shape[0]} frames for {len(states)} streams")
+        groups: dict[tuple, list[int]] = {}
+        for index, state in enumerate(states):
+            groups.setdefault((state.frames_seen == 0, len(state.frames), state.keep), []).append(index)
+        out: list[torch.Tensor | None] = [None] * len(states)
+        for (_, _, keep), members in groups.items():
+            first = states[members[0]]
+            joined = StreamState(
+                past_kv=[None if first.past_kv[layer] is None else tuple(
+                    torch.cat([states[m].past_kv[layer][part] for m in members]) for part in range(2))
+                    for layer in range(self.config.depth)],
+                frames_seen=first.frames_seen, keep=keep, frames=list(first.frames))
+            features = self.stream(frames[members], joined)
+            for row, member in enumerate(members):
+                state = states[member]
+                state.past_kv = [None if kv is None else tuple(t[row:row + 1] for t in kv) for kv in joined.past_kv]
+                # The cached frames' positions follow the same rule: only the count decides what is cut.
+                kept = [*state.frames, state.frames_seen]
+                if len(kept) > len(joined.frames):
+                    start, recent = keep
+                    kept = kept[:start] + kept[len(kept) - recent:]
+                state.frames, state.frames_seen = kept, state.frames_seen + 1
+                out[member] = features[row]
+        return torch.stack(out)  # type: ignore[arg-type]

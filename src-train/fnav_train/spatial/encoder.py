@@ -64,6 +64,16 @@ class VGGTSpatialEncoder(nn.Module):
             return self.aggregator.stream(frame.to(self._dtype()), state), state
 
     @torch.no_grad()
+    def encode_streams(self, frames: torch.Tensor, states: list[StreamState | None],
+                       keep: tuple[int, int] | None = None) -> tuple[torch.Tensor, list[StreamState]]:
+        """The next frame ``[N, 3, H, W]`` of each of N separate streams (one sequence each;
+        None: a new one caching at most ``keep`` frames) -> ``([N, patches, feature_dim], states)``:
+        what N calls of :meth:`encode_stream` give, with the streams at the same point batched."""
+        states = [state if state is not None else self.aggregator.new_stream(keep) for state in states]
+        with self._autocast(frames.device):
+            return self.aggregator.stream_many(frames.to(self._dtype()), states), states
+
+    @torch.no_grad()
     def pooled_features(self, frames: torch.Tensor) -> torch.Tensor:
         """Each frame [N, 3, H, W] encoded on its own, patch tokens mean-pooled -> [N, feature_dim].
 

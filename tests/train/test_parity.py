@@ -1,0 +1,123 @@
+"""Train = inference: the agent's prompt at step t of a world episode, replayed along the expert's
+actions, is the shard sample of step t that training read: the same token ids up to the answer,
+the same frames (the history rule's choice, in order, pixel for pixel), the same fused image
+embeddings and next-token logits, and the sample's previous action is the one the expert took.
+Checked for the run's own agent (`fnav_train.run_model.run_agent`, what `fnav-train eval --world`
+and `fnav-train dagger` drive) and the loader training builds (`fnav_train.loop.training_dataset`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+import fnav_data
+from fnav_data import _core
+from fnav_data.features import encode_features
+from fnav_data.world import WorldEnvironment, WorldOptions, load_world, synth_world, world_sources
+from fnav_train import cli
+from fnav_train.batch import locate_sequence_layout
+from fnav_train.loop import build_tokenizer, training_dataset
+from fnav_train.run_model import load_run_model, run_agent
+from fnav_train.spatial.registry import build_vggt_feature_encoder, write_random_weights
+
+WORLD_CPU = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "world-cpu.yaml"
+#: Short, so that steps past it show the linspace-spread history.
+HISTORY = 4
+
+
+@pytest.fixture(scope="module")
+def world_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("parity")
+    world = root / "world"
+    synth_world(world, WorldOptions(seed=3, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 1},
+                                    rooms=(1, 2), path_m=(2.0, 4.0)), workers=1, progress=False)
+    sources = world_sources(world, load_world(world)["summary"])
+    fnav_data.build_shards([sources["train"]], root / "train", workers=1, max_history=HISTORY)
+    weights = write_random_weights(root / "vggt-tiny.safetensors", "tiny", seed=0)
+    encode_features(root / "train", build_vggt_feature_encoder(weights, size="tiny"), name="targets")
+    run = root / "run"
+    settings = [f"data.datasets=[{root / 'train'}]", f"model.spatial_weights={weights}", "schedule.total_steps=2",
+                "schedule.warmup_steps=1", "checkpoint.every=2", "logging.tensorboard=false",
+                "logging.progress_bar=false"]
+    assert cli.main(["train", "--config", str(WORLD_CPU), "--out", str(run),
+                     *[part for setting in settings for part in ("--set", setting)]]) == 0
+    return world, root / "train", run
+
+
+def _samples_by_step(dataset, episode_index: int) -> dict[int, int]:
+    table = dataset.data.sample_table().to_pydict()
+    return {int(step): i for i, (episode, step) in enumerate(zip(table["episode"], table["step"]))
+            if int(episode) == episode_index}
+
+
+def test_the_agents_prompt_is_the_training_sample_of_the_same_step(world_run):
+    world, shards, run = world_run
+    model, config, _ = load_run_model(run, report=None)
+    assert config.model.spatial_context == "frame" and config.data.qwen_source == "frame"
+    agent, _ = run_agent(model, config, run)
+    assert agent.max_history == HISTORY
+    dataset = training_dataset(config, build_tokenizer(config, run), str(shards), shared_slots=0)
+    env = WorldEnvironment(world, "train")
+    checked_spread = 0
+    for episode_index, episode in enumerate(env.episodes()):
+        assert dataset.data.episode(episode_index)["episode_id"] == str(episode.episode_id)
+        by_step = _samples_by_step(dataset, episode_index)
+        assert len(by_step) == len(episode.expert_actions)
+        state = agent.start(episode.instruction, episode_id=episode.episode_id)
+        rgb = env.reset(episode)
+        for t, expert_action in enumerate(episode.expert_actions):
+            agent.act_batch([state], [rgb])
+            index = by_step[t]
+            sample = dataset.data.sample(index, frames=False)
+            batch = dataset.__getitems__([index])
+            prompt = agent.prompt_of(state)
+            where = f"episode {episode.episode_id}, step {t}"
+            # The frames: the history rule's, in order.
+            first_frame = sample["frame_ids"][-1] - t
+            assert [f - first_frame for f in sample["frame_ids"]] == agent.shown_frames_of(state), where
+            assert agent.shown_frames_of(state) == _core.history_frames(t, HISTORY), where
+            checked_spread += t > HISTORY
+            # The tokens up to the answer; the sample's labels start right after them.
+            ids = prompt["input_ids"][0]
+            assert torch.equal(batch["input_ids"][0, : len(ids)], ids), where
+            assert (batch["labels"][0, : len(ids)] == -100).all() and batch["labels"][0, len(ids)] != -100, where
+            # The pixels of every shown frame.
+            assert torch.equal(prompt["image_grid_thw"], batch["image_grid_thw"]), where
+            assert torch.equal(prompt["pixel_values"], batch["pixel_values"]), where
+            # What the language model is given: the fused image embeddings, and its answer logits.
+            assert _image_embeddings(model, prompt) == pytest.approx(_image_embeddings(model, batch), abs=1e-5), where
+            # Labels: the action is the expert's at t, the previous one the expert's at t-1.
+            assert sample["action"] == expert_action, where
+            assert sample["prev_action"] == (episode.expert_actions[t - 1] if t else -1), where
+            rgb, _ = env.step(expert_action)
+    assert checked_spread > 0  # some steps showed the spread (linspace) history
+
+
+def _image_embeddings(model, batch) -> list[float]:
+    layout = locate_sequence_layout(batch["input_ids"], batch["attention_mask"], None, batch["mm_token_type_ids"],
+                                    batch["image_grid_thw"], model.merge_size)
+    with torch.no_grad():
+        fused = model.fused_image_features(batch["pixel_values"], batch["image_grid_thw"], batch.get("images_vggt"),
+                                           layout, spatial_features=batch.get("spatial_features"))
+    return torch.cat(fused.pooler_output).flatten().tolist()
+
+
+def test_the_agent_decides_from_the_kept_encodings_as_from_the_pixels(world_run):
+    """What act_batch gives the model (each frame's vision output and spatial features, kept
+    from its own step) decodes to the answer the same prompt gives from its pixels."""
+    from fnav_train.inference import predict_action
+
+    world, _, run = world_run
+    model, config, _ = load_run_model(run, report=None)
+    agent, _ = run_agent(model, config, run)
+    env = WorldEnvironment(world, "train")
+    episode = env.episodes()[0]
+    state = agent.start(episode.instruction, episode_id=episode.episode_id)
+    rgb = env.reset(episode)
+    for t, action in enumerate(episode.expert_actions[:HISTORY + 3]):
+        agent.act_batch([state], [rgb])
+        from_pixels = predict_action(model, agent.prompt_of(state), agent.vocabulary)
+        assert state.texts[-1] == from_pixels.texts[0], t
+        rgb, _ = env.step(action)
