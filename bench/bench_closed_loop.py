@@ -7,7 +7,7 @@ world, one episode at a time against many side by side (CPU; not CI).
 Without --run, a small world (160 training episodes) and a 200-step world-cpu run on it are made
 under --work once and reused. Then each loop runs the same --episodes val_unseen episodes
 (at most --max-steps actions) --repeat times; the table gives the median episode-steps per second
-and its ratio to the one-at-a-time loop:
+and its ratios to the two one-at-a-time loops:
 
 * ``re-encode``: one episode at a time, every shown frame through the vision tower again at every
   step (its pixels decoded again), as the agent did before frames were kept;
@@ -92,7 +92,7 @@ def main() -> None:
     episodes = env.episodes()
     loops = [("re-encode", reencoding, 1)] + [(f"parallel {n}", agent, n) for n in map(int, args.parallel.split(","))]
     rates, records = {}, {}
-    for repeat in range(args.repeat):
+    for _ in range(args.repeat):
         for label, used, parallel in loops:  # interleaved, so a slow spell of the machine hits every loop
             start = time.perf_counter()
             done = run_episodes(used, env.parallel(parallel), episodes, max_steps=args.max_steps)
@@ -100,18 +100,19 @@ def main() -> None:
             steps = sum(len(record["actions"]) for record in done)
             rates.setdefault(label, []).append(steps / seconds)
             records.setdefault(label, done)
-    baseline = statistics.median(rates["parallel 1"])
+    before = statistics.median(rates["re-encode"])
+    one = statistics.median(rates["parallel 1"])
     print(f"closed loop of {run} (step {step}) in {world}: {len(episodes)} val_unseen episodes, at most "
           f"{args.max_steps} actions, {sum(len(r['actions']) for r in records['parallel 1'])} episode-steps; "
           f"medians of {args.repeat} runs, {torch.get_num_threads()} threads")
-    print(f"| {'loop':<12} | {'episode-steps/s (min / median / max)':>38} | {'vs one at a time':>16} | "
-          f"{'records identical':>17} |")
-    print(f"|{'-' * 14}|{'-' * 39}:|{'-' * 17}:|{'-' * 18}:|")
+    print(f"| {'loop':<12} | {'episode-steps/s (min / median / max)':>38} | {'vs re-encode':>12} | "
+          f"{'vs parallel 1':>13} | {'records identical':>17} |")
+    print(f"|{'-' * 14}|{'-' * 39}:|{'-' * 13}:|{'-' * 14}:|{'-' * 18}:|")
     for label, values in rates.items():
         spread = f"{min(values):.1f} / {statistics.median(values):.1f} / {max(values):.1f}"
         same = "yes" if records[label] == records["parallel 1"] else "NO"
-        print(f"| {label:<12} | {spread:>38} | {statistics.median(values) / baseline:>15.2f}x | {same:>17} |")
-
+        median = statistics.median(values)
+        print(f"| {label:<12} | {spread:>38} | {median / before:>11.2f}x | {median / one:>12.2f}x | {same:>17} |")
 
 if __name__ == "__main__":
     main()

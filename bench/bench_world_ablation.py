@@ -127,7 +127,8 @@ def run_row(work: Path, prepared, label: str, seed: int, args, recipe) -> dict:
         else:
             run = work / "runs" / _slug(label, seed)
             _train(run, [f"model.init_checkpoint={parent / 'checkpoints' / f'step-{steps:07d}'}",
-                         f"schedule.total_steps={steps}"], config=parent / "config.yaml")
+                         f"data.tokenizer={parent / 'tokenizer.json'}", f"schedule.total_steps={steps}"],
+                   config=parent / "config.yaml")
         seconds = time.perf_counter() - started
     result = {"label": label, "seed": seed, "run": str(run), "train_seconds": seconds, "steps": steps,
               "open_loop": _open_loop(run, prepared)}

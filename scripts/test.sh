@@ -36,8 +36,8 @@ gate "cargo clippy" cargo clippy --all-targets --quiet -- -D warnings
 echo "== pytest" >&2
 start=$(now_us)
 set +e
-# Everything, the built-in world's learning-signal test included (tests/train/test_learning_signal.py,
-# ~13 of the suite's minutes). `bash scripts/test.sh -m "not learning"` leaves it out; `-m learning`
+# Everything, the built-in world's learning test included (tests/train/test_learning_signal.py,
+# ~5 of the suite's minutes). `bash scripts/test.sh -m "not learning"` leaves it out; `-m learning`
 # runs only it.
 "$venv/bin/python" -m pytest -q "$@"
 status=$?

@@ -18,7 +18,7 @@ objectives:
 data:
   datasets: []            # set with --set 'data.datasets=[DIR]'
   features: targets
-  tokenizer: tiny         # the tiny model's built-in word-level vocabulary
+  tokenizer: tiny         # a word vocabulary of the datasets, made at the start (RUN/tokenizer.json)
   batch_size: 1
   num_workers: 1
   seed: 0

@@ -1,13 +1,15 @@
 # The built-in world on CPU (scripts/demo.sh): a tiny FutureNav with all four objectives, trained
-# from scratch on `fnav-data synth-world` episodes in a few minutes on 2 cores. Values here are
-# ours (chosen for that budget), not the paper's. Point it at the world's train shards with a
+# from scratch on `fnav-data synth-world` episodes in about 14 minutes on 2 cores. Values here are
+# ours (chosen by measurement for that budget, issue 25's notes), not the paper's. Point it at the world's train shards with a
 # 64-d feature cache named `targets`:
 #
 #   fnav-train train --config src-train/configs/world-cpu.yaml --out runs/world \
 #       --set 'data.datasets=[datasets/world-train]'
 base: smoke-cpu.yaml
 model:
-  tiny: {hidden_size: 96, layers: 2, vision_depth: 1}
+  # Ours: a 64-wide vision tower (32 was the tiny default) doubled the held-out success at 1300
+  # steps (SR 0.23 against 0.10) at the same speed; 128 cost 25% of the speed and gained nothing.
+  tiny: {hidden_size: 96, layers: 2, vision_depth: 1, vision_hidden_size: 64}
   # Ours: the paper freezes a pretrained tower; this one starts random, and frozen it would stay
   # a fixed random projection of the pixels (issue 12's note: the inverse head then learns left
   # from right far more slowly).
@@ -16,8 +18,18 @@ model:
   # agent's inputs are the ones training saw (streamed, they would see the shown frames in training
   # and the whole episode in the agent). The random tiny encoder learned no use for context anyway.
   spatial_context: frame
+objectives:
+  # Ours: STOP is one label in ~25 and decides success; unweighted, the policy never stops (recall
+  # STOP 0/9 in issue 25). Weights of STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT.
+  policy_class_weights: [8.0, 1.0, 1.5, 1.5]
 data:
-  batch_size: 8
+  # Ours: no system turn. The released one is ~55 tokens of constant text (a third of a world
+  # sample's ~175) that a model trained from scratch has no use for; without it a step is ~15%
+  # faster. Eval and the agent read it from the run's config; serve its export with
+  # --no-system-prompt.
+  system_prompt: null
+  # Ours: 32 samples a step run at ~95 samples/s against ~80 at 8 (the step's fixed costs shared).
+  batch_size: 32
   # 0 on 2 cores: a worker process takes a core from the step's two threads (0.32-0.35 s a step
   # against 0.36-0.39 with one worker on the world's history-16 shards); more cores, more workers.
   num_workers: 0
@@ -27,12 +39,18 @@ optim:
     heads: {lr: 3.0e-3}
 schedule:
   kind: cosine
-  total_steps: 300
-  warmup_steps: 20
+  total_steps: 2800
+  warmup_steps: 50
 train:
   grad_accumulation: 1
 logging:
-  every: 10
+  every: 50
 checkpoint:
-  every: 100
+  every: 700
   keep_last: 1
+# The learning curve: closed loop on the first 24 held-out episodes every 700 steps (set eval.world
+# to the world; demo.sh does). About 15 s each on 2 cores.
+eval:
+  split: val_unseen
+  episodes: 24
+  every: 700

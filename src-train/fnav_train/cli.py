@@ -558,8 +558,8 @@ examples:
   # on the GPU machine, reachable from the robot's network
   fnav-train serve models/futurenav-r1 --host 0.0.0.0 --port 8765 --device cuda
 
-  # a tiny run's export (its tokenizer.json is the run's own word vocabulary), with the run's pixels
-  fnav-train serve models/world-tiny --min-pixels 4096 --max-pixels 4096 --vggt-width 56
+  # a tiny run's export (its tokenizer.json is the run's own word vocabulary), with the run's prompt
+  fnav-train serve models/world-tiny --min-pixels 4096 --max-pixels 4096 --vggt-width 56 --no-system-prompt
 
   # by hand with curl
   curl -s -X POST localhost:8765/sessions -H 'Content-Type: application/json' \\
@@ -612,6 +612,8 @@ def add_serve_command(subcommands) -> None:
     prompt.add_argument("--min-pixels", type=_positive_int, metavar="N", help="Qwen image pixels, at least")
     prompt.add_argument("--max-pixels", type=_positive_int, metavar="N", help="Qwen image pixels, at most")
     prompt.add_argument("--vggt-width", type=_positive_int, metavar="N", help="the spatial encoder's image width")
+    prompt.add_argument("--no-system-prompt", action="store_true",
+                        help="no system turn (for a model trained with data.system_prompt: null, as world-cpu.yaml is)")
     parser.set_defaults(handler=run_serve)
 
 
@@ -629,6 +631,8 @@ def run_serve(args: argparse.Namespace) -> int:
     device = _eval_device(args.device)
     settings = {name: getattr(args, name) for name in ("max_steps", "max_history", "min_pixels", "max_pixels",
                                                        "vggt_width") if getattr(args, name) is not None}
+    if args.no_system_prompt:
+        settings["system_prompt"] = None
     try:
         serve(args.model_dir, args.host, args.port, device, tokenizer=args.tokenizer,
               max_frame_bytes=args.max_frame_bytes, session_timeout=args.session_timeout,
@@ -715,7 +719,8 @@ def add_dagger_command(subcommands) -> None:
     parser = _add_command(subcommands, "dagger", "DAgger rounds in the built-in world (expert-labelled rollouts)",
                           DAGGER_HELP, DAGGER_EXAMPLES)
     _add_run(parser)
-    parser.add_argument("--world", required=True, metavar="DIR", help="the world RUN trained in (fnav-data synth-world)")
+    parser.add_argument("--world", required=True, metavar="DIR",
+                        help="the world RUN trained in (fnav-data synth-world)")
     parser.add_argument("--rounds", type=_positive_int, default=defaults.rounds,
                         help="rounds to have done (default %(default)s)")
     parser.add_argument("--steps", type=_positive_int, default=defaults.steps,

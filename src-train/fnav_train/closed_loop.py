@@ -87,15 +87,16 @@ class _Running:
 
 
 class _PlainAgents:
-    """Many episodes of an agent that has only ``reset`` and ``act``: a copy per episode."""
+    """Episodes of an agent that has only ``reset`` and ``act``: the agent itself when one episode
+    runs at a time (as the caller expects of it), else a copy per episode."""
 
-    def __init__(self, agent: Agent):
-        self.agent = agent
+    def __init__(self, agent: Agent, copies: bool):
+        self.agent, self.copies = agent, copies
 
     def start(self, instruction: str, episode_id: Any = None) -> Agent:
         import copy
 
-        own = copy.deepcopy(self.agent)
+        own = copy.deepcopy(self.agent) if self.copies else self.agent
         own.reset(instruction, episode_id=episode_id)
         return own
 
@@ -103,10 +104,13 @@ class _PlainAgents:
         return [agent.act(rgb) for agent, rgb in zip(agents, frames)]
 
 
-def batched(agent: Agent) -> Any:
-    """The agent's many-episode interface (``start``, ``act_batch``): its own (FutureNavAgent's),
-    else a copy of the agent per episode."""
-    return agent if hasattr(agent, "act_batch") and hasattr(agent, "start") else _PlainAgents(agent)
+def batched(agent: Agent, parallel: int) -> Any:
+    """The agent's many-episode interface (``start``, ``act_batch``) for ``parallel`` episodes at
+    once: its own (FutureNavAgent's), else the agent itself, one episode at a time, or a copy of
+    it per episode."""
+    if hasattr(agent, "act_batch") and hasattr(agent, "start"):
+        return agent
+    return _PlainAgents(agent, copies=parallel > 1)
 
 
 def run_episodes(agent: Agent, envs: Sequence[Environment], episodes: Sequence[NavigationEpisode], *,
@@ -119,7 +123,7 @@ def run_episodes(agent: Agent, envs: Sequence[Environment], episodes: Sequence[N
     are returned in the order of ``episodes``."""
     if not envs:
         raise ValueError("run_episodes needs at least one environment")
-    many = batched(agent)
+    many = batched(agent, len(envs))
     waiting = list(enumerate(episodes))
     records: dict[int, dict] = {}
     slots: list[tuple[int, _Running] | None] = [None] * len(envs)

@@ -327,7 +327,8 @@ def _encode_targets(config, shards: Path) -> None:
     reference = open_features(config.data.datasets[0], name)
     made = open_features(shards, name)
     if reference.dim != made.dim:
-        raise DaggerError(f"{shards}: the DAgger feature cache {name!r} is {made.dim}-d, the run's is {reference.dim}-d")
+        raise DaggerError(f"{shards}: the DAgger feature cache {name!r} is {made.dim}-d, "
+                          f"the run's is {reference.dim}-d")
 
 
 __all__ = ["ACTION_NAMES", "DaggerError", "DaggerOptions", "Rollout", "RoundSummary", "roll_out", "run_dagger",

@@ -619,7 +619,8 @@ def format_metrics_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
         cells += [f"{float(summary[key]) * scale:.{decimals}f}" for key, _, scale, decimals in _TABLE_COLUMNS]
         cells.append(str(summary["dtw_variant"]))
         if intervals:
-            cells += ["{:.1f}-{:.1f}".format(*(100 * v for v in summary["intervals"][key])) for key in ("success", "spl")]
+            intervals = summary["intervals"]
+            cells += ["{:.1f}-{:.1f}".format(*(100 * v for v in intervals[key])) for key in ("success", "spl")]
         rows.append(cells)
     widths = [max(len(row[k]) for row in (header, *rows)) for k in range(len(header))]
 

@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 from aiohttp import web
+from fnav_data.text import DEFAULT_SYSTEM_PROMPT
 
 from .actions import ACTION_NAMES, STOP
 from .agent import MAX_STEPS, FutureNavAgent
@@ -146,6 +147,9 @@ class RobotServer:
         session_timeout: seconds a session may sit idle before it expires.
         max_sessions: sessions open at once; more are refused (503).
         max_steps: the agent's step limit (STOP from that many frames on).
+        system_prompt: the prompt's system turn when ``tokenizer`` is not a ``ChatTokenizer``
+            (default: the released one; ``None`` for a model trained without one, as the
+            built-in world's recipe is).
         agent_options: more :class:`FutureNavAgent` settings (``max_history``, ``min_pixels``,
             ``max_pixels``, ``vggt_width``, ``max_new_tokens``, ...).
     """
@@ -161,6 +165,7 @@ class RobotServer:
         max_sessions: int = DEFAULT_MAX_SESSIONS,
         max_steps: int = MAX_STEPS,
         clock: Callable[[], float] = time.monotonic,
+        system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
         **agent_options,
     ) -> None:
         from fnav_data.text import ChatTokenizer
@@ -171,7 +176,8 @@ class RobotServer:
             raise ValueError(f"need session_timeout > 0, max_sessions >= 1 and max_steps >= 0; got {session_timeout}, "
                              f"{max_sessions}, {max_steps}")
         self.model = model.eval()
-        self.chat = tokenizer if isinstance(tokenizer, ChatTokenizer) else ChatTokenizer(tokenizer)
+        self.chat = (tokenizer if isinstance(tokenizer, ChatTokenizer)
+                     else ChatTokenizer(tokenizer, system_prompt=system_prompt))
         if vocabulary is None:
             from transformers import PreTrainedTokenizerFast
 

@@ -74,7 +74,8 @@ def build_word_tokenizer(instructions: Iterable[str] = (), *, system_prompt: str
              **{token: first_special + i for i, token in enumerate(SPECIAL_TOKENS)}}
     tokenizer = Tokenizer(models.WordLevel(vocab, unk_token=UNK))
     tokenizer.pre_tokenizer = pre_tokenizers.Whitespace()
-    tokenizer.add_special_tokens([AddedToken(token, special=True, normalized=False) for token in (PAD, *SPECIAL_TOKENS)])
+    specials = [AddedToken(token, special=True, normalized=False) for token in (PAD, *SPECIAL_TOKENS)]
+    tokenizer.add_special_tokens(specials)
     return tokenizer
 
 

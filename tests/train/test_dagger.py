@@ -121,7 +121,8 @@ def test_a_run_starts_from_an_earlier_checkpoint_and_a_misfit_one_is_named(world
     config = read_run_config(run)
     checkpoint = run / "checkpoints" / "step-0000002"
     base = ["--set", f"model.init_checkpoint={checkpoint}", "--set", "schedule.total_steps=1", "--set",
-            "schedule.warmup_steps=0", "--set", "checkpoint.every=1", "--set", f"data.tokenizer={run / 'tokenizer.json'}"]
+            "schedule.warmup_steps=0", "--set", "checkpoint.every=1",
+            "--set", f"data.tokenizer={run / 'tokenizer.json'}"]
     assert cli.main(["train", "--config", str(run / "config.yaml"), "--out", str(tmp_path / "a"), *base,
                      "--set", "optim.lr=0.0", "--set", "optim.groups.heads.lr=0.0"]) == 0
     before, _, _ = load_run_model(run, report=None)

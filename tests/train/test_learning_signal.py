@@ -4,7 +4,8 @@ open loop on every sample of episodes in held-out houses:
 
 * its action accuracy beats the majority class of that set by a clear margin;
 * with the instructions shuffled across episodes (each prompt holds another episode's
-  instruction; `fnav-train eval --shuffle-instructions`) its accuracy drops by a clear margin:
+  instruction; `fnav-train eval --shuffle-instructions`) its accuracy, and its recall of the turns,
+  drop by a clear margin:
   it acts on what its instruction says, not on the frames and the action prior alone. (The test
   this one replaces passed at 0.579 against a majority of 0.560 while 59% of the instruction
   tokens were one unknown token.)
@@ -31,9 +32,13 @@ WORLD_CPU = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "wor
 SMALL_WORLD = WorldOptions(seed=0, train_houses=12, unseen_houses=2, episodes={"train": 480, "val_unseen": 40},
                            path_m=(3.0, 6.0))
 TRAINING_STEPS = 600
-#: What "a clear margin" is: accuracy points over the majority class, and lost with shuffling.
-MARGIN_OVER_MAJORITY = 0.05
-DROP_WHEN_SHUFFLED = 0.03
+#: What "a clear margin" is: accuracy points over the majority class (~3 standard errors on these
+#: ~1400 samples), and lost with shuffling; the turns' recall (which way to turn is in the
+#: instruction alone) lost with shuffling. Measured on the 2-core dev machine (2026-12-22, 4.6 min):
+#: accuracy 0.609 against a majority of 0.549, 0.562 shuffled; turn recall 0.333, 0.228 shuffled.
+MARGIN_OVER_MAJORITY = 0.04
+DROP_WHEN_SHUFFLED = 0.025
+TURN_RECALL_DROP_WHEN_SHUFFLED = 0.05
 
 
 @pytest.mark.learning
@@ -55,8 +60,15 @@ def test_the_policy_reads_its_instruction_and_beats_the_action_prior_on_held_out
     majority = policy["majority_baseline"]["accuracy"]
     assert policy["accuracy"] >= majority + MARGIN_OVER_MAJORITY, policy
     assert shuffled["policy"]["accuracy"] <= policy["accuracy"] - DROP_WHEN_SHUFFLED, (policy, shuffled["policy"])
+    assert turn_recall(shuffled["policy"]) <= turn_recall(policy) - TURN_RECALL_DROP_WHEN_SHUFFLED, (
+        policy["per_class"], shuffled["policy"]["per_class"])
     inverse = results["inverse"]
     assert inverse["accuracy"] > max(inverse["chance"], inverse["majority_baseline"]["accuracy"]), inverse
     for head in ("forward", "gen"):
         paired = results[head]["copy_current"]
         assert paired["model_mse"] < paired["mse"], (head, paired)
+
+
+def turn_recall(policy: dict) -> float:
+    """The mean recall of TURN_LEFT and TURN_RIGHT in an open-loop policy result."""
+    return (policy["per_class"]["TURN_LEFT"]["accuracy"] + policy["per_class"]["TURN_RIGHT"]["accuracy"]) / 2

@@ -17,6 +17,7 @@ aiohttp = pytest.importorskip("aiohttp")
 from aiohttp import web  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from fnav_data.text import DEFAULT_SYSTEM_PROMPT  # noqa: E402
 from fnav_train import FutureNavModel, cli  # noqa: E402
 from fnav_train.actions import ACTION_NAMES, STOP  # noqa: E402
 from fnav_train.agent import FutureNavAgent  # noqa: E402
@@ -356,16 +357,21 @@ def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatc
     def fake_run_app(app, *, host, port, print):  # records instead of serving forever
         server = app[SERVER_KEY]
         started.update(host=host, port=port, max_steps=server.max_steps, timeout=server.session_timeout,
-                       sessions=server.max_sessions, options=dict(server.agent_options))
+                       sessions=server.max_sessions, options=dict(server.agent_options),
+                       system_prompt=server.chat.system_prompt)
 
     monkeypatch.setattr(serve.web, "run_app", fake_run_app)
     assert cli.main(["serve", str(model_dir), "--device", "cpu", "--port", "9001", "--max-steps", "3",
                      "--session-timeout", "30", "--max-sessions", "5", "--min-pixels", "1024", "--max-pixels",
                      "4096", "--vggt-width", "56"]) == 0
     assert started == dict(host="127.0.0.1", port=9001, max_steps=3, timeout=30.0, sessions=5,
-                           options=dict(min_pixels=1024, max_pixels=4096, vggt_width=56))
+                           options=dict(min_pixels=1024, max_pixels=4096, vggt_width=56),
+                           system_prompt=DEFAULT_SYSTEM_PROMPT)
     printed = capsys.readouterr().out
     assert f"loaded {model_dir}" in printed and "/sessions" in printed
+    # A model trained without a system turn (world-cpu.yaml) is served without one.
+    assert cli.main(["serve", str(model_dir), "--device", "cpu", "--no-system-prompt"]) == 0
+    assert started["system_prompt"] is None
 
 
 def test_serve_command_names_a_missing_model_or_tokenizer(tmp_path, capsys):

@@ -68,14 +68,17 @@ _ROOMY_M = 0.5  # starts and goals keep this far from walls and objects
 @dataclass(frozen=True)
 class WorldOptions:
     seed: int = 0
-    train_houses: int = 6
-    unseen_houses: int = 2
-    episodes: dict[str, int] = field(default_factory=lambda: {"train": 160, "val_seen": 24, "val_unseen": 40})
+    # The defaults are the demo's world (issue 25's measurements): with 6 houses and 160 episodes a
+    # policy learned from scratch never generalised to new houses; 40 houses and 1600 episodes of
+    # 3-6 m (about 40k samples) it does within 15 minutes of CPU training.
+    train_houses: int = 40
+    unseen_houses: int = 4
+    episodes: dict[str, int] = field(default_factory=lambda: {"train": 1600, "val_seen": 40, "val_unseen": 200})
     rooms: tuple[int, int] = (2, 3)
     width: int = 64
     height: int = 64
     image_format: str = "png"
-    path_m: tuple[float, float] = (3.0, 9.0)  # geodesic start-goal distance
+    path_m: tuple[float, float] = (3.0, 6.0)  # geodesic start-goal distance
     streamvln: bool = True
     #: A blocked forward step slides along the wall (Habitat's default, R2R-CE's setting) rather
     #: than leaving the agent where it is (RxR-Habitat's rule); the expert routes never collide,

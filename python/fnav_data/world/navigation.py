@@ -223,7 +223,8 @@ class Navigator:
 
     def _move(self, pose: Pose, dx: float, dz: float) -> Pose | None:
         """``pose`` moved by ``(dx, dz)`` if the end and the midpoint are clear, else None."""
-        if not (self._point_clear(pose.x + dx, pose.z + dz) and self._point_clear(pose.x + 0.5 * dx, pose.z + 0.5 * dz)):
+        clear = self._point_clear(pose.x + dx, pose.z + dz) and self._point_clear(pose.x + 0.5 * dx, pose.z + 0.5 * dz)
+        if not clear:
             return None
         # float32, as positions are stored in the episode files
         return Pose(float(np.float32(pose.x + dx)), float(np.float32(pose.z + dz)), pose.heading)

@@ -76,7 +76,11 @@ fn entry(record: &Record, root: &Arc<Path>, collector: &mut Collector) -> Result
                 return Err(record.error(
                     InputProblem::FrameCountMismatch,
                     "taken_actions",
-                    format!("{} taken actions but {} actions (expected one per frame, as actions)", raw_taken.len(), raw.len()),
+                    format!(
+                        "{} taken actions but {} actions (expected one per frame, as actions)",
+                        raw_taken.len(),
+                        raw.len()
+                    ),
                 ));
             }
             let at = |field: &str| record.at(&field.replace("actions", "taken_actions"));
