@@ -19,7 +19,7 @@ model:
   # and the whole episode in the agent). The random tiny encoder learned no use for context anyway.
   spatial_context: frame
 objectives:
-  # Ours: STOP is one label in ~25 and decides success; unweighted, the policy never stops (recall
+  # Ours: STOP is one label in ~36 and decides success; unweighted, the policy never stops (recall
   # STOP 0/9 in issue 25). Weights of STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT.
   policy_class_weights: [8.0, 1.0, 1.5, 1.5]
 data:
