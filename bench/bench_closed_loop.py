@@ -45,9 +45,12 @@ def prepare(work: Path) -> tuple[Path, Path]:
 
 
 def make_reencoding(agent_class):
+    import torch
+
     class ReencodingAgent(agent_class):
         """Decides from the shown frames' pixels at every step (the tower over all of them)."""
 
+        @torch.inference_mode()  # as the agent's own act_batch
         def act_batch(self, episodes, frames):
             from fnav_train.inference import predict_action
 

@@ -153,6 +153,47 @@ def test_the_wrong_parts_are_refused_by_name(tmp_path, inputs):
         build(tmp_path, *sources, out=tmp_path / "bad", part="3/3")
 
 
+@pytest.mark.parametrize("where", ["a part", "inside a part", "holding the parts"])
+def test_an_output_that_overlaps_a_part_is_refused_and_the_part_survives(tmp_path, inputs, where):
+    sources, _ = inputs
+    parts = build_parts(tmp_path, sources, 3)
+    before = {p: everything(p) for p in parts}
+    out = {"a part": parts[-1], "inside a part": parts[0] / "merged", "holding the parts": tmp_path}[where]
+    with pytest.raises(fnav_data.OptionError, match=r"would delete the part") as caught:
+        fnav_data.merge(parts, out, overwrite=True)
+    assert caught.value.option == "out"
+    for p in parts:  # nothing read, nothing cleared
+        assert everything(p) == before[p]
+        assert fnav_data.verify(p)["problems"] == []
+    # The same through a path that spells it another way (`..`), from the command line.
+    spelled = parts[-1].parent / "x" / ".." / parts[-1].name
+    assert cli.main(["merge", *map(str, parts), "--out", str(spelled), "--overwrite", "-q"]) == 1
+    assert everything(parts[-1]) == before[parts[-1]]
+
+
+@pytest.mark.parametrize("damage", ["flipped byte", "truncated"])
+def test_a_damaged_part_is_named_before_anything_is_written(tmp_path, inputs, damage, capsys):
+    sources, _ = inputs
+    parts = build_parts(tmp_path, sources, 3)
+    part = next(p for p in parts if p.name == "1")
+    shard = sorted((part / "shards").iterdir())[0]
+    data = bytearray(shard.read_bytes())
+    if damage == "flipped byte":
+        data[len(data) // 2] ^= 0x40
+    else:
+        data = data[: len(data) - 100]
+    shard.write_bytes(bytes(data))
+    with pytest.raises(fnav_data.CorruptDatasetError, match=r"part 1/3") as caught:
+        fnav_data.merge(parts, tmp_path / "merged")
+    assert Path(caught.value.file) == shard
+    assert caught.value.problem == ("checksum" if damage == "flipped byte" else "truncated")
+    assert not (tmp_path / "merged").exists()
+    # The command line's hint names the damaged part, not the output that was never written.
+    assert cli.main(["merge", *map(str, parts), "--out", str(tmp_path / "merged"), "-q"]) == 1
+    err = capsys.readouterr().err
+    assert f"fnav-data verify {part}" in err and "merged" not in err.split("hint:")[1]
+
+
 def test_the_cli_builds_parts_and_merges_them(tmp_path, inputs, capsys):
     sources, _ = inputs
     for i in range(2):

@@ -7,6 +7,7 @@ import json
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 from fnav_data import _core, errors
 from fnav_data.encoders import DEFAULT_DEVICE
@@ -443,7 +444,9 @@ def _parser() -> argparse.ArgumentParser:
             as one build of all the inputs. Parts may be given in any order (a shell glob is fine);
             all N parts of one build must be there, once each. Shards are hard-linked under their
             new names (no frame bytes are copied; delete the parts afterwards if you like) and only
-            the index is rewritten, each record checked as it is read.
+            the index is rewritten, each record checked as it is read. Every part's shards are checked
+            against their checksums first (a damaged part is named, and nothing is written); the
+            output may not be, hold or lie inside a part.
 
             example:
               fnav-data merge parts/* --out data/full"""))
@@ -625,6 +628,14 @@ def _describe(e: BaseException) -> str:
     return str(e)
 
 
+def _part_holding(file: str | None, parts: list[str]) -> str | None:
+    """The part (of ``merge``'s) that ``file`` lies in, if any."""
+    if not file:
+        return None
+    resolved = Path(file).resolve()
+    return next((part for part in parts if resolved.is_relative_to(Path(part).resolve())), None)
+
+
 def _hint(e: BaseException, args: argparse.Namespace) -> str | None:
     """What to do next, in terms of this command line (the library's messages name no flags)."""
     path = getattr(args, "path", None) or getattr(args, "out", None) or "DIR"
@@ -641,6 +652,10 @@ def _hint(e: BaseException, args: argparse.Namespace) -> str | None:
     if isinstance(e, errors.NotFoundError) and e.what == "feature cache":
         return f"make it with `fnav-data encode-features {path} --encoder ENCODER --name {e.name}`"
     if isinstance(e, errors.CorruptDatasetError):
+        damaged_part = _part_holding(e.file, getattr(args, "parts", None) or [])
+        if damaged_part is not None:
+            return (f"`fnav-data verify {damaged_part}` lists every damaged file of that part; rebuild it with "
+                    f"its `build-shards ... --part` command, then merge again")
         if e.problem in ("stale", "unverifiable") and args.command == "encode-features":
             return "pass --overwrite to encode the cache afresh"
         if e.problem == "unverifiable":

@@ -60,7 +60,10 @@ def merge(
     with the same frames and records, as one build of all the inputs. Shards are hard-linked
     (``shards="link"``, no bytes copied; the parts may be deleted afterwards) or copied
     (``shards="copy"``, for another file system); only the index is rewritten. Parts of other
-    builds, a missing or repeated part, or a whole dataset raise :class:`fnav_data.OptionError`.
+    builds, a missing or repeated part, a whole dataset, or an output that is, holds or lies
+    inside a part raise :class:`fnav_data.OptionError`; a part's shard that does not match its
+    manifest's size or checksum raises :class:`fnav_data.CorruptDatasetError` naming the shard and
+    its part. Both before anything is written.
     """
     manifest = _core.merge([os.fspath(p) for p in parts], os.fspath(out), shards=shards,
                            overwrite=overwrite, progress=progress)

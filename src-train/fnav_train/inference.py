@@ -104,7 +104,7 @@ def _step(model: FutureNavModel, tokens: torch.Tensor, cache, positions: torch.T
     return model.lm_head(outputs.last_hidden_state).float(), outputs.cache
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def predict_action(
     model: FutureNavModel,
     batch: dict,

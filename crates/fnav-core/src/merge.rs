@@ -52,6 +52,7 @@ struct Part {
 }
 
 pub fn merge(opts: &MergeOptions, progress: &dyn Progress) -> Result<Manifest> {
+    refuse_overlap(&opts.out, &opts.parts)?;
     check_output(&opts.out, opts.overwrite)?;
     let parts = open_parts(&opts.parts)?;
     let first = parts[0].dataset.manifest();
@@ -64,15 +65,25 @@ pub fn merge(opts: &MergeOptions, progress: &dyn Progress) -> Result<Manifest> {
         return Err(FnavError::option("parts", "more than 2^32 frames or samples in one dataset"));
     }
 
-    prepare_output(&opts.out)?;
     let total_shards: u64 = parts.iter().map(|p| p.dataset.manifest().shards.len() as u64).sum();
+    // Every part's shards are read once against their checksums before the output is touched:
+    // a link carries damage along silently, and a refusal half-way would leave a broken output.
+    progress.stage("checking the parts' shards", total_shards);
+    for part in &parts {
+        for record in &part.dataset.manifest().shards {
+            check_part_shard(part, record)?;
+            progress.advance(1);
+        }
+    }
+
+    prepare_output(&opts.out)?;
     progress.stage("linking shards", total_shards);
     let shard_dir = shard::shards_dir(&opts.out);
     let mut shard_records = Vec::with_capacity(total_shards as usize);
     for part in &parts {
         for record in &part.dataset.manifest().shards {
             let file = shard::shard_file_name(shard_records.len());
-            transfer(&shard::shards_dir(&part.path).join(&record.file), &shard_dir.join(&file), record, opts.transfer)?;
+            transfer(&shard::shards_dir(&part.path).join(&record.file), &shard_dir.join(&file), opts.transfer)?;
             shard_records.push(ShardRecord { file, ..record.clone() });
             progress.advance(1);
         }
@@ -216,15 +227,84 @@ fn open_parts(paths: &[PathBuf]) -> Result<Vec<Part>> {
     Ok(parts)
 }
 
-fn transfer(from: &Path, to: &Path, record: &ShardRecord, how: ShardTransfer) -> Result<()> {
-    let size = std::fs::metadata(from).at(from)?.len();
-    if size != record.bytes {
-        return Err(FnavError::corrupt(
-            crate::error::CorruptProblem::Mismatch,
-            from,
-            format!("{size} bytes, its part's manifest says {}", record.bytes),
+/// Refuses an output that is a part, lies inside one or holds one: clearing it for the merged
+/// dataset would delete a part before (or while) it is read.
+fn refuse_overlap(out: &Path, parts: &[PathBuf]) -> Result<()> {
+    let out_resolved = resolved(out);
+    for part in parts {
+        let part_resolved = resolved(part);
+        let relation = if out_resolved == part_resolved {
+            "is the part"
+        } else if out_resolved.starts_with(&part_resolved) {
+            "lies inside the part"
+        } else if part_resolved.starts_with(&out_resolved) {
+            "holds the part"
+        } else {
+            continue;
+        };
+        return Err(FnavError::option(
+            "out",
+            format!(
+                "{} {relation} {}: merging there would delete the part; choose an output apart from every part",
+                out.display(),
+                part.display()
+            ),
         ));
     }
+    Ok(())
+}
+
+/// `path` with its longest existing ancestor resolved (symbolic links, `..`) and the rest
+/// normalised as written (it holds no links yet): comparable whether or not the path exists.
+fn resolved(path: &Path) -> PathBuf {
+    use std::path::Component;
+
+    let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    let components: Vec<Component> = absolute.components().collect();
+    for split in (1..=components.len()).rev() {
+        let head: PathBuf = components[..split].iter().collect();
+        if let Ok(mut real) = head.canonicalize() {
+            for component in &components[split..] {
+                match component {
+                    Component::ParentDir => {
+                        real.pop();
+                    }
+                    Component::Normal(name) => real.push(name),
+                    _ => {}
+                }
+            }
+            return real;
+        }
+    }
+    absolute
+}
+
+/// A part's shard as its manifest recorded it: size and CRC-32, naming the part when not.
+fn check_part_shard(part: &Part, record: &ShardRecord) -> Result<()> {
+    use crate::error::CorruptProblem;
+
+    let path = shard::shards_dir(&part.path).join(&record.file);
+    let (bytes, crc) = shard::file_crc32(&path)?;
+    let whose = format!("part {}/{} ({})", part.record.index, part.record.count, part.path.display());
+    if bytes != record.bytes {
+        let problem = if bytes < record.bytes { CorruptProblem::Truncated } else { CorruptProblem::Mismatch };
+        return Err(FnavError::corrupt(
+            problem,
+            &path,
+            format!("{bytes} bytes, the manifest of {whose} says {}; rebuild that part", record.bytes),
+        ));
+    }
+    if manifest::crc_hex(crc) != record.crc32 {
+        return Err(FnavError::corrupt(
+            CorruptProblem::Checksum,
+            &path,
+            format!("CRC-32 {crc:08x}, the manifest of {whose} says {}; rebuild that part", record.crc32),
+        ));
+    }
+    Ok(())
+}
+
+fn transfer(from: &Path, to: &Path, how: ShardTransfer) -> Result<()> {
     match how {
         ShardTransfer::Link => std::fs::hard_link(from, to).map_err(|e| {
             if e.kind() == std::io::ErrorKind::CrossesDevices {
@@ -293,4 +373,36 @@ fn write_index(dir: &Path, parts: &[Part], progress: &dyn Progress) -> Result<BT
         sample_base += ds.num_samples() as u32;
     }
     index::finish_files(dir, [frames, episodes, samples, history])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_output_that_is_holds_or_lies_in_a_part_is_refused_however_spelled() {
+        let root = tempfile::tempdir().unwrap();
+        let part = root.path().join("parts/0");
+        std::fs::create_dir_all(&part).unwrap();
+        let other = root.path().join("parts/1");
+        for out in [
+            part.clone(),
+            part.join("merged"),
+            root.path().join("parts"),
+            root.path().join("parts/missing/../0"),
+            root.path().join("parts/./0/new/deeper"),
+        ] {
+            let refused = refuse_overlap(&out, &[other.clone(), part.clone()]).unwrap_err();
+            assert!(refused.to_string().contains("would delete the part"), "{out:?}: {refused}");
+        }
+        #[cfg(unix)]
+        {
+            let link = root.path().join("link");
+            std::os::unix::fs::symlink(&part, &link).unwrap();
+            assert!(refuse_overlap(&link.join("merged"), &[part.clone()]).is_err());
+        }
+        for out in [root.path().join("merged"), root.path().join("parts/00"), root.path().join("parts/1/../2")] {
+            assert!(refuse_overlap(&out, &[part.clone()]).is_ok(), "{out:?}");
+        }
+    }
 }
