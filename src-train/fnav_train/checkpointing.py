@@ -7,7 +7,7 @@ Layout under ``RUN/checkpoints/``::
     step-0000300/          complete: renamed from the temporary name after checkpoint.json
         .metadata          DCP metadata (what each file holds)
         __0_0.distcp ...   DCP data, one or more files per rank
-        checkpoint.json    step, world size, every file's size (written last, by rank 0)
+        checkpoint.json    step, world size, every file's size and SHA-256 (written last, by rank 0)
     latest                 "step-0000300": written after the rename (temporary file + rename)
 
 What a checkpoint holds is the caller's ``app_state``: a mapping of names to tensors, state dicts
@@ -17,14 +17,18 @@ scheduler, the sampler position or RNG states). Keys that differ per rank (``rng
 are saved by that rank; :meth:`CheckpointManager.load` loads only the keys the checkpoint has.
 
 :meth:`CheckpointManager.load` takes the newest checkpoint that passes :func:`checkpoint_problem`
-(renamed, checkpoint.json and DCP metadata readable, every file present at its size) and loads;
-each one skipped is reported with what was wrong. A checkpoint that fails while loading is
-skipped the same way.
+(renamed, checkpoint.json and DCP metadata readable, every file present at its size) and whose
+files still hash to what was written (:func:`checkpoint_damage`: a changed byte inside a weight
+is otherwise loaded silently), and loads it; each one skipped is reported with what was wrong,
+naming the file. A checkpoint that fails while loading is skipped the same way (DCP's
+``CheckpointException`` derives from ``BaseException``; only ``KeyboardInterrupt`` and
+``SystemExit`` are let through).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import pickle
@@ -50,7 +54,9 @@ __all__ = [
     "LoadedCheckpoint",
     "ModelOptimizerState",
     "ObjectState",
+    "checkpoint_damage",
     "checkpoint_problem",
+    "load_failure",
     "step_dir_name",
 ]
 
@@ -60,7 +66,10 @@ LATEST = "latest"
 MANIFEST = "checkpoint.json"
 DCP_METADATA = ".metadata"
 FORMAT = "fnav-train-checkpoint"
-VERSION = 1
+#: 2: checkpoint.json records each file's SHA-256 (version 1 checkpoints, without, still load).
+VERSION = 2
+#: The checksum checkpoint.json records for each file, under this key.
+CHECKSUM = "sha256"
 
 
 class CheckpointError(RuntimeError):
@@ -153,6 +162,43 @@ def checkpoint_problem(path: Path) -> str | None:
     return None
 
 
+def _digests(directory: Path, names: list[str]) -> dict[str, str]:
+    digests = {}
+    for name in names:
+        with open(directory / name, "rb") as f:
+            digests[name] = hashlib.file_digest(f, CHECKSUM).hexdigest()
+    return digests
+
+
+def checkpoint_damage(path: Path) -> str | None:
+    """The first file of a complete checkpoint whose bytes are not the ones written (its SHA-256
+    in checkpoint.json), or None. Reads every file; a checkpoint written before checksums were
+    recorded (version 1) passes."""
+    path = Path(path)
+    recorded = _read_manifest(path).get(CHECKSUM) or {}
+    for name, digest in sorted(recorded.items()):
+        try:
+            found = _digests(path, [name])[name]
+        except OSError as e:
+            return f"file {path / name} is unreadable: {e}"
+        if found != digest:
+            return (f"file {path / name} does not match its {CHECKSUM} in {MANIFEST} (its bytes changed after "
+                    "it was written)")
+    return None
+
+
+def load_failure(error: BaseException) -> str:
+    """A line for a checkpoint that failed while loading; re-raises what must stop the program
+    (DCP's errors derive from ``BaseException``, so callers catch that and ask here)."""
+    if isinstance(error, KeyboardInterrupt | SystemExit | GeneratorExit):
+        raise error
+    failures = getattr(error, "failures", None)  # DCP's CheckpointException: each rank's own error
+    if isinstance(failures, dict) and failures:
+        rank, (cause, _) = sorted(failures.items(), key=lambda item: item[0])[0]
+        return f"loading failed on rank {rank}: {type(cause).__name__}: {_first_line(cause)}"
+    return f"loading failed: {type(error).__name__}: {_first_line(error)}"
+
+
 @dataclass
 class LoadedCheckpoint:
     """The checkpoint :meth:`CheckpointManager.load` loaded, and what it skipped on the way."""
@@ -226,9 +272,11 @@ class CheckpointManager:
         with _single_process_quiet():
             dcp.save(dict(app_state), checkpoint_id=str(temporary), no_dist=not self._distributed)
         self._barrier()  # every rank's files are on disk (DCP's writer syncs them)
+        digests = self._file_digests(temporary)
         if self._rank == 0:
             files = {p.name: p.stat().st_size for p in sorted(temporary.iterdir()) if p.is_file()}
-            manifest = {"format": FORMAT, "version": VERSION, "step": step, "files": files, **(extra or {})}
+            manifest = {"format": FORMAT, "version": VERSION, "step": step, "files": files, CHECKSUM: digests,
+                        **(extra or {})}
             write_text(temporary / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
             if final.exists():
                 problem = checkpoint_problem(final)
@@ -241,6 +289,18 @@ class CheckpointManager:
             self._prune(keep=final)
         self._barrier()
         return final
+
+    def _file_digests(self, directory: Path) -> dict[str, str]:
+        """Every file's SHA-256, the files dealt round-robin to the ranks (each reads its share once)."""
+        names = sorted(p.name for p in directory.iterdir() if p.is_file()) if self._rank == 0 else None
+        names = self._broadcast(names)
+        world = dist.get_world_size() if self._distributed else 1
+        mine = _digests(directory, names[self._rank::world])
+        if not self._distributed:
+            return mine
+        gathered: list[dict[str, str]] = [{} for _ in range(world)]
+        dist.all_gather_object(gathered, mine)
+        return {name: digest for share in gathered for name, digest in sorted(share.items())}
 
     def _prune(self, keep: Path) -> None:
         for _, path in self.step_dirs()[self.keep_last:]:
@@ -289,13 +349,16 @@ class CheckpointManager:
             return None
         skipped = list(notes)
         for step, path in usable:
+            damage = self._broadcast(checkpoint_damage(path) if self._rank == 0 else None)
+            if damage is not None:
+                skipped.append(f"skipping checkpoint {path.name}: {damage}")
+                continue
             state = {key: value for key, value in app_state.items() if key in saved_keys(path)}
             try:
                 with _single_process_quiet():
                     dcp.load(state, checkpoint_id=str(path), no_dist=not self._distributed)
-            except Exception as e:  # DCP gathers every rank's error, so all ranks skip it together
-                skipped.append(f"skipping checkpoint {path.name}: loading failed: {type(e).__name__}: "
-                               f"{_first_line(e)}")
+            except BaseException as e:  # DCP gathers every rank's error, so all ranks skip it together
+                skipped.append(f"skipping checkpoint {path.name}: {load_failure(e)}")
                 continue
             return LoadedCheckpoint(path=path, step=step, manifest=_read_manifest(path), skipped=skipped)
         raise CheckpointError(f"no checkpoint in {self.directory} loads:\n  " + "\n  ".join(skipped))

@@ -35,9 +35,10 @@ from torch.distributed.checkpoint.stateful import Stateful
 from .checkpointing import (
     CheckpointError,
     CheckpointManager,
-    _first_line,
     _single_process_quiet,
+    checkpoint_damage,
     checkpoint_problem,
+    load_failure,
     step_dir_name,
 )
 from .run_config import ConfigError, RunConfig, check_run_paths, load_run_config
@@ -108,7 +109,11 @@ def _saved_model_shapes(path: Path) -> dict[str, tuple[int, ...] | None]:
 
 def load_checkpoint_weights(model: nn.Module, path: Path) -> tuple[int, int]:
     """Loads checkpoint ``path``'s model tensors into ``model``; (tensors loaded, frozen tensors
-    kept from the build). Raises :class:`CheckpointError` naming the checkpoint."""
+    kept from the build). Raises :class:`CheckpointError` naming the checkpoint (and the file,
+    when one's bytes changed after it was written)."""
+    damage = checkpoint_damage(path)
+    if damage is not None:
+        raise CheckpointError(damage)  # it names the file
     shapes = _saved_model_shapes(path)
     saved = set(shapes)
     if not saved:
@@ -166,11 +171,11 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
     for found, path in candidates:
         try:
             loaded, rebuilt = load_checkpoint_weights(model, path)
-        except Exception as e:  # a damaged file: report it and take the one before, as resume does
+        except BaseException as e:  # a damaged file: report it and take the one before, as resume does
+            why = str(e) if isinstance(e, CheckpointError) else load_failure(e)
             if step is not None:
-                raise CheckpointError(f"{run}: loading checkpoint {path.name} failed: {type(e).__name__}: "
-                                      f"{_first_line(e)}") from e
-            skipped.append(f"skipping checkpoint {path.name}: loading failed: {type(e).__name__}: {_first_line(e)}")
+                raise CheckpointError(f"{run}: checkpoint {path.name} cannot be used: {why}") from e
+            skipped.append(f"skipping checkpoint {path.name}: {why}")
             continue
         for note in skipped:
             say(note)

@@ -23,7 +23,13 @@ import yaml
 from fnav_data import open_dataset
 from fnav_helpers import build_with_targets
 from fnav_train import cli
-from fnav_train.checkpointing import CheckpointError, CheckpointManager, ObjectState, checkpoint_problem
+from fnav_train.checkpointing import (
+    CheckpointError,
+    CheckpointManager,
+    ObjectState,
+    checkpoint_damage,
+    checkpoint_problem,
+)
 from fnav_train.loop import build_model, build_optimizer, build_tokenizer, compile_decoder_layers, lr_factor
 from fnav_train.run_config import RUN_TOKENIZER, ConfigError, load_run_config, run_config_to_dict, save_run_config
 from fnav_train.tiny import tiny_chat_tokenizer
@@ -240,6 +246,68 @@ def test_checkpoint_with_unreadable_metadata_falls_back_and_none_usable_is_an_er
     (tmp_path / "checkpoints" / "step-0000001" / "checkpoint.json").unlink()
     with pytest.raises(CheckpointError, match=r"step-0000001: checkpoint\.json is missing"):
         manager.load(state)
+
+
+def _flip_inside(checkpoint: Path, fqn_part: str) -> Path:
+    """XORs 4 bytes in the middle of the stored tensor whose name contains ``fqn_part``; every size
+    stays as written. Returns the DCP file changed."""
+    import torch.distributed.checkpoint as dcp
+
+    metadata = dcp.FileSystemReader(str(checkpoint)).read_metadata()
+    item, info = next((item, info) for item, info in metadata.storage_data.items() if fqn_part in item.fqn)
+    file = checkpoint / info.relative_path
+    data = bytearray(file.read_bytes())
+    middle = info.offset + info.length // 2
+    data[middle:middle + 4] = bytes(b ^ 0x5A for b in data[middle:middle + 4])
+    file.write_bytes(bytes(data))
+    return file
+
+
+def test_a_changed_byte_inside_a_weight_is_named_and_every_loader_takes_the_checkpoint_before(
+        two_rank_run, tmp_path, capfd):
+    from fnav_train.run_model import load_run_model
+
+    run, _ = two_rank_run
+    run = copy_run(run, tmp_path, "flipped")
+    newest = run / "checkpoints" / "step-0000012"
+    changed = _flip_inside(newest, "embed_tokens.weight")
+    assert checkpoint_problem(newest) is None  # every size is right: only the checksum sees it
+    assert f"file {changed} does not match its sha256" in checkpoint_damage(newest)
+    # eval, export and serve load through load_run_model: the one before, saying why.
+    notes = []
+    _, _, step = load_run_model(run, report=notes.append)
+    assert step == 9 and any(f"skipping checkpoint step-0000012: file {changed}" in note for note in notes)
+    with pytest.raises(CheckpointError, match=r"step-0000012 cannot be used: file .*does not match its sha256"):
+        load_run_model(run, step=12, report=None)
+    capfd.readouterr()
+    run_ranks(1, ["resume", str(run)])
+    err = capfd.readouterr().err
+    assert f"skipping checkpoint step-0000012: file {changed} does not match its sha256" in err
+    assert "step-0000009 (step 9, saved by 2 rank(s), now 1)" in err
+    assert checkpoint_damage(run / "checkpoints" / "step-0000012") is None  # written again, whole
+
+
+def test_a_checkpoint_that_fails_inside_dcp_falls_back_and_old_checkpoints_without_checksums_load(tmp_path):
+    manager = CheckpointManager(tmp_path / "checkpoints", keep_last=3, report=lambda message: None)
+    value = {"x": 0}
+    state = {"progress": ObjectState(lambda: dict(value), value.update), "weight": torch.zeros(300)}
+    for step in (1, 2):
+        value["x"] = step
+        state["weight"] = torch.full((300,), float(step))
+        manager.save(step, state)
+    for step in (1, 2):  # as a version-1 checkpoint was written: no checksums to catch the damage
+        manifest_path = tmp_path / "checkpoints" / f"step-000000{step}" / "checkpoint.json"
+        manifest = json.loads(manifest_path.read_text())
+        manifest.pop("sha256")
+        manifest_path.write_text(json.dumps(manifest))
+    data = tmp_path / "checkpoints" / "step-0000002" / "__0_0.distcp"
+    damaged = bytearray(data.read_bytes())
+    damaged[:64] = bytes(b ^ 0xFF for b in damaged[:64])  # an item's header: DCP's read fails
+    data.write_bytes(bytes(damaged))
+    value["x"] = -1
+    loaded = manager.load(state)  # DCP's CheckpointException is a BaseException: caught all the same
+    assert loaded.step == 1 and value["x"] == 1 and state["weight"].tolist() == [1.0] * 300
+    assert any("step-0000002: loading failed on rank 0:" in note for note in loaded.skipped), loaded.skipped
 
 
 def test_keep_last_prunes_old_checkpoints(tmp_path):
