@@ -68,6 +68,7 @@ class AgentEpisode:
     frames: list[_Frame] = field(default_factory=list)
     stream: object = None
     texts: list[str] = field(default_factory=list)
+    frame_shape: tuple[int, ...] | None = None  # the first frame's; every later frame must match it
 
     @property
     def step(self) -> int:
@@ -173,8 +174,14 @@ class FutureNavAgent:
             raise ValueError(f"{len(episodes)} episodes but {len(frames)} frames")
         if len({id(episode) for episode in episodes}) != len(episodes):
             raise ValueError("an episode is given twice in one batch")
-        for episode, frame in zip(episodes, self._encode_frames(episodes, frames)):
+        for episode, rgb in zip(episodes, frames):  # before anything changes: a refused frame leaves no trace
+            shape = np.asarray(rgb).shape
+            if episode.frame_shape is not None and shape != episode.frame_shape:
+                raise ValueError(f"episode {episode.episode_id!r}: a frame of shape {shape} after frames of "
+                                 f"{episode.frame_shape}; one episode's frames share one size")
+        for episode, frame, rgb in zip(episodes, self._encode_frames(episodes, frames), frames):
             episode.frames.append(frame)
+            episode.frame_shape = np.asarray(rgb).shape
         actions: list[int | None] = [None] * len(episodes)
         asking = []
         for index, episode in enumerate(episodes):

@@ -51,7 +51,7 @@ examples:
   fnav-train export runs/r1 models/futurenav-r1 --dtype bfloat16
 
   # serve the export to robots over HTTP (one agent session per robot; see fnav-train serve --help)
-  fnav-train serve models/futurenav-r1 --host 0.0.0.0 --device cuda
+  FNAV_SERVE_TOKEN=... fnav-train serve models/futurenav-r1 --host 0.0.0.0 --device cuda
 
   # loss and learning-rate curves (-> runs/r1/plots/losses.png)
   fnav-train plot runs/r1
@@ -546,33 +546,41 @@ endpoints (JSON, except the frame bodies):
   GET    /health                -> 200 {"model", "device", "sessions", "max_sessions", ...}
 
   actions: {actions} (VLN-CE's: forward 0.25 m, turns 15 deg).
-  Past --max-steps frames the agent says STOP. Errors are JSON {"error": "..."}: 400 no instruction,
-  an empty or undecodable frame; 404 an unknown session, or one idle longer than
-  --session-timeout (it says it expired); 409 a frame after STOP, or before the previous frame's
-  answer; 413 a frame over --max-frame-bytes; 415 a body that is declared as something other
-  than an image; 503 all --max-sessions sessions open.""".replace(
+  Past --max-steps frames the agent says STOP. Errors are JSON {"error": "..."}: 400 no instruction
+  or one too long (16 KiB, 1536 tokens), an empty or undecodable frame, a frame of another size than
+  the episode's first; 401 no or a wrong bearer token; 404 an unknown session, or one idle longer
+  than --session-timeout (it says it expired); 408 a body slower than 30 s; 409 a frame after STOP,
+  or a frame or DELETE before the previous frame's answer; 413 a frame over --max-frame-bytes;
+  415 a body that is declared as something other than an image; 503 all --max-sessions sessions
+  open. A refused request leaves its session as it was.
+
+  security: with --token (or FNAV_SERVE_TOKEN) every request needs the header
+  "Authorization: Bearer TOKEN"; listening on anything but loopback needs a token.""".replace(
     "{actions}", ", ".join(f"{index} {name}" for index, name in enumerate(ACTION_NAMES)))
 
 SERVE_EXAMPLES = """\
 examples:
-  # on the GPU machine, reachable from the robot's network
+  # on the GPU machine, reachable from the robot's network (every request then carries the token)
+  export FNAV_SERVE_TOKEN=$(python -c 'import secrets; print(secrets.token_hex(16))')
   fnav-train serve models/futurenav-r1 --host 0.0.0.0 --port 8765 --device cuda
 
   # a tiny run's export (its tokenizer.json is the run's own word vocabulary), with the run's prompt
   fnav-train serve models/world-tiny --min-pixels 4096 --max-pixels 4096 --vggt-width 56 --no-system-prompt
 
-  # by hand with curl
-  curl -s -X POST localhost:8765/sessions -H 'Content-Type: application/json' \\
+  # by hand with curl (the Authorization header only where the server has a token)
+  auth="Authorization: Bearer $FNAV_SERVE_TOKEN"
+  curl -s -X POST gpu-server:8765/sessions -H "$auth" -H 'Content-Type: application/json' \\
       -d '{"instruction": "Walk past the sofa and stop at the door."}'      # -> {"session": "9f2c...", ...}
-  curl -s -X POST localhost:8765/sessions/9f2c.../frames -H 'Content-Type: image/jpeg' \\
+  curl -s -X POST gpu-server:8765/sessions/9f2c.../frames -H "$auth" -H 'Content-Type: image/jpeg' \\
       --data-binary @frame.jpg                                              # -> {"action": 1, ...}
-  curl -s -X DELETE localhost:8765/sessions/9f2c...
+  curl -s -X DELETE gpu-server:8765/sessions/9f2c... -H "$auth"
 
   # the robot's loop in Python (the standard library only; camera and robot are yours)
-  import json, urllib.request
+  import json, os, urllib.request
+  TOKEN = os.environ["FNAV_SERVE_TOKEN"]  # the server's
   def call(method, path, body=b"", kind="application/json"):
-      request = urllib.request.Request("http://gpu-server:8765" + path, body, {"Content-Type": kind},
-                                       method=method)
+      headers = {"Content-Type": kind, "Authorization": "Bearer " + TOKEN}
+      request = urllib.request.Request("http://gpu-server:8765" + path, body, headers, method=method)
       with urllib.request.urlopen(request) as reply:
           return json.load(reply)
   session = call("POST", "/sessions", json.dumps({"instruction": "Go to the kitchen."}).encode())["session"]
@@ -593,6 +601,9 @@ def add_serve_command(subcommands) -> None:
     parser.add_argument("--host", default="127.0.0.1",
                         help="the address to listen on (default %(default)s; 0.0.0.0 for every interface)")
     parser.add_argument("--port", type=int, default=8765, help="the TCP port (default %(default)s)")
+    parser.add_argument("--token", metavar="TOKEN",
+                        help="the bearer token every request must carry (default: $FNAV_SERVE_TOKEN; required "
+                             "unless --host is loopback)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                         help="where the model runs (auto: the first GPU if there is one)")
     parser.add_argument("--tokenizer", metavar="FILE",
@@ -626,17 +637,18 @@ def run_serve(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port must be 0..65535, got {args.port}")
     from .checkpoint import CheckpointMismatchError
-    from .serve import serve
+    from .serve import TOKEN_ENVIRONMENT, serve
 
     device = _eval_device(args.device)
     settings = {name: getattr(args, name) for name in ("max_steps", "max_history", "min_pixels", "max_pixels",
                                                        "vggt_width") if getattr(args, name) is not None}
     if args.no_system_prompt:
         settings["system_prompt"] = None
+    token = args.token if args.token is not None else os.environ.get(TOKEN_ENVIRONMENT) or None
     try:
         serve(args.model_dir, args.host, args.port, device, tokenizer=args.tokenizer,
               max_frame_bytes=args.max_frame_bytes, session_timeout=args.session_timeout,
-              max_sessions=args.max_sessions, report=_print, **settings)
+              max_sessions=args.max_sessions, token=token, report=_print, **settings)
     except (FileNotFoundError, ValueError, CheckpointMismatchError) as e:
         raise RunError(f"{PROG} serve {args.model_dir}: {e}") from None
     except OSError as e:  # the address is in use, or not ours

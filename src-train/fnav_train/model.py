@@ -7,6 +7,7 @@ State-dict names equal the released FutureNav checkpoint's: ``model.*`` and ``lm
 
 from __future__ import annotations
 
+import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -40,6 +41,32 @@ class FutureNavOutput:
     logits: torch.Tensor | None = None
     predictions: dict[str, torch.Tensor] = field(default_factory=dict)
 
+
+
+class _DropLoadReport(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "LOAD REPORT" not in str(record.msg)
+
+
+def _backbone_without_report(path, loaded_afterwards: tuple[str, ...], from_pretrained_kwargs: dict):
+    """The Qwen3-VL backbone of ``path`` without transformers' load report, and a warning naming
+    the keys it would have listed that are not the caller's (missing ones, unknown ones)."""
+    report_logger = logging.getLogger("transformers.modeling_utils")
+    quiet = _DropLoadReport()
+    report_logger.addFilter(quiet)
+    try:
+        backbone, info = Qwen3VLForConditionalGeneration.from_pretrained(
+            str(path), output_loading_info=True, **from_pretrained_kwargs)
+    finally:
+        report_logger.removeFilter(quiet)
+    unknown = sorted(key for key in info.get("unexpected_keys", ()) if not key.startswith(loaded_afterwards))
+    missing = sorted(info.get("missing_keys", ()))
+    if unknown or missing:
+        logging.getLogger(__name__).warning(
+            "%s: the backbone's load left %d keys of the model at their initial values (%s) and ignored %d keys "
+            "of the checkpoint (%s)", path, len(missing), ", ".join(missing[:5]) or "none", len(unknown),
+            ", ".join(unknown[:5]) or "none")
+    return backbone
 
 class FutureNavModel(nn.Module):
     """Qwen3-VL + frozen VGGT spatial encoder + ``merger_vggt`` + the four heads.
@@ -100,6 +127,7 @@ class FutureNavModel(nn.Module):
         spatial_weights: str | Path | None = None,
         *,
         allow_random_spatial_encoder: bool = False,
+        loaded_afterwards: tuple[str, ...] = (),
         **from_pretrained_kwargs,
     ) -> FutureNavModel:
         """Start from a local Qwen3-VL checkpoint directory (no hub access) and local VGGT-1B
@@ -107,7 +135,10 @@ class FutureNavModel(nn.Module):
 
         Without ``spatial_weights`` this refuses: a random spatial encoder trains and evaluates
         without complaint but means nothing. ``allow_random_spatial_encoder=True`` (tests and
-        benchmarks only) keeps random weights.
+        benchmarks only) keeps random weights. ``loaded_afterwards``: key prefixes of the
+        checkpoint the caller loads itself (a released checkpoint's spatial encoder and heads):
+        transformers' load report would call them all UNEXPECTED, so it is replaced by a warning
+        about the other keys only, when there are any.
         """
         if spatial_weights is None and not allow_random_spatial_encoder:
             raise ValueError(
@@ -116,7 +147,10 @@ class FutureNavModel(nn.Module):
                 "allow_random_spatial_encoder=True, for tests"
             )
         from_pretrained_kwargs.setdefault("local_files_only", True)
-        backbone = Qwen3VLForConditionalGeneration.from_pretrained(str(path), **from_pretrained_kwargs)
+        if loaded_afterwards:
+            backbone = _backbone_without_report(path, loaded_afterwards, from_pretrained_kwargs)
+        else:
+            backbone = Qwen3VLForConditionalGeneration.from_pretrained(str(path), **from_pretrained_kwargs)
         model = cls(backbone, config)
         dtype = next(backbone.parameters()).dtype
         # As the release: the spatial encoder keeps float32 weights and runs under autocast.
@@ -147,7 +181,8 @@ class FutureNavModel(nn.Module):
         else:
             notes = [f"reference_frame {config.reference_frame!r}: from the config given"]
         # The spatial weights are in the checkpoint itself, loaded strictly just below.
-        model = cls.from_qwen3vl(path, config, allow_random_spatial_encoder=True, **from_pretrained_kwargs)
+        model = cls.from_qwen3vl(path, config, allow_random_spatial_encoder=True,
+                                 loaded_afterwards=FUTURENAV_PREFIXES, **from_pretrained_kwargs)
         state = _read_tensors_with_prefixes(Path(path), FUTURENAV_PREFIXES)
         report = model.load_futurenav_state_dict(state, source=str(path))
         report.notes.extend(notes)

@@ -17,16 +17,27 @@ frame history and streamed spatial cache. The protocol, all JSON except the fram
 ``max_steps`` frames the agent always says STOP, as the released agent does); ``latency_ms`` is
 the server's time from the whole frame received to the action (decoding, waiting for the model
 behind other robots' steps, the step); ``text`` is the policy's raw answer. Every error is
-JSON ``{"error": message}``: 400 a bad request (no instruction, an empty or undecodable frame),
-404 an unknown or expired session, 409 a frame after STOP or while the session's previous frame
-is still being answered, 413 a frame over ``max_frame_bytes``, 415 a body that declares a
-non-image type, 503 all ``max_sessions`` sessions in use.
+JSON ``{"error": message}``: 400 a bad request (no instruction, one over ``max_instruction_bytes``
+or ``max_instruction_tokens``, JSON nested too deeply, an empty or undecodable frame, a frame of
+another size than the session's first or one the pixel path cannot use), 401 a missing or wrong
+bearer token (when the server has one), 404 an unknown or expired session, 408 a body not received
+within ``body_timeout`` seconds, 409 a frame after STOP, or a frame or DELETE while the session's
+previous frame is still being answered, 413 a frame over ``max_frame_bytes`` or a JSON body over
+``MAX_JSON_BYTES``, 415 a body that declares a non-image type, 503 all ``max_sessions`` sessions
+in use. Nothing a request sends changes a session unless it is answered 200.
+
+With a ``token`` (``fnav-train serve --token``, or ``FNAV_SERVE_TOKEN``) every route needs
+``Authorization: Bearer TOKEN``; a server listening on anything but loopback must have one.
 
 The model runs in one worker thread (:class:`concurrent.futures.ThreadPoolExecutor` with one
-worker): steps of all sessions are serialised on the one model, and the event loop keeps
-accepting requests meanwhile. Frames are decoded (Pillow) in the loop's default thread pool.
-Sessions idle for ``session_timeout`` seconds expire: a periodic sweep drops them, and a session
-found idle too long on access is dropped there too; either way it then answers 404 "expired".
+worker): steps of all sessions are serialised on the one model, first come first served, and the
+event loop keeps accepting requests meanwhile. A session has at most one frame in flight (409
+otherwise), so the queue holds at most ``max_sessions`` steps and a robot waits at most one step
+of each other open session; instructions are bounded, so a step is too. On shutdown (SIGINT,
+SIGTERM) queued steps are dropped and only the running one is finished. Frames are decoded
+(Pillow) in the loop's default thread pool. Sessions idle for ``session_timeout`` seconds
+expire: a periodic sweep drops them, and a session found idle too long on access is dropped there
+too; either way it then answers 404 "expired".
 """
 
 from __future__ import annotations
@@ -55,6 +66,18 @@ DEFAULT_PORT = 8765
 DEFAULT_MAX_FRAME_BYTES = 8 * 2**20
 DEFAULT_SESSION_TIMEOUT = 300.0
 DEFAULT_MAX_SESSIONS = 64
+#: A navigation instruction, in UTF-8 bytes and in tokens: RxR's longest are ~4 KB and ~900
+#: tokens; the prompt must still fit the model's context with its history frames.
+DEFAULT_MAX_INSTRUCTION_BYTES = 16 * 1024
+DEFAULT_MAX_INSTRUCTION_TOKENS = 1536
+#: The JSON body of POST /sessions.
+MAX_JSON_BYTES = 64 * 1024
+#: Seconds to receive a request body (a client trickling its body holds its session no longer).
+DEFAULT_BODY_TIMEOUT = 30.0
+#: Where ``fnav-train serve`` reads the bearer token when ``--token`` is not given.
+TOKEN_ENVIRONMENT = "FNAV_SERVE_TOKEN"
+#: How much of an instruction the log shows.
+_LOGGED_INSTRUCTION_CHARS = 120
 #: Larger frames are refused before decoding (a small JPEG can claim a huge size); 4096x4096.
 MAX_FRAME_PIXELS = 4096 * 4096
 #: Content types a frame may declare (the bytes decide the format; these only rule out mistakes).
@@ -76,8 +99,16 @@ class BadRequest(ServeError):
     status = 400
 
 
+class Unauthorized(ServeError):
+    status = 401
+
+
 class SessionNotFound(ServeError):
     status = 404
+
+
+class RequestTimeout(ServeError):
+    status = 408
 
 
 class SessionConflict(ServeError):
@@ -129,6 +160,7 @@ class RobotSession:
     last_used: float
     busy: bool = False  # a frame is being answered
     stopped_at: int | None = None  # the step that returned STOP
+    frame_size: tuple[int, int] | None = None  # (width, height) of its first frame, which every frame keeps
 
     @property
     def steps(self) -> int:
@@ -147,6 +179,7 @@ class RobotServer:
         session_timeout: seconds a session may sit idle before it expires.
         max_sessions: sessions open at once; more are refused (503).
         max_steps: the agent's step limit (STOP from that many frames on).
+        max_instruction_bytes, max_instruction_tokens: the longest instruction a session takes.
         system_prompt: the prompt's system turn when ``tokenizer`` is not a ``ChatTokenizer``
             (default: the released one; ``None`` for a model trained without one, as the
             built-in world's recipe is).
@@ -164,6 +197,8 @@ class RobotServer:
         session_timeout: float = DEFAULT_SESSION_TIMEOUT,
         max_sessions: int = DEFAULT_MAX_SESSIONS,
         max_steps: int = MAX_STEPS,
+        max_instruction_bytes: int = DEFAULT_MAX_INSTRUCTION_BYTES,
+        max_instruction_tokens: int = DEFAULT_MAX_INSTRUCTION_TOKENS,
         clock: Callable[[], float] = time.monotonic,
         system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
         **agent_options,
@@ -175,6 +210,11 @@ class RobotServer:
         if session_timeout <= 0 or max_sessions < 1 or max_steps < 0:
             raise ValueError(f"need session_timeout > 0, max_sessions >= 1 and max_steps >= 0; got {session_timeout}, "
                              f"{max_sessions}, {max_steps}")
+        if max_instruction_bytes < 1 or max_instruction_tokens < 1:
+            raise ValueError(f"need max_instruction_bytes and max_instruction_tokens >= 1; got "
+                             f"{max_instruction_bytes}, {max_instruction_tokens}")
+        self.max_instruction_bytes = int(max_instruction_bytes)
+        self.max_instruction_tokens = int(max_instruction_tokens)
         self.model = model.eval()
         self.chat = (tokenizer if isinstance(tokenizer, ChatTokenizer)
                      else ChatTokenizer(tokenizer, system_prompt=system_prompt))
@@ -220,9 +260,10 @@ class RobotServer:
                    **settings)
 
     def close(self) -> None:
-        """Drops every session and stops the model thread (after the step it is running)."""
+        """Drops every session and stops the model thread: queued steps are dropped, the running
+        one is finished (a shutdown takes at most one step)."""
         self.sessions.clear()
-        self.model_executor.shutdown(wait=True)
+        self.model_executor.shutdown(wait=True, cancel_futures=True)
 
     # -- sessions -----------------------------------------------------------------------------
 
@@ -231,6 +272,9 @@ class RobotServer:
             raise BadRequest('"instruction" must be a non-empty string (the navigation instruction)')
         if episode_id is not None and (not isinstance(episode_id, str | int) or isinstance(episode_id, bool)):
             raise BadRequest(f'"episode_id" must be a string or an integer, got {type(episode_id).__name__}')
+        if isinstance(episode_id, str) and len(episode_id) > 256:
+            raise BadRequest(f'"episode_id" is {len(episode_id)} characters, more than 256')
+        self._check_instruction_length(instruction)
         if len(self.sessions) >= self.max_sessions:
             self.expire_idle()
         if len(self.sessions) >= self.max_sessions:
@@ -243,6 +287,14 @@ class RobotServer:
         session = RobotSession(session_id, agent, instruction, episode_id, last_used=self.clock())
         self.sessions[session_id] = session
         return session
+
+    def _check_instruction_length(self, instruction: str) -> None:
+        size = len(instruction.encode("utf-8", errors="surrogatepass"))
+        if size > self.max_instruction_bytes:
+            raise BadRequest(f'"instruction" is {size} bytes, more than the limit of {self.max_instruction_bytes}')
+        tokens = len(self.chat.tokenizer.encode(instruction, add_special_tokens=False).ids)
+        if tokens > self.max_instruction_tokens:
+            raise BadRequest(f'"instruction" is {tokens} tokens, more than the limit of {self.max_instruction_tokens}')
 
     def session(self, session_id: str) -> RobotSession:
         """The open session ``session_id``; one idle past the timeout expires here."""
@@ -260,6 +312,8 @@ class RobotServer:
 
     def close_session(self, session_id: str) -> RobotSession:
         session = self.session(session_id)
+        if session.busy:
+            raise SessionConflict(f"session {session_id} is answering a frame; DELETE it once the action is back")
         del self.sessions[session_id]
         return session
 
@@ -283,12 +337,25 @@ class RobotServer:
 
     # -- one step -----------------------------------------------------------------------------
 
-    def act(self, session: RobotSession, rgb: np.ndarray) -> int:
-        """The session's action for ``rgb`` (blocking: run it on :attr:`model_executor`)."""
-        import torch
+    def check_frame(self, session: RobotSession, rgb: np.ndarray) -> None:
+        """Refuses a frame of another size than the session's first: its prompt could not hold both."""
+        size = (rgb.shape[1], rgb.shape[0])
+        if session.frame_size is not None and size != session.frame_size:
+            raise BadRequest(f"the frame is {size[0]}x{size[1]}, but session {session.id}'s frames are "
+                             f"{session.frame_size[0]}x{session.frame_size[1]} (its first frame's size); send every "
+                             "frame of an episode at one size")
 
-        with torch.no_grad():
+    def act(self, session: RobotSession, rgb: np.ndarray) -> int:
+        """The session's action for ``rgb`` (blocking: run it on :attr:`model_executor`). A frame
+        the pixel path cannot use is a :class:`BadRequest`, and the session is as it was."""
+        from fnav_data import ImageError
+
+        self.check_frame(session, rgb)
+        try:
             action = session.agent.act(rgb)
+        except ImageError as error:
+            raise BadRequest(f"the frame ({rgb.shape[1]}x{rgb.shape[0]}) cannot be used: {error}") from None
+        session.frame_size = (rgb.shape[1], rgb.shape[0])
         if action == STOP:
             session.stopped_at = session.steps
         return action
@@ -297,6 +364,41 @@ class RobotServer:
 # ----------------------------------------------------------------------------- HTTP
 SERVER_KEY = web.AppKey("fnav_server", RobotServer)
 MAX_FRAME_BYTES_KEY = web.AppKey("fnav_max_frame_bytes", int)
+BODY_TIMEOUT_KEY = web.AppKey("fnav_body_timeout", float)
+
+
+def _preview(text: str, limit: int = _LOGGED_INSTRUCTION_CHARS) -> str:
+    return repr(text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)")
+
+
+async def _read_body(request: web.Request, limit: int, what: str) -> bytes:
+    """The body, refused past ``limit`` bytes (413) or after the app's body timeout (408)."""
+    if request.content_length is not None and request.content_length > limit:
+        raise FrameTooLarge(f"the {what} is {request.content_length} bytes, more than the limit of {limit}")
+    timeout = request.app[BODY_TIMEOUT_KEY]
+    try:
+        body = await asyncio.wait_for(request.read(), timeout)
+    except TimeoutError:
+        raise RequestTimeout(f"the {what} did not arrive within {timeout:g} s") from None
+    except web.HTTPRequestEntityTooLarge:  # a chunked body without Content-Length
+        raise FrameTooLarge(f"the {what} is more than the limit of {limit} bytes") from None
+    if len(body) > limit:
+        raise FrameTooLarge(f"the {what} is {len(body)} bytes, more than the limit of {limit}")
+    return body
+
+
+def _bearer_auth(token: str):
+    expected = f"Bearer {token}".encode()
+
+    @web.middleware
+    async def check(request: web.Request, handler):
+        given = request.headers.get("Authorization", "").encode()
+        if not secrets.compare_digest(given, expected):
+            raise Unauthorized("this server needs Authorization: Bearer TOKEN (the token it was started with)"
+                               if not given else "the Authorization: Bearer token is not this server's")
+        return await handler(request)
+
+    return check
 
 
 def _error(status: int, message: str, headers=None) -> web.Response:
@@ -309,7 +411,8 @@ async def _json_errors(request: web.Request, handler):
     try:
         return await handler(request)
     except ServeError as error:
-        return _error(error.status, str(error))
+        headers = {"WWW-Authenticate": "Bearer"} if error.status == 401 else None
+        return _error(error.status, str(error), headers=headers)
     except web.HTTPException as error:
         if error.status < 400:
             raise
@@ -323,15 +426,20 @@ async def _json_errors(request: web.Request, handler):
 
 
 async def _create_session(request: web.Request) -> web.Response:
+    import json
+
     server = request.app[SERVER_KEY]
+    raw = await _read_body(request, MAX_JSON_BYTES, "JSON body")
     try:
-        body = await request.json()
+        body = json.loads(raw)
     except ValueError as error:  # json.JSONDecodeError, or undecodable text
         raise BadRequest(f'the body must be JSON {{"instruction": "..."}}: {error}') from None
+    except RecursionError:
+        raise BadRequest("the JSON body is nested too deeply") from None
     if not isinstance(body, dict):
         raise BadRequest(f'the body must be a JSON object {{"instruction": "..."}}, got {type(body).__name__}')
     session = server.open_session(body.get("instruction"), body.get("episode_id"))
-    log.info("session %s opened (%d open): %r", session.id, len(server.sessions), session.instruction)
+    log.info("session %s opened (%d open): %s", session.id, len(server.sessions), _preview(session.instruction))
     return web.json_response({"session": session.id, "step": 0, "episode_id": session.episode_id,
                               "max_steps": server.max_steps}, status=201)
 
@@ -354,13 +462,11 @@ async def _post_frame(request: web.Request) -> web.Response:
         raise FrameTooLarge(f"the frame is {request.content_length} bytes, more than the limit of {max_bytes}")
     session.busy = True  # before the first await: a second frame meanwhile is refused, not interleaved
     try:
-        try:
-            body = await request.read()
-        except web.HTTPRequestEntityTooLarge:  # a chunked body without Content-Length
-            raise FrameTooLarge(f"the frame is more than the limit of {max_bytes} bytes") from None
+        body = await _read_body(request, max_bytes, "frame")
         started = time.perf_counter()  # the frame is here: decoding, waiting for the model, the step
         loop = asyncio.get_running_loop()
         rgb = await loop.run_in_executor(None, decode_frame, body)
+        server.check_frame(session, rgb)  # before it waits for the model
         action = await loop.run_in_executor(server.model_executor, server.act, session, rgb)
         latency_ms = (time.perf_counter() - started) * 1000
     finally:
@@ -389,17 +495,26 @@ async def _health(request: web.Request) -> web.Response:
 
 
 def make_app(server: RobotServer, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
-             cleanup_interval: float | None = None) -> web.Application:
+             cleanup_interval: float | None = None, token: str | None = None,
+             body_timeout: float = DEFAULT_BODY_TIMEOUT) -> web.Application:
     """The aiohttp application serving ``server`` (routes in the module doc). ``cleanup_interval``:
-    seconds between sweeps of idle sessions (default: a tenth of the timeout, at most 30 s). The
-    caller owns ``server``: :meth:`RobotServer.close` it after the app is done."""
+    seconds between sweeps of idle sessions (default: a tenth of the timeout, at most 30 s).
+    ``token``: the bearer token every request must carry (None: none asked). ``body_timeout``:
+    seconds a request body may take to arrive. The caller owns ``server``:
+    :meth:`RobotServer.close` it after the app is done."""
     if max_frame_bytes < 1:
         raise ValueError(f"max_frame_bytes must be >= 1, got {max_frame_bytes}")
+    if not body_timeout > 0:
+        raise ValueError(f"body_timeout must be > 0, got {body_timeout}")
+    if token is not None and not token.strip():
+        raise ValueError("the bearer token is empty")
     interval = min(server.session_timeout / 10, 30.0) if cleanup_interval is None else float(cleanup_interval)
     # JSON bodies are tiny; frames are the largest thing a client may send.
-    app = web.Application(client_max_size=max_frame_bytes, middlewares=[_json_errors])
+    middlewares = [_json_errors] + ([_bearer_auth(token)] if token is not None else [])
+    app = web.Application(client_max_size=max(max_frame_bytes, MAX_JSON_BYTES), middlewares=middlewares)
     app[SERVER_KEY] = server
     app[MAX_FRAME_BYTES_KEY] = int(max_frame_bytes)
+    app[BODY_TIMEOUT_KEY] = float(body_timeout)
     app.router.add_post("/sessions", _create_session)
     app.router.add_post("/sessions/{session}/frames", _post_frame)
     app.router.add_delete("/sessions/{session}", _delete_session)
@@ -421,11 +536,29 @@ def make_app(server: RobotServer, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BY
     return app
 
 
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is reachable from this machine only."""
+    import ipaddress
+
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # a host name: it may resolve to anything
+        return False
+
+
 def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, device="cpu", *,
           tokenizer: str | Path | None = None, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
           session_timeout: float = DEFAULT_SESSION_TIMEOUT, max_sessions: int = DEFAULT_MAX_SESSIONS,
-          max_steps: int = MAX_STEPS, report: Callable[[str], None] = print, **agent_options) -> None:
-    """Loads ``model_dir`` onto ``device`` and serves it on ``host:port`` until interrupted."""
+          max_steps: int = MAX_STEPS, token: str | None = None, body_timeout: float = DEFAULT_BODY_TIMEOUT,
+          report: Callable[[str], None] = print, **agent_options) -> None:
+    """Loads ``model_dir`` onto ``device`` and serves it on ``host:port`` until interrupted.
+    ``token``: the bearer token (required unless ``host`` is loopback)."""
+    if token is None and not is_loopback(host):
+        raise ValueError(f"{host} is reachable from other machines, and this server would answer anyone: give it "
+                         f"a bearer token (--token TOKEN or {TOKEN_ENVIRONMENT}; clients send Authorization: "
+                         "Bearer TOKEN)")
     if not logging.getLogger().handlers:  # sessions opened, closed and expired; not every frame
         logging.basicConfig(format="%(asctime)s %(levelname)s %(message)s")
         log.setLevel(logging.INFO)
@@ -437,24 +570,31 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
     dtype = next(server.model.parameters()).dtype
     report(f"fnav-train serve: loaded {model_dir} ({parameters / 1e6:.1f}M parameters, {dtype}) on {server.device} "
            f"in {time.perf_counter() - started:.1f} s; up to {max_sessions} sessions, {session_timeout:g} s idle "
-           f"timeout, STOP after {max_steps} steps, frames up to {max_frame_bytes} bytes")
+           f"timeout, STOP after {max_steps} steps, frames up to {max_frame_bytes} bytes, "
+           f"{'a bearer token required' if token is not None else 'no token (loopback only)'}")
     report(f"endpoints: POST http://{host}:{port}/sessions, POST .../sessions/ID/frames, DELETE .../sessions/ID, "
            f"GET .../health")
     try:
-        web.run_app(make_app(server, max_frame_bytes=max_frame_bytes), host=host, port=port, print=report)
+        web.run_app(make_app(server, max_frame_bytes=max_frame_bytes, token=token, body_timeout=body_timeout),
+                    host=host, port=port, print=report)
     finally:
         server.close()
 
 
 __all__ = [
+    "DEFAULT_BODY_TIMEOUT",
     "DEFAULT_MAX_FRAME_BYTES",
+    "DEFAULT_MAX_INSTRUCTION_BYTES",
+    "DEFAULT_MAX_INSTRUCTION_TOKENS",
     "DEFAULT_MAX_SESSIONS",
     "DEFAULT_PORT",
     "DEFAULT_SESSION_TIMEOUT",
     "RobotServer",
     "RobotSession",
     "ServeError",
+    "TOKEN_ENVIRONMENT",
     "decode_frame",
+    "is_loopback",
     "make_app",
     "serve",
 ]

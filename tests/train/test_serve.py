@@ -292,6 +292,166 @@ def test_the_session_limit_answers_503_until_one_is_closed(make_server):
     over_http(server, scenario)
 
 
+# ----------------------------------------------------------------------------- hostile input
+def test_long_instructions_and_deep_json_are_refused_at_once_naming_the_limit(make_server, caplog):
+    server = make_server(max_instruction_tokens=40)
+
+    async def scenario(client):
+        started = time.perf_counter()
+        status, error = await call(client, "POST", "/sessions", json={"instruction": "go left " * 25_000})
+        assert status == 413 and str(64 * 1024) in error["error"], error  # 200 kB: over the JSON body limit
+        status, error = await call(client, "POST", "/sessions", json={"instruction": "x" * 17_000})
+        assert status == 400 and "17000 bytes" in error["error"] and str(16 * 1024) in error["error"], error
+        status, error = await call(client, "POST", "/sessions", json={"instruction": "go left and stop " * 20})
+        assert status == 400 and "tokens, more than the limit of 40" in error["error"], error
+        deep = b"[" * 20_000 + b"]" * 20_000
+        status, error = await call(client, "POST", "/sessions", data=deep,
+                                   headers={"Content-Type": "application/json"})
+        assert status == 400 and "nested too deeply" in error["error"], error
+        assert time.perf_counter() - started < 10  # refused, not worked on
+        assert server.sessions == {}
+        with caplog.at_level("INFO", logger="fnav_train.serve"):
+            await open_session(client, "left " * 7)  # 35 bytes under the token limit: taken, logged short
+            long_ok = "stop " + "a" * 3000
+            await open_session(client, long_ok)
+        assert all(len(record.getMessage()) < 400 for record in caplog.records), caplog.records
+
+    over_http(server, scenario)
+
+
+def test_a_frame_of_another_size_is_refused_and_leaves_the_session_as_it_was(make_server, loaded, model_dir):
+    server = make_server()
+    landscape = jpeg_frames(3, seed=8, size=(64, 48))
+    portrait = jpeg_frames(1, seed=9, size=(48, 64))[0]
+    flat = io.BytesIO()
+    Image.fromarray(np.zeros((1, 4000, 3), np.uint8)).save(flat, "PNG")
+
+    async def scenario(client):
+        session = await open_session(client)
+        status, error = await post_frame(client, session, flat.getvalue(), "image/png")
+        assert status == 400 and "(4000x1) cannot be used" in error["error"], error  # the pixel path's refusal
+        assert (await post_frame(client, session, landscape[0]))[0] == 200
+        status, error = await post_frame(client, session, portrait)
+        assert status == 400 and "48x64" in error["error"] and "64x48" in error["error"], error
+        replies = [await post_frame(client, session, frame) for frame in landscape[1:]]
+        assert [(status, reply["step"]) for status, reply in replies] == [(200, 2), (200, 3)], replies
+        status, closed = await call(client, "DELETE", f"/sessions/{session}")
+        assert closed["steps"] == 3, closed
+        return [reply["action"] for _, reply in replies]
+
+    actions = over_http(server, scenario)
+    reference, _ = reference_run(loaded[0], model_dir, INSTRUCTION, landscape)
+    assert actions == reference[1:3]  # the refused frames left no trace in the episode
+
+
+def test_the_agent_refuses_a_frame_of_another_size_before_it_changes(loaded, model_dir):
+    agent = FutureNavAgent(loaded[0], str(model_dir / "tokenizer.json"), max_steps=MAX_STEPS, **AGENT_OPTIONS)
+    agent.reset(INSTRUCTION)
+    agent.act(np.zeros((48, 64, 3), np.uint8))
+    with pytest.raises(ValueError, match=r"shape \(64, 48, 3\) after frames of \(48, 64, 3\)"):
+        agent.act(np.zeros((64, 48, 3), np.uint8))
+    assert agent.step == 1 and len(agent.texts) == 1
+
+
+def test_a_bearer_token_guards_every_route(make_server):
+    server = make_server()
+
+    async def scenario(client):
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "s3cret"}):
+            for method, path in (("GET", "/health"), ("POST", "/sessions"), ("DELETE", "/sessions/x")):
+                async with client.request(method, path, headers=headers, json={"instruction": "go"}) as reply:
+                    assert reply.status == 401 and reply.headers["WWW-Authenticate"] == "Bearer", (method, path)
+                    assert "Bearer" in (await reply.json())["error"]
+        auth = {"Authorization": "Bearer s3cret"}
+        status, body = await call(client, "POST", "/sessions", json={"instruction": INSTRUCTION}, headers=auth)
+        assert status == 201, body
+        assert (await call(client, "GET", "/health", headers=auth))[0] == 200
+
+    over_http(server, scenario, token="s3cret")
+
+
+def test_serve_refuses_to_listen_beyond_loopback_without_a_token(model_dir, monkeypatch, capsys):
+    from fnav_train import serve
+
+    tokens = []
+    monkeypatch.setattr(serve.web, "run_app", lambda app, **kwargs: tokens.append(kwargs))
+    monkeypatch.delenv(serve.TOKEN_ENVIRONMENT, raising=False)
+    assert cli.main(["serve", str(model_dir), "--device", "cpu", "--host", "0.0.0.0"]) == 1
+    assert "give it a bearer token (--token TOKEN or FNAV_SERVE_TOKEN" in capsys.readouterr().err
+    assert tokens == []
+    monkeypatch.setenv(serve.TOKEN_ENVIRONMENT, "from-the-environment")
+    assert cli.main(["serve", str(model_dir), "--device", "cpu", "--host", "0.0.0.0"]) == 0
+    assert "a bearer token required" in capsys.readouterr().out
+    assert serve.is_loopback("127.0.0.1") and serve.is_loopback("::1") and serve.is_loopback("localhost")
+    assert not serve.is_loopback("0.0.0.0") and not serve.is_loopback("gpu-server")
+
+
+def test_a_trickled_body_times_out_and_frees_its_session(make_server):
+    server = make_server()
+    frame = jpeg_frames(1, seed=10)[0]
+
+    async def trickle():
+        for byte in frame[:20]:
+            yield bytes([byte])
+            await asyncio.sleep(0.1)
+
+    async def scenario(client):
+        session = await open_session(client)
+        status, error = await post_frame(client, session, trickle())
+        assert status == 408 and "0.3 s" in error["error"], error
+        assert not server.sessions[session].busy
+        status, reply = await post_frame(client, session, frame)
+        assert status == 200 and reply["step"] == 1, reply
+
+    over_http(server, scenario, body_timeout=0.3)
+
+
+def test_delete_while_a_frame_is_answered_is_refused(make_server):
+    server = make_server()
+    frame = jpeg_frames(1, seed=11)[0]
+    model_free = threading.Event()
+
+    async def scenario(client):
+        session = await open_session(client)
+        server.model_executor.submit(model_free.wait)
+        first = asyncio.create_task(post_frame(client, session, frame))
+        while not server.sessions[session].busy:
+            await asyncio.sleep(0.005)
+        status, error = await call(client, "DELETE", f"/sessions/{session}")
+        assert status == 409 and "answering a frame" in error["error"], error
+        model_free.set()
+        assert (await first)[0] == 200
+        status, closed = await call(client, "DELETE", f"/sessions/{session}")
+        assert status == 200 and closed["steps"] == 1
+
+    try:
+        over_http(server, scenario)
+    finally:
+        model_free.set()
+
+
+def test_closing_drops_queued_steps_and_finishes_only_the_running_one(make_server):
+    server = make_server()
+    model_free = threading.Event()
+    running = server.model_executor.submit(model_free.wait)
+    queued = [server.model_executor.submit(time.sleep, 5) for _ in range(3)]
+    closer = threading.Thread(target=server.close)
+    started = time.perf_counter()
+    closer.start()
+    time.sleep(0.1)
+    model_free.set()
+    closer.join(timeout=10)
+    assert not closer.is_alive() and time.perf_counter() - started < 3
+    assert running.done() and all(future.cancelled() for future in queued)
+
+
+def test_loading_an_export_reports_no_key_as_unexpected(model_dir, capfd):
+    capfd.readouterr()
+    load_exported(model_dir)
+    err = capfd.readouterr().err
+    assert "UNEXPECTED" not in err and "LOAD REPORT" not in err, err
+
+
 # ----------------------------------------------------------------------------- expiry
 def test_a_session_idle_past_the_timeout_expires_on_access(make_server):
     server = make_server(session_timeout=0.2)
