@@ -133,14 +133,15 @@ def write_bag(path, drive: Drive | None = None, *, instruction: str | None = "wa
               pose_schema: str = "nav_msgs/msg/Odometry", drop_frames=(),
               pose_gap: tuple[float, float] | None = None, shuffle: int | None = None,
               extra_camera: str | None = None, segments: list[tuple[float, str]] | None = None,
-              chunk_size: int = 4096) -> Drive:
+              chunk_size: int = 4096, edit_pose=None, unset_stamps: bool = False) -> Drive:
     """Writes a recording of ``drive`` to ``path``; returns the drive.
 
     ``camera``: ``compressed`` (CompressedImage, ``image_format`` jpeg or png), ``rgb8`` or ``bgr8``
     (Image), or ``none`` (no camera topic). ``drop_frames``: frame indexes left out. ``pose_gap``:
     (from, to) seconds with no odometry. ``shuffle``: a seed; messages are written in a shuffled order,
     so log times and header stamps both arrive out of order. ``segments``: (seconds, text) markers on
-    ``/fnav/segment``.
+    ``/fnav/segment``. ``edit_pose(t, (x, y, yaw))`` gives the pose recorded at ``t`` seconds
+    instead (a glitch, a reset). ``unset_stamps``: every header stamp 0 (the log times are right).
     """
     drive = drive or Drive()
     kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
@@ -148,7 +149,8 @@ def write_bag(path, drive: Drive | None = None, *, instruction: str | None = "wa
     for t in drive.pose_times():
         if pose_gap and pose_gap[0] < t < pose_gap[1]:
             continue
-        message = odometry(drive.ns(t), *drive.pose_at(t))
+        pose = drive.pose_at(t) if edit_pose is None else edit_pose(t, drive.pose_at(t))
+        message = odometry(0 if unset_stamps else drive.ns(t), *pose)
         if pose_schema == "geometry_msgs/msg/PoseStamped":
             message = {"header": message["header"], "pose": message["pose"]["pose"]}
         messages.append((drive.ns(t), pose_topic, pose_schema, message))
@@ -156,7 +158,7 @@ def write_bag(path, drive: Drive | None = None, *, instruction: str | None = "wa
     for k, t in enumerate(drive.frame_times()):
         if k in drop_frames:
             continue
-        header = {"stamp": stamp(drive.ns(t)), "frame_id": "camera"}
+        header = {"stamp": stamp(0 if unset_stamps else drive.ns(t)), "frame_id": "camera"}
         rgb = frame_pixels(k, drive.size)
         if camera == "compressed":
             message = {"header": header, "format": image_format, "data": jpeg(rgb, image_format.upper())}

@@ -155,6 +155,47 @@ def test_an_odometry_gap_is_an_error_not_a_split(tmp_path):
     assert fnav_data.open_dataset(out).num_episodes == 1
 
 
+@pytest.mark.parametrize("glitch", ["10 km jump", "1e308", "nan"])
+def test_an_odometry_glitch_is_an_error_not_thousands_of_steps(tmp_path, glitch):
+    """A reset or a glitch in the pose would otherwise become ~40,000 MOVE_FORWARD steps (or an
+    allocation without bound); the bound is per pose, so the discretiser's work is bounded too."""
+    bag = tmp_path / "glitch.mcap"
+
+    def edit(t, pose):
+        x, y, yaw = pose
+        if t < 1.0:
+            return pose
+        return {"10 km jump": (x + 10_000.0, y, yaw), "1e308": (1e308, y, yaw), "nan": (x, float("nan"), yaw)}[glitch]
+
+    write_bag(bag, edit_pose=edit)
+    err = refused(tmp_path, source(bag))
+    expected = {"10 km jump": ("pose_jump", "max_pose_jump=2"), "1e308": ("pose_jump", "max_pose_jump=2"),
+                "nan": ("bad_recording", "not a finite pose")}[glitch]
+    assert (err.problem, str(bag) in str(err)) == (expected[0], True) and expected[1] in str(err), str(err)
+    # Under --on-error skip it is counted and named, not built.
+    write_bag(tmp_path / "good.mcap")
+    _, manifest = build(tmp_path, source(tmp_path / "good.mcap"), source(bag, name="glitch"),
+                        out=tmp_path / "skip", on_error="skip")
+    assert manifest["counts"]["episodes"] == 1 and manifest["skipped"][0]["problem"] == expected[0]
+
+
+def test_the_pose_jump_bound_is_an_option(tmp_path):
+    bag = tmp_path / "hop.mcap"
+    write_bag(bag, edit_pose=lambda t, pose: (pose[0] + 3.0, pose[1], pose[2]) if t >= 1.0 else pose)
+    assert "jumps 3.0" in str(refused(tmp_path, source(bag)))
+    out, _ = build(tmp_path, source(bag, max_pose_jump=5), out=tmp_path / "loose")
+    assert fnav_data.open_dataset(out).episode(0)["actions"].count(1) > SQUARE_ACTIONS.count(1) + 10
+
+
+def test_unset_header_stamps_are_an_error_that_points_to_log_times(tmp_path):
+    bag = tmp_path / "unstamped.mcap"
+    write_bag(bag, unset_stamps=True)
+    err = refused(tmp_path, source(bag))
+    assert err.problem == "time_gap" and "header stamp 0 ns" in str(err) and "time=log" in str(err)
+    out, _ = build(tmp_path, source(bag, time="log"), out=tmp_path / "log-times")
+    assert fnav_data.open_dataset(out).episode(0)["actions"] == SQUARE_ACTIONS
+
+
 def _chunk_offsets(path) -> list[tuple[int, int]]:
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()

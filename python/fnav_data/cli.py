@@ -26,7 +26,8 @@ sources (repeat --source; KIND:PATH[,key=value...]):
                              per-step JanusVLN/FutureNav chat records, regrouped into episodes;
                              image paths are relative to DIR (default: the file's folder).
   ros2:BAG.mcap|DIR[,camera=TOPIC][,pose=TOPIC][,segments=TOPIC][,instructions=FILE.json]
-       [,forward=0.25][,turn=15][,time=header|log][,max_pose_gap=1.0][,max_frame_gap=0.5][,jpeg_quality=90]
+       [,forward=0.25][,turn=15][,time=header|log][,max_pose_gap=1.0][,max_pose_jump=2.0][,max_frame_gap=0.5]
+       [,jpeg_quality=90]
       ROS 2 recordings (MCAP, CDR; no ROS needed), one episode per file (ids: paths under DIR
       without .mcap), or per segment of a std_msgs/msg/String topic (ids FILE/0, FILE/1, ...).
       Camera: sensor_msgs/msg/CompressedImage (stored as is) or Image (rgb8/bgr8/mono8, stored as
@@ -35,7 +36,9 @@ sources (repeat --source; KIND:PATH[,key=value...]):
       each episode's `ros2` field says how far the steps stray from the recorded path. Instruction:
       the instructions= file ({"ID": "text"}), else the segment marker's text, else the bag's `fnav`
       metadata record (mcap add metadata BAG.mcap --name fnav -k instruction="...").
-      A pose gap over max_pose_gap seconds, or a step with no frame within max_frame_gap, is an error.
+      A pose gap over max_pose_gap seconds, a pose more than max_pose_jump metres from the one before
+      (an odometry reset), header stamps that never change (use time=log), or a step with no frame
+      within max_frame_gap, is an error.
   lerobot:ROOT|DIR[,camera=125cm_0deg]
       InternData-N1 VLN-CE in the LeRobot v2.1 layout: a scene root (meta/info.json, meta/episodes.jsonl,
       data/chunk-NNN/episode_NNNNNN.parquet, videos/chunk-NNN/observation.images.rgb.CAMERA/*.jpg) or a

@@ -68,6 +68,8 @@ pub enum InputProblem {
     MissingTopic,
     /// A recording with a gap in time longer than allowed (pose, or camera at a step).
     TimeGap,
+    /// A pose that is not finite, or that jumps farther than allowed from the one before it.
+    PoseJump,
     /// A table file (parquet) that cannot be read, or lacks a column it needs.
     BadTable,
     /// A file the layout requires is not there.
@@ -93,6 +95,7 @@ impl InputProblem {
             InputProblem::BadRecording => "bad_recording",
             InputProblem::MissingTopic => "missing_topic",
             InputProblem::TimeGap => "time_gap",
+            InputProblem::PoseJump => "pose_jump",
             InputProblem::BadTable => "bad_table",
             InputProblem::MissingFile => "missing_file",
         }

@@ -22,7 +22,9 @@
 //! Bad recordings are errors naming the file (and the chunk, topic or time): a corrupt chunk
 //! (CRC), a missing camera or pose topic, a gap in the pose longer than `max_pose_gap=` seconds
 //! (1.0; not split, since each part would follow only part of its instruction), a state with no
-//! camera frame within `max_frame_gap=` seconds (0.5; isolated dropped frames are fine).
+//! camera frame within `max_frame_gap=` seconds (0.5; isolated dropped frames are fine), a pose
+//! that is not finite or lies more than `max_pose_jump=` metres (2.0) from the one before it (an
+//! odometry reset or a glitch would otherwise become thousands of forward steps).
 
 pub mod bag;
 pub mod cdr;
@@ -44,7 +46,7 @@ use crate::image::ImageFormat;
 use crate::source::SourceSpec;
 
 /// The option names a `ros2:` source takes (besides `name` and `prefix`).
-pub const OPTIONS: [&str; 10] = [
+pub const OPTIONS: [&str; 11] = [
     "camera",
     "pose",
     "segments",
@@ -53,6 +55,7 @@ pub const OPTIONS: [&str; 10] = [
     "forward",
     "turn",
     "max_pose_gap",
+    "max_pose_jump",
     "max_frame_gap",
     "jpeg_quality",
 ];
@@ -69,6 +72,7 @@ struct Options {
     log_time: bool,
     sizes: StepSizes,
     max_pose_gap: f64,
+    max_pose_jump: f64,
     max_frame_gap: f64,
     jpeg_quality: u8,
 }
@@ -109,6 +113,7 @@ impl Options {
             log_time,
             sizes: StepSizes { forward: number("forward", 0.25)?, turn: number("turn", 15.0)?.to_radians() },
             max_pose_gap: number("max_pose_gap", 1.0)?,
+            max_pose_jump: number("max_pose_jump", 2.0)?,
             max_frame_gap: number("max_frame_gap", 0.5)?,
             jpeg_quality: jpeg_quality as u8,
         })
@@ -240,6 +245,20 @@ fn read_recording(file: &Path, id: &str, options: &Options) -> Result<Vec<Made>>
         return Err(at(InputProblem::MissingTopic, format!("the camera topic `{camera}` has no messages")));
     }
     poses.sort_by_key(|p| p.0);
+    for (what, topic, first, last, count) in [
+        ("pose", &pose_topic, poses[0].0, poses[poses.len() - 1].0, poses.len()),
+        ("camera", &camera, frames[0].0, frames[frames.len() - 1].0, frames.len()),
+    ] {
+        if count > 1 && first == last && !options.log_time {
+            return Err(at(
+                InputProblem::TimeGap,
+                format!(
+                    "all {count} {what} messages on `{topic}` have the header stamp {first} ns: the driver leaves \
+                     stamps unset, so every step would show one frame; use time=log (the recording's log times)"
+                ),
+            ));
+        }
+    }
     let clock = Clock { origin: poses[0].0 };
 
     let segments = segments(&scan, options, id, file, &poses)?;
@@ -441,6 +460,7 @@ fn plan_segment(
             ),
         ));
     }
+    check_pose_jumps(poses, options.max_pose_jump, clock, pose_topic, file)?;
     let discrete = discretise(poses, options.sizes);
     if discrete.actions.len() == 1 {
         return Err(error(
@@ -489,6 +509,39 @@ fn plan_segment(
         start: poses[0].0,
         end: poses[poses.len() - 1].0,
     })
+}
+
+/// Every pose finite and within `max_jump` metres of the one before: this bounds the discrete
+/// episode at `max_jump / forward + 1` forward steps and half a turn of turns per pose.
+fn check_pose_jumps(poses: &[(i64, Pose2)], max_jump: f64, clock: &Clock, pose_topic: &str, file: &Path) -> Result<()> {
+    let error = |message: String| {
+        FnavError::input(InputProblem::PoseJump, Location::file(file).field(pose_topic), message)
+    };
+    for (k, (t, pose)) in poses.iter().enumerate() {
+        if !(pose.x.is_finite() && pose.y.is_finite() && pose.yaw.is_finite()) {
+            return Err(error(format!(
+                "the pose at {} is not finite (x {}, y {}, yaw {})",
+                clock.at(*t),
+                pose.x,
+                pose.y,
+                pose.yaw
+            )));
+        }
+        if k == 0 {
+            continue;
+        }
+        let (before_t, before) = poses[k - 1];
+        let jump = (pose.x - before.x).hypot(pose.y - before.y);
+        if !(jump <= max_jump) {
+            return Err(error(format!(
+                "the pose jumps {jump:.3} m from {} to {} (over max_pose_jump={max_jump} m): an odometry reset or \
+                 a glitch; raise max_pose_jump= if the robot really moved that far between two poses",
+                clock.at(before_t),
+                clock.at(*t)
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// A frame's encoded bytes: compressed frames as they are, raw ones encoded to JPEG.
