@@ -105,6 +105,10 @@ def _train(run: Path, settings: list[str], config: Path = WORLD_CPU) -> float:
     return time.perf_counter() - started
 
 
+def _objectives(label: str) -> list[str]:
+    return [f"objectives.{name}={str(on).lower()}" for name, on in ROWS[label].items()]
+
+
 def run_row(work: Path, prepared, label: str, seed: int, args, recipe) -> dict:
     """Trains (or reuses) one run and evaluates it; the result is kept in work/results/."""
     kept = work / "results" / f"{_slug(label, seed)}.json"
@@ -116,10 +120,12 @@ def run_row(work: Path, prepared, label: str, seed: int, args, recipe) -> dict:
     steps = recipe.schedule.total_steps
     if label in ROWS:
         run = work / "runs" / _slug(label, seed)
-        seconds = _train(run, base + [f"objectives.{name}={str(on).lower()}" for name, on in ROWS[label].items()])
+        seconds = _train(run, base + _objectives(label))
     else:  # the DAgger round and its control, from the all-four run of this seed
         parent = work / "runs" / _slug("all four", seed)
         run_row(work, prepared, "all four", seed, args, recipe)
+        # A kept result whose run directory is gone (a cleared --work/runs) retrains it: deterministic.
+        _train(parent, base + _objectives("all four"))
         started = time.perf_counter()
         if label == DAGGER_ROW:
             _cli("dagger", str(parent), "--world", str(prepared.world), "--rounds", "1", "--steps", str(steps))

@@ -5,6 +5,7 @@ documented rule and counted; bad tables and frames are named."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pyarrow as pa
@@ -107,6 +108,94 @@ def test_bad_tables_and_frames_are_named_and_can_be_skipped(tmp_path, one_scene)
     with pytest.raises(fnav_data.InputError, match="frames") as err:
         build(tmp_path, lerobot_spec(fx), out=tmp_path / "d")
     assert err.value.problem == "frame_count_mismatch"
+
+
+def _set_info(scene: Path, **changes) -> None:
+    info = json.loads((scene / "meta/info.json").read_text())
+    (scene / "meta/info.json").write_text(json.dumps(info | changes))
+
+
+def _refused(tmp_path, fx, name: str) -> fnav_data.InputError:
+    with pytest.raises(fnav_data.InputError) as caught:
+        build(tmp_path, lerobot_spec(fx), out=tmp_path / name)
+    return caught.value
+
+
+def test_a_path_template_that_is_too_wide_or_leaves_the_root_is_refused(tmp_path, one_scene):
+    fx, scene = one_scene
+    _set_info(scene, data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:0100000000d}.parquet")
+    err = _refused(tmp_path, fx, "wide")  # was a panic
+    assert (err.problem, err.field) == ("bad_source_spec", "data_path") and "at most 32" in str(err)
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    for template in ("../../outside/episode_{episode_index:06d}.parquet",
+                     str(outside / "episode_{episode_index:06d}.parquet")):
+        _set_info(scene, data_path=template)
+        err = _refused(tmp_path, fx, "escape")
+        assert (err.problem, err.field) == ("path_escapes_root", "data_path"), str(err)
+
+
+def test_frames_must_be_numbered_once_each_from_zero(tmp_path, one_scene):
+    fx, scene = one_scene
+    frames = [Path(p) for p in fx.frames[(fx.scenes[0], 1, "125cm_0deg")]]
+    renamed = frames[2].with_name("episode_000001_99.jpg")
+    frames[2].rename(renamed)
+    err = _refused(tmp_path, fx, "gap")  # was a silent reorder that dropped a frame
+    assert err.problem == "missing_frame" and "no frame 2: the next is episode_000001_3.jpg" in str(err), str(err)
+    renamed.rename(frames[2])
+    (frames[1].with_name("episode_000001_01.jpg")).write_bytes(frames[1].read_bytes())
+    err = _refused(tmp_path, fx, "twice")  # was a duplicated frame
+    assert err.problem == "missing_frame" and "is frame 1 again" in str(err), str(err)
+
+
+def test_non_regular_files_and_links_out_of_the_root_are_refused(tmp_path, one_scene):
+    fx, scene = one_scene
+    frames = [Path(p) for p in fx.frames[(fx.scenes[0], 1, "125cm_0deg")]]
+    outside = tmp_path / "elsewhere.jpg"
+    outside.write_bytes(frames[0].read_bytes())
+    kept = frames[0].read_bytes()
+    frames[0].unlink()
+    frames[0].symlink_to(outside)
+    err = _refused(tmp_path, fx, "link")
+    assert err.problem == "path_escapes_root" and "outside its source root" in str(err), str(err)
+    frames[0].unlink()
+    frames[0].write_bytes(kept)
+    table = scene / "data/chunk-000/episode_000001.parquet"
+    rows = table.read_bytes()
+    table.unlink()
+    os.mkfifo(table)  # opening it would block the build for ever
+    err = _refused(tmp_path, fx, "fifo")
+    assert err.problem == "missing_file" and "not a regular file" in str(err) and err.file == str(table)
+    table.unlink()
+    table.write_bytes(rows)
+    frames[3].unlink()
+    os.mkfifo(frames[3])
+    err = _refused(tmp_path, fx, "fifo-frame")
+    assert "not a regular file" in str(err) and str(frames[3]) in str(err)
+
+
+@pytest.mark.parametrize("length", [-5, "x", 2.5])
+def test_a_malformed_length_is_an_error(tmp_path, one_scene, length):
+    fx, scene = one_scene
+    path = scene / "meta/episodes.jsonl"
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    lines[1]["length"] = length
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    err = _refused(tmp_path, fx, "length")
+    assert (err.problem, err.field) == ("wrong_type", "length") and err.file == str(path), str(err)
+
+
+@pytest.mark.parametrize("size", [(0, 0), (20_000, 20_000)])
+def test_a_frame_whose_header_claims_no_or_too_many_pixels_is_refused_at_build(tmp_path, one_scene, size):
+    fx, scene = one_scene
+    frame = Path(fx.frames[(fx.scenes[0], 0, "125cm_0deg")][1])
+    data = bytearray(frame.read_bytes())
+    sof = data.index(b"\xff\xc0")  # baseline frame header: length, precision, height, width
+    data[sof + 5:sof + 9] = size[1].to_bytes(2, "big") + size[0].to_bytes(2, "big")
+    frame.write_bytes(bytes(data))
+    err = _refused(tmp_path, fx, "header")
+    assert err.problem == "unreadable_image" and str(frame) in str(err), str(err)
+    assert f"{size[0]}x{size[1]}" in str(err)
 
 
 def test_a_v3_root_is_refused_with_what_the_reader_takes(tmp_path, one_scene):

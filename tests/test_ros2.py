@@ -109,6 +109,13 @@ def test_raw_images_are_stored_as_jpeg_with_their_colours(tmp_path, encoding):
     assert frame_index(first) == 0 and drive.frame_times()[0] < 0.05
 
 
+def test_a_raw_image_without_pixels_is_an_error_not_a_panic(tmp_path):
+    bag = tmp_path / "empty.mcap"
+    write_bag(bag, camera="rgb8", drive=Drive(size=(0, 0)))
+    err = refused(tmp_path, source(bag))
+    assert str(bag) in str(err) and "0×0 image holds no pixels" in str(err), str(err)
+
+
 def test_isolated_dropped_frames_are_fine_and_reported(tmp_path):
     bag = tmp_path / "drops.mcap"
     drive = write_bag(bag, drop_frames={k for k in range(60) if k % 3 == 1})

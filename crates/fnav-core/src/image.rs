@@ -34,6 +34,21 @@ impl ImageFormat {
     }
 }
 
+/// The largest frame a dataset holds and the loader decodes, in pixels (8192×8192): checked from
+/// the header at build time, so a frame that claims more is refused there, not at training.
+pub const MAX_FRAME_PIXELS: u64 = 1 << 26;
+
+/// Refuses a frame size the loader would not decode: no pixels, or more than [`MAX_FRAME_PIXELS`].
+pub fn check_frame_size(width: u64, height: u64) -> std::result::Result<(), String> {
+    if width == 0 || height == 0 {
+        return Err(format!("the header says {width}x{height}: no pixels"));
+    }
+    if width.saturating_mul(height) > MAX_FRAME_PIXELS {
+        return Err(format!("the header says {width}x{height}, more than {MAX_FRAME_PIXELS} pixels"));
+    }
+    Ok(())
+}
+
 const PNG_SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
 const PNG_IEND: &[u8] = b"\x00\x00\x00\x00IEND\xAE\x42\x60\x82";
 /// Enough for the headers of nearly every JPEG and PNG; a JPEG whose frame header sits further
@@ -95,6 +110,7 @@ fn check_parts(head: &[u8], tail: &[u8], size: u64) -> std::result::Result<Frame
                 return Err("truncated JPEG: no end-of-image marker (FFD9)".into());
             }
             let (width, height) = jpeg_dimensions(head).ok_or("JPEG without a readable frame header (SOF)")?;
+            check_frame_size(width.into(), height.into())?;
             Ok(FrameInfo { format: ImageFormat::Jpeg, width, height, bytes: size })
         }
         Some(ImageFormat::Png) => {
@@ -106,6 +122,7 @@ fn check_parts(head: &[u8], tail: &[u8], size: u64) -> std::result::Result<Frame
             }
             let width = u32::from_be_bytes(head[16..20].try_into().unwrap());
             let height = u32::from_be_bytes(head[20..24].try_into().unwrap());
+            check_frame_size(width.into(), height.into())?;
             Ok(FrameInfo { format: ImageFormat::Png, width, height, bytes: size })
         }
         None => Err("not a JPEG or PNG file (unknown magic bytes)".into()),

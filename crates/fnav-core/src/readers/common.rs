@@ -394,6 +394,36 @@ pub fn resolve_under(root: &Path, relative: &str, location: impl FnOnce() -> Loc
     Ok(root.join(rel))
 }
 
+/// Refuses what is not a regular file (a FIFO would block the build, a device read forever); a
+/// symbolic link counts as what it points to.
+pub fn check_regular_file(path: &Path, location: impl FnOnce() -> Location) -> Result<()> {
+    match std::fs::metadata(path) {
+        Ok(meta) if !meta.is_file() => Err(FnavError::input(
+            InputProblem::MissingFile,
+            location(),
+            format!("{} is not a regular file ({:?})", path.display(), meta.file_type()),
+        )),
+        _ => Ok(()), // a missing file is reported by whoever opens it, with its own words
+    }
+}
+
+/// [`check_regular_file`], and a symbolic link must resolve inside `root` (the source root the
+/// README promises paths stay in).
+pub fn check_regular_file_under(root: &Path, path: &Path, location: impl Fn() -> Location) -> Result<()> {
+    check_regular_file(path, &location)?;
+    if std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink()) {
+        let (real, real_root) = (std::fs::canonicalize(path).at(path)?, std::fs::canonicalize(root).at(root)?);
+        if !real.starts_with(&real_root) {
+            return Err(FnavError::input(
+                InputProblem::PathEscapesRoot,
+                location(),
+                format!("{} links to {}, outside its source root {}", path.display(), real.display(), root.display()),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// The frame number in a file name: `step_0012_MOVE_FORWARD.png` → 12, `005.jpg` → 5.
 pub fn frame_number(file_name: &str) -> Option<u64> {
     let stem = file_name.rsplit_once('.').map_or(file_name, |(s, _)| s);

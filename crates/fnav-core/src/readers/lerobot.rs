@@ -106,8 +106,11 @@ fn read_layout(root: &Path) -> Result<Layout> {
     Ok(Layout { chunks_size, data_path })
 }
 
-/// Fills LeRobot's `{name}` / `{name:0Nd}` path template.
-fn fill(template: &str, values: &[(&str, u64)]) -> String {
+/// The widest `{name:0Nd}` field a template may ask for (a u64 has at most 20 digits).
+const MAX_TEMPLATE_WIDTH: usize = 32;
+
+/// Fills LeRobot's `{name}` / `{name:0Nd}` path template; a field's width is bounded.
+fn fill(template: &str, values: &[(&str, u64)]) -> std::result::Result<String, String> {
     let mut out = String::new();
     let mut rest = template;
     while let Some(open) = rest.find('{') {
@@ -117,7 +120,14 @@ fn fill(template: &str, values: &[(&str, u64)]) -> String {
         let (name, format) = inside.split_once(':').unwrap_or((inside, ""));
         match values.iter().find(|(n, _)| *n == name) {
             Some((_, v)) => {
-                let width: usize = format.trim_start_matches('0').trim_end_matches('d').parse().unwrap_or(0);
+                let digits = format.trim_start_matches('0').trim_end_matches('d');
+                let width: usize = if digits.is_empty() {
+                    0
+                } else {
+                    digits.parse().ok().filter(|w| *w <= MAX_TEMPLATE_WIDTH).ok_or_else(|| {
+                        format!("`{{{inside}}}` asks for a width of `{digits}` digits (at most {MAX_TEMPLATE_WIDTH})")
+                    })?
+                };
                 out.push_str(&format!("{v:0width$}"));
             }
             None => out.push_str(&rest[open..=open + close]),
@@ -125,7 +135,7 @@ fn fill(template: &str, values: &[(&str, u64)]) -> String {
         rest = &rest[open + close + 1..];
     }
     out.push_str(rest);
-    out
+    Ok(out)
 }
 
 fn read_scene(base: &Arc<Path>, root: &Path, camera: &str, collector: &mut Collector) -> Result<()> {
@@ -171,10 +181,19 @@ fn episode(
     layout: &Layout,
 ) -> Result<Option<(Trajectory, Vec<Episode>)>> {
     let chunk = index / layout.chunks_size;
-    let data = root.join(fill(&layout.data_path, &[("episode_chunk", chunk), ("episode_index", index)]));
+    let info = || Location::file(root.join(INFO)).field("data_path");
+    let relative = fill(&layout.data_path, &[("episode_chunk", chunk), ("episode_index", index)])
+        .map_err(|e| FnavError::input(InputProblem::BadSourceSpec, info(), e))?;
+    let data = common::resolve_under(root, &relative, info)?;
+    let length = match record.get("length") {
+        None => None,
+        Some(value) => Some(value.as_u64().ok_or_else(|| {
+            record.error(InputProblem::WrongType, "length", format!("expected a non-negative integer, got {value}"))
+        })?),
+    };
     let raw = read_actions(&data)?;
     let at = |field: &str| Location::file(&data).record(format!("episode {index}")).field(field.to_string());
-    if let Some(length) = record.get("length").and_then(Value::as_u64) {
+    if let Some(length) = length {
         if length != raw.len() as u64 {
             return Err(FnavError::input(
                 InputProblem::FrameCountMismatch,
@@ -208,15 +227,33 @@ fn episode(
         ));
     }
     let prefix = format!("episode_{index:06}_");
+    let frames_at = || Location::file(&dir).record(format!("episode {index}"));
     let mut files: Vec<(u64, String)> = Vec::new();
     for entry in std::fs::read_dir(&dir).at(&dir)? {
-        let name = entry.at(&dir)?.file_name().to_string_lossy().into_owned();
+        let entry = entry.at(&dir)?;
+        let name = entry.file_name().to_string_lossy().into_owned();
         let number = name.strip_prefix(&prefix).and_then(|rest| rest.strip_suffix(".jpg")).and_then(|n| n.parse().ok());
         if let Some(number) = number {
+            common::check_regular_file_under(root, &entry.path(), frames_at)?;
             files.push((number, name));
         }
     }
     files.sort();
+    // Exactly frames 0..n-1, once each: a renamed, missing or doubled frame would shift every later one.
+    for (expected, (number, name)) in files.iter().enumerate() {
+        if *number != expected as u64 {
+            let detail = if files[..expected].iter().any(|(n, _)| n == number) {
+                format!("{name} is frame {number} again (another file has that number)")
+            } else {
+                format!("no frame {expected}: the next is {name}")
+            };
+            return Err(FnavError::input(
+                InputProblem::MissingFrame,
+                frames_at(),
+                format!("frames {prefix}N.jpg must be numbered 0..{} once each; {detail}", files.len().max(1) - 1),
+            ));
+        }
+    }
     let relative = root
         .strip_prefix(base)
         .unwrap_or(root)
@@ -262,6 +299,7 @@ fn episode(
 /// The `action` column of one episode's parquet file, row by row (a scalar or a one-element list).
 fn read_actions(path: &Path) -> Result<Vec<i64>> {
     let bad = |message: String| FnavError::input(InputProblem::BadTable, Location::file(path).field("action"), message);
+    common::check_regular_file(path, || Location::file(path))?;
     let file = std::fs::File::open(path).map_err(|e| {
         let problem =
             if e.kind() == std::io::ErrorKind::NotFound { InputProblem::MissingFile } else { InputProblem::BadTable };
@@ -307,7 +345,13 @@ mod tests {
     #[test]
     fn path_templates_fill_as_lerobot_writes_them() {
         let t = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet";
-        assert_eq!(fill(t, &[("episode_chunk", 1), ("episode_index", 1042)]), "data/chunk-001/episode_001042.parquet");
-        assert_eq!(fill("a/{x}/{unknown}", &[("x", 7)]), "a/7/{unknown}");
+        assert_eq!(
+            fill(t, &[("episode_chunk", 1), ("episode_index", 1042)]).unwrap(),
+            "data/chunk-001/episode_001042.parquet"
+        );
+        assert_eq!(fill("a/{x}/{unknown}", &[("x", 7)]).unwrap(), "a/7/{unknown}");
+        let huge = fill("episode_{episode_index:0100000000d}.parquet", &[("episode_index", 3)]).unwrap_err();
+        assert!(huge.contains("at most 32"), "{huge}");
+        assert!(fill("{x:099999999999999999999999d}", &[("x", 1)]).is_err());
     }
 }

@@ -514,9 +514,8 @@ fn plan_segment(
 /// Every pose finite and within `max_jump` metres of the one before: this bounds the discrete
 /// episode at `max_jump / forward + 1` forward steps and half a turn of turns per pose.
 fn check_pose_jumps(poses: &[(i64, Pose2)], max_jump: f64, clock: &Clock, pose_topic: &str, file: &Path) -> Result<()> {
-    let error = |message: String| {
-        FnavError::input(InputProblem::PoseJump, Location::file(file).field(pose_topic), message)
-    };
+    let error =
+        |message: String| FnavError::input(InputProblem::PoseJump, Location::file(file).field(pose_topic), message);
     for (k, (t, pose)) in poses.iter().enumerate() {
         if !(pose.x.is_finite() && pose.y.is_finite() && pose.yaw.is_finite()) {
             return Err(error(format!(
@@ -558,6 +557,9 @@ fn frame_bytes(schema: &str, message: &[u8], quality: u8) -> std::result::Result
                 "mono8" => (jpeg_encoder::ColorType::Luma, 1),
                 other => return Err(format!("image encoding `{other}` is not rgb8, bgr8, rgba8, bgra8 or mono8")),
             };
+            if width == 0 || height == 0 {
+                return Err(format!("a {width}×{height} image holds no pixels"));
+            }
             let (w, h) = (u16::try_from(width), u16::try_from(height));
             let (Ok(w), Ok(h)) = (w, h) else { return Err(format!("a {width}×{height} image is too large for JPEG")) };
             let row = width as usize * channels;
