@@ -283,3 +283,22 @@ def test_reused_output_memory_never_changes_arrays_still_alive():
         process_images(b)
     np.testing.assert_array_equal(view.numpy(), kept["pixel_values"])
     assert first["pixel_values"].flags.writeable and first["images_vggt"].flags.writeable
+
+
+def test_check_image_reads_the_header_as_the_build_checks_frames():
+    from fnav_data import ImageError
+    from fnav_data.pixels import check_image
+
+    jpeg = io.BytesIO()
+    Image.fromarray(np.full((48, 64, 3), 90, np.uint8)).save(jpeg, "JPEG")
+    data = jpeg.getvalue()
+    assert check_image(data) == ("jpeg", 64, 48)
+    with pytest.raises(ImageError, match="end-of-image"):
+        check_image(data[:-40])
+    bomb = bytearray(data)
+    sof = bomb.index(b"\xff\xc0")
+    bomb[sof + 5:sof + 9] = (4096).to_bytes(2, "big") * 2  # decoders would pad it with grey
+    with pytest.raises(ImageError, match="needs at least 32768 bytes"):
+        check_image(bytes(bomb))
+    with pytest.raises(ImageError, match="needs at least 32768 bytes"):
+        decode_rgb(bytes(bomb))

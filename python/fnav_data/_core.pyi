@@ -60,6 +60,7 @@ __all__ = [
     "SharedSlots",
     "SlotLease",
     "decode_rgb",
+    "check_image",
     "output_buffer",
     "smart_resize",
     "sample_tables",
@@ -330,6 +331,7 @@ class _SlotMemory:
 def smart_resize(
     height: int, width: int, factor: int = ..., min_pixels: int = ..., max_pixels: int = ...
 ) -> tuple[int, int]: ...
+def check_image(image: bytes) -> tuple[str, int, int]: ...
 def decode_rgb(image: bytes) -> tuple[bytes, int, int]: ...
 def sample_tables(image_mean: Sequence[float] = ..., image_std: Sequence[float] = ...) -> tuple[bytes, bytes]:
     """float32 bytes of the Frame source's [3, 256] pixel_values table and images_vggt's [256] one."""

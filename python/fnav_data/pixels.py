@@ -59,7 +59,7 @@ from fnav_data.errors import OptionError
 QWEN3_VL_MIN_PIXELS = _core.QWEN3_VL_MIN_PIXELS
 QWEN3_VL_MAX_PIXELS = _core.QWEN3_VL_MAX_PIXELS
 
-__all__ = ["QWEN3_VL_MAX_PIXELS", "QWEN3_VL_MIN_PIXELS", "decode_rgb", "process_images", "smart_resize"]
+__all__ = ["QWEN3_VL_MAX_PIXELS", "QWEN3_VL_MIN_PIXELS", "check_image", "decode_rgb", "process_images", "smart_resize"]
 
 
 def process_images(
@@ -177,6 +177,12 @@ def smart_resize(
 ) -> tuple[int, int]:
     """transformers' ``smart_resize``: the (height, width) the Qwen processor resizes to."""
     return _core.smart_resize(height, width, factor, min_pixels, max_pixels)
+
+
+def check_image(image: bytes) -> tuple[str, int, int]:
+    """``(format, width, height)`` of one JPEG/PNG from its header, checked as the build checks
+    frames (magic bytes, end marker, header size bounds); raises :class:`fnav_data.ImageError`."""
+    return _core.check_image(image)
 
 
 def decode_rgb(image: bytes) -> np.ndarray:

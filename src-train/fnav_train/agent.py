@@ -21,7 +21,13 @@ Per step, as the released evaluation does:
 
 Each frame is encoded once: its vision-tower output and its streamed spatial features are kept
 with the episode and reused by every later prompt that shows the frame (the tower sees each
-image on its own, so this is what encoding the shown frames again would give).
+image on its own, so this is what encoding the shown frames again would give). What is kept per
+frame: its encoded bytes always (a lossless PNG of the frame, or the JPEG/PNG it came as, 8-bit);
+its streamed spatial features only while a prompt can still use them (with the released fusion,
+which reads the current frame's alone, only the newest frame's); its vision-tower output for at
+most ``max_encoded_frames`` frames (default: every frame), the current prompt's first, encoded
+again from its bytes when a later prompt shows it. A long episode (a robot's) so costs its 8-bit
+frames plus a bounded number of encoded ones.
 
 One episode: ``reset(instruction)`` then ``act(rgb) -> action`` per frame. Many at once (a batched
 closed loop): ``start(instruction)`` gives an :class:`AgentEpisode` per environment, and
@@ -51,11 +57,15 @@ MAX_STEPS = MAX_EPISODE_STEPS
 
 @dataclass
 class _Frame:
-    png: bytes  # the frame as the native path decodes it (prompt() makes its pixels again)
+    png: bytes  # the frame's JPEG/PNG bytes, which the native path decodes to its exact pixels
     grid_thw: torch.Tensor  # [3]
-    image: torch.Tensor  # the vision tower's output [tokens, hidden]
-    deepstack: tuple[torch.Tensor, ...]  # per deepstack layer [tokens, hidden]
-    spatial: torch.Tensor  # [rows, columns, D], as streamed at its step
+    image: torch.Tensor | None  # the vision tower's output [tokens, hidden]; None once dropped
+    deepstack: tuple[torch.Tensor, ...] | None  # per deepstack layer [tokens, hidden]; None once dropped
+    spatial: torch.Tensor | None  # [rows, columns, D], as streamed at its step; None once no prompt uses it
+
+    def nbytes(self) -> int:
+        tensors = [self.grid_thw, self.image, self.spatial, *(self.deepstack or ())]
+        return len(self.png) + sum(t.numel() * t.element_size() for t in tensors if t is not None)
 
 
 @dataclass
@@ -75,6 +85,10 @@ class AgentEpisode:
         """Frames seen in this episode."""
         return len(self.frames)
 
+    def nbytes(self) -> int:
+        """Bytes the episode's kept frames hold (encoded bytes and tensors; not the spatial stream)."""
+        return sum(frame.nbytes() for frame in self.frames)
+
 
 class FutureNavAgent:
     """``reset(instruction, episode_id=None)``, then ``act(rgb_uint8 [H, W, 3]) -> int`` (0..3);
@@ -88,6 +102,8 @@ class FutureNavAgent:
             the prompt the model was trained with).
         vocabulary: the action token ids and decoder (default: from ``tokenizer``).
         max_history, max_steps, max_new_tokens, spatial_cache: see the module doc (released values).
+        max_encoded_frames: the most frames per episode whose vision-tower output is kept (at
+            least the ``max_history + 1`` a prompt shows; None keeps every frame's, the fastest).
         image_options: for ``fnav_data.pixels.process_images`` (``qwen_source``, ``min_pixels``,
             ``max_pixels``, ``vggt_width``).
     """
@@ -102,6 +118,7 @@ class FutureNavAgent:
         max_steps: int = MAX_STEPS,
         max_new_tokens: int = MAX_NEW_TOKENS,
         spatial_cache: tuple[int, int] | None = RELEASED_SPATIAL_CACHE,
+        max_encoded_frames: int | None = None,
         device: torch.device | str | None = None,
         **image_options,
     ) -> None:
@@ -119,6 +136,10 @@ class FutureNavAgent:
         self.max_steps = int(max_steps)
         self.max_new_tokens = int(max_new_tokens)
         self.spatial_cache = spatial_cache
+        if max_encoded_frames is not None and max_encoded_frames < self.max_history + 1:
+            raise ValueError(f"max_encoded_frames must be at least max_history + 1 = {self.max_history + 1} (the "
+                             f"frames one prompt shows), got {max_encoded_frames}")
+        self.max_encoded_frames = max_encoded_frames
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.image_options = {"qwen_source": "vggt", **image_options}
         self._episode: AgentEpisode | None = None
@@ -139,9 +160,14 @@ class FutureNavAgent:
         """The policy's raw answer text at each step (what was parsed into the action)."""
         return list(self._require().texts)
 
-    def act(self, rgb: np.ndarray) -> int:
-        """The action (0..3) for the current frame ``rgb`` (uint8 ``[H, W, 3]``)."""
-        return self.act_batch([self._require()], [rgb])[0]
+    def kept_bytes(self) -> int:
+        """Bytes the current episode's frames hold (:meth:`AgentEpisode.nbytes`)."""
+        return self._require().nbytes()
+
+    def act(self, rgb: np.ndarray, encoded: bytes | None = None) -> int:
+        """The action (0..3) for the current frame ``rgb`` (uint8 ``[H, W, 3]``); ``encoded``: see
+        :meth:`act_batch`."""
+        return self.act_batch([self._require()], [rgb], None if encoded is None else [encoded])[0]
 
     def shown_frames(self) -> list[int]:
         """The frames the current step's prompt shows (the released history rule)."""
@@ -167,11 +193,17 @@ class FutureNavAgent:
         return AgentEpisode(instruction=instruction, episode_id=episode_id)
 
     @torch.inference_mode()  # ~12% faster than no_grad at 16 episodes (no version counting)
-    def act_batch(self, episodes: list[AgentEpisode], frames: list[np.ndarray]) -> list[int]:
+    def act_batch(self, episodes: list[AgentEpisode], frames: list[np.ndarray],
+                  encoded: list[bytes] | None = None) -> list[int]:
         """Each episode's action for its current frame: every new frame through the vision tower
-        in one call, every prompt through the language model in one batch."""
-        if len(episodes) != len(frames):
-            raise ValueError(f"{len(episodes)} episodes but {len(frames)} frames")
+        in one call, every prompt through the language model in one batch.
+
+        ``encoded``: the frames' JPEG/PNG bytes when the caller has them (a robot's frames), each
+        the bytes ``frames[i]`` was decoded from by ``fnav_data.pixels.decode_rgb``; they are kept
+        instead of a lossless PNG made from the pixels (smaller, the same pixels)."""
+        if len(episodes) != len(frames) or (encoded is not None and len(encoded) != len(frames)):
+            raise ValueError(f"{len(episodes)} episodes but {len(frames)} frames"
+                             + ("" if encoded is None else f" and {len(encoded)} encoded frames"))
         if len({id(episode) for episode in episodes}) != len(episodes):
             raise ValueError("an episode is given twice in one batch")
         for episode, rgb in zip(episodes, frames):  # before anything changes: a refused frame leaves no trace
@@ -179,7 +211,7 @@ class FutureNavAgent:
             if episode.frame_shape is not None and shape != episode.frame_shape:
                 raise ValueError(f"episode {episode.episode_id!r}: a frame of shape {shape} after frames of "
                                  f"{episode.frame_shape}; one episode's frames share one size")
-        for episode, frame, rgb in zip(episodes, self._encode_frames(episodes, frames), frames):
+        for episode, frame, rgb in zip(episodes, self._encode_frames(episodes, frames, encoded), frames):
             episode.frames.append(frame)
             episode.frame_shape = np.asarray(rgb).shape
         actions: list[int | None] = [None] * len(episodes)
@@ -197,7 +229,33 @@ class FutureNavAgent:
             for row, index in enumerate(asking):
                 episodes[index].texts.append(prediction.texts[row])
                 actions[index] = int(prediction.actions[row])
+        for episode in episodes:
+            self._drop_unneeded(episode)
         return [int(action) for action in actions]
+
+    def _drop_unneeded(self, episode: AgentEpisode) -> None:
+        """Drops what no later prompt needs, then the encoded frames past ``max_encoded_frames``
+        (the oldest the current prompt does not show first).
+
+        Spatial features: the released fusion reads the newest frame's alone; features of a frame
+        on its own (``spatial_context="frame"``) are made again from its bytes like the vision
+        output; streamed ones cannot be, and are kept while a later prompt can show their frame
+        (the history rule never shows frames ``0 < j < (t + 1) // max_history`` after step t)."""
+        recomputable = self.model.config.spatial_context == "frame"
+        if self.model.config.fusion_mode == "released" and episode.step >= 2:
+            episode.frames[-2].spatial = None
+        elif not recomputable and episode.step > self.max_history + 1:
+            for frame in episode.frames[1:max(1, episode.step // self.max_history - 1)]:
+                frame.spatial = None
+        if self.max_encoded_frames is None:
+            return
+        shown = set(self.shown_frames_of(episode))
+        kept = [k for k, frame in enumerate(episode.frames) if frame.image is not None]
+        for k in [k for k in kept if k not in shown][: max(0, len(kept) - self.max_encoded_frames)]:
+            frame = episode.frames[k]
+            frame.image = frame.deepstack = None
+            if recomputable:
+                frame.spatial = None
 
     def shown_frames_of(self, episode: AgentEpisode) -> list[int]:
         from fnav_data import _core
@@ -221,10 +279,11 @@ class FutureNavAgent:
 
         return process_images(pngs, qwen=True, vggt=True, return_tensors="pt", **self.image_options)
 
-    def _encode_frames(self, episodes: list[AgentEpisode], rgbs: list[np.ndarray]) -> list[_Frame]:
+    def _encode_frames(self, episodes: list[AgentEpisode], rgbs: list[np.ndarray],
+                       encoded: list[bytes] | None) -> list[_Frame]:
         """The new frames' vision-tower outputs (one call per frame size) and their spatial
         features, each streamed after its own episode's earlier frames."""
-        pngs = [self._png(rgb) for rgb in rgbs]
+        pngs = [self._png(rgb) for rgb in rgbs] if encoded is None else [bytes(data) for data in encoded]
         groups: dict[tuple, list[int]] = {}
         for index, rgb in enumerate(rgbs):
             groups.setdefault(np.asarray(rgb).shape, []).append(index)
@@ -260,6 +319,37 @@ class FutureNavAgent:
         batch.pop("labels", None)
         return {key: value.to(self.device) for key, value in batch.items()}
 
+    def _reencode(self, frames: list[_Frame]) -> None:
+        """What was dropped of the shown ``frames`` and can be made again from their bytes: the
+        vision-tower output, and spatial features of a frame on its own."""
+        again_spatial = self.model.config.spatial_context == "frame" and self.model.config.fusion_mode != "released"
+        missing = [frame for frame in frames if frame.image is None or (again_spatial and frame.spatial is None)]
+        groups: dict[tuple, list[_Frame]] = {}
+        for frame in missing:
+            groups.setdefault(tuple(frame.grid_thw.tolist()), []).append(frame)
+        for group in groups.values():
+            pixels = self._pixels([frame.png for frame in group])
+            vision = self.model.image_features(pixels["pixel_values"].to(self.device),
+                                               pixels["image_grid_thw"].to(self.device))
+            if again_spatial:
+                images_vggt = pixels["images_vggt"].to(self.device)
+                patch = self.model.vggt.config.patch_size
+                rows, columns = images_vggt.shape[-2] // patch, images_vggt.shape[-1] // patch
+                spatial = self.model.vggt.encode(images_vggt[:, None])[:, 0]
+            for k, frame in enumerate(group):
+                frame.image = vision.pooler_output[k]
+                frame.deepstack = tuple(layer[k] for layer in vision.deepstack_features)
+                if again_spatial:
+                    frame.spatial = spatial[k].reshape(rows, columns, -1)
+
+    @staticmethod
+    def _spatial_of(frames: list[_Frame]) -> torch.Tensor:
+        """The shown frames' streamed features ``[S, rows, columns, D]``; a dropped one (never
+        read: the released fusion reads the last frame's) is zeros."""
+        newest = frames[-1].spatial
+        return torch.stack([newest.new_zeros(newest.shape) if frame.spatial is None else frame.spatial
+                            for frame in frames])
+
     def _prompt_batch(self, episodes: list[AgentEpisode]):
         """The batch for the prompts of ``episodes`` (no pixels) and its kept vision output."""
         from transformers.models.qwen3_vl.modeling_qwen3_vl import BaseModelOutputWithDeepstackFeatures
@@ -267,10 +357,10 @@ class FutureNavAgent:
         batch = self._prompt_text(episodes)
         shown = [[episode.frames[k] for k in self.shown_frames_of(episode)] for episode in episodes]
         images = [frame for frames in shown for frame in frames]
+        self._reencode(images)
         batch["pixel_values"] = None
         batch["image_grid_thw"] = torch.stack([frame.grid_thw for frame in images]).to(self.device)
-        batch["spatial_features"] = _stack_padded([torch.stack([frame.spatial for frame in frames])
-                                                   for frames in shown])
+        batch["spatial_features"] = _stack_padded([self._spatial_of(frames) for frames in shown])
         layers = len(images[0].deepstack)
         vision = BaseModelOutputWithDeepstackFeatures(
             pooler_output=tuple(frame.image for frame in images),
@@ -281,10 +371,11 @@ class FutureNavAgent:
         """The prompt of ``episode``'s current step with the shown frames' pixels (see :meth:`prompt`)."""
         batch = self._prompt_text([episode])
         frames = [episode.frames[k] for k in self.shown_frames_of(episode)]
+        self._reencode(frames)
         pixels = self._pixels([frame.png for frame in frames])
         batch["pixel_values"] = pixels["pixel_values"].to(self.device)
         batch["image_grid_thw"] = pixels["image_grid_thw"].to(self.device)
-        batch["spatial_features"] = torch.stack([frame.spatial for frame in frames])[None]
+        batch["spatial_features"] = self._spatial_of(frames)[None]
         return batch
 
 

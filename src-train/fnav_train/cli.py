@@ -617,6 +617,9 @@ def add_serve_command(subcommands) -> None:
                         help="sessions open at once; more are refused with 503 (default %(default)s)")
     parser.add_argument("--max-steps", type=_positive_int, metavar="N",
                         help="the agent says STOP past N frames (default: the released agent's 500)")
+    parser.add_argument("--max-encoded-frames", type=_positive_int, metavar="N",
+                        help="frames per session whose vision output is kept (default: one prompt's, max history + "
+                             "1); others keep only their JPEG bytes and are encoded again when shown")
     prompt = parser.add_argument_group("the agent's prompt (default: the released agent's; set them as the model "
                                        "trained, e.g. a tiny run's data.min_pixels)")
     prompt.add_argument("--max-history", type=_positive_int, metavar="N", help="history frames shown per step")
@@ -641,7 +644,8 @@ def run_serve(args: argparse.Namespace) -> int:
 
     device = _eval_device(args.device)
     settings = {name: getattr(args, name) for name in ("max_steps", "max_history", "min_pixels", "max_pixels",
-                                                       "vggt_width") if getattr(args, name) is not None}
+                                                       "vggt_width", "max_encoded_frames")
+                if getattr(args, name) is not None}
     if args.no_system_prompt:
         settings["system_prompt"] = None
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENVIRONMENT) or None

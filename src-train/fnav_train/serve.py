@@ -11,7 +11,7 @@ frame history and streamed spatial cache. The protocol, all JSON except the fram
     POST   /sessions/{id}/frames   body: one RGB frame, JPEG or PNG bytes (Content-Type image/jpeg|png)
                                    -> 200 {"action": 0..3, "action_name", "step", "done", "latency_ms", "text"}
     DELETE /sessions/{id}          -> 200 {"session": id, "steps": n}
-    GET    /health                 -> 200 {"model", "device", "sessions", "max_sessions", ...}
+    GET    /health                 -> 200 {"model", "device", "sessions", "max_sessions", "kept_bytes", ...}
 
 ``step`` counts the frames the episode has seen; ``done`` is true when the action is STOP (past
 ``max_steps`` frames the agent always says STOP, as the released agent does); ``latency_ms`` is
@@ -35,7 +35,14 @@ event loop keeps accepting requests meanwhile. A session has at most one frame i
 otherwise), so the queue holds at most ``max_sessions`` steps and a robot waits at most one step
 of each other open session; instructions are bounded, so a step is too. On shutdown (SIGINT,
 SIGTERM) queued steps are dropped and only the running one is finished. Frames are decoded
-(Pillow) in the loop's default thread pool. Sessions idle for ``session_timeout`` seconds
+(fnav-data's native path, the one that decodes the training shards' frames) in the loop's default
+thread pool. A session keeps each frame's JPEG/PNG bytes as sent and the vision-tower output of
+at most ``max_encoded_frames`` frames (default ``max_history + 1``, one prompt's), encoding a frame
+again from its bytes when a later prompt shows it; spatial features are kept only while a prompt
+can use them (the released fusion: the newest frame's; per-frame features of each frame alone:
+as the vision output; streamed per-frame features, which cannot be made again: while the history
+rule can still show their frame). ``GET /health`` reports the bytes kept (``kept_bytes``).
+Sessions idle for ``session_timeout`` seconds
 expire: a periodic sweep drops them, and a session found idle too long on access is dropped there
 too; either way it then answers 404 "expired".
 """
@@ -44,7 +51,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import io
 import logging
 import secrets
 import time
@@ -129,23 +135,27 @@ class ServerFull(ServeError):
 
 # ----------------------------------------------------------------------------- frames
 def decode_frame(data: bytes, *, max_pixels: int = MAX_FRAME_PIXELS) -> np.ndarray:
-    """One JPEG or PNG frame as RGB uint8 ``[H, W, 3]`` (grey or RGBA frames are converted).
+    """One JPEG or PNG frame as RGB uint8 ``[H, W, 3]`` (grey frames to RGB, transparency over
+    white), decoded by fnav-data's native path, the one that decodes the training shards' frames.
+    The header is checked first as the build checks frames (a truncated file, or a JPEG whose
+    header claims far more pixels than its bytes can hold, is refused, not padded with grey).
     Raises :class:`BadRequest` naming what is wrong with the bytes."""
-    from PIL import Image, UnidentifiedImageError
+    from fnav_data.errors import ImageError
+    from fnav_data.pixels import check_image, decode_rgb
 
     if not data:
         raise BadRequest("the body is empty: send one frame as JPEG or PNG bytes")
     try:
-        with Image.open(io.BytesIO(data), formats=("JPEG", "PNG")) as image:
-            width, height = image.size
-            if width * height > max_pixels:
-                raise BadRequest(f"the frame is {width}x{height}, more than {max_pixels} pixels")
-            rgb = image.convert("RGB")  # decodes; a truncated file fails here
-    except UnidentifiedImageError:
-        raise BadRequest(f"the body ({len(data)} bytes, starting {data[:8]!r}) is not a JPEG or PNG image") from None
-    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as error:
-        raise BadRequest(f"the image ({len(data)} bytes) could not be decoded: {error}") from None
-    return np.array(rgb, dtype=np.uint8)
+        _, width, height = check_image(data)
+        if width * height > max_pixels:
+            raise BadRequest(f"the frame is {width}x{height}, more than {max_pixels} pixels")
+        return decode_rgb(data)
+    except ImageError as error:
+        reason = str(error).removeprefix("image 0 of the batch: ")
+        if "unknown magic bytes" in reason:
+            raise BadRequest(f"the body ({len(data)} bytes, starting {data[:8]!r}) is not a JPEG or PNG "
+                             "image") from None
+        raise BadRequest(f"the image ({len(data)} bytes) could not be decoded: {reason}") from None
 
 
 # ----------------------------------------------------------------------------- sessions
@@ -184,7 +194,9 @@ class RobotServer:
             (default: the released one; ``None`` for a model trained without one, as the
             built-in world's recipe is).
         agent_options: more :class:`FutureNavAgent` settings (``max_history``, ``min_pixels``,
-            ``max_pixels``, ``vggt_width``, ``max_new_tokens``, ...).
+            ``max_pixels``, ``vggt_width``, ``max_new_tokens``, ...). ``max_encoded_frames``
+            defaults to ``max_history + 1`` here: a session keeps its frames' JPEG/PNG bytes and
+            the vision output of one prompt's frames, whatever the episode's length.
     """
 
     def __init__(
@@ -228,7 +240,10 @@ class RobotServer:
         self.session_timeout = float(session_timeout)
         self.max_sessions = int(max_sessions)
         self.max_steps = int(max_steps)
-        self.agent_options = agent_options
+        from fnav_data import _core
+
+        history = agent_options.get("max_history", _core.DEFAULT_MAX_HISTORY)
+        self.agent_options = {"max_encoded_frames": history + 1, **agent_options}
         self.clock = clock
         self.sessions: dict[str, RobotSession] = {}
         self._expired: OrderedDict[str, float] = OrderedDict()  # id -> idle seconds when it expired
@@ -345,14 +360,15 @@ class RobotServer:
                              f"{session.frame_size[0]}x{session.frame_size[1]} (its first frame's size); send every "
                              "frame of an episode at one size")
 
-    def act(self, session: RobotSession, rgb: np.ndarray) -> int:
-        """The session's action for ``rgb`` (blocking: run it on :attr:`model_executor`). A frame
-        the pixel path cannot use is a :class:`BadRequest`, and the session is as it was."""
+    def act(self, session: RobotSession, rgb: np.ndarray, encoded: bytes | None = None) -> int:
+        """The session's action for ``rgb`` (blocking: run it on :attr:`model_executor`), decoded
+        from ``encoded`` when given (the session keeps those bytes). A frame the pixel path cannot
+        use is a :class:`BadRequest`, and the session is as it was."""
         from fnav_data import ImageError
 
         self.check_frame(session, rgb)
         try:
-            action = session.agent.act(rgb)
+            action = session.agent.act(rgb, encoded=encoded)
         except ImageError as error:
             raise BadRequest(f"the frame ({rgb.shape[1]}x{rgb.shape[0]}) cannot be used: {error}") from None
         session.frame_size = (rgb.shape[1], rgb.shape[0])
@@ -467,7 +483,7 @@ async def _post_frame(request: web.Request) -> web.Response:
         loop = asyncio.get_running_loop()
         rgb = await loop.run_in_executor(None, decode_frame, body)
         server.check_frame(session, rgb)  # before it waits for the model
-        action = await loop.run_in_executor(server.model_executor, server.act, session, rgb)
+        action = await loop.run_in_executor(server.model_executor, server.act, session, rgb, body)
         latency_ms = (time.perf_counter() - started) * 1000
     finally:
         session.busy = False
@@ -491,6 +507,7 @@ async def _health(request: web.Request) -> web.Response:
         "model": server.model_dir, "device": str(server.device), "sessions": len(server.sessions),
         "max_sessions": server.max_sessions, "session_timeout_s": server.session_timeout,
         "max_steps": server.max_steps, "max_frame_bytes": request.app[MAX_FRAME_BYTES_KEY],
+        "kept_bytes": sum(session.agent.kept_bytes() for session in list(server.sessions.values())),
     })
 
 

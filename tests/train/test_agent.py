@@ -203,3 +203,56 @@ def test_the_agent_runs_closed_loop_through_an_environment(model, tmp_path):
         record = json.loads((tmp_path / f"{k}.json").read_text())
         # The agent says STOP at its step limit (4th action) if it has not before.
         assert 1 <= record["metrics"]["steps_taken"] <= 4 and record["actions"][-1] in ACTION_NAMES
+
+
+@needs_tokenizer
+@pytest.mark.parametrize("fusion, context", [("released", "stream"), ("per_frame", "frame"), ("per_frame", "stream")])
+def test_a_long_episode_keeps_a_bounded_number_of_encoded_frames_and_acts_the_same(model, fusion, context):
+    """A robot's episode: past the bound, frames keep only their bytes; a frame shown again is
+    encoded again from them, and every answer is the unbounded agent's. Streamed per-frame
+    features cannot be made again: they are kept while a later prompt can show their frame."""
+    import io
+
+    from fnav_train.tiny import tiny_futurenav_config, tiny_qwen3vl_config
+
+    if (fusion, context) != ("released", "stream"):
+        qwen = tiny_qwen3vl_config(vision_depth=1, qwen_vocabulary=True, patch_size=16, max_positions=8192)
+        torch.manual_seed(0)
+        model = FutureNavModel.from_qwen_config(qwen, tiny_futurenav_config(
+            fusion_mode=fusion, spatial_context=context, answer_end_token_ids=(151645,), merger_hidden_dim=64))
+
+    from PIL import Image
+
+    from fnav_data.pixels import decode_rgb
+
+    shots = []
+    for rgb in frames(30, seed=5):
+        jpeg = io.BytesIO()
+        Image.fromarray(rgb).save(jpeg, "JPEG", quality=90)
+        shots.append(jpeg.getvalue())
+    unbounded, bounded = make_agent(model, max_new_tokens=5), make_agent(model, max_new_tokens=5, max_encoded_frames=9)
+    for agent in (unbounded, bounded):
+        agent.reset("walk past the sofa and stop at the door", episode_id=3)
+    sizes = []
+    for jpeg in shots:
+        rgb = decode_rgb(jpeg)
+        assert unbounded.act(rgb) == bounded.act(rgb, encoded=jpeg)
+        episode = bounded._require()
+        assert sum(frame.image is not None for frame in episode.frames) <= 9
+        spatial_kept = [k for k, frame in enumerate(episode.frames) if frame.spatial is not None]
+        if fusion == "released":
+            assert spatial_kept == [episode.step - 1]  # the released fusion reads the newest frame's alone
+        elif context == "frame":
+            assert spatial_kept == [k for k, frame in enumerate(episode.frames) if frame.image is not None]
+        else:  # the history rule never shows 0 < j < step // 8 again
+            assert spatial_kept == [0, *range(max(1, episode.step // 8 - 1), episode.step)]
+        assert episode.frames[-1].png == jpeg  # the robot's bytes, not a PNG made again
+        sizes.append(bounded.kept_bytes())
+    assert bounded.texts == unbounded.texts and any(bounded.texts)
+    # From the bound on, a step adds the frame's JPEG and its grid (3 int64), nothing that grows.
+    growth = [after - before - len(jpeg) for before, after, jpeg in zip(sizes[9:], sizes[10:], shots[10:])]
+    if context == "frame" or fusion == "released":
+        assert max(growth) <= 3 * 8, growth
+        assert unbounded.kept_bytes() > 2 * bounded.kept_bytes()
+    with pytest.raises(ValueError, match="max_history"):
+        make_agent(model, max_encoded_frames=4)

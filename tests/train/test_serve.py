@@ -17,6 +17,7 @@ aiohttp = pytest.importorskip("aiohttp")
 from aiohttp import web  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from fnav_data.pixels import decode_rgb  # noqa: E402
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT  # noqa: E402
 from fnav_train import FutureNavModel, cli  # noqa: E402
 from fnav_train.actions import ACTION_NAMES, STOP  # noqa: E402
@@ -56,9 +57,10 @@ def loaded(model_dir):
 def make_server(loaded, model_dir):
     servers = []
 
-    def build(**settings) -> RobotServer:
-        model, chat = loaded
-        server = RobotServer(model, chat, model_dir=model_dir, **{"max_steps": MAX_STEPS, **AGENT_OPTIONS, **settings})
+    def build(model=None, **settings) -> RobotServer:
+        shared, chat = loaded
+        server = RobotServer(shared if model is None else model, chat, model_dir=model_dir,
+                             **{"max_steps": MAX_STEPS, **AGENT_OPTIONS, **settings})
         servers.append(server)
         return server
 
@@ -87,7 +89,7 @@ def reference_run(model, model_dir, instruction: str, frames: list[bytes], episo
     agent.reset(instruction, episode_id=episode_id)
     actions = []
     for frame in frames:
-        actions.append(agent.act(np.asarray(Image.open(io.BytesIO(frame)).convert("RGB"))))
+        actions.append(agent.act(decode_rgb(frame)))
         if actions[-1] == STOP:
             break
     return actions, agent.texts
@@ -129,11 +131,13 @@ async def post_frame(client, session: str, frame: bytes, content_type: str = "im
 
 
 # ----------------------------------------------------------------------------- frames
-def test_decode_frame_gives_the_pixels_pillow_decodes_as_rgb_uint8():
+def test_decode_frame_gives_the_pixels_the_training_frames_decode_to_as_rgb_uint8():
     jpeg = jpeg_frames(1, seed=3)[0]
     rgb = decode_frame(jpeg)
     assert rgb.dtype == np.uint8 and rgb.shape == (48, 64, 3)
-    np.testing.assert_array_equal(rgb, np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB")))
+    np.testing.assert_array_equal(rgb, decode_rgb(jpeg))  # the loader's decoder, not Pillow's
+    pillow = np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB")).astype(int)
+    assert np.abs(rgb.astype(int) - pillow).mean() < 2  # the same picture, up to the decoders' rounding
     grey = np.arange(12 * 10, dtype=np.uint8).reshape(10, 12)
     png = io.BytesIO()
     Image.fromarray(grey).save(png, "PNG")
@@ -177,13 +181,41 @@ def test_an_episode_over_http_acts_exactly_like_the_agent_run_directly(model_dir
     for reply in replies:
         assert 0 <= reply["action"] <= 3 and reply["action_name"] == ACTION_NAMES[reply["action"]]
         assert reply["done"] == (reply["action"] == STOP) and reply["latency_ms"] > 0
-    # The server's path (HTTP, Pillow decoding, the worker thread) changes nothing: the same
+    # The server's path (HTTP, native decoding, the worker thread) changes nothing: the same
     # actions and the same raw answers as the agent fed the decoded frames directly.
     reference_model, _ = load_exported(model_dir)
     actions, texts = reference_run(reference_model, model_dir, INSTRUCTION, frames, episode_id="ep-7")
     assert [r["action"] for r in replies] == actions
     assert [r["text"] for r in replies] == texts
     assert any(texts), "the tiny model answered nothing: the comparison of texts would be empty"
+
+
+def test_a_long_session_keeps_its_jpegs_and_a_bounded_number_of_encoded_frames(make_server, model_dir):
+    """Memory per session does not grow with the episode beyond the robot's JPEG bytes, and the
+    frames encoded again from them give the answers of an agent that kept everything."""
+    qwen = tiny_qwen3vl_config(vision_depth=1, patch_size=16)
+    torch.manual_seed(1)  # the released fusion: what released checkpoints and their exports use
+    model = FutureNavModel.from_qwen_config(qwen, tiny_futurenav_config(fusion_mode="released")).eval()
+    server = make_server(model=model, max_steps=40, max_history=2)  # a prompt shows 3 frames
+    frames = jpeg_frames(14, seed=6)
+
+    async def scenario(client):
+        session = await open_session(client)
+        replies, kept = [], []
+        for frame in frames:
+            status, reply = await post_frame(client, session, frame)
+            assert status == 200, reply
+            replies.append(reply)
+            kept.append((await call(client, "GET", "/health"))[1]["kept_bytes"])
+        return replies, kept
+
+    replies, kept = over_http(server, scenario)
+    growth = [after - before - len(frame) for before, after, frame in zip(kept[3:], kept[4:], frames[4:])]
+    assert max(growth) <= 3 * 8, growth  # the frame's bytes and its 3-number grid, from the bound on
+    agent = FutureNavAgent(model, str(model_dir / "tokenizer.json"), max_steps=40, max_history=2, **AGENT_OPTIONS)
+    agent.reset(INSTRUCTION)
+    assert [r["action"] for r in replies] == [agent.act(decode_rgb(frame)) for frame in frames]
+    assert [r["text"] for r in replies] == agent.texts
 
 
 def test_interleaved_sessions_are_independent(make_server, loaded, model_dir):
@@ -234,6 +266,11 @@ def test_bad_requests_are_refused_with_json_errors_and_count_no_frame(make_serve
         assert status == 400 and "could not be decoded" in error["error"], error
         status, error = await post_frame(client, session, b"")
         assert status == 400 and "empty" in error["error"], error
+        bomb = bytearray(good)  # a header claiming 4096x4096 over a 64x48 frame's data: not a grey frame
+        sof = bomb.index(b"\xff\xc0")
+        bomb[sof + 5:sof + 9] = (4096).to_bytes(2, "big") * 2
+        status, error = await post_frame(client, session, bytes(bomb))
+        assert status == 400 and "4096x4096" in error["error"] and "bytes of image data" in error["error"], error
         status, error = await post_frame(client, session, good + b"\0" * 200)
         assert status == 413 and str(limit) in error["error"], error
         status, error = await post_frame(client, session, chunks())
@@ -525,7 +562,7 @@ def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatc
                      "--session-timeout", "30", "--max-sessions", "5", "--min-pixels", "1024", "--max-pixels",
                      "4096", "--vggt-width", "56"]) == 0
     assert started == dict(host="127.0.0.1", port=9001, max_steps=3, timeout=30.0, sessions=5,
-                           options=dict(min_pixels=1024, max_pixels=4096, vggt_width=56),
+                           options=dict(max_encoded_frames=9, min_pixels=1024, max_pixels=4096, vggt_width=56),
                            system_prompt=DEFAULT_SYSTEM_PROMPT)
     printed = capsys.readouterr().out
     assert f"loaded {model_dir}" in printed and "/sessions" in printed

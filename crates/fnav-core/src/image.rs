@@ -49,6 +49,20 @@ pub fn check_frame_size(width: u64, height: u64) -> std::result::Result<(), Stri
     Ok(())
 }
 
+/// Refuses a JPEG too small for the size its header claims. Every 8×8 luma block costs at least
+/// one bit of entropy-coded data (its DC code, in any baseline or progressive scan), so fewer than
+/// `width·height/512` bytes cannot hold the image: decoders pad what is missing with grey rather
+/// than fail, which would turn a few kilobytes claiming 4096×4096 into a plausible frame.
+pub fn check_jpeg_data(width: u64, height: u64, bytes: u64) -> std::result::Result<(), String> {
+    let needed = width.div_ceil(8) * height.div_ceil(8) / 8;
+    if bytes < needed {
+        return Err(format!(
+            "the header says {width}x{height}, which needs at least {needed} bytes of image data; the file has {bytes}"
+        ));
+    }
+    Ok(())
+}
+
 const PNG_SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
 const PNG_IEND: &[u8] = b"\x00\x00\x00\x00IEND\xAE\x42\x60\x82";
 /// Enough for the headers of nearly every JPEG and PNG; a JPEG whose frame header sits further
@@ -111,6 +125,7 @@ fn check_parts(head: &[u8], tail: &[u8], size: u64) -> std::result::Result<Frame
             }
             let (width, height) = jpeg_dimensions(head).ok_or("JPEG without a readable frame header (SOF)")?;
             check_frame_size(width.into(), height.into())?;
+            check_jpeg_data(width.into(), height.into(), size)?;
             Ok(FrameInfo { format: ImageFormat::Jpeg, width, height, bytes: size })
         }
         Some(ImageFormat::Png) => {
@@ -161,9 +176,9 @@ mod tests {
     use super::*;
 
     fn tiny_jpeg() -> Vec<u8> {
-        // SOI, an APP0 stub, SOF0 for 640x480, EOI.
+        // SOI, an APP0 stub, SOF0 for 64x48, EOI.
         let mut v = vec![0xFF, 0xD8, 0xFF, 0xE0, 0x00, 0x04, 0x00, 0x00];
-        v.extend([0xFF, 0xC0, 0x00, 0x11, 0x08, 0x01, 0xE0, 0x02, 0x80]);
+        v.extend([0xFF, 0xC0, 0x00, 0x11, 0x08, 0x00, 0x30, 0x00, 0x40]);
         v.extend([0u8; 12]);
         v.extend([0xFF, 0xD9]);
         v
@@ -173,8 +188,17 @@ mod tests {
     fn reads_jpeg_dimensions_and_refuses_truncation() {
         let jpeg = tiny_jpeg();
         let info = check_bytes(&jpeg).unwrap();
-        assert_eq!((info.width, info.height, info.format), (640, 480, ImageFormat::Jpeg));
+        assert_eq!((info.width, info.height, info.format), (64, 48, ImageFormat::Jpeg));
         assert!(check_bytes(&jpeg[..jpeg.len() - 2]).unwrap_err().contains("truncated JPEG"));
+    }
+
+    #[test]
+    fn refuses_a_jpeg_too_small_for_its_header() {
+        let mut bomb = tiny_jpeg();
+        bomb[13..17].copy_from_slice(&[0x10, 0x00, 0x10, 0x00]); // 4096x4096 in 31 bytes
+        let message = check_bytes(&bomb).unwrap_err();
+        assert!(message.contains("4096x4096") && message.contains("32768 bytes"), "{message}");
+        assert!(check_jpeg_data(640, 480, 600).is_ok() && check_jpeg_data(640, 480, 599).is_err());
     }
 
     #[test]

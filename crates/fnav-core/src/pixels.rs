@@ -329,7 +329,9 @@ fn decode_rgb_with<'a>(
             let mut d = zune_jpeg::JpegDecoder::new_with_options(zune_core::bytestream::ZCursor::new(bytes), options);
             d.decode_headers().map_err(|e| format!("bad JPEG: {e}"))?;
             let (width, height) = d.dimensions().ok_or("bad JPEG: no frame header")?;
-            crate::image::check_frame_size(width as u64, height as u64).map_err(|e| format!("bad JPEG: {e}"))?;
+            crate::image::check_frame_size(width as u64, height as u64)
+                .and_then(|()| crate::image::check_jpeg_data(width as u64, height as u64, bytes.len() as u64))
+                .map_err(|e| format!("bad JPEG: {e}"))?;
             let size = d.output_buffer_size().ok_or("bad JPEG: image too large")?;
             if size != width * height * 3 {
                 return Err(format!("bad JPEG: {size} output bytes for {width}x{height} RGB"));

@@ -693,11 +693,22 @@ fn decode_rgb<'py>(py: Python<'py>, image: &[u8]) -> PyResult<(Bound<'py, PyByte
     Ok((PyBytes::new(py, &rgb.data), rgb.height, rgb.width))
 }
 
+/// The structural check the build gives every frame, without decoding: `(format, width,
+/// height)` of a JPEG/PNG, or the error naming what is wrong (magic bytes, a missing end marker,
+/// a header of no or too many pixels, a JPEG too small for its header).
+#[pyfunction]
+fn check_image(image: &[u8]) -> PyResult<(&'static str, u32, u32)> {
+    let info =
+        fnav_core::image::check_bytes(image).map_err(|message| to_py(FnavError::BadImage { index: 0, message }))?;
+    Ok((info.format.as_str(), info.width, info.height))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<ImagePlan>()?;
     m.add_class::<SharedSlots>()?;
     m.add_class::<SlotLease>()?;
     m.add_function(wrap_pyfunction!(decode_rgb, m)?)?;
+    m.add_function(wrap_pyfunction!(check_image, m)?)?;
     m.add_function(wrap_pyfunction!(output_buffer, m)?)?;
     m.add_function(wrap_pyfunction!(smart_resize, m)?)?;
     m.add_function(wrap_pyfunction!(sample_tables, m)?)?;
