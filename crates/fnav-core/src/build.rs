@@ -285,7 +285,11 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     if next_episode == 0 && opts.part.is_none() {
         return Err(FnavError::option(
             "sources",
-            format!("no episodes left to write ({} skipped); nothing to build", skipped.len()),
+            format!(
+                "no episodes left to write ({} skipped); nothing to build from {}",
+                skipped.len(),
+                opts.sources.iter().map(|s| s.path.display().to_string()).collect::<Vec<_>>().join(", ")
+            ),
         ));
     }
     let mut episodes_per_source = vec![0u64; opts.sources.len()];
