@@ -18,6 +18,7 @@ import gzip
 import hashlib
 import json
 import os
+import sys
 import tempfile
 from collections import Counter
 from pathlib import Path
@@ -62,7 +63,7 @@ def _fingerprint(out: Path, root: Path | None = None) -> str:
 def attempt(surface: str, files: list[Path], run) -> str | None:
     """Runs one case: its result (``run()``'s), or None for a typed error that names one of
     ``files`` (or a path under them). Anything else fails the test; a hang ends the process."""
-    faulthandler.dump_traceback_later(CASE_TIMEOUT_S, exit=True)
+    faulthandler.dump_traceback_later(CASE_TIMEOUT_S, exit=True, file=sys.__stderr__)
     try:
         result = run()
     except fnav_data.FnavError as error:
@@ -239,6 +240,8 @@ def bag(tmp_path_factory):
 
 @FUZZ
 @given(edit=BYTE_EDITS)
+@example(edit=("flip", 70, 255))  # the first chunk's opcode: its messages went missing, then a panic
+@example(edit=("flip", 130, 255))  # inside its zstd frame: a garbage record length, allocated (abort)
 def test_ros2_bag_bytes_mutated(bag, edit):
     path, baseline = bag
     with tempfile.TemporaryDirectory() as work:

@@ -225,6 +225,25 @@ def test_a_corrupted_chunk_is_an_error_naming_the_file_and_the_chunk(tmp_path, c
         assert "CRC mismatch" in str(err)
 
 
+@pytest.mark.parametrize("damage", ["opcode", "compressed byte", "declared size"])
+def test_a_damaged_chunk_is_an_error_before_anything_in_it_is_allocated(tmp_path, damage):
+    """Found by the fuzz suite: a flipped byte at a chunk's start panicked, and one in its
+    compressed data made the reader allocate an exabyte and abort the process."""
+    bag = tmp_path / "damaged.mcap"
+    write_bag(bag, compression="zstd")
+    start, _ = _chunk_offsets(bag)[0]
+    data = bytearray(bag.read_bytes())
+    if damage == "opcode":
+        data[start] ^= 0xFF  # an unknown record now: readers skip it, so its messages go missing
+    elif damage == "compressed byte":
+        data[start + 60] ^= 0xFF  # inside the zstd frame
+    else:  # uncompressed_size, after the opcode, the record length and the two times
+        data[start + 25:start + 33] = (2**60).to_bytes(8, "little")
+    bag.write_bytes(bytes(data))
+    err = refused(tmp_path, source(bag))
+    assert err.problem == "bad_recording" and err.file == str(bag), str(err)
+
+
 def test_a_recording_without_a_camera_names_its_topics(tmp_path):
     bag = tmp_path / "blind.mcap"
     write_bag(bag, camera="none")

@@ -399,10 +399,10 @@ mod tests {
         {
             let link = root.path().join("link");
             std::os::unix::fs::symlink(&part, &link).unwrap();
-            assert!(refuse_overlap(&link.join("merged"), &[part.clone()]).is_err());
+            assert!(refuse_overlap(&link.join("merged"), std::slice::from_ref(&part)).is_err());
         }
         for out in [root.path().join("merged"), root.path().join("parts/00"), root.path().join("parts/1/../2")] {
-            assert!(refuse_overlap(&out, &[part.clone()]).is_ok(), "{out:?}");
+            assert!(refuse_overlap(&out, std::slice::from_ref(&part)).is_ok(), "{out:?}");
         }
     }
 }

@@ -42,6 +42,9 @@ pub struct Scan {
 /// Reads every record of `bytes` (the mapped file), chunks decompressed and their CRCs checked,
 /// and returns how many messages each chunk held. `skip_chunk(k)` gives the message count of a
 /// chunk (0-based) to leave closed, so the ordinals after it stay right.
+/// The largest chunk (uncompressed) a recording may hold: 1 GiB.
+const MAX_CHUNK_BYTES: u64 = 1 << 30;
+
 fn walk(
     file: &Path,
     bytes: &[u8],
@@ -64,16 +67,21 @@ fn walk(
                 }
                 let start = ordinal;
                 let where_ = || chunk_label(bytes, k, &header);
-                let inner = mcap::read::ChunkReader::new(header.clone(), &data[..])
-                    .map_err(|e| bad(format!("{}: {e}", where_())))?;
-                for record in inner {
-                    let record = record.map_err(|e| match e {
-                        mcap::McapError::BadChunkCrc { saved, calculated } => bad(format!(
-                            "{}: CRC mismatch (recorded {saved:08x}, computed {calculated:08x}); the chunk is corrupt",
-                            where_()
-                        )),
-                        e => bad(format!("{}: {e}", where_())),
-                    })?;
+                // The reader allocates what the header declares before decompressing: a damaged
+                // size would abort the process (writers make chunks of ~1-64 MiB).
+                if header.uncompressed_size > MAX_CHUNK_BYTES {
+                    return Err(bad(format!(
+                        "{}: declares {} bytes uncompressed, more than the {MAX_CHUNK_BYTES} a chunk may hold; the \
+                         chunk header is corrupt",
+                        where_(),
+                        header.uncompressed_size
+                    )));
+                }
+                // Decompressed and checked against its CRC before any record in it is parsed: a
+                // record length inside a damaged chunk would otherwise be allocated as read.
+                let decompressed = decompress_chunk(&header, &data).map_err(|e| bad(format!("{}: {e}", where_())))?;
+                for record in mcap::read::LinearReader::sans_magic(&decompressed) {
+                    let record = record.map_err(|e| bad(format!("{}: {e}", where_())))?;
                     let is_message = matches!(record, Record::Message { .. });
                     visit(record, ordinal)?;
                     ordinal += is_message as u64;
@@ -88,6 +96,37 @@ fn walk(
         }
     }
     Ok(chunk_messages)
+}
+
+/// A chunk's records, decompressed (zstd, lz4 or none) to exactly the size its header declares
+/// and checked against its CRC (when the writer recorded one).
+fn decompress_chunk(header: &mcap::records::ChunkHeader, data: &[u8]) -> std::result::Result<Vec<u8>, String> {
+    use std::io::Read;
+
+    let size = header.uncompressed_size; // bounded by MAX_CHUNK_BYTES before this
+    let mut out = Vec::with_capacity(size as usize);
+    let read = |reader: &mut dyn Read, out: &mut Vec<u8>| reader.take(size + 1).read_to_end(out).map(|_| ());
+    match header.compression.as_str() {
+        "" => out.extend_from_slice(data),
+        "zstd" => zstd::stream::read::Decoder::new(data)
+            .and_then(|mut decoder| read(&mut decoder, &mut out))
+            .map_err(|e| format!("zstd: {e}"))?,
+        "lz4" => lz4::Decoder::new(data)
+            .and_then(|mut decoder| read(&mut decoder, &mut out))
+            .map_err(|e| format!("lz4: {e}"))?,
+        other => return Err(format!("compression `{other}` is not zstd, lz4 or none")),
+    }
+    if out.len() as u64 != size {
+        return Err(format!("decompresses to {} bytes, but its header says {size}; the chunk is corrupt", out.len()));
+    }
+    let computed = crc32fast::hash(&out);
+    if header.uncompressed_crc != 0 && computed != header.uncompressed_crc {
+        return Err(format!(
+            "CRC mismatch (recorded {:08x}, computed {computed:08x}); the chunk is corrupt",
+            header.uncompressed_crc
+        ));
+    }
+    Ok(out)
 }
 
 /// "chunk 3 (bytes 1234..5678, messages 1.200-2.400 s)": the chunk's place, from the summary's

@@ -227,12 +227,16 @@ fn read_recording(file: &Path, id: &str, options: &Options) -> Result<Vec<Made>>
     for (channel, messages) in scan.channels_of(&camera) {
         check_cdr(channel, &camera, file)?;
         for m in messages {
-            let stamp = m.stamp.clone().expect("the scan stamps camera messages").map_err(|e| {
+            let problem = |e: String| {
                 at(
                     InputProblem::BadRecording,
                     format!("camera `{camera}`, message {} (log time {}): {e}", m.ordinal, m.log_time),
                 )
-            })?;
+            };
+            // As for poses: a camera message the scan did not stamp means contradicting channel records.
+            let stamp =
+                m.stamp.clone().ok_or_else(|| problem("its channel records disagree (a damaged recording)".into()))?;
+            let stamp = stamp.map_err(|e| problem(e.to_string()))?;
             frames.push((if options.log_time { m.log_time as i64 } else { stamp }, m.ordinal));
         }
     }
@@ -372,7 +376,18 @@ fn timed<T>(
     for (channel, messages) in scan.channels_of(topic) {
         check_cdr(channel, topic, file)?;
         for message in messages {
-            let data = message.data.as_deref().expect("the scan keeps pose messages");
+            // The scan keeps the data of the chosen topics' messages; a message without it means
+            // the recording's channel records contradict each other (a damaged file).
+            let data = message.data.as_deref().ok_or_else(|| {
+                FnavError::input(
+                    InputProblem::BadRecording,
+                    Location::file(file).field(topic),
+                    format!(
+                        "topic `{topic}`, message {} (log time {}): its channel records disagree (a damaged recording)",
+                        message.ordinal, message.log_time
+                    ),
+                )
+            })?;
             let (stamp, value) = decode(&channel.schema, data).map_err(|e| {
                 FnavError::input(
                     InputProblem::BadRecording,
@@ -531,7 +546,8 @@ fn check_pose_jumps(poses: &[(i64, Pose2)], max_jump: f64, clock: &Clock, pose_t
         }
         let (before_t, before) = poses[k - 1];
         let jump = (pose.x - before.x).hypot(pose.y - before.y);
-        if !(jump <= max_jump) {
+        // Finite poses: the jump is finite or (overflowed) infinite, never NaN.
+        if jump > max_jump {
             return Err(error(format!(
                 "the pose jumps {jump:.3} m from {} to {} (over max_pose_jump={max_jump} m): an odometry reset or \
                  a glitch; raise max_pose_jump= if the robot really moved that far between two poses",
