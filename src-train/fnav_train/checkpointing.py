@@ -122,8 +122,12 @@ class ObjectState(Stateful):
 def _read_manifest(path: Path) -> dict:
     with open(path / MANIFEST, encoding="utf-8") as f:
         manifest = json.load(f)
-    if manifest.get("format") != FORMAT:
-        raise ValueError(f"format {manifest.get('format')!r}, not {FORMAT!r}")
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ValueError(f"format {manifest.get('format') if isinstance(manifest, dict) else manifest!r}, "
+                         f"not {FORMAT!r}")
+    for key in ("files", CHECKSUM):
+        if not isinstance(manifest.get(key, {}), dict):
+            raise ValueError(f"{key!r} is not an object")
     return manifest
 
 
@@ -149,16 +153,22 @@ def checkpoint_problem(path: Path) -> str | None:
             return f"file {name} is missing"
         if file.stat().st_size != size:
             return f"file {name} has {file.stat().st_size} bytes, {size} were written"
+    # The metadata is a pickle: its recorded checksum (a small file) is checked before it is read.
+    recorded = manifest.get(CHECKSUM, {}).get(DCP_METADATA)
+    metadata_file = path / DCP_METADATA
+    if recorded is not None and metadata_file.is_file() and _digests(path, [DCP_METADATA])[DCP_METADATA] != recorded:
+        return (f"the DCP metadata ({DCP_METADATA}) is unreadable: file {metadata_file} does not match its {CHECKSUM} "
+                f"in {MANIFEST} (its bytes changed)")
     try:
         metadata = dcp.FileSystemReader(str(path)).read_metadata()
+        for item, info in (getattr(metadata, "storage_data", None) or {}).items():
+            file = path / info.relative_path
+            if not file.is_file():
+                return f"file {info.relative_path} is missing (holds {item.fqn})"
+            if file.stat().st_size < info.offset + info.length:
+                return f"file {info.relative_path} is truncated (holds {item.fqn})"
     except Exception as e:  # whatever the failure, the checkpoint cannot be used
         return f"the DCP metadata ({DCP_METADATA}) is unreadable: {type(e).__name__}: {e}"
-    for item, info in (getattr(metadata, "storage_data", None) or {}).items():
-        file = path / info.relative_path
-        if not file.is_file():
-            return f"file {info.relative_path} is missing (holds {item.fqn})"
-        if file.stat().st_size < info.offset + info.length:
-            return f"file {info.relative_path} is truncated (holds {item.fqn})"
     return None
 
 
