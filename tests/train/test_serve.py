@@ -290,6 +290,58 @@ def test_bad_requests_are_refused_with_json_errors_and_count_no_frame(make_serve
     over_http(server, scenario, max_frame_bytes=limit)
 
 
+def test_hostile_bodies_get_4xx_never_500_and_leave_the_server_serving(make_server):
+    """The fuzz suite's surface for the server (seeded): damaged frames (a byte changed, cut
+    short, a header's size changed) and malformed session requests; every answer is a JSON 2xx or
+    4xx, sessions are as their answered frames left them, and a normal episode still runs."""
+    import random
+
+    server = make_server(max_steps=1000)
+    rng = random.Random(26)
+    good = jpeg_frames(1, seed=8)[0]
+    png = io.BytesIO()
+    Image.fromarray(decode_rgb(good)).save(png, "PNG")
+    frames = []
+    for base in (good, png.getvalue()):
+        for _ in range(60):
+            data = bytearray(base)
+            kind = rng.choice(["flip", "truncate", "size"])
+            if kind == "flip":
+                data[rng.randrange(len(data))] ^= rng.randrange(1, 256)
+            elif kind == "truncate":
+                del data[rng.randrange(len(data)):]
+            else:  # the width and height fields of the JPEG SOF or the PNG IHDR
+                at = data.index(b"\xff\xc0") + 5 if base is good else 16
+                data[at:at + 4] = rng.randbytes(4)
+            frames.append(bytes(data))
+    sessions = [{"instruction": rng.choice(["", " ", "x" * 20000, 3, None, [], {"a": 1}])},
+                {"instruction": "go", "episode_id": rng.choice([[], {}, 1.5, "x" * 300])}, [], "text", 7, None,
+                {"instruction": "go", "extra": [[[[[[[[]]]]]]]]}]
+
+    async def scenario(client):
+        seen = {}
+        for body in sessions:
+            status, reply = await call(client, "POST", "/sessions", json=body)
+            assert status in (201, 400), (body, status, reply)
+        session = await open_session(client)
+        answered = 0
+        for frame in frames:
+            status, reply = await post_frame(client, session, frame)
+            seen[status] = seen.get(status, 0) + 1
+            assert status in (200, 400, 413), (status, reply)
+            answered += status == 200
+            assert status != 200 or reply["step"] == answered, reply  # only answered frames count
+        status, reply = await post_frame(client, session, good)
+        assert status in (200, 400), reply  # 400: its first answered frame fixed another size
+        other = await open_session(client)
+        status, reply = await post_frame(client, other, good)
+        assert status == 200 and reply["step"] == 1, reply
+        return seen
+
+    seen = over_http(server, scenario)
+    assert seen.get(400, 0) > 20 and 500 not in seen, seen
+
+
 def test_a_frame_while_the_previous_one_is_answered_is_refused_and_the_loop_keeps_serving(make_server):
     server = make_server()
     frame = jpeg_frames(1, seed=5)[0]
