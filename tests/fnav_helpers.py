@@ -115,3 +115,29 @@ def dataset_files(out) -> dict:
 
 def listdir(path) -> list:
     return sorted(os.listdir(path))
+
+
+def tiny_world_run(root, options, *, history: int, config: str = "world-cpu.yaml", settings=()):
+    """A trained run in a tiny built-in world, for the trainer's world tests: the world made with
+    ``options`` (a ``WorldOptions``), its train split's shards (prompts of at most ``history``
+    frames) with random tiny-VGGT ``targets``, and a 2-step run of ``src-train/configs/CONFIG`` on
+    them (plus ``settings``). Returns ``(world, train_shards, run)``."""
+    from fnav_data.features import encode_features
+    from fnav_data.world import load_world, synth_world, world_sources
+    from fnav_train import cli
+    from fnav_train.spatial.registry import build_vggt_feature_encoder, write_random_weights
+
+    root = Path(root)
+    world, shards, run = root / "world", root / "train", root / "run"
+    synth_world(world, options, workers=1, progress=False)
+    sources = world_sources(world, load_world(world)["summary"])
+    fnav_data.build_shards([sources["train"]], shards, workers=1, max_history=history)
+    weights = write_random_weights(root / "vggt-tiny.safetensors", "tiny", seed=0)
+    encode_features(shards, build_vggt_feature_encoder(weights, size="tiny"), name="targets")
+    run_settings = [f"data.datasets=[{shards}]", f"model.spatial_weights={weights}", "schedule.total_steps=2",
+                    "schedule.warmup_steps=1", "checkpoint.every=2", "logging.tensorboard=false",
+                    "logging.progress_bar=false", *settings]
+    recipe = Path(__file__).resolve().parents[1] / "src-train" / "configs" / config
+    assert cli.main(["train", "--config", str(recipe), "--out", str(run),
+                     *[part for setting in run_settings for part in ("--set", setting)]]) == 0
+    return world, shards, run

@@ -6,40 +6,27 @@ from __future__ import annotations
 
 import io
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
 import fnav_data
-from fnav_data.features import encode_features
-from fnav_data.world import WorldEnvironment, WorldOptions, load_world, synth_world, world_sources
+from fnav_data.world import WorldEnvironment, WorldOptions
+from fnav_helpers import tiny_world_run
 from fnav_train import cli
 from fnav_train.actions import STOP
 from fnav_train.dagger import roll_out
 from fnav_train.run_model import load_run_model, read_run_config, run_agent
-from fnav_train.spatial.registry import build_vggt_feature_encoder, write_random_weights
-
-WORLD_CPU = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "world-cpu.yaml"
 
 
 @pytest.fixture(scope="module")
 def world_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dagger")
-    world = root / "world"
-    synth_world(world, WorldOptions(seed=7, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 1},
-                                    rooms=(1, 2), path_m=(2.0, 3.5)), workers=1, progress=False)
-    sources = world_sources(world, load_world(world)["summary"])
-    fnav_data.build_shards([sources["train"]], root / "train", workers=1, max_history=4)
-    weights = write_random_weights(root / "vggt-tiny.safetensors", "tiny", seed=0)
-    encode_features(root / "train", build_vggt_feature_encoder(weights, size="tiny"), name="targets")
-    run = root / "run"
-    settings = [f"data.datasets=[{root / 'train'}]", f"model.spatial_weights={weights}", "schedule.total_steps=2",
-                "schedule.warmup_steps=1", "checkpoint.every=2", "logging.tensorboard=false",
-                "logging.progress_bar=false"]
-    assert cli.main(["train", "--config", str(WORLD_CPU), "--out", str(run),
-                     *[part for setting in settings for part in ("--set", setting)]]) == 0
+    world, _, run = tiny_world_run(
+        tmp_path_factory.mktemp("dagger"),
+        WorldOptions(seed=7, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 1}, rooms=(1, 2),
+                     path_m=(2.0, 3.5)),
+        history=4)
     return world, run
 
 

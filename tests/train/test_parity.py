@@ -7,43 +7,27 @@ and `fnav-train dagger` drive) and the loader training builds (`fnav_train.loop.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
 
-import fnav_data
 from fnav_data import _core
-from fnav_data.features import encode_features
-from fnav_data.world import WorldEnvironment, WorldOptions, load_world, synth_world, world_sources
-from fnav_train import cli
+from fnav_data.world import WorldEnvironment, WorldOptions
+from fnav_helpers import tiny_world_run
 from fnav_train.batch import locate_sequence_layout
 from fnav_train.loop import build_tokenizer, training_dataset
 from fnav_train.run_model import load_run_model, run_agent
-from fnav_train.spatial.registry import build_vggt_feature_encoder, write_random_weights
 
-WORLD_CPU = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "world-cpu.yaml"
 #: Short, so that steps past it show the linspace-spread history.
 HISTORY = 4
 
 
 @pytest.fixture(scope="module")
 def world_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("parity")
-    world = root / "world"
-    synth_world(world, WorldOptions(seed=3, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 1},
-                                    rooms=(1, 2), path_m=(2.0, 4.0)), workers=1, progress=False)
-    sources = world_sources(world, load_world(world)["summary"])
-    fnav_data.build_shards([sources["train"]], root / "train", workers=1, max_history=HISTORY)
-    weights = write_random_weights(root / "vggt-tiny.safetensors", "tiny", seed=0)
-    encode_features(root / "train", build_vggt_feature_encoder(weights, size="tiny"), name="targets")
-    run = root / "run"
-    settings = [f"data.datasets=[{root / 'train'}]", f"model.spatial_weights={weights}", "schedule.total_steps=2",
-                "schedule.warmup_steps=1", "checkpoint.every=2", "logging.tensorboard=false",
-                "logging.progress_bar=false"]
-    assert cli.main(["train", "--config", str(WORLD_CPU), "--out", str(run),
-                     *[part for setting in settings for part in ("--set", setting)]]) == 0
-    return world, root / "train", run
+    return tiny_world_run(
+        tmp_path_factory.mktemp("parity"),
+        WorldOptions(seed=3, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 1}, rooms=(1, 2),
+                     path_m=(2.0, 4.0)),
+        history=HISTORY)
 
 
 def _samples_by_step(dataset, episode_index: int) -> dict[int, int]:

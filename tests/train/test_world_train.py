@@ -9,13 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import fnav_data
 from fnav_data import _core
-from fnav_data.features import encode_features
-from fnav_data.world import WorldOptions, load_world, synth_world, world_sources
+from fnav_data.world import WorldOptions
+from fnav_helpers import tiny_world_run
 from fnav_train import cli
 from fnav_train.baselines import ForwardThenStopAgent, RandomAgent
-from fnav_train.spatial.registry import build_vggt_feature_encoder, write_random_weights
 from fnav_train.world_eval import FORWARD_LABEL, RANDOM_LABEL, evaluate_in_world, reference_agents
 
 SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
@@ -50,20 +48,11 @@ TRAIN_HISTORY = 5
 @pytest.fixture(scope="module")
 def world_run(tmp_path_factory):
     """A world of a few episodes, its shards with tiny-VGGT targets, and a 2-step run on them."""
-    root = tmp_path_factory.mktemp("world-run")
-    world = root / "world"
-    synth_world(world, WorldOptions(seed=5, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 2},
-                                    rooms=(1, 2), path_m=(2.0, 4.0)), workers=1, progress=False)
-    sources = world_sources(world, load_world(world)["summary"])
-    fnav_data.build_shards([sources["train"]], root / "train", workers=1, max_history=TRAIN_HISTORY)
-    weights = write_random_weights(root / "vggt-tiny.safetensors", "tiny", seed=0)
-    encode_features(root / "train", build_vggt_feature_encoder(weights, size="tiny"), name="targets")
-    run = root / "run"
-    settings = [f"data.datasets=[{root / 'train'}]", f"model.spatial_weights={weights}", "schedule.total_steps=2",
-                "schedule.warmup_steps=1", "checkpoint.every=2", "data.num_workers=0", "logging.tensorboard=false",
-                "logging.progress_bar=false"]
-    assert cli.main(["train", "--config", str(SMOKE), "--out", str(run),
-                     *[part for setting in settings for part in ("--set", setting)]]) == 0
+    world, _, run = tiny_world_run(
+        tmp_path_factory.mktemp("world-run"),
+        WorldOptions(seed=5, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 2}, rooms=(1, 2),
+                     path_m=(2.0, 4.0)),
+        history=TRAIN_HISTORY, config="smoke-cpu.yaml", settings=["data.num_workers=0"])
     return world, run
 
 
