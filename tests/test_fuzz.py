@@ -134,14 +134,14 @@ def vlnce(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz-vlnce")
     fx = synth.write_vlnce(root / "src", n_episodes=3, size=SIZE, episode_len=(3, 6), seed=2)
     out, _ = build(root, vlnce_spec(fx))
-    return fx, _fingerprint(out)
+    return fx, out, _fingerprint(out)
 
 
 @FUZZ
 @given(edit=JSON_EDITS, target=st.sampled_from(["episodes", "gt"]))
 @example(edit=([0, 0, 0], None, True), target="episodes")  # an episode without its first field
 def test_vlnce_json_fields_mutated(vlnce, edit, target):
-    fx, baseline = vlnce
+    fx, _, baseline = vlnce
     path, new, delete = edit
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
@@ -160,7 +160,7 @@ def test_vlnce_json_fields_mutated(vlnce, edit, target):
 @FUZZ
 @given(edit=BYTE_EDITS)
 def test_vlnce_gzip_bytes_mutated(vlnce, edit):
-    fx, baseline = vlnce
+    fx, _, baseline = vlnce
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
         episodes = work / Path(fx.episodes_path).name
@@ -286,20 +286,12 @@ def test_chat_jsonl_mutated(chat, edit, line_edit):
 
 
 # ----------------------------------------------------------------------------- shards
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    root = tmp_path_factory.mktemp("fuzz-shards")
-    fx = synth.write_vlnce(root / "src", n_episodes=3, size=SIZE, episode_len=(3, 6), seed=7)
-    out, _ = build(root, vlnce_spec(fx))
-    return out, _fingerprint(out)
-
-
 @FUZZ
 @given(edit=BYTE_EDITS, which=st.integers(0, 2**16))
-def test_shards_and_indexes_mutated(shards, edit, which):
+def test_shards_and_indexes_mutated(vlnce, edit, which):
     """A changed byte anywhere in a dataset is found by ``verify``; reading gives the stored
     values or a typed error, never different values."""
-    out, baseline = shards
+    _, out, baseline = vlnce
     with tempfile.TemporaryDirectory() as work:
         copy = Path(work) / "ds"
         _copy_tree(out, copy)

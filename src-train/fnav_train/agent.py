@@ -280,7 +280,7 @@ class FutureNavAgent:
         return process_images(pngs, qwen=True, vggt=True, return_tensors="pt", **self.image_options)
 
     def _encode_frames(self, episodes: list[AgentEpisode], rgbs: list[np.ndarray],
-                       encoded: list[bytes] | None) -> list[_Frame]:
+                       encoded: list[bytes] | None = None) -> list[_Frame]:
         """The new frames' vision-tower outputs (one call per frame size) and their spatial
         features, each streamed after its own episode's earlier frames."""
         pngs = [self._png(rgb) for rgb in rgbs] if encoded is None else [bytes(data) for data in encoded]

@@ -229,14 +229,21 @@ def test_fsdp_with_activation_checkpointing_stops_at_a_step_and_resumes_exactly(
 
 
 # ------------------------------------------------------------------------------ parts
-def test_checkpoint_with_unreadable_metadata_falls_back_and_none_usable_is_an_error(tmp_path):
-    manager = CheckpointManager(tmp_path / "checkpoints", keep_last=3, report=lambda message: None)
+def _two_checkpoints(directory: Path, size: int) -> tuple[CheckpointManager, dict, dict]:
+    """Checkpoints of steps 1 and 2 (``x`` = the step, a weight of ``size`` values = the step);
+    the manager, the progress dict and the state they load into."""
+    manager = CheckpointManager(directory, keep_last=3, report=lambda message: None)
     value = {"x": 0}
-    state = {"progress": ObjectState(lambda: dict(value), value.update), "weight": torch.zeros(3)}
+    state = {"progress": ObjectState(lambda: dict(value), value.update), "weight": torch.zeros(size)}
     for step in (1, 2):
         value["x"] = step
-        state["weight"] = torch.full((3,), float(step))
+        state["weight"] = torch.full((size,), float(step))
         manager.save(step, state)
+    return manager, value, state
+
+
+def test_checkpoint_with_unreadable_metadata_falls_back_and_none_usable_is_an_error(tmp_path):
+    manager, value, state = _two_checkpoints(tmp_path / "checkpoints", 3)
     metadata = tmp_path / "checkpoints" / "step-0000002" / ".metadata"
     metadata.write_bytes(b"\0" * metadata.stat().st_size)  # same size, unreadable
     value["x"] = -1
@@ -280,7 +287,8 @@ def test_a_changed_byte_inside_a_weight_is_named_and_every_loader_takes_the_chec
     with pytest.raises(CheckpointError, match=r"step-0000012 cannot be used: file .*does not match its sha256"):
         load_run_model(run, step=12, report=None)
     capfd.readouterr()
-    run_ranks(1, ["resume", str(run)])
+    # In this process (one rank): a rank forked after an earlier test ran autograd here cannot run it.
+    assert cli.main(["resume", str(run)]) == 0
     err = capfd.readouterr().err
     assert f"skipping checkpoint step-0000012: file {changed} does not match its sha256" in err
     assert "step-0000009 (step 9, saved by 2 rank(s), now 1)" in err
@@ -288,13 +296,7 @@ def test_a_changed_byte_inside_a_weight_is_named_and_every_loader_takes_the_chec
 
 
 def test_a_checkpoint_that_fails_inside_dcp_falls_back_and_old_checkpoints_without_checksums_load(tmp_path):
-    manager = CheckpointManager(tmp_path / "checkpoints", keep_last=3, report=lambda message: None)
-    value = {"x": 0}
-    state = {"progress": ObjectState(lambda: dict(value), value.update), "weight": torch.zeros(300)}
-    for step in (1, 2):
-        value["x"] = step
-        state["weight"] = torch.full((300,), float(step))
-        manager.save(step, state)
+    manager, value, state = _two_checkpoints(tmp_path / "checkpoints", 300)
     for step in (1, 2):  # as a version-1 checkpoint was written: no checksums to catch the damage
         manifest_path = tmp_path / "checkpoints" / f"step-000000{step}" / "checkpoint.json"
         manifest = json.loads(manifest_path.read_text())
