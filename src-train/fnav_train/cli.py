@@ -613,6 +613,9 @@ def add_serve_command(subcommands) -> None:
                         help="largest frame body accepted, in bytes (default %(default)s, 8 MiB)")
     parser.add_argument("--session-timeout", type=float, default=300.0, metavar="SECONDS",
                         help="a session idle this long expires (default %(default)s)")
+    parser.add_argument("--queue-timeout", type=float, default=60.0, metavar="SECONDS",
+                        help="a frame still waiting for the model after this long is answered 503, unused (default "
+                             "%(default)s)")
     parser.add_argument("--max-sessions", type=_positive_int, default=64, metavar="N",
                         help="sessions open at once; more are refused with 503 (default %(default)s)")
     parser.add_argument("--max-steps", type=_positive_int, metavar="N",
@@ -637,6 +640,8 @@ def run_serve(args: argparse.Namespace) -> int:
 
     if not args.session_timeout > 0:
         raise ConfigError(f"--session-timeout must be > 0, got {args.session_timeout}")
+    if not args.queue_timeout > 0:
+        raise ConfigError(f"--queue-timeout must be > 0, got {args.queue_timeout}")
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port must be 0..65535, got {args.port}")
     from .checkpoint import CheckpointMismatchError
@@ -652,7 +657,8 @@ def run_serve(args: argparse.Namespace) -> int:
     try:
         serve(args.model_dir, args.host, args.port, device, tokenizer=args.tokenizer,
               max_frame_bytes=args.max_frame_bytes, session_timeout=args.session_timeout,
-              max_sessions=args.max_sessions, token=token, report=_print, **settings)
+              max_sessions=args.max_sessions, token=token, queue_timeout=args.queue_timeout, report=_print,
+              **settings)
     except (FileNotFoundError, ValueError, CheckpointMismatchError) as e:
         raise RunError(f"{PROG} serve {args.model_dir}: {e}") from None
     except OSError as e:  # the address is in use, or not ours

@@ -24,7 +24,8 @@ bearer token (when the server has one), 404 an unknown or expired session, 408 a
 within ``body_timeout`` seconds, 409 a frame after STOP, or a frame or DELETE while the session's
 previous frame is still being answered, 413 a frame over ``max_frame_bytes`` or a JSON body over
 ``MAX_JSON_BYTES``, 415 a body that declares a non-image type, 503 all ``max_sessions`` sessions
-in use. Nothing a request sends changes a session unless it is answered 200.
+in use, or a frame that waited for the model over ``queue_timeout`` seconds (it was not used).
+Nothing a request sends changes a session unless it is answered 200.
 
 With a ``token`` (``fnav-train serve --token``, or ``FNAV_SERVE_TOKEN``) every route needs
 ``Authorization: Bearer TOKEN``; a server listening on anything but loopback must have one.
@@ -51,6 +52,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import secrets
 import time
@@ -80,6 +82,8 @@ DEFAULT_MAX_INSTRUCTION_TOKENS = 1536
 MAX_JSON_BYTES = 64 * 1024
 #: Seconds to receive a request body (a client trickling its body holds its session no longer).
 DEFAULT_BODY_TIMEOUT = 30.0
+#: A frame still waiting for the model after this many seconds is answered 503, unused.
+DEFAULT_QUEUE_TIMEOUT = 60.0
 #: Where ``fnav-train serve`` reads the bearer token when ``--token`` is not given.
 TOKEN_ENVIRONMENT = "FNAV_SERVE_TOKEN"
 #: How much of an instruction the log shows.
@@ -127,6 +131,10 @@ class FrameTooLarge(ServeError):
 
 class UnsupportedMediaType(ServeError):
     status = 415
+
+
+class ModelBusy(ServeError):
+    status = 503
 
 
 class ServerFull(ServeError):
@@ -207,6 +215,7 @@ class RobotServer:
         vocabulary=None,
         model_dir: str | Path | None = None,
         session_timeout: float = DEFAULT_SESSION_TIMEOUT,
+        queue_timeout: float = DEFAULT_QUEUE_TIMEOUT,
         max_sessions: int = DEFAULT_MAX_SESSIONS,
         max_steps: int = MAX_STEPS,
         max_instruction_bytes: int = DEFAULT_MAX_INSTRUCTION_BYTES,
@@ -219,9 +228,9 @@ class RobotServer:
 
         from .inference import ActionVocabulary
 
-        if session_timeout <= 0 or max_sessions < 1 or max_steps < 0:
-            raise ValueError(f"need session_timeout > 0, max_sessions >= 1 and max_steps >= 0; got {session_timeout}, "
-                             f"{max_sessions}, {max_steps}")
+        if session_timeout <= 0 or queue_timeout <= 0 or max_sessions < 1 or max_steps < 0:
+            raise ValueError(f"need session_timeout > 0, queue_timeout > 0, max_sessions >= 1 and max_steps >= 0; got "
+                             f"{session_timeout}, {queue_timeout}, {max_sessions}, {max_steps}")
         if max_instruction_bytes < 1 or max_instruction_tokens < 1:
             raise ValueError(f"need max_instruction_bytes and max_instruction_tokens >= 1; got "
                              f"{max_instruction_bytes}, {max_instruction_tokens}")
@@ -238,6 +247,7 @@ class RobotServer:
         self.model_dir = None if model_dir is None else str(model_dir)
         self.device = next(model.parameters()).device
         self.session_timeout = float(session_timeout)
+        self.queue_timeout = float(queue_timeout)
         self.max_sessions = int(max_sessions)
         self.max_steps = int(max_steps)
         from fnav_data import _core
@@ -360,12 +370,19 @@ class RobotServer:
                              f"{session.frame_size[0]}x{session.frame_size[1]} (its first frame's size); send every "
                              "frame of an episode at one size")
 
-    def act(self, session: RobotSession, rgb: np.ndarray, encoded: bytes | None = None) -> int:
+    def act(self, session: RobotSession, rgb: np.ndarray, encoded: bytes | None = None, *,
+            queued_at: float | None = None) -> int:
         """The session's action for ``rgb`` (blocking: run it on :attr:`model_executor`), decoded
         from ``encoded`` when given (the session keeps those bytes). A frame the pixel path cannot
-        use is a :class:`BadRequest`, and the session is as it was."""
+        use is a :class:`BadRequest`, one that waited for the model (since ``queued_at``, on
+        ``time.monotonic``) over ``queue_timeout`` seconds :class:`ModelBusy`; either way the
+        session is as it was."""
         from fnav_data import ImageError
 
+        waited = 0.0 if queued_at is None else time.monotonic() - queued_at
+        if waited > self.queue_timeout:
+            raise ModelBusy(f"the frame waited {waited:.1f} s for the model (busy with other robots' steps), over the "
+                            f"queue timeout of {self.queue_timeout:g} s; it was not used: send it again")
         self.check_frame(session, rgb)
         try:
             action = session.agent.act(rgb, encoded=encoded)
@@ -483,7 +500,8 @@ async def _post_frame(request: web.Request) -> web.Response:
         loop = asyncio.get_running_loop()
         rgb = await loop.run_in_executor(None, decode_frame, body)
         server.check_frame(session, rgb)  # before it waits for the model
-        action = await loop.run_in_executor(server.model_executor, server.act, session, rgb, body)
+        step = functools.partial(server.act, session, rgb, body, queued_at=time.monotonic())
+        action = await loop.run_in_executor(server.model_executor, step)
         latency_ms = (time.perf_counter() - started) * 1000
     finally:
         session.busy = False
@@ -569,6 +587,7 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
           tokenizer: str | Path | None = None, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
           session_timeout: float = DEFAULT_SESSION_TIMEOUT, max_sessions: int = DEFAULT_MAX_SESSIONS,
           max_steps: int = MAX_STEPS, token: str | None = None, body_timeout: float = DEFAULT_BODY_TIMEOUT,
+          queue_timeout: float = DEFAULT_QUEUE_TIMEOUT,
           report: Callable[[str], None] = print, **agent_options) -> None:
     """Loads ``model_dir`` onto ``device`` and serves it on ``host:port`` until interrupted.
     ``token``: the bearer token (required unless ``host`` is loopback)."""
@@ -581,8 +600,8 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
         log.setLevel(logging.INFO)
     started = time.perf_counter()
     server = RobotServer.from_model_dir(model_dir, device=device, tokenizer=tokenizer,
-                                        session_timeout=session_timeout, max_sessions=max_sessions,
-                                        max_steps=max_steps, **agent_options)
+                                        session_timeout=session_timeout, queue_timeout=queue_timeout,
+                                        max_sessions=max_sessions, max_steps=max_steps, **agent_options)
     parameters = sum(p.numel() for p in server.model.parameters())
     dtype = next(server.model.parameters()).dtype
     report(f"fnav-train serve: loaded {model_dir} ({parameters / 1e6:.1f}M parameters, {dtype}) on {server.device} "
@@ -605,7 +624,9 @@ __all__ = [
     "DEFAULT_MAX_INSTRUCTION_TOKENS",
     "DEFAULT_MAX_SESSIONS",
     "DEFAULT_PORT",
+    "DEFAULT_QUEUE_TIMEOUT",
     "DEFAULT_SESSION_TIMEOUT",
+    "ModelBusy",
     "RobotServer",
     "RobotSession",
     "ServeError",

@@ -495,6 +495,26 @@ def test_a_trickled_body_times_out_and_frees_its_session(make_server):
     over_http(server, scenario, body_timeout=0.3)
 
 
+def test_a_frame_that_waits_too_long_for_the_model_is_answered_503_and_not_used(make_server):
+    server = make_server(queue_timeout=0.3)
+    frame = jpeg_frames(1, seed=12)[0]
+    model_free = threading.Event()
+
+    async def scenario(client):
+        session = await open_session(client)
+        server.model_executor.submit(model_free.wait)  # another robot's long step holds the model
+        waiting = asyncio.create_task(post_frame(client, session, frame))
+        await asyncio.sleep(0.6)
+        model_free.set()
+        status, error = await waiting
+        assert status == 503 and "queue timeout of 0.3 s" in error["error"] and "send it again" in error["error"]
+        assert server.sessions[session].steps == 0 and not server.sessions[session].busy
+        status, reply = await post_frame(client, session, frame)
+        assert status == 200 and reply["step"] == 1, reply
+
+    over_http(server, scenario)
+
+
 def test_delete_while_a_frame_is_answered_is_refused(make_server):
     server = make_server()
     frame = jpeg_frames(1, seed=11)[0]
@@ -593,9 +613,10 @@ def test_serve_command_defaults_are_the_servers():
     from fnav_train import serve
 
     args = cli.build_parser().parse_args(["serve", "models/m"])
-    assert (args.host, args.port, args.max_frame_bytes, args.session_timeout, args.max_sessions) == (
-        serve.DEFAULT_HOST, serve.DEFAULT_PORT, serve.DEFAULT_MAX_FRAME_BYTES, serve.DEFAULT_SESSION_TIMEOUT,
-        serve.DEFAULT_MAX_SESSIONS)
+    assert (args.host, args.port, args.max_frame_bytes, args.session_timeout, args.max_sessions,
+            args.queue_timeout) == (serve.DEFAULT_HOST, serve.DEFAULT_PORT, serve.DEFAULT_MAX_FRAME_BYTES,
+                                    serve.DEFAULT_SESSION_TIMEOUT, serve.DEFAULT_MAX_SESSIONS,
+                                    serve.DEFAULT_QUEUE_TIMEOUT)
 
 
 def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatch, capsys):
