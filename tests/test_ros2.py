@@ -242,6 +242,8 @@ def test_a_damaged_chunk_is_an_error_before_anything_in_it_is_allocated(tmp_path
     bag.write_bytes(bytes(data))
     err = refused(tmp_path, source(bag))
     assert err.problem == "bad_recording" and err.file == str(bag), str(err)
+    if damage == "opcode":  # the summary's message count tells the skipped chunk
+        assert "statistics count 170 messages but 167 were read" in str(err), str(err)
 
 
 def test_a_recording_without_a_camera_names_its_topics(tmp_path):

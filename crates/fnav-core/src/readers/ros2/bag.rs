@@ -187,6 +187,22 @@ impl Scan {
                 Ok(())
             },
         )?;
+        // A record whose opcode was damaged is skipped (MCAP readers must skip unknown records),
+        // and with it a whole chunk's messages: the summary's count, when the writer left one, tells.
+        let read: u64 = scan.messages.values().map(|m| m.len() as u64).sum();
+        if let Some(stats) = mcap::read::Summary::read(bytes).ok().flatten().and_then(|s| s.stats) {
+            if stats.message_count != read {
+                return Err(FnavError::input(
+                    InputProblem::BadRecording,
+                    Location::file(file),
+                    format!(
+                        "the recording's statistics count {} messages but {read} were read: records are damaged \
+                         or missing",
+                        stats.message_count
+                    ),
+                ));
+            }
+        }
         scan.chunk_messages = chunk_messages;
         Ok(scan)
     }
