@@ -342,10 +342,11 @@ class FutureNavAgent:
                 if again_spatial:
                     frame.spatial = spatial[k].reshape(rows, columns, -1)
 
-    @staticmethod
-    def _spatial_of(frames: list[_Frame]) -> torch.Tensor:
+    def _spatial_of(self, frames: list[_Frame]) -> torch.Tensor:
         """The shown frames' streamed features ``[S, rows, columns, D]``; a dropped one (never
         read: the released fusion reads the last frame's) is zeros."""
+        if self.model.config.fusion_mode != "released" and any(frame.spatial is None for frame in frames):
+            raise RuntimeError("a shown frame's spatial features were dropped: the agent's keep rule is wrong")
         newest = frames[-1].spatial
         return torch.stack([newest.new_zeros(newest.shape) if frame.spatial is None else frame.spatial
                             for frame in frames])
