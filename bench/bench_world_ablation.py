@@ -263,7 +263,9 @@ def main() -> None:
                   f"({final['episodes']} episodes), trained in {result['train_seconds']:.0f} s", flush=True)
     results = [json.loads(p.read_text()) for p in sorted((args.work / "results").glob("*.json"))]
     reference = args.work / "reference"
-    baselines_run = next((Path(r["run"]) for r in results if r["label"] == "all four"), None)
+    # Any all-four run still on disk (the reference agents need only its world settings).
+    baselines_run = next((Path(r["run"]) for r in results if r["label"] == "all four"
+                          and (Path(r["run"]) / "config.yaml").exists()), None)
     baselines = {}
     if baselines_run is not None:
         figures = _closed_loop(baselines_run, prepared, reference, args.episodes, args.max_steps, baselines=True)
