@@ -237,8 +237,8 @@ def main() -> None:
     parser.add_argument("--dagger-seeds", type=int, default=1)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--max-steps", type=int, default=120)
-    parser.add_argument("--rows", default="all", help="comma-separated rows to run (default all): "
-                        + ", ".join(ORDER))
+    parser.add_argument("--rows", default="all", help="';'-separated rows to run (a label may hold a comma; "
+                        "default all): " + "; ".join(ORDER))
     parser.add_argument("--table-only", action="store_true", help="write the table and curve of what --work holds")
     args = parser.parse_args()
     from fnav_train.learning_world import prepare_learning_world
@@ -247,7 +247,10 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     prepared = prepare_learning_world(args.work)
     recipe = load_run_config(WORLD_CPU, [f"data.datasets=[{prepared.train}]"])
-    wanted = ORDER if args.rows == "all" else [row.strip() for row in args.rows.split(",")]
+    wanted = ORDER if args.rows == "all" else [row.strip() for row in args.rows.split(";")]
+    unknown = [row for row in wanted if row not in ORDER]
+    if unknown:
+        parser.error(f"--rows: no row {unknown[0]!r}; the rows: " + "; ".join(ORDER))
     jobs = []
     for label in wanted:
         seeds = (range(args.seeds) if label in CURVE_ROWS else range(args.dagger_seeds)
