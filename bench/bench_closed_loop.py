@@ -32,7 +32,7 @@ WORLD_CPU = ROOT / "src-train" / "configs" / "world-cpu.yaml"
 def prepare(work: Path) -> tuple[Path, Path]:
     from fnav_data.world import WorldOptions
     from fnav_train import cli
-    from fnav_train.learning_world import prepare_learning_world
+    from fnav_train.train.learning_world import prepare_learning_world
 
     prepared = prepare_learning_world(work, WorldOptions(episodes={"train": 160, "val_unseen": 40}))
     run = work / "run"
@@ -52,7 +52,7 @@ def make_reencoding(agent_class):
 
         @torch.inference_mode()  # as the agent's own act_batch
         def act_batch(self, episodes, frames):
-            from fnav_train.inference import predict_action
+            from fnav_train.serve.inference import predict_action
 
             assert len(episodes) == 1
             (episode,) = episodes
@@ -79,9 +79,10 @@ def main() -> None:
     import torch
 
     from fnav_data.world import WorldEnvironment
-    from fnav_train.agent import FutureNavAgent
-    from fnav_train.closed_loop import run_episodes
-    from fnav_train.run_model import load_run_model, run_agent
+    from fnav_train.serve.agent import FutureNavAgent
+    from fnav_train.evaluate.closed_loop import run_episodes
+    from fnav_train.run.model import load_run_model
+    from fnav_train.serve.agent import run_agent
 
     torch.set_num_threads(torch.get_num_threads())
     args.work.mkdir(parents=True, exist_ok=True)

@@ -21,7 +21,7 @@ import torch
 from transformers import Qwen3VLForConditionalGeneration
 
 from fnav_train import FutureNavModel, ObjectiveConfig
-from fnav_train.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
+from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
 
 POLICY_ONLY = ObjectiveConfig(forward=False, inverse=False, gen=False)
 ALL_FOUR = ObjectiveConfig()

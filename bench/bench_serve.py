@@ -31,14 +31,14 @@ import torch
 from aiohttp import ClientSession, web
 from PIL import Image
 
-from fnav_train.serve import RobotServer, make_app
+from fnav_train.serve.server import RobotServer, make_app
 
 
 def tiny_export(directory: Path) -> Path:
     """A tiny random FutureNav (the tests' size) exported with the tiny tokenizer."""
     from fnav_train import FutureNavModel
-    from fnav_train.export import export_released
-    from fnav_train.tiny import tiny_chat_tokenizer, tiny_futurenav_config, tiny_qwen3vl_config
+    from fnav_train.model.export import export_released
+    from fnav_train.model.tiny import tiny_chat_tokenizer, tiny_futurenav_config, tiny_qwen3vl_config
 
     torch.manual_seed(0)
     model = FutureNavModel.from_qwen_config(tiny_qwen3vl_config(vision_depth=1, patch_size=16),
@@ -116,7 +116,7 @@ async def measure(server: RobotServer, frames: list[bytes], robots: int, rounds:
 
 def direct_agent(server: RobotServer, frames: list[bytes]) -> list[float]:
     """The baseline: decode + ``agent.act`` per frame, no HTTP, no threads; seconds per step."""
-    from fnav_train.serve import decode_frame
+    from fnav_train.serve.server import decode_frame
 
     session = server.open_session("walk to door number 0")
     timings = []

@@ -1,5 +1,5 @@
 """How far the old target preprocessing was from the loader's pixels: Pillow decode + torch bicubic
-(``fnav_train.spatial.preprocess_frames_644``, what ``encode-features --encoder vggt`` used to
+(``fnav_train.model.spatial.preprocess_frames_644``, what ``encode-features --encoder vggt`` used to
 run) against the native image path (``fnav_data.pixels.process_images(..., vggt=True)``, the
 loader's ``images_vggt``, which ``encode-features`` now feeds the VGGT encoder), per frame size.
 
@@ -19,7 +19,7 @@ import torch
 from PIL import Image
 
 from fnav_data.pixels import decode_rgb, process_images
-from fnav_train.spatial.preprocess import preprocess_frames_644
+from fnav_train.model.spatial.preprocess import preprocess_frames_644
 
 
 def frames(width: int, height: int, n: int, fmt: str) -> list[bytes]:

@@ -18,8 +18,8 @@ import time
 
 import torch
 
-from fnav_train.spatial.config import VGGTConfig
-from fnav_train.spatial.encoder import VGGTSpatialEncoder
+from fnav_train.model.spatial.config import VGGTConfig
+from fnav_train.model.spatial.encoder import VGGTSpatialEncoder
 
 SIZES = {
     "1b": VGGTConfig.vggt_1b(),

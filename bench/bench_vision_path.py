@@ -3,8 +3,8 @@
 On the built-in world's shape (tiny FutureNav of world-cpu.yaml, 8 samples of 17 frames, 64x64
 Qwen frames = 4x4 patches, 56x56 VGGT frames), times forward + backward with transformers' own
 path (per-sample ``get_rope_index``, per-image ``get_vision_position_ids``, the ``Conv3d`` patch
-embedding, one SDPA call per image) against fnav's (``fnav_train.positions``,
-``fnav_train.vision_tower``), interleaved, medians of --runs rounds. The two give the same
+embedding, one SDPA call per image) against fnav's (``fnav_train.model.positions``,
+``fnav_train.model.vision_tower``), interleaved, medians of --runs rounds. The two give the same
 losses (tests/train/test_positions.py, test_vision_tower.py); this prints how long each takes.
 
     /root/.cache/fnav/venv/bin/python bench/bench_vision_path.py [--runs 7] [--history 16] [--threads 2]
@@ -20,8 +20,8 @@ import torch
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionAttention, Qwen3VLVisionPatchEmbed
 
 from fnav_train import FutureNavModel
-from fnav_train.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
-from fnav_train.vision_tower import BatchedVisionAttention, MatmulPatchEmbed
+from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
+from fnav_train.model.vision_tower import BatchedVisionAttention, MatmulPatchEmbed
 
 
 class Paths:

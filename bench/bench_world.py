@@ -31,7 +31,7 @@ def main() -> None:
     from fnav_data.world import WorldEnvironment, WorldOptions, synth_world
     from fnav_data.world.generate import houses_for
     from fnav_data.world.render import Renderer
-    from fnav_train.world_eval import evaluate_in_world, reference_agents
+    from fnav_train.evaluate.world import evaluate_in_world, reference_agents
 
     options = WorldOptions(episodes={"train": 40, "val_unseen": args.episodes})
     rows = []

@@ -4,7 +4,7 @@
         [--rows all] [--dagger-seeds 1] [--out bench/results/world_ablation] [--table-only]
 
 The world, shards and frozen random tiny-VGGT feature cache are the demo's
-(``fnav_train.learning_world.prepare_learning_world``: ``fnav-data synth-world``'s defaults), made
+(``fnav_train.train.learning_world.prepare_learning_world``: ``fnav-data synth-world``'s defaults), made
 once under --work. The recipe is the demo's, ``src-train/configs/world-cpu.yaml``, with the
 objectives switched per row and ``model.init_seed`` = ``data.seed`` = the seed:
 
@@ -156,7 +156,7 @@ def run_row(work: Path, prepared, label: str, seed: int, args, recipe) -> dict:
 
 
 def _interval(values: list[float]) -> str:
-    from fnav_train.metrics import bootstrap_interval
+    from fnav_train.evaluate.metrics import bootstrap_interval
 
     low, high = bootstrap_interval(values)
     return f"{100 * low:.1f}-{100 * high:.1f}"
@@ -241,8 +241,8 @@ def main() -> None:
                         "default all): " + "; ".join(ORDER))
     parser.add_argument("--table-only", action="store_true", help="write the table and curve of what --work holds")
     args = parser.parse_args()
-    from fnav_train.learning_world import prepare_learning_world
-    from fnav_train.run_config import load_run_config
+    from fnav_train.train.learning_world import prepare_learning_world
+    from fnav_train.run.config import load_run_config
 
     args.work.mkdir(parents=True, exist_ok=True)
     prepared = prepare_learning_world(args.work)

@@ -18,8 +18,8 @@ import time
 import torch
 
 from fnav_train import FutureNavConfig, FutureNavModel, ObjectiveConfig
-from fnav_train.presets import qwen3vl_4b_config
-from fnav_train.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
+from fnav_train.model.presets import qwen3vl_4b_config
+from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
 
 
 def build(tiny: bool, qwen_vocabulary: bool = False):

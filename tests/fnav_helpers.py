@@ -125,7 +125,7 @@ def tiny_world_run(root, options, *, history: int, config: str = "world-cpu.yaml
     from fnav_data.features import encode_features
     from fnav_data.world import load_world, synth_world, world_sources
     from fnav_train import cli
-    from fnav_train.spatial.registry import build_vggt_feature_encoder, write_random_weights
+    from fnav_train.model.spatial.registry import build_vggt_feature_encoder, write_random_weights
 
     root = Path(root)
     world, shards, run = root / "world", root / "train", root / "run"

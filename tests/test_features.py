@@ -298,7 +298,7 @@ def test_cli_encode_features_and_inspect_coverage(dataset, capsys):
 
 def test_the_trainer_vggt_encoder_plugs_in_by_name(tmp_path):
     pytest.importorskip("fnav_train")
-    from fnav_train.spatial.config import VGGTConfig
+    from fnav_train.model.spatial.config import VGGTConfig
 
     fx = synth.write_streamvln(tmp_path / "src", n_videos=1, instructions_per_video=1, size=SIZE, seed=2,
                                episode_len=(3, 3))

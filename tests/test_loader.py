@@ -90,8 +90,8 @@ def test_current_targets_are_the_cached_rows_of_the_current_frame(dataset):
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
 def test_the_model_takes_loader_batches_unchanged(dataset, dtype):
     fnav_train = pytest.importorskip("fnav_train")
-    from fnav_train.spatial.config import VGGTConfig
-    from fnav_train.tiny import tiny_qwen3vl_config
+    from fnav_train.model.spatial.config import VGGTConfig
+    from fnav_train.model.tiny import tiny_qwen3vl_config
 
     qwen = tiny_qwen3vl_config(vision_depth=1, qwen_vocabulary=True, patch_size=16, max_positions=4096)
     assert (qwen.image_token_id, qwen.vision_start_token_id) == (151655, 151652)  # the tokenizer's

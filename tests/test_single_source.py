@@ -97,8 +97,9 @@ def test_actions_and_prompt_are_the_cores():
 
 def test_the_trainers_copies_equal_the_cores():
     fnav_train = pytest.importorskip("fnav_train")  # noqa: F841
-    from fnav_train import actions, batch, objectives
-    from fnav_train.spatial import preprocess
+    from fnav_train import actions
+    from fnav_train.model import batch, objectives
+    from fnav_train.model.spatial import preprocess
     from fnav_data.torch import BATCH_KEYS, OPTIONAL_BATCH_KEYS
 
     assert actions.ACTION_NAMES == _core.ACTION_NAMES

@@ -17,7 +17,7 @@
 #   train_visual_merger true   the paper ("the language model, multimodal merger, and four
 #                              world-action heads"); JV: --tune_mm_mlp True
 #   objective weights 0.1      FN: forward/inverse/gen_loss_weight default 0.1 (a mean over 2048
-#                              dims, as here: see fnav_train.config.ObjectiveConfig)
+#                              dims, as here: see fnav_train.model.config.ObjectiveConfig)
 #   optim.lr 2e-5              JV: --learning_rate 2e-5 (language model; heads get it too in JV)
 #   groups.merger.lr 1e-5      JV: --mm_projector_lr 1e-5 (every "merger" parameter: Qwen's and
 #                              the VGGT merger). Note: FN's train entry never imports the

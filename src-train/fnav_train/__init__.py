@@ -13,47 +13,47 @@ _EXPORTS = {
     "ACTION_IDS": "actions",
     "ACTION_NAMES": "actions",
     "parse_action_text": "actions",
-    "FutureNavAgent": "agent",
-    "BATCH_KEYS": "batch",
-    "BatchContractError": "batch",
-    "CheckpointMismatchError": "checkpoint",
-    "LoadReport": "checkpoint",
-    "FutureNavConfig": "config",
-    "ObjectiveConfig": "config",
-    "ClosedLoopError": "closed_loop",
-    "NavigationEpisode": "closed_loop",
-    "evaluate_closed_loop": "closed_loop",
-    "ExportError": "export",
-    "export_released": "export",
-    "load_exported": "export",
-    "EpisodeMetrics": "metrics",
-    "EpisodeTrajectory": "metrics",
-    "MetricsInputError": "metrics",
-    "aggregate_metrics": "metrics",
-    "compute_episode_metrics": "metrics",
-    "format_metrics_table": "metrics",
-    "FutureNavModel": "model",
-    "FutureNavOutput": "model",
-    "evaluate_open_loop": "open_loop",
-    "format_open_loop": "open_loop",
-    "TargetNormaliser": "targets",
-    "TargetStatisticsError": "targets",
-    "VGGTConfig": "spatial",
-    "VGGTSpatialEncoder": "spatial",
-    "preprocess_frames_644": "spatial",
+    "FutureNavAgent": "serve.agent",
+    "BATCH_KEYS": "model.batch",
+    "BatchContractError": "model.batch",
+    "CheckpointMismatchError": "model.weights",
+    "LoadReport": "model.weights",
+    "FutureNavConfig": "model.config",
+    "ObjectiveConfig": "model.config",
+    "ClosedLoopError": "evaluate.closed_loop",
+    "NavigationEpisode": "evaluate.closed_loop",
+    "evaluate_closed_loop": "evaluate.closed_loop",
+    "ExportError": "model.export",
+    "export_released": "model.export",
+    "load_exported": "model.export",
+    "EpisodeMetrics": "evaluate.metrics",
+    "EpisodeTrajectory": "evaluate.metrics",
+    "MetricsInputError": "evaluate.metrics",
+    "aggregate_metrics": "evaluate.metrics",
+    "compute_episode_metrics": "evaluate.metrics",
+    "format_metrics_table": "evaluate.metrics",
+    "FutureNavModel": "model.futurenav",
+    "FutureNavOutput": "model.futurenav",
+    "evaluate_open_loop": "evaluate.open_loop",
+    "format_open_loop": "evaluate.open_loop",
+    "TargetNormaliser": "model.targets",
+    "TargetStatisticsError": "model.targets",
+    "VGGTConfig": "model.spatial",
+    "VGGTSpatialEncoder": "model.spatial",
+    "preprocess_frames_644": "model.spatial",
 }
 
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:
-    from .closed_loop import ClosedLoopError, NavigationEpisode, evaluate_closed_loop  # noqa: F401
-    from .actions import ACTION_IDS, ACTION_NAMES, parse_action_text  # noqa: F401
-    from .agent import FutureNavAgent  # noqa: F401
-    from .batch import BATCH_KEYS, BatchContractError  # noqa: F401
-    from .checkpoint import CheckpointMismatchError, LoadReport  # noqa: F401
-    from .config import FutureNavConfig, ObjectiveConfig  # noqa: F401
-    from .export import ExportError, export_released, load_exported  # noqa: F401
-    from .metrics import (  # noqa: F401
+    from fnav_train.evaluate.closed_loop import ClosedLoopError, NavigationEpisode, evaluate_closed_loop  # noqa: F401
+    from fnav_train.actions import ACTION_IDS, ACTION_NAMES, parse_action_text  # noqa: F401
+    from fnav_train.serve.agent import FutureNavAgent  # noqa: F401
+    from fnav_train.model.batch import BATCH_KEYS, BatchContractError  # noqa: F401
+    from fnav_train.model.weights import CheckpointMismatchError, LoadReport  # noqa: F401
+    from fnav_train.model.config import FutureNavConfig, ObjectiveConfig  # noqa: F401
+    from fnav_train.model.export import ExportError, export_released, load_exported  # noqa: F401
+    from fnav_train.evaluate.metrics import (  # noqa: F401
         EpisodeMetrics,
         EpisodeTrajectory,
         MetricsInputError,
@@ -61,10 +61,10 @@ if TYPE_CHECKING:
         compute_episode_metrics,
         format_metrics_table,
     )
-    from .model import FutureNavModel, FutureNavOutput  # noqa: F401
-    from .open_loop import evaluate_open_loop, format_open_loop  # noqa: F401
-    from .targets import TargetNormaliser, TargetStatisticsError  # noqa: F401
-    from .spatial import VGGTConfig, VGGTSpatialEncoder, preprocess_frames_644  # noqa: F401
+    from fnav_train.model.futurenav import FutureNavModel, FutureNavOutput  # noqa: F401
+    from fnav_train.evaluate.open_loop import evaluate_open_loop, format_open_loop  # noqa: F401
+    from fnav_train.model.targets import TargetNormaliser, TargetStatisticsError  # noqa: F401
+    from fnav_train.model.spatial import VGGTConfig, VGGTSpatialEncoder, preprocess_frames_644  # noqa: F401
 
 
 def __getattr__(name: str) -> Any:

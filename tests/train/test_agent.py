@@ -12,8 +12,8 @@ import torch
 
 from fnav_train import FutureNavModel
 from fnav_train.actions import ACTION_NAMES, STOP, parse_action_text
-from fnav_train.spatial.config import VGGTConfig
-from fnav_train.spatial.encoder import VGGTSpatialEncoder
+from fnav_train.model.spatial.config import VGGTConfig
+from fnav_train.model.spatial.encoder import VGGTSpatialEncoder
 
 pytest.importorskip("fnav_data")
 from fnav_data import synth  # noqa: E402
@@ -76,7 +76,7 @@ def test_the_spatial_cache_keeps_exactly_the_frames_the_release_keeps():
 
 @pytest.fixture(scope="module")
 def model():
-    from fnav_train.tiny import tiny_futurenav_config, tiny_qwen3vl_config
+    from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config
 
     qwen = tiny_qwen3vl_config(vision_depth=1, qwen_vocabulary=True, patch_size=16, max_positions=8192)
     torch.manual_seed(0)
@@ -90,14 +90,14 @@ def frames(n: int, seed: int = 0) -> list[np.ndarray]:
 
 
 def make_agent(model, **kw):
-    from fnav_train.agent import FutureNavAgent
+    from fnav_train.serve.agent import FutureNavAgent
 
     return FutureNavAgent(model, str(TOKENIZER), **{**IMAGE_OPTIONS, **kw})
 
 
 def greedy_without_caches(model, batch, vocabulary, max_new_tokens) -> str:
     """Token by token, the whole sequence again each time (no key/value cache)."""
-    from fnav_train.batch import locate_sequence_layout
+    from fnav_train.model.batch import locate_sequence_layout
 
     tokens = []
     ids, mask, mm = batch["input_ids"], batch["attention_mask"], batch["mm_token_type_ids"]
@@ -174,7 +174,7 @@ def test_the_agent_runs_closed_loop_through_an_environment(model, tmp_path):
     """The agent and the closed-loop runner fit together: a tiny random model driven through a
     straight corridor, with the step limit as the release's, scored and summarised."""
     from fnav_train.actions import MOVE_FORWARD
-    from fnav_train.closed_loop import NavigationEpisode, evaluate_closed_loop
+    from fnav_train.evaluate.closed_loop import NavigationEpisode, evaluate_closed_loop
 
     class Corridor:
         def episodes(self):
@@ -213,7 +213,7 @@ def test_a_long_episode_keeps_a_bounded_number_of_encoded_frames_and_acts_the_sa
     features cannot be made again: they are kept while a later prompt can show their frame."""
     import io
 
-    from fnav_train.tiny import tiny_futurenav_config, tiny_qwen3vl_config
+    from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config
 
     if (fusion, context) != ("released", "stream"):
         qwen = tiny_qwen3vl_config(vision_depth=1, qwen_vocabulary=True, patch_size=16, max_positions=8192)

@@ -21,7 +21,7 @@ import torch
 from safetensors.torch import save_file
 
 from fnav_train import CheckpointMismatchError, FutureNavConfig, FutureNavModel
-from fnav_train.presets import qwen3vl_4b_config
+from fnav_train.model.presets import qwen3vl_4b_config
 
 H, G = 2560, 2048
 RELEASED_MERGER_AND_HEADS = {
@@ -139,7 +139,7 @@ def test_from_released_checkpoint_directory(tmp_path, make_model, qwen_config):
     source = make_model()
     qwen_config.save_pretrained(tmp_path)
     save_file(_released_style_state(source), str(tmp_path / "model.safetensors"))
-    from fnav_train.tiny import tiny_futurenav_config
+    from fnav_train.model.tiny import tiny_futurenav_config
 
     loaded, report = FutureNavModel.from_released_checkpoint(tmp_path, tiny_futurenav_config(fusion_mode="released"))
     assert len(report.ignored) == 2
@@ -150,7 +150,7 @@ def test_from_released_checkpoint_directory(tmp_path, make_model, qwen_config):
 def test_from_qwen3vl_initialises_the_new_modules_explicitly(tmp_path, qwen_config):
     from transformers import Qwen3VLForConditionalGeneration
 
-    from fnav_train.tiny import tiny_futurenav_config
+    from fnav_train.model.tiny import tiny_futurenav_config
 
     Qwen3VLForConditionalGeneration(qwen_config).save_pretrained(tmp_path)
     model = FutureNavModel.from_qwen3vl(tmp_path, tiny_futurenav_config(), allow_random_spatial_encoder=True)

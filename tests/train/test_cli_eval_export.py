@@ -19,12 +19,14 @@ from safetensors import safe_open
 from fnav_data.torch import FutureNavDataset, identity
 from fnav_helpers import build_with_targets
 from fnav_train import cli
-from fnav_train.checkpointing import CheckpointError, CheckpointManager, ModelOptimizerState
-from fnav_train.export import load_exported
-from fnav_train.loop import build_model, build_optimizer, build_tokenizer
-from fnav_train.open_loop import evaluate_open_loop
-from fnav_train.run_config import load_run_config
-from fnav_train.run_model import load_run_model
+from fnav_train.commands.export import export_assets_dir
+from fnav_train.run.checkpoints import CheckpointError, CheckpointManager, ModelOptimizerState
+from fnav_train.model.export import load_exported
+from fnav_train.run.model import build_model, build_tokenizer
+from fnav_train.train.optim import build_optimizer
+from fnav_train.evaluate.open_loop import evaluate_open_loop
+from fnav_train.run.config import load_run_config
+from fnav_train.run.model import load_run_model
 
 SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -158,16 +160,16 @@ def test_export_loads_back_with_the_checkpoints_tensors_and_predictions(run, dat
 def test_export_copies_the_tokenizer_files_of_a_real_tokenizer(tmp_path):
     config = load_run_config(SMOKE, ["data.datasets=[x]"])
     run = tmp_path / "run"
-    assert cli.export_assets_dir(config, run) == run  # the tiny run's own RUN/tokenizer.json
+    assert export_assets_dir(config, run) == run  # the tiny run's own RUN/tokenizer.json
     model_dir = tmp_path / "Qwen3-VL"
     qwen = dataclasses.replace(config, model=dataclasses.replace(config.model, kind="qwen3vl", path=str(model_dir)),
                                data=dataclasses.replace(config.data, tokenizer=None))
-    assert cli.export_assets_dir(qwen, run) == model_dir  # <model.path>/tokenizer.json
+    assert export_assets_dir(qwen, run) == model_dir  # <model.path>/tokenizer.json
     own = dataclasses.replace(qwen, data=dataclasses.replace(qwen.data,
                                                              tokenizer=str(tmp_path / "t" / "tokenizer.json")))
-    assert cli.export_assets_dir(own, run) == tmp_path / "t"
+    assert export_assets_dir(own, run) == tmp_path / "t"
     other = dataclasses.replace(qwen, data=dataclasses.replace(qwen.data, tokenizer=str(tmp_path / "vocab.json")))
-    assert cli.export_assets_dir(other, run) is None  # the released agent would not find it
+    assert export_assets_dir(other, run) is None  # the released agent would not find it
 
 
 # ------------------------------------------------------------------------------ eval

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fnav_train.actions import MOVE_FORWARD, STOP, TURN_LEFT
-from fnav_train.closed_loop import (
+from fnav_train.evaluate.closed_loop import (
     SUMMARY_FILE,
     ClosedLoopError,
     NavigationEpisode,
@@ -19,7 +19,7 @@ from fnav_train.closed_loop import (
     evaluate_closed_loop,
     run_episode,
 )
-from fnav_train.metrics import EpisodeMetrics, EpisodeTrajectory, aggregate_metrics, compute_episode_metrics
+from fnav_train.evaluate.metrics import EpisodeMetrics, EpisodeTrajectory, aggregate_metrics, compute_episode_metrics
 
 STEP_M, TURN_DEG = 0.25, 15.0
 

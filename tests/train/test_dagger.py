@@ -16,8 +16,9 @@ from fnav_data.world import WorldEnvironment, WorldOptions
 from fnav_helpers import tiny_world_run
 from fnav_train import cli
 from fnav_train.actions import STOP
-from fnav_train.dagger import roll_out
-from fnav_train.run_model import load_run_model, read_run_config, run_agent
+from fnav_train.train.dagger import roll_out
+from fnav_train.run.model import load_run_model, read_run_config
+from fnav_train.serve.agent import run_agent
 
 
 @pytest.fixture(scope="module")

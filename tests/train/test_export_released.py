@@ -8,7 +8,7 @@ import torch
 from safetensors import safe_open
 
 from fnav_train import CheckpointMismatchError, FutureNavModel
-from fnav_train.export import (
+from fnav_train.model.export import (
     FNAV_CONFIG_KEY,
     INDEX_NAME,
     SINGLE_WEIGHTS_NAME,
@@ -19,7 +19,7 @@ from fnav_train.export import (
     load_exported,
     parse_size,
 )
-from fnav_train.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
+from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
 
 SETTINGS = dict(fusion_alpha=0.3, merger_hidden_dim=48, reference_frame="first", target_norm="standardise")
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from fnav_train import FutureNavModel
-from fnav_train.batch import locate_sequence_layout
-from fnav_train.tiny import synthetic_batch, tiny_futurenav_config
+from fnav_train.model.batch import locate_sequence_layout
+from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config
 
 MODES = [("per_frame", "last"), ("per_frame", "first"), ("released", "last"), ("released", "first")]
 

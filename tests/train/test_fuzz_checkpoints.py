@@ -20,7 +20,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from fnav_train.checkpointing import CheckpointManager, ObjectState  # noqa: E402
+from fnav_train.run.checkpoints import CheckpointManager, ObjectState  # noqa: E402
 
 OUTCOMES: Counter = Counter()
 

@@ -17,7 +17,7 @@ import pytest
 from fastdtw.fastdtw import dtw as package_dtw
 from fastdtw.fastdtw import fastdtw as package_fastdtw
 
-from fnav_train.metrics import (
+from fnav_train.evaluate.metrics import (
     AVERAGED_METRICS,
     DTW_EXACT,
     DTW_FASTDTW,
@@ -449,7 +449,7 @@ def test_aggregation_averages_each_metric_over_episodes():
 
 
 def test_the_bootstrap_interval_of_a_rate_is_about_the_binomial_one_and_repeats():
-    from fnav_train.metrics import bootstrap_interval
+    from fnav_train.evaluate.metrics import bootstrap_interval
 
     values = [1.0] * 40 + [0.0] * 60
     low, high = bootstrap_interval(values)

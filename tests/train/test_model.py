@@ -2,8 +2,8 @@ import pytest
 import torch
 
 from fnav_train import BatchContractError, ObjectiveConfig
-from fnav_train.batch import BATCH_KEYS
-from fnav_train.tiny import IM_END, synthetic_batch
+from fnav_train.model.batch import BATCH_KEYS
+from fnav_train.model.tiny import IM_END, synthetic_batch
 
 LOADER_KEYS = {
     "input_ids", "attention_mask", "labels", "mm_token_type_ids", "pixel_values", "image_grid_thw",
@@ -28,7 +28,7 @@ def test_forward_returns_every_enabled_loss_finite(make_model, batch):
 
 def test_fused_image_features_have_one_row_per_image_token(make_model, batch):
     model = make_model()
-    from fnav_train.batch import locate_sequence_layout
+    from fnav_train.model.batch import locate_sequence_layout
 
     layout = locate_sequence_layout(
         batch["input_ids"], batch["attention_mask"], batch["labels"], batch["mm_token_type_ids"],
@@ -161,7 +161,7 @@ def test_missing_targets_and_unknown_keys_are_clear_errors(make_model, batch):
 @pytest.mark.parametrize("reference_frame", ["first", "last"])
 def test_per_frame_fusion_uses_each_images_own_frame(make_model, batch, reference_frame):
     model = make_model(fusion_mode="per_frame", reference_frame=reference_frame)
-    from fnav_train.batch import locate_sequence_layout
+    from fnav_train.model.batch import locate_sequence_layout
 
     def fused(images_vggt):
         layout = locate_sequence_layout(batch["input_ids"], batch["attention_mask"], batch["labels"],
@@ -191,7 +191,7 @@ def test_released_fusion_reads_only_the_current_frame(make_model, batch):
 
 
 def test_forward_head_reads_the_last_action_token_not_a_labelled_im_end(make_model, qwen_config):
-    from fnav_train.batch import locate_sequence_layout
+    from fnav_train.model.batch import locate_sequence_layout
 
     model = make_model()
     with_end = synthetic_batch(qwen_config, label_im_end=True)
@@ -238,7 +238,7 @@ def test_heads_read_exactly_the_designed_summaries(make_model, batch, qwen_confi
             lambda module, args, output, name=name: inputs.__setitem__(name, args[0].detach())
         )
     model(**batch)
-    from fnav_train.batch import locate_sequence_layout
+    from fnav_train.model.batch import locate_sequence_layout
 
     layout = locate_sequence_layout(batch["input_ids"], batch["attention_mask"], batch["labels"],
                                     batch["mm_token_type_ids"], batch["image_grid_thw"], 2, (IM_END,))

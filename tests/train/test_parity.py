@@ -2,8 +2,8 @@
 actions, is the shard sample of step t that training read: the same token ids up to the answer,
 the same frames (the history rule's choice, in order, pixel for pixel), the same fused image
 embeddings and next-token logits, and the sample's previous action is the one the expert took.
-Checked for the run's own agent (`fnav_train.run_model.run_agent`, what `fnav-train eval --world`
-and `fnav-train dagger` drive) and the loader training builds (`fnav_train.loop.training_dataset`)."""
+Checked for the run's own agent (`fnav_train.serve.agent.run_agent`, what `fnav-train eval --world`
+and `fnav-train dagger` drive) and the loader training builds (`fnav_train.train.data.training_dataset`)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,11 @@ import torch
 from fnav_data import _core
 from fnav_data.world import WorldEnvironment, WorldOptions
 from fnav_helpers import tiny_world_run
-from fnav_train.batch import locate_sequence_layout
-from fnav_train.loop import build_tokenizer, training_dataset
-from fnav_train.run_model import load_run_model, run_agent
+from fnav_train.model.batch import locate_sequence_layout
+from fnav_train.run.model import build_tokenizer
+from fnav_train.train.data import training_dataset
+from fnav_train.run.model import load_run_model
+from fnav_train.serve.agent import run_agent
 
 #: Short, so that steps past it show the linspace-spread history.
 HISTORY = 4
@@ -91,7 +93,7 @@ def _image_embeddings(model, batch) -> list[float]:
 def test_the_agent_decides_from_the_kept_encodings_as_from_the_pixels(world_run):
     """What act_batch gives the model (each frame's vision output and spatial features, kept
     from its own step) decodes to the answer the same prompt gives from its pixels."""
-    from fnav_train.inference import predict_action
+    from fnav_train.serve.inference import predict_action
 
     world, _, run = world_run
     model, config, _ = load_run_model(run, report=None)

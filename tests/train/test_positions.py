@@ -4,7 +4,7 @@ import pytest
 import torch
 from transformers.vision_utils import get_vision_interpolation_indices_and_weights, get_vision_position_ids
 
-from fnav_train.positions import VisionGridInputs, _padding_only_at_the_ends, multimodal_position_ids
+from fnav_train.model.positions import VisionGridInputs, _padding_only_at_the_ends, multimodal_position_ids
 
 GRIDS = ((1, 4, 4), (1, 4, 6), (1, 6, 4), (1, 2, 2), (1, 8, 2))
 

@@ -21,10 +21,10 @@ from fnav_data.pixels import decode_rgb  # noqa: E402
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT  # noqa: E402
 from fnav_train import FutureNavModel, cli  # noqa: E402
 from fnav_train.actions import ACTION_NAMES, STOP  # noqa: E402
-from fnav_train.agent import FutureNavAgent  # noqa: E402
-from fnav_train.export import export_released, load_exported  # noqa: E402
-from fnav_train.serve import SERVER_KEY, RobotServer, decode_frame, make_app  # noqa: E402
-from fnav_train.tiny import tiny_chat_tokenizer, tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
+from fnav_train.serve.agent import FutureNavAgent  # noqa: E402
+from fnav_train.model.export import export_released, load_exported  # noqa: E402
+from fnav_train.serve.server import SERVER_KEY, RobotServer, decode_frame, make_app  # noqa: E402
+from fnav_train.model.tiny import tiny_chat_tokenizer, tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
 
 # Small prompt images and answers, so a step takes milliseconds on a CPU.
 AGENT_OPTIONS = dict(min_pixels=32 * 32, max_pixels=64 * 64, vggt_width=56, max_new_tokens=4)
@@ -399,7 +399,7 @@ def test_long_instructions_and_deep_json_are_refused_at_once_naming_the_limit(ma
         assert status == 400 and "nested too deeply" in error["error"], error
         assert time.perf_counter() - started < 10  # refused, not worked on
         assert server.sessions == {}
-        with caplog.at_level("INFO", logger="fnav_train.serve"):
+        with caplog.at_level("INFO", logger="fnav_train.serve.server"):
             await open_session(client, "left " * 7)  # 35 bytes under the token limit: taken, logged short
             long_ok = "stop " + "a" * 3000
             await open_session(client, long_ok)
@@ -460,7 +460,7 @@ def test_a_bearer_token_guards_every_route(make_server):
 
 
 def test_serve_refuses_to_listen_beyond_loopback_without_a_token(model_dir, monkeypatch, capsys):
-    from fnav_train import serve
+    from fnav_train.serve import server as serve
 
     tokens = []
     monkeypatch.setattr(serve.web, "run_app", lambda app, **kwargs: tokens.append(kwargs))
@@ -610,7 +610,7 @@ def test_serve_help_teaches_the_endpoints(capsys):
 
 
 def test_serve_command_defaults_are_the_servers():
-    from fnav_train import serve
+    from fnav_train.serve import server as serve
 
     args = cli.build_parser().parse_args(["serve", "models/m"])
     assert (args.host, args.port, args.max_frame_bytes, args.session_timeout, args.max_sessions,
@@ -620,7 +620,7 @@ def test_serve_command_defaults_are_the_servers():
 
 
 def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatch, capsys):
-    from fnav_train import serve
+    from fnav_train.serve import server as serve
 
     started = {}
 

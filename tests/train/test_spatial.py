@@ -4,7 +4,7 @@ import torch
 from safetensors.torch import save_file
 
 from fnav_train import CheckpointMismatchError, VGGTConfig, VGGTSpatialEncoder, preprocess_frames_644
-from fnav_train.spatial import released_frame_size
+from fnav_train.model.spatial import released_frame_size
 
 
 @pytest.fixture
@@ -80,7 +80,7 @@ def test_load_weights_ignores_vggt_heads_and_names_missing_keys(tmp_path, encode
 def test_feature_encoder_registered_for_encode_features():
     from importlib.metadata import entry_points
 
-    from fnav_train.spatial.registry import get_feature_encoder
+    from fnav_train.model.spatial.registry import get_feature_encoder
 
     assert "vggt" in {ep.name for ep in entry_points(group="fnav.feature_encoders")}
     encoder = get_feature_encoder("vggt", config=VGGTConfig.tiny())

@@ -23,16 +23,18 @@ import yaml
 from fnav_data import open_dataset
 from fnav_helpers import build_with_targets
 from fnav_train import cli
-from fnav_train.checkpointing import (
+from fnav_train.run.checkpoints import (
     CheckpointError,
     CheckpointManager,
     ObjectState,
     checkpoint_damage,
     checkpoint_problem,
 )
-from fnav_train.loop import build_model, build_optimizer, build_tokenizer, compile_decoder_layers, lr_factor
-from fnav_train.run_config import RUN_TOKENIZER, ConfigError, load_run_config, run_config_to_dict, save_run_config
-from fnav_train.tiny import tiny_chat_tokenizer
+from fnav_train.run.model import build_model, build_tokenizer
+from fnav_train.train.optim import build_optimizer, lr_factor
+from fnav_train.train.distributed import compile_decoder_layers
+from fnav_train.run.config import RUN_TOKENIZER, ConfigError, load_run_config, run_config_to_dict, save_run_config
+from fnav_train.model.tiny import tiny_chat_tokenizer
 
 SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
 LOSSES = ("policy", "forward", "inverse", "gen")
@@ -272,7 +274,7 @@ def _flip_inside(checkpoint: Path, fqn_part: str) -> Path:
 
 def test_a_changed_byte_inside_a_weight_is_named_and_every_loader_takes_the_checkpoint_before(
         two_rank_run, tmp_path, capfd):
-    from fnav_train.run_model import load_run_model
+    from fnav_train.run.model import load_run_model
 
     run, _ = two_rank_run
     run = copy_run(run, tmp_path, "flipped")
@@ -436,7 +438,7 @@ def test_help_teaches_and_the_console_script_exists():
 
 # ------------------------------------------------------------------------------ MFU
 def test_mfu_is_logged_against_the_peak_given(dataset, tmp_path):
-    from fnav_train.mfu import language_model_parameters, peak_tflops
+    from fnav_train.train.mfu import language_model_parameters, peak_tflops
 
     run = tmp_path / "mfu"
     sets = ["schedule.total_steps=2", "schedule.warmup_steps=0", "checkpoint.every=5", "data.num_workers=0",

@@ -30,8 +30,8 @@ import math
 import pytest
 import torch
 
-from fnav_train.spatial.config import VGGTConfig
-from fnav_train.spatial.encoder import VGGTSpatialEncoder
+from fnav_train.model.spatial.config import VGGTConfig
+from fnav_train.model.spatial.encoder import VGGTSpatialEncoder
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -6,8 +6,8 @@ import pytest
 import torch
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionAttention, Qwen3VLVisionPatchEmbed
 
-from fnav_train.positions import VisionGridInputs
-from fnav_train.vision_tower import BatchedVisionAttention, MatmulPatchEmbed, use_cpu_lean_modules
+from fnav_train.model.positions import VisionGridInputs
+from fnav_train.model.vision_tower import BatchedVisionAttention, MatmulPatchEmbed, use_cpu_lean_modules
 
 
 def _released(visual):

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from fnav_train import cli
-from fnav_train.tiny import tiny_chat_tokenizer, tiny_vocabulary
-from fnav_train.word_tokenizer import (
+from fnav_train.model.tiny import tiny_chat_tokenizer, tiny_vocabulary
+from fnav_train.model.word_tokenizer import (
     SPECIAL_TOKENS,
     build_word_tokenizer,
     dataset_instructions,

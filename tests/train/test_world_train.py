@@ -13,8 +13,8 @@ from fnav_data import _core
 from fnav_data.world import WorldOptions
 from fnav_helpers import tiny_world_run
 from fnav_train import cli
-from fnav_train.baselines import ForwardThenStopAgent, RandomAgent
-from fnav_train.world_eval import FORWARD_LABEL, RANDOM_LABEL, evaluate_in_world, reference_agents
+from fnav_train.evaluate.baselines import ForwardThenStopAgent, RandomAgent
+from fnav_train.evaluate.world import FORWARD_LABEL, RANDOM_LABEL, evaluate_in_world, reference_agents
 
 SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -106,7 +106,7 @@ def test_loader_gives_each_samples_previous_frame_gap(world_run):
     from fnav_data.dataset import Dataset
     from fnav_data.text import ChatTokenizer
     from fnav_data.torch import FutureNavDataset
-    from fnav_train.tiny import tiny_chat_tokenizer
+    from fnav_train.model.tiny import tiny_chat_tokenizer
 
     shards = world_run[1].parent / "train"
     loader = FutureNavDataset(shards, ChatTokenizer(tiny_chat_tokenizer()), features="targets", current_targets=True,
@@ -139,7 +139,8 @@ def test_episodes_side_by_side_give_each_episode_what_it_gets_alone(world_run, t
     """The batched closed loop (episodes on several environments, one model call per step, each
     frame encoded once) writes every episode's record exactly as the one-at-a-time loop does, for
     the trained agent and for the reference agents."""
-    from fnav_train.run_model import load_run_model, run_agent
+    from fnav_train.run.model import load_run_model
+    from fnav_train.serve.agent import run_agent
 
     world, run = world_run
     model, config, _ = load_run_model(run, report=None)

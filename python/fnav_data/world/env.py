@@ -1,6 +1,6 @@
 """The closed-loop environment over a world written by ``fnav-data synth-world``.
 
-``WorldEnvironment(world_dir, split)`` has what ``fnav_train.closed_loop`` drives:
+``WorldEnvironment(world_dir, split)`` has what ``fnav_train.evaluate.closed_loop`` drives:
 ``episodes()``, ``reset(episode) -> rgb``, ``step(action) -> (rgb, done)``, ``position()`` and
 ``geodesic(a, b)`` (grid shortest path, :mod:`fnav_data.world.navigation`). An episode ends at
 STOP or after ``max_steps`` actions (VLN-CE: 500). The frames are rendered exactly as the
@@ -36,7 +36,7 @@ class WorldError(ValueError):
 
 @dataclass(frozen=True)
 class WorldEpisode:
-    """A ``fnav_train.closed_loop.NavigationEpisode`` (same fields) plus the house it is in."""
+    """A ``fnav_train.evaluate.closed_loop.NavigationEpisode`` (same fields) plus the house it is in."""
 
     episode_id: int
     instruction: str

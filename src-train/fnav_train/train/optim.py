@@ -1,0 +1,77 @@
+"""The optimiser of a run: AdamW over the parameter groups ``language_model``, ``merger``,
+``heads`` and ``vision`` (each with its own lr and weight decay), and the warmup + cosine
+schedule."""
+
+from __future__ import annotations
+
+import math
+import torch
+from torch import nn
+from fnav_train.run.config import (
+    RunConfig,
+)
+
+
+PARAM_GROUPS = ("language_model", "merger", "heads", "vision")
+
+
+def param_group_of(name: str) -> str | None:
+    """The parameter group a (trainable) parameter belongs to, by its name in FutureNavModel."""
+    if name.startswith(("model.language_model.", "lm_head.")):
+        return "language_model"
+    if name.startswith(("model.visual.merger.", "model.visual.deepstack_merger_list.", "merger_vggt.")):
+        return "merger"
+    if name.startswith("model.visual."):
+        return "vision"
+    if name.startswith(("forward_head.", "inverse_head.", "gen_head.")):
+        return "heads"
+    return None
+
+
+def build_optimizer(model: nn.Module, config: RunConfig) -> torch.optim.AdamW:
+    """AdamW over the trainable parameters in the groups ``language_model``, ``merger``, ``heads``,
+    ``vision`` (each split into decayed and, unless ``optim.decay_norms_and_biases``, undecayed 1-D
+    parameters). Each group's ``name`` is ``<group>`` or ``<group>.no_decay``."""
+    optim = config.optim
+    buckets: dict[str, list[nn.Parameter]] = {}
+    for name, parameter in model.named_parameters():
+        if not parameter.requires_grad:
+            continue
+        group = param_group_of(name)
+        if group is None:
+            raise AssertionError(f"trainable parameter {name} belongs to no parameter group")
+        if parameter.ndim < 2 and not optim.decay_norms_and_biases:
+            group += ".no_decay"
+        buckets.setdefault(group, []).append(parameter)
+    groups = []
+    for group in PARAM_GROUPS:
+        settings = getattr(optim.groups, group)
+        lr = optim.lr if settings.lr is None else settings.lr
+        decay = optim.weight_decay if settings.weight_decay is None else settings.weight_decay
+        for name, weight_decay in ((group, decay), (f"{group}.no_decay", 0.0)):
+            if buckets.get(name):
+                groups.append({"params": buckets[name], "name": name, "lr": lr, "weight_decay": weight_decay})
+    # foreach: one kernel per group, not one per tensor (PyTorch picks it by itself on GPUs only;
+    # on CPU the per-tensor loop was 15 ms of a 320 ms step on the built-in world).
+    return torch.optim.AdamW(groups, lr=optim.lr, betas=tuple(optim.betas), eps=optim.eps,
+                             weight_decay=optim.weight_decay, foreach=True)
+
+
+def lr_factor(step: int, config: RunConfig) -> float:
+    """The multiplier of every group's lr for optimizer step ``step`` (0-based): linear warmup
+    (1/W .. 1 over W steps, never 0), then cosine to ``min_lr_ratio`` (or constant)."""
+    schedule = config.schedule
+    if step < schedule.warmup_steps:
+        return (step + 1) / schedule.warmup_steps
+    if schedule.kind == "constant":
+        return 1.0
+    progress = min(1.0, (step - schedule.warmup_steps) / max(1, schedule.total_steps - schedule.warmup_steps))
+    return schedule.min_lr_ratio + (1 - schedule.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def group_lrs(optimizer: torch.optim.Optimizer) -> dict[str, float]:
+    lrs = {}
+    for group in optimizer.param_groups:
+        name = group["name"].removesuffix(".no_decay")
+        lrs.setdefault(name, float(group["lr"]))
+    return lrs
