@@ -5,7 +5,8 @@
 
 The world, shards and frozen random tiny-VGGT feature cache are the demo's
 (``fnav_train.train.learning_world.prepare_learning_world``: ``fnav-data synth-world``'s defaults), made
-once under --work. The recipe is the demo's, ``src-train/configs/world-cpu.yaml``, with the
+once under --work. The recipe is the demo's, ``src-train/configs/world-cpu.yaml``, with STOP's class
+weight held at 8 (:data:`ABLATION_SETTINGS`), with the
 objectives switched per row and ``model.init_seed`` = ``data.seed`` = the seed:
 
 * ``policy only``, ``all four``: --seeds seeds each, with the training-efficiency curve (the
@@ -48,6 +49,9 @@ ROWS = {
 DAGGER_ROW, CONTROL_ROW = "all four + DAgger", "all four, same steps"
 ORDER = ["policy only", "+ inverse", "+ forward", "+ generation", "all four", CONTROL_ROW, DAGGER_ROW]
 CURVE_ROWS = ("policy only", "all four")
+#: Held fixed for every row, kept and future, so that the rows compare: the recipe's STOP weight
+#: when the ablation ran (8; the demo's is now 12, which brought STOP recall over 0.5, issue 25).
+ABLATION_SETTINGS = ["objectives.policy_class_weights=[8.0,1.0,1.5,1.5]"]
 
 
 def _slug(label: str, seed: int) -> str:
@@ -62,11 +66,14 @@ def _cli(*args: str) -> None:
         raise SystemExit(f"fnav-train {' '.join(args[:2])} failed ({code})")
 
 
-def _closed_loop(run: Path, prepared, out: Path, episodes: int, max_steps: int, *, step: int | None = None,
+def _closed_loop(run: Path, prepared, out: Path, episodes: int, max_steps: int, *, step: int,
                  shuffled: bool = False, baselines: bool = False) -> dict:
     """The run's summary (and the reference agents', when asked) and its per-episode figures."""
-    if not (out / "summary.json").exists():
-        _cli("eval", str(run), *(["--step", str(step)] if step else []), "--world", str(prepared.world), "--split",
+    summary_file = out / "summary.json"
+    if summary_file.exists() and f"FutureNav step {step}" not in json.loads(summary_file.read_text()):
+        raise SystemExit(f"{out} holds the evaluation of another checkpoint than step {step}: remove it")
+    if not summary_file.exists():
+        _cli("eval", str(run), "--step", str(step), "--world", str(prepared.world), "--split",
              "val_unseen", "--episodes", str(episodes), "--max-steps", str(max_steps), "--maps", "0", "--out",
              str(out), *([] if baselines else ["--no-baselines"]), *(["--shuffle-instructions"] if shuffled else []))
     summaries = json.loads((out / "summary.json").read_text())
@@ -80,10 +87,10 @@ def _closed_loop(run: Path, prepared, out: Path, episodes: int, max_steps: int, 
     return result
 
 
-def _open_loop(run: Path, prepared) -> dict:
+def _open_loop(run: Path, prepared, step: int) -> dict:
     out = run / "eval" / "open_loop.json"
-    if not out.exists():
-        _cli("eval", str(run), "--dataset", str(prepared.val_unseen), "--batch-size", "32")
+    if not out.exists() or json.loads(out.read_text())["step"] != step:
+        _cli("eval", str(run), "--step", str(step), "--dataset", str(prepared.val_unseen), "--batch-size", "32")
     results = json.loads(out.read_text())
     figures = {"policy": results["policy"]["accuracy"], "majority": results["policy"]["majority_baseline"]["accuracy"],
                "recall": {name: c["accuracy"] for name, c in results["policy"]["per_class"].items()},
@@ -95,13 +102,14 @@ def _open_loop(run: Path, prepared) -> dict:
 
 
 def _train(run: Path, settings: list[str], config: Path = WORLD_CPU) -> float:
+    """Trains ``run`` to its schedule's end: anew, or on from its newest checkpoint (a run stopped
+    part-way is continued, never taken for finished; a finished one returns at once)."""
     started = time.perf_counter()
-    if not (run / "checkpoints" / "latest").exists():
-        if (run / "config.yaml").exists():
-            _cli("resume", str(run))
-        else:
-            _cli("train", "--config", str(config), "--out", str(run),
-                 *[part for setting in settings for part in ("--set", setting)])
+    if (run / "config.yaml").exists():
+        _cli("resume", str(run))
+    else:
+        _cli("train", "--config", str(config), "--out", str(run),
+             *[part for setting in settings for part in ("--set", setting)])
     return time.perf_counter() - started
 
 
@@ -114,7 +122,7 @@ def run_row(work: Path, prepared, label: str, seed: int, args, recipe) -> dict:
     kept = work / "results" / f"{_slug(label, seed)}.json"
     if kept.exists():
         return json.loads(kept.read_text())
-    base = [f"data.datasets=[{prepared.train}]", f"model.spatial_weights={prepared.weights}",
+    base = [*ABLATION_SETTINGS, f"data.datasets=[{prepared.train}]", f"model.spatial_weights={prepared.weights}",
             f"model.init_seed={seed}", f"data.seed={seed}", "logging.tensorboard=false", "logging.progress_bar=false",
             f"checkpoint.keep_last={recipe.schedule.total_steps // recipe.checkpoint.every + 1}"]
     steps = recipe.schedule.total_steps
@@ -137,12 +145,12 @@ def run_row(work: Path, prepared, label: str, seed: int, args, recipe) -> dict:
                    config=parent / "config.yaml")
         seconds = time.perf_counter() - started
     result = {"label": label, "seed": seed, "run": str(run), "train_seconds": seconds, "steps": steps,
-              "open_loop": _open_loop(run, prepared)}
+              "open_loop": _open_loop(run, prepared, steps)}
     evaluations = run / "eval" / "closed_loop"
     result["closed_loop"] = _closed_loop(run, prepared, evaluations / f"bench-{args.episodes}", args.episodes,
-                                         args.max_steps)
+                                         args.max_steps, step=steps)
     result["shuffled"] = _closed_loop(run, prepared, evaluations / f"bench-{args.episodes}-shuffled",
-                                      args.episodes, args.max_steps, shuffled=True)
+                                      args.episodes, args.max_steps, step=steps, shuffled=True)
     if label in CURVE_ROWS:
         result["curve"] = {}
         for step in range(recipe.checkpoint.every, steps, recipe.checkpoint.every):
@@ -271,7 +279,8 @@ def main() -> None:
                           and (Path(r["run"]) / "config.yaml").exists()), None)
     baselines = {}
     if baselines_run is not None:
-        figures = _closed_loop(baselines_run, prepared, reference, args.episodes, args.max_steps, baselines=True)
+        figures = _closed_loop(baselines_run, prepared, reference, args.episodes, args.max_steps,
+                               step=recipe.schedule.total_steps, baselines=True)
         baselines = {label: value for label, value in figures.items() if not label.startswith("FutureNav")}
     args.out.mkdir(parents=True, exist_ok=True)
     text = table(results, baselines)
