@@ -20,8 +20,9 @@ model:
   spatial_context: frame
 objectives:
   # Ours: STOP is one label in ~36 and decides success; unweighted, the policy never stops (recall
-  # STOP 0/9 in issue 25). Weights of STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT.
-  policy_class_weights: [8.0, 1.0, 1.5, 1.5]
+  # STOP 0/9 in issue 25). Weights of STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT. STOP at 8 stopped
+  # at 0.40-0.52 of the goals on held-out houses (3 seeds); 12 at 0.58 (seed 0), SR 0.40 against 0.44.
+  policy_class_weights: [12.0, 1.0, 1.5, 1.5]
 data:
   # Ours: no system turn. The released one is ~55 tokens of constant text (a third of a world
   # sample's ~175) that a model trained from scratch has no use for; without it a step is ~15%
