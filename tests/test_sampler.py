@@ -311,3 +311,16 @@ def test_memory_is_constant_and_first_index_is_fast():
                for v in vars(s).values() if not isinstance(v, _core.Permutation))
     p = pickle.loads(pickle.dumps(s._perm))
     assert p.progression(0, 1, 5) == s._perm.progression(0, 1, 5)
+
+
+def test_iteration_indices_name_what_the_iteration_yields_even_after_it_is_over():
+    """A DataLoader reads the sampler ahead; the consumer asks by the iteration's start."""
+    for sampler in ranks(103, 3, seed=5):
+        sampler.set_epoch(1)
+        sampler.load_state_dict(ranks(103, 3, seed=5)[0].state_dict(consumed=10))  # a resumed iteration
+        start = sampler.state_dict(consumed=0)["consumed"]
+        yielded = list(sampler)  # the whole iteration, as a prefetching loader would have read it
+        assert len(yielded) == -(-(103 - 30) // 3)  # 10 of each rank's samples consumed, the rest padded
+        assert sampler.iteration_indices(start, 0, len(yielded)) == yielded
+        assert sampler.iteration_indices(start, 5, 4) == yielded[5:9]
+        assert sampler.iteration_indices(start, 2, 0) == []

@@ -1,6 +1,5 @@
 """Every fact and default is defined once: the core owns it and exports it through ``_core``; the
-Python modules, the CLI (and its ``--help``) take it from there. The trainer package does not
-depend on fnav_data, so its copies are checked equal here."""
+Python modules, the CLI (and its ``--help``), and the trainer take it from there."""
 
 from __future__ import annotations
 
@@ -95,31 +94,88 @@ def test_actions_and_prompt_are_the_cores():
     assert defaults(synth.history_indices)["max_history"] == _core.DEFAULT_MAX_HISTORY
 
 
-def test_the_trainers_copies_equal_the_cores():
-    fnav_train = pytest.importorskip("fnav_train")  # noqa: F841
+def test_the_trainer_takes_the_cores_facts():
     from fnav_train import actions
     from fnav_train.model import batch, objectives
     from fnav_train.model.spatial import preprocess
+    from fnav_train.run.config import DataConfig
     from fnav_data.torch import BATCH_KEYS, OPTIONAL_BATCH_KEYS
 
-    assert actions.ACTION_NAMES == _core.ACTION_NAMES
+    assert actions.ACTION_NAMES is _core.ACTION_NAMES
     assert (actions.STOP, actions.MOVE_FORWARD, actions.TURN_LEFT, actions.TURN_RIGHT) == (
         _core.STOP, _core.MOVE_FORWARD, _core.TURN_LEFT, _core.TURN_RIGHT)
-    assert objectives.NO_PREVIOUS_ACTION == _core.NO_PREVIOUS_ACTION
-    assert batch.IGNORE_INDEX == text.IGNORE_INDEX
+    assert objectives.NO_PREVIOUS_ACTION is _core.NO_PREVIOUS_ACTION
+    assert batch.IGNORE_INDEX is text.IGNORE_INDEX
     assert set(BATCH_KEYS + OPTIONAL_BATCH_KEYS) <= set(batch.BATCH_KEYS), "every loader key is in the model contract"
     assert (preprocess.RELEASED_WIDTH, preprocess.PATCH_SIZE) == (_core.VGGT_WIDTH, _core.VGGT_MULTIPLE)
+    data = DataConfig()
+    assert (data.vggt_width, data.qwen_source, data.min_pixels, data.max_pixels) == (
+        _core.VGGT_WIDTH, _core.DEFAULT_QWEN_SOURCE, _core.QWEN3_VL_MIN_PIXELS, _core.QWEN3_VL_MAX_PIXELS)
+
+
+#: Facts with one home, and the names they go by; no module of either package (at any depth: in a
+#: function, a class, a tuple of targets) assigns one of these names a literal.
+FACT_NAMES = {"ACTION_NAMES", "ACTIONS", "STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT", "IGNORE_INDEX",
+              "NO_PREVIOUS_ACTION", "RELEASED_WIDTH", "VGGT_WIDTH", "VGGT_MULTIPLE", "PATCH_SIZE", "MERGE_SIZE",
+              "DEFAULT_MAX_HISTORY", "MAX_HISTORY", "DEFAULT_PROMPT", "DEFAULT_QWEN_SOURCE"}
+#: The facts whose home is a Python module (the core does not know them): that module alone.
+PYTHON_HOMES = {"IGNORE_INDEX": ("fnav_data", "text.py")}
+
+
+def _package_files():
+    import pathlib
+
+    fnav_train = pytest.importorskip("fnav_train")
+    for package in (fnav_data, fnav_train):
+        yield from sorted(pathlib.Path(package.__file__).parent.rglob("*.py"))
+
+
+def _is_literal(node) -> bool:
+    import ast
+
+    if isinstance(node, ast.Constant):
+        return True
+    if isinstance(node, ast.UnaryOp):
+        return _is_literal(node.operand)
+    if isinstance(node, (ast.Tuple, ast.List, ast.Set)):
+        return bool(node.elts) and all(_is_literal(element) for element in node.elts)
+    return False
+
+
+def test_no_module_defines_a_fact_of_another_home():
+    import ast
+
+    found = []
+    for path in _package_files():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Assign):
+                pairs = []
+                for target in node.targets:
+                    if isinstance(target, ast.Tuple) and isinstance(node.value, ast.Tuple):
+                        pairs += list(zip(target.elts, node.value.elts))
+                    else:
+                        pairs.append((target, node.value))
+            elif isinstance(node, ast.AnnAssign) and node.value is not None:
+                pairs = [(node.target, node.value)]
+            else:
+                continue
+            for target, value in pairs:
+                home = PYTHON_HOMES.get(getattr(target, "id", None))
+                if home is not None and path.parts[-2:] == home:
+                    continue
+                if isinstance(target, ast.Name) and target.id in FACT_NAMES and _is_literal(value):
+                    found.append(f"{path}:{node.lineno}: {target.id} = {ast.unparse(value)}")
+    assert not found, "a fact defined away from its home:\n" + "\n".join(found)
 
 
 def test_no_layer_writes_a_core_default_as_a_literal():
     """The defaults the core exports appear as literals nowhere in the Python package, except where
     a value is documented for people (docstrings and comments are fine: they are not read)."""
-    import pathlib
 
     literals = {"644", "65_536", "65536", "16_777_216", "16777216"}  # values no other setting shares
     allowed = {"_core.pyi"}
     found = []
-    for path in pathlib.Path(fnav_data.__file__).parent.glob("*.py"):
+    for path in _package_files():
         if path.name in allowed:
             continue
         for n, line in enumerate(path.read_text().splitlines(), 1):

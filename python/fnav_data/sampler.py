@@ -147,11 +147,16 @@ class ElasticSampler(Sampler[int]):
     def local_indices(self, start: int, count: int) -> list[int]:
         """Indices of this rank's local steps ``start .. start + count`` of the current (or
         pending) iteration."""
-        begin = self._start if not self._finished else 0
+        return self.iteration_indices(self._start if not self._finished else 0, start, count)
+
+    def iteration_indices(self, iteration_start: int, start: int, count: int) -> list[int]:
+        """Indices of this rank's local steps ``start .. start + count`` of the iteration that
+        began at global position ``iteration_start`` (``state_dict(consumed=0)["consumed"]``
+        before it): what a reader that runs ahead of the sampler (a DataLoader prefetching, whose
+        iteration may be over already) asks for the samples it is handed."""
         if count <= 0:
             return []
-        pos = begin + start * self.num_replicas + self.rank
-        return self._perm.progression(pos, self.num_replicas, count)
+        return self._perm.progression(iteration_start + start * self.num_replicas + self.rank, self.num_replicas, count)
 
     # -- torch Sampler -----------------------------------------------------------------------
 

@@ -24,6 +24,7 @@ _EXPORTS = {
     "NavigationEpisode": "evaluate.closed_loop",
     "evaluate_closed_loop": "evaluate.closed_loop",
     "ExportError": "model.export",
+    "FnavTrainError": "errors",
     "export_released": "model.export",
     "load_exported": "model.export",
     "EpisodeMetrics": "evaluate.metrics",
@@ -52,6 +53,7 @@ if TYPE_CHECKING:
     from fnav_train.model.batch import BATCH_KEYS, BatchContractError  # noqa: F401
     from fnav_train.model.weights import CheckpointMismatchError, LoadReport  # noqa: F401
     from fnav_train.model.config import FutureNavConfig, ObjectiveConfig  # noqa: F401
+    from fnav_train.errors import FnavTrainError  # noqa: F401
     from fnav_train.model.export import ExportError, export_released, load_exported  # noqa: F401
     from fnav_train.evaluate.metrics import (  # noqa: F401
         EpisodeMetrics,

@@ -55,21 +55,18 @@ def _is_main_process() -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Runs one subcommand; its exit code. A config error exits 2, any other error of fnav_train's
+    (a damaged checkpoint, a run that cannot serve the request, ...) 1, with its message alone."""
     args = build_parser().parse_args(argv)
-    from fnav_train.run.checkpoints import CheckpointError
+    from fnav_train.errors import FnavTrainError
     from fnav_train.run.config import ConfigError
-    from fnav_train.run.model import RunError
 
     try:
         return args.handler(args)
-    except ConfigError as e:
+    except FnavTrainError as e:
         if _is_main_process():
             print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
-    except (CheckpointError, RunError) as e:
-        if _is_main_process():
-            print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+        return 2 if isinstance(e, ConfigError) else 1
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from fnav_train import BatchContractError, ObjectiveConfig
-from fnav_train.model.batch import IGNORE_INDEX
+from fnav_data.text import IGNORE_INDEX
 from fnav_train.evaluate.open_loop import (
     OpenLoopAccumulator,
     evaluate_open_loop,

@@ -41,11 +41,12 @@ from fnav_train.evaluate.metrics import (
     format_metrics_table,
 )
 from fnav_train.evaluate.metrics import EpisodeMetrics as _EpisodeMetrics
+from fnav_train.errors import FnavTrainError
 
 SUMMARY_FILE = "summary.json"
 
 
-class ClosedLoopError(RuntimeError):
+class ClosedLoopError(FnavTrainError, RuntimeError):
     """An agent or environment broke the contract: names the episode and what was wrong."""
 
 

@@ -41,6 +41,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+from fnav_train.errors import FnavTrainError
 
 #: VLN-CE's SUCCESS_DISTANCE for R2R-CE and RxR-CE (success, oracle success, nDTW scale).
 SUCCESS_DISTANCE_M = 3.0
@@ -71,7 +72,7 @@ DistanceFn = Callable[[np.ndarray, np.ndarray], float]
 EpisodeId = str | int
 
 
-class MetricsInputError(ValueError):
+class MetricsInputError(FnavTrainError, ValueError):
     """A trajectory cannot be scored: names the episode, the field and what is wrong with it."""
 
     def __init__(self, episode_id: EpisodeId | None, field: str, problem: str):

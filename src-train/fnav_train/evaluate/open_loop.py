@@ -52,9 +52,10 @@ import torch.nn.functional as F
 
 from fnav_train.actions import ACTION_NAMES
 from fnav_train.atomic import write_text
-from fnav_train.model.batch import IGNORE_INDEX, BatchContractError, check_batch_keys, locate_sequence_layout
+from fnav_data._core import NO_PREVIOUS_ACTION
+from fnav_data.text import IGNORE_INDEX
+from fnav_train.model.batch import BatchContractError, check_batch_keys, locate_sequence_layout
 from fnav_train.model.futurenav import FutureNavModel, _Summaries
-from fnav_train.model.objectives import NO_PREVIOUS_ACTION
 
 #: Keys the evaluation reads beyond the model's batch contract (the copy-current baseline).
 BASELINE_KEYS = ("current_targets", "current_target_mask")

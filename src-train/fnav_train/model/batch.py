@@ -7,7 +7,9 @@ from dataclasses import dataclass
 
 import torch
 
-IGNORE_INDEX = -100
+from fnav_data.text import IGNORE_INDEX
+from fnav_train.errors import FnavTrainError
+
 #: ``mm_token_type_ids`` values (transformers' processor convention): 0 text, 1 image, 2 video.
 IMAGE_TOKEN_TYPE, VIDEO_TOKEN_TYPE = 1, 2
 
@@ -35,7 +37,7 @@ BATCH_KEYS = {
 }
 
 
-class BatchContractError(ValueError):
+class BatchContractError(FnavTrainError, ValueError):
     """The batch does not follow the loader contract (see ``BATCH_KEYS``)."""
 
 

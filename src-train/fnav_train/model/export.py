@@ -36,6 +36,7 @@ import torch
 from fnav_train.model.weights import CheckpointMismatchError, LoadReport
 from fnav_train.model.config import FutureNavConfig
 from fnav_train.model.futurenav import FutureNavModel
+from fnav_train.errors import FnavTrainError
 
 CONFIG_NAME = "config.json"
 SINGLE_WEIGHTS_NAME = "model.safetensors"
@@ -62,7 +63,7 @@ _SIZE_UNITS = {"": 1, "B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "TB": 10**1
                "KIB": 2**10, "MIB": 2**20, "GIB": 2**30, "TIB": 2**40}
 
 
-class ExportError(ValueError):
+class ExportError(FnavTrainError, ValueError):
     """The model cannot be exported so that it loads back as it is."""
 
 

@@ -7,9 +7,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fnav_train.model.batch import IGNORE_INDEX
-
-NO_PREVIOUS_ACTION = -1
+from fnav_data._core import NO_PREVIOUS_ACTION
+from fnav_data.text import IGNORE_INDEX
 
 
 def policy_loss(hidden: torch.Tensor, labels: torch.Tensor, lm_head: nn.Module,

@@ -16,9 +16,10 @@ import torch
 from torch import nn
 
 from fnav_train.model.config import TARGET_NORMS
+from fnav_train.errors import FnavTrainError
 
 
-class TargetStatisticsError(ValueError):
+class TargetStatisticsError(FnavTrainError, ValueError):
     """A target normalisation that needs statistics has none, or statistics that do not fit."""
 
 

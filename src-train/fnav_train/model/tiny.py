@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from transformers import Qwen3VLConfig
 
-from fnav_train.model.batch import IGNORE_INDEX
+from fnav_data.text import IGNORE_INDEX
 from fnav_train.model.config import FutureNavConfig
 from fnav_train.model.spatial.config import VGGTConfig
 

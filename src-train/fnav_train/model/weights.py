@@ -9,9 +9,10 @@ from pathlib import Path
 
 import torch
 from torch import nn
+from fnav_train.errors import FnavTrainError
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(FnavTrainError, ValueError):
     """A state dict does not fit the module: lists every missing, unexpected or misshaped key."""
 
 

@@ -47,6 +47,7 @@ from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_
 from torch.distributed.checkpoint.stateful import Stateful
 
 from fnav_train.atomic import fsync_dir, write_text
+from fnav_train.errors import FnavTrainError
 
 __all__ = [
     "CheckpointError",
@@ -72,7 +73,7 @@ VERSION = 2
 CHECKSUM = "sha256"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(FnavTrainError, RuntimeError):
     """No usable checkpoint, or one that cannot be written; the message says which and why."""
 
 

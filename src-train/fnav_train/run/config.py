@@ -34,12 +34,14 @@ from typing import Any
 
 import yaml
 
+from fnav_data._core import DEFAULT_QWEN_SOURCE, VGGT_WIDTH
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
 
 from fnav_train.atomic import write_text
 from fnav_train.model.config import FUSION_MODES, REFERENCE_FRAMES, SPATIAL_CONTEXTS, TARGET_NORMS, ObjectiveConfig
 from fnav_train.model.spatial.config import VGGTConfig
+from fnav_train.errors import FnavTrainError
 
 __all__ = [
     "CheckpointConfig",
@@ -71,7 +73,7 @@ TINY_TOKENIZER = "tiny"
 RUN_TOKENIZER = "tokenizer.json"
 
 
-class ConfigError(ValueError):
+class ConfigError(FnavTrainError, ValueError):
     """A run configuration that cannot be used; the message names the source and the key."""
 
 
@@ -157,10 +159,10 @@ class DataConfig:
     max_history: int | None = None
     missing_targets: str = field(default="error", metadata=_choices("error", "mask"))
     pixel_dtype: str = field(default="float32", metadata=_choices("float32", "bfloat16", "uint8"))
-    qwen_source: str = field(default="frame", metadata=_choices("frame", "vggt"))
+    qwen_source: str = field(default=DEFAULT_QWEN_SOURCE, metadata=_choices("frame", "vggt"))
     min_pixels: int = QWEN3_VL_MIN_PIXELS
     max_pixels: int = QWEN3_VL_MAX_PIXELS
-    vggt_width: int = 644
+    vggt_width: int = VGGT_WIDTH
     #: The training prompt; the defaults are the released evaluation prompt (null: no system turn).
     system_prompt: str | None = DEFAULT_SYSTEM_PROMPT
     user_template: str = DEFAULT_USER_TEMPLATE

@@ -55,6 +55,7 @@ from fnav_train.run.config import (
     load_run_config,
     tokenizer_path,
 )
+from fnav_train.errors import FnavTrainError
 
 __all__ = ["LOADER_PATCH_SIZE", "RunError", "autocast", "build_model", "build_tokenizer", "check_instructions_readable",
            "checkpoint_path", "load_checkpoint_weights", "load_run_model", "read_run_config", "training_history",
@@ -65,7 +66,7 @@ WEIGHTS_KEY = "weights"
 CONFIG_NAME = "config.yaml"
 
 
-class RunError(RuntimeError):
+class RunError(FnavTrainError, RuntimeError):
     """A run directory that cannot serve what was asked (no log yet, an export target in the
     way, ...); the message names the path."""
 

@@ -68,6 +68,7 @@ from fnav_data.text import DEFAULT_SYSTEM_PROMPT
 
 from fnav_train.actions import ACTION_NAMES, STOP
 from fnav_train.serve.agent import MAX_STEPS, FutureNavAgent
+from fnav_train.errors import FnavTrainError
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -99,7 +100,7 @@ log = logging.getLogger(__name__)
 
 
 # ----------------------------------------------------------------------------- errors
-class ServeError(Exception):
+class ServeError(FnavTrainError):
     """A request the server refuses; ``status`` is the HTTP status it answers with."""
 
     status = 400

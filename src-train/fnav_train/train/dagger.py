@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from fnav_train.actions import ACTION_NAMES, STOP
+from fnav_train.errors import FnavTrainError
 
 ROUNDS_DIR = "dagger"
 ROUND_FILE = "round.json"
@@ -51,7 +52,7 @@ STREAMVLN_NAME = "FnavDagger"
 EXPERT_TAIL_STEPS = 400
 
 
-class DaggerError(RuntimeError):
+class DaggerError(FnavTrainError, RuntimeError):
     """A DAgger round that cannot run (the run, the world or an earlier round's files); the
     message names the path."""
 

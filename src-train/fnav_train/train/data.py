@@ -135,11 +135,9 @@ class DataStream:
                            f"(dataset of {len(self.dataset)} samples)")
 
     def _indices(self, size: int) -> list[int]:
-        """This rank's dataset indices of the next ``size`` samples (the sampler's rule: rank r of W
-        takes global positions start + j*W + r)."""
-        world, rank = self.sampler.num_replicas, self.sampler.rank
-        first = self._iteration_start + self.consumed * world
-        return self.sampler.global_order(first, size * world)[rank::world]
+        """This rank's dataset indices of the next ``size`` samples (the DataLoader has read ahead:
+        the sampler is asked by the iteration's start, not its own position)."""
+        return self.sampler.iteration_indices(self._iteration_start, self.consumed, size)
 
     def state(self) -> dict:
         return {"epoch": self.epoch, "sampler": self.sampler.state_dict(consumed=self.consumed)}

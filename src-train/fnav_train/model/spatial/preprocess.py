@@ -5,8 +5,10 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-RELEASED_WIDTH = 644
-PATCH_SIZE = 14
+from fnav_data._core import VGGT_MULTIPLE, VGGT_WIDTH
+
+# The released frame width and its patch multiple are the data core's (its VGGT_WIDTH, VGGT_MULTIPLE).
+RELEASED_WIDTH, PATCH_SIZE = VGGT_WIDTH, VGGT_MULTIPLE
 
 
 def released_frame_size(height: int, width: int, target_width: int = RELEASED_WIDTH) -> tuple[int, int]:
