@@ -9,7 +9,12 @@ accept (DESIGN.md §3), with the exact field layout of the real files:
 * StreamVLN trajectory data, ``annotations.json`` + ``images/<name>/rgb/NNN.jpg``
   (:func:`write_streamvln`);
 * per-step chat training files (JanusVLN/FutureNav), JSON or JSONL (:func:`write_chat`);
+* InternData-N1 VLN-CE scenes in the LeRobot v2.1 layout (:func:`write_lerobot`);
 * the built-in demo dataset, all three at once (:func:`write_sample`).
+
+It also holds VLN-CE's action model and episode limits (``FORWARD_STEP_M``, ``TURN_ANGLE_DEG``,
+``GOAL_RADIUS_M``, ``MAX_EPISODE_STEPS``), which the built-in world and the trainer's closed loop
+read from here, and the layout helpers the world's writer shares.
 
 Every writer is deterministic: the same arguments and seed give byte-identical files (no time
 stamps, gzip ``mtime=0``, a fixed key order). Episodes are *prefix-stable*: episode ``i`` depends
@@ -60,6 +65,8 @@ __all__ = [
     "ACTION_NAMES",
     "FORWARD_STEP_M",
     "TURN_ANGLE_DEG",
+    "GOAL_RADIUS_M",
+    "MAX_EPISODE_STEPS",
     "PROMPT_TEMPLATE",
     "make_frame",
     "make_actions",
@@ -68,9 +75,11 @@ __all__ = [
     "VlnceFixture",
     "StreamVlnFixture",
     "ChatFixture",
+    "LeRobotFixture",
     "write_vlnce",
     "write_streamvln",
     "write_chat",
+    "write_lerobot",
     "write_sample",
     "instruction_vocab",
     "source_spec",
