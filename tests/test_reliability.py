@@ -254,9 +254,15 @@ def test_a_worker_killed_mid_epoch_is_a_clear_error_not_a_hang(built, kind):
                              stateful=kind == "StatefulDataLoader")
     start = time.monotonic()
     seen = 0
-    with pytest.raises(RuntimeError, match=r"(?i)worker.*(killed|exited unexpectedly)"):
-        for batch in loader:
-            seen += len(batch["action_labels"])
+    batches = iter(loader)
+    try:
+        with pytest.raises(RuntimeError, match=r"(?i)worker.*(killed|exited unexpectedly)"):
+            for batch in batches:
+                seen += len(batch["action_labels"])
+    finally:
+        # Now, not whenever the traceback's cycle is collected: until the iterator shuts down, torch's
+        # SIGCHLD check still holds the dead worker and raises in whatever runs next (pytest itself).
+        batches._shutdown_workers()
     assert time.monotonic() - start < WITHIN_S
     assert seen < n
 

@@ -20,6 +20,7 @@ import argparse
 import os
 import sys
 from collections.abc import Callable
+
 from fnav_train.commands.common import EXAMPLES, PROG
 from fnav_train.commands.dagger import add_dagger_command
 from fnav_train.commands.evaluate import add_eval_command

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+
 from fnav_train.commands.common import add_command, add_run, positive_int, say
 
 

@@ -7,6 +7,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
+
 from fnav_train.commands.common import PROG, add_command, add_run, add_step, device_of, positive_int, say, step_name
 
 

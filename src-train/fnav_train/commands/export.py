@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
 from fnav_train.commands.common import PROG, add_command, add_run, add_step, say, step_name
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+
 from fnav_train.commands.common import PROG, add_command, add_run, say
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
 from fnav_train.commands.common import add_command, say
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
 from fnav_train.commands.common import EXAMPLES, PROG, add_command, add_run, add_until_step
 
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import os
 from typing import Any
+
 import numpy as np
 import torch
 from torch import nn
-from fnav_train.run.config import (
-    RunConfig,
-)
+
+from fnav_train.run.config import RunConfig
 from fnav_train.train.distributed import DistributedContext
 
 

@@ -9,13 +9,12 @@ import sys
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
+
 import torch
 import torch.distributed as dist
 from torch import nn
-from fnav_train.run.config import (
-    ConfigError,
-    RunConfig,
-)
+
+from fnav_train.run.config import ConfigError, RunConfig
 
 
 @dataclass

@@ -6,9 +6,8 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from fnav_train.run.config import (
-    RunConfig,
-)
+
+from fnav_train.run.config import RunConfig
 from fnav_train.train.distributed import DistributedContext
 
 

@@ -34,17 +34,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
 import torch
 import torch.distributed as dist
+
 from fnav_data.model_inputs import to_model_inputs
 from fnav_train.train.mfu import language_model_parameters, model_flops_utilisation, peak_tflops
 from fnav_train.run.checkpoints import CheckpointManager, ModelOptimizerState, ObjectState, step_dir_name
-from fnav_train.run.config import (
-    ConfigError,
-    RunConfig,
-    run_config_to_dict,
-    save_run_config,
-)
+from fnav_train.run.config import ConfigError, RunConfig, run_config_to_dict, save_run_config
 from fnav_train.train.data import DataStream
 from fnav_train.train.distributed import (
     DistributedContext,

@@ -5,11 +5,11 @@ schedule."""
 from __future__ import annotations
 
 import math
+
 import torch
 from torch import nn
-from fnav_train.run.config import (
-    RunConfig,
-)
+
+from fnav_train.run.config import RunConfig
 
 
 PARAM_GROUPS = ("language_model", "merger", "heads", "vision")

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import random
 from pathlib import Path
+
 import numpy as np
 import torch
+
 from fnav_train.run.checkpoints import saved_keys
 
 
