@@ -55,7 +55,7 @@ from fnav_train.atomic import write_text
 from fnav_data._core import NO_PREVIOUS_ACTION
 from fnav_data.text import IGNORE_INDEX
 from fnav_train.model.batch import BatchContractError, check_batch_keys, locate_sequence_layout
-from fnav_train.model.futurenav import FutureNavModel, _Summaries
+from fnav_train.model.futurenav import FutureNavModel, HeadSummaries
 
 #: Keys the evaluation reads beyond the model's batch contract (the copy-current baseline).
 BASELINE_KEYS = ("current_targets", "current_target_mask")
@@ -177,7 +177,7 @@ class OpenLoopAccumulator:
         self.samples += hidden.shape[0]
         self._add_policy(hidden, labels, batch["action_labels"])
         needs_summary = self.evaluate_inverse or self.heads
-        summary = _Summaries(hidden, layout) if needs_summary else None
+        summary = HeadSummaries(hidden, layout) if needs_summary else None
         if self.evaluate_inverse:
             self._add_inverse(summary, batch.get("prev_action_labels"), frame_gaps)
         if self.heads:
@@ -207,7 +207,7 @@ class OpenLoopAccumulator:
         self.policy.add(truth[has_answer].cpu(), correct[has_answer].cpu())
         self.policy.excluded += int((~has_answer).sum())
 
-    def _add_inverse(self, summary: _Summaries, prev_action_labels: torch.Tensor,
+    def _add_inverse(self, summary: HeadSummaries, prev_action_labels: torch.Tensor,
                      frame_gaps: torch.Tensor | None) -> None:
         logits = self.model.inverse_head(summary.inverse_input())
         previous = prev_action_labels.to(logits.device)

@@ -337,7 +337,7 @@ class FutureNavModel(nn.Module):
             losses["policy"] = policy_loss(hidden, labels, self.lm_head, weights)
         needs_targets = objectives.forward or objectives.gen
         if needs_targets or objectives.inverse:
-            summary = _Summaries(hidden, layout)
+            summary = HeadSummaries(hidden, layout)
         if needs_targets:
             targets, target_mask = self._next_targets(next_targets, next_target_mask, next_images_vggt, hidden)
             targets = self.target_norm.normalise(targets)
@@ -386,7 +386,7 @@ class FutureNavModel(nn.Module):
             batch.get("images_vggt"),
             layout,
         )
-        summary = _Summaries(hidden, layout)
+        summary = HeadSummaries(hidden, layout)
         forward = self.forward_head(torch.cat((summary.last_image, summary.action), dim=-1))
         gen = self.gen_head(torch.cat((summary.context, summary.current_image), dim=-1))
         return {
@@ -557,8 +557,8 @@ class FutureNavModel(nn.Module):
         return next_targets.to(hidden.device), next_target_mask.to(hidden.device).bool()
 
 
-class _Summaries:
-    """The hidden-state summaries the heads read."""
+class HeadSummaries:
+    """The hidden-state summaries the heads read (and open-loop evaluation reads as they do)."""
 
     def __init__(self, hidden: torch.Tensor, layout: SequenceLayout):
         rows = torch.arange(hidden.shape[0], device=hidden.device)
