@@ -70,13 +70,13 @@ def _closed_loop(run: Path, prepared, out: Path, episodes: int, max_steps: int, 
                  shuffled: bool = False, baselines: bool = False) -> dict:
     """The run's summary (and the reference agents', when asked) and its per-episode figures."""
     summary_file = out / "summary.json"
-    if summary_file.exists() and f"FutureNav step {step}" not in json.loads(summary_file.read_text()):
-        raise SystemExit(f"{out} holds the evaluation of another checkpoint than step {step}: remove it")
     if not summary_file.exists():
         _cli("eval", str(run), "--step", str(step), "--world", str(prepared.world), "--split",
              "val_unseen", "--episodes", str(episodes), "--max-steps", str(max_steps), "--maps", "0", "--out",
              str(out), *([] if baselines else ["--no-baselines"]), *(["--shuffle-instructions"] if shuffled else []))
-    summaries = json.loads((out / "summary.json").read_text())
+    summaries = json.loads(summary_file.read_text())
+    if f"FutureNav step {step}" not in summaries:
+        raise SystemExit(f"{out} holds the evaluation of another checkpoint than step {step}: remove it")
     result = {}
     for label, summary in summaries.items():
         directory = out / label.replace(" ", "-")

@@ -125,7 +125,8 @@ PYTHON_HOMES = {"IGNORE_INDEX": ("fnav_data", "text.py")}
 def _package_files():
     import pathlib
 
-    fnav_train = pytest.importorskip("fnav_train")
+    import fnav_train  # installed with the suite: a missing trainer fails here, not skips
+
     for package in (fnav_data, fnav_train):
         yield from sorted(pathlib.Path(package.__file__).parent.rglob("*.py"))
 

@@ -50,6 +50,7 @@ from fnav_train.run.config import (
     RUN_TOKENIZER,
     TINY_TOKENIZER,
     ConfigError,
+    built_max_history,
     RunConfig,
     check_run_paths,
     load_run_config,
@@ -205,8 +206,6 @@ def training_history(config: RunConfig) -> tuple[int | None, str]:
     """The history length the run's prompts had: ``data.max_history``, else what its first
     dataset was built with; (None, why) when neither is known (the agent's default applies)."""
     import fnav_data
-
-    from fnav_train.run.config import built_max_history
 
     if config.data.max_history is not None:
         return config.data.max_history, "the run's data.max_history"

@@ -296,7 +296,6 @@ class _Trainer:
     def closed_loop(self, step: int) -> dict | None:
         """``eval``'s closed-loop figures of the model as it is at ``step`` (rank 0 evaluates, the
         other ranks wait; None there). Uses no random state, so a resumed run is unchanged."""
-        from fnav_train.run.checkpoints import step_dir_name
         from fnav_train.serve.agent import run_agent
         from fnav_train.evaluate.world import evaluate_in_world
 
