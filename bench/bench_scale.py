@@ -179,7 +179,7 @@ def main() -> None:
         print(json.dumps(CHILDREN[cfg["mode"]](cfg)))
         return
 
-    from fnav_data.text_cache import write_text_cache
+    from fnav_data.text_cache_writer import write_text_cache
 
     work = Path(args.work)
     results = []

@@ -312,7 +312,7 @@ def _cmd_encode(args) -> int:
 
 def _cmd_tokenize(args) -> int:
     from fnav_data.text import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
-    from fnav_data.text_cache import write_text_cache
+    from fnav_data.text_cache_writer import write_text_cache
 
     system_prompt = None if args.no_system_prompt else (args.system_prompt or DEFAULT_SYSTEM_PROMPT)
     t0 = time.perf_counter()

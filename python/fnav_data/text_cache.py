@@ -3,11 +3,11 @@
 Loading Qwen3's 11 MB ``tokenizer.json`` takes 0.5-0.8 s, most of the time to a loader's first
 batch. A loader needs the tokenizer for only a few things: the special tokens' ids, the prompt's
 fixed pieces, the four answers and each episode's user text (the template with the
-instruction). :func:`write_text_cache` tokenises those once into ``DATASET/text/<key>/`` (``key``
-names the tokenizer file's bytes and the prompt options), and
-:class:`fnav_data.text.ChatTokenizer` given that directory takes them from there, loading the
-tokenizer only for a text the cache does not hold (a changed instruction, a new answer): the
-ids are the tokenizer's either way.
+instruction). :func:`fnav_data.text_cache_writer.write_text_cache` tokenises those once into
+``DATASET/text/<key>/`` (``key`` names the tokenizer file's bytes and the prompt options), and
+:class:`fnav_data.text.ChatTokenizer` given that directory takes them from there (this module
+is the format and its reader), loading the tokenizer only for a text the cache does not hold (a
+changed instruction, a new answer): the ids are the tokenizer's either way.
 
     fnav-data tokenize DATASET --tokenizer Qwen3-VL-4B/tokenizer.json
 
@@ -29,7 +29,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -56,15 +55,17 @@ def cache_key(digest: str, system_prompt: str | None, user_template: str) -> str
     return h.hexdigest()
 
 
-def _digest64(data: bytes) -> int:
+def digest64(data: bytes) -> int:
+    """The 64-bit BLAKE2b digest the cache keeps of each instruction and each entry's ids."""
     return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little")
 
 
 def instruction_digest(instruction: str) -> int:
-    return _digest64(instruction.encode("utf-8"))
+    return digest64(instruction.encode("utf-8"))
 
 
-def _meta_checksum(meta: dict[str, Any]) -> str:
+def meta_checksum(meta: dict[str, Any]) -> str:
+    """The digest ``meta.json`` carries of the rest of its content."""
     body = {k: v for k, v in meta.items() if k != "checksum"}
     return hashlib.blake2b(json.dumps(body, sort_keys=True).encode(), digest_size=16).hexdigest()
 
@@ -84,7 +85,7 @@ class TextCache:
             self.meta: dict[str, Any] = json.loads((self.root / file).read_text())
             if self.meta.get("format") != FORMAT:
                 raise ValueError(f"format {self.meta.get('format')!r}, this fnav reads {FORMAT}")
-            if self.meta.get("checksum") != _meta_checksum(self.meta):
+            if self.meta.get("checksum") != meta_checksum(self.meta):
                 raise _damaged(self.root, file, "its content does not match its checksum", "checksum")
             arrays = {}
             for name in ("user_ids", "user_offsets", "instruction_digest", "ids_digest"):
@@ -115,7 +116,7 @@ class TextCache:
         if int(self.digest[episode]) != instruction_digest(instruction):
             return None
         ids = np.asarray(self.ids[self.offsets[episode]:self.offsets[episode + 1]])
-        if _digest64(ids.tobytes()) != int(self.ids_digest[episode]):
+        if digest64(ids.tobytes()) != int(self.ids_digest[episode]):
             raise _damaged(self.root, "user_ids.npy", f"episode {episode}'s ids do not match their digest", "checksum")
         return ids.astype(np.int64)
 
@@ -125,53 +126,3 @@ def find_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, sy
     """The dataset's cache for this tokenizer file and prompt options, if one was written."""
     root = Path(dataset) / TEXT_DIR / cache_key(tokenizer_digest(tokenizer), system_prompt, user_template)
     return root if (root / "meta.json").is_file() else None
-
-
-def write_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, *, progress: bool = False,
-                     **prompt_options: Any) -> Path:
-    """Tokenises the dataset's prompts for ``tokenizer`` (a ``tokenizer.json`` path) and the
-    prompt options (``system_prompt``, ``user_template``, as :class:`~fnav_data.text.ChatTokenizer`
-    takes them) into ``DATASET/text/<key>/``, written whole or not at all; returns the directory."""
-    from fnav_data.dataset import open_dataset
-    from fnav_data.text import ACTIONS, ChatTokenizer
-
-    chat = ChatTokenizer(os.fspath(tokenizer), **prompt_options)
-    if chat.use_human_text:
-        raise ValueError("a text cache holds prompts made from instructions; use_human_text prompts are per sample")
-    digest = tokenizer_digest(tokenizer)
-    ds = open_dataset(dataset)
-    n = ds.num_episodes
-    instructions = []
-    episodes = range(n)
-    if progress:
-        from tqdm import tqdm
-
-        episodes = tqdm(episodes, desc="instructions", unit=" episodes")
-    for e in episodes:
-        instructions.append(json.loads(ds._core.episode(e)["json"])["instruction"])
-    texts = [chat.user_text(i) for i in instructions]
-    encoded = chat.tokenizer.encode_batch(texts, add_special_tokens=False) if texts else []
-    lengths = np.array([len(x.ids) for x in encoded], dtype=np.int64)
-    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-    ids = np.fromiter((t for x in encoded for t in x.ids), dtype=np.int32, count=int(offsets[-1]))
-    digests = np.array([instruction_digest(i) for i in instructions], dtype=np.uint64)
-    ids_digests = np.array([_digest64(ids[offsets[e]:offsets[e + 1]].tobytes()) for e in range(n)], dtype=np.uint64)
-    meta = {
-        "format": FORMAT, "tokenizer": digest, "system_prompt": chat.system_prompt,
-        "user_template": chat.user_template, "episodes": n, **chat.fixed_pieces(),
-        "answers": {a: {"ids": [int(t) for t in chat._answer(a)[0]], "labels_from": chat._answer(a)[1]}
-                    for a in ACTIONS},
-    }
-    meta["checksum"] = _meta_checksum(meta)
-    root = Path(dataset) / TEXT_DIR / cache_key(digest, chat.system_prompt, chat.user_template)
-    tmp = root.with_name(root.name + f".tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    np.save(tmp / "user_ids.npy", ids)
-    np.save(tmp / "user_offsets.npy", offsets)
-    np.save(tmp / "instruction_digest.npy", digests)
-    np.save(tmp / "ids_digest.npy", ids_digests)
-    (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
-    shutil.rmtree(root, ignore_errors=True)
-    os.replace(tmp, root)
-    return root

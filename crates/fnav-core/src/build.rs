@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
-use crate::episode::{action_name, Episode, FrameData, Skipped, SourceSummary, Trajectory};
+use crate::episode::{action_name, Episode, FrameData, Skipped, Trajectory};
 use crate::error::{FnavError, InputProblem, IoContext, Location, Result};
 use crate::image::{self, FrameInfo};
 use crate::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
@@ -18,7 +18,7 @@ use crate::planner::{self, PlannedStep};
 use crate::readers;
 use crate::shard::{self, EpisodeMessage, Kind, SampleMessage, ShardItem, Turn, WrittenShard};
 use crate::source::{OnError, SourceSpec};
-use crate::spill::{ScratchDir, SpillRef, SpillWriter, Spilled};
+use crate::spill::{ScratchDir, SourceSummary, SpillRef, SpillWriter, Spilled};
 
 pub const DEFAULT_SHARD_BYTES: u64 = 1 << 30;
 /// A sample record's fixed JSON (field names, action, step numbers), for sizing shards.

@@ -39,12 +39,11 @@ use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Mat, MatRef, Par};
 use half::f16;
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
 use crate::build::Progress;
 use crate::checksum;
 use crate::error::{CorruptProblem, FnavError, IoContext, Result};
-use crate::features::{self, npy_header, FeatureMeta, FeatureStore};
+use crate::features::{self, npy_header, CovarianceMeta, FeatureMeta, FeatureStore};
 use crate::manifest;
 
 pub const COVARIANCE_FILE: &str = "covariance.npy";
@@ -65,23 +64,6 @@ pub const DDOF: u64 = 0;
 /// Rows a thread reads and converts at a time.
 const READ_CHUNK: usize = 64;
 const METHOD: &str = "shifted blocked X^T X in float64 (faer), lower-triangle tiles; faer self-adjoint EVD";
-
-/// What `meta.json` records about the second-order statistics (its `covariance` field).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CovarianceMeta {
-    /// Valid rows the statistics are over.
-    pub rows: u64,
-    pub ddof: u64,
-    /// The regulariser of the whitening matrix (and of [`FeatureStore::pca`]).
-    pub eps: f64,
-    /// The `dataset_id` of the dataset whose cache they were computed from.
-    pub dataset_id: String,
-    pub method: String,
-    pub covariance_checksum: String,
-    pub whitening_checksum: String,
-    pub eigenvalues_checksum: String,
-    pub eigenvectors_checksum: String,
-}
 
 /// Options of [`feature_stats`].
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -65,7 +65,25 @@ pub struct FeatureMeta {
     /// The covariance, its eigendecomposition and whitening matrix, once `feature_stats` has
     /// computed them (absent before, and in caches written by older versions).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub covariance: Option<crate::feature_stats::CovarianceMeta>,
+    pub covariance: Option<CovarianceMeta>,
+}
+
+/// What `meta.json` records about the second-order statistics (its `covariance` field), which
+/// [`crate::feature_stats`] computes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CovarianceMeta {
+    /// Valid rows the statistics are over.
+    pub rows: u64,
+    pub ddof: u64,
+    /// The regulariser of the whitening matrix (and of [`FeatureStore::pca`]).
+    pub eps: f64,
+    /// The `dataset_id` of the dataset whose cache they were computed from.
+    pub dataset_id: String,
+    pub method: String,
+    pub covariance_checksum: String,
+    pub whitening_checksum: String,
+    pub eigenvalues_checksum: String,
+    pub eigenvectors_checksum: String,
 }
 
 pub fn cache_dir(dataset: &Path, name: &str) -> PathBuf {

@@ -5,8 +5,7 @@ use std::path::PathBuf;
 
 use crate::error::{FnavError, InputProblem, Location, Result};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SourceKind {
     /// VLN-CE (R2R-CE, RxR-CE) episode files with ground truth and rendered frames.
     Vlnce,
@@ -20,26 +19,62 @@ pub enum SourceKind {
     Lerobot,
 }
 
+/// Every kind, its name in a spec and the `key=value` options it takes besides `name` and
+/// `prefix` (what each means: the kind's reader in `crate::readers`). The one list that parsing,
+/// its messages and the manifest's names follow.
+const KINDS: [(SourceKind, &str, &[&str]); 5] = [
+    (SourceKind::Vlnce, "vlnce", &["gt", "frames", "layout", "languages"]),
+    (SourceKind::Streamvln, "streamvln", &[]),
+    (SourceKind::Chat, "chat", &["images"]),
+    (
+        SourceKind::Ros2,
+        "ros2",
+        &[
+            "camera",
+            "pose",
+            "segments",
+            "instructions",
+            "time",
+            "forward",
+            "turn",
+            "max_pose_gap",
+            "max_pose_jump",
+            "max_frame_gap",
+            "jpeg_quality",
+        ],
+    ),
+    (SourceKind::Lerobot, "lerobot", &["camera"]),
+];
+
 impl SourceKind {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            SourceKind::Vlnce => "vlnce",
-            SourceKind::Streamvln => "streamvln",
-            SourceKind::Chat => "chat",
-            SourceKind::Ros2 => "ros2",
-            SourceKind::Lerobot => "lerobot",
-        }
+    fn entry(self) -> &'static (SourceKind, &'static str, &'static [&'static str]) {
+        KINDS.iter().find(|(kind, ..)| *kind == self).expect("every kind is in KINDS")
     }
 
-    /// The `key=value` options each kind takes, besides `name` and `prefix`.
+    /// Its name in a spec (`vlnce` in `vlnce:PATH`).
+    pub fn as_str(self) -> &'static str {
+        self.entry().1
+    }
+
+    /// The `key=value` options it takes, besides `name` and `prefix`.
     pub fn options(self) -> &'static [&'static str] {
-        match self {
-            SourceKind::Vlnce => &["gt", "frames", "layout", "languages"],
-            SourceKind::Streamvln => &[],
-            SourceKind::Chat => &["images"],
-            SourceKind::Ros2 => &crate::readers::ros2::OPTIONS,
-            SourceKind::Lerobot => &crate::readers::lerobot::OPTIONS,
-        }
+        self.entry().2
+    }
+
+    /// The kind named `name` in a spec.
+    pub fn from_name(name: &str) -> Option<Self> {
+        KINDS.iter().find(|(_, known, _)| *known == name).map(|(kind, ..)| *kind)
+    }
+
+    /// The names of every kind, `, `-separated (for messages).
+    pub fn names() -> String {
+        KINDS.iter().map(|(_, name, _)| *name).collect::<Vec<_>>().join(", ")
+    }
+}
+
+impl serde::Serialize for SourceKind {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error> {
+        serializer.serialize_str(self.as_str())
     }
 }
 
@@ -90,16 +125,10 @@ impl SourceSpec {
     pub fn parse(spec: &str) -> Result<Self> {
         let bad = |message: String| FnavError::input(InputProblem::BadSourceSpec, Location::file(spec), message);
         let (kind_text, rest) = spec.split_once(':').ok_or_else(|| {
-            bad("a source is KIND:PATH[,key=value...] with KIND one of vlnce, streamvln, chat, ros2, lerobot".into())
+            bad(format!("a source is KIND:PATH[,key=value...] with KIND one of {}", SourceKind::names()))
         })?;
-        let kind = match kind_text {
-            "vlnce" => SourceKind::Vlnce,
-            "streamvln" => SourceKind::Streamvln,
-            "chat" => SourceKind::Chat,
-            "ros2" => SourceKind::Ros2,
-            "lerobot" => SourceKind::Lerobot,
-            other => return Err(bad(format!("unknown source kind `{other}` (vlnce, streamvln, chat, ros2, lerobot)"))),
-        };
+        let kind = SourceKind::from_name(kind_text)
+            .ok_or_else(|| bad(format!("unknown source kind `{kind_text}` ({})", SourceKind::names())))?;
         let mut parts = rest.split(',');
         let path = parts.next().unwrap_or_default();
         if path.is_empty() {
@@ -176,6 +205,17 @@ mod tests {
         let err = SourceSpec::parse("chat:x.json,frames=y").unwrap_err().to_string();
         assert!(err.contains("unknown option `frames`"), "{err}");
         assert!(err.contains("images"), "{err}");
+    }
+
+    #[test]
+    fn every_kind_parses_by_its_name_and_serialises_as_it() {
+        for (kind, name, _) in KINDS {
+            assert_eq!(SourceKind::from_name(name), Some(kind));
+            assert_eq!(SourceSpec::parse(&format!("{name}:x")).unwrap().kind, kind);
+            assert_eq!(serde_json::to_string(&kind).unwrap(), format!("\"{name}\""));
+        }
+        let err = SourceSpec::parse("rosbag:x").unwrap_err().to_string();
+        assert!(err.contains("vlnce, streamvln, chat, ros2, lerobot"), "{err}");
     }
 
     #[test]

@@ -10,7 +10,7 @@ use std::os::unix::ffi::OsStrExt;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::episode::{ChatStep, Episode, Extra, FrameFile, Trajectory};
+use crate::episode::{ChatStep, Episode, Extra, FrameFile, Skipped, Trajectory};
 use crate::error::{FnavError, IoContext, Result};
 
 /// A private directory in the system temporary directory, removed with everything in it on drop.
@@ -66,6 +66,59 @@ impl Drop for ScratchDir {
 pub struct SpillRef {
     offset: u64,
     len: u64,
+}
+
+/// What a build keeps of a trajectory once it is spilled: where it is, and its frame count.
+#[derive(Debug, Clone, Copy)]
+pub struct TrajectorySummary {
+    pub at: SpillRef,
+    pub frames: u32,
+    /// Index of its first episode among the source's; its episodes follow in spill order.
+    pub first_episode: u32,
+    /// The frame names' bytes in all (records name frames; shards are sized with them).
+    pub name_bytes: u64,
+}
+
+/// What a build keeps of an episode while its trajectory is spilled.
+#[derive(Debug, Clone)]
+pub struct EpisodeSummary {
+    /// Unique across the dataset (the prefix is applied).
+    pub id: Box<str>,
+    /// Index of its trajectory among the source's.
+    pub trajectory: u32,
+    pub samples: u32,
+    /// For chat episodes, their steps' history frames in all; others follow the planner's rule.
+    pub chat_history: Option<u64>,
+    /// The bytes of text every sample record repeats (instruction or chat prompt, and id), on
+    /// average: shards are sized with records as well as frames.
+    pub text_per_sample: u32,
+}
+
+impl EpisodeSummary {
+    pub fn of(episode: &Episode, trajectory: u32) -> Self {
+        EpisodeSummary {
+            id: episode.id.as_str().into(),
+            trajectory,
+            samples: episode.actions.len() as u32,
+            chat_history: episode.chat.as_ref().map(|steps| steps.iter().map(|s| s.history.len() as u64).sum()),
+            text_per_sample: match &episode.chat {
+                Some(steps) if !steps.is_empty() => {
+                    (steps.iter().map(|s| s.prompt.len() + s.id.len()).sum::<usize>() / steps.len()) as u32
+                }
+                _ => (episode.instruction.len() + 2 * episode.id.len()) as u32,
+            },
+        }
+    }
+}
+
+/// A source as a build holds it: trajectory and episode summaries (the trajectories themselves
+/// are spilled), what was skipped, and what an option filtered out.
+#[derive(Debug, Default)]
+pub struct SourceSummary {
+    pub trajectories: Vec<TrajectorySummary>,
+    pub episodes: Vec<EpisodeSummary>,
+    pub skipped: Vec<Skipped>,
+    pub filtered: usize,
 }
 
 /// Trajectories and their episodes, appended as readers make them.

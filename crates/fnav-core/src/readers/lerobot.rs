@@ -25,7 +25,6 @@ use crate::episode::{Episode, Extra, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, IoContext, Location, Result};
 use crate::source::SourceSpec;
 
-pub const OPTIONS: [&str; 1] = ["camera"];
 /// VLN-CE's agent camera: 1.25 m high, level.
 pub const DEFAULT_CAMERA: &str = "125cm_0deg";
 pub const INSTRUCTION_SEP: &str = "<INSTRUCTION_SEP>";

@@ -7,10 +7,10 @@ pub mod ros2;
 pub mod streamvln;
 pub mod vlnce;
 
-use crate::episode::{Episode, EpisodeSummary, SourceEpisodes, SourceSummary, Trajectory, TrajectorySummary, STOP};
+use crate::episode::{Episode, SourceEpisodes, Trajectory, STOP};
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::source::{OnError, SourceKind, SourceSpec};
-use crate::spill::SpillWriter;
+use crate::spill::{EpisodeSummary, SourceSummary, SpillWriter, TrajectorySummary};
 
 /// Reads one source into episodes. File-level problems (unreadable or malformed files) always
 /// fail; episode-level problems fail or are skipped and listed, as `on_error` says.

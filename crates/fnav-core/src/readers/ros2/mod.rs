@@ -45,21 +45,6 @@ use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::image::ImageFormat;
 use crate::source::SourceSpec;
 
-/// The option names a `ros2:` source takes (besides `name` and `prefix`).
-pub const OPTIONS: [&str; 11] = [
-    "camera",
-    "pose",
-    "segments",
-    "instructions",
-    "time",
-    "forward",
-    "turn",
-    "max_pose_gap",
-    "max_pose_jump",
-    "max_frame_gap",
-    "jpeg_quality",
-];
-
 /// The metadata record (name, key) that holds a recording's instruction.
 const INSTRUCTION_METADATA: (&str, &str) = ("fnav", "instruction");
 
