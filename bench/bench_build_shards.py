@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib.util
 import json
 import os
 import shutil
@@ -39,20 +38,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from fnav_data import layouts, synth
+
 REPO = Path(__file__).resolve().parents[1]
-SYNTH_PATH = REPO / "python" / "fnav_data" / "synth.py"
-
-
-def load_synth():
-    """Import ``synth.py`` by path: it needs only numpy and Pillow, not the native extension."""
-    spec = importlib.util.spec_from_file_location("fnav_synth_bench", SYNTH_PATH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-synth = load_synth()
+SYNTH_PATH = REPO / "python" / "fnav_data" / "synth.py"  # its hash keys the cached slices
 
 
 # ---------------------------------------------------------------------------------------------
@@ -72,7 +61,7 @@ def fnav_data_prefix() -> list[str] | None:
 
 
 def build_shards_command(prefix: list[str], sl: dict, out_dir: Path, workers: int) -> list[str]:
-    spec = synth.source_spec("vlnce", sl["episodes_path"], gt=sl["gt_path"], frames=sl["frames_root"])
+    spec = layouts.source_spec("vlnce", sl["episodes_path"], gt=sl["gt_path"], frames=sl["frames_root"])
     return [*prefix, "build-shards", "--source", spec, "--out", str(out_dir), "--workers", str(workers), "--overwrite"]
 
 
@@ -308,7 +297,7 @@ def main(argv=None) -> int:
     slices = make_slices(a.work, a.episodes, (lo, hi), (w, h), a.seed, a.pool_size)
     if a.generate_only:
         for name, sl in slices.items():
-            spec = synth.source_spec("vlnce", sl["episodes_path"], gt=sl["gt_path"], frames=sl["frames_root"])
+            spec = layouts.source_spec("vlnce", sl["episodes_path"], gt=sl["gt_path"], frames=sl["frames_root"])
             print(f"{name}: {spec}")
         return 0
 

@@ -121,7 +121,7 @@ def _cached(marker: Path, params: dict) -> bool:
 
 def prepare_small(work: Path) -> dict:
     import fnav_data
-    from fnav_data import encoders, synth
+    from fnav_data import encoders, layouts, synth
     from fnav_data.features import encode_features
 
     root = work / "small"
@@ -139,7 +139,7 @@ def prepare_small(work: Path) -> dict:
     t0 = time.perf_counter()
     fx = synth.write_vlnce(root / "src", **SMALL)
     ds_path = root / "ds"
-    fnav_data.build_shards([synth.source_spec("vlnce", fx.episodes_path, frames=fx.frames_root)], ds_path)
+    fnav_data.build_shards([layouts.source_spec("vlnce", fx.episodes_path, frames=fx.frames_root)], ds_path)
     encode_features(ds_path, encoders.RandomPatchProjection(dim=2048), name="vggt")
     json_path = root / "futurenav.json"
     fnav_data.export_futurenav_json(ds_path, json_path)

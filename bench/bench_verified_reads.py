@@ -40,7 +40,7 @@ PREPARE = r"""
 import json, os, sys
 import numpy as np
 import fnav_data
-from fnav_data import _core, encoders, synth
+from fnav_data import _core, encoders, layouts, synth
 from fnav_data.features import encode_features
 work, frames, hot_frames, src_root = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 DIM = 2048
@@ -67,7 +67,7 @@ for name, n in (("store", frames), ("store-hot", hot_frames)):
 # loader: the generated VLN-CE slice, built by this build, with a 2048-d cache.
 fx = json.load(open(os.path.join(src_root, "fixture.json")))
 loader_ds = os.path.join(work, "loader")
-fnav_data.build_shards([synth.source_spec("vlnce", fx["episodes"], gt=fx["gt"], frames=fx["frames"])], loader_ds,
+fnav_data.build_shards([layouts.source_spec("vlnce", fx["episodes"], gt=fx["gt"], frames=fx["frames"])], loader_ds,
                        overwrite=True)
 encode_features(loader_ds, encoders.RandomPatchProjection(dim=DIM), name="targets", overwrite=True)
 print("ok")

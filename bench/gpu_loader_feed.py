@@ -108,13 +108,13 @@ def fed_steps(info: dict, model, device: torch.device, pixel_dtype: str, steps: 
 def prepare_tiny(work: Path) -> dict:
     """A few 64x48 episodes with 64-d targets (the tiny model's width), for --tiny."""
     import fnav_data
-    from fnav_data import encoders, synth
+    from fnav_data import encoders, layouts, synth
     from fnav_data.features import encode_features
 
     dataset = work / "tiny-ds"
     if not (dataset / "features" / "vggt" / "meta.json").exists():
         fx = synth.write_vlnce(work / "tiny-src", n_episodes=4, size=(64, 48), episode_len=(12, 16), seed=0)
-        fnav_data.build_shards([synth.source_spec("vlnce", fx.episodes_path, frames=fx.frames_root)], dataset,
+        fnav_data.build_shards([layouts.source_spec("vlnce", fx.episodes_path, frames=fx.frames_root)], dataset,
                                overwrite=True)
         encode_features(dataset, encoders.RandomPatchProjection(dim=64), name="vggt", overwrite=True)
     ds = fnav_data.open_dataset(dataset)

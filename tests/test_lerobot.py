@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import fnav_data
-from fnav_data import cli, synth
+from fnav_data import cli, layouts, synth
 from fnav_helpers import SIZE, build, qwen_tokenizer_json
 
 TOKENIZER = qwen_tokenizer_json()
@@ -27,7 +27,7 @@ def scenes(tmp_path_factory):
 
 
 def lerobot_spec(fx, **options) -> str:
-    return synth.source_spec("lerobot", fx.root, **options)
+    return layouts.source_spec("lerobot", fx.root, **options)
 
 
 def test_scene_roots_build_into_one_episode_per_instruction_over_frames_stored_once(tmp_path, scenes):
@@ -67,7 +67,7 @@ def test_the_camera_option_picks_the_frames_and_an_absent_camera_is_named(tmp_pa
 
 def test_one_scene_root_is_a_source_too(tmp_path, scenes):
     scene = scenes.scenes[0]
-    _, m = build(tmp_path, synth.source_spec("lerobot", Path(scenes.root) / scene))
+    _, m = build(tmp_path, layouts.source_spec("lerobot", Path(scenes.root) / scene))
     assert m["counts"]["trajectories"] == 3 - sum(1 for s, _ in scenes.look_down if s == scene)
 
 

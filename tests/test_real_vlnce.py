@@ -12,7 +12,7 @@ import pytest
 
 import fnav_data
 from fnav_data import synth
-from fnav_data.synth import source_spec
+from fnav_data.layouts import derived_rng, source_spec
 from fnav_helpers import build, file_bytes
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "vlnce-r2r"
@@ -81,7 +81,7 @@ def test_mini5_test_split_without_gt_loads_actions_from_frame_names(tmp_path):
     frames = tmp_path / "frames"
     actions = {}
     for i, e in enumerate(doc["episodes"]):
-        actions[str(e["episode_id"])] = synth.make_actions(synth._rng(5, i), 10 + i)
+        actions[str(e["episode_id"])] = synth.make_actions(derived_rng(5, i), 10 + i)
         write_frames(frames, e["episode_id"], actions[str(e["episode_id"])])
     out, manifest = build(tmp_path, source_spec("vlnce", episodes_path, frames=frames))
     eps = {e["episode_id"]: e for e in fnav_data.open_dataset(out).episodes()}

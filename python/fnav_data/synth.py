@@ -12,9 +12,9 @@ accept (DESIGN.md §3), with the exact field layout of the real files:
 * InternData-N1 VLN-CE scenes in the LeRobot v2.1 layout (:func:`write_lerobot`);
 * the built-in demo dataset, all three at once (:func:`write_sample`).
 
-It also holds VLN-CE's action model and episode limits (``FORWARD_STEP_M``, ``TURN_ANGLE_DEG``,
-``GOAL_RADIUS_M``, ``MAX_EPISODE_STEPS``), which the built-in world and the trainer's closed loop
-read from here, and the layout helpers the world's writer shares.
+The VLN-CE facts and file conventions these writers share with the built-in world live in
+:mod:`fnav_data.layouts`; this module holds the synthetic content (frames, actions,
+instructions) and the fixtures' writers.
 
 Every writer is deterministic: the same arguments and seed give byte-identical files (no time
 stamps, gzip ``mtime=0``, a fixed key order). Episodes are *prefix-stable*: episode ``i`` depends
@@ -25,15 +25,11 @@ Frames are real JPEG/PNG files (gradient, shapes, low-frequency texture and fine
 640×480 quality-90 JPEG encodes to ~40–60 KB, like a real render. For large runs a pool of
 distinct frames is rendered once and every file is made unique cheaply: a JPEG COM segment (or a
 PNG ``tEXt`` chunk) carrying the frame's id, so files differ byte-wise and still decode.
-
-This module imports only the standard library, numpy and Pillow, so it runs before the native
-extension of ``fnav_data`` is built (load it with ``importlib`` or run this file directly).
 """
 
 from __future__ import annotations
 
 import argparse
-import gzip
 import io
 import json
 import math
@@ -56,6 +52,19 @@ from fnav_data._core import (
     TURN_LEFT,
     TURN_RIGHT,
 )
+from fnav_data.layouts import (
+    FORWARD_STEP_M,
+    GOAL_RADIUS_M,
+    R2R_TOKEN_PAD,
+    TURN_ANGLE_DEG,
+    derived_rng,
+    float32,
+    instruction_tokens,
+    instruction_vocab,
+    source_spec,
+    write_json_gz,
+    yaw_quaternion,
+)
 
 __all__ = [
     "STOP",
@@ -63,10 +72,6 @@ __all__ = [
     "TURN_LEFT",
     "TURN_RIGHT",
     "ACTION_NAMES",
-    "FORWARD_STEP_M",
-    "TURN_ANGLE_DEG",
-    "GOAL_RADIUS_M",
-    "MAX_EPISODE_STEPS",
     "PROMPT_TEMPLATE",
     "make_frame",
     "make_actions",
@@ -81,20 +86,8 @@ __all__ = [
     "write_chat",
     "write_lerobot",
     "write_sample",
-    "instruction_vocab",
-    "source_spec",
     "main",
 ]
-
-# --------------------------------------------------------------------------------------------
-# Constants (DESIGN.md §2)
-
-
-FORWARD_STEP_M = 0.25
-TURN_ANGLE_DEG = 15.0
-GOAL_RADIUS_M = 3.0
-MAX_EPISODE_STEPS = 500  # VLN-CE ends an episode after 500 actions (MAX_EPISODE_STEPS)
-R2R_TOKEN_PAD = 200  # instruction_tokens are padded to 200 in R2R_VLNCE_v1-3_preprocessed
 
 #: The evaluation prompt of the released agent (user turn after the images).
 PROMPT_TEMPLATE = DEFAULT_PROMPT
@@ -108,19 +101,6 @@ _NS_POOL = 3
 _NS_SCENES = 4
 _NS_SHUFFLE = 5
 _NS_VOCAB = 6
-
-_U32 = 0xFFFFFFFF
-
-
-def _rng(seed: int, *keys: int) -> np.random.Generator:
-    """A Generator for the stream ``(seed, *keys)``; independent streams for distinct keys."""
-    return np.random.default_rng([int(seed) & _U32, (int(seed) >> 32) & _U32, *map(int, keys)])
-
-
-def _f32(x: float) -> float:
-    """Round through float32, as the real files do (positions are float32 values)."""
-    return float(np.float32(x))
-
 
 def _fmt(image_format: str) -> str:
     f = image_format.lower()
@@ -191,7 +171,7 @@ def make_frame(rng_or_seed, size=(640, 480), image_format="jpeg", quality=90) ->
     ``rng_or_seed`` is a ``numpy.random.Generator`` (advanced) or an int seed. ``size`` is
     ``(width, height)``. A 640x480 quality-90 JPEG is about 40-60 KB; a PNG about 0.5 MB.
     """
-    rng = rng_or_seed if isinstance(rng_or_seed, np.random.Generator) else _rng(int(rng_or_seed), _NS_FRAME)
+    rng = rng_or_seed if isinstance(rng_or_seed, np.random.Generator) else derived_rng(int(rng_or_seed), _NS_FRAME)
     return _encode(_render(rng, size), _fmt(image_format), quality)
 
 
@@ -213,7 +193,7 @@ def tag_image(data: bytes, tag: str | bytes) -> bytes:
         if data[-12:-8] != b"\x00\x00\x00\x00" or data[-8:-4] != b"IEND":
             raise ValueError("PNG data does not end with an IEND chunk")
         body = b"tEXt" + b"fnav\x00" + t.replace(b"\x00", b" ")
-        chunk = struct.pack(">I", len(body) - 4) + body + struct.pack(">I", zlib.crc32(body) & _U32)
+        chunk = struct.pack(">I", len(body) - 4) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
         return data[:-12] + chunk + data[-12:]
     raise ValueError("not a JPEG or PNG image")
 
@@ -238,14 +218,14 @@ class _FrameSource:
     def _pool_frame(self, i: int) -> bytes:
         while len(self._pool) <= i:
             k = len(self._pool)
-            rng = _rng(self.seed, _NS_POOL, self.size[0], self.size[1], k)
+            rng = derived_rng(self.seed, _NS_POOL, self.size[0], self.size[1], k)
             self._pool.append(_encode(_render(rng, self.size), self.fmt, self.quality))
         return self._pool[i]
 
     def frame(self, ep_index: int, step: int, global_index: int, tag: str) -> bytes:
         if self.pool_size > 0:
             return tag_image(self._pool_frame(global_index % self.pool_size), tag)
-        rng = _rng(self.seed, _NS_FRAME, ep_index, step)
+        rng = derived_rng(self.seed, _NS_FRAME, ep_index, step)
         return _encode(_render(rng, self.size), self.fmt, self.quality)
 
     def write(self, path: str, ep_index: int, step: int, global_index: int, tag: str) -> None:
@@ -282,15 +262,10 @@ def make_actions(rng: np.random.Generator, n_frames: int) -> list[int]:
     return moves + [STOP]
 
 
-def _yaw_quat(yaw: float) -> list[float]:
-    """Habitat rotation about +Y as [x, y, z, w] (yaw only; x and z are -0.0 as in the files)."""
-    return [-0.0, math.sin(yaw / 2.0), -0.0, math.cos(yaw / 2.0)]
-
-
 def _locations(start: Sequence[float], yaw: float, actions: Sequence[int]) -> list[list[float]]:
     """Start plus one point per MOVE_FORWARD (0.25 m along the heading, forward is -Z)."""
     x, y, z = (float(v) for v in start)
-    pts = [[_f32(x), _f32(y), _f32(z)]]
+    pts = [[float32(x), float32(y), float32(z)]]
     turn = math.radians(TURN_ANGLE_DEG)
     for a in actions:
         if a == TURN_LEFT:
@@ -300,7 +275,7 @@ def _locations(start: Sequence[float], yaw: float, actions: Sequence[int]) -> li
         elif a == MOVE_FORWARD:
             x -= FORWARD_STEP_M * math.sin(yaw)
             z -= FORWARD_STEP_M * math.cos(yaw)
-            pts.append([_f32(x), _f32(y), _f32(z)])
+            pts.append([float32(x), float32(y), float32(z)])
     return pts
 
 
@@ -358,52 +333,21 @@ def _instruction(rng: np.random.Generator, language: str = "en") -> str:
     return " ".join(sents)
 
 
-def _tokenize(text: str) -> list[str]:
-    out, word = [], []
-    for ch in text.lower():
-        if ch.isalnum() or ch == "'":
-            word.append(ch)
-            continue
-        if word:
-            out.append("".join(word))
-            word = []
-        if not ch.isspace():
-            out.append(ch)
-    if word:
-        out.append("".join(word))
-    return out
-
-
 def _vocab() -> dict:
     """An ``instruction_vocab`` with the real layout (word_list, word2idx_dict, stoi, itos, ...)."""
     words: set[str] = set()
     for key in ("verb", "obj", "place", "path", "turn", "stop"):
         for s in _EN[key]:
-            words.update(_tokenize(s.replace("{obj}", "").replace("{place}", "")))
+            words.update(instruction_tokens(s.replace("{obj}", "").replace("{place}", "")))
     for s in _EN["obj"] + _EN["place"]:
-        words.update(_tokenize(s))
+        words.update(instruction_tokens(s))
     words.update(["and", ".", ","])
     return instruction_vocab(words)
 
 
-def instruction_vocab(words: Iterable[str]) -> dict:
-    """R2R's ``instruction_vocab`` layout over ``words`` (sorted, after ``<pad>`` and ``<unk>``)."""
-    word_list = ["<pad>", "<unk>"] + sorted(set(words))
-    w2i = {w: i for i, w in enumerate(word_list)}
-    return {
-        "word_list": word_list,
-        "word2idx_dict": w2i,
-        "stoi": dict(w2i),
-        "itos": list(word_list),
-        "num_vocab": len(word_list),
-        "UNK_INDEX": 1,
-        "PAD_INDEX": 0,
-    }
-
-
 def _scan_names(seed: int, n: int = 61) -> list[str]:
     """Matterport3D-looking scan ids (11 alphanumerics), fixed per seed."""
-    rng = _rng(seed, _NS_SCENES)
+    rng = derived_rng(seed, _NS_SCENES)
     alphabet = np.array(list("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789"))
     return ["".join(rng.choice(alphabet, 11)) for _ in range(n)]
 
@@ -424,14 +368,14 @@ def _episode(seed: int, i: int, episode_len: tuple[int, int], scans: list[str], 
     lo, hi = int(episode_len[0]), int(episode_len[1])
     if not 1 <= lo <= hi:
         raise ValueError(f"episode_len must be (lo, hi) with 1 <= lo <= hi, got {episode_len!r}")
-    rng = _rng(seed, _NS_EPISODE, i)
+    rng = derived_rng(seed, _NS_EPISODE, i)
     n = int(rng.integers(lo, hi + 1))
     actions = make_actions(rng, n)
     start = [float(rng.uniform(-10, 10)), float(rng.choice([-1.6, 0.12, 0.17, 2.9, 3.4]) + rng.uniform(-0.05, 0.05)),
              float(rng.uniform(-10, 10))]
     yaw = math.radians(TURN_ANGLE_DEG) * int(rng.integers(0, 24))
     scan = scans[int(rng.integers(0, len(scans)))]
-    instr_rng = _rng(seed, _NS_EPISODE, i, 1)
+    instr_rng = derived_rng(seed, _NS_EPISODE, i, 1)
     return _Episode(i, scan, start, yaw, actions, _instruction(instr_rng, language), language,
                     int(rng.integers(1, 8000)))
 
@@ -450,26 +394,9 @@ def history_indices(t: int, max_history: int = DEFAULT_MAX_HISTORY) -> list[int]
 # Output helpers
 
 
-def _write_json_gz(path: str, obj) -> None:
-    data = json.dumps(obj).encode("utf-8")
-    with open(path, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz:
-        gz.write(data)
-
-
 def _write_text(path: str, text: str) -> None:
     with open(path, "w", encoding="utf-8", newline="\n") as f:
         f.write(text)
-
-
-def source_spec(kind: str, path: str, **options) -> str:
-    """A ``--source`` spec for the CLI: ``KIND:PATH[,key=value...]`` (options in given order;
-    ``None`` values are left out). The one place that knows the spec syntax."""
-    opts = "".join(f",{k}={v}" for k, v in options.items() if v is not None)
-    return f"{kind}:{path}{opts}"
-
-
-# --------------------------------------------------------------------------------------------
-# VLN-CE
 
 
 @dataclass
@@ -528,7 +455,7 @@ def write_vlnce(
         locs = _locations(ep.start, ep.yaw, ep.actions)
         n_fwd = len(locs) - 1
         text = ep.instruction
-        if not rxr and _rng(seed, _NS_EPISODE, ep.index, 2).random() < 0.3:
+        if not rxr and derived_rng(seed, _NS_EPISODE, ep.index, 2).random() < 0.3:
             text += " "  # many real R2R instructions end in a space
         k = min(len(locs), 5 + ep.index % 3)
         ref = [locs[int(j)] for j in np.unique(np.round(np.linspace(0, len(locs) - 1, k)).astype(int))]
@@ -538,8 +465,8 @@ def write_vlnce(
             instruction = {
                 "instruction_id": str(ep.index + 1),
                 "language": ep.language,
-                "annotator_id": str(int(_rng(seed, _NS_EPISODE, ep.index, 3).integers(0, 200))),
-                "edit_distance": round(float(_rng(seed, _NS_EPISODE, ep.index, 4).uniform(0.02, 0.3)), 6),
+                "annotator_id": str(int(derived_rng(seed, _NS_EPISODE, ep.index, 3).integers(0, 200))),
+                "edit_distance": round(float(derived_rng(seed, _NS_EPISODE, ep.index, 4).uniform(0.02, 0.3)), 6),
                 "timed_instruction": [
                     {"end_time": round(0.4 * (j + 1), 3), "word": w, "start_time": round(0.4 * j, 3)}
                     for j, w in enumerate(words)
@@ -547,17 +474,17 @@ def write_vlnce(
                 "instruction_text": text,
             }
         else:
-            ids = [vocab["word2idx_dict"].get(w, 1) for w in _tokenize(text)][:R2R_TOKEN_PAD]
+            ids = [vocab["word2idx_dict"].get(w, 1) for w in instruction_tokens(text)][:R2R_TOKEN_PAD]
             instruction = {"instruction_text": text, "instruction_tokens": ids + [0] * (R2R_TOKEN_PAD - len(ids))}
         e = {
             "episode_id": eid,
             "trajectory_id": ep.trajectory_id,
             "scene_id": f"mp3d/{ep.scan}/{ep.scan}.glb",
-            "start_position": [_f32(v) for v in ep.start],
-            "start_rotation": _yaw_quat(ep.yaw),
+            "start_position": [float32(v) for v in ep.start],
+            "start_rotation": yaw_quaternion(ep.yaw),
         }
         if not test_split:
-            e["info"] = {"geodesic_distance": _f32(geo)}
+            e["info"] = {"geodesic_distance": float32(geo)}
             e["goals"] = [{"position": list(locs[-1]), "radius": GOAL_RADIUS_M}]
         e["instruction"] = instruction
         if not test_split:
@@ -575,10 +502,10 @@ def write_vlnce(
     top = {"episodes": episodes_json}
     if vocab is not None:
         top["instruction_vocab"] = vocab
-    _write_json_gz(fx.episodes_path, top)
+    write_json_gz(fx.episodes_path, top)
     if not test_split:
         fx.gt_path = os.path.join(ep_dir, f"{base}_gt.json.gz")
-        _write_json_gz(fx.gt_path, gt_json)
+        write_json_gz(fx.gt_path, gt_json)
 
     if frames is not None:
         fx.frames_root = os.path.join(root, "frames", split)
@@ -654,7 +581,8 @@ def write_streamvln(
         name = f"{ep.scan}_{dataset.lower()}_{ep.index:06d}"
         video = f"images/{name}"
         instrs = [ep.instruction] + [
-            _instruction(_rng(seed, _NS_EPISODE, ep.index, 10 + j)) for j in range(1, int(instructions_per_video))
+            _instruction(derived_rng(seed, _NS_EPISODE, ep.index, 10 + j))
+            for j in range(1, int(instructions_per_video))
         ]
         raw = [-1] + list(ep.actions[:-1])
         ann.append({"id": ep.index, "video": video, "instructions": instrs, "actions": raw})
@@ -754,7 +682,8 @@ def write_lerobot(
                 fx.look_down.add((scene, e))
             n = len(raw)
             instrs = [ep.instruction] + [
-                _instruction(_rng(seed, _NS_EPISODE, ep.index, 10 + j)) for j in range(1, int(instructions_per_episode))
+                _instruction(derived_rng(seed, _NS_EPISODE, ep.index, 10 + j))
+                for j in range(1, int(instructions_per_episode))
             ]
             columns = {
                 "action": pa.array([[a] for a in raw], type=pa.list_(pa.int32(), 1)),
@@ -874,7 +803,7 @@ def write_chat(
         fx.instructions[name] = instruction
         fx.frames[name] = rel
     if shuffle:
-        perm = _rng(seed, _NS_SHUFFLE).permutation(len(fx.records))
+        perm = derived_rng(seed, _NS_SHUFFLE).permutation(len(fx.records))
         fx.records = [fx.records[int(i)] for i in perm]
     os.makedirs(root, exist_ok=True)
     if jsonl:

@@ -36,16 +36,16 @@ import numpy as np
 from PIL import Image
 
 from fnav_data._core import ACTION_NAMES, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
-from fnav_data.synth import (
+from fnav_data.layouts import (
     GOAL_RADIUS_M,
     R2R_TOKEN_PAD,
-    _f32,
-    _rng,
-    _tokenize,
-    _write_json_gz,
-    _yaw_quat,
+    derived_rng,
+    float32,
+    instruction_tokens,
     instruction_vocab,
     source_spec,
+    write_json_gz,
+    yaw_quaternion,
 )
 
 from .instructions import TEMPLATES, describe_route
@@ -120,7 +120,7 @@ class Episode:
 def houses_for(options: WorldOptions) -> list[House]:
     """Training houses first, then the held-out ones."""
     total = options.train_houses + options.unseen_houses
-    return [generate_house(_rng(options.seed, _NS_HOUSE, k), f"house_{k:03d}", rooms=options.rooms)
+    return [generate_house(derived_rng(options.seed, _NS_HOUSE, k), f"house_{k:03d}", rooms=options.rooms)
             for k in range(total)]
 
 
@@ -137,7 +137,7 @@ def plan_episode(options: WorldOptions, split: str, index: int, houses: list[Hou
             else list(range(options.train_houses, options.train_houses + options.unseen_houses)))
     house_index = pool[index % len(pool)]
     house, nav, cells = houses[house_index], navs[house_index], roomy[house_index]
-    rng = _rng(options.seed, _NS_EPISODE, _SPLIT_CODE[split], index)
+    rng = derived_rng(options.seed, _NS_EPISODE, _SPLIT_CODE[split], index)
     rejected = 0
     for _ in range(_DRAWS_PER_EPISODE):
         start_cell = cells[int(rng.integers(0, len(cells)))]
@@ -149,13 +149,13 @@ def plan_episode(options: WorldOptions, split: str, index: int, houses: list[Hou
         geodesic = nav.geodesic(start, goal)
         if not options.path_m[0] <= geodesic <= options.path_m[1]:
             continue
-        start_pose = Pose(_f32(start[0]), _f32(start[1]), heading)
+        start_pose = Pose(float32(start[0]), float32(start[1]), heading)
         try:
             actions, poses = nav.expert(start_pose, goal)
         except ExpertFailure:
             rejected += 1
             continue
-        instruction = describe_route(_rng(options.seed, _NS_INSTRUCTION, _SPLIT_CODE[split], index), house,
+        instruction = describe_route(derived_rng(options.seed, _NS_INSTRUCTION, _SPLIT_CODE[split], index), house,
                                      poses, actions, goal)
         episode_id = EPISODE_ID_BASE[split] + index + 1
         return Episode(episode_id, house_index, start_pose, goal, actions, poses, instruction, geodesic), rejected
@@ -168,14 +168,14 @@ def _vocab() -> dict:
     words: set[str] = {"and", "then", ",", ".", "the", "doorway", "hallway"}
     for options in TEMPLATES:
         for text in options:
-            words.update(_tokenize(text.replace("{", " ").replace("}", " ")))
+            words.update(instruction_tokens(text.replace("{", " ").replace("}", " ")))
     for name, *_ in ROOM_KINDS + OBJECT_KINDS:
-        words.update(_tokenize(name))
+        words.update(instruction_tokens(name))
     return instruction_vocab(words)
 
 
 def _position(x: float, z: float) -> list[float]:
-    return [_f32(x), 0.0, _f32(z)]
+    return [float32(x), 0.0, float32(z)]
 
 
 def _locations(poses: list[Pose]) -> list[list[float]]:
@@ -211,14 +211,14 @@ def _encode(rgb: np.ndarray, image_format: str) -> bytes:
 
 
 def _episode_record(episode: Episode, house: House, vocab: dict) -> tuple[dict, dict]:
-    ids = [vocab["word2idx_dict"].get(w, 1) for w in _tokenize(episode.instruction)][:R2R_TOKEN_PAD]
+    ids = [vocab["word2idx_dict"].get(w, 1) for w in instruction_tokens(episode.instruction)][:R2R_TOKEN_PAD]
     record = {
         "episode_id": episode.episode_id,
         "trajectory_id": episode.episode_id,
         "scene_id": f"fnav-world/{house.name}/{house.name}.glb",
         "start_position": _position(episode.start.x, episode.start.z),
-        "start_rotation": _yaw_quat(episode.start.yaw),
-        "info": {"geodesic_distance": _f32(episode.geodesic)},
+        "start_rotation": yaw_quaternion(episode.start.yaw),
+        "info": {"geodesic_distance": float32(episode.geodesic)},
         "goals": [{"position": _position(float(episode.goal[0]), float(episode.goal[1])), "radius": GOAL_RADIUS_M}],
         "instruction": {"instruction_text": episode.instruction,
                         "instruction_tokens": ids + [0] * (R2R_TOKEN_PAD - len(ids))},
@@ -349,8 +349,8 @@ def _write(out: str, options: WorldOptions, houses: list[House], jobs: list[tupl
         episodes_dir = os.path.join(out, "vlnce", split)
         os.makedirs(episodes_dir, exist_ok=True)
         episodes_path = os.path.join(episodes_dir, f"{split}.json.gz")
-        _write_json_gz(episodes_path, {"episodes": state["records"], "instruction_vocab": vocab})
-        _write_json_gz(os.path.join(episodes_dir, f"{split}_gt.json.gz"), state["gts"])
+        write_json_gz(episodes_path, {"episodes": state["records"], "instruction_vocab": vocab})
+        write_json_gz(os.path.join(episodes_dir, f"{split}_gt.json.gz"), state["gts"])
         steps = int(state["actions"].sum())
         count = len(state["records"])
         summary["splits"][split] = {

@@ -206,7 +206,7 @@ def run_dagger(run_dir: str | Path, world_dir: str | Path, options: DaggerOption
     """Runs (or continues) ``options.rounds`` DAgger rounds for the run in ``run_dir`` in the
     world ``world_dir``; returns every round's summary. See the module doc."""
     import fnav_data
-    from fnav_data.synth import source_spec
+    from fnav_data.layouts import source_spec
     from fnav_data.world import WorldEnvironment, WorldError
     from tqdm import tqdm
 
