@@ -39,7 +39,8 @@ set +e
 # Everything, the built-in world's learning test included (tests/train/test_learning_signal.py,
 # ~5 of the suite's minutes). `bash scripts/test.sh -m "not learning"` leaves it out; `-m learning`
 # runs only it.
-"$venv/bin/python" -m pytest -q "$@"
+# FNAV_STRICT_SKIPS=1: a test skipped for a missing test dependency fails (tests/strict_skips.py).
+FNAV_STRICT_SKIPS=1 "$venv/bin/python" -m pytest -q "$@"
 status=$?
 set -e
 echo "== pytest: exit $status after $(since "$start")" >&2

@@ -12,6 +12,7 @@ import pytest
 import fnav_data
 from fnav_data import synth
 from fnav_helpers import SIZE, Sample, build, make_inputs
+from strict_skips import pytest_make_collect_report, pytest_runtest_makereport  # noqa: F401 (hooks)
 
 
 @pytest.fixture(scope="session")

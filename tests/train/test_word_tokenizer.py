@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from fnav_helpers import needs_qwen_tokenizer, qwen_tokenizer_json
 from fnav_train import cli
 from fnav_train.model.tiny import tiny_chat_tokenizer, tiny_vocabulary
 from fnav_train.model.word_tokenizer import (
@@ -50,11 +51,14 @@ def test_the_unknown_rate_names_the_words_the_prompt_only_vocabulary_misses():
     assert rate.texts == 2 and rate.tokens == 7
     assert rate.unknown == 6 and rate.unknown_words["Turn"] == 1 and rate.unknown_words["kitchen"] == 1
     assert "85.7% unknown tokens (6 of 7 in 2 instructions)" in rate.describe()
-    qwen = pytest.importorskip("fnav_helpers").qwen_tokenizer_json()
-    if qwen is not None:  # a byte-level BPE reads everything
-        from tokenizers import Tokenizer
 
-        assert unknown_token_rate(Tokenizer.from_file(str(qwen)), ["Turn left into the kitchen"]).rate == 0.0
+
+@needs_qwen_tokenizer
+def test_a_byte_level_bpe_reads_every_word():
+    from tokenizers import Tokenizer
+
+    qwen = qwen_tokenizer_json()
+    assert unknown_token_rate(Tokenizer.from_file(str(qwen)), ["Turn left into the kitchen"]).rate == 0.0
 
 
 @pytest.fixture(scope="module")
