@@ -35,14 +35,6 @@ DIM = 2048
 BATCH = 64
 
 
-def rss_kib(kind: str = "VmRSS") -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(kind + ":"):
-                return int(line.split()[1])
-    return 0
-
-
 def fake_dataset(root: str, frames: int) -> str:
     """A dataset directory whose manifest says `frames` frames (the cache needs only that)."""
     src = synth.write_streamvln(os.path.join(root, "src"), n_videos=1, instructions_per_video=1,

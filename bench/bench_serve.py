@@ -38,14 +38,15 @@ def tiny_export(directory: Path) -> Path:
     """A tiny random FutureNav (the tests' size) exported with the tiny tokenizer."""
     from fnav_train import FutureNavModel
     from fnav_train.model.export import export_released
-    from fnav_train.model.tiny import tiny_chat_tokenizer, tiny_futurenav_config, tiny_qwen3vl_config
+    from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config
+    from fnav_train.model.word_tokenizer import build_word_tokenizer
 
     torch.manual_seed(0)
     model = FutureNavModel.from_qwen_config(tiny_qwen3vl_config(vision_depth=1, patch_size=16),
                                             tiny_futurenav_config())
     out = directory / "tiny-model"
     export_released(model, out)
-    tiny_chat_tokenizer().save(str(out / "tokenizer.json"))
+    build_word_tokenizer().save(str(out / "tokenizer.json"))
     return out
 
 

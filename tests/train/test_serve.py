@@ -24,7 +24,8 @@ from fnav_train.actions import ACTION_NAMES, STOP  # noqa: E402
 from fnav_train.serve.agent import FutureNavAgent  # noqa: E402
 from fnav_train.model.export import export_released, load_exported  # noqa: E402
 from fnav_train.serve.server import SERVER_KEY, RobotServer, decode_frame, make_app  # noqa: E402
-from fnav_train.model.tiny import tiny_chat_tokenizer, tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
+from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
+from fnav_train.model.word_tokenizer import build_word_tokenizer  # noqa: E402
 
 # Small prompt images and answers, so a step takes milliseconds on a CPU.
 AGENT_OPTIONS = dict(min_pixels=32 * 32, max_pixels=64 * 64, vggt_width=56, max_new_tokens=4)
@@ -40,7 +41,7 @@ def model_dir(tmp_path_factory):
     model = FutureNavModel.from_qwen_config(qwen, tiny_futurenav_config())
     out = tmp_path_factory.mktemp("serve") / "model"
     export_released(model, out)
-    tiny_chat_tokenizer().save(str(out / "tokenizer.json"))
+    build_word_tokenizer().save(str(out / "tokenizer.json"))
     return out
 
 

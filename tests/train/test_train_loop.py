@@ -34,7 +34,7 @@ from fnav_train.run.model import build_model, build_tokenizer
 from fnav_train.train.optim import build_optimizer, lr_factor
 from fnav_train.train.distributed import compile_decoder_layers
 from fnav_train.run.config import RUN_TOKENIZER, ConfigError, load_run_config, run_config_to_dict, save_run_config
-from fnav_train.model.tiny import tiny_chat_tokenizer
+from fnav_train.model.word_tokenizer import build_word_tokenizer
 
 SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
 LOSSES = ("policy", "forward", "inverse", "gen")
@@ -333,7 +333,7 @@ def test_warmup_then_cosine():
 def prompt_only_tokenizer(config, directory: Path):
     """The run's chat tokenizer with the prompt-only tiny vocabulary, for tests of model structure
     that need no dataset (a run writes its own covering one)."""
-    tiny_chat_tokenizer().save(str(directory / RUN_TOKENIZER))
+    build_word_tokenizer().save(str(directory / RUN_TOKENIZER))
     return build_tokenizer(config, directory)
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from fnav_helpers import needs_qwen_tokenizer, qwen_tokenizer_json
 from fnav_train import cli
-from fnav_train.model.tiny import tiny_chat_tokenizer, tiny_vocabulary
+from fnav_train.model.tiny import tiny_vocabulary
 from fnav_train.model.word_tokenizer import (
     SPECIAL_TOKENS,
     build_word_tokenizer,
@@ -47,7 +47,7 @@ def test_a_vocabulary_larger_than_the_tiny_default_moves_the_special_tokens_afte
 
 
 def test_the_unknown_rate_names_the_words_the_prompt_only_vocabulary_misses():
-    rate = unknown_token_rate(tiny_chat_tokenizer(), ["Turn left into the kitchen", "turn right"])
+    rate = unknown_token_rate(build_word_tokenizer(), ["Turn left into the kitchen", "turn right"])
     assert rate.texts == 2 and rate.tokens == 7
     assert rate.unknown == 6 and rate.unknown_words["Turn"] == 1 and rate.unknown_words["kitchen"] == 1
     assert "85.7% unknown tokens (6 of 7 in 2 instructions)" in rate.describe()
@@ -93,7 +93,7 @@ def test_a_tiny_run_makes_its_tokenizer_from_its_data_and_keeps_it(shards, tmp_p
 
 def test_a_tokenizer_that_cannot_read_the_instructions_is_refused(shards, tmp_path, capsys):
     prompt_only = tmp_path / "prompt-only.json"
-    tiny_chat_tokenizer().save(str(prompt_only))
+    build_word_tokenizer().save(str(prompt_only))
     assert _train(shards, tmp_path / "refused", f"data.tokenizer={prompt_only}") == 2
     err = capsys.readouterr().err
     assert "cannot read the instructions" in err and "unknown tokens" in err and str(shards) in err

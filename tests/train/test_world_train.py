@@ -106,10 +106,10 @@ def test_loader_gives_each_samples_previous_frame_gap(world_run):
     from fnav_data.dataset import Dataset
     from fnav_data.text import ChatTokenizer
     from fnav_data.torch import FutureNavDataset
-    from fnav_train.model.tiny import tiny_chat_tokenizer
+    from fnav_train.model.word_tokenizer import build_word_tokenizer
 
     shards = world_run[1].parent / "train"
-    loader = FutureNavDataset(shards, ChatTokenizer(tiny_chat_tokenizer()), features="targets", current_targets=True,
+    loader = FutureNavDataset(shards, ChatTokenizer(build_word_tokenizer()), features="targets", current_targets=True,
                               min_pixels=4096, max_pixels=4096, vggt_width=56)
     batch = loader.__getitems__(list(range(len(loader))))
     steps = [Dataset(shards)[i]["step"] for i in range(len(loader))]
@@ -120,7 +120,7 @@ def test_loader_gives_each_samples_previous_frame_gap(world_run):
     assert batch["previous_frame_gap"].tolist() == expected
     assert {gap for step, gap in zip(steps, expected) if 0 < step <= TRAIN_HISTORY} == {1}
     assert max(expected) > 1  # the world's episodes are longer than the history
-    plain = FutureNavDataset(shards, ChatTokenizer(tiny_chat_tokenizer()), features="targets", min_pixels=4096,
+    plain = FutureNavDataset(shards, ChatTokenizer(build_word_tokenizer()), features="targets", min_pixels=4096,
                              max_pixels=4096, vggt_width=56)
     assert "previous_frame_gap" not in plain.__getitems__([0])
 

@@ -116,14 +116,3 @@ pub struct Skipped {
     pub problem: String,
     pub reason: String,
 }
-
-/// What one reader returns: trajectories, the episodes over them, and what it skipped.
-#[derive(Debug, Default)]
-pub struct SourceEpisodes {
-    pub trajectories: Vec<Trajectory>,
-    pub episodes: Vec<Episode>,
-    pub skipped: Vec<Skipped>,
-    /// Episodes left out on purpose, not by error: by an option (RxR's language filter) or a
-    /// reader's rule (LeRobot look-down episodes).
-    pub filtered: usize,
-}

@@ -118,6 +118,8 @@ pub struct SourceSummary {
     pub trajectories: Vec<TrajectorySummary>,
     pub episodes: Vec<EpisodeSummary>,
     pub skipped: Vec<Skipped>,
+    /// Episodes left out on purpose, not by error: by an option (RxR's language filter) or a
+    /// reader's rule (LeRobot look-down episodes).
     pub filtered: usize,
 }
 

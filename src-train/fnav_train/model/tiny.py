@@ -57,16 +57,6 @@ def tiny_qwen3vl_config(hidden: int = 64, layers: int = 2, vision_depth: int = 2
     )
 
 
-def tiny_chat_tokenizer():
-    """The word-level tokenizer of :mod:`fnav_train.model.word_tokenizer` over the prompt's words alone
-    (every instruction word is unknown to it), with the special-token ids above: for tests of
-    random models that read no instruction. A run of ``model.kind: tiny`` makes its own, covering
-    its datasets' instructions (``data.tokenizer: tiny``)."""
-    from fnav_train.model.word_tokenizer import build_word_tokenizer
-
-    return build_word_tokenizer()
-
-
 def tiny_vocabulary(tokenizer) -> tuple[int, dict]:
     """``(vocabulary size, the Qwen3-VL config's special-token ids)`` of a ``tokenizers.Tokenizer``
     (the size covers its largest id)."""

@@ -61,7 +61,9 @@ def prompt_words(system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
 def build_word_tokenizer(instructions: Iterable[str] = (), *, system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
                          user_template: str = DEFAULT_USER_TEMPLATE):
     """A word-level ``tokenizers.Tokenizer`` over the prompt's words and every word of
-    ``instructions`` (deterministic: the same words give the same file)."""
+    ``instructions`` (deterministic: the same words give the same file). Without instructions,
+    the prompt's words alone (every instruction word unknown): what tests of random models that
+    read no instruction use."""
     from tokenizers import AddedToken, Tokenizer, models, pre_tokenizers
 
     words = set(prompt_words(system_prompt, user_template))

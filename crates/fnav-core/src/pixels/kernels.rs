@@ -15,7 +15,8 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::rc::Rc;
 
-use super::{coeffs, fixed_point, Sample, PRECISION_BITS};
+use super::resample::{coeffs, fixed_point};
+use super::{Sample, PRECISION_BITS};
 
 const LANES: usize = 8;
 const BIAS: i32 = 1 << (PRECISION_BITS - 1);

@@ -153,7 +153,7 @@ fn read_scene(base: &Arc<Path>, root: &Path, camera: &str, collector: &mut Colle
         match made {
             Ok(Some(made)) => collector.add(&label, Ok(made)),
             Ok(None) => {
-                collector.out.filtered += instructions(&record).map_or(1, |i| i.len());
+                collector.filter(instructions(&record).map_or(1, |i| i.len()));
                 Ok(())
             }
             Err(e) => collector.add(&label, Err(e)),

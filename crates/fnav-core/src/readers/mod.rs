@@ -7,26 +7,18 @@ pub mod ros2;
 pub mod streamvln;
 pub mod vlnce;
 
-use crate::episode::{Episode, SourceEpisodes, Trajectory, STOP};
+use crate::episode::{Episode, Trajectory, STOP};
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::source::{OnError, SourceKind, SourceSpec};
 use crate::spill::{EpisodeSummary, SourceSummary, SpillWriter, TrajectorySummary};
 
-/// Reads one source into episodes. File-level problems (unreadable or malformed files) always
-/// fail; episode-level problems fail or are skipped and listed, as `on_error` says.
-pub fn read_source(spec: &SourceSpec, on_error: OnError) -> Result<SourceEpisodes> {
-    let mut collector = Collector::new(spec, on_error, None);
-    read_into(spec, &mut collector)?;
-    Ok(collector.out)
-}
-
 /// Reads one source for a build: each trajectory goes to `spill` as it is made, and only its
-/// summary is kept (`out.trajectories` and `out.episodes` stay empty).
+/// summary is kept. File-level problems (unreadable or malformed files) always fail;
+/// episode-level problems fail or are skipped and listed, as `on_error` says.
 pub fn read_source_spilled(spec: &SourceSpec, on_error: OnError, spill: &mut SpillWriter) -> Result<SourceSummary> {
-    let mut collector = Collector::new(spec, on_error, Some(spill));
+    let mut collector = Collector::new(spec, on_error, spill);
     read_into(spec, &mut collector)?;
-    let Collector { out, summary, .. } = collector;
-    Ok(SourceSummary { skipped: out.skipped, filtered: out.filtered, ..summary })
+    Ok(collector.summary)
 }
 
 fn read_into(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
@@ -40,18 +32,17 @@ fn read_into(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
 }
 
 /// Collects episodes as a reader makes them, applying the source's id prefix and the error
-/// policy in one place; in a build, it spills each trajectory and keeps its summary.
+/// policy in one place; it spills each trajectory and keeps its summary.
 pub struct Collector<'a> {
     source: &'a SourceSpec,
     on_error: OnError,
-    spill: Option<&'a mut SpillWriter>,
-    pub out: SourceEpisodes,
+    spill: &'a mut SpillWriter,
     summary: SourceSummary,
 }
 
 impl<'a> Collector<'a> {
-    pub fn new(source: &'a SourceSpec, on_error: OnError, spill: Option<&'a mut SpillWriter>) -> Self {
-        Collector { source, on_error, spill, out: SourceEpisodes::default(), summary: SourceSummary::default() }
+    pub fn new(source: &'a SourceSpec, on_error: OnError, spill: &'a mut SpillWriter) -> Self {
+        Collector { source, on_error, spill, summary: SourceSummary::default() }
     }
 
     /// Adds a trajectory and the episodes over it, or records why they were skipped.
@@ -61,37 +52,30 @@ impl<'a> Collector<'a> {
                 for episode in &mut episodes {
                     episode.id.insert_str(0, &self.source.prefix);
                 }
-                match self.spill.as_deref_mut() {
-                    Some(spill) => {
-                        let index = self.summary.trajectories.len() as u32;
-                        let at = spill.push(&trajectory, &episodes)?;
-                        self.summary.trajectories.push(TrajectorySummary {
-                            at,
-                            frames: trajectory.frames.len() as u32,
-                            first_episode: self.summary.episodes.len() as u32,
-                            name_bytes: trajectory.frames.iter().map(|f| f.name.len() as u64).sum(),
-                        });
-                        self.summary.episodes.extend(episodes.iter().map(|e| EpisodeSummary::of(e, index)));
-                    }
-                    None => {
-                        let index = self.out.trajectories.len();
-                        self.out.trajectories.push(trajectory);
-                        for episode in &mut episodes {
-                            episode.trajectory = index;
-                        }
-                        self.out.episodes.extend(episodes);
-                    }
-                }
+                let index = self.summary.trajectories.len() as u32;
+                let at = self.spill.push(&trajectory, &episodes)?;
+                self.summary.trajectories.push(TrajectorySummary {
+                    at,
+                    frames: trajectory.frames.len() as u32,
+                    first_episode: self.summary.episodes.len() as u32,
+                    name_bytes: trajectory.frames.iter().map(|f| f.name.len() as u64).sum(),
+                });
+                self.summary.episodes.extend(episodes.iter().map(|e| EpisodeSummary::of(e, index)));
                 Ok(())
             }
             Err(err) => self.skip(Some(label), err),
         }
     }
 
+    /// Counts `count` episodes left out on purpose (an option's or a reader's rule, not an error).
+    pub fn filter(&mut self, count: usize) {
+        self.summary.filtered += count;
+    }
+
     pub fn skip(&mut self, label: Option<&str>, err: FnavError) -> Result<()> {
         match (self.on_error, err.problem()) {
             (OnError::Skip, Some(problem)) => {
-                self.out.skipped.push(crate::episode::Skipped {
+                self.summary.skipped.push(crate::episode::Skipped {
                     source: self.source.name.clone(),
                     episode: label.map(str::to_string),
                     problem: problem.as_str().to_string(),
@@ -145,4 +129,19 @@ pub(crate) fn check_episode(
         ));
     }
     Ok(())
+}
+
+/// Trajectories with the episodes over each, as a reader made them.
+#[cfg(test)]
+pub(crate) type Read = Vec<(Trajectory, Vec<Episode>)>;
+
+/// What tests of a reader look at: a source read through a scratch spill, loaded back.
+#[cfg(test)]
+pub(crate) fn read_back(spec: &SourceSpec, on_error: OnError) -> Result<(SourceSummary, Read)> {
+    let scratch = crate::spill::ScratchDir::create()?;
+    let mut spill = SpillWriter::create(&scratch)?;
+    let summary = read_source_spilled(spec, on_error, &mut spill)?;
+    let spilled = spill.finish()?;
+    let loaded = summary.trajectories.iter().map(|t| spilled.load(t.at)).collect::<Result<Vec<_>>>()?;
+    Ok((summary, loaded))
 }

@@ -74,7 +74,7 @@ pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
         };
         if let Some(language) = language_of(&record) {
             if !languages.iter().any(|l| *l == language) {
-                collector.out.filtered += 1;
+                collector.filter(1);
                 return Ok(());
             }
         }

@@ -675,14 +675,14 @@ mod tests {
             let path = dir.path().join(format!("{name}.mcap"));
             write_bag(&path, compression);
             let spec = SourceSpec::parse(&format!("ros2:{}", path.display())).unwrap();
-            let out = crate::readers::read_source(&spec, crate::source::OnError::Fail).unwrap();
-            let episode = &out.episodes[0];
+            let (_, read) = crate::readers::read_back(&spec, crate::source::OnError::Fail).unwrap();
+            let (trajectory, episodes) = &read[0];
+            let episode = &episodes[0];
             assert_eq!(episode.id, name);
             assert_eq!(episode.instruction, "go ahead");
             assert_eq!(episode.actions, vec![MOVE_FORWARD, MOVE_FORWARD, STOP]);
             // The states are at 0, 0.25 and 0.5 m: 0.0 s, 0.5 s and 1.0 s.
-            let frames: Vec<&[u8]> =
-                out.trajectories[0].frames.iter().map(|f| &f.bytes.as_ref().unwrap()[..]).collect();
+            let frames: Vec<&[u8]> = trajectory.frames.iter().map(|f| &f.bytes.as_ref().unwrap()[..]).collect();
             assert_eq!(frames, vec![&b"frame 0"[..], b"frame 5", b"frame 10"]);
         }
     }
