@@ -70,14 +70,16 @@ from pathlib import Path
 
 T_START = time.perf_counter()
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # released_reference
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from released_reference import RELEASED_VGGT_WIDTH as VGGT_WIDTH  # noqa: E402
+from released_reference import released_load_and_preprocess_images  # noqa: E402
 
 N_FRAMES = 9
-VGGT_WIDTH = 644
 SMALL = dict(n_episodes=40, size=(640, 480), episode_len=(40, 60), pool_size=256, seed=0, quality=90)
 # 20 trajectories x 250 steps x 486 instructions = 2,430,000 samples over 5,000 shared 640x480 frames.
 BIG = dict(n_videos=20, instructions_per_video=486, size=(640, 480), episode_len=(250, 250), pool_size=64, seed=0)
@@ -200,30 +202,6 @@ def ensure_text_cache(ds_path: Path) -> None:
 
 # ---------------------------------------------------------------------------------------------
 # The released data path (behaviour of FutureNav's data_qwen.py / data_qwen_obshead.py)
-
-
-def released_load_and_preprocess_images(images, target_size: int = VGGT_WIDTH) -> torch.Tensor:
-    """VGGT ``load_and_preprocess_images(mode="crop")`` as FutureNav uses it (width 644, PIL or path)."""
-    from PIL import Image
-
-    out = []
-    for img in images:
-        if isinstance(img, str):
-            img = Image.open(img)
-        if img.mode == "RGBA":
-            background = Image.new("RGBA", img.size, (255, 255, 255, 255))
-            img = Image.alpha_composite(background, img)
-        img = img.convert("RGB")
-        width, height = img.size
-        new_width = target_size
-        new_height = round(height * (new_width / width) / 14) * 14
-        img = img.resize((new_width, new_height), Image.Resampling.BICUBIC)
-        t = torch.from_numpy(np.array(img)).permute(2, 0, 1).float().div(255)  # TF.ToTensor
-        if new_height > target_size:
-            start = (new_height - target_size) // 2
-            t = t[:, start:start + target_size, :]
-        out.append(t)
-    return torch.stack(out)
 
 
 def released_preprocess_qwen_2_visual(sources, tokenizer, grid_thw):

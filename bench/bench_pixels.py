@@ -23,7 +23,9 @@ import argparse
 import io
 import json
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -31,6 +33,9 @@ from PIL import Image
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
 from fnav_data.pixels import decode_rgb, process_images
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from released_reference import released_vggt_image  # noqa: E402
 
 N_FRAMES = 9
 
@@ -46,18 +51,6 @@ def frames() -> list[bytes]:
         Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(buf, "JPEG", quality=90)
         out.append(buf.getvalue())
     return out
-
-
-def released_vggt(data: bytes, width: int = 644) -> torch.Tensor:
-    img = Image.open(io.BytesIO(data)).convert("RGB")
-    w, h = img.size
-    new_h = round(h * (width / w) / 14) * 14
-    img = img.resize((width, new_h), Image.Resampling.BICUBIC)
-    t = torch.from_numpy(np.array(img)).permute(2, 0, 1).float().div(255)
-    if new_h > width:
-        s = (new_h - width) // 2
-        t = t[:, s : s + width]
-    return t
 
 
 def timed(fn, repeat: int) -> float:
@@ -88,12 +81,12 @@ def main() -> None:
 
     def vggt_ref():
         for b in batch:
-            released_vggt(b)
+            released_vggt_image(b)
 
     def released_both():
         for b in batch:
             proc(Image.open(io.BytesIO(b)).convert("RGB"), return_tensors="pt")
-            released_vggt(b)
+            released_vggt_image(b)
 
     rows = [
         ("decode only, Pillow", lambda: [np.asarray(Image.open(io.BytesIO(b)).convert("RGB")) for b in batch], None),

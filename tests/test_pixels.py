@@ -24,6 +24,7 @@ from PIL import Image
 
 import fnav_data
 from fnav_data.pixels import decode_rgb, process_images, smart_resize
+from released_reference import released_vggt_image
 
 transformers = pytest.importorskip("transformers")
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import (  # noqa: E402
@@ -64,23 +65,6 @@ def encode(array, fmt, **kwargs):
     return buf.getvalue()
 
 
-def released_vggt(data: bytes, width: int = 644) -> np.ndarray:
-    """load_and_preprocess_images([img], mode="crop") of the FutureNav/JanusVLN VGGT copy."""
-    img = Image.open(io.BytesIO(data))
-    if img.mode == "RGBA":
-        background = Image.new("RGBA", img.size, (255, 255, 255, 255))
-        img = Image.alpha_composite(background, img)
-    img = img.convert("RGB")
-    w, h = img.size
-    new_h = round(h * (width / w) / 14) * 14
-    img = img.resize((width, new_h), Image.Resampling.BICUBIC)
-    t = torch.from_numpy(np.array(img)).permute(2, 0, 1).float().div(255)
-    if new_h > width:
-        start = (new_h - width) // 2
-        t = t[:, start : start + width, :]
-    return t.numpy()
-
-
 ODD_SIZES = [(640, 480), (480, 640), (333, 251), (97, 61), (1000, 700), (300, 1000), (2100, 1500), (257, 257)]
 
 
@@ -98,7 +82,7 @@ def test_png_pixel_values_equal_transformers_qwen3_vl_processor(processor, size)
 def test_png_images_vggt_equal_released_preprocessing(size):
     data = encode(scene(*size, seed=size[1]), "PNG")
     ours = process_images([data], qwen=False)["images_vggt"]
-    ref = released_vggt(data)
+    ref = released_vggt_image(data).numpy()
     assert ours.shape == (1, *ref.shape)
     assert np.abs(ours[0] - ref).max() == 0.0
 
@@ -121,7 +105,7 @@ def test_jpeg_q90_640x480_within_decoder_tolerance(processor, subsampling):
     ref = processor(Image.open(io.BytesIO(data)), return_tensors="np")
     np.testing.assert_array_equal(ours["image_grid_thw"], ref["image_grid_thw"])
     dq = np.abs(ours["pixel_values"] - ref["pixel_values"])
-    dv = np.abs(ours["images_vggt"][0] - released_vggt(data))
+    dv = np.abs(ours["images_vggt"][0] - released_vggt_image(data).numpy())
     # Measured: max 3 (4:4:4) / 4 (4:2:0) levels, mean 0.02 / 0.38 levels.
     assert dq.max() <= 5 * LEVEL_QWEN + 1e-6
     assert dq.mean() <= 0.5 * LEVEL_QWEN
@@ -157,7 +141,7 @@ def test_alpha_is_composited_on_white_as_transformers_does(processor):
     ours = process_images([data])
     ref = processor(Image.open(io.BytesIO(data)), return_tensors="np")
     assert np.abs(ours["pixel_values"] - ref["pixel_values"]).max() == 0.0
-    assert np.abs(ours["images_vggt"][0] - released_vggt(data)).max() == 0.0
+    assert np.abs(ours["images_vggt"][0] - released_vggt_image(data).numpy()).max() == 0.0
 
 
 @pytest.mark.parametrize("mode", ["L", "LA", "P", "RGBA"])
@@ -184,7 +168,7 @@ def test_qwen_source_vggt_reproduces_released_futurenav_path():
     """Released training/eval: processor(vggt_image[:, :H32, :W32], do_rescale=False)."""
     data = encode(scene(640, 480, seed=7), "PNG")
     ours = process_images([data], qwen_source="vggt", min_pixels=784, max_pixels=1_605_632)
-    v = torch.from_numpy(released_vggt(data))
+    v = released_vggt_image(data)
     _, h, w = v.shape
     h -= (h // 16) % 2 * 16
     w -= (w // 16) % 2 * 16
@@ -203,7 +187,7 @@ def test_mixed_shapes_pad_vggt_with_white_and_concatenate_patches(processor):
     out = process_images([a, b])
     assert out["images_vggt"].shape == (2, 3, 644, 644)
     top = (644 - 490) // 2
-    np.testing.assert_array_equal(out["images_vggt"][0, :, top : top + 490], released_vggt(a))
+    np.testing.assert_array_equal(out["images_vggt"][0, :, top : top + 490], released_vggt_image(a).numpy())
     assert (out["images_vggt"][0, :, :top] == 1.0).all()
     ref = processor([Image.open(io.BytesIO(a)), Image.open(io.BytesIO(b))], return_tensors="np")
     np.testing.assert_array_equal(out["image_grid_thw"], ref["image_grid_thw"])
