@@ -13,7 +13,7 @@ from fnav_data import _core, cli, encoders, features, pixels, synth, text
 
 
 def subcommand(name: str):
-    parser = cli._parser()
+    parser = cli.build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
     return sub.choices[name]
 

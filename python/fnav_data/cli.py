@@ -1,4 +1,10 @@
-"""The `fnav-data` command line."""
+"""The `fnav-data` command line.
+
+The idiom of both packages' command lines (``fnav-train``'s too): each subcommand has one
+``add_<name>_command(subcommands)`` function that registers its parser and sets ``handler``;
+:data:`COMMANDS` lists them; ``main`` runs the handler and prints an error as ``PROG: error:``
+(here with a ``PROG: hint:`` of what to do next).
+"""
 
 from __future__ import annotations
 
@@ -7,11 +13,14 @@ import json
 import sys
 import textwrap
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from fnav_data import _core, errors
 from fnav_data.encoders import DEFAULT_DEVICE
 from fnav_data.features import DEFAULT_ENCODE_BATCH
+
+PROG = "fnav-data"
 
 EPILOG_BUILD = """\
 sources (repeat --source; KIND:PATH[,key=value...]):
@@ -396,28 +405,8 @@ def _cmd_synth_world(args) -> int:
     return 0
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="fnav-data",
-        description="Turn VLN trajectories into MCAP training shards with a memory-mapped sample index.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=textwrap.dedent("""\
-            typical flow:
-              fnav-data make-sample /tmp/fnav-sample            # synthetic inputs in the real layouts
-              fnav-data synth-world /tmp/fnav-world             # a navigable world with expert episodes
-              fnav-data build-shards --source ... --out DIR     # shards + index + manifest
-              fnav-data merge PART... --out DIR                 # join a partitioned build (--part I/N)
-              fnav-data inspect DIR                             # what is in it
-              fnav-data encode-features DIR --encoder NAME      # pooled spatial-feature targets
-              fnav-data feature-stats DIR NAME                  # their covariance and whitening
-              fnav-data verify DIR                              # every CRC and index entry
-              fnav-data export DIR --format futurenav-json OUT.json
-            run `fnav-data COMMAND --help` for each command's options."""),
-    )
-    p.add_argument("--version", action="version", version=f"fnav-data {_core.__version__}")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    b = sub.add_parser("build-shards", help="build a dataset from one or more sources",
+def add_build_shards_command(subcommands) -> None:
+    b = subcommands.add_parser("build-shards", help="build a dataset from one or more sources",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG_BUILD)
     b.add_argument("--source", action="append", required=True, metavar="KIND:PATH[,k=v...]",
                    help="an input source (repeatable; see below)")
@@ -437,9 +426,11 @@ def _parser() -> argparse.ArgumentParser:
                         "balanced by frames; join the parts with `fnav-data merge`")
     b.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
-    b.set_defaults(run=_cmd_build)
+    b.set_defaults(handler=_cmd_build)
 
-    g = sub.add_parser(
+
+def add_merge_command(subcommands) -> None:
+    g = subcommands.add_parser(
         "merge", help="join the parts of a partitioned build (build-shards --part) into one dataset",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=textwrap.dedent("""\
@@ -459,29 +450,38 @@ def _parser() -> argparse.ArgumentParser:
                    help="link: hard links, same file system (default); copy: for another file system")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     g.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
-    g.set_defaults(run=_cmd_merge)
+    g.set_defaults(handler=_cmd_merge)
 
-    i = sub.add_parser("inspect", help="sources, counts, bytes, actions, episode lengths, shards, skipped episodes")
+
+def add_inspect_command(subcommands) -> None:
+    i = subcommands.add_parser("inspect",
+                               help="sources, counts, bytes, actions, episode lengths, shards, skipped episodes")
     i.add_argument("path")
     i.add_argument("--json", action="store_true", help="machine-readable output")
     i.add_argument("--sample", type=int, metavar="N", help="print sample N's chat text and frame list instead")
-    i.set_defaults(run=_cmd_inspect)
+    i.set_defaults(handler=_cmd_inspect)
 
-    v = sub.add_parser("verify", help="check every checksum, chunk CRC and index entry (exit 1 on problems)")
+
+def add_verify_command(subcommands) -> None:
+    v = subcommands.add_parser("verify", help="check every checksum, chunk CRC and index entry (exit 1 on problems)")
     v.add_argument("path")
     v.add_argument("--json", action="store_true")
     v.add_argument("--max-problems", type=int, default=20, help="problems to list (default 20)")
     v.add_argument("-q", "--quiet", action="store_true")
-    v.set_defaults(run=_cmd_verify)
+    v.set_defaults(handler=_cmd_verify)
 
-    e = sub.add_parser("export", help="write the per-step JSON the released FutureNav/JanusVLN loader reads")
+
+def add_export_command(subcommands) -> None:
+    e = subcommands.add_parser("export", help="write the per-step JSON the released FutureNav/JanusVLN loader reads")
     e.add_argument("path")
     e.add_argument("out", help="output .json file")
     e.add_argument("--format", choices=["futurenav-json"], default="futurenav-json")
     e.add_argument("-q", "--quiet", action="store_true")
-    e.set_defaults(run=_cmd_export)
+    e.set_defaults(handler=_cmd_export)
 
-    f = sub.add_parser(
+
+def add_encode_features_command(subcommands) -> None:
+    f = subcommands.add_parser(
         "encode-features",
         help="compute pooled spatial-feature targets for every frame (resumable)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -514,9 +514,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="pooling threads (default %(default)s: one per core)")
     f.add_argument("--overwrite", action="store_true", help="discard an existing cache of this name")
     f.add_argument("-q", "--quiet", action="store_true")
-    f.set_defaults(run=_cmd_encode)
+    f.set_defaults(handler=_cmd_encode)
 
-    t = sub.add_parser(
+
+def add_tokenize_command(subcommands) -> None:
+    t = subcommands.add_parser(
         "tokenize",
         help="tokenise the dataset's prompts once, so that loaders start without parsing tokenizer.json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -537,9 +539,11 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--user-template", help="the user text after the images, with {instruction} "
                                            "(default: the released evaluation text)")
     t.add_argument("-q", "--quiet", action="store_true")
-    t.set_defaults(run=_cmd_tokenize)
+    t.set_defaults(handler=_cmd_tokenize)
 
-    s = sub.add_parser(
+
+def add_feature_stats_command(subcommands) -> None:
+    s = subcommands.add_parser(
         "feature-stats",
         help="covariance, eigendecomposition and whitening matrix of a complete feature cache",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -560,9 +564,11 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, default=_core.DEFAULT_STATS_THREADS,
                    help="threads (default %(default)s: one per core); output is identical at any count")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
-    s.set_defaults(run=_cmd_feature_stats)
+    s.set_defaults(handler=_cmd_feature_stats)
 
-    w = sub.add_parser(
+
+def add_synth_world_command(subcommands) -> None:
+    w = subcommands.add_parser(
         "synth-world", help="a procedural indoor world: expert episodes in the VLN-CE and StreamVLN layouts",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=textwrap.dedent("""\
@@ -606,13 +612,55 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     w.add_argument("--overwrite", action="store_true", help="replace OUT if it holds files")
     w.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    w.set_defaults(run=_cmd_synth_world)
+    w.set_defaults(handler=_cmd_synth_world)
 
-    m = sub.add_parser("make-sample", help="write the built-in synthetic sample sources (VLN-CE, StreamVLN, chat)")
+
+def add_make_sample_command(subcommands) -> None:
+    m = subcommands.add_parser("make-sample",
+                               help="write the built-in synthetic sample sources (VLN-CE, StreamVLN, chat)")
     m.add_argument("out")
     m.add_argument("--print-sources", action="store_true",
                    help="also print each --source spec on its own line (stderr)")
-    m.set_defaults(run=_cmd_make_sample)
+    m.set_defaults(handler=_cmd_make_sample)
+
+
+#: Every subcommand's registration (each sets its ``handler``), in the order --help lists them.
+COMMANDS: list[Callable] = [
+    add_build_shards_command,
+    add_merge_command,
+    add_inspect_command,
+    add_verify_command,
+    add_export_command,
+    add_encode_features_command,
+    add_tokenize_command,
+    add_feature_stats_command,
+    add_synth_world_command,
+    add_make_sample_command,
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Turn VLN trajectories into MCAP training shards with a memory-mapped sample index.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=textwrap.dedent("""\
+            typical flow:
+              fnav-data make-sample /tmp/fnav-sample            # synthetic inputs in the real layouts
+              fnav-data synth-world /tmp/fnav-world             # a navigable world with expert episodes
+              fnav-data build-shards --source ... --out DIR     # shards + index + manifest
+              fnav-data merge PART... --out DIR                 # join a partitioned build (--part I/N)
+              fnav-data inspect DIR                             # what is in it
+              fnav-data encode-features DIR --encoder NAME      # pooled spatial-feature targets
+              fnav-data feature-stats DIR NAME                  # their covariance and whitening
+              fnav-data verify DIR                              # every CRC and index entry
+              fnav-data export DIR --format futurenav-json OUT.json
+            run `fnav-data COMMAND --help` for each command's options."""),
+    )
+    p.add_argument("--version", action="version", version=f"fnav-data {_core.__version__}")
+    subcommands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for register in COMMANDS:
+        register(subcommands)
     return p
 
 
@@ -670,12 +718,13 @@ def _hint(e: BaseException, args: argparse.Namespace) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    """Runs one subcommand; its exit code: 1 on an error, with its message and what to do next."""
+    args = build_parser().parse_args(argv)
     try:
-        return args.run(args)
+        return args.handler(args)
     except (errors.FnavError, OSError, ValueError, TypeError) as e:
-        print(f"error: {_describe(e)}", file=sys.stderr)
+        print(f"{PROG}: error: {_describe(e)}", file=sys.stderr)
         hint = _hint(e, args)
         if hint:
-            print(f"hint: {hint}", file=sys.stderr)
+            print(f"{PROG}: hint: {hint}", file=sys.stderr)
         return 1
