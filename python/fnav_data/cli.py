@@ -4,6 +4,9 @@ The idiom of both packages' command lines (``fnav-train``'s too): each subcomman
 ``add_<name>_command(subcommands)`` function that registers its parser and sets ``handler``;
 :data:`COMMANDS` lists them; ``main`` runs the handler and prints an error as ``PROG: error:``
 (here with a ``PROG: hint:`` of what to do next).
+
+Why one module of ~730 lines: ten subcommands, each a parser and a handler of a few lines over a
+library call, and the hints that name their flags; split, the hints would import every command.
 """
 
 from __future__ import annotations

@@ -25,6 +25,9 @@ Frames are real JPEG/PNG files (gradient, shapes, low-frequency texture and fine
 640×480 quality-90 JPEG encodes to ~40–60 KB, like a real render. For large runs a pool of
 distinct frames is rendered once and every file is made unique cheaply: a JPEG COM segment (or a
 PNG ``tEXt`` chunk) carrying the frame's id, so files differ byte-wise and still decode.
+
+Why one module of ~900 lines: the writers of the five layouts share one synthetic content (frames,
+actions, instructions, scans, prefix-stable episodes); each writer is one function.
 """
 
 from __future__ import annotations

@@ -1,6 +1,10 @@
 //! `build-shards`: read every source, check every frame, plan samples, write MCAP shards in
 //! parallel on a local thread pool, then the index, then the manifest. Ids, shard boundaries
 //! and file contents depend only on the inputs and options, never on the thread count.
+//!
+//! Why one module of ~700 lines: the stages share the build's options, scratch spill and error
+//! policy, and run in this order; the readers, planner, shard writer, index and manifest they call
+//! are modules of their own.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};

@@ -27,6 +27,9 @@
 //! order of accumulation within each), so the files are byte-identical at any count. The
 //! eigendecomposition (faer's self-adjoint EVD) and the whitening product run sequentially in
 //! float64.
+//!
+//! Why one module of ~660 lines (a sixth of it tests): the streamed product, the decomposition and
+//! the files they become are one computation whose determinism rules above hold across all of it.
 
 use std::fs::File;
 use std::io::Write;

@@ -6,6 +6,10 @@
 //! a killed or failed run never leaves a valid block that is not, and a rerun resumes. A valid
 //! row is never written again, so readers may read valid rows while a resumed encode writes the
 //! others (see [`crate::mapped`]).
+//!
+//! Why one module of ~830 lines: the cache's format, writer and reader must agree byte for byte
+//! (headers, validity and checksums), so they live together; the statistics over it are
+//! `feature_stats`.
 
 use std::fs::{File, OpenOptions};
 use std::io::Write;

@@ -11,6 +11,10 @@
 //! or write it while native code writes it, and the two outputs are checked not to overlap: that
 //! is what makes writing through `&mut [T]` with the GIL released sound. The encoded frames are
 //! borrowed from their `bytes` objects (no copy).
+//!
+//! Why one module of ~720 lines: the batch path's bindings and the memory they fill (page buffers,
+//! shared slots, the fill guard) are one soundness argument, stated above; splitting them would
+//! spread it over files.
 
 use fnav_core::page_buffer::PageBuffer;
 use fnav_core::pixels::{self as px, BatchOptions, BatchPlan, QwenOptions, QwenSource, VggtOptions};

@@ -31,6 +31,10 @@ DTW comes in two variants and every result names the one it used:
 
 The goal distance comes from the caller (a simulator's or a grid's geodesic); Euclidean is the
 fallback. This module never imports a simulator.
+
+Why one module of ~630 lines: every metric reads the same validated episode record (one
+``MetricsInputError`` for all), and the two DTW variants are nDTW/SDTW's inner loops; split, each
+part would import the other's record and error.
 """
 
 from __future__ import annotations

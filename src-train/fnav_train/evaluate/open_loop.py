@@ -36,6 +36,10 @@ heads were trained in, what the training loss reports (the same for ``target_nor
 
 The result is a JSON-serialisable dict; it keeps the raw sums, so :func:`merge_open_loop`
 combines the results of several ranks or shards exactly.
+
+Why one module of ~530 lines: the one pass and its report share every intermediate (per-class
+counts, paired feature rows, the baselines of the same batches); most of its length is the policy
+accuracy's teacher-forcing argument below and the table's formatting.
 """
 
 from __future__ import annotations

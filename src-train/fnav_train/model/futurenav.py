@@ -3,6 +3,10 @@
 State-dict names equal the released FutureNav checkpoint's: ``model.*`` and ``lm_head.*``
 (the Qwen3-VL backbone), ``vggt.aggregator.*`` (spatial encoder), ``merger_vggt.*``,
 ``forward_head.*``, ``inverse_head.*``, ``gen_head.*``, ``inverse_next_proj.*``.
+
+Why one module of ~600 lines: the model class, whose loading, fusion and forward pass share the
+backbone's internals; the heads, objectives, targets, positions, batch contract and spatial
+encoder are modules of their own beside it.
 """
 
 from __future__ import annotations

@@ -46,6 +46,10 @@ rule can still show their frame). ``GET /health`` reports the bytes kept (``kept
 Sessions idle for ``session_timeout`` seconds
 expire: a periodic sweep drops them, and a session found idle too long on access is dropped there
 too; either way it then answers 404 "expired".
+
+Why one module of ~640 lines: the routes, the sessions they share and the limits that guard
+them (frame size, session count, idle expiry) are one protocol; the agent and inference it
+drives are modules of their own.
 """
 
 from __future__ import annotations

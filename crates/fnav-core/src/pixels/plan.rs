@@ -1,5 +1,8 @@
 //! A batch's layout from its headers ([`BatchPlan::new`]), then one pass that decodes, resamples
 //! and writes every frame into the caller's buffers ([`BatchPlan::fill`]).
+//!
+//! Why one module of ~590 lines: the layout and the fill (the fast path and the per-pixel
+//! reference the tests hold it to) must agree on every offset, so they live together.
 
 use super::resample::resize_planar_f32_into;
 use super::*;

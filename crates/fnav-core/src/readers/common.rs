@@ -1,5 +1,8 @@
 //! Helpers every reader shares: reading (gzipped) JSON with precise error positions, typed
 //! field access that names the field, and paths that must stay inside their root.
+//!
+//! Why one module of ~560 lines (a fifth of it tests): every reader needs all of these, and the
+//! streamed JSON list and its error positions are one serde visitor.
 
 use std::io::Read;
 use std::path::{Component, Path, PathBuf};

@@ -25,6 +25,9 @@
 //! camera frame within `max_frame_gap=` seconds (0.5; isolated dropped frames are fine), a pose
 //! that is not finite or lies more than `max_pose_jump=` metres (2.0) from the one before it (an
 //! odometry reset or a glitch would otherwise become thousands of forward steps).
+//!
+//! Why one module of ~700 lines (with its tests): the reader's options, topic selection, segments
+//! and checks are one pass over a bag; CDR decoding and discretisation are modules of their own.
 
 pub mod bag;
 pub mod cdr;
