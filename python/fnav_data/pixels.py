@@ -59,7 +59,8 @@ from fnav_data.errors import OptionError
 QWEN3_VL_MIN_PIXELS = _core.QWEN3_VL_MIN_PIXELS
 QWEN3_VL_MAX_PIXELS = _core.QWEN3_VL_MAX_PIXELS
 
-__all__ = ["QWEN3_VL_MAX_PIXELS", "QWEN3_VL_MIN_PIXELS", "check_image", "decode_rgb", "process_images", "smart_resize"]
+__all__ = ["QWEN3_VL_MAX_PIXELS", "QWEN3_VL_MIN_PIXELS", "check_image", "decode_rgb", "process_images", "smart_resize",
+           "vggt_geometry"]
 
 
 def process_images(
@@ -177,6 +178,13 @@ def smart_resize(
 ) -> tuple[int, int]:
     """transformers' ``smart_resize``: the (height, width) the Qwen processor resizes to."""
     return _core.smart_resize(height, width, factor, min_pixels, max_pixels)
+
+
+def vggt_geometry(height: int, width: int, vggt_width: int = _core.VGGT_WIDTH) -> tuple[int, int, int, int]:
+    """The released VGGT "crop" geometry of a ``height`` x ``width`` frame: ``(resized height,
+    resized width, crop top, cropped height)``; the spatial encoder sees the cropped
+    ``cropped height`` x ``resized width`` image."""
+    return _core.vggt_geometry(height, width, vggt_width)
 
 
 def check_image(image: bytes) -> tuple[str, int, int]:

@@ -4,7 +4,8 @@ Subcommands, one module each in :mod:`fnav_train.commands`: ``train``, ``resume`
 :mod:`fnav_train.train.loop`), ``eval`` (open- and closed-loop metrics of a checkpoint,
 :mod:`fnav_train.evaluate`), ``export`` (a checkpoint as a released-style model directory,
 :mod:`fnav_train.model.export`), ``serve`` (an exported model to robots over HTTP,
-:mod:`fnav_train.serve.server`), ``spatial-weights``, ``tokenizer``, ``dagger`` and ``plot`` (the
+:mod:`fnav_train.serve.server`), ``spatial-weights``, ``tokenizer``, ``dagger``, ``plan`` (memory and FLOPs of a recipe,
+:mod:`fnav_train.run.plan`) and ``plot`` (the
 losses and learning rates of ``RUN/log.jsonl``). ``eval`` and ``export`` rebuild the model of a
 checkpoint with :func:`fnav_train.run.model.load_run_model`, on one process.
 
@@ -25,6 +26,7 @@ from fnav_train.commands.common import EXAMPLES, PROG
 from fnav_train.commands.dagger import add_dagger_command
 from fnav_train.commands.evaluate import add_eval_command
 from fnav_train.commands.export import add_export_command
+from fnav_train.commands.plan import add_plan_command
 from fnav_train.commands.plot import add_plot_command
 from fnav_train.commands.train import add_resume_command, add_train_command
 from fnav_train.commands.serve import add_serve_command
@@ -35,7 +37,7 @@ from fnav_train.commands.tokenizer import add_tokenizer_command
 #: Every subcommand's registration, in the order --help lists them.
 COMMANDS: list[Callable] = [add_train_command, add_resume_command, add_eval_command, add_export_command,
                             add_serve_command, add_spatial_weights_command, add_tokenizer_command, add_dagger_command,
-                            add_plot_command]
+                            add_plan_command, add_plot_command]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -687,6 +687,17 @@ fn smart_resize(
     fnav_core::pixels::smart_resize(height, width, factor, min_pixels, max_pixels).map_err(to_py)
 }
 
+/// The released VGGT "crop" geometry of a `height` x `width` frame at output `width`
+/// `vggt_width`: `(resized height, resized width, crop top, cropped height)`.
+#[pyfunction]
+#[pyo3(signature = (height, width, vggt_width=px::VGGT_WIDTH))]
+fn vggt_geometry(height: usize, width: usize, vggt_width: usize) -> PyResult<(usize, usize, usize, usize)> {
+    if height == 0 || width == 0 || vggt_width == 0 {
+        return Err(to_py(FnavError::option("vggt_width", "frame and output sizes must be positive")));
+    }
+    Ok(fnav_core::pixels::vggt_geometry(height, width, &VggtOptions { width: vggt_width, ..VggtOptions::default() }))
+}
+
 /// Decodes one JPEG/PNG to 8-bit RGB (transparency over white): `(bytes, height, width)`,
 /// HWC order. The decode step of the batch path alone (tests, the decode-only ceiling).
 #[pyfunction]
@@ -715,6 +726,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(check_image, m)?)?;
     m.add_function(wrap_pyfunction!(output_buffer, m)?)?;
     m.add_function(wrap_pyfunction!(smart_resize, m)?)?;
+    m.add_function(wrap_pyfunction!(vggt_geometry, m)?)?;
     m.add_function(wrap_pyfunction!(sample_tables, m)?)?;
     m.add_function(wrap_pyfunction!(float_resample_taps, m)?)?;
     m.add_function(wrap_pyfunction!(fixed_resample_taps, m)?)?;

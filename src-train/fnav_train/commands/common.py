@@ -17,13 +17,17 @@ examples:
   fnav-train train --config src-train/configs/smoke-cpu.yaml --out runs/smoke \\
       --set 'data.datasets=[datasets/mini]'
 
-  # Qwen3-VL-4B on 8 GPUs of one node (DDP; --set distributed.strategy=fsdp to shard)
-  torchrun --nproc-per-node 8 -m fnav_train.cli train --config recipe.yaml --out runs/r1 \\
-      --set model.path=/models/Qwen3-VL-4B-Instruct \\
+  # what a recipe needs per GPU (memory, largest micro-batch, FLOPs), before renting any
+  fnav-train plan --config src-train/configs/futurenav-4b-0k.yaml --gpus 8 --gpu-memory 80
+
+  # Qwen3-VL-4B on 8 GPUs of one node (DDP; --set distributed.strategy=fsdp to shard); the
+  # recipe names model.path and model.spatial_weights, --set points them at your copies
+  torchrun --nproc-per-node 8 -m fnav_train.cli train --config src-train/configs/futurenav-4b-0k.yaml \\
+      --out runs/r1 --set model.path=/models/Qwen3-VL-4B-Instruct \\
       --set model.spatial_weights=/models/VGGT-1B/model.safetensors
 
   # check a config and print every resolved setting, without training
-  fnav-train train --config recipe.yaml --out runs/r2 --dry-run
+  fnav-train train --config src-train/configs/futurenav-4b-0k.yaml --out runs/r2 --dry-run
 
   # continue after a stop, a crash or a preemption, with the run's own config.yaml
   fnav-train resume runs/r1

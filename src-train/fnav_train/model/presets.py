@@ -1,7 +1,8 @@
-"""Published Qwen3-VL sizes, for random-weight runs (benchmarks, shape checks).
+"""Published Qwen3-VL sizes: what ``fnav-train plan`` plans for when the recipe's checkpoint is
+not on this machine, and random-weight runs (benchmarks, shape checks).
 
 For real training load the checkpoint's own config with ``FutureNavModel.from_qwen3vl``.
-Values mirror the public ``Qwen/Qwen3-VL-4B-Instruct`` config.json.
+Values mirror the public ``Qwen/Qwen3-VL-4B-Instruct`` and ``Qwen3-VL-8B-Instruct`` config.json.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from transformers import Qwen3VLConfig
 
 
 def qwen3vl_4b_config() -> Qwen3VLConfig:
+    """Values of the public ``Qwen/Qwen3-VL-4B-Instruct`` config.json."""
     return Qwen3VLConfig(
         text_config=dict(
             vocab_size=151936,
@@ -29,4 +31,28 @@ def qwen3vl_4b_config() -> Qwen3VLConfig:
             deepstack_visual_indexes=[5, 11, 17],
         ),
         tie_word_embeddings=True,
+    )
+
+
+def qwen3vl_8b_config() -> Qwen3VLConfig:
+    """Values of the public ``Qwen/Qwen3-VL-8B-Instruct`` config.json."""
+    return Qwen3VLConfig(
+        text_config=dict(
+            vocab_size=151936,
+            hidden_size=4096,
+            intermediate_size=12288,
+            num_hidden_layers=36,
+            num_attention_heads=32,
+            num_key_value_heads=8,
+            head_dim=128,
+            max_position_embeddings=262144,
+            rope_parameters={"rope_type": "default", "rope_theta": 5000000.0, "mrope_section": [24, 20, 20],
+                             "mrope_interleaved": True},
+        ),
+        vision_config=dict(
+            depth=27, hidden_size=1152, intermediate_size=4304, num_heads=16, out_hidden_size=4096,
+            patch_size=16, spatial_merge_size=2, temporal_patch_size=2, num_position_embeddings=2304,
+            deepstack_visual_indexes=[8, 16, 24],
+        ),
+        tie_word_embeddings=False,
     )

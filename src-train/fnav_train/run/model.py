@@ -59,7 +59,8 @@ from fnav_train.run.config import (
 from fnav_train.errors import FnavTrainError
 
 __all__ = ["LOADER_PATCH_SIZE", "RunError", "autocast", "build_model", "build_tokenizer", "check_instructions_readable",
-           "checkpoint_path", "load_checkpoint_weights", "load_run_model", "read_run_config", "training_history",
+           "checkpoint_path", "futurenav_config", "load_checkpoint_weights", "load_run_model", "read_run_config",
+           "training_history",
            "write_run_tokenizer"]
 
 #: The app-state key training saves the model (and optimizer) under (``fnav_train.train.loop``).
@@ -277,24 +278,32 @@ def check_instructions_readable(config: RunConfig, chat, say) -> None:
             f"tokenizer, data.tokenizer: {TINY_TOKENIZER} for a tiny model, or raise data.max_unknown_rate")
 
 
-def build_model(config: RunConfig, chat) -> nn.Module:
-    """The FutureNav model of ``config.model`` (on the CPU), objectives set, initialised from
-    ``model.init_seed`` (so every rank starts from the same weights)."""
+def futurenav_config(config: RunConfig, answer_end_token_ids: tuple[int, ...] | None = None):
+    """The :class:`FutureNavConfig` of ``config.model`` and ``config.objectives`` (the answer's
+    end tokens from the run's tokenizer; the default Qwen ``<|im_end|>`` without one)."""
     from fnav_train.model.config import FutureNavConfig
-    from fnav_train.model.futurenav import FutureNavModel
     from fnav_train.model.spatial.config import VGGTConfig
 
     settings = config.model
-    futurenav = FutureNavConfig(
+    ends = {} if answer_end_token_ids is None else {"answer_end_token_ids": answer_end_token_ids}
+    return FutureNavConfig(
         fusion_alpha=settings.fusion_alpha, fusion_mode=settings.fusion_mode,
         reference_frame=settings.reference_frame, spatial_context=settings.spatial_context,
         target_norm=settings.target_norm,
         train_visual_merger=settings.train_visual_merger, train_vision_tower=settings.train_vision_tower,
         merger_hidden_dim=settings.merger_hidden_dim,
-        answer_end_token_ids=(chat.im_end_id,),
         spatial=VGGTConfig.tiny() if settings.kind == "tiny" else VGGTConfig.vggt_1b(),
-        objectives=config.objectives,
+        objectives=config.objectives, **ends,
     )
+
+
+def build_model(config: RunConfig, chat) -> nn.Module:
+    """The FutureNav model of ``config.model`` (on the CPU), objectives set, initialised from
+    ``model.init_seed`` (so every rank starts from the same weights)."""
+    from fnav_train.model.futurenav import FutureNavModel
+
+    settings = config.model
+    futurenav = futurenav_config(config, answer_end_token_ids=(chat.im_end_id,))
     torch.manual_seed(settings.init_seed)
     if settings.kind == "tiny":
         from fnav_train.model.tiny import tiny_qwen3vl_config, tiny_vocabulary
