@@ -7,7 +7,6 @@ venv=${FNAV_VENV:-$HOME/.cache/fnav/venv}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$HOME/.cache/fnav/target}
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
 
-bash "$root/scripts/setup.sh"
 cd "$root"
 # pyo3's build script (clippy checks fnav-py) uses this interpreter rather than whichever python is
 # on PATH, so a different PATH does not rebuild pyo3.
@@ -16,6 +15,14 @@ export PYO3_PYTHON="$venv/bin/python"
 now_us() { echo "${EPOCHREALTIME/[.,]/}"; }  # microseconds (bash 5), whatever the locale's decimal mark
 since() { local us=$(($(now_us) - $1)); echo "$((us / 1000000)).$((us / 100000 % 10)) s"; }
 
+suite_start=$(now_us)
+timings=()
+# The time of every step so far, and the total (printed at the end, or where a step failed).
+summary() {
+  echo "== times: ${timings[*]}; total $(since "$suite_start")" >&2
+}
+trap 'summary' EXIT
+
 # gate NAME COMMAND...: runs one check and prints how long it took; set -e stops the script if it fails.
 gate() {
   local name=$1 start
@@ -23,14 +30,19 @@ gate() {
   echo "== $name" >&2
   start=$(now_us)
   "$@"
+  timings+=("$name $(since "$start") |")
   echo "== $name: passed in $(since "$start")" >&2
 }
+
+gate "set-up" bash "$root/scripts/setup.sh"
 
 gate "cargo fmt --check" cargo fmt --check
 gate "ruff check" "$venv/bin/ruff" check --quiet python tests src-train bench
 gate "stubtest fnav_data._core" "$venv/bin/python" -m mypy.stubtest fnav_data._core \
   --allowlist python/fnav_data/stubtest-allowlist.txt
-gate "cargo test (fnav-core)" cargo test --quiet -p fnav-core
+# --release --workspace: the dependencies, features and profile of set-up's extension build, so
+# its compiled dependencies are reused (fnav-py itself has no Rust tests).
+gate "cargo test (fnav-core)" cargo test --quiet --release --workspace
 gate "cargo clippy" cargo clippy --all-targets --quiet -- -D warnings
 
 echo "== pytest" >&2
@@ -43,6 +55,7 @@ set +e
 FNAV_STRICT_SKIPS=1 "$venv/bin/python" -m pytest -q "$@"
 status=$?
 set -e
+timings+=("pytest $(since "$start")")
 echo "== pytest: exit $status after $(since "$start")" >&2
 if [[ $status -eq 5 ]]; then
   echo "pytest collected no tests" >&2

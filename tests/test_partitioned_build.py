@@ -212,7 +212,7 @@ def test_the_cli_builds_parts_and_merges_them(tmp_path, inputs, capsys):
 
 # ------------------------------------------------------------------------------ the README's examples
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[1] / "docs" / "datasets.md"  # its partitioned-build examples
 
 
 def readme_block(marker: str) -> str:

@@ -394,7 +394,7 @@ mod tests {
 
     #[test]
     fn records_round_trip_through_a_mapped_file() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::spill::ScratchDir::create().unwrap();
         let sample = SampleEntry {
             episode: 3,
             step: 7,
@@ -431,7 +431,7 @@ mod tests {
 
     #[test]
     fn a_flipped_bit_in_a_record_is_caught_when_it_is_read() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::spill::ScratchDir::create().unwrap();
         let mut writer = IndexWriter::create::<FrameEntry>(dir.path(), FRAMES_FILE).unwrap();
         for k in 0..3u32 {
             writer.push(&FrameEntry { shard: 0, len: 100 + k, offset: 1000 * k as u64, crc: k }, b"").unwrap();
@@ -451,7 +451,7 @@ mod tests {
 
     #[test]
     fn an_index_without_checksums_is_refused_with_a_rebuild_message() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::spill::ScratchDir::create().unwrap();
         let path = dir.path().join(HISTORY_FILE);
         let mut old = MAGIC.to_vec();
         old.extend(1u32.to_le_bytes());
@@ -464,7 +464,7 @@ mod tests {
 
     #[test]
     fn a_record_size_mismatch_is_refused() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::spill::ScratchDir::create().unwrap();
         let writer = IndexWriter::create::<FrameEntry>(dir.path(), FRAMES_FILE).unwrap();
         writer.finish().unwrap();
         let err = IndexFile::<SampleEntry>::open(&dir.path().join(FRAMES_FILE)).err().unwrap();

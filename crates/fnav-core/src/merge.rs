@@ -381,7 +381,7 @@ mod tests {
 
     #[test]
     fn an_output_that_is_holds_or_lies_in_a_part_is_refused_however_spelled() {
-        let root = tempfile::tempdir().unwrap();
+        let root = crate::spill::ScratchDir::create().unwrap();
         let part = root.path().join("parts/0");
         std::fs::create_dir_all(&part).unwrap();
         let other = root.path().join("parts/1");

@@ -64,7 +64,7 @@ fn dataset_bytes(root: &Path) -> Vec<(String, Vec<u8>)> {
 
 #[test]
 fn frames_and_records_resolve_through_the_index() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(7, 5), (8, 12)]);
     let manifest = build_with(&src, &tmp.path().join("ds"), 2);
@@ -93,7 +93,7 @@ fn frames_and_records_resolve_through_the_index() {
 
 #[test]
 fn output_is_byte_identical_at_any_worker_count() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 9), (2, 4), (3, 14), (4, 6)]);
     build_with(&src, &tmp.path().join("one"), 1);
@@ -103,7 +103,7 @@ fn output_is_byte_identical_at_any_worker_count() {
 
 #[test]
 fn a_flipped_byte_in_a_shard_is_reported() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 6)]);
     let out = tmp.path().join("ds");
@@ -135,7 +135,7 @@ fn corruption(err: FnavError) -> Box<fnav_core::Corruption> {
 
 #[test]
 fn every_read_checks_what_it_returns() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 6), (2, 5)]);
     let out = tmp.path().join("ds");
@@ -192,7 +192,7 @@ fn build_part(src: &Path, out: &Path, part: Option<&str>) -> fnav_core::manifest
 
 #[test]
 fn merged_parts_are_the_one_build_byte_for_byte() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 4), (2, 9), (3, 3), (4, 7), (5, 6)]);
     let whole = build_part(&src, &tmp.path().join("whole"), None);

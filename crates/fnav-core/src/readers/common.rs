@@ -479,7 +479,7 @@ mod tests {
     #[test]
     fn lists_stream_element_by_element_from_plain_gzipped_and_keyed_files() {
         use std::io::Write;
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::spill::ScratchDir::create().unwrap();
         let plain = dir.path().join("a.json");
         std::fs::write(&plain, br#"[{"id": 1}, [2, 3], "four"]"#).unwrap();
         assert_eq!(streamed(&plain, None).unwrap(), ["0:{\"id\": 1}", "1:[2, 3]", "2:\"four\""]);
@@ -495,7 +495,7 @@ mod tests {
 
     #[test]
     fn a_bad_stream_names_what_is_wrong_and_a_reader_error_comes_back_whole() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::spill::ScratchDir::create().unwrap();
         let path = dir.path().join("a.json");
         std::fs::write(&path, b"[1, 2,\n 3").unwrap();
         let e = streamed(&path, None).unwrap_err();
@@ -541,7 +541,7 @@ mod tests {
 
     #[test]
     fn truncated_gzip_names_the_file() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::spill::ScratchDir::create().unwrap();
         let path = dir.path().join("val_seen.json.gz");
         let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
         std::io::Write::write_all(&mut enc, br#"{"episodes": [1, 2, 3, 4, 5, 6, 7, 8]}"#).unwrap();
@@ -554,7 +554,7 @@ mod tests {
 
     #[test]
     fn malformed_json_reports_line_and_column() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::spill::ScratchDir::create().unwrap();
         let path = dir.path().join("train.json");
         std::fs::write(&path, "[\n {\"id\": 1},\n {\"id\": }\n]").unwrap();
         let err = read_json(&path).unwrap_err().to_string();

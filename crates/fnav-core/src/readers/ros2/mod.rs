@@ -673,7 +673,7 @@ mod tests {
 
     #[test]
     fn a_bag_becomes_an_episode_with_the_nearest_frames() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::spill::ScratchDir::create().unwrap();
         for (name, compression) in [("plain", None), ("zstd", Some(mcap::Compression::Zstd))] {
             let path = dir.path().join(format!("{name}.mcap"));
             write_bag(&path, compression);
