@@ -20,22 +20,8 @@ from fnav_data._core import (
     __version__,
 )
 from fnav_data.dataset import Dataset, open_dataset
-from fnav_data.errors import (
-    CorruptDatasetError,
-    DatasetExistsError,
-    EncoderOutputError,
-    FnavError,
-    ImageError,
-    InputError,
-    LostSlotError,
-    MissingTargetError,
-    NotADatasetError,
-    NotFoundError,
-    OptionError,
-    OutOfRangeError,
-    ResourceError,
-    UsageError,
-)
+from fnav_data import errors
+from fnav_data.errors import *  # noqa: F403 (every exception; errors.__all__ lists them)
 from fnav_data.ops import build_shards, export_futurenav_json, inspect, merge, verify
 
 __all__ = [
@@ -45,21 +31,8 @@ __all__ = [
     "STOP",
     "TURN_LEFT",
     "TURN_RIGHT",
-    "CorruptDatasetError",
     "Dataset",
-    "DatasetExistsError",
-    "EncoderOutputError",
-    "FnavError",
-    "ImageError",
-    "InputError",
-    "LostSlotError",
-    "MissingTargetError",
-    "NotADatasetError",
-    "NotFoundError",
-    "OptionError",
-    "OutOfRangeError",
-    "ResourceError",
-    "UsageError",
+    *errors.__all__,
     "__version__",
     "build_shards",
     "merge",

@@ -293,23 +293,15 @@ class FutureNavAgent:
         for index, rgb in enumerate(rgbs):
             groups.setdefault(np.asarray(rgb).shape, []).append(index)
         encoded: list[_Frame | None] = [None] * len(rgbs)
-        patch = self.model.vggt.config.patch_size
+        streamed = self.model.config.spatial_context != "frame"  # else each frame on its own, as it trained
         for indices in groups.values():
-            pixels = self._pixels([pngs[index] for index in indices])
-            grid = pixels["image_grid_thw"]
-            vision = self.model.image_features(pixels["pixel_values"].to(self.device), grid.to(self.device))
-            images_vggt = pixels["images_vggt"].to(self.device)
-            rows, columns = images_vggt.shape[-2] // patch, images_vggt.shape[-1] // patch
-            if self.model.config.spatial_context == "frame":  # each frame on its own, as in training
-                features, streams = self.model.vggt.encode(images_vggt[:, None])[:, 0], [None] * len(indices)
-            else:
-                features, streams = self.model.vggt.encode_streams(
-                    images_vggt, [episodes[i].stream for i in indices], keep=self.spatial_cache)
+            grid, vision, features, streams = self._encode_pngs(
+                [pngs[index] for index in indices], [episodes[i].stream for i in indices] if streamed else None)
             for k, index in enumerate(indices):
-                episodes[index].stream = streams[k]
+                episodes[index].stream = streams[k] if streamed else None
                 encoded[index] = _Frame(png=pngs[index], grid_thw=grid[k].clone(), image=vision.pooler_output[k],
                                         deepstack=tuple(layer[k] for layer in vision.deepstack_features),
-                                        spatial=features[k].reshape(rows, columns, -1))
+                                        spatial=features[k])
         return encoded  # type: ignore[return-value]
 
     def _prompt_text(self, episodes: list[AgentEpisode]) -> dict[str, torch.Tensor]:
@@ -333,19 +325,31 @@ class FutureNavAgent:
         for frame in missing:
             groups.setdefault(tuple(frame.grid_thw.tolist()), []).append(frame)
         for group in groups.values():
-            pixels = self._pixels([frame.png for frame in group])
-            vision = self.model.image_features(pixels["pixel_values"].to(self.device),
-                                               pixels["image_grid_thw"].to(self.device))
-            if again_spatial:
-                images_vggt = pixels["images_vggt"].to(self.device)
-                patch = self.model.vggt.config.patch_size
-                rows, columns = images_vggt.shape[-2] // patch, images_vggt.shape[-1] // patch
-                spatial = self.model.vggt.encode(images_vggt[:, None])[:, 0]
+            _, vision, spatial, _ = self._encode_pngs([frame.png for frame in group], None, spatial=again_spatial)
             for k, frame in enumerate(group):
                 frame.image = vision.pooler_output[k]
                 frame.deepstack = tuple(layer[k] for layer in vision.deepstack_features)
                 if again_spatial:
-                    frame.spatial = spatial[k].reshape(rows, columns, -1)
+                    frame.spatial = spatial[k]
+
+    def _encode_pngs(self, pngs: list[bytes], streams: list | None, spatial: bool = True):
+        """One size's frames through the vision tower and the spatial encoder: ``(grid_thw,
+        vision output, spatial features [n, rows, columns, D] or None, new streams or None)``.
+        With ``streams`` each frame is streamed after its episode's earlier frames (the released
+        cache); without, encoded on its own."""
+        pixels = self._pixels(pngs)
+        grid = pixels["image_grid_thw"]
+        vision = self.model.image_features(pixels["pixel_values"].to(self.device), grid.to(self.device))
+        if not spatial:
+            return grid, vision, None, None
+        images_vggt = pixels["images_vggt"].to(self.device)
+        patch = self.model.vggt.config.patch_size
+        rows, columns = images_vggt.shape[-2] // patch, images_vggt.shape[-1] // patch
+        if streams is None:
+            features, streams = self.model.vggt.encode(images_vggt[:, None])[:, 0], None
+        else:
+            features, streams = self.model.vggt.encode_streams(images_vggt, streams, keep=self.spatial_cache)
+        return grid, vision, features.reshape(len(pngs), rows, columns, -1), streams
 
     def _spatial_of(self, frames: list[_Frame]) -> torch.Tensor:
         """The shown frames' streamed features ``[S, rows, columns, D]``; a dropped one (never
