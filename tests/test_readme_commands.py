@@ -1,4 +1,4 @@
-"""Every shell command the READMEs and docs/ show names what exists: the `fnav-data` and
+"""Every shell command the READMEs, docs/ and both CLIs' --help show names what exists: the `fnav-data` and
 `fnav-train` subcommands and each flag it passes them, the scripts, benchmarks and recipes of
 this repository, and no link that leaves it."""
 
@@ -56,10 +56,28 @@ def _program_and_words(command: str) -> tuple[str, list[str]] | None:
     return None
 
 
+def _help_commands(parser: argparse.ArgumentParser) -> list[str]:
+    """The example commands of a CLI's --help texts (its own and every subcommand's)."""
+    subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    texts = [parser.epilog or ""]
+    texts += [f"{sub.description or ''}\n{sub.epilog or ''}" for sub in subparsers.choices.values()]
+    commands = []
+    for text in texts:
+        for line in re.sub(r"\\\n\s*", " ", text).splitlines():
+            line = line.split(" #")[0].strip()
+            if line.startswith(("fnav-data ", "fnav-train ", "torchrun ")):
+                commands.append(line)
+    return commands
+
+
+HELP = Path("--help")
 CASES = [(page, command) for page in PAGES for command in _commands(page)]
+CASES += [(HELP, command) for parser in (data_cli.build_parser(), train_cli.build_parser())
+          for command in _help_commands(parser)]
 
 
-@pytest.mark.parametrize(("page", "command"), CASES, ids=[f"{p.relative_to(ROOT)}: {c[:60]}" for p, c in CASES])
+@pytest.mark.parametrize(("page", "command"), CASES,
+                         ids=[f"{p if p == HELP else p.relative_to(ROOT)}: {c[:60]}" for p, c in CASES])
 def test_a_shown_command_names_what_exists(page, command):
     words = shlex.split(command, posix=True) if _program_and_words(command) is None else None
     found = _program_and_words(command)
