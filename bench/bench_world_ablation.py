@@ -205,7 +205,31 @@ def table(results: list[dict], baselines: dict) -> str:
             f"{label} (reference agent)", "-", f"{100 * figures['success']:.1f}", _interval(per["success"]),
             f"{100 * figures['spl']:.1f}", _interval(per["spl"]), f"{100 * figures['ndtw']:.1f}",
             _interval(per["ndtw"]), *["-"] * 6]) + " |")
+    lines += _dagger_difference(groups)
     return "\n".join(lines)
+
+
+def _dagger_difference(groups: dict[str, list[dict]]) -> list[str]:
+    """The DAgger round's effect: its SR minus its control's, paired over the same episodes of
+    the same seeds (the 95% bootstrap interval of the per-episode differences)."""
+    from fnav_train.evaluate.metrics import bootstrap_interval
+
+    controls = {r["seed"]: r for r in groups.get(CONTROL_ROW, [])}
+    differences, seeds = [], []
+    for dagger in groups.get(DAGGER_ROW, []):
+        control = controls.get(dagger["seed"])
+        if control is None:
+            continue
+        ours, theirs = (next(iter(r["closed_loop"].values()))["per_episode"]["success"] for r in (dagger, control))
+        differences += [a - b for a, b in zip(ours, theirs, strict=True)]
+        seeds.append(dagger["seed"])
+    if not differences:
+        return []
+    low, high = bootstrap_interval(differences)
+    mean = statistics.fmean(differences)
+    return ["", f"{DAGGER_ROW} minus {CONTROL_ROW}, paired over the same {len(differences)} episodes "
+                f"(seeds {', '.join(map(str, seeds))}): SR {100 * mean:+.1f} points, 95% CI "
+                f"{100 * low:+.1f} to {100 * high:+.1f}"]
 
 
 def plot_curve(results: list[dict], out: Path) -> None:
