@@ -37,6 +37,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fnav_data._core import DEFAULT_MAX_HISTORY
+
 from fnav_train.run.config import ConfigError, RunConfig
 
 #: Frame size (width, height) the activations are planned for: VLN-CE's R2R/RxR renders.
@@ -245,8 +247,6 @@ def plan_run(config: RunConfig, *, gpus: int = 1, gpu_memory_gib: float = 80.0,
     gradients = math.ceil(trainable_bytes / shards) * (2 if strategy == "ddp" and gpus > 1 else 1)
     optimizer = math.ceil(2 * trainable_bytes / shards)
     gathered = 2 * layer_bytes if strategy == "fsdp" and gpus > 1 else 0
-
-    from fnav_data._core import DEFAULT_MAX_HISTORY
 
     per_image, patches = image_tokens(config, qwen, frame)
     history = DEFAULT_MAX_HISTORY if config.data.max_history is None else config.data.max_history
