@@ -23,7 +23,7 @@ import torch
 from PIL import Image
 
 import fnav_data
-from fnav_data.pixels import decode_rgb, process_images, smart_resize
+from fnav_data.pixels import decode_rgb, process_images, smart_resize, vggt_geometry
 from released_reference import released_vggt_image
 
 transformers = pytest.importorskip("transformers")
@@ -156,6 +156,20 @@ def test_grey_palette_and_alpha_pngs_become_rgb(processor, mode):
     ref = processor(Image.open(io.BytesIO(data)), return_tensors="np")
     np.testing.assert_array_equal(ours["image_grid_thw"], ref["image_grid_thw"])
     assert np.abs(ours["pixel_values"] - ref["pixel_values"]).max() == 0.0
+
+
+@pytest.mark.parametrize("size", [(640, 480), (480, 640), (333, 251), (1000, 700)])
+def test_vggt_geometry_is_the_released_crop(size):
+    width, height = size
+    resized_h, resized_w, top, cropped_h = vggt_geometry(height, width)
+    reference = released_vggt_image(encode(scene(width, height), "PNG"))
+    assert (cropped_h, resized_w) == tuple(reference.shape[1:])
+    assert top == (resized_h - cropped_h) // 2 and resized_w == 644
+
+
+def test_vggt_geometry_refuses_an_empty_frame():
+    with pytest.raises(fnav_data.OptionError, match="vggt_width"):
+        vggt_geometry(0, 640)
 
 
 def test_smart_resize_equals_transformers():

@@ -79,7 +79,6 @@ CASES += [(HELP, command) for parser in (data_cli.build_parser(), train_cli.buil
 @pytest.mark.parametrize(("page", "command"), CASES,
                          ids=[f"{p if p == HELP else p.relative_to(ROOT)}: {c[:60]}" for p, c in CASES])
 def test_a_shown_command_names_what_exists(page, command):
-    words = shlex.split(command, posix=True) if _program_and_words(command) is None else None
     found = _program_and_words(command)
     if found is not None:
         program, words = found
@@ -89,7 +88,7 @@ def test_a_shown_command_names_what_exists(page, command):
             flag = word.split("=")[0]
             if flag.startswith("--"):
                 assert flag in PROGRAMS[program][subcommand], f"{page.name}: `{program} {subcommand}` has no {flag}"
-    for word in words or shlex.split(command):
+    for word in shlex.split(command):
         path = word.split("=", 1)[-1]
         if path.startswith(REPOSITORY_PREFIXES) and re.search(r"\.(py|sh|yaml|md)$", path):
             assert (ROOT / path).exists(), f"{page.name}: `{command}` names {path}, which does not exist"
