@@ -40,6 +40,13 @@ class Dataset:
     def manifest(self) -> dict:
         return json.loads(self._core.manifest_json())
 
+    @property
+    def built_max_history(self) -> int | None:
+        """The ``max_history`` the dataset was built with (the past frames a sample's prompt shows
+        at most: a build option its manifest records); None where the manifest has none."""
+        built = self.manifest.get("options", {}).get("max_history")
+        return None if built is None else int(built)
+
     def _index(self, i: int, n: int, what: str) -> int:
         if i < 0:
             i += n

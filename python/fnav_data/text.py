@@ -176,6 +176,7 @@ class ChatTokenizer:
         self._answer_cache: dict[str, tuple[np.ndarray, int]] = {}
         self.cache_hits = 0
         self.cache_misses = 0
+        texts = self._piece_texts()
         self._text_cache = None
         if dataset is not None and self._source is not None and not use_human_text:
             found = find_text_cache(dataset, self._source, system_prompt, user_template)
@@ -186,8 +187,7 @@ class ChatTokenizer:
             for answer, entry in meta["answers"].items():
                 self._answer_cache[answer] = (np.asarray(entry["ids"], dtype=np.int64), int(entry["labels_from"]))
         else:
-            ids, pieces = self._token_ids(), self._piece_texts()
-            pieces = {name: self._tok(text) for name, text in pieces.items()}
+            ids, pieces = self._token_ids(), {name: self._tok(text) for name, text in texts.items()}
         self.im_start_id, self.im_end_id = ids[IM_START], ids[IM_END]
         self.vision_start_id, self.vision_end_id = ids[VISION_START], ids[VISION_END]
         self.image_pad_id, self.pad_id = ids[IMAGE_PAD], ids[PAD_TOKEN]

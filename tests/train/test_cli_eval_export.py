@@ -22,7 +22,8 @@ from fnav_train import cli
 from fnav_train.commands.export import export_assets_dir
 from fnav_train.run.checkpoints import CheckpointError, CheckpointManager, ModelOptimizerState
 from fnav_train.model.export import load_exported
-from fnav_train.run.model import build_model, build_tokenizer
+from fnav_train.run.model import build_model
+from fnav_train.run.tokenizer import build_tokenizer
 from fnav_train.train.optim import build_optimizer
 from fnav_train.evaluate.open_loop import evaluate_open_loop
 from fnav_train.run.config import load_run_config

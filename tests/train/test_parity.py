@@ -14,7 +14,7 @@ from fnav_data import _core
 from fnav_data.world import WorldEnvironment, WorldOptions
 from fnav_helpers import tiny_world_run
 from fnav_train.model.batch import locate_sequence_layout
-from fnav_train.run.model import build_tokenizer
+from fnav_train.run.tokenizer import build_tokenizer
 from fnav_train.train.data import training_dataset
 from fnav_train.run.model import load_run_model
 from fnav_train.serve.agent import run_agent

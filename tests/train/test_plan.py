@@ -22,7 +22,7 @@ from fnav_train.run.plan import (
     plan_run,
     qwen_shapes,
 )
-from fnav_train.train.distributed import apply_activation_checkpointing
+from fnav_train.train.parallel import apply_activation_checkpointing
 
 CONFIGS = Path(__file__).resolve().parents[2] / "src-train" / "configs"
 #: How far the activation and FLOP estimates may be from what PyTorch records on the tiny model.

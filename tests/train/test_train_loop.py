@@ -30,9 +30,10 @@ from fnav_train.run.checkpoints import (
     checkpoint_damage,
     checkpoint_problem,
 )
-from fnav_train.run.model import build_model, build_tokenizer
+from fnav_train.run.model import build_model
+from fnav_train.run.tokenizer import build_tokenizer
 from fnav_train.train.optim import build_optimizer, lr_factor
-from fnav_train.train.distributed import compile_decoder_layers
+from fnav_train.train.parallel import compile_decoder_layers
 from fnav_train.run.config import RUN_TOKENIZER, ConfigError, load_run_config, run_config_to_dict, save_run_config
 from fnav_train.model.word_tokenizer import build_word_tokenizer
 
@@ -438,7 +439,7 @@ def test_help_teaches_and_the_console_script_exists():
 
 # ------------------------------------------------------------------------------ MFU
 def test_mfu_is_logged_against_the_peak_given(dataset, tmp_path):
-    from fnav_train.train.mfu import language_model_parameters, peak_tflops
+    from fnav_train.train.logger import language_model_parameters, peak_tflops
 
     run = tmp_path / "mfu"
     sets = ["schedule.total_steps=2", "schedule.warmup_steps=0", "checkpoint.every=5", "data.num_workers=0",

@@ -102,7 +102,8 @@ def run_eval(args: argparse.Namespace) -> int:
     from fnav_data.torch import identity, to_model_inputs
 
     from fnav_train.train.data import ConcatenatedDatasets, training_dataset
-    from fnav_train.run.model import autocast, build_tokenizer
+    from fnav_train.run.model import autocast
+    from fnav_train.run.tokenizer import build_tokenizer
     from fnav_train.evaluate.open_loop import evaluate_open_loop, format_open_loop, write_open_loop
     from fnav_train.run.config import ConfigError, check_run_paths
     from fnav_train.run.model import load_run_model, read_run_config

@@ -8,6 +8,7 @@
   contract with the data loader, the vision tower's attention;
 - :mod:`.spatial`: the spatial encoder (the VGGT aggregator);
 - :mod:`.weights`: state dicts read from local files and loaded with a report;
+- :mod:`.parameters`: the parameter groups (each its own lr and weight decay in training);
 - :mod:`.export`: a model as a released-style FutureNav checkpoint directory, and back;
 - :mod:`.tiny`, :mod:`.word_tokenizer`, :mod:`.presets`: tiny random configs and their word-level
   tokenizers (tests, the built-in world), published Qwen3-VL sizes (benchmarks).

@@ -43,7 +43,14 @@ from typing import Any
 import torch
 import torch.distributed as dist
 import torch.distributed.checkpoint as dcp
-from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict, set_state_dict
+from torch import nn
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_state_dict,
+    set_model_state_dict,
+    set_state_dict,
+)
 from torch.distributed.checkpoint.stateful import Stateful
 
 from fnav_train.atomic import fsync_dir, write_text
@@ -57,6 +64,7 @@ __all__ = [
     "ObjectState",
     "checkpoint_damage",
     "checkpoint_problem",
+    "load_checkpoint_weights",
     "load_failure",
     "step_dir_name",
 ]
@@ -217,6 +225,8 @@ class LoadedCheckpoint:
     path: Path
     step: int
     manifest: dict
+    #: The app-state keys it held (and loaded): a per-rank key of another world size may be missing.
+    keys: set[str] = field(default_factory=set)
     skipped: list[str] = field(default_factory=list)
 
 
@@ -364,15 +374,78 @@ class CheckpointManager:
             if damage is not None:
                 skipped.append(f"skipping checkpoint {path.name}: {damage}")
                 continue
-            state = {key: value for key, value in app_state.items() if key in saved_keys(path)}
+            keys = saved_keys(path)
+            state = {key: value for key, value in app_state.items() if key in keys}
             try:
                 with _single_process_quiet():
                     dcp.load(state, checkpoint_id=str(path), no_dist=not self._distributed)
             except BaseException as e:  # DCP gathers every rank's error, so all ranks skip it together
                 skipped.append(f"skipping checkpoint {path.name}: {load_failure(e)}")
                 continue
-            return LoadedCheckpoint(path=path, step=step, manifest=_read_manifest(path), skipped=skipped)
+            return LoadedCheckpoint(path=path, step=step, manifest=_read_manifest(path), keys=keys, skipped=skipped)
         raise CheckpointError(f"no checkpoint in {self.directory} loads:\n  " + "\n  ".join(skipped))
+
+
+# ------------------------------------------------------------------------------- model weights
+#: The app-state key training saves the model (and optimizer) under (``fnav_train.train.state``).
+WEIGHTS_KEY = "weights"
+
+
+class _ModelWeights(Stateful):
+    """The model's part of the training app state (``weights.model.*``), restricted to the
+    tensors the checkpoint holds; the optimizer's part is not read."""
+
+    def __init__(self, model: nn.Module, keys: set[str]):
+        self.model, self.keys = model, keys
+        self.options = StateDictOptions(ignore_frozen_params=False, strict=False)
+
+    def state_dict(self) -> dict[str, Any]:
+        state = get_model_state_dict(self.model, options=self.options)
+        return {"model": {key: value for key, value in state.items() if key in self.keys}}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        set_model_state_dict(self.model, state_dict["model"], options=self.options)
+
+
+def _saved_model_shapes(path: Path) -> dict[str, tuple[int, ...] | None]:
+    """FQN -> shape of the model tensors in checkpoint ``path`` (``weights.model.<fqn>`` in DCP's
+    flattened metadata; None for an entry that is not a tensor)."""
+    metadata = dcp.FileSystemReader(str(path)).read_metadata()
+    prefix = f"{WEIGHTS_KEY}.model."
+    return {name[len(prefix):]: (tuple(entry.size) if hasattr(entry, "size") else None)
+            for name, entry in metadata.state_dict_metadata.items() if name.startswith(prefix)}
+
+
+def load_checkpoint_weights(model: nn.Module, path: Path) -> tuple[int, int]:
+    """Loads checkpoint ``path``'s model tensors into ``model``; (tensors loaded, frozen tensors
+    kept from the build). Raises :class:`CheckpointError` naming the checkpoint (and the file,
+    when one's bytes changed after it was written)."""
+    damage = checkpoint_damage(path)
+    if damage is not None:
+        raise CheckpointError(damage)  # it names the file
+    shapes = _saved_model_shapes(path)
+    saved = set(shapes)
+    if not saved:
+        raise CheckpointError(f"checkpoint {path} holds no model weights ({WEIGHTS_KEY}.model.*)")
+    state = get_model_state_dict(model, options=StateDictOptions(ignore_frozen_params=False))
+    trainable = set(get_model_state_dict(model, options=StateDictOptions(ignore_frozen_params=True)))
+    missing = sorted(trainable - saved)
+    if missing:
+        raise CheckpointError(f"checkpoint {path} does not fit the model of the run's config: {len(missing)} "
+                              f"trained tensors are missing, e.g. {missing[:3]}")
+    unknown = sorted(saved - set(state))
+    if unknown:
+        raise CheckpointError(f"checkpoint {path} holds tensors the model of the run's config does not have: "
+                              f"{len(unknown)}, e.g. {unknown[:3]}")
+    resized = [f"{key} {list(shapes[key])} vs {list(state[key].shape)}" for key in sorted(saved)
+               if shapes[key] is not None and tuple(state[key].shape) != shapes[key]]
+    if resized:
+        raise CheckpointError(f"checkpoint {path} does not fit the model of the run's config: {len(resized)} tensors "
+                              f"have other shapes (checkpoint vs model), e.g. {'; '.join(resized[:3])} (another "
+                              "vocabulary or model size?)")
+    with _single_process_quiet():
+        dcp.load({WEIGHTS_KEY: _ModelWeights(model, saved)}, checkpoint_id=str(path), no_dist=True)
+    return len(saved), len(set(state) - saved)
 
 
 @contextlib.contextmanager

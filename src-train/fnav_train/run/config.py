@@ -74,16 +74,29 @@ __all__ = [
 TINY_TOKENIZER = "tiny"
 #: Where a run keeps its own tokenizer (``data.tokenizer: tiny``).
 RUN_TOKENIZER = "tokenizer.json"
+#: The resolved config a run directory holds (every setting the run used).
+CONFIG_NAME = "config.yaml"
 
 
 class ConfigError(FnavTrainError, ValueError):
     """A run configuration that cannot be used; the message names the source and the key."""
 
 
-def built_max_history(dataset) -> int | None:
-    """The ``max_history`` an open dataset was built with (a build option in its manifest)."""
-    built = dataset.manifest.get("options", {}).get("max_history")
-    return None if built is None else int(built)
+def training_history(config: RunConfig) -> tuple[int | None, str]:
+    """The history length the run's prompts had: ``data.max_history``, else what its first
+    dataset was built with; (None, why) when neither is known (the agent's default applies)."""
+    import fnav_data
+
+    if config.data.max_history is not None:
+        return config.data.max_history, "the run's data.max_history"
+    for directory in config.data.datasets[:1]:
+        try:
+            built = fnav_data.open_dataset(directory).built_max_history
+        except fnav_data.FnavError as e:
+            return None, f"the default: the run's dataset cannot be read to learn its max_history: {e}"
+        if built is not None:
+            return built, f"what {directory} was built with"
+    return None, "the default: the run names no dataset that records its max_history"
 
 
 def _choices(*values: str) -> dict:
@@ -250,7 +263,7 @@ class DistributedConfig:
 class LoggingConfig:
     """Every ``every`` optimizer steps: one line in RUN/log.jsonl, TensorBoard scalars, the progress
     bar. ``sample_indices`` adds each rank's dataset indices of the step to the log line (debugging
-    the data order). On a GPU the line also has ``mfu`` (:mod:`fnav_train.train.mfu`), against
+    the data order). On a GPU the line also has ``mfu`` (:mod:`fnav_train.train.logger`), against
     ``peak_tflops`` per device when set, else the table's dense bf16 peak for the device (no
     ``mfu`` for a device the table does not know)."""
 
@@ -581,11 +594,56 @@ def _problems_message(source: str, problems: list[tuple[str, str]], origins: _Or
     return f"{len(lines)} problems in the run config:\n  " + "\n  ".join(lines)
 
 
+def settings_differences(saved: dict, current: dict) -> list[str]:
+    """``key: old -> new`` for each setting that differs between two configs as
+    :func:`run_config_to_dict` gives them (say, the one a checkpoint was trained with and this
+    run's)."""
+    differences: list[str] = []
+
+    def walk(a: Any, b: Any, key: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for name in sorted(set(a) | set(b)):
+                walk(a.get(name), b.get(name), f"{key}.{name}" if key else name)
+        elif a != b:
+            differences.append(f"{key}: {a!r} -> {b!r}")
+
+    walk(saved, current, "")
+    return differences
+
+
 def save_run_config(config: RunConfig, path: str | Path) -> None:
     """Writes the resolved config (every field) through a temporary file and a rename."""
     text = "# fnav-train resolved run config: every setting this run used.\n" + yaml.safe_dump(
         run_config_to_dict(config), sort_keys=False, allow_unicode=True, width=100)
     write_text(path, text)
+
+
+@dataclass(frozen=True)
+class RunStart:
+    """What starting (or resuming) a run resolves once: ``settings``, the config as plain values
+    (``config.yaml``, and the copy each checkpoint keeps); ``tokenizer``, the tokenizer file it
+    uses (:func:`tokenizer_path`); ``history``, the history length of its prompts
+    (:func:`training_history`, for the agent that evaluates it while training)."""
+
+    settings: dict
+    tokenizer: str
+    history: int | None
+
+
+def start_run_directory(config: RunConfig, run_dir: Path, context, *, resume: bool) -> RunStart:
+    """Makes ``run_dir`` and writes its ``config.yaml`` (rank 0), refusing a directory that holds
+    a run already unless ``resume``. Collective: ``context`` (a
+    :class:`fnav_train.train.distributed.DistributedContext`) waits for every rank."""
+    if not resume and (run_dir / CONFIG_NAME).exists():  # every rank checks before anyone writes
+        raise ConfigError(f"{run_dir}: already holds a run ({CONFIG_NAME}); continue it with "
+                          f"`fnav-train resume {run_dir}`, or choose a new --out")
+    context.barrier()
+    if context.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            save_run_config(config, run_dir / CONFIG_NAME)
+    context.barrier()
+    return RunStart(run_config_to_dict(config), tokenizer_path(config, run_dir), training_history(config)[0])
 
 
 # ------------------------------------------------------------------------------ semantic checks
@@ -716,7 +774,7 @@ def _check_paths(config: RunConfig, source: str, origins: _Origins | None) -> No
             continue
         if len(dataset) == 0:
             problems.append((key, f"{directory}: the dataset has no samples"))
-        built_with = built_max_history(dataset)
+        built_with = dataset.built_max_history
         wanted = config.data.max_history
         if wanted is not None and built_with is not None and built_with != wanted:
             problems.append(("data.max_history", f"{wanted}, but {directory} was built with max_history {built_with} "

@@ -7,7 +7,7 @@ inference on one process.
 
 :func:`build_model` makes the model of ``config.model`` (the base weights of ``model.path`` /
 ``model.spatial_weights``, or the tiny model's ``init_seed``) with the run's tokenizer
-(:func:`build_tokenizer`; ``data.tokenizer: tiny`` writes its own with :func:`write_run_tokenizer`).
+(:func:`fnav_train.run.tokenizer.build_tokenizer`).
 :func:`load_run_model` rebuilds it from ``RUN/config.yaml`` exactly so, then loads every model
 tensor the checkpoint holds over it. The frozen weights (vision tower, spatial encoder) are not in
 a checkpoint unless ``checkpoint.include_frozen``; they come from that same build, as on resume.
@@ -29,28 +29,21 @@ import dataclasses
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import torch
-import torch.distributed.checkpoint as dcp
 from torch import nn
-from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict, set_model_state_dict
-from torch.distributed.checkpoint.stateful import Stateful
 
 from fnav_train.run.checkpoints import (
     CheckpointError,
     CheckpointManager,
-    _single_process_quiet,
-    checkpoint_damage,
     checkpoint_problem,
+    load_checkpoint_weights,
     load_failure,
     step_dir_name,
 )
 from fnav_train.run.config import (
-    RUN_TOKENIZER,
-    TINY_TOKENIZER,
+    CONFIG_NAME,
     ConfigError,
-    built_max_history,
     RunConfig,
     check_run_paths,
     load_run_config,
@@ -58,14 +51,9 @@ from fnav_train.run.config import (
 )
 from fnav_train.errors import FnavTrainError
 
-__all__ = ["LOADER_PATCH_SIZE", "RunError", "autocast", "build_model", "build_tokenizer", "check_instructions_readable",
-           "checkpoint_path", "futurenav_config", "load_checkpoint_weights", "load_run_model", "read_run_config",
-           "training_history",
-           "write_run_tokenizer"]
+__all__ = ["LOADER_PATCH_SIZE", "RunError", "autocast", "build_model", "checkpoint_path", "futurenav_config",
+           "load_run_model", "read_run_config"]
 
-#: The app-state key training saves the model (and optimizer) under (``fnav_train.train.loop``).
-WEIGHTS_KEY = "weights"
-CONFIG_NAME = "config.yaml"
 
 
 class RunError(FnavTrainError, RuntimeError):
@@ -100,63 +88,6 @@ def checkpoint_path(run_dir: str | Path, step: int) -> Path:
     return Path(run_dir) / "checkpoints" / step_dir_name(step)
 
 
-class _ModelWeights(Stateful):
-    """The model's part of the training app state (``weights.model.*``), restricted to the
-    tensors the checkpoint holds; the optimizer's part is not read."""
-
-    def __init__(self, model: nn.Module, keys: set[str]):
-        self.model, self.keys = model, keys
-        self.options = StateDictOptions(ignore_frozen_params=False, strict=False)
-
-    def state_dict(self) -> dict[str, Any]:
-        state = get_model_state_dict(self.model, options=self.options)
-        return {"model": {key: value for key, value in state.items() if key in self.keys}}
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        set_model_state_dict(self.model, state_dict["model"], options=self.options)
-
-
-def _saved_model_shapes(path: Path) -> dict[str, tuple[int, ...] | None]:
-    """FQN -> shape of the model tensors in checkpoint ``path`` (``weights.model.<fqn>`` in DCP's
-    flattened metadata; None for an entry that is not a tensor)."""
-    metadata = dcp.FileSystemReader(str(path)).read_metadata()
-    prefix = f"{WEIGHTS_KEY}.model."
-    return {name[len(prefix):]: (tuple(entry.size) if hasattr(entry, "size") else None)
-            for name, entry in metadata.state_dict_metadata.items() if name.startswith(prefix)}
-
-
-def load_checkpoint_weights(model: nn.Module, path: Path) -> tuple[int, int]:
-    """Loads checkpoint ``path``'s model tensors into ``model``; (tensors loaded, frozen tensors
-    kept from the build). Raises :class:`CheckpointError` naming the checkpoint (and the file,
-    when one's bytes changed after it was written)."""
-    damage = checkpoint_damage(path)
-    if damage is not None:
-        raise CheckpointError(damage)  # it names the file
-    shapes = _saved_model_shapes(path)
-    saved = set(shapes)
-    if not saved:
-        raise CheckpointError(f"checkpoint {path} holds no model weights ({WEIGHTS_KEY}.model.*)")
-    state = get_model_state_dict(model, options=StateDictOptions(ignore_frozen_params=False))
-    trainable = set(get_model_state_dict(model, options=StateDictOptions(ignore_frozen_params=True)))
-    missing = sorted(trainable - saved)
-    if missing:
-        raise CheckpointError(f"checkpoint {path} does not fit the model of the run's config: {len(missing)} "
-                              f"trained tensors are missing, e.g. {missing[:3]}")
-    unknown = sorted(saved - set(state))
-    if unknown:
-        raise CheckpointError(f"checkpoint {path} holds tensors the model of the run's config does not have: "
-                              f"{len(unknown)}, e.g. {unknown[:3]}")
-    resized = [f"{key} {list(shapes[key])} vs {list(state[key].shape)}" for key in sorted(saved)
-               if shapes[key] is not None and tuple(state[key].shape) != shapes[key]]
-    if resized:
-        raise CheckpointError(f"checkpoint {path} does not fit the model of the run's config: {len(resized)} tensors "
-                              f"have other shapes (checkpoint vs model), e.g. {'; '.join(resized[:3])} (another "
-                              "vocabulary or model size?)")
-    with _single_process_quiet():
-        dcp.load({WEIGHTS_KEY: _ModelWeights(model, saved)}, checkpoint_id=str(path), no_dist=True)
-    return len(saved), len(set(state) - saved)
-
-
 def load_run_model(run_dir: str | Path, step: int | None = None, *,
                    report: Callable[[str], None] | None = _report_to_stderr) -> tuple[nn.Module, RunConfig, int]:
     """``(model, config, step)``: the run's model with the weights of checkpoint ``step`` (default:
@@ -182,6 +113,8 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
                       "or on stop)")
             raise CheckpointError(f"{run}: no usable checkpoint in {manager.directory}: {detail}")
     check_model_paths(config, str(run / CONFIG_NAME))
+    from fnav_train.run.tokenizer import build_tokenizer
+
     model = build_model(config, build_tokenizer(config, run))
     skipped = list(notes)
     for found, path in candidates:
@@ -203,79 +136,8 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
     raise CheckpointError(f"{run}: no checkpoint in {manager.directory} loads:\n  " + "\n  ".join(skipped))
 
 
-def training_history(config: RunConfig) -> tuple[int | None, str]:
-    """The history length the run's prompts had: ``data.max_history``, else what its first
-    dataset was built with; (None, why) when neither is known (the agent's default applies)."""
-    import fnav_data
-
-    if config.data.max_history is not None:
-        return config.data.max_history, "the run's data.max_history"
-    for directory in config.data.datasets[:1]:
-        try:
-            built = built_max_history(fnav_data.open_dataset(directory))
-        except fnav_data.FnavError as e:
-            return None, f"the default: the run's dataset cannot be read to learn its max_history: {e}"
-        if built is not None:
-            return built, f"what {directory} was built with"
-    return None, "the default: the run names no dataset that records its max_history"
-
-
-
 #: The data loader patchifies at Qwen3-VL's patch size (pixel_values rows are 3 x 2 x 16 x 16).
 LOADER_PATCH_SIZE = 16
-
-
-def build_tokenizer(config: RunConfig, run_dir: str | Path):
-    """The :class:`fnav_data.text.ChatTokenizer` of the run in ``run_dir``, with the configured
-    prompt (``data.tokenizer: tiny``: the run's own ``RUN/tokenizer.json``)."""
-    from fnav_data.text import ChatTokenizer
-
-    path = tokenizer_path(config, run_dir)
-    if config.data.tokenizer == TINY_TOKENIZER and not Path(path).is_file():
-        raise ConfigError(f"{run_dir}: the run's tokenizer {path} is missing (data.tokenizer: {TINY_TOKENIZER}: "
-                          "a run writes it when it starts)")
-    data = config.data
-    # The first dataset's text cache (fnav-data tokenize), where it has one, spares the parse.
-    return ChatTokenizer(path, system_prompt=data.system_prompt, user_template=data.user_template,
-                         use_human_text=data.use_human_text, dataset=data.datasets[0] if data.datasets else None)
-
-
-def write_run_tokenizer(config: RunConfig, run_dir: Path) -> Path | None:
-    """For ``data.tokenizer: tiny``: the word vocabulary of every dataset's instructions and the
-    run's prompt, written to ``RUN/tokenizer.json`` unless a resumed run has it already."""
-    if config.data.tokenizer != TINY_TOKENIZER:
-        return None
-    from fnav_train.atomic import write_text
-    from fnav_train.model.word_tokenizer import build_word_tokenizer, dataset_instructions
-
-    path = run_dir / RUN_TOKENIZER
-    if not path.exists():
-        texts = [text for directory in config.data.datasets for text in dataset_instructions(directory)]
-        tokenizer = build_word_tokenizer(texts, system_prompt=config.data.system_prompt,
-                                         user_template=config.data.user_template)
-        write_text(path, tokenizer.to_str(pretty=True))
-    return path
-
-
-def check_instructions_readable(config: RunConfig, chat, say) -> None:
-    """Reports the share of unknown tokens in every dataset's instructions (a sample of
-    ``RATE_SAMPLE_EPISODES`` each) and refuses the run above ``data.max_unknown_rate``."""
-    from fnav_train.model.word_tokenizer import RATE_SAMPLE_EPISODES, dataset_instructions, unknown_token_rate
-
-    if config.data.use_human_text:
-        return  # the prompts are the stored human turns, not instructions in a template
-    problems = []
-    for directory in config.data.datasets:
-        rate = unknown_token_rate(chat.tokenizer, dataset_instructions(directory, RATE_SAMPLE_EPISODES))
-        say(f"instructions of {directory}: {rate.describe()}")
-        if rate.rate > config.data.max_unknown_rate:
-            problems.append(f"{directory}: {rate.describe()}")
-    if problems:
-        raise ConfigError(
-            f"data.tokenizer: {tokenizer_path(config)} cannot read the instructions (more than data.max_unknown_rate "
-            f"= {100 * config.data.max_unknown_rate:g}% unknown tokens): " + "; ".join(problems) + ". A model "
-            "that cannot read its instruction learns the action prior and nothing else: use the model's own "
-            f"tokenizer, data.tokenizer: {TINY_TOKENIZER} for a tiny model, or raise data.max_unknown_rate")
 
 
 def futurenav_config(config: RunConfig, answer_end_token_ids: tuple[int, ...] | None = None):

@@ -143,7 +143,7 @@ def meta_model(config: RunConfig, qwen):
 
 def parameter_groups(model, weight_bytes: int) -> list[ParameterGroup]:
     """Trainable parameters by optimizer group, frozen ones by part, each tied tensor once."""
-    from fnav_train.train.optim import PARAM_GROUPS, param_group_of
+    from fnav_train.model.parameters import PARAM_GROUPS, param_group_of
 
     counts: dict[tuple[str, bool], list[int]] = {}
     for name, parameter in model.named_parameters():  # tied weights are listed once

@@ -403,7 +403,8 @@ def run_agent(model: FutureNavModel, config: RunConfig, run_dir: str | Path, *, 
     """The agent of a run's model: the run's tokenizer and prompt, pixel settings and history
     length, so that its prompts are the ones training saw (``tests/train/test_parity.py``).
     Returns ``(agent, where the history length came from)``."""
-    from fnav_train.run.model import build_tokenizer, training_history
+    from fnav_train.run.config import training_history
+    from fnav_train.run.tokenizer import build_tokenizer
 
     data = config.data
     max_history, history_from = training_history(config)

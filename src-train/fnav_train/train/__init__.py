@@ -1,12 +1,16 @@
 """Training: the loop and what it is made of.
 
-- :mod:`.loop`: ``train`` (the optimizer steps, checkpoints, exact resume, the closed loop while
-  training);
-- :mod:`.distributed`: joining a ``torchrun`` job, DDP or FSDP;
-- :mod:`.data`: the run's datasets as one index space, this rank's micro-batches and their
-  position;
-- :mod:`.optim`: AdamW's parameter groups and the schedule;
-- :mod:`.logger`, :mod:`.rng`, :mod:`.mfu`: the run's log, random state and FLOPs utilisation;
+- :mod:`.loop`: ``train``, the recipe of a run (each part below, in order), the optimizer steps,
+  the checkpoints and exact resume;
+- :mod:`.distributed`: joining a ``torchrun`` job, and the ranks' agreement to stop (SIGTERM);
+- :mod:`.parallel`: the model made ready for the job (checkpointing, compile, DDP or FSDP);
+- :mod:`.data`: the run's datasets as one index space (the first opens the run's tokenizer), this
+  rank's micro-batches and their position;
+- :mod:`.optim`: AdamW over the model's parameter groups, and the schedule;
+- :mod:`.state`: what a checkpoint holds (model, optimizer, schedule, progress, RNG states);
+- :mod:`.step`: one optimizer step (gradient accumulation, clipping);
+- :mod:`.logger`: the run's log, throughput and FLOPs utilisation; :mod:`.rng`: random state;
+- :mod:`.during_training`: the closed loop in the built-in world while training (``eval.world``);
 - :mod:`.dagger`: DAgger rounds in the built-in world on top of a run;
 - :mod:`.learning_world`: the built-in world prepared for training (tests, benchmarks).
 

@@ -212,7 +212,8 @@ def run_dagger(run_dir: str | Path, world_dir: str | Path, options: DaggerOption
 
     from fnav_train.run.checkpoints import step_dir_name
     from fnav_train.train.loop import train
-    from fnav_train.run.model import load_run_model, read_run_config, training_history
+    from fnav_train.run.config import training_history
+    from fnav_train.run.model import load_run_model, read_run_config
     from fnav_train.serve.agent import run_agent
 
     run = Path(run_dir)

@@ -63,17 +63,20 @@ def leave_launcher_process_group(worker_id: int) -> None:
     os.setpgrp()
 
 
-def training_dataset(config: RunConfig, chat, directory: str, **overrides):
+def training_dataset(config: RunConfig, tokenizer, directory: str, **overrides):
     """The :class:`fnav_data.torch.FutureNavDataset` of one of the run's datasets, made as training
-    makes it (the run's features, pixel settings, pixel dtype and prompt); ``overrides`` change
-    its other options (evaluation asks for the current frame's targets, say)."""
+    makes it (the run's features, pixel settings, pixel dtype and prompt); ``tokenizer`` is a
+    :class:`fnav_data.text.ChatTokenizer` or the run's tokenizer file (opened with the run's
+    prompt and ``directory``'s text cache); ``overrides`` change its other options (evaluation asks
+    for the current frame's targets, say)."""
     from fnav_data.torch import FutureNavDataset
 
     data = config.data
     options = dict(features=data.features, qwen_source=data.qwen_source, min_pixels=data.min_pixels,
                    max_pixels=data.max_pixels, vggt_width=data.vggt_width, missing_targets=data.missing_targets,
-                   dtype=data.pixel_dtype, shared_slots=data.shared_slots)
-    return FutureNavDataset(directory, chat, **{**options, **overrides})
+                   dtype=data.pixel_dtype, shared_slots=data.shared_slots, system_prompt=data.system_prompt,
+                   user_template=data.user_template, use_human_text=data.use_human_text)
+    return FutureNavDataset(directory, tokenizer, **{**options, **overrides})
 
 
 class DataStream:
@@ -83,15 +86,20 @@ class DataStream:
     sampler iteration; :meth:`state` turns it into the sampler's (world-size independent)
     ``state_dict``. Batches the DataLoader prefetched past it are simply read again on resume."""
 
-    def __init__(self, config: RunConfig, chat, context: DistributedContext):
+    def __init__(self, config: RunConfig, tokenizer: str, context: DistributedContext):
         from fnav_data.sampler import ElasticSampler
         from fnav_data.torch import identity
 
         data = config.data
         # Joined batches are copies: shared-memory slots would only be claimed and never sent.
         slots = data.shared_slots if len(data.datasets) == 1 else 0
-        parts = [training_dataset(config, chat, directory, shared_slots=slots) for directory in data.datasets]
-        self.dataset = parts[0] if len(parts) == 1 else ConcatenatedDatasets(parts, chat.pad_id)
+        # The first dataset opens the run's tokenizer file (its text cache, where it has one, spares
+        # the parse); the others share that ChatTokenizer, which is the run's (``chat``).
+        first = training_dataset(config, tokenizer, data.datasets[0], shared_slots=slots)
+        self.chat = first.chat
+        parts = [first] + [training_dataset(config, self.chat, directory, shared_slots=slots)
+                           for directory in data.datasets[1:]]
+        self.dataset = parts[0] if len(parts) == 1 else ConcatenatedDatasets(parts, self.chat.pad_id)
         self.sampler = ElasticSampler(len(self.dataset), seed=data.seed, shuffle=data.shuffle,
                                       num_replicas=context.world_size, rank=context.rank,
                                       drop_last=data.drop_last, block_size=data.block_size)

@@ -1,18 +1,16 @@
 """This process's place in a training job: joining the ``torchrun`` job (or running alone), and
-the model made ready for it (activation checkpointing, ``torch.compile``, DDP or FSDP)."""
+the ranks' agreement to stop early (a scheduler's SIGTERM). The model made ready for the job
+(checkpointing, compile, DDP or FSDP) is :mod:`fnav_train.train.parallel`'s."""
 
 from __future__ import annotations
 
-import contextlib
 import os
+import signal
 import sys
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Any
-
 import torch
 import torch.distributed as dist
-from torch import nn
 
 from fnav_train.run.config import ConfigError, RunConfig
 
@@ -81,74 +79,37 @@ def init_distributed(config: RunConfig) -> DistributedContext:
     return DistributedContext(rank, world_size, local_rank, device, group)
 
 
-def all_reduce_mean(values: torch.Tensor, context: DistributedContext) -> torch.Tensor:
-    if context.group and context.world_size > 1:
-        dist.all_reduce(values)
-        values = values / context.world_size
-    return values
+class StopRequest:
+    """SIGTERM (a scheduler's preemption notice): finish the step, checkpoint, exit. Installed
+    while the loop runs (``with StopRequest() as stop``; leaving it puts the previous handler
+    back)."""
 
+    def __init__(self):
+        self.requested = False
+        self.previous = None
+        if hasattr(signal, "SIGTERM"):
+            try:
+                self.previous = signal.signal(signal.SIGTERM, self._handle)
+            except ValueError:  # not the main thread
+                self.previous = None
 
-def apply_activation_checkpointing(model: nn.Module) -> None:
-    """Recompute each decoder layer's activations in the backward pass (non-reentrant)."""
-    backbone = model.model
-    kwargs = {"use_reentrant": False}
-    if hasattr(backbone, "activation_checkpointing_enable"):  # the new name (transformers >= 5.x)
-        backbone.activation_checkpointing_enable(activation_checkpointing_kwargs=kwargs)
-    else:
-        backbone.gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs)
+    def _handle(self, signum, frame) -> None:
+        self.requested = True
 
+    def agreed(self, context: DistributedContext) -> bool:
+        """Whether any rank was asked to stop (collective: every rank calls it each step)."""
+        if not (context.group and context.world_size > 1):
+            return self.requested
+        flag = torch.tensor([1.0 if self.requested else 0.0], device=context.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
 
-def decoder_layers(model: nn.Module) -> list[nn.Module]:
-    return list(model.model.language_model.layers)
+    def restore(self) -> None:
+        if self.previous is not None:
+            signal.signal(signal.SIGTERM, self.previous)
 
+    def __enter__(self) -> StopRequest:
+        return self
 
-def compile_decoder_layers(model: nn.Module) -> None:
-    """``torch.compile`` each language-model decoder layer in place (names and state dict keys
-    stay as they are; one layer's graph is reused by all of them)."""
-    for layer in decoder_layers(model):
-        layer.compile()
-
-
-def parallelize(model: nn.Module, config: RunConfig, context: DistributedContext) -> nn.Module:
-    """Activation checkpointing, compile, then DDP or FSDP (``fully_shard`` per decoder layer, the
-    vision tower, then the rest); returns the module to call."""
-    if config.train.activation_checkpointing:
-        apply_activation_checkpointing(model)
-    if config.train.compile:
-        compile_decoder_layers(model)
-    model.to(context.device)
-    if config.distributed.strategy == "fsdp":
-        from torch.distributed.device_mesh import init_device_mesh
-        from torch.distributed.fsdp import fully_shard
-
-        mesh = init_device_mesh(context.device.type, (context.world_size,))
-        for layer in decoder_layers(model):
-            fully_shard(layer, mesh=mesh)
-        fully_shard(model.model.visual, mesh=mesh)
-        # The spatial encoder (called through encode(), not forward) stays in the root group.
-        fully_shard(model, mesh=mesh)
-        return model
-    if context.group and context.world_size > 1:
-        from torch.nn.parallel import DistributedDataParallel
-
-        device_ids = [context.device.index] if context.device.type == "cuda" else None
-        return DistributedDataParallel(model, device_ids=device_ids,
-                                       find_unused_parameters=config.distributed.find_unused_parameters)
-    return model
-
-
-def gradient_sync(module: nn.Module, sync: bool):
-    """No gradient all-reduce on micro-batches before the last one of a step."""
-    if hasattr(module, "no_sync") and not sync:  # DDP
-        return module.no_sync()
-    if hasattr(module, "set_requires_gradient_sync"):  # FSDP2
-        module.set_requires_gradient_sync(sync)
-    return contextlib.nullcontext()
-
-
-def gather_indices(indices: list[int], context: DistributedContext) -> list[list[int]]:
-    if not (context.group and context.world_size > 1):
-        return [indices]
-    gathered: list[Any] = [None] * context.world_size
-    dist.all_gather_object(gathered, indices)
-    return gathered
+    def __exit__(self, *exc) -> None:
+        self.restore()

@@ -9,23 +9,8 @@ import math
 import torch
 from torch import nn
 
+from fnav_train.model.parameters import PARAM_GROUPS, param_group_of
 from fnav_train.run.config import RunConfig
-
-
-PARAM_GROUPS = ("language_model", "merger", "heads", "vision")
-
-
-def param_group_of(name: str) -> str | None:
-    """The parameter group a (trainable) parameter belongs to, by its name in FutureNavModel."""
-    if name.startswith(("model.language_model.", "lm_head.")):
-        return "language_model"
-    if name.startswith(("model.visual.merger.", "model.visual.deepstack_merger_list.", "merger_vggt.")):
-        return "merger"
-    if name.startswith("model.visual."):
-        return "vision"
-    if name.startswith(("forward_head.", "inverse_head.", "gen_head.")):
-        return "heads"
-    return None
 
 
 def build_optimizer(model: nn.Module, config: RunConfig) -> torch.optim.AdamW:
@@ -55,6 +40,11 @@ def build_optimizer(model: nn.Module, config: RunConfig) -> torch.optim.AdamW:
     # on CPU the per-tensor loop was 15 ms of a 320 ms step on the built-in world).
     return torch.optim.AdamW(groups, lr=optim.lr, betas=tuple(optim.betas), eps=optim.eps,
                              weight_decay=optim.weight_decay, foreach=True)
+
+
+def build_schedule(optimizer: torch.optim.Optimizer, config: RunConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    """The warmup + cosine schedule of :func:`lr_factor` over ``optimizer``'s groups."""
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, config))
 
 
 def lr_factor(step: int, config: RunConfig) -> float:

@@ -1,15 +1,13 @@
 """The random state of a training process: seeding, and the states a checkpoint saves per rank
-so that a resumed run draws what an uninterrupted one would."""
+(:class:`fnav_train.train.state.TrainingState`) so that a resumed run draws what an
+uninterrupted one would."""
 
 from __future__ import annotations
 
 import random
-from pathlib import Path
 
 import numpy as np
 import torch
-
-from fnav_train.run.checkpoints import saved_keys
 
 
 def seed_everything(seed: int) -> None:
@@ -31,11 +29,3 @@ def restore_rng(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def rng_key(rank: int) -> str:
-    return f"rng_rank{rank:05d}"
-
-
-def saved_rng_keys(path: Path) -> set[str]:
-    return {key for key in saved_keys(path) if key.startswith("rng_rank")}

@@ -1,0 +1,46 @@
+"""The closed-loop evaluation while training (``eval.world``): the model as it is at a step,
+driven by the agent in the built-in world's held-out episodes; the episodes' records under
+``RUN/eval/during_training/step-NNNNNNN/`` and the figures for the run's log."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from torch import nn
+
+from fnav_train.evaluate.world import evaluate_in_world
+from fnav_train.run.checkpoints import step_dir_name
+from fnav_train.run.config import RunConfig
+from fnav_train.serve.agent import FutureNavAgent
+from fnav_train.train.distributed import DistributedContext
+
+#: Where a run's closed-loop evaluations while training go.
+DURING_TRAINING_DIR = "during_training"
+
+
+def evaluate_during_training(model: nn.Module, chat, history: int | None, config: RunConfig, run_dir: Path,
+                             context: DistributedContext, step: int, precision) -> dict | None:
+    """``eval``'s closed-loop figures of ``model`` at ``step`` (rank 0 evaluates, the other ranks
+    wait; None there): the agent has the run's tokenizer ``chat``, its prompts' ``history`` and
+    pixel settings, as :func:`fnav_train.serve.agent.run_agent` gives it; its forward passes run
+    under ``precision``. Uses no random state, so a resumed run is unchanged; the model is back in
+    training mode after it."""
+    settings, data, figures = config.eval, config.data, None
+    if context.is_main:
+        agent = FutureNavAgent(model, chat, device=context.device, max_steps=settings.max_steps, max_history=history,
+                               qwen_source=data.qwen_source, min_pixels=data.min_pixels, max_pixels=data.max_pixels,
+                               vggt_width=data.vggt_width)
+        out = run_dir / "eval" / DURING_TRAINING_DIR / step_dir_name(step)
+        with precision:
+            result = evaluate_in_world({"model": agent}, settings.world, settings.split, out,
+                                       episodes=settings.episodes, max_steps=settings.max_steps, maps=0,
+                                       progress=False, parallel=settings.parallel, report=context.print)
+        model.train()
+        summary = result["summaries"]["model"]
+        figures = {"split": settings.split, "episodes": summary["episodes"],
+                   **{key: summary[key] for key in ("success", "spl", "oracle_success", "distance_to_goal")}}
+        context.print(f"step {step}: closed loop on {summary['episodes']} {settings.split} episodes: "
+                      f"SR {summary['success']:.3f}, SPL {summary['spl']:.3f}, "
+                      f"NE {summary['distance_to_goal']:.2f} m")
+    context.barrier()
+    return figures

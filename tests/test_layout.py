@@ -1,0 +1,140 @@
+"""The packages' layout as the README draws it: no import circles in either package (imports
+inside functions count), the trainer's wings import only the wings below them, and each wing's
+``__init__`` names every module it holds."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = {"fnav_data": ROOT / "python" / "fnav_data", "fnav_train": ROOT / "src-train" / "fnav_train"}
+
+#: The trainer's floors, top first: what each wing may import (besides the leaves ``errors``,
+#: ``actions`` and ``atomic``, which import no wing). The README's Layout section draws this.
+TRAINER_WINGS = {
+    "cli": {"commands", "run"},
+    "commands": {"train", "serve", "evaluate", "run", "model"},
+    "train": {"serve", "evaluate", "run", "model"},
+    "serve": {"run", "model"},
+    "evaluate": {"model"},
+    "run": {"model"},
+    "model": set(),
+}
+LEAVES = {"errors", "actions", "atomic"}
+
+
+def modules(package: str) -> dict[str, Path]:
+    """Dotted module name -> file, for every module of ``package``."""
+    base = PACKAGES[package]
+    found = {}
+    for path in sorted(base.rglob("*.py")):
+        parts = list(path.relative_to(base.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        found[".".join(parts)] = path
+    return found
+
+
+def imports(package: str) -> dict[str, set[str]]:
+    """Module -> the modules of the same package it imports (at any depth of its code)."""
+    known = modules(package)
+    graph: dict[str, set[str]] = {}
+    for name, path in known.items():
+        here = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+        targets: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                targets.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                origin = node.module or ""
+                if node.level:
+                    origin = ".".join(here[:len(here) - node.level + 1] + ([node.module] if node.module else []))
+                for alias in node.names:
+                    submodule = f"{origin}.{alias.name}"
+                    if submodule in known:
+                        targets.add(submodule)
+                    elif not _extension_module(submodule):  # a name the module (or package) defines
+                        targets.add(origin)
+        graph[name] = {target for target in targets if target in known and target != name}
+    return graph
+
+
+def _extension_module(name: str) -> bool:
+    """A compiled submodule (``fnav_data._core``: its stub ``_core.pyi`` stands beside it)."""
+    package, _, leaf = name.rpartition(".")
+    base = PACKAGES.get(package.split(".")[0])
+    if base is None:
+        return False
+    folder = base.parent.joinpath(*package.split("."))
+    return (folder / f"{leaf}.pyi").is_file()
+
+
+def find_circle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import circle of ``graph`` (its modules in order), or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for target in sorted(graph[node]):
+            if state.get(target) == 1:
+                return path[path.index(target):] + [target]
+            if target not in state:
+                found = visit(target)
+                if found:
+                    return found
+        path.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state:
+            found = visit(node)
+            if found:
+                return found
+    return None
+
+
+@pytest.mark.parametrize("package", sorted(PACKAGES))
+def test_no_import_circles(package):
+    circle = find_circle(imports(package))
+    assert circle is None, "import circle: " + " -> ".join(circle)
+
+
+def test_find_circle_finds_one():
+    assert find_circle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
+    assert find_circle({"a": {"b"}, "b": set()}) is None
+
+
+def wing(module: str) -> str:
+    return module.split(".")[1] if "." in module else "(package)"
+
+
+def test_trainer_wings_import_only_the_wings_below_them():
+    wrong = []
+    for module, targets in imports("fnav_train").items():
+        here = wing(module)
+        if here == "(package)":
+            continue  # the package's face re-exports from every wing
+        allowed = set() if here in LEAVES else TRAINER_WINGS[here]
+        wrong += [f"{module} -> {target}" for target in sorted(targets)
+                  if wing(target) != here and wing(target) not in allowed | LEAVES]
+    assert not wrong, "imports against the layout (README, Layout): " + "; ".join(wrong)
+    assert set(TRAINER_WINGS) | LEAVES == {wing(module) for module in modules("fnav_train")} - {"(package)"}
+
+
+def test_each_wing_names_its_modules():
+    """A newcomer finds the room from the wing's docstring: every module is named there."""
+    for module, path in modules("fnav_train").items():
+        if path.name != "__init__.py" or module == "fnav_train":
+            continue
+        named = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
+        missing = [child.stem for child in sorted(path.parent.glob("*.py"))
+                   if child.name != "__init__.py" and f".{child.stem}`" not in named]
+        missing += [child.name for child in sorted(path.parent.iterdir())
+                    if (child / "__init__.py").is_file() and f".{child.name}`" not in named]
+        assert not missing, f"{path.relative_to(ROOT)}: its docstring does not name {missing}"
