@@ -49,6 +49,10 @@ RssAnon of each worker process (``/proc/<pid>/status``, after the last window), 
 batch (dataset + DataLoader construction + ``next(iter(loader))``, page cache warm, imports not
 counted) at 2.43M samples vs the small slice, and where the time of one batch goes (stages and
 cProfile). The machine may be shared: numbers carry that noise; rerun for a final table.
+
+Why one file of ~880 lines: each loader runs in a fresh process started from this script, so the
+released path's re-implementation, the datasets it makes, the runs and the table stay in the one
+file that reproduces the figures with one command.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 from transformers.models.qwen3_vl.modeling_qwen3_vl import BaseModelOutputWithDeepstackFeatures
 
 from fnav_train.model.batch import BatchContractError, SequenceLayout, check_batch_keys, locate_sequence_layout
-from fnav_train.model.weights import LoadReport, load_into_module, load_state_dict_file
+from fnav_train.model.weights import LoadReport, load_into_module, load_tensors_with_prefixes
 from fnav_train.model.config import OBJECTIVES, RELEASED_MODEL_REFERENCE_FRAME, FutureNavConfig, ObjectiveConfig
 from fnav_train.model.heads import SpatialMerger, build_world_action_heads, init_new_module
 from fnav_train.model.objectives import inverse_loss, masked_mse, policy_loss
@@ -187,7 +187,7 @@ class FutureNavModel(nn.Module):
         # The spatial weights are in the checkpoint itself, loaded strictly just below.
         model = cls.from_qwen3vl(path, config, allow_random_spatial_encoder=True,
                                  loaded_afterwards=FUTURENAV_PREFIXES, **from_pretrained_kwargs)
-        state = _read_tensors_with_prefixes(Path(path), FUTURENAV_PREFIXES)
+        state = load_tensors_with_prefixes(Path(path), FUTURENAV_PREFIXES)
         report = model.load_futurenav_state_dict(state, source=str(path))
         report.notes.extend(notes)
         return model, report
@@ -587,22 +587,3 @@ class _FutureNavParts(nn.Module):
         self.merger_vggt = model.merger_vggt
         for name in HEAD_NAMES:
             setattr(self, name, getattr(model, name))
-
-
-def _read_tensors_with_prefixes(path: Path, prefixes: tuple[str, ...]) -> dict[str, torch.Tensor]:
-    """Read only the named tensors from safetensors shards (the backbone is not read twice)."""
-    from fnav_train.model.weights import _weight_files
-
-    files = _weight_files(path)
-    if not all(file.suffix == ".safetensors" for file in files):
-        state = load_state_dict_file(path)
-        return {key: value for key, value in state.items() if key.startswith(prefixes)}
-    from safetensors import safe_open
-
-    state: dict[str, torch.Tensor] = {}
-    for file in files:
-        with safe_open(str(file), framework="pt") as handle:
-            for key in handle.keys():
-                if key.startswith(prefixes):
-                    state[key] = handle.get_tensor(key)
-    return state

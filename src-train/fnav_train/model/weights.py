@@ -38,7 +38,9 @@ def _preview(keys: list[str], limit: int = 8) -> str:
     return shown + (f", ... ({len(keys) - limit} more)" if len(keys) > limit else "")
 
 
-def _weight_files(path: Path) -> list[Path]:
+def weight_files(path: Path) -> list[Path]:
+    """The weight files of ``path``: the file itself, a directory's shards (by its index) or its one
+    ``model.safetensors`` / ``pytorch_model.bin`` / ``model.pt``."""
     if path.is_file():
         return [path]
     if not path.is_dir():
@@ -52,13 +54,14 @@ def _weight_files(path: Path) -> list[Path]:
         if (path / single).is_file():
             return [path / single]
     found = sorted(p.name for p in path.iterdir())
-    raise FileNotFoundError(f"{path} holds no model.safetensors, shard index or pytorch_model.bin; found: {found}")
+    raise FileNotFoundError(f"{path} holds no model.safetensors, shard index, pytorch_model.bin or model.pt; "
+                            f"found: {found}")
 
 
 def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     """Read a local ``.safetensors`` / ``.bin`` / ``.pt`` file or a (sharded) model directory."""
     state: dict[str, torch.Tensor] = {}
-    for file in _weight_files(Path(path)):
+    for file in weight_files(Path(path)):
         if file.suffix == ".safetensors":
             from safetensors.torch import load_file
 
@@ -68,6 +71,24 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
             if isinstance(part, Mapping) and "state_dict" in part and isinstance(part["state_dict"], Mapping):
                 part = part["state_dict"]
         state.update(part)
+    return state
+
+
+def load_tensors_with_prefixes(path: str | Path, prefixes: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    """Only the tensors whose names start with one of ``prefixes`` (from safetensors shards, the
+    other tensors are not read: a checkpoint's backbone is not read twice)."""
+    files = weight_files(Path(path))
+    if not all(file.suffix == ".safetensors" for file in files):
+        state = load_state_dict_file(path)
+        return {key: value for key, value in state.items() if key.startswith(prefixes)}
+    from safetensors import safe_open
+
+    state: dict[str, torch.Tensor] = {}
+    for file in files:
+        with safe_open(str(file), framework="pt") as handle:
+            for key in handle.keys():
+                if key.startswith(prefixes):
+                    state[key] = handle.get_tensor(key)
     return state
 
 

@@ -20,8 +20,9 @@ default, so a recipe only names what it changes. Rules:
 Every error is a :class:`ConfigError` whose message starts with where the value came from: the
 YAML file, or the ``--set`` argument.
 
-Why one module of ~730 lines: the run config is one typed tree; each section's dataclass keeps
-its validation beside its fields, and loading, ``--set`` overrides and saving walk the whole tree.
+Why one module of ~790 lines: the run config is one typed tree; each section's dataclass keeps
+its validation beside its fields, and loading, ``--set`` overrides, saving and what starting a run
+resolves from it (:class:`RunStart`) walk the whole tree.
 """
 
 from __future__ import annotations
