@@ -50,10 +50,10 @@ from fnav_train.run.config import (
     tokenizer_path,
 )
 from fnav_train.errors import FnavTrainError
+from fnav_train.run.tokenizer import build_tokenizer
 
 __all__ = ["LOADER_PATCH_SIZE", "RunError", "autocast", "build_model", "checkpoint_path", "futurenav_config",
            "load_run_model", "read_run_config"]
-
 
 
 class RunError(FnavTrainError, RuntimeError):
@@ -113,8 +113,6 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
                       "or on stop)")
             raise CheckpointError(f"{run}: no usable checkpoint in {manager.directory}: {detail}")
     check_model_paths(config, str(run / CONFIG_NAME))
-    from fnav_train.run.tokenizer import build_tokenizer
-
     model = build_model(config, build_tokenizer(config, run))
     skipped = list(notes)
     for found, path in candidates:

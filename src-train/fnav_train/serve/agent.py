@@ -406,13 +406,19 @@ def run_agent(model: FutureNavModel, config: RunConfig, run_dir: str | Path, *, 
     from fnav_train.run.config import training_history
     from fnav_train.run.tokenizer import build_tokenizer
 
-    data = config.data
     max_history, history_from = training_history(config)
     agent = FutureNavAgent(model, build_tokenizer(config, run_dir), device=device,
                            max_steps=MAX_STEPS if max_steps is None else max_steps, max_history=max_history,
-                           qwen_source=data.qwen_source, min_pixels=data.min_pixels, max_pixels=data.max_pixels,
-                           vggt_width=data.vggt_width)
+                           **run_image_options(config))
     return agent, history_from
 
 
-__all__ = ["AgentEpisode", "FutureNavAgent", "MAX_NEW_TOKENS", "MAX_STEPS", "RELEASED_SPATIAL_CACHE", "run_agent"]
+def run_image_options(config: RunConfig) -> dict:
+    """The agent's pixel settings of a run (``image_options``): those its training loader used."""
+    data = config.data
+    return dict(qwen_source=data.qwen_source, min_pixels=data.min_pixels, max_pixels=data.max_pixels,
+                vggt_width=data.vggt_width)
+
+
+__all__ = ["AgentEpisode", "FutureNavAgent", "MAX_NEW_TOKENS", "MAX_STEPS", "RELEASED_SPATIAL_CACHE", "run_agent",
+           "run_image_options"]

@@ -11,7 +11,7 @@ from torch import nn
 from fnav_train.evaluate.world import evaluate_in_world
 from fnav_train.run.checkpoints import step_dir_name
 from fnav_train.run.config import RunConfig
-from fnav_train.serve.agent import FutureNavAgent
+from fnav_train.serve.agent import FutureNavAgent, run_image_options
 from fnav_train.train.distributed import DistributedContext
 
 #: Where a run's closed-loop evaluations while training go.
@@ -25,11 +25,10 @@ def evaluate_during_training(model: nn.Module, chat, history: int | None, config
     pixel settings, as :func:`fnav_train.serve.agent.run_agent` gives it; its forward passes run
     under ``precision``. Uses no random state, so a resumed run is unchanged; the model is back in
     training mode after it."""
-    settings, data, figures = config.eval, config.data, None
+    settings, figures = config.eval, None
     if context.is_main:
         agent = FutureNavAgent(model, chat, device=context.device, max_steps=settings.max_steps, max_history=history,
-                               qwen_source=data.qwen_source, min_pixels=data.min_pixels, max_pixels=data.max_pixels,
-                               vggt_width=data.vggt_width)
+                               **run_image_options(config))
         out = run_dir / "eval" / DURING_TRAINING_DIR / step_dir_name(step)
         with precision:
             result = evaluate_in_world({"model": agent}, settings.world, settings.split, out,
