@@ -1,3 +1,5 @@
+import contextlib
+
 import pytest
 import torch
 
@@ -122,3 +124,34 @@ def test_right_padded_prompts_are_refused(make_model, prompt):
     prompt["attention_mask"][0, -1] = 0
     with pytest.raises(BatchContractError, match="left-padded"):
         predict_action(make_model(), prompt, VOCABULARY)
+
+
+def test_the_prefill_runs_the_last_layer_for_the_last_position_alone(make_model, qwen_config, monkeypatch):
+    """The prefill's last-position layer gives the last logits and the cache (every position of
+    every layer) of the plain forward, on left-padded prompts."""
+    from fnav_train.serve import inference
+
+    model = make_model().eval()
+    assert len(model.model.language_model.layers) > len(qwen_config.vision_config.deepstack_visual_indexes)
+    padded, _ = left_padded_prompts(qwen_config)
+    prompt = inference._prompt(padded)
+    shapes = []
+    original = inference._LastPositionLayer.forward
+
+    def recording(self, hidden, *args, **kwargs):
+        shapes.append(tuple(hidden.shape))
+        return original(self, hidden, *args, **kwargs)
+
+    monkeypatch.setattr(inference._LastPositionLayer, "forward", recording)
+    logits, cache, _, _ = inference._prefill(model, prompt)
+    assert len(shapes) == 1 and shapes[0][:2] == tuple(padded["input_ids"].shape)  # the layer saw every position
+    assert type(model.model.language_model.layers[-1]).__name__ == "Qwen3VLTextDecoderLayer"  # put back
+    with monkeypatch.context() as plain:
+        plain.setattr(inference, "_last_position_only", lambda model: contextlib.nullcontext())
+        expected_logits, expected_cache, _, _ = inference._prefill(model, prompt)
+    torch.testing.assert_close(logits, expected_logits, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        torch.testing.assert_close(logits, model(**padded).logits[:, -1].float(), atol=1e-5, rtol=1e-5)
+    for got, want in zip(cache.layers, expected_cache.layers):
+        torch.testing.assert_close(got.keys, want.keys, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(got.values, want.values, atol=1e-5, rtol=1e-5)

@@ -8,14 +8,22 @@ Two modes:
 
 Batches are prompts ending with the generation prompt, *left*-padded, with the same keys as
 training batches minus the targets.
+
+The prefill reads the logits of each prompt's last position only, so the language model's last
+decoder layer computes the keys and values of every position (the cache holds them for the
+answer's tokens) and its query, attention and MLP for the last position alone
+(:class:`_LastPositionLayer`; the same actions, a third less prefill for the tiny world models).
+The layer is swapped in for the prefill: one model serves one prediction at a time.
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from torch import nn
 
 from fnav_train.actions import ACTION_NAMES, FALLBACK_ACTION, parse_action_text
 from fnav_train.model.batch import BatchContractError, check_batch_keys, locate_sequence_layout
@@ -85,13 +93,67 @@ def _prefill(model: FutureNavModel, prompt: dict, vision=None):
     layout = locate_sequence_layout(
         input_ids, attention_mask, None, prompt["mm_token_type_ids"], prompt["image_grid_thw"], model.merge_size
     )
-    hidden, cache = model._hidden_states(
-        input_ids, attention_mask, prompt["mm_token_type_ids"], prompt["pixel_values"],
-        prompt["image_grid_thw"], prompt["images_vggt"], layout, position_ids=positions, use_cache=True,
-        spatial_features=prompt["spatial_features"], vision=vision,
-    )
+    with _last_position_only(model):
+        hidden, cache = model._hidden_states(
+            input_ids, attention_mask, prompt["mm_token_type_ids"], prompt["pixel_values"],
+            prompt["image_grid_thw"], prompt["images_vggt"], layout, position_ids=positions, use_cache=True,
+            spatial_features=prompt["spatial_features"], vision=vision,
+        )
     next_position = positions.amax(dim=(0, 2)) + 1  # [B]
     return model.lm_head(hidden[:, -1]).float(), cache, next_position, attention_mask
+
+
+class _LastPositionLayer(nn.Module):
+    """A Qwen3-VL text decoder layer computing, in a prefill, the keys and values of every
+    position (into the cache) and its output for the last position alone ``[B, 1, H]``: the
+    arithmetic of Qwen3-VL's own layer (``Qwen3VLTextDecoderLayer``), restricted to that row."""
+
+    def __init__(self, layer: nn.Module):
+        super().__init__()
+        self.layer = layer
+
+    def forward(self, hidden_states, position_embeddings, attention_mask=None, cache=None, **kwargs):
+        from transformers.models.qwen3_vl import modeling_qwen3_vl as qwen
+
+        layer, attention = self.layer, self.layer.self_attn
+        normed = layer.input_layernorm(hidden_states)
+        batch, length, _ = normed.shape
+        size = attention.head_dim
+        query = attention.q_norm(attention.q_proj(normed[:, -1:]).view(batch, 1, -1, size)).transpose(1, 2)
+        key = attention.k_norm(attention.k_proj(normed).view(batch, length, -1, size)).transpose(1, 2)
+        value = attention.v_proj(normed).view(batch, length, -1, size).transpose(1, 2)
+        cos, sin = position_embeddings
+        query, _ = qwen.apply_rotary_pos_emb(query, query, cos[:, -1:], sin[:, -1:])
+        _, key = qwen.apply_rotary_pos_emb(key, key, cos, sin)
+        if cache is not None:
+            key, value = cache.update(key, value, attention.layer_idx)
+        mask = attention_mask[:, :, -1:, :] if isinstance(attention_mask, torch.Tensor) else None
+        attend = qwen.ALL_ATTENTION_FUNCTIONS.get_interface(attention.config._attn_implementation,
+                                                           qwen.eager_attention_forward)
+        output, _ = attend(attention, query, key, value, mask, dropout=0.0, scaling=attention.scaling)
+        hidden = hidden_states[:, -1:] + attention.o_proj(output.reshape(batch, 1, -1))
+        return hidden + layer.mlp(layer.post_attention_layernorm(hidden))
+
+
+@contextlib.contextmanager
+def _last_position_only(model: FutureNavModel):
+    """The language model's last decoder layer as :class:`_LastPositionLayer` for one prefill
+    (the plain layer where it is not Qwen3-VL's, where deepstack features are added after it, or
+    under an attention whose mask is not ``[B, 1, query, key]``: flash attention's is 2-D)."""
+    layers = model.model.language_model.layers
+    last = layers[-1]
+    deepstack = len(model.qwen_config.vision_config.deepstack_visual_indexes or ())
+    attention = getattr(last, "self_attn", None)
+    masked_4d = getattr(getattr(attention, "config", None), "_attn_implementation", None) in ("sdpa", "eager")
+    if (model.training or type(last).__name__ != "Qwen3VLTextDecoderLayer" or deepstack >= len(layers)
+            or not masked_4d):
+        yield
+        return
+    layers[-1] = _LastPositionLayer(last)
+    try:
+        yield
+    finally:
+        layers[-1] = last
 
 
 @torch.no_grad()
