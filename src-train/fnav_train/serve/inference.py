@@ -122,9 +122,9 @@ class _LastPositionLayer(nn.Module):
         query = attention.q_norm(attention.q_proj(normed[:, -1:]).view(batch, 1, -1, size)).transpose(1, 2)
         key = attention.k_norm(attention.k_proj(normed).view(batch, length, -1, size)).transpose(1, 2)
         value = attention.v_proj(normed).view(batch, length, -1, size).transpose(1, 2)
-        cos, sin = position_embeddings
-        query, _ = qwen.apply_rotary_pos_emb(query, query, cos[:, -1:], sin[:, -1:])
-        _, key = qwen.apply_rotary_pos_emb(key, key, cos, sin)
+        cos, sin = (part[:, None] for part in position_embeddings)  # over the heads, as Qwen3-VL's rotary
+        query = query * cos[:, :, -1:] + qwen.rotate_half(query) * sin[:, :, -1:]
+        key = key * cos + qwen.rotate_half(key) * sin
         if cache is not None:
             key, value = cache.update(key, value, attention.layer_idx)
         mask = attention_mask[:, :, -1:, :] if isinstance(attention_mask, torch.Tensor) else None

@@ -30,6 +30,11 @@ class DistributedContext:
     def is_main(self) -> bool:
         return self.rank == 0
 
+    @property
+    def several_ranks(self) -> bool:
+        """A process group with other ranks in it: collectives have something to exchange."""
+        return self.group and self.world_size > 1
+
     def print(self, message: str) -> None:
         """A message for the user, once (rank 0), on stderr (the progress bar's stream)."""
         if self.is_main:
@@ -98,7 +103,7 @@ class StopRequest:
 
     def agreed(self, context: DistributedContext) -> bool:
         """Whether any rank was asked to stop (collective: every rank calls it each step)."""
-        if not (context.group and context.world_size > 1):
+        if not context.several_ranks:
             return self.requested
         flag = torch.tensor([1.0 if self.requested else 0.0], device=context.device)
         dist.all_reduce(flag, op=dist.ReduceOp.MAX)

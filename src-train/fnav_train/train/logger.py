@@ -116,7 +116,7 @@ class RunLogger:
         context = self.context
         names = list(result.loss_sums)
         stacked = torch.stack([result.loss_sums[name] for name in names]) / self.config.train.grad_accumulation
-        if context.group and context.world_size > 1:
+        if context.several_ranks:
             dist.all_reduce(stacked)
             stacked = stacked / context.world_size
         losses = dict(zip(names, stacked.tolist()))
@@ -207,7 +207,7 @@ def _as_float(value: torch.Tensor) -> float:
 
 def _gather(indices: list[int], context: DistributedContext) -> list[list[int]]:
     """Every rank's dataset indices of the step. Collective."""
-    if not (context.group and context.world_size > 1):
+    if not context.several_ranks:
         return [indices]
     gathered: list[Any] = [None] * context.world_size
     dist.all_gather_object(gathered, indices)

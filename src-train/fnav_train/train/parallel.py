@@ -51,7 +51,7 @@ def parallelize(model: nn.Module, config: RunConfig, context: DistributedContext
         # The spatial encoder (called through encode(), not forward) stays in the root group.
         fully_shard(model, mesh=mesh)
         return model
-    if context.group and context.world_size > 1:
+    if context.several_ranks:
         from torch.nn.parallel import DistributedDataParallel
 
         device_ids = [context.device.index] if context.device.type == "cuda" else None

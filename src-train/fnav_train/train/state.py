@@ -29,7 +29,7 @@ class TrainingState:
 
     def __init__(self, config: RunConfig, run_dir: Path, context: DistributedContext, settings: dict,
                  model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler, stream):
-        self.model, self.optimizer, self.scheduler, self.stream = model, optimizer, scheduler, stream
+        self.optimizer, self.scheduler, self.stream = optimizer, scheduler, stream
         self.trainable = [parameter for parameter in model.parameters() if parameter.requires_grad]
         self.progress = {"step": 0, "samples_seen": 0}
         self.rng_key = f"{RNG_KEY_PREFIX}{context.rank:05d}"

@@ -58,7 +58,7 @@ def optimizer_step(state: TrainingState, module: nn.Module, config: RunConfig, c
     state.scheduler.step()
     state.optimizer.zero_grad(set_to_none=True)
     counts = torch.tensor([len(indices), tokens], dtype=torch.float64, device=context.device)
-    if context.group and context.world_size > 1:
+    if context.several_ranks:
         dist.all_reduce(counts)
     state.progress["step"] += 1
     state.progress["samples_seen"] += int(counts[0])
