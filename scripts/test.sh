@@ -35,6 +35,11 @@ gate() {
 }
 
 gate "set-up" bash "$root/scripts/setup.sh"
+# The released FutureNav stack (transformers 4.57) for the parity tests against ../shared/reference;
+# without that folder (a user's fresh clone) those tests skip and the stack is not needed.
+if [[ -d "$root/../shared/reference/futurenav-release" ]]; then
+  gate "set-up (released stack)" bash "$root/scripts/setup-released.sh"
+fi
 
 gate "cargo fmt --check" cargo fmt --check
 gate "ruff check" "$venv/bin/ruff" check --quiet python tests src-train bench

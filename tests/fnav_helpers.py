@@ -151,3 +151,33 @@ def tiny_world_run(root, options, *, history: int, config: str = "world-cpu.yaml
     assert cli.main(["train", "--config", str(recipe), "--out", str(run),
                      *[part for setting in run_settings for part in ("--set", setting)]]) == 0
     return world, shards, run
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rank_main(rank: int, world_size: int, port: int, argv: list[str]) -> None:
+    import torch
+
+    from fnav_train import cli
+
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world_size),
+                      LOCAL_WORLD_SIZE=str(world_size), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port),
+                      OMP_NUM_THREADS="1")
+    torch.set_num_threads(1)
+    code = cli.main(argv)
+    if code != 0:
+        raise SystemExit(f"rank {rank}: fnav-train {' '.join(argv)} exited with {code}")
+
+
+def run_ranks(world_size: int, argv: list[str]) -> None:
+    """``torchrun --nproc-per-node world_size -m fnav_train.cli ARGV``, forked from this process
+    (the ranks skip re-importing torch and transformers; one thread each)."""
+    import torch.multiprocessing as mp
+
+    mp.start_processes(_rank_main, args=(world_size, _free_port(), argv), nprocs=world_size, start_method="fork")

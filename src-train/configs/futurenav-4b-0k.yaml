@@ -30,12 +30,20 @@
 #                              With fewer GPUs raise train.grad_accumulation to keep 512.
 #   total_steps 4747           1 epoch (JV: --num_train_epochs 1) of 2.43M / 512 (derived)
 #   bf16, activation ckpt      JV: --bf16 --gradient_checkpointing
+#   dtype float32, bf16        FN: train_qwen.py loads the model in bf16 and trains it under DeepSpeed
+#                              ZeRO-2 with bf16 (scripts/zero2.json), whose optimizer keeps float32
+#                              master weights and moments and computes in bf16: here float32 weights
+#                              (model.dtype) with bf16 compute (train.precision; FSDP's mixed-precision
+#                              policy). bf16 weights lose AdamW's updates at lr 2e-5 (bf16's spacing
+#                              near 0.02 is 1.2e-4; tests/train/test_precision.py)
 #   max/min pixels             JV and FN: 576*28*28 / 16*28*28
 #   max_history 8              FN eval --num-history 8; JV create_data max_history_images = 8
 #   seed 42                    JV: --seed 42
 #   checkpoint every 1000      JV: --save_steps 1000 (keep 3: chosen; JV keeps 1)
 #   logging every 10           JV: --logging_steps 10
-#   strategy ddp               chosen (JV: DeepSpeed ZeRO-3); 4B fits DDP on 80 GB cards in bf16
+#   strategy fsdp              chosen (JV: DeepSpeed ZeRO-3): with float32 master weights, gradients
+#                              and moments (16 bytes a trained parameter) DDP does not fit an 80 GB
+#                              card; FSDP2 shards them (`fnav-train plan --gpus 8`: 17.9 GiB a rank)
 #
 # Expected result: the paper's Table 1 row "FutureNav-4B†" (R2R-CE and RxR-CE val-unseen NE, OS,
 # SR, SPL, nDTW). The numbers are published only as an image (FN static/images/table_1_v3.png) and
@@ -44,7 +52,7 @@ model:
   kind: qwen3vl
   path: /models/Qwen3-VL-4B-Instruct
   spatial_weights: /models/VGGT-1B/model.safetensors
-  dtype: bfloat16
+  dtype: float32
   fusion_alpha: 0.2
   fusion_mode: released
   reference_frame: last
@@ -89,7 +97,7 @@ train:
   activation_checkpointing: true
   seed: 42
 distributed:
-  strategy: ddp
+  strategy: fsdp
 logging:
   every: 10
 checkpoint:

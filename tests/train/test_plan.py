@@ -84,6 +84,21 @@ def test_the_activation_estimate_is_what_autograd_keeps(tiny, dtype):
         model.float()
 
 
+@pytest.mark.parametrize("tokens", [TOKENS, 4 * TOKENS])
+def test_the_activation_estimate_under_autocast_over_float32_weights(tiny, tokens):
+    """DDP's precision: float32 master weights, bfloat16 autocast. Autograd keeps the per-token
+    activations of :func:`layer_activation_bytes` (``float32_weights``) plus autocast's bfloat16
+    copy of every trained weight matrix, once whatever the length."""
+    config, qwen, model = tiny
+    inputs = torch.randn(1, tokens, qwen.text_config.hidden_size, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        measured = _saved_activation_bytes(model, inputs, torch.arange(tokens)[None, None].expand(3, 1, tokens))
+    copies = 2 * sum(p.numel() for p in model.model.language_model.layers.parameters() if p.ndim == 2)
+    estimate = language_model_activation_bytes(qwen.text_config, tokens, 2, checkpointing=False,
+                                               float32_weights=True) + copies
+    assert abs(estimate - measured) <= ACTIVATION_TOLERANCE * measured, (estimate, measured)
+
+
 def test_with_activation_checkpointing_each_layer_keeps_its_input(tiny):
     config, qwen, _ = tiny
     torch.manual_seed(0)
@@ -130,7 +145,7 @@ def test_sharding_divides_the_optimizer_state_and_a_bigger_card_fits_more():
     ddp, fsdp = plan("ddp", 80), plan("fsdp", 80)
     assert fsdp.optimizer * 8 == pytest.approx(ddp.optimizer, rel=1e-6)
     assert fsdp.largest_micro_batch > ddp.largest_micro_batch
-    assert plan("ddp", 141).largest_micro_batch > ddp.largest_micro_batch
+    assert plan("fsdp", 141).largest_micro_batch > fsdp.largest_micro_batch
 
 
 def test_a_plan_without_shapes_or_gpus_says_what_to_give(tmp_path, capsys):

@@ -45,12 +45,13 @@ def test_paper_recipes_train_one_epoch_at_a_global_batch_of_512(name, samples):
     assert config.model.fusion_alpha == 0.2 and config.model.merger_hidden_dim == 4096
 
 
-def test_the_8b_recipes_differ_from_the_4b_ones_only_in_backbone_and_sharding():
+def test_the_8b_recipes_differ_from_the_4b_ones_only_in_backbone():
     four = load_run_config(CONFIGS / "futurenav-4b-full.yaml")
     eight = load_run_config(CONFIGS / "futurenav-8b-full.yaml")
-    assert eight.model.path.endswith("Qwen3-VL-8B-Instruct") and eight.distributed.strategy == "fsdp"
-    assert four.distributed.strategy == "ddp"
-    eight.model.path, eight.distributed.strategy = four.model.path, four.distributed.strategy
+    assert eight.model.path.endswith("Qwen3-VL-8B-Instruct")
+    # float32 master weights, gradients and moments fit an 80 GB card only sharded, at either size
+    assert eight.distributed.strategy == four.distributed.strategy == "fsdp"
+    eight.model.path = four.model.path
     assert eight == four
     assert len(four.data.datasets) == 5 and four.data.datasets[:2] == ["datasets/r2r-ce", "datasets/rxr-ce"]
 

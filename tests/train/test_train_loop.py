@@ -11,17 +11,15 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import socket
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-import torch.multiprocessing as mp
 import yaml
 
 from fnav_data import open_dataset
-from fnav_helpers import build_with_targets
+from fnav_helpers import build_with_targets, run_ranks
 from fnav_train import cli
 from fnav_train.run.checkpoints import (
     CheckpointError,
@@ -52,29 +50,6 @@ def dataset(tmp_path_factory):
 def smoke_args(dataset, out, *extra):
     return ["train", "--config", str(SMOKE), "--out", str(out), "--set", f"data.datasets=[{dataset}]",
             "--set", "logging.sample_indices=true", *extra]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _rank_main(rank: int, world_size: int, port: int, argv: list[str]) -> None:
-    import os
-
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world_size),
-                      LOCAL_WORLD_SIZE=str(world_size), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port),
-                      OMP_NUM_THREADS="1")
-    torch.set_num_threads(1)
-    code = cli.main(argv)
-    if code != 0:
-        raise SystemExit(f"rank {rank}: fnav-train {' '.join(argv)} exited with {code}")
-
-
-def run_ranks(world_size: int, argv: list[str]) -> None:
-    """``torchrun --nproc-per-node world_size -m fnav_train.cli ARGV``, forked from this process."""
-    mp.start_processes(_rank_main, args=(world_size, _free_port(), argv), nprocs=world_size, start_method="fork")
 
 
 def read_log(run: Path) -> list[dict]:

@@ -156,12 +156,7 @@ class FutureNavModel(nn.Module):
         else:
             backbone = Qwen3VLForConditionalGeneration.from_pretrained(str(path), **from_pretrained_kwargs)
         model = cls(backbone, config)
-        dtype = next(backbone.parameters()).dtype
-        # As the release: the spatial encoder keeps float32 weights and runs under autocast.
-        model.vggt.compute_dtype = dtype
-        model.merger_vggt.to(dtype)
-        for name in HEAD_NAMES:
-            getattr(model, name).to(dtype)
+        model.hold_weights_in(next(backbone.parameters()).dtype)
         if spatial_weights is not None:
             model.vggt.load_weights(spatial_weights)
         return model
@@ -232,6 +227,17 @@ class FutureNavModel(nn.Module):
         # set from the feature cache instead (set_target_statistics).
         optional += tuple(f"target_norm.{name}" for name, _ in self.target_norm.named_buffers())
         return load_into_module(self, state, ignored_prefixes=ignored_vggt, optional_keys=optional, source=source)
+
+    def hold_weights_in(self, dtype: torch.dtype) -> None:
+        """Keeps the backbone, ``merger_vggt`` and the heads in ``dtype`` (what the optimizer
+        updates: float32 master weights for training, bfloat16 to serve); the spatial encoder keeps
+        float32 weights and runs under autocast in ``dtype``, as in the release."""
+        self.model.to(dtype)
+        self.lm_head.to(dtype)
+        self.merger_vggt.to(dtype)
+        for name in HEAD_NAMES:
+            getattr(self, name).to(dtype)
+        self.vggt.compute_dtype = dtype
 
     # ------------------------------------------------------------ trainable / frozen
     def set_target_statistics(self, cache) -> None:

@@ -126,8 +126,12 @@ class ModelConfig:
     kind: str = field(default="qwen3vl", metadata=_choices("qwen3vl", "tiny"))
     path: str | None = None
     spatial_weights: str | None = None
-    #: Weights dtype of the Qwen3-VL backbone (kind qwen3vl); the spatial encoder stays float32.
-    dtype: str = field(default="bfloat16", metadata=_choices("bfloat16", "float32"))
+    #: The dtype the backbone, merger and heads are held and updated in (any kind; the spatial
+    #: encoder stays float32). float32: master weights, as the release's DeepSpeed ZeRO-2 optimizer
+    #: keeps them; ``train.precision: bf16`` then computes in bfloat16 (autocast, and FSDP's
+    #: mixed-precision policy). bfloat16 halves weights, gradients and AdamW's moments but loses
+    #: every update below bfloat16's spacing (2e-5 on a weight near 0.02, whose spacing is 1.2e-4).
+    dtype: str = field(default="float32", metadata=_choices("bfloat16", "float32"))
     #: Seed of every random initialisation (merger_vggt, heads; the whole tiny model): the same on
     #: every rank, so all ranks start from the same weights.
     init_seed: int = 0

@@ -52,8 +52,8 @@ from fnav_train.run.config import (
 from fnav_train.errors import FnavTrainError
 from fnav_train.run.tokenizer import build_tokenizer
 
-__all__ = ["LOADER_PATCH_SIZE", "RunError", "autocast", "build_model", "checkpoint_path", "futurenav_config",
-           "load_run_model", "read_run_config"]
+__all__ = ["LOADER_PATCH_SIZE", "RunError", "autocast", "build_model", "checkpoint_path", "compute_dtype",
+           "futurenav_config", "load_run_model", "low_precision_weights_warning", "read_run_config", "weights_dtype"]
 
 
 class RunError(FnavTrainError, RuntimeError):
@@ -176,11 +176,12 @@ def build_model(config: RunConfig, chat) -> nn.Module:
                                    vocabulary=vocabulary, vision_hidden=settings.tiny.vision_hidden_size)
         qwen.vision_config.patch_size = LOADER_PATCH_SIZE
         model = FutureNavModel.from_qwen_config(qwen, futurenav)
+        model.hold_weights_in(weights_dtype(config))
         if settings.spatial_weights is not None:  # e.g. from `fnav-train spatial-weights --size tiny`
             model.vggt.load_weights(settings.spatial_weights)
     else:
         model = FutureNavModel.from_qwen3vl(settings.path, futurenav, spatial_weights=settings.spatial_weights,
-                                            dtype=getattr(torch, settings.dtype))
+                                            dtype=weights_dtype(config))
     qwen = model.qwen_config
     mismatched = [f"{name} {getattr(qwen, name)} vs the tokenizer's {ours}"
                   for name, ours in (("image_token_id", chat.image_pad_id),
@@ -202,10 +203,33 @@ def build_model(config: RunConfig, chat) -> nn.Module:
     return model
 
 
-def autocast(config: RunConfig, device: torch.device):
+def weights_dtype(config: RunConfig) -> torch.dtype:
+    """The dtype the model's trained weights are held and updated in (``model.dtype``): float32
+    master weights by default, as the release's DeepSpeed optimizer keeps them."""
+    return getattr(torch, config.model.dtype)
+
+
+def low_precision_weights_warning(config: RunConfig) -> str | None:
+    """What training in ``model.dtype: bfloat16`` loses, said at the start of such a run."""
+    if config.model.dtype == "float32":
+        return None
+    return (f"warning: model.dtype {config.model.dtype}: the optimizer updates {config.model.dtype} weights, and an "
+            f"update below their spacing is lost (lr {config.optim.lr:g} on a weight near 0.02, whose bfloat16 "
+            "spacing is 1.2e-4); model.dtype float32 keeps float32 master weights (as the release trains)")
+
+
+def compute_dtype(config: RunConfig, device: torch.device) -> torch.dtype | None:
+    """The lower precision the forward and backward passes compute in (``train.precision``;
+    ``auto``: bfloat16 on GPUs, float32 on CPU), or None for the weights' own dtype."""
     precision = config.train.precision
     if precision == "auto":
         precision = "bf16" if device.type == "cuda" else "fp32"
-    if precision == "bf16":
-        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
+    return torch.bfloat16 if precision == "bf16" else None
+
+
+def autocast(config: RunConfig, device: torch.device):
+    """The autocast context of :func:`compute_dtype` (none for float32)."""
+    dtype = compute_dtype(config, device)
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=dtype)

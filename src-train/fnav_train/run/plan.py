@@ -6,18 +6,26 @@ The model is built on PyTorch's ``meta`` device (shapes, no memory), from the ch
 that the path's name asks for (:mod:`fnav_train.model.presets`), so the parameter counts are the
 model's real ``numel()``s. The rest is arithmetic on those shapes, with these rules:
 
-* Bytes per parameter: the backbone, the VGGT merger and the heads in ``model.dtype``, the
-  spatial encoder in float32 (as :meth:`FutureNavModel.from_qwen3vl` loads them); a tiny model
-  in float32. Gradients and AdamW's two moments take the trainable parameters' dtype (PyTorch's
+* Bytes per parameter: the backbone, the VGGT merger and the heads in ``model.dtype`` (float32
+  master weights, the default), the spatial encoder in float32 (as :meth:`FutureNavModel.hold_weights_in`
+  keeps them). Gradients and AdamW's two moments take the trainable parameters' dtype (PyTorch's
   AdamW keeps its state in the parameter's dtype).
+* The compute dtype is ``train.precision``'s (``auto``: bfloat16, the plan being for GPUs).
+  Autocast keeps a compute-dtype copy of each float32 trainable weight it casts, from its first use
+  in the forward pass to the backward pass: every trainable weight under ``ddp``, the root group's
+  under ``fsdp`` (its decoder layers are gathered in the compute dtype already).
 * ``ddp``: every rank holds all weights, gradients, DDP's reduction buckets (another copy of the
   gradients) and the optimizer state. ``fsdp`` (``fully_shard`` per decoder layer, the vision
-  tower and the rest): each rank holds a 1/N shard of all of them, plus two decoder layers
-  gathered whole (the one computing and the one prefetched).
+  tower and the rest; :mod:`fnav_train.train.parallel`): each rank holds a 1/N shard of all of
+  them, plus two decoder layers gathered whole in the compute dtype (the one computing and the one
+  prefetched) and, on several ranks, the root group gathered whole in float32 (embeddings, LM head,
+  merger, heads, the spatial encoder) with its unsharded gradients.
 * Activations kept for the backward pass, per sample of ``L`` tokens (``L`` = the images' tokens
   at the recipe's history, pixel limits and frame size, plus ``text_tokens``): per decoder layer
   and token, the inputs of its norms, projections, attention and SwiGLU (:func:`layer_activation_bytes`,
-  checked against a tiny model's saved tensors by ``tests/train/test_plan.py``). With activation
+  checked against a tiny model's saved tensors by ``tests/train/test_plan.py``), in the compute
+  dtype; under ``ddp`` autocast over float32 weights keeps the residual stream, the norms' outputs
+  and the rotated queries and keys in float32. With activation
   checkpointing only each layer's input is kept, and one layer's activations exist at a time in
   the backward pass. The frozen vision tower and spatial encoder keep nothing for backward; the
   trainable merger keeps its input.
@@ -70,7 +78,8 @@ class RunPlan:
     weights: int
     gradients: int
     optimizer: int
-    gathered_layers: int  # fsdp: the decoder layers gathered whole
+    gathered_layers: int  # fsdp: the decoder layers gathered whole (and the root group, on several ranks)
+    autocast_copies: int  # compute-dtype copies of float32 trainable weights that autocast keeps
     sequence_tokens: int
     image_tokens: int
     activations_per_sample: int
@@ -82,7 +91,7 @@ class RunPlan:
 
     @property
     def static(self) -> int:
-        return self.weights + self.gradients + self.optimizer + self.gathered_layers
+        return self.weights + self.gradients + self.optimizer + self.gathered_layers + self.autocast_copies
 
     @property
     def at_micro_batch(self) -> int:
@@ -164,31 +173,37 @@ def parameter_groups(model, weight_bytes: int) -> list[ParameterGroup]:
     return [ParameterGroup(name, trainable, *counts[(name, trainable)]) for name, trainable in keys]
 
 
-def layer_activation_bytes(text_config, tokens: int, element_bytes: int) -> int:
+def layer_activation_bytes(text_config, tokens: int, element_bytes: int, float32_weights: bool = False) -> int:
     """Bytes one Qwen3 decoder layer keeps for its backward pass over ``tokens`` tokens: in the
     compute dtype, the q/k/v and MLP projections' inputs, the rotated q and k and v that attention
     saves with its output, the output projection's input, SwiGLU's gate and up outputs, activation
     and product, and the four RMSNorms' outputs; in float32 (the norms upcast), each norm's input
-    and inverse norm, and attention's log-sum-exp."""
+    and inverse norm, and attention's log-sum-exp. ``float32_weights``: autocast over float32
+    weights, where the norms' outputs (their float32 weight times the normalised input) and the
+    queries and keys rotated from them stay float32 (the projections save their own casts)."""
     h, i = text_config.hidden_size, text_config.intermediate_size
     heads, kv_heads = text_config.num_attention_heads, text_config.num_key_value_heads
     d = getattr(text_config, "head_dim", None) or h // heads
     q, kv = heads * d, kv_heads * d
     in_dtype = 4 * h + 4 * q + 3 * kv + 4 * i
     in_float32 = 2 * (h + 1) + q + heads + kv + kv_heads + heads
-    return tokens * (in_dtype * element_bytes + in_float32 * 4)
+    promoted = (2 * h + 2 * q + 2 * kv) if float32_weights else 0
+    return tokens * (in_dtype * element_bytes + in_float32 * 4 + promoted * (4 - element_bytes))
 
 
-def language_model_activation_bytes(text_config, tokens: int, element_bytes: int, checkpointing: bool) -> int:
+def language_model_activation_bytes(text_config, tokens: int, element_bytes: int, checkpointing: bool,
+                                    float32_weights: bool = False) -> int:
     """What the decoder stack keeps for backward over ``tokens`` tokens, at the backward pass's
     peak: every layer's activations, or with checkpointing every layer's input plus one layer's;
-    and the final norm's."""
+    and the final norm's. ``float32_weights``: autocast over float32 weights (see
+    :func:`layer_activation_bytes`; the residual stream between layers is float32 then)."""
     h = text_config.hidden_size
     layers = text_config.num_hidden_layers
-    one_layer = layer_activation_bytes(text_config, tokens, element_bytes)
-    final_norm = tokens * ((h + 1) * 4 + h * element_bytes)
+    one_layer = layer_activation_bytes(text_config, tokens, element_bytes, float32_weights)
+    stream = 4 if float32_weights else element_bytes
+    final_norm = tokens * ((h + 1) * 4 + h * stream)
     if checkpointing:
-        return layers * tokens * h * element_bytes + one_layer + final_norm
+        return layers * tokens * h * stream + one_layer + final_norm
     return layers * one_layer + final_norm
 
 
@@ -235,26 +250,28 @@ def plan_run(config: RunConfig, *, gpus: int = 1, gpu_memory_gib: float = 80.0,
         raise ConfigError(f"--gpu-memory must be positive, got {gpu_memory_gib}")
     qwen, shapes = qwen_shapes(config, model_config)
     model = meta_model(config, qwen)
-    element = 4 if config.model.kind == "tiny" or config.model.dtype == "float32" else 2
+    element = 4 if config.model.dtype == "float32" else 2
+    compute = 4 if config.train.precision == "fp32" else 2
     groups = parameter_groups(model, element)
     trainable_bytes = sum(g.bytes for g in groups if g.trainable)
     all_bytes = sum(g.bytes for g in groups)
     strategy = config.distributed.strategy
     shards = gpus if strategy == "fsdp" else 1
     text = qwen.text_config
-    layer_bytes = sum(p.numel() for p in model.model.language_model.layers[0].parameters()) * element
     weights = math.ceil(all_bytes / shards)
     gradients = math.ceil(trainable_bytes / shards) * (2 if strategy == "ddp" and gpus > 1 else 1)
     optimizer = math.ceil(2 * trainable_bytes / shards)
-    gathered = 2 * layer_bytes if strategy == "fsdp" and gpus > 1 else 0
+    gathered, autocast_copies = _gathered_and_autocast_bytes(model, strategy, gpus, element, compute)
 
     per_image, patches = image_tokens(config, qwen, frame)
     history = DEFAULT_MAX_HISTORY if config.data.max_history is None else config.data.max_history
     images = history + 1
     sequence = images * (per_image + 2) + text_tokens
     checkpointing = config.train.activation_checkpointing
-    activations = language_model_activation_bytes(text, sequence, element, checkpointing)
-    merger_input = images * patches * qwen.vision_config.hidden_size * element
+    # Under fsdp the gathered layers compute wholly in the compute dtype (their inputs are cast too).
+    autocast_over_float32 = strategy == "ddp" and compute < element
+    activations = language_model_activation_bytes(text, sequence, compute, checkpointing, autocast_over_float32)
+    merger_input = images * patches * qwen.vision_config.hidden_size * compute
     activations += merger_input
 
     vision_parameters = sum(g.parameters for g in groups if g.name == "vision tower")
@@ -263,7 +280,7 @@ def plan_run(config: RunConfig, *, gpus: int = 1, gpu_memory_gib: float = 80.0,
              + 2.0 * vision_parameters * images * patches
              + 2.0 * spatial_parameters * images * _vggt_tokens(config, model, frame))
     memory = int(gpu_memory_gib * GIB)
-    static = weights + gradients + optimizer + gathered
+    static = weights + gradients + optimizer + gathered + autocast_copies
     room = memory * (1 - reserve) - static
     largest = max(0, int(room // activations)) if activations else 0
     notes = [] if config.data.max_history is not None else [
@@ -276,9 +293,28 @@ def plan_run(config: RunConfig, *, gpus: int = 1, gpu_memory_gib: float = 80.0,
                      f"train.activation_checkpointing")
     return RunPlan(shapes=shapes, gpus=gpus, gpu_memory=memory, strategy=strategy, groups=groups,
                    weights=weights, gradients=gradients, optimizer=optimizer, gathered_layers=gathered,
+                   autocast_copies=autocast_copies,
                    sequence_tokens=sequence, image_tokens=images * per_image, activations_per_sample=activations,
                    micro_batch=config.data.batch_size, largest_micro_batch=largest, flops_per_sample=flops,
                    samples_per_step=config.data.batch_size * config.train.grad_accumulation * gpus, notes=notes)
+
+
+def _gathered_and_autocast_bytes(model, strategy: str, gpus: int, element: int, compute: int) -> tuple[int, int]:
+    """(bytes fsdp gathers whole on a rank, bytes of autocast's compute-dtype weight copies): see
+    the module doc. Tied weights count once."""
+    parameters = {id(p): (name, p) for name, p in model.named_parameters()}.values()
+    sharded_apart = ("model.language_model.layers.", "model.visual.")
+    root = [p for name, p in parameters if not name.startswith(sharded_apart)]
+    trainable_root = sum(p.numel() for p in root if p.requires_grad)
+    trainable = sum(p.numel() for _, p in parameters if p.requires_grad)
+    casts = compute < element
+    if strategy == "ddp":
+        return 0, trainable * compute if casts else 0
+    layer = sum(p.numel() for p in model.model.language_model.layers[0].parameters())
+    gathered = 2 * layer * compute if (casts or gpus > 1) else 0
+    if gpus > 1:  # the root group's weights, and its gradients before they are reduce-scattered
+        gathered += sum(p.numel() for p in root) * element + trainable_root * element
+    return gathered, trainable_root * compute if casts else 0
 
 
 def _vggt_tokens(config: RunConfig, model, frame: tuple[int, int]) -> int:
@@ -318,7 +354,10 @@ def format_plan(plan: RunPlan, peak_tflops: float | None = None, utilisation: fl
               f"| weights | {_bytes(plan.weights)} |", f"| gradients | {_bytes(plan.gradients)} |",
               f"| optimizer (AdamW, 2 moments) | {_bytes(plan.optimizer)} |"]
     if plan.gathered_layers:
-        lines.append(f"| fsdp: 2 decoder layers gathered | {_bytes(plan.gathered_layers)} |")
+        root = ", the root group" if plan.gpus > 1 else ""
+        lines.append(f"| fsdp: 2 decoder layers{root} gathered | {_bytes(plan.gathered_layers)} |")
+    if plan.autocast_copies:
+        lines.append(f"| autocast's copies of float32 trainable weights | {_bytes(plan.autocast_copies)} |")
     lines += [f"| activations per sample ({plan.sequence_tokens} tokens) | {_bytes(plan.activations_per_sample)} |",
               f"| total at data.batch_size {plan.micro_batch} | {_bytes(plan.at_micro_batch)} |",
               f"| largest micro-batch that fits | {plan.largest_micro_batch} |", ""]

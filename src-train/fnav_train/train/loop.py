@@ -38,7 +38,7 @@ from pathlib import Path
 
 from fnav_train.run.checkpoints import step_dir_name
 from fnav_train.run.config import RunConfig, RunStart, settings_differences, start_run_directory
-from fnav_train.run.model import autocast, build_model
+from fnav_train.run.model import autocast, build_model, low_precision_weights_warning
 from fnav_train.run.tokenizer import check_instructions_readable, write_run_tokenizer
 from fnav_train.train.data import DataStream
 from fnav_train.train.distributed import DistributedContext, StopRequest, init_distributed
@@ -74,6 +74,8 @@ def train(config: RunConfig, run_dir: str | Path, *, resume: bool = False,
         stream = DataStream(config, start.tokenizer, context)
         check_instructions_readable(config, stream.chat, context)
         precision = autocast(config, context.device)
+        if (warning := low_precision_weights_warning(config)) is not None:
+            context.print(warning)
         model = build_model(config, stream.chat)
         seed_everything(config.train.seed + context.rank)
         module = parallelize(model, config, context)

@@ -1,13 +1,24 @@
 """The model made ready for the job: activation checkpointing, ``torch.compile`` of the decoder
-layers, then DDP or FSDP; and the gradient synchronisation that accumulation skips."""
+layers, then DDP or FSDP; and the gradient synchronisation that accumulation skips.
+
+Precision as the release trains (DeepSpeed ZeRO-2, bf16): the weights the optimizer updates stay
+in ``model.dtype`` (float32 master weights) and the passes compute in ``train.precision``'s dtype.
+Under ``ddp`` that is autocast alone. Under ``fsdp`` the decoder layers and the vision tower are
+also gathered in the compute dtype (FSDP2's mixed-precision policy: the float32 shards are cast
+once per gather, half the communication and the gathered memory), their gradients reduced in
+float32; the root group (embeddings, LM head, merger, heads and the frozen spatial encoder) is
+gathered in float32, so the spatial encoder keeps float32 weights under autocast as released.
+"""
 
 from __future__ import annotations
 
 import contextlib
 
+import torch
 from torch import nn
 
 from fnav_train.run.config import RunConfig
+from fnav_train.run.model import compute_dtype
 from fnav_train.train.distributed import DistributedContext
 
 
@@ -42,14 +53,15 @@ def parallelize(model: nn.Module, config: RunConfig, context: DistributedContext
     model.to(context.device)
     if config.distributed.strategy == "fsdp":
         from torch.distributed.device_mesh import init_device_mesh
-        from torch.distributed.fsdp import fully_shard
+        from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
         mesh = init_device_mesh(context.device.type, (context.world_size,))
+        gathered = MixedPrecisionPolicy(param_dtype=compute_dtype(config, context.device), reduce_dtype=torch.float32)
         for layer in decoder_layers(model):
-            fully_shard(layer, mesh=mesh)
-        fully_shard(model.model.visual, mesh=mesh)
+            fully_shard(layer, mesh=mesh, mp_policy=gathered)
+        fully_shard(model.model.visual, mesh=mesh, mp_policy=gathered)
         # The spatial encoder (called through encode(), not forward) stays in the root group.
-        fully_shard(model, mesh=mesh)
+        fully_shard(model, mesh=mesh, mp_policy=MixedPrecisionPolicy(reduce_dtype=torch.float32))
         return model
     if context.several_ranks:
         from torch.nn.parallel import DistributedDataParallel
