@@ -396,3 +396,50 @@ def test_skip_does_not_hide_file_level_errors(tmp_path, tiny_vlnce):
         f.write(data[:10])
     err = refused(tmp_path, vlnce_spec(tiny_vlnce), on_error="skip")
     assert err.problem == "gzip"
+
+
+# ----------------------------------------------------------------------------- numbers out of range
+#: A placeholder written by json.dump and replaced by a number no float holds (Python's json reads
+#: `1e400` as infinity; serde_json refuses it), so the file is valid JSON syntax throughout.
+_PLACEHOLDER = 987654.125
+
+
+def _out_of_range(text: str) -> str:
+    assert repr(_PLACEHOLDER) in text
+    return text.replace(repr(_PLACEHOLDER), "1e400")
+
+
+def test_an_episode_field_out_of_range_is_an_input_error_not_a_panic(tmp_path, tiny_vlnce):
+    rewrite_gz(tiny_vlnce.episodes_path, lambda d: d["episodes"][1].update(extra=_PLACEHOLDER))
+    with gzip.open(tiny_vlnce.episodes_path, "rt", encoding="utf-8") as f:
+        text = f.read()
+    with gzip.open(tiny_vlnce.episodes_path, "wt", encoding="utf-8") as f:
+        f.write(_out_of_range(text))
+    err = refused(tmp_path, vlnce_spec(tiny_vlnce))
+    assert err.problem == "json" and (err.record, err.field) == ("episodes[1]", "extra")
+    assert err.file.endswith(os.path.basename(tiny_vlnce.episodes_path))
+    _, manifest = build(tmp_path, vlnce_spec(tiny_vlnce), out=tmp_path / "skipping", on_error="skip")
+    assert [(x["episode"], x["problem"]) for x in manifest["skipped"]] == [("episodes[1]", "json")]
+    assert manifest["counts"]["episodes"] == 2
+
+
+def test_annotation_and_chat_values_out_of_range_name_their_field(tmp_path, tiny_streamvln, tiny_chat):
+    rewrite(tiny_streamvln.annotations_path, lambda ann: ann[0].update(extra={"scale": [1, _PLACEHOLDER]}))
+    path = tiny_streamvln.annotations_path
+    with open(path, encoding="utf-8") as f:
+        text = f.read()
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(_out_of_range(text))
+    err = refused(tmp_path / "s", streamvln_spec(tiny_streamvln))
+    assert (err.problem, err.record, err.field) == ("json", "annotations[0]", "extra.scale[1]")
+
+    records = read_json(tiny_chat.path)
+    records[2]["weight"] = _PLACEHOLDER
+    with open(tiny_chat.path, "w", encoding="utf-8") as f:
+        f.write(_out_of_range(json.dumps(records)))
+    err = refused(tmp_path / "c", chat_spec(tiny_chat))
+    assert (err.problem, err.record, err.field) == ("json", "[2]", "weight")
+    # The record's id is still read, so its whole episode goes (a bad record spoils its episode).
+    _, manifest = build(tmp_path / "c", chat_spec(tiny_chat), out=tmp_path / "c" / "skipping", on_error="skip")
+    assert [x["problem"] for x in manifest["skipped"]] == ["json"]
+    assert manifest["skipped"][0]["episode"] == records[2]["id"].split("/")[0]

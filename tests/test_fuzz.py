@@ -35,18 +35,22 @@ from fnav_helpers import SIZE, build, chat_spec, vlnce_spec  # noqa: E402
 from ros2_bags import write_bag  # noqa: E402
 
 CASE_TIMEOUT_S = 60
-FUZZ = settings(max_examples=int(os.environ.get("FNAV_FUZZ_EXAMPLES", "12")), deadline=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow], database=None)
+# Derandomised unless FNAV_FUZZ_SEED is set (bench/bench_fuzz.py: a fresh seed, pytest's
+# --hypothesis-seed), so CI sees the same cases every run.
+FUZZ = settings(max_examples=int(os.environ.get("FNAV_FUZZ_EXAMPLES", "12")), deadline=None,
+                derandomize="FNAV_FUZZ_SEED" not in os.environ, suppress_health_check=[HealthCheck.too_slow],
+                database=None)
 OUTCOMES: Counter = Counter()
 
 
 @atexit.register
 def _write_counts() -> None:
     if os.environ.get("FNAV_FUZZ_COUNTS") and OUTCOMES:
-        counts: dict = {}
+        path = Path(os.environ["FNAV_FUZZ_COUNTS"])
+        counts: dict = json.loads(path.read_text()) if path.exists() else {}  # the checkpoints' may be there
         for (surface, outcome), n in sorted(OUTCOMES.items()):
             counts.setdefault(surface, {})[outcome] = n
-        Path(os.environ["FNAV_FUZZ_COUNTS"]).write_text(json.dumps(counts, indent=1))
+        path.write_text(json.dumps(counts, indent=1))
 
 
 def _fingerprint(out: Path, root: Path | None = None) -> str:
@@ -92,9 +96,18 @@ def record(surface: str, result: str | None, baseline: str, *, may_change: bool)
     assert may_change, f"{surface}: a mutation under a checksum built a different dataset"
 
 
+#: Written as the JSON number 1e400 by :func:`_dumps`: valid syntax that no float holds (Python's
+#: json reads it as infinity; the core's typed parse refused it with a panic once).
+OUT_OF_RANGE = "<the JSON number 1e400>"
 # Values a hostile or broken writer puts in a JSON field.
 HOSTILE_VALUES = st.sampled_from([None, -1, -5, 0, 2**70, 1e308, float("nan"), 2.5, "", "x" * 5000, "../../etc/passwd",
-                                  [], {}, [[[]]], True, "\u0000", "\ud7ff\ue000", {"a": [1, {"b": None}]}])
+                                  [], {}, [[[]]], True, "\u0000", "\ud7ff\ue000", {"a": [1, {"b": None}]},
+                                  OUT_OF_RANGE])
+
+
+def _dumps(value) -> str:
+    """``json.dumps``, with :data:`OUT_OF_RANGE` written as ``1e400``."""
+    return json.dumps(value).replace(json.dumps(OUT_OF_RANGE), "1e400")
 
 
 def _mutate_json(value, path: list[int], new, delete: bool):
@@ -140,6 +153,7 @@ def vlnce(tmp_path_factory):
 @FUZZ
 @given(edit=JSON_EDITS, target=st.sampled_from(["episodes", "gt"]))
 @example(edit=([0, 0, 0], None, True), target="episodes")  # an episode without its first field
+@example(edit=([0, 0, 0], OUT_OF_RANGE, False), target="episodes")  # a field of 1e400: a panic ("raw JSON parses")
 def test_vlnce_json_fields_mutated(vlnce, edit, target):
     fx, _, baseline = vlnce
     path, new, delete = edit
@@ -150,7 +164,7 @@ def test_vlnce_json_fields_mutated(vlnce, edit, target):
             dst.write_bytes(Path(src).read_bytes())
         victim = episodes if target == "episodes" else gt
         value = json.loads(gzip.decompress(victim.read_bytes()))
-        victim.write_bytes(gzip.compress(json.dumps(_mutate_json(value, path, new, delete)).encode(), mtime=0))
+        victim.write_bytes(gzip.compress(_dumps(_mutate_json(value, path, new, delete)).encode(), mtime=0))
         spec = layouts.source_spec("vlnce", episodes, gt=gt, frames=fx.frames_root)
         result = attempt("VLN-CE json.gz fields", [episodes, gt, Path(fx.frames_root)],
                          lambda: _fingerprint(build(work, spec)[0]))
@@ -202,10 +216,10 @@ def test_lerobot_metadata_mutated(lerobot, edit, target):
         if victim.suffix == ".jsonl":
             lines = [json.loads(line) for line in victim.read_text().splitlines() if line.strip()]
             lines = _mutate_json(lines, path, new, delete)
-            victim.write_text("".join(json.dumps(line) + "\n" for line in (lines if isinstance(lines, list)
+            victim.write_text("".join(_dumps(line) + "\n" for line in (lines if isinstance(lines, list)
                                                                               else [lines])))
         else:
-            victim.write_text(json.dumps(_mutate_json(json.loads(victim.read_text()), path, new, delete)))
+            victim.write_text(_dumps(_mutate_json(json.loads(victim.read_text()), path, new, delete)))
         spec = layouts.source_spec("lerobot", root)
         result = attempt("LeRobot metadata", [root], lambda: _fingerprint(build(Path(work), spec)[0]))
         record("LeRobot metadata", result, baseline, may_change=True)
@@ -266,6 +280,7 @@ def chat(tmp_path_factory):
 @FUZZ
 @given(edit=JSON_EDITS, line_edit=st.one_of(st.none(), BYTE_EDITS))
 @example(edit=([0], None, False), line_edit=("truncate", 0, 1))  # an empty file: "nothing to build" named no file
+@example(edit=([1, 2], OUT_OF_RANGE, False), line_edit=None)  # a record's field of 1e400
 def test_chat_jsonl_mutated(chat, edit, line_edit):
     fx, baseline = chat
     path, new, delete = edit
@@ -276,7 +291,7 @@ def test_chat_jsonl_mutated(chat, edit, line_edit):
         if line_edit is None:
             records = [json.loads(line) for line in Path(fx.path).read_text().splitlines() if line.strip()]
             mutated = _mutate_json(records, path, new, delete)
-            victim.write_text("".join(json.dumps(r) + "\n" for r in (mutated if isinstance(mutated, list)
+            victim.write_text("".join(_dumps(r) + "\n" for r in (mutated if isinstance(mutated, list)
                                                                       else [mutated])))
         else:
             victim.write_bytes(_byte_edit(Path(fx.path).read_bytes(), line_edit))

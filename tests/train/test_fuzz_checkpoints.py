@@ -35,8 +35,9 @@ def _write_counts() -> None:  # beside tests/test_fuzz.py's, in the same FNAV_FU
         path.write_text(json.dumps(counts, indent=1))
 
 
-FUZZ = settings(max_examples=int(os.environ.get("FNAV_FUZZ_EXAMPLES", "12")), deadline=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow], database=None)
+FUZZ = settings(max_examples=int(os.environ.get("FNAV_FUZZ_EXAMPLES", "12")), deadline=None,
+                derandomize="FNAV_FUZZ_SEED" not in os.environ, suppress_health_check=[HealthCheck.too_slow],
+                database=None)
 
 
 def _state(step: int) -> tuple[dict, dict]:

@@ -594,6 +594,7 @@ fn episode_json(trajectory: &Trajectory, e: &Episode, p: &Placed, source_names: 
         trajectory_id: e.trajectory_id.as_deref(),
         extra: &e.extra,
     };
+    #[allow(clippy::expect_used)] // a struct of strings, numbers and kept JSON: serialising cannot fail
     serde_json::to_vec(&message).expect("episode serialises")
 }
 
@@ -627,6 +628,7 @@ fn sample_json(trajectory: &Trajectory, e: &Episode, step: &PlannedStep, prompt:
         history: &step.history,
         next_frame: step.next_frame,
     };
+    #[allow(clippy::expect_used)] // a struct of strings, numbers and kept JSON: serialising cannot fail
     serde_json::to_vec(&message).expect("sample serialises")
 }
 
@@ -654,6 +656,7 @@ fn write_index_segment(
     for t in &plan.trajectories {
         let (trajectory, spilled_episodes) = spilled.load(t.at)?;
         for p in &t.episodes {
+            #[allow(clippy::expect_used)] // the shard writer wrote one message per planned episode
             let span = episode_spans.next().expect("one span per episode");
             let episode = EpisodeEntry {
                 shard,
@@ -670,6 +673,7 @@ fn write_index_segment(
             let mut history_start = p.history_start;
             let steps = planner::plan_episode(&spilled_episodes[p.slot as usize], trajectory.frames.len(), max_history);
             for step in &steps {
+                #[allow(clippy::expect_used)] // ... and one per planned sample
                 let span = sample_spans.next().expect("one span per sample");
                 ids_bytes.clear();
                 for &k in &step.history {

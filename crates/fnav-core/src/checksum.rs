@@ -114,6 +114,7 @@ mod xxh3_long {
         }
     }
 
+    #[allow(clippy::expect_used)] // 8 bytes of a constant table, at offsets of the code's own
     fn secret_u64(at: usize) -> u64 {
         u64::from_le_bytes(SECRET[at..at + 8].try_into().expect("8 bytes"))
     }

@@ -108,7 +108,7 @@ impl Dataset {
                     .sample(i)
                 })?;
                 h.update(bytes);
-                history = bytes.chunks_exact(4).map(|b| u32::from_le_bytes(b.try_into().unwrap())).collect();
+                history = bytes.chunks_exact(4).map_while(|b| b.try_into().ok().map(u32::from_le_bytes)).collect();
                 Ok(())
             })?
             .ok_or(FnavError::OutOfRange { what: "samples", index: i, len: self.samples.len() })?;

@@ -290,7 +290,9 @@ pub fn compute(store: &FeatureStore, eps: f64, threads: usize, progress: &dyn Pr
         });
         progress.advance(n as u64);
     }
-    let acc = acc.expect("at least one valid row");
+    let Some(acc) = acc else {
+        return Err(FnavError::Misuse(format!("feature cache `{}` yielded no valid rows", store.meta().name)));
+    };
     let (mean, covariance) = acc.finish();
     drop((raw, x));
     progress.stage("eigendecomposition", 1);
@@ -498,7 +500,7 @@ impl FeatureStore {
     fn matrix_f32(&self, name: &str, want: &str) -> Result<Vec<f32>> {
         let dim = self.dim() as u64;
         let body = self.checked_file(name, want, "<f4", &[dim, dim])?;
-        Ok(body.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect())
+        Ok(body.chunks_exact(4).map_while(|b| b.try_into().ok().map(f32::from_le_bytes)).collect())
     }
 
     /// The stored covariance, float32 row-major `[dim, dim]`, checked.
@@ -517,7 +519,7 @@ impl FeatureStore {
     pub fn eigenvalues(&self) -> Result<Vec<f64>> {
         let cov = self.covariance_meta()?;
         let body = self.checked_file(EIGENVALUES_FILE, &cov.eigenvalues_checksum, "<f8", &[self.dim() as u64])?;
-        Ok(body.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes"))).collect())
+        Ok(body.chunks_exact(8).map_while(|b| b.try_into().ok().map(f64::from_le_bytes)).collect())
     }
 
     /// The stored eigenvectors, one per row (float32 `[dim, dim]`), checked.

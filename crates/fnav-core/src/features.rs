@@ -134,6 +134,7 @@ pub(crate) fn read_meta(dir: &Path) -> Result<FeatureMeta> {
 pub(crate) fn write_meta(dir: &Path, meta: &FeatureMeta) -> Result<()> {
     let path = dir.join(META_FILE);
     let tmp = dir.join(format!(".{META_FILE}.tmp"));
+    #[allow(clippy::expect_used)] // a struct of strings and numbers: serialising cannot fail
     let mut bytes = serde_json::to_vec_pretty(meta).expect("feature metadata serialises");
     bytes.push(b'\n');
     std::fs::write(&tmp, &bytes).at(&tmp)?;
@@ -770,7 +771,7 @@ impl FeatureStore {
             return Err(FnavError::corrupt(CorruptProblem::Format, &path, "not a float32 [2, dim] array"));
         }
         let values: Vec<f32> =
-            bytes[header..].chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+            bytes[header..].chunks_exact(4).map_while(|b| b.try_into().ok().map(f32::from_le_bytes)).collect();
         Ok((values[..dim].to_vec(), values[dim..].to_vec()))
     }
 

@@ -135,8 +135,10 @@ fn check_parts(head: &[u8], tail: &[u8], size: u64) -> std::result::Result<Frame
             if head.len() < 24 || &head[12..16] != b"IHDR" {
                 return Err("PNG without an IHDR header".into());
             }
-            let width = u32::from_be_bytes(head[16..20].try_into().unwrap());
-            let height = u32::from_be_bytes(head[20..24].try_into().unwrap());
+            let (Ok(width), Ok(height)) = (head[16..20].try_into(), head[20..24].try_into()) else {
+                return Err("PNG without an IHDR header".into());
+            };
+            let (width, height) = (u32::from_be_bytes(width), u32::from_be_bytes(height));
             check_frame_size(width.into(), height.into())?;
             Ok(FrameInfo { format: ImageFormat::Png, width, height, bytes: size })
         }

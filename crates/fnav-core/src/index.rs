@@ -81,10 +81,12 @@ pub trait IndexRecord: Sized {
     }
 }
 
+#[allow(clippy::unwrap_used)] // 4 bytes inside a record of the index's fixed size, checked on open
 fn u32_at(b: &[u8], at: usize) -> u32 {
     u32::from_le_bytes(b[at..at + 4].try_into().unwrap())
 }
 
+#[allow(clippy::unwrap_used)] // 8 bytes inside a record of the index's fixed size, checked on open
 fn u64_at(b: &[u8], at: usize) -> u64 {
     u64::from_le_bytes(b[at..at + 8].try_into().unwrap())
 }
@@ -362,6 +364,7 @@ impl<R: IndexRecord> IndexFile<R> {
         let mut h = checksum::Hasher::new();
         h.update(body);
         covered(&record, &mut h)?;
+        #[allow(clippy::unwrap_used)] // split_at(R::SIZE - CHECK_BYTES) leaves CHECK_BYTES (4)
         let want = u32::from_le_bytes(check.try_into().unwrap());
         let have = h.finish();
         if have != want {

@@ -1,5 +1,9 @@
 //! fnav-core: turns VLN trajectories (VLN-CE, StreamVLN, per-step chat files) into MCAP shards
 //! with a memory-mapped sample index. Knows nothing of Python.
+//!
+//! No input can make it panic: `unwrap` and `expect` are denied outside tests; the few left hold
+//! an invariant of the core's own making, each allowed where it stands with the reason.
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod build;
 pub mod checksum;

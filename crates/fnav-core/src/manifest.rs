@@ -135,6 +135,7 @@ impl Manifest {
     pub fn write(&self, root: &Path) -> Result<()> {
         let path = root.join(MANIFEST_FILE);
         let tmp = root.join(format!(".{MANIFEST_FILE}.tmp"));
+        #[allow(clippy::expect_used)] // a struct of strings, numbers and string-keyed maps: cannot fail
         let mut bytes = serde_json::to_vec_pretty(self).expect("manifest serialises");
         bytes.push(b'\n');
         std::fs::write(&tmp, &bytes).at(&tmp)?;

@@ -47,6 +47,7 @@ const KINDS: [(SourceKind, &str, &[&str]); 5] = [
 ];
 
 impl SourceKind {
+    #[allow(clippy::expect_used)] // KINDS lists every variant (a test holds it)
     fn entry(self) -> &'static (SourceKind, &'static str, &'static [&'static str]) {
         KINDS.iter().find(|(kind, ..)| *kind == self).expect("every kind is in KINDS")
     }

@@ -271,15 +271,18 @@ impl<'a> Decoder<'a> {
         self.take(1)[0]
     }
 
+    #[allow(clippy::unwrap_used)] // take(4) gives 4 bytes of the spill this build wrote
     fn u32(&mut self) -> u32 {
         u32::from_le_bytes(self.take(4).try_into().unwrap())
     }
 
+    #[allow(clippy::unwrap_used)] // take(8) gives 8 bytes of the spill this build wrote
     fn bytes(&mut self) -> &'a [u8] {
         let n = u64::from_le_bytes(self.take(8).try_into().unwrap()) as usize;
         self.take(n)
     }
 
+    #[allow(clippy::expect_used)] // the spill holds strings this build wrote from Rust Strings
     fn string(&mut self) -> String {
         String::from_utf8(self.bytes().to_vec()).expect("the spill holds the UTF-8 it was given")
     }
@@ -315,6 +318,7 @@ fn decode_episodes(d: &mut Decoder) -> Vec<Episode> {
             let extra: Extra = (0..d.u32())
                 .map(|_| {
                     let key = d.string();
+                    #[allow(clippy::expect_used)] // written from RawValues by this build
                     let raw = serde_json::value::RawValue::from_string(d.string()).expect("kept fields are JSON");
                     (key, raw)
                 })

@@ -331,6 +331,7 @@ pub(crate) fn patchify_u8<T: Sample>(
         for bw in 0..gw / m {
             for mh in 0..m {
                 for mw in 0..m {
+                    #[allow(clippy::expect_used)] // the output buffer is sized by the same plan
                     let dst = rows.next().expect("output sized by the plan");
                     let (y0, x0) = ((bh * m + mh) * p, (bw * m + mw) * p);
                     for (c, table) in lut.iter().enumerate() {

@@ -93,6 +93,7 @@ pub(super) fn patchify<T: Sample>(out: &mut [T], plane: &[f32], h: usize, w: usi
         for bw in 0..gw / m {
             for mh in 0..m {
                 for mw in 0..m {
+                    #[allow(clippy::expect_used)] // the output buffer is sized by the same plan
                     let dst = rows.next().expect("output sized by the plan");
                     let (y0, x0) = ((bh * m + mh) * p, (bw * m + mw) * p);
                     for c in 0..3 {

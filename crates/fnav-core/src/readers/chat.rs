@@ -36,14 +36,12 @@ pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
     // Records are streamed, each parsed and dropped before the next: only the kept fields stay.
     let mut order: Vec<String> = Vec::new();
     let mut groups: HashMap<String, Result<Vec<StepRecord>>> = HashMap::new();
-    let mut add = |location: Location, value: Value| -> Result<()> {
-        let parsed = Record::new(&value, location.clone()).and_then(|r| step_record(&r));
-        let episode = match &parsed {
-            Ok(step) => episode_of(&step.id).to_string(),
-            Err(_) => match value.get("id").and_then(Value::as_str) {
-                Some(id) => episode_of(id).to_string(),
-                None => return collector.skip(location.record.as_deref(), parsed.err().unwrap()),
-            },
+    // `id`: the record's own, when it has one, even where the rest of it cannot be read.
+    let mut add = |location: Location, parsed: Result<StepRecord>, id: Option<&str>| -> Result<()> {
+        let episode = match parsed.as_ref().map(|step| step.id.as_str()).ok().or(id) {
+            Some(id) => episode_of(id).to_string(),
+            // No id at all (so `parsed` is an error): the record alone is skipped.
+            None => return parsed.map(|_| ()).or_else(|e| collector.skip(location.record.as_deref(), e)),
         };
         let group = groups.entry(episode.clone()).or_insert_with(|| {
             order.push(episode.clone());
@@ -56,16 +54,23 @@ pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
         }
         Ok(())
     };
+    let step_of = |location: Location, value: &Value| Record::new(value, location).and_then(|r| step_record(&r));
     if is_json_lines(path) {
-        common::stream_json_lines(path, |line, value| add(Location::file(path).record(format!("line {line}")), value))?;
+        common::stream_json_lines(path, |line, value| {
+            let location = Location::file(path).record(format!("line {line}"));
+            add(location.clone(), step_of(location, &value), value.get("id").and_then(Value::as_str))
+        })?;
     } else {
         common::stream_json_list(path, None, |i, raw| {
-            let value: Value = serde_json::from_str(raw.get()).expect("raw JSON parses");
-            add(Location::file(path).record(format!("[{i}]")), value)
+            let location = Location::file(path).record(format!("[{i}]"));
+            match common::parse_record(raw, location.clone()) {
+                Ok(value) => add(location.clone(), step_of(location, &value), value.get("id").and_then(Value::as_str)),
+                Err(e) => add(location, Err(e), common::raw_string_member(raw, "id").as_deref()),
+            }
         })?;
     }
     for episode in order {
-        let steps = groups.remove(&episode).unwrap();
+        let Some(steps) = groups.remove(&episode) else { continue }; // `order` lists each group once
         let made = steps.and_then(|steps| regroup(&episode, steps, &images_root));
         collector.add(&episode, made)?;
     }
@@ -150,7 +155,13 @@ fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Arc<Path>) -
     let mut frames = Vec::with_capacity(steps.len());
     let mut index_of: HashMap<&str, u32> = HashMap::new();
     for (k, step) in steps.iter().enumerate() {
-        let current = step.images.last().unwrap();
+        let Some(current) = step.images.last() else {
+            return Err(FnavError::input(
+                InputProblem::MissingFrame,
+                step.location.clone().field("images"),
+                "the record has no images",
+            ));
+        };
         // Refuses paths that climb out of the images root; the path itself is rebuilt on use.
         common::resolve_under(images_root, current, || step.location.clone().field("images"))?;
         if index_of.insert(current.as_str(), k as u32).is_some() {
@@ -198,11 +209,18 @@ fn regroup(episode: &str, mut steps: Vec<StepRecord>, images_root: &Arc<Path>) -
 }
 
 /// The instruction inside the released prompt ("... Your task is to {instruction} \n You
-/// should ..."); otherwise the prompt without its `<image>` placeholders.
+/// should ..."): exactly what the template's `{instruction}` held, newlines and outer spaces
+/// included, so that the template gives back the stored prompt (the released trainer feeds the
+/// stored prompt verbatim). A prompt without the template's tail: the first line after the lead,
+/// trimmed; without the lead: the prompt without its `<image>` placeholders.
 pub fn instruction_from_prompt(prompt: &str) -> String {
     const LEAD: &str = "Your task is to ";
+    const TAIL: &str = " \n You should";
     if let Some(start) = prompt.find(LEAD) {
         let rest = &prompt[start + LEAD.len()..];
+        if let Some(end) = rest.find(TAIL) {
+            return rest[..end].to_string();
+        }
         let end = rest.find('\n').unwrap_or(rest.len());
         return rest[..end].trim().to_string();
     }
@@ -218,6 +236,12 @@ mod tests {
         let prompt = "<image>\n<image>\nThese images are your historical observations and your current observation.\n Your task is to walk past the sofa and stop. \n You should take one of the following actions:\n MOVE_FORWARD";
         assert_eq!(instruction_from_prompt(prompt), "walk past the sofa and stop.");
         assert_eq!(instruction_from_prompt("<image>\nGo left."), "Go left.");
+    }
+
+    #[test]
+    fn instruction_keeps_its_newlines_and_outer_spaces() {
+        let prompt = "<image>\nThese images are your historical observations and your current observation.\n Your task is to  walk past the sofa.\nThen stop.  \n You should take one of the following actions:\n STOP.";
+        assert_eq!(instruction_from_prompt(prompt), " walk past the sofa.\nThen stop. ");
     }
 
     #[test]

@@ -45,6 +45,58 @@ fn json_error(path: &Path, line_offset: usize, err: &serde_json::Error) -> FnavE
     )
 }
 
+/// One streamed record parsed as a JSON value. Its raw text passed the stream's syntax check, but
+/// a number can still be out of a float's range (`1e400`, which Python's `json` reads as
+/// infinity): that is a typed error naming `location`'s file and record and the field, never a
+/// panic.
+pub fn parse_record(raw: &serde_json::value::RawValue, location: Location) -> Result<Value> {
+    serde_json::from_str(raw.get()).map_err(|err| unparsable_record(raw, location, &err))
+}
+
+fn unparsable_record(raw: &serde_json::value::RawValue, location: Location, err: &serde_json::Error) -> FnavError {
+    let location = match unparsable_member(raw) {
+        Some(field) => location.field(field),
+        None => location,
+    };
+    FnavError::input(
+        InputProblem::Json,
+        location,
+        format!("the value cannot be read ({err}): a number out of range, or JSON that only parses as raw text"),
+    )
+}
+
+/// A string member of a raw object, read without parsing the object's other members (so a record
+/// that cannot be read whole still tells which episode it belongs to).
+pub fn raw_string_member(raw: &serde_json::value::RawValue, key: &str) -> Option<String> {
+    let object: std::collections::BTreeMap<String, Box<serde_json::value::RawValue>> =
+        serde_json::from_str(raw.get()).ok()?;
+    serde_json::from_str(object.get(key)?.get()).ok()
+}
+
+/// The path (`goals[0].position`) of the member of a raw object or array that does not parse as
+/// a JSON value, found by parsing its members as raw text one level at a time (error path only).
+fn unparsable_member(raw: &serde_json::value::RawValue) -> Option<String> {
+    use serde_json::value::RawValue;
+
+    let text = raw.get().trim_start();
+    let members: Vec<(String, Box<RawValue>)> = if text.starts_with('{') {
+        let object: std::collections::BTreeMap<String, Box<RawValue>> = serde_json::from_str(text).ok()?;
+        object.into_iter().collect()
+    } else if text.starts_with('[') {
+        let items: Vec<Box<RawValue>> = serde_json::from_str(text).ok()?;
+        items.into_iter().enumerate().map(|(i, item)| (format!("[{i}]"), item)).collect()
+    } else {
+        return None;
+    };
+    let (name, member) =
+        members.into_iter().find(|(_, member)| serde_json::from_str::<Value>(member.get()).is_err())?;
+    Some(match unparsable_member(&member) {
+        Some(inner) if inner.starts_with('[') => format!("{name}{inner}"),
+        Some(inner) => format!("{name}.{inner}"),
+        None => name,
+    })
+}
+
 /// Opens a file for streaming, gunzipping it when its name ends in `.gz`.
 fn open_maybe_gzipped(path: &Path) -> Result<Box<dyn std::io::BufRead>> {
     let file = std::io::BufReader::with_capacity(1 << 16, std::fs::File::open(path).at(path)?);
@@ -210,7 +262,13 @@ pub fn stream_json_lines(path: &Path, mut each: impl FnMut(usize, Value) -> Resu
             continue;
         }
         let text = line.strip_suffix(b"\n").unwrap_or(&line);
-        let value = serde_json::from_slice(text).map_err(|e| json_error(path, number - 1, &e))?;
+        let value = serde_json::from_slice(text).map_err(|e| {
+            let record = Location::file(path).record(format!("line {number}"));
+            match serde_json::from_slice::<Box<serde_json::value::RawValue>>(text) {
+                Ok(raw) => unparsable_record(&raw, record, &e), // valid syntax, a value out of range
+                Err(_) => json_error(path, number - 1, &e),
+            }
+        })?;
         each(number, value)?;
     }
 }
@@ -228,6 +286,7 @@ pub fn read_json_as<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 }
 
 /// A JSON value as raw text (for kept fields made up by a reader).
+#[allow(clippy::expect_used)] // a parsed Value always serialises
 pub fn raw(value: &Value) -> Box<serde_json::value::RawValue> {
     serde_json::value::to_raw_value(value).expect("a JSON value serialises")
 }
@@ -466,6 +525,49 @@ pub fn list_frames(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn raw(text: &str) -> Box<serde_json::value::RawValue> {
+        serde_json::from_str(text).expect("valid JSON syntax")
+    }
+
+    #[test]
+    fn a_number_out_of_range_is_an_error_naming_its_field() {
+        let location = Location::file("eps.json").record("episodes[3]");
+        for (text, field) in [
+            (r#"{"episode_id": 1, "extra": 1e400}"#, Some("extra")),
+            (r#"{"goals": [{"position": [0, -1e999, 2]}]}"#, Some("goals[0].position[1]")),
+            (r#"[1, {"a": 1e400}]"#, Some("[1].a")),
+            ("1e400", None),
+        ] {
+            let err = parse_record(&raw(text), location.clone()).expect_err(text);
+            assert_eq!(err.problem(), Some(InputProblem::Json), "{text}");
+            let message = err.to_string();
+            assert!(message.contains("eps.json, record episodes[3]"), "{message}");
+            match field {
+                Some(field) => assert!(message.contains(&format!("field `{field}`")), "{message}"),
+                None => assert!(!message.contains("field"), "{message}"),
+            }
+        }
+        let value = parse_record(&raw(r#"{"x": 1e300}"#), location).expect("in range");
+        assert_eq!(value["x"].as_f64(), Some(1e300));
+    }
+
+    #[test]
+    fn a_string_member_is_read_past_an_unreadable_neighbour() {
+        assert_eq!(raw_string_member(&raw(r#"{"id": "7/003.jpg", "x": 1e400}"#), "id").as_deref(), Some("7/003.jpg"));
+        assert_eq!(raw_string_member(&raw(r#"{"id": 7}"#), "id"), None);
+        assert_eq!(raw_string_member(&raw("[1]"), "id"), None);
+    }
+
+    #[test]
+    fn a_json_line_out_of_range_names_its_line_and_field() -> Result<()> {
+        let dir = crate::spill::ScratchDir::create()?;
+        let path = dir.path().join("steps.jsonl");
+        std::fs::write(&path, "{\"a\": 1}\n{\"id\": \"1/0.jpg\", \"b\": {\"c\": 1e400}}\n").at(&path)?;
+        let err = stream_json_lines(&path, |_, _| Ok(())).expect_err("out of range");
+        assert!(err.to_string().contains("record line 2, field `b.c`"), "{err}");
+        Ok(())
+    }
 
     fn streamed(path: &Path, key: Option<&str>) -> Result<Vec<String>> {
         let mut got = Vec::new();

@@ -24,10 +24,10 @@ pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
     let root: Arc<Path> = root.into();
     // Streamed, one entry at a time: ScaleVLN's and DAgger's files run to hundreds of MB.
     common::stream_json_list(&annotations_path, None, |i, raw| {
-        let value: Value = serde_json::from_str(raw.get()).expect("raw JSON parses");
         let label = format!("annotations[{i}]");
         let location = Location::file(&annotations_path).record(&label);
-        let made = Record::new(&value, location).and_then(|r| entry(&r, &root, collector));
+        let made = common::parse_record(raw, location.clone())
+            .and_then(|value| Record::new(&value, location).and_then(|r| entry(&r, &root, collector)));
         collector.add(&label, made)
     })?;
     Ok(())

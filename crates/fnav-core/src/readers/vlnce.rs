@@ -61,9 +61,12 @@ pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
     // One episode at a time, streamed: the file is never held whole (`instruction_vocab` is
     // skipped unread).
     common::stream_json_list(episodes_path, Some("episodes"), |i, raw| {
-        let value: Value = serde_json::from_str(raw.get()).expect("raw JSON parses");
-        let value = &value;
         let location = Location::file(episodes_path).record(format!("episodes[{i}]"));
+        let value = match common::parse_record(raw, location.clone()) {
+            Ok(value) => value,
+            Err(e) => return collector.skip(Some(&format!("episodes[{i}]")), e),
+        };
+        let value = &value;
         let record = match Record::new(value, location) {
             Ok(r) => r,
             Err(e) => return collector.skip(Some(&format!("episodes[{i}]")), e),
@@ -162,20 +165,20 @@ fn episode(
         let files = common::list_frames(&episode_dir)?;
         let frames = frame_files(&files, id);
         let named = step_name_actions(&files, &episode_dir)?;
-        let actions = match gt_actions {
-            Some(actions) => {
-                check_names_agree(&named, &actions, &episode_dir, gt.unwrap())?;
+        let actions = match (gt_actions, gt) {
+            (Some(actions), Some(gt)) => {
+                check_names_agree(&named, &actions, &episode_dir, gt)?;
                 actions
             }
-            None => named,
+            _ => named,
         };
         (frames, actions)
     };
     let gt_field = if gt.is_some() { "actions (ground truth)" } else { "frame file names" };
     check_episode(&text, &actions, frames.len(), &record.location, gt_field)?;
 
-    let fields: BTreeMap<String, Box<serde_json::value::RawValue>> =
-        serde_json::from_str(raw).expect("an episode record is an object (checked)");
+    let fields: BTreeMap<String, Box<serde_json::value::RawValue>> = serde_json::from_str(raw)
+        .map_err(|e| FnavError::input(InputProblem::Json, record.location.clone(), format!("cannot be read: {e}")))?;
     let mut extra = Extra::new();
     for key in KEPT_FIELDS {
         if record.get(key).is_some() {

@@ -36,6 +36,7 @@ impl<'a> Cdr<'a> {
     }
 
     fn array<const N: usize>(&mut self, field: &str) -> CdrResult<[u8; N]> {
+        #[allow(clippy::expect_used)] // take(N, ..) returns exactly N bytes or an error
         let mut bytes: [u8; N] = self.take(N, N, field)?.try_into().expect("took N bytes");
         if !self.little_endian {
             bytes.reverse();

@@ -98,6 +98,7 @@ pub fn discretise(poses: &[(i64, Pose2)], sizes: StepSizes) -> Discrete {
             let distance = |pose: &Pose2| {
                 (pose.x - state.x).hypot(pose.y - state.y) + wrap(pose.yaw - state.heading).abs() * per_radian
             };
+            #[allow(clippy::expect_used)] // from <= to: every span between taken states holds a pose
             let best = (from..=to)
                 .min_by(|&a, &b| distance(&poses[a].1).total_cmp(&distance(&poses[b].1)))
                 .expect("a span holds at least one pose");

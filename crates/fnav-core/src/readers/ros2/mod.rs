@@ -481,6 +481,7 @@ fn plan_segment(
     let mut lag_max = 0f64;
     for (k, &t) in discrete.state_times.iter().enumerate() {
         let after = frames.partition_point(|f| f.0 < t);
+        #[allow(clippy::expect_used)] // frames is not empty (checked above), so one neighbour exists
         let nearest = [after.checked_sub(1), (after < frames.len()).then_some(after)]
             .into_iter()
             .flatten()
