@@ -24,7 +24,9 @@ them; ``N_i = t*h*w // merge_size**2`` pads for image ``i``)::
   ``<|im_start|>assistant\\n`` (inference) and every label is -100.
 - ``labels`` are -100 except the answer's tokens and, with ``label_im_end=True`` (default),
   the ``<|im_end|>`` that closes the answer, so that a fine-tuned policy learns to stop
-  generating; the ``\\n`` after it stays -100.
+  generating; the ``\\n`` after it stays -100 unless ``label_newline=True``, which is what the
+  released FutureNav trainer labels (its whole assistant turn after ``<|im_start|>assistant\\n``:
+  ``tests/train/test_released_samples.py``).
 - ``mm_token_type_ids`` is what ``ProcessorMixin.create_mm_token_type_ids`` gives for
   Qwen3-VL in transformers 5.x: 1 on ``<|image_pad|>`` only (``image_token_ids`` is
   ``[image_token_id]``), 0 on ``<|vision_start|>``/``<|vision_end|>`` and all text. The model's
@@ -139,6 +141,8 @@ class ChatTokenizer:
             of :meth:`encode`) verbatim, each ``<image>`` placeholder becoming that image's
             vision block, instead of images + ``user_template``.
         label_im_end: also train on the ``<|im_end|>`` closing the answer (default True).
+        label_newline: also train on the ``\\n`` after that ``<|im_end|>`` (default False; the
+            released trainer does, which changes the mean the policy loss is taken over).
         cache_size: entries of the per-episode user-text LRU.
         dataset: a dataset directory: where it has a text cache (``fnav_data.text_cache``,
             ``fnav-data tokenize``) for this ``tokenizer.json`` file and these prompt options, the
@@ -154,6 +158,7 @@ class ChatTokenizer:
         user_template: str = DEFAULT_USER_TEMPLATE,
         use_human_text: bool = False,
         label_im_end: bool = True,
+        label_newline: bool = False,
         cache_size: int = 4096,
         image_placeholder: str = IMAGE_PLACEHOLDER,
         dataset: str | os.PathLike | None = None,
@@ -167,6 +172,7 @@ class ChatTokenizer:
         self.user_template = user_template
         self.use_human_text = use_human_text
         self.label_im_end = label_im_end
+        self.label_newline = label_newline
         self.cache_size = int(cache_size)
         self.image_placeholder = image_placeholder
         if self.cache_size < 1:
@@ -357,6 +363,8 @@ class ChatTokenizer:
             labels[start:stop] = ids[start:stop]
             pos += 1
             put(self._nl)
+            if self.label_newline:
+                labels[pos - len(self._nl):pos] = ids[pos - len(self._nl):pos]
         assert pos == total
         return {
             "input_ids": ids,

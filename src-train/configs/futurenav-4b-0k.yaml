@@ -16,6 +16,9 @@
 #   fusion_mode released       chosen: the released model's fusion, to reproduce the paper
 #   train_visual_merger true   the paper ("the language model, multimodal merger, and four
 #                              world-action heads"); JV: --tune_mm_mlp True
+#   train_deepstack_mergers false  FN: train_qwen.py's set_model (tune_mm_mlp) unfreezes visual.merger
+#                              alone, not Qwen3-VL's deepstack mergers (fnav's default trains them too;
+#                              tests/train/test_released_model.py)
 #   objective weights 0.1      FN: forward/inverse/gen_loss_weight default 0.1 (a mean over 2048
 #                              dims, as here: see fnav_train.model.config.ObjectiveConfig)
 #   optim.lr 2e-5              JV: --learning_rate 2e-5 (language model; heads get it too in JV)
@@ -38,12 +41,16 @@
 #                              near 0.02 is 1.2e-4; tests/train/test_precision.py)
 #   max/min pixels             JV and FN: 576*28*28 / 16*28*28
 #   max_history 8              FN eval --num-history 8; JV create_data max_history_images = 8
+#   qwen_source vggt           FN: the sample builder (data_qwen*.py) and the agent (eval/agent.py)
+#                              both give Qwen3-VL the 644-wide VGGT image cropped to the patch grid,
+#                              not the frame (fnav's library default `frame`: up to 13 levels apart
+#                              at 640x480; tests/train/test_released_samples.py)
 #   seed 42                    JV: --seed 42
 #   checkpoint every 1000      JV: --save_steps 1000 (keep 3: chosen; JV keeps 1)
 #   logging every 10           JV: --logging_steps 10
 #   strategy fsdp              chosen (JV: DeepSpeed ZeRO-3): with float32 master weights, gradients
 #                              and moments (16 bytes a trained parameter) DDP does not fit an 80 GB
-#                              card; FSDP2 shards them (`fnav-train plan --gpus 8`: 17.9 GiB a rank)
+#                              card; FSDP2 shards them (`fnav-train plan --gpus 8`: 17.8 GiB a rank)
 #
 # Expected result: the paper's Table 1 row "FutureNav-4B†" (R2R-CE and RxR-CE val-unseen NE, OS,
 # SR, SPL, nDTW). The numbers are published only as an image (FN static/images/table_1_v3.png) and
@@ -58,6 +65,7 @@ model:
   reference_frame: last
   target_norm: none
   train_visual_merger: true
+  train_deepstack_mergers: false
   merger_hidden_dim: 4096
 objectives:
   policy: true
@@ -79,6 +87,7 @@ data:
   min_pixels: 12544      # 16 * 28 * 28
   max_pixels: 451584     # 576 * 28 * 28
   pixel_dtype: bfloat16
+  qwen_source: vggt
 optim:
   lr: 2.0e-5
   weight_decay: 0.01

@@ -11,4 +11,19 @@ class FnavTrainError(Exception):
     checkpoint or request and the setting or field at fault."""
 
 
-__all__ = ["FnavTrainError"]
+class HabitatObservationError(FnavTrainError, ValueError):
+    """An observation dict that is not what a Habitat VLN-CE task gives an agent (``"rgb"`` uint8
+    ``[H, W, 3]``, ``"instruction"`` with a ``"text"``): names the field and what it held."""
+
+
+class HabitatUnavailableError(FnavTrainError, ImportError):
+    """``habitat`` (habitat-lab) or ``habitat_sim`` cannot be imported where the Habitat
+    evaluation needs it: names the package and where the set-up is described."""
+
+
+class RemoteAgentError(FnavTrainError, RuntimeError):
+    """``fnav-train serve`` refused or could not answer a Habitat agent's request: names the
+    server, the request and the server's reason."""
+
+
+__all__ = ["FnavTrainError", "HabitatObservationError", "HabitatUnavailableError", "RemoteAgentError"]

@@ -211,3 +211,16 @@ def test_parse_size():
     assert parse_size(123) == 123
     with pytest.raises(ValueError, match="not a size"):
         parse_size("lots")
+
+
+def test_config_json_holds_rope_as_the_released_loader_reads_it(tmp_path, make_model):
+    """transformers 4.57 (the release's) reads a text config's RoPE from rope_scaling + rope_theta
+    and fails without rope_scaling; 5.x reads those names back into rope_parameters."""
+    model = make_model()
+    export_released(model, tmp_path)
+    text = json.loads((tmp_path / "config.json").read_text())["text_config"]
+    rope = dict(model.qwen_config.text_config.rope_parameters)
+    assert "rope_parameters" not in text
+    assert text["rope_theta"] == rope.pop("rope_theta") and text["rope_scaling"] == rope
+    loaded, _ = load_exported(tmp_path)
+    assert loaded.qwen_config.text_config.rope_parameters == model.qwen_config.text_config.rope_parameters

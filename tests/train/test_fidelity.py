@@ -139,6 +139,21 @@ def test_the_multimodal_merger_trains_by_default_and_can_be_frozen(make_model, q
         assert tower and all(not p.requires_grad and p.grad is None for p in tower), "the tower stays frozen"
 
 
+def test_the_deepstack_mergers_can_stay_frozen_as_the_released_training_script_leaves_them(make_model, qwen_config):
+    """The released ``set_model`` unfreezes ``visual.merger`` alone; ``train_deepstack_mergers=False``
+    trains that, the default trains the deepstack mergers too (tests/train/test_released_model.py
+    compares both with the release itself)."""
+    batch = synthetic_batch(qwen_config)
+    for deepstack in (True, False):
+        model = make_model(train_deepstack_mergers=deepstack)
+        model(**batch).loss.backward()
+        merger, *deepstack_mergers = model.visual_mergers()
+        assert deepstack_mergers
+        assert all(p.requires_grad and p.grad is not None for p in merger.parameters())
+        assert all(p.requires_grad == deepstack and (p.grad is not None) == deepstack
+                   for m in deepstack_mergers for p in m.parameters())
+
+
 def test_from_qwen3vl_refuses_a_random_spatial_encoder(tmp_path, qwen_config):
     from transformers import Qwen3VLForConditionalGeneration
 

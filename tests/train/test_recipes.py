@@ -43,6 +43,10 @@ def test_paper_recipes_train_one_epoch_at_a_global_batch_of_512(name, samples):
     assert all(objectives.enabled(o) for o in ("policy", "forward", "inverse", "gen"))
     assert (objectives.forward_weight, objectives.inverse_weight, objectives.gen_weight) == (0.1, 0.1, 0.1)
     assert config.model.fusion_alpha == 0.2 and config.model.merger_hidden_dim == 4096
+    # Qwen3-VL sees the VGGT image, as the released sample builder and agent give it
+    assert config.data.qwen_source == "vggt"
+    # ... and trains the mergers the released training script unfreezes: visual.merger alone
+    assert config.model.train_visual_merger and not config.model.train_deepstack_mergers
 
 
 def test_the_8b_recipes_differ_from_the_4b_ones_only_in_backbone():

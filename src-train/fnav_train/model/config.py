@@ -98,6 +98,9 @@ class FutureNavConfig:
     train_visual_merger: train Qwen3-VL's multimodal merger (``visual.merger`` and the deepstack
       mergers ``visual.deepstack_merger_list``), as the paper does ("the language model,
       multimodal merger, and four world-action heads"); False freezes it with the vision tower.
+    train_deepstack_mergers: with ``train_visual_merger``, whether the deepstack mergers train too
+      (default True, ours). The released training script's ``set_model`` (``tune_mm_mlp``)
+      unfreezes ``visual.merger`` alone, so False trains what the release trains.
     train_vision_tower: train the rest of Qwen3-VL's vision tower too (patch embedding, blocks).
       Off by default: the paper freezes it, a pretrained tower being the point. On is for models
       trained from scratch (the tiny model on the built-in world), whose random tower would
@@ -110,6 +113,7 @@ class FutureNavConfig:
     spatial_context: str = "stream"
     target_norm: str = "none"
     train_visual_merger: bool = True
+    train_deepstack_mergers: bool = True
     train_vision_tower: bool = False
     merger_hidden_dim: int = 4096
     # Tokens that close the assistant's answer (Qwen's ``<|im_end|>`` = 151645). The loader

@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+from transformers import Qwen3VLConfig
 
 from fnav_train.model.weights import CheckpointMismatchError, LoadReport
 from fnav_train.model.config import FutureNavConfig
@@ -173,19 +174,36 @@ def export_released(
     )
 
 
+def released_qwen_config(qwen_config: Qwen3VLConfig) -> dict:
+    """The Qwen3-VL config as a released checkpoint's config.json holds it, which both
+    transformers 4.57 (the release's) and 5.x read: the text config's RoPE settings as 4.x's
+    ``rope_scaling`` (the type and the M-RoPE sections) and ``rope_theta`` beside it. 4.57 knows no
+    ``rope_parameters`` (5.x's name) and fails on a config without ``rope_scaling``; 5.x reads the
+    4.x names back into ``rope_parameters``. And ``tie_word_embeddings`` in the text config too:
+    4.57 ties the LM head on the text config's flag (default False), 5.x on the top-level one."""
+    config = json.loads(qwen_config.to_json_string(use_diff=True))
+    text = config.setdefault("text_config", {})
+    text["tie_word_embeddings"] = bool(qwen_config.tie_word_embeddings)
+    # From the config itself: use_diff leaves out a value equal to 5.x's default.
+    rope = dict(getattr(qwen_config.text_config, "rope_parameters", None) or {})
+    text.pop("rope_parameters", None)
+    if "rope_theta" in rope:
+        text["rope_theta"] = rope.pop("rope_theta")
+    text["rope_scaling"] = rope
+    return config
+
+
 def released_config_dict(model: FutureNavModel, dtype: torch.dtype, tied: bool) -> dict:
     """config.json as the released training script leaves it: the Qwen3-VL config with ``lam``,
     ``reference_frame``, the loss weights and ``vggt_merger_hidden_dim``, plus ``fnav_config``."""
-    config = json.loads(model.qwen_config.to_json_string(use_diff=True))
+    config = released_qwen_config(model.qwen_config)
     dtype_name = str(dtype).removeprefix("torch.")
     config["architectures"] = [RELEASED_ARCHITECTURE]
     config["dtype"] = dtype_name
     config["tie_word_embeddings"] = tied
     for sub_config in ("text_config", "vision_config"):  # as from_pretrained sets them
         config.setdefault(sub_config, {})["dtype"] = dtype_name
-    text = config["text_config"]
-    # transformers 4.x ties on the text config's flag, whose default there is True: say it.
-    text["tie_word_embeddings"] = tied
+    config["text_config"]["tie_word_embeddings"] = tied  # 4.x ties on the text config's flag
     settings = model.config
     objectives = settings.objectives
     config.update(
@@ -448,4 +466,5 @@ __all__ = [
     "load_exported",
     "parse_size",
     "released_config_dict",
+    "released_qwen_config",
 ]

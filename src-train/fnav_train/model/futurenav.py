@@ -253,8 +253,10 @@ class FutureNavModel(nn.Module):
     def apply_trainable_policy(self) -> None:
         self.requires_grad_(True)
         self.model.visual.requires_grad_(self.config.train_vision_tower)
-        for merger in self.visual_mergers():  # its own switch, whatever the tower's
-            merger.requires_grad_(self.config.train_visual_merger)
+        # Their own switches, whatever the tower's; visual_mergers() is visual.merger, then the deepstack ones.
+        settings = self.config
+        for index, merger in enumerate(self.visual_mergers()):
+            merger.requires_grad_(settings.train_visual_merger and (index == 0 or settings.train_deepstack_mergers))
         self.vggt.requires_grad_(False)
         self.inverse_next_proj.requires_grad_(False)
         for objective, head in HEAD_OF_OBJECTIVE.items():

@@ -145,6 +145,7 @@ class ModelConfig:
     spatial_context: str = field(default="stream", metadata=_choices(*SPATIAL_CONTEXTS))
     target_norm: str = field(default="none", metadata=_choices(*TARGET_NORMS))
     train_visual_merger: bool = True
+    train_deepstack_mergers: bool = True
     train_vision_tower: bool = False
     merger_hidden_dim: int = 4096
     tiny: TinyModelConfig = field(default_factory=TinyModelConfig)
@@ -188,6 +189,8 @@ class DataConfig:
     system_prompt: str | None = DEFAULT_SYSTEM_PROMPT
     user_template: str = DEFAULT_USER_TEMPLATE
     use_human_text: bool = False
+    #: Also train on the "\n" after the answer's <|im_end|>, as the released trainer does.
+    label_newline: bool = False
     shared_slots: int = 16
 
 

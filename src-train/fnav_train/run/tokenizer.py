@@ -32,7 +32,8 @@ def build_tokenizer(config: RunConfig, run_dir: str | Path):
     # The first dataset's text cache (fnav-data tokenize), where it has one, spares the parse (as
     # training's data stream opens it: fnav_train.train.data).
     return ChatTokenizer(path, system_prompt=data.system_prompt, user_template=data.user_template,
-                         use_human_text=data.use_human_text, dataset=data.datasets[0] if data.datasets else None)
+                         use_human_text=data.use_human_text, label_newline=data.label_newline,
+                         dataset=data.datasets[0] if data.datasets else None)
 
 
 def write_run_tokenizer(config: RunConfig, path: str, context) -> None:

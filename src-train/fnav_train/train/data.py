@@ -75,7 +75,8 @@ def training_dataset(config: RunConfig, tokenizer, directory: str, **overrides):
     options = dict(features=data.features, qwen_source=data.qwen_source, min_pixels=data.min_pixels,
                    max_pixels=data.max_pixels, vggt_width=data.vggt_width, missing_targets=data.missing_targets,
                    dtype=data.pixel_dtype, shared_slots=data.shared_slots, system_prompt=data.system_prompt,
-                   user_template=data.user_template, use_human_text=data.use_human_text)
+                   user_template=data.user_template, use_human_text=data.use_human_text,
+                   label_newline=data.label_newline)
     return FutureNavDataset(directory, tokenizer, **{**options, **overrides})
 
 
