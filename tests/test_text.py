@@ -138,7 +138,9 @@ def test_odd_answers_still_match_and_label_only_the_answer(chat, backend):
         assert backend.decode(lab[:-1], skip_special_tokens=False) == want_text
 
 
-def test_human_text_verbatim(backend):
+def test_human_text_as_the_released_builder_reads_it(backend):
+    """The stored human turn, each ``<image>`` a vision block; as the released builder does
+    (``data_qwen.py`` replaces ``<image>\\n`` by ``<image>``), the newline after a placeholder goes."""
     c = ChatTokenizer(backend, use_human_text=True)
     humans = [
         ("<image>\n" * 3 + "These images are your historical observations.\n Your task is to go.", [300, 300, 64]),
@@ -150,7 +152,7 @@ def test_human_text_verbatim(backend):
     for human, counts in humans:
         for answer in ("STOP", None):
             got = c.encode("ignored", counts, answer, human_text=human)
-            parts = human.split("<image>")
+            parts = human.replace("<image>\n", "<image>").split("<image>")
             user = parts[0] + "".join(vision([n]) + p for n, p in zip(counts, parts[1:]))
             want, s = reference(DEFAULT_SYSTEM_PROMPT, user, answer, backend, gen=answer is None)
             assert np.array_equal(got["input_ids"], want), human

@@ -138,8 +138,9 @@ class ChatTokenizer:
         user_template: the user text after the images; ``{instruction}`` is replaced by the
             instruction. Default: the released evaluation text.
         use_human_text: build the user turn from the sample's stored human turn (``human_text``
-            of :meth:`encode`) verbatim, each ``<image>`` placeholder becoming that image's
-            vision block, instead of images + ``user_template``.
+            of :meth:`encode`), each ``<image>`` placeholder becoming that image's vision block,
+            instead of images + ``user_template``. As the released builder does, a ``\n`` right
+            after a placeholder goes (it replaces ``<image>\n`` by ``<image>``).
         label_im_end: also train on the ``<|im_end|>`` closing the answer (default True).
         label_newline: also train on the ``\\n`` after that ``<|im_end|>`` (default False; the
             released trainer does, which changes the mean the policy loss is taken over).
@@ -272,6 +273,12 @@ class ChatTokenizer:
 
     # -- the sample ----------------------------------------------------------------------------
 
+    def _human_text_parts(self, human_text: str) -> list[str]:
+        """A stored human turn's text between its image placeholders, the ``\n`` after each
+        placeholder dropped as the released builder drops it."""
+        placeholder = self.image_placeholder
+        return human_text.replace(placeholder + "\n", placeholder).split(placeholder)
+
     def _user_runs(
         self, instruction: str, counts: Sequence[int], key: Hashable | None, human_text: str | None
     ) -> list[np.ndarray]:
@@ -280,7 +287,7 @@ class ChatTokenizer:
         if self.use_human_text:
             if human_text is None:
                 raise ValueError("use_human_text=True needs the sample's human_text")
-            texts = human_text.split(self.image_placeholder)
+            texts = self._human_text_parts(human_text)
             if len(texts) - 1 != n:
                 raise ValueError(
                     f"human_text has {len(texts) - 1} {self.image_placeholder!r} placeholders but "
@@ -390,7 +397,7 @@ class ChatTokenizer:
         if self.use_human_text:
             if human_text is None:
                 raise ValueError("use_human_text=True needs the sample's human_text")
-            texts = human_text.split(self.image_placeholder)
+            texts = self._human_text_parts(human_text)
             if len(texts) - 1 != len(counts):
                 raise ValueError("placeholder count does not match the image count")
             user = texts[0] + "".join(b + t for b, t in zip(blocks, texts[1:]))

@@ -197,6 +197,16 @@ def test_samples_equal_the_released_builder_with_the_release_switches(png, posit
     assert errors.max() <= 2.0 and errors.mean() <= 0.4
 
 
+def test_the_stored_human_turn_gives_the_released_prompt_too(png):
+    """``data.use_human_text``: the prompt from each record's stored human turn, as the released
+    builder reads it (the newline after each ``<image>`` dropped)."""
+    data = png.dataset(*RELEASED_TRAINING, "data.use_human_text=true")
+    for sample_id, released in png.released.items():
+        batch = data[data.by_id[sample_id]]
+        assert torch.equal(batch["input_ids"][0], released["input_ids"]), sample_id
+        assert torch.equal(batch["labels"][0], released["labels"]), sample_id
+
+
 def test_qwen_pixels_equal_the_fast_processors_resample_of_the_released_crop(png):
     """The operation of transformers' fast processor (float, antialiased bicubic, then (x - 0.5)
     / 0.5 and Qwen's patch order) on the crop the release handed its processor: fnav's pixels."""
@@ -227,9 +237,10 @@ def test_batches_of_two_equal_the_released_collator(png, position_model):
 
 
 def test_fnav_defaults_depart_only_where_documented(png):
-    """The recipe's own settings: the same images and frames, and the three departures of the
-    module doc, each shown with both values."""
-    default = png.dataset()
+    """fnav's defaults (the recipe's settings with the library's Qwen pixel source, ``frame``; the
+    GPU recipes set ``vggt``): the same images and frames, and the three departures of the module
+    doc, each shown with both values."""
+    default = png.dataset("data.qwen_source=frame")
     assert default.chat.system_prompt == DEFAULT_SYSTEM_PROMPT
     system_turn = len(default.chat.tokenizer.encode(f"<|im_start|>system\n{DEFAULT_SYSTEM_PROMPT}<|im_end|>\n").ids)
     released_turn = len(default.chat.tokenizer.encode(f"<|im_start|>system\n{RELEASED_SYSTEM_PROMPT}<|im_end|>\n").ids)
