@@ -36,10 +36,14 @@ def build_optimizer(model: nn.Module, config: RunConfig) -> torch.optim.AdamW:
         for name, weight_decay in ((group, decay), (f"{group}.no_decay", 0.0)):
             if buckets.get(name):
                 groups.append({"params": buckets[name], "name": name, "lr": lr, "weight_decay": weight_decay})
-    # foreach: one kernel per group, not one per tensor (PyTorch picks it by itself on GPUs only;
-    # on CPU the per-tensor loop was 15 ms of a 320 ms step on the built-in world).
+    # On GPUs the fused kernel: foreach (PyTorch's GPU default) makes a sqrt(v) copy of every trained
+    # tensor at once, 4 bytes a parameter (15.8 GiB for the 4B recipe) that fused AdamW never holds.
+    # On CPU foreach: one kernel per group, not one per tensor (the per-tensor loop was 15 ms of a
+    # 320 ms step on the built-in world).
+    on_gpu = any(p.is_cuda for group in groups for p in group["params"])
+    implementation = {"fused": True} if on_gpu else {"foreach": True}
     return torch.optim.AdamW(groups, lr=optim.lr, betas=tuple(optim.betas), eps=optim.eps,
-                             weight_decay=optim.weight_decay, foreach=True)
+                             weight_decay=optim.weight_decay, **implementation)
 
 
 def build_schedule(optimizer: torch.optim.Optimizer, config: RunConfig) -> torch.optim.lr_scheduler.LambdaLR:
