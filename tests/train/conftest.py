@@ -1,4 +1,7 @@
+import ctypes
+import gc
 import os
+import sys
 
 import pytest
 import torch
@@ -8,6 +11,17 @@ torch.set_num_threads(2)
 
 from fnav_train import FutureNavModel  # noqa: E402
 from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def memory_back_to_the_system():
+    """After each module, the memory its fixtures freed goes back to the system: glibc keeps freed
+    heap pages of a real-width model (~14 GiB) in the process, and a parity test's released side,
+    a separate process of ~15 GiB, does not fit beside them on a 24 GiB machine."""
+    yield
+    gc.collect()
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
 @pytest.fixture(scope="session")

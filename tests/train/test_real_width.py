@@ -141,8 +141,10 @@ def step(tmp_path_factory):
         torch.nn.utils.clip_grad_norm_(trainable, config.optim.grad_clip)
         optimizer.step()
 
+        # Names, not the model: nothing of its ~14 GiB outlives the fixture.
         return dict(
-            config=config, batch=batch, model=model,
+            config=config, batch=batch, parameters=set(named),
+            trainable={name for name, p in named.items() if p.requires_grad},
             losses={name: float(value.detach()) for name, value in output.losses.items()},
             loss=float(output.loss.detach()),
             gradients=gradients,
@@ -171,8 +173,7 @@ def test_every_objective_has_a_finite_loss(step):
 
 
 def test_every_trainable_group_gets_a_nonzero_gradient_and_the_frozen_parts_none(step):
-    model, gradients = step["model"], step["gradients"]
-    trainable = {name for name, p in model.named_parameters() if p.requires_grad}
+    gradients, trainable = step["gradients"], step["trainable"]
     unreached = unreached_deepstack(trainable)
     zero = sorted(name for name in trainable - unreached if gradients.get(name, (0.0,))[0] == 0.0)
     assert not zero, f"trainable parameters without a gradient: {zero[:10]}"
@@ -182,8 +183,7 @@ def test_every_trainable_group_gets_a_nonzero_gradient_and_the_frozen_parts_none
                  "gen_head."):
         assert any(name.startswith(part) and gradients[name][0] > 0 for name in gradients), part
     assert not set(gradients) & (step["frozen"] | unreached)
-    assert step["frozen"] == {name for name, _ in model.named_parameters()
-                              if name.startswith(frozen_prefixes(step["config"]))}
+    assert step["frozen"] == {name for name in step["parameters"] if name.startswith(frozen_prefixes(step["config"]))}
 
 
 def test_the_master_weights_and_their_gradients_are_float32(step):

@@ -304,8 +304,8 @@ def _gathered_and_autocast_bytes(model, strategy: str, gpus: int, element: int, 
     the module doc. Tied weights count once."""
     parameters = {id(p): (name, p) for name, p in model.named_parameters()}.values()
     sharded_apart = ("model.language_model.layers.", "model.visual.")
-    root = [p for name, p in parameters if not name.startswith(sharded_apart)]
-    trainable_root = sum(p.numel() for p in root if p.requires_grad)
+    root = [(name, p) for name, p in parameters if not name.startswith(sharded_apart)]
+    trainable_root = sum(p.numel() for _, p in root if p.requires_grad)
     trainable = sum(p.numel() for _, p in parameters if p.requires_grad)
     casts = compute < element
     if strategy == "ddp":
@@ -313,7 +313,8 @@ def _gathered_and_autocast_bytes(model, strategy: str, gpus: int, element: int, 
     layer = sum(p.numel() for p in model.model.language_model.layers[0].parameters())
     gathered = 2 * layer * compute if (casts or gpus > 1) else 0
     if gpus > 1:  # the root group's weights, and its gradients before they are reduce-scattered
-        gathered += sum(p.numel() for p in root) * element + trainable_root * element
+        gathered += sum(p.numel() * (4 if name.startswith("vggt.") else element) for name, p in root)
+        gathered += trainable_root * element
     return gathered, trainable_root * compute if casts else 0
 
 
