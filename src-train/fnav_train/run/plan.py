@@ -251,7 +251,13 @@ def plan_run(config: RunConfig, *, gpus: int = 1, gpu_memory_gib: float = 80.0,
     qwen, shapes = qwen_shapes(config, model_config)
     model = meta_model(config, qwen)
     element = 4 if config.model.dtype == "float32" else 2
-    compute = 4 if config.train.precision == "fp32" else 2
+    import torch
+
+    from fnav_train.run.model import compute_dtype
+
+    # The plan is for GPUs: train.precision as it resolves on one (auto: bfloat16).
+    lower = compute_dtype(config, torch.device("cuda"))
+    compute = lower.itemsize if lower is not None else element
     groups = parameter_groups(model, element)
     trainable_bytes = sum(g.bytes for g in groups if g.trainable)
     all_bytes = sum(g.bytes for g in groups)
