@@ -26,6 +26,7 @@ from fnav_train.model.export import export_released, load_exported  # noqa: E402
 from fnav_train.serve.server import SERVER_KEY, RobotServer, decode_frame, make_app  # noqa: E402
 from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
 from fnav_train.model.word_tokenizer import build_word_tokenizer  # noqa: E402
+from serve_fuzz import BAD_SESSION_BODIES, damaged_frames  # noqa: E402
 
 # Small prompt images and answers, so a step takes milliseconds on a CPU.
 AGENT_OPTIONS = dict(min_pixels=32 * 32, max_pixels=64 * 64, vggt_width=56, max_new_tokens=4)
@@ -84,9 +85,9 @@ def jpeg_frames(count: int, seed: int, size=(64, 48)) -> list[bytes]:
     return frames
 
 
-def reference_run(model, model_dir, instruction: str, frames: list[bytes], episode_id=None):
+def reference_run(model, model_dir, instruction: str, frames: list[bytes], episode_id=None, max_steps=MAX_STEPS):
     """A FutureNavAgent run directly (no server) on the same decoded frames: (actions, texts)."""
-    agent = FutureNavAgent(model, str(model_dir / "tokenizer.json"), max_steps=MAX_STEPS, **AGENT_OPTIONS)
+    agent = FutureNavAgent(model, str(model_dir / "tokenizer.json"), max_steps=max_steps, **AGENT_OPTIONS)
     agent.reset(instruction, episode_id=episode_id)
     actions = []
     for frame in frames:
@@ -242,6 +243,116 @@ def test_interleaved_sessions_are_independent(make_server, loaded, model_dir):
         assert [r["text"] for r in replies[name]] == texts[:MAX_STEPS], name
 
 
+def health_batches(health: dict) -> dict[int, int]:
+    return {int(size): calls for size, calls in health["batches"].items()}
+
+
+#: Robots of one fleet: instructions of different lengths, episodes of different lengths, cameras
+#: of different sizes (so prompts of different lengths and image grids share a batch).
+FLEET = [("go left at the table", 7, (64, 48)),
+         ("turn right and wait by the window", 5, (48, 64)),
+         ("walk down the long hall past the two doors on your left and stop in front of the stairs", 6, (80, 60)),
+         ("stop", 3, (64, 48)),
+         ("find the kitchen", 7, (96, 64))]
+
+
+def test_concurrent_sessions_are_answered_in_batches_each_exactly_as_alone(make_server, loaded, model_dir):
+    server = make_server(max_steps=40, max_batch=4, batch_window=0.05)
+    episodes = [(instruction, jpeg_frames(count, seed=20 + k, size=size))
+                for k, (instruction, count, size) in enumerate(FLEET)]
+
+    async def robot(client, instruction, frames):
+        session, replies = await open_session(client, instruction, episode_id=instruction), []
+        for frame in frames:
+            status, reply = await post_frame(client, session, frame)
+            assert status == 200, reply
+            replies.append(reply)
+            if reply["done"]:
+                break
+        return replies
+
+    async def scenario(client):
+        replies = await asyncio.gather(*(robot(client, instruction, frames) for instruction, frames in episodes))
+        return replies, (await call(client, "GET", "/health"))[1]
+
+    replies, health = over_http(server, scenario)
+    for (instruction, frames), served in zip(episodes, replies):
+        actions, texts = reference_run(loaded[0], model_dir, instruction, frames, episode_id=instruction,
+                                       max_steps=40)
+        assert [r["action"] for r in served] == actions, instruction
+        assert [r["text"] for r in served] == texts, instruction
+        assert [r["step"] for r in served] == list(range(1, len(actions) + 1))
+    batches = health_batches(health)
+    assert sum(size * calls for size, calls in batches.items()) == sum(map(len, replies))
+    assert max(batches) == 4 and health["max_batch"] == 4 and health["split_batches"] == 0, health
+    assert health["batch_window_ms"] == 50
+
+
+def test_a_batch_that_fails_leaves_every_episode_as_it_was(loaded, model_dir, monkeypatch):
+    """The model failing on a batch (here in the language model, after every frame of the batch
+    was encoded and streamed) puts each episode back: answered again, alone or batched, each goes
+    on as an episode that never saw the failed call."""
+    from fnav_train.serve import agent as agent_module
+
+    def make_agent():
+        return FutureNavAgent(loaded[0], str(model_dir / "tokenizer.json"), max_steps=40, **AGENT_OPTIONS)
+
+    agent, reference = make_agent(), make_agent()
+    fleet = FLEET[:3]
+    episodes = [agent.start(instruction) for instruction, _, _ in fleet]
+    alone = [reference.start(instruction) for instruction, _, _ in fleet]
+    frames = [[decode_rgb(frame) for frame in jpeg_frames(4, seed=40 + k, size=size)]
+              for k, (_, _, size) in enumerate(fleet)]
+    agent.act_batch(episodes, [shots[0] for shots in frames])
+
+    def out_of_memory(*args, **kwargs):
+        raise RuntimeError("out of memory (simulated)")
+
+    with monkeypatch.context() as patched:
+        patched.setattr(agent_module, "predict_action", out_of_memory)
+        with pytest.raises(RuntimeError, match="out of memory"):
+            agent.act_batch(episodes, [shots[1] for shots in frames])
+    assert [episode.step for episode in episodes] == [1, 1, 1]
+    assert [len(episode.texts) for episode in episodes] == [1, 1, 1]
+    for step in range(1, 4):
+        agent.act_batch(episodes, [shots[step] for shots in frames])
+    for episode, reference_episode, shots in zip(episodes, alone, frames):
+        for rgb in shots:
+            reference.act_batch([reference_episode], [rgb])
+        assert episode.texts == reference_episode.texts and episode.step == 4
+
+
+def test_a_frame_a_batch_cannot_use_is_refused_alone_and_the_others_are_answered_as_alone(make_server, loaded,
+                                                                                          model_dir):
+    server = make_server(max_steps=40, batch_window=0.3)  # every first frame joins one batch
+    flat = io.BytesIO()
+    Image.fromarray(np.zeros((1, 4000, 3), np.uint8)).save(flat, "PNG")  # decodes; the pixel path refuses it
+    episodes = [(instruction, jpeg_frames(count, seed=30 + k, size=size))
+                for k, (instruction, count, size) in enumerate(FLEET[:3])]
+
+    async def scenario(client):
+        sessions = [await open_session(client, instruction) for instruction, _ in episodes]
+        bad = await open_session(client, "a robot with a broken camera")
+        first = await asyncio.gather(post_frame(client, bad, flat.getvalue(), "image/png"),
+                                     *(post_frame(client, session, frames[0])
+                                       for session, (_, frames) in zip(sessions, episodes)))
+        rest = []
+        for session, (_, frames), (_, reply) in zip(sessions, episodes, first[1:]):
+            rest.append([reply] + [(await post_frame(client, session, frame))[1] for frame in frames[1:]])
+        return first, rest, bad, (await call(client, "GET", "/health"))[1]
+
+    first, rest, bad, health = over_http(server, scenario)
+    status, error = first[0]
+    assert status == 400 and "(4000x1) cannot be used" in error["error"], error
+    assert all(status == 200 for status, _ in first[1:]), first
+    assert health["split_batches"] == 1, health  # the first frames were one batch, answered again one by one
+    assert server.sessions[bad].steps == 0
+    for (instruction, frames), served in zip(episodes, rest):
+        actions, texts = reference_run(loaded[0], model_dir, instruction, frames, max_steps=40)
+        served = served[: len(actions)]
+        assert [r["action"] for r in served] == actions and [r["text"] for r in served] == texts, instruction
+
+
 # ----------------------------------------------------------------------------- refusals
 def test_bad_requests_are_refused_with_json_errors_and_count_no_frame(make_server):
     server = make_server()
@@ -295,29 +406,10 @@ def test_hostile_bodies_get_4xx_never_500_and_leave_the_server_serving(make_serv
     """The fuzz suite's surface for the server (seeded): damaged frames (a byte changed, cut
     short, a header's size changed) and malformed session requests; every answer is a JSON 2xx or
     4xx, sessions are as their answered frames left them, and a normal episode still runs."""
-    import random
-
     server = make_server(max_steps=1000)
-    rng = random.Random(26)
     good = jpeg_frames(1, seed=8)[0]
-    png = io.BytesIO()
-    Image.fromarray(decode_rgb(good)).save(png, "PNG")
-    frames = []
-    for base in (good, png.getvalue()):
-        for _ in range(60):
-            data = bytearray(base)
-            kind = rng.choice(["flip", "truncate", "size"])
-            if kind == "flip":
-                data[rng.randrange(len(data))] ^= rng.randrange(1, 256)
-            elif kind == "truncate":
-                del data[rng.randrange(len(data)):]
-            else:  # the width and height fields of the JPEG SOF or the PNG IHDR
-                at = data.index(b"\xff\xc0") + 5 if base is good else 16
-                data[at:at + 4] = rng.randbytes(4)
-            frames.append(bytes(data))
-    sessions = [{"instruction": rng.choice(["", " ", "x" * 20000, 3, None, [], {"a": 1}])},
-                {"instruction": "go", "episode_id": rng.choice([[], {}, 1.5, "x" * 300])}, [], "text", 7, None,
-                {"instruction": "go", "extra": [[[[[[[[]]]]]]]]}]
+    frames = damaged_frames(26, good, 60)
+    sessions = [*BAD_SESSION_BODIES, {"instruction": "go", "extra": [[[[[[[[]]]]]]]]}]
 
     async def scenario(client):
         seen = {}
@@ -615,9 +707,10 @@ def test_serve_command_defaults_are_the_servers():
 
     args = cli.build_parser().parse_args(["serve", "models/m"])
     assert (args.host, args.port, args.max_frame_bytes, args.session_timeout, args.max_sessions,
-            args.queue_timeout) == (serve.DEFAULT_HOST, serve.DEFAULT_PORT, serve.DEFAULT_MAX_FRAME_BYTES,
-                                    serve.DEFAULT_SESSION_TIMEOUT, serve.DEFAULT_MAX_SESSIONS,
-                                    serve.DEFAULT_QUEUE_TIMEOUT)
+            args.queue_timeout, args.max_batch, args.batch_window, args.body_timeout) == (
+        serve.DEFAULT_HOST, serve.DEFAULT_PORT, serve.DEFAULT_MAX_FRAME_BYTES, serve.DEFAULT_SESSION_TIMEOUT,
+        serve.DEFAULT_MAX_SESSIONS, serve.DEFAULT_QUEUE_TIMEOUT, serve.DEFAULT_MAX_BATCH, serve.DEFAULT_BATCH_WINDOW,
+        serve.DEFAULT_BODY_TIMEOUT)
 
 
 def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatch, capsys):
@@ -629,15 +722,16 @@ def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatc
         server = app[SERVER_KEY]
         started.update(host=host, port=port, max_steps=server.max_steps, timeout=server.session_timeout,
                        sessions=server.max_sessions, options=dict(server.agent_options),
-                       system_prompt=server.chat.system_prompt)
+                       system_prompt=server.chat.system_prompt, batch=(server.max_batch, server.batch_window))
 
     monkeypatch.setattr(serve.web, "run_app", fake_run_app)
     assert cli.main(["serve", str(model_dir), "--device", "cpu", "--port", "9001", "--max-steps", "3",
-                     "--session-timeout", "30", "--max-sessions", "5", "--min-pixels", "1024", "--max-pixels",
-                     "4096", "--vggt-width", "56"]) == 0
+                     "--session-timeout", "30", "--max-sessions", "5", "--max-batch", "8", "--batch-window", "0.01",
+                     "--pixel-threads", "3", "--min-pixels", "1024", "--max-pixels", "4096", "--vggt-width", "56"]) == 0
     assert started == dict(host="127.0.0.1", port=9001, max_steps=3, timeout=30.0, sessions=5,
-                           options=dict(max_encoded_frames=9, min_pixels=1024, max_pixels=4096, vggt_width=56),
-                           system_prompt=DEFAULT_SYSTEM_PROMPT)
+                           options=dict(max_encoded_frames=9, threads=3, min_pixels=1024, max_pixels=4096,
+                                        vggt_width=56),
+                           system_prompt=DEFAULT_SYSTEM_PROMPT, batch=(8, 0.01))
     printed = capsys.readouterr().out
     assert f"loaded {model_dir}" in printed and "/sessions" in printed
     # A model trained without a system turn (world-cpu.yaml) is served without one.

@@ -1,4 +1,4 @@
-"""``fnav-train serve``: an exported model to robots over HTTP, one agent per episode."""
+"""``fnav-train serve``: an exported model to robots over HTTP, one episode per robot, frames batched."""
 
 from __future__ import annotations
 
@@ -13,7 +13,9 @@ Serve the exported model MODEL_DIR (fnav-train export: config.json + safetensors
 over HTTP to robots: one FutureNav agent session per robot and episode, each with its own frame
 history and streamed spatial cache, as the released agent keeps them (fnav_train.agent). The
 robot starts an episode with its instruction, posts one camera frame per step and gets the action
-back, then ends the episode. One model answers every session, one step at a time.
+back, then ends the episode. One model answers every session: frames of several robots waiting
+for it are answered together in one batched call (--max-batch, --batch-window), each exactly as
+if its robot were served alone.
 
 endpoints (JSON, except the frame bodies):
   POST   /sessions              {"instruction": "...", "episode_id": "..." (optional)}
@@ -23,7 +25,8 @@ endpoints (JSON, except the frame bodies):
                                 "step": frames seen so far, "done": true at STOP, "latency_ms",
                                 "text": the policy's raw answer}
   DELETE /sessions/ID           -> 200 {"session": ID, "steps": n}
-  GET    /health                -> 200 {"model", "device", "sessions", "max_sessions", ...}
+  GET    /health                -> 200 {"model", "device", "sessions", "max_sessions",
+                                "batches": model calls by batch size, ...}
 
   actions: {actions} (VLN-CE's: forward 0.25 m, turns 15 deg).
   Past --max-steps frames the agent says STOP. Errors are JSON {"error": "..."}: 400 no instruction
@@ -97,13 +100,22 @@ def add_serve_command(subcommands) -> None:
     parser.add_argument("--queue-timeout", type=float, default=60.0, metavar="SECONDS",
                         help="a frame still waiting for the model after this long is answered 503, unused (default "
                              "%(default)s)")
+    parser.add_argument("--body-timeout", type=float, default=30.0, metavar="SECONDS",
+                        help="a request body not received within this long is answered 408 (default %(default)s)")
     parser.add_argument("--max-sessions", type=positive_int, default=64, metavar="N",
                         help="sessions open at once; more are refused with 503 (default %(default)s)")
+    parser.add_argument("--max-batch", type=positive_int, default=16, metavar="N",
+                        help="the most robots' frames answered in one batched model call (default %(default)s)")
+    parser.add_argument("--batch-window", type=float, default=0.005, metavar="SECONDS",
+                        help="how long a frame waits, the model being free, for other robots' frames to join its "
+                             "batch (default %(default)s; 0: never waits)")
     parser.add_argument("--max-steps", type=positive_int, metavar="N",
                         help="the agent says STOP past N frames (default: the released agent's 500)")
     parser.add_argument("--max-encoded-frames", type=positive_int, metavar="N",
                         help="frames per session whose vision output is kept (default: one prompt's, max history + "
                              "1); others keep only their JPEG bytes and are encoded again when shown")
+    parser.add_argument("--pixel-threads", type=positive_int, metavar="N",
+                        help="threads decoding and resizing a batch's frames (default: the cores, at most 8)")
     prompt = parser.add_argument_group("the agent's prompt (default: the released agent's; set them as the model "
                                        "trained, e.g. a tiny run's data.min_pixels)")
     prompt.add_argument("--max-history", type=positive_int, metavar="N", help="history frames shown per step")
@@ -123,6 +135,10 @@ def run_serve(args: argparse.Namespace) -> int:
         raise ConfigError(f"--session-timeout must be > 0, got {args.session_timeout}")
     if not args.queue_timeout > 0:
         raise ConfigError(f"--queue-timeout must be > 0, got {args.queue_timeout}")
+    if not args.body_timeout > 0:
+        raise ConfigError(f"--body-timeout must be > 0, got {args.body_timeout}")
+    if not args.batch_window >= 0:
+        raise ConfigError(f"--batch-window must be >= 0, got {args.batch_window}")
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port must be 0..65535, got {args.port}")
     from fnav_train.model.weights import CheckpointMismatchError
@@ -132,13 +148,17 @@ def run_serve(args: argparse.Namespace) -> int:
     settings = {name: getattr(args, name) for name in ("max_steps", "max_history", "min_pixels", "max_pixels",
                                                        "vggt_width", "max_encoded_frames")
                 if getattr(args, name) is not None}
+    if args.pixel_threads is not None:
+        settings["threads"] = args.pixel_threads
     if args.no_system_prompt:
         settings["system_prompt"] = None
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENVIRONMENT) or None
     try:
         serve(args.model_dir, args.host, args.port, device, tokenizer=args.tokenizer,
               max_frame_bytes=args.max_frame_bytes, session_timeout=args.session_timeout,
-              max_sessions=args.max_sessions, token=token, queue_timeout=args.queue_timeout, report=say,
+              max_sessions=args.max_sessions, token=token, queue_timeout=args.queue_timeout,
+              body_timeout=args.body_timeout,
+              max_batch=args.max_batch, batch_window=args.batch_window, report=say,
               **settings)
     except (FileNotFoundError, ValueError, CheckpointMismatchError) as e:
         raise RunError(f"{PROG} serve {args.model_dir}: {e}") from None

@@ -95,6 +95,21 @@ class AgentEpisode:
         return sum(frame.nbytes() for frame in self.frames)
 
 
+class _EpisodeMark:
+    """What a step changes in an episode, to put it back when the step fails."""
+
+    def __init__(self, episode: AgentEpisode):
+        self.episode = episode
+        self.frames, self.texts = len(episode.frames), len(episode.texts)
+        self.frame_shape = episode.frame_shape
+        self.stream = None if episode.stream is None else episode.stream.snapshot()
+
+    def restore(self) -> None:
+        episode = self.episode
+        del episode.frames[self.frames:], episode.texts[self.texts:]
+        episode.frame_shape, episode.stream = self.frame_shape, self.stream
+
+
 class FutureNavAgent:
     """``reset(instruction, episode_id=None)``, then ``act(rgb_uint8 [H, W, 3]) -> int`` (0..3);
     or, for many episodes at once, ``start`` and ``act_batch``.
@@ -110,7 +125,7 @@ class FutureNavAgent:
         max_encoded_frames: the most frames per episode whose vision-tower output is kept (at
             least the ``max_history + 1`` a prompt shows; None keeps every frame's, the fastest).
         image_options: for ``fnav_data.pixels.process_images`` (``qwen_source``, ``min_pixels``,
-            ``max_pixels``, ``vggt_width``).
+            ``max_pixels``, ``vggt_width``; ``threads``: decoding a batch's frames on that many).
     """
 
     def __init__(
@@ -199,13 +214,16 @@ class FutureNavAgent:
 
     @torch.inference_mode()  # ~12% faster than no_grad at 16 episodes (no version counting)
     def act_batch(self, episodes: list[AgentEpisode], frames: list[np.ndarray],
-                  encoded: list[bytes] | None = None) -> list[int]:
-        """Each episode's action for its current frame: every new frame through the vision tower
-        in one call, every prompt through the language model in one batch.
+                  encoded: list[bytes | None] | None = None) -> list[int]:
+        """Each episode's action for its current frame: the new frames through the vision tower in
+        one call per frame size, the prompts through the language model in one batch per spatial
+        grid (frames of one aspect ratio share one).
 
         ``encoded``: the frames' JPEG/PNG bytes when the caller has them (a robot's frames), each
         the bytes ``frames[i]`` was decoded from by ``fnav_data.pixels.decode_rgb``; they are kept
-        instead of a lossless PNG made from the pixels (smaller, the same pixels)."""
+        instead of a lossless PNG made from the pixels (smaller, the same pixels; None for a frame
+        without). When it raises (a frame the pixel path cannot use, the model failing) every
+        episode is as it was before the call."""
         if len(episodes) != len(frames) or (encoded is not None and len(encoded) != len(frames)):
             raise ValueError(f"{len(episodes)} episodes but {len(frames)} frames"
                              + ("" if encoded is None else f" and {len(encoded)} encoded frames"))
@@ -216,6 +234,20 @@ class FutureNavAgent:
             if episode.frame_shape is not None and shape != episode.frame_shape:
                 raise ValueError(f"episode {episode.episode_id!r}: a frame of shape {shape} after frames of "
                                  f"{episode.frame_shape}; one episode's frames share one size")
+        marks = [_EpisodeMark(episode) for episode in episodes]
+        try:
+            actions = self._step_episodes(episodes, frames, encoded)
+        except BaseException:  # a frame the pixel path refuses, or the model failing: every episode as it was
+            for mark in marks:
+                mark.restore()
+            raise
+        for episode in episodes:
+            self._drop_unneeded(episode)
+        return actions
+
+    def _step_episodes(self, episodes: list[AgentEpisode], frames: list[np.ndarray],
+                       encoded: list[bytes | None] | None) -> list[int]:
+        """:meth:`act_batch` after its checks, before anything is dropped."""
         for episode, frame, rgb in zip(episodes, self._encode_frames(episodes, frames, encoded), frames):
             episode.frames.append(frame)
             episode.frame_shape = np.asarray(rgb).shape
@@ -227,15 +259,17 @@ class FutureNavAgent:
                 actions[index] = STOP
             else:
                 asking.append(index)
-        if asking:
-            batch, vision = self._prompt_batch([episodes[index] for index in asking])
+        # One language-model batch per spatial-feature grid: the fusion merges one grid per batch.
+        grids: dict[tuple[int, ...], list[int]] = {}
+        for index in asking:
+            grids.setdefault(tuple(episodes[index].frames[-1].spatial.shape[:2]), []).append(index)
+        for members in grids.values():
+            batch, vision = self._prompt_batch([episodes[index] for index in members])
             prediction = predict_action(self.model, batch, self.vocabulary, mode="greedy",
                                         max_new_tokens=self.max_new_tokens, vision=vision)
-            for row, index in enumerate(asking):
+            for row, index in enumerate(members):
                 episodes[index].texts.append(prediction.texts[row])
                 actions[index] = int(prediction.actions[row])
-        for episode in episodes:
-            self._drop_unneeded(episode)
         return [int(action) for action in actions]
 
     def _drop_unneeded(self, episode: AgentEpisode) -> None:
@@ -285,10 +319,11 @@ class FutureNavAgent:
         return process_images(pngs, qwen=True, vggt=True, return_tensors="pt", **self.image_options)
 
     def _encode_frames(self, episodes: list[AgentEpisode], rgbs: list[np.ndarray],
-                       encoded: list[bytes] | None = None) -> list[_Frame]:
+                       encoded: list[bytes | None] | None = None) -> list[_Frame]:
         """The new frames' vision-tower outputs (one call per frame size) and their spatial
         features, each streamed after its own episode's earlier frames."""
-        pngs = [self._png(rgb) for rgb in rgbs] if encoded is None else [bytes(data) for data in encoded]
+        pngs = [self._png(rgb) if data is None else bytes(data)
+                for rgb, data in zip(rgbs, encoded if encoded is not None else [None] * len(rgbs))]
         groups: dict[tuple, list[int]] = {}
         for index, rgb in enumerate(rgbs):
             groups.setdefault(np.asarray(rgb).shape, []).append(index)

@@ -1,17 +1,19 @@
-"""The robot inference server (``fnav-train serve MODEL_DIR``): FutureNav over HTTP, one agent per robot.
+"""The robot inference server (``fnav-train serve MODEL_DIR``): FutureNav over HTTP, one episode per robot.
 
 The paper deploys the policy on a legged robot whose camera streams to a GPU server; this is that
 server. It loads one exported model (``fnav-train export``: ``config.json`` + safetensors +
-``tokenizer.json``, read with :func:`fnav_train.model.export.load_exported`) and keeps one
-:class:`fnav_train.serve.agent.FutureNavAgent` per episode (a *session*), so each robot has its own
-frame history and streamed spatial cache. The protocol, all JSON except the frames::
+``tokenizer.json``, read with :func:`fnav_train.model.export.load_exported`) and one
+:class:`fnav_train.serve.agent.FutureNavAgent` that steps an episode per robot (a *session*,
+:class:`fnav_train.serve.agent.AgentEpisode`), so each robot has its own frame history and
+streamed spatial cache. The protocol, all JSON except the frames::
 
     POST   /sessions               {"instruction": str, "episode_id"?: str|int}
                                    -> 201 {"session": id, "step": 0, "episode_id", "max_steps"}
     POST   /sessions/{id}/frames   body: one RGB frame, JPEG or PNG bytes (Content-Type image/jpeg|png)
                                    -> 200 {"action": 0..3, "action_name", "step", "done", "latency_ms", "text"}
     DELETE /sessions/{id}          -> 200 {"session": id, "steps": n}
-    GET    /health                 -> 200 {"model", "device", "sessions", "max_sessions", "kept_bytes", ...}
+    GET    /health                 -> 200 {"model", "device", "sessions", "max_sessions", "kept_bytes",
+                                           "max_batch", "batch_window_ms", "batches", ...}
 
 ``step`` counts the frames the episode has seen; ``done`` is true when the action is STOP (past
 ``max_steps`` frames the agent always says STOP, as the released agent does); ``latency_ms`` is
@@ -31,11 +33,20 @@ With a ``token`` (``fnav-train serve --token``, or ``FNAV_SERVE_TOKEN``) every r
 ``Authorization: Bearer TOKEN``; a server listening on anything but loopback must have one.
 
 The model runs in one worker thread (:class:`concurrent.futures.ThreadPoolExecutor` with one
-worker): steps of all sessions are serialised on the one model, first come first served, and the
-event loop keeps accepting requests meanwhile. A session has at most one frame in flight (409
-otherwise), so the queue holds at most ``max_sessions`` steps and a robot waits at most one step
-of each other open session; instructions are bounded, so a step is too. On shutdown (SIGINT,
-SIGTERM) queued steps are dropped and only the running one is finished. Frames are decoded
+worker) and answers the sessions' frames together, as inference engines batch concurrent
+requests: frames waiting for the model are answered in one batched model call
+(:meth:`FutureNavAgent.act_batch`, the batched closed loop's: one vision-tower call per frame
+size, one left-padded language-model batch), up to ``max_batch`` frames, first come first
+served. When the model is free, the first frame waits up to ``batch_window`` seconds for others
+to join (a fleet's frames arrive milliseconds apart; a lone robot loses at most the window), and
+frames that arrive while a batch runs make the next one. Each session's answers are those it
+gets served alone; a frame a batch cannot use (a decoded frame the pixel path refuses) or a batch
+that fails is answered one frame at a time, so one session's failure is its own and the others
+are as they were. A session has at most one frame in flight (409 otherwise), so at most
+``max_sessions`` frames wait and a robot waits at most ``ceil(max_sessions / max_batch)`` batches;
+instructions are bounded, so a batch is too. ``GET /health`` counts the model calls by batch
+size (``batches``). On shutdown (SIGINT, SIGTERM) queued frames are dropped and only the running
+batch is finished. Frames are decoded
 (fnav-data's native path, the one that decodes the training shards' frames) in the loop's default
 thread pool. A session keeps each frame's JPEG/PNG bytes as sent and the vision-tower output of
 at most ``max_encoded_frames`` frames (default ``max_history + 1``, one prompt's), encoding a frame
@@ -56,11 +67,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 import logging
+import os
 import secrets
+import threading
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -71,7 +83,7 @@ from aiohttp import web
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT
 
 from fnav_train.actions import ACTION_NAMES, STOP
-from fnav_train.serve.agent import MAX_STEPS, FutureNavAgent
+from fnav_train.serve.agent import MAX_STEPS, AgentEpisode, FutureNavAgent
 from fnav_train.errors import FnavTrainError
 
 DEFAULT_HOST = "127.0.0.1"
@@ -89,6 +101,13 @@ MAX_JSON_BYTES = 64 * 1024
 DEFAULT_BODY_TIMEOUT = 30.0
 #: A frame still waiting for the model after this many seconds is answered 503, unused.
 DEFAULT_QUEUE_TIMEOUT = 60.0
+#: The most frames one model call answers (bench/bench_serve.py: 16 robots in one batch).
+DEFAULT_MAX_BATCH = 16
+#: Seconds the first frame waits, the model being free, for other robots' frames to join its
+#: batch (robots answered together post their next frames ~1-3 ms apart on a LAN).
+DEFAULT_BATCH_WINDOW = 0.005
+#: Threads that decode and resize a batch's frames for the model (the model waits meanwhile).
+DEFAULT_PIXEL_THREADS = min(8, os.cpu_count() or 1)
 #: Where ``fnav-train serve`` reads the bearer token when ``--token`` is not given.
 TOKEN_ENVIRONMENT = "FNAV_SERVE_TOKEN"
 #: How much of an instruction the log shows.
@@ -174,10 +193,10 @@ def decode_frame(data: bytes, *, max_pixels: int = MAX_FRAME_PIXELS) -> np.ndarr
 # ----------------------------------------------------------------------------- sessions
 @dataclass
 class RobotSession:
-    """One robot's episode: its agent and when it was last used (``time.monotonic``)."""
+    """One robot's episode (the server's agent steps it) and when it was last used (``time.monotonic``)."""
 
     id: str
-    agent: FutureNavAgent
+    episode: AgentEpisode
     instruction: str
     episode_id: str | int | None
     last_used: float
@@ -187,7 +206,26 @@ class RobotSession:
 
     @property
     def steps(self) -> int:
-        return self.agent.step
+        return self.episode.step
+
+    @property
+    def texts(self) -> list[str]:
+        """The policy's raw answer at each step."""
+        return self.episode.texts
+
+    def kept_bytes(self) -> int:
+        return self.episode.nbytes()
+
+
+@dataclass
+class FrameStep:
+    """One decoded frame waiting for the model: its session, pixels, the bytes it came as, and
+    when it started waiting (``time.monotonic``)."""
+
+    session: RobotSession
+    rgb: np.ndarray
+    encoded: bytes | None = None
+    queued_at: float | None = None
 
 
 class RobotServer:
@@ -201,15 +239,19 @@ class RobotServer:
         model_dir: where the model came from (reported by ``/health``).
         session_timeout: seconds a session may sit idle before it expires.
         max_sessions: sessions open at once; more are refused (503).
+        max_batch: the most frames answered in one model call.
+        batch_window: seconds the first frame waits, the model being free, for others to join it.
         max_steps: the agent's step limit (STOP from that many frames on).
         max_instruction_bytes, max_instruction_tokens: the longest instruction a session takes.
         system_prompt: the prompt's system turn when ``tokenizer`` is not a ``ChatTokenizer``
             (default: the released one; ``None`` for a model trained without one, as the
             built-in world's recipe is).
         agent_options: more :class:`FutureNavAgent` settings (``max_history``, ``min_pixels``,
-            ``max_pixels``, ``vggt_width``, ``max_new_tokens``, ...). ``max_encoded_frames``
-            defaults to ``max_history + 1`` here: a session keeps its frames' JPEG/PNG bytes and
-            the vision output of one prompt's frames, whatever the episode's length.
+            ``max_pixels``, ``vggt_width``, ``max_new_tokens``, ``threads``, ...).
+            ``max_encoded_frames`` defaults to ``max_history + 1`` here: a session keeps its
+            frames' JPEG/PNG bytes and the vision output of one prompt's frames, whatever the
+            episode's length; ``threads`` (the pixel path's, for a batch's frames) to
+            :data:`DEFAULT_PIXEL_THREADS`.
     """
 
     def __init__(
@@ -222,6 +264,8 @@ class RobotServer:
         session_timeout: float = DEFAULT_SESSION_TIMEOUT,
         queue_timeout: float = DEFAULT_QUEUE_TIMEOUT,
         max_sessions: int = DEFAULT_MAX_SESSIONS,
+        max_batch: int = DEFAULT_MAX_BATCH,
+        batch_window: float = DEFAULT_BATCH_WINDOW,
         max_steps: int = MAX_STEPS,
         max_instruction_bytes: int = DEFAULT_MAX_INSTRUCTION_BYTES,
         max_instruction_tokens: int = DEFAULT_MAX_INSTRUCTION_TOKENS,
@@ -236,6 +280,8 @@ class RobotServer:
         if session_timeout <= 0 or queue_timeout <= 0 or max_sessions < 1 or max_steps < 0:
             raise ValueError(f"need session_timeout > 0, queue_timeout > 0, max_sessions >= 1 and max_steps >= 0; got "
                              f"{session_timeout}, {queue_timeout}, {max_sessions}, {max_steps}")
+        if max_batch < 1 or not batch_window >= 0:
+            raise ValueError(f"need max_batch >= 1 and batch_window >= 0; got {max_batch}, {batch_window}")
         if max_instruction_bytes < 1 or max_instruction_tokens < 1:
             raise ValueError(f"need max_instruction_bytes and max_instruction_tokens >= 1; got "
                              f"{max_instruction_bytes}, {max_instruction_tokens}")
@@ -255,15 +301,23 @@ class RobotServer:
         self.queue_timeout = float(queue_timeout)
         self.max_sessions = int(max_sessions)
         self.max_steps = int(max_steps)
+        self.max_batch = int(max_batch)
+        self.batch_window = float(batch_window)
         from fnav_data import _core
 
         history = agent_options.get("max_history", _core.DEFAULT_MAX_HISTORY)
-        self.agent_options = {"max_encoded_frames": history + 1, **agent_options}
+        self.agent_options = {"max_encoded_frames": history + 1, "threads": DEFAULT_PIXEL_THREADS, **agent_options}
+        # One agent steps every session's episode: the sessions share its settings and batches.
+        self.agent = FutureNavAgent(self.model, self.chat, vocabulary=self.vocabulary, max_steps=self.max_steps,
+                                    device=self.device, **self.agent_options)
         self.clock = clock
         self.sessions: dict[str, RobotSession] = {}
         self._expired: OrderedDict[str, float] = OrderedDict()  # id -> idle seconds when it expired
-        # One worker: one model, so steps are serialised; the event loop never runs the model.
+        # One worker: one model, so batches are serialised; the event loop never runs the model.
         self.model_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fnav-model")
+        self._batch_sizes: Counter[int] = Counter()  # model calls by frames answered; written by the model thread
+        self._batch_sizes_lock = threading.Lock()
+        self.split_batches = 0  # batches that failed and were answered a frame at a time
 
     @classmethod
     def from_model_dir(cls, model_dir: str | Path, *, device="cpu", tokenizer: str | Path | None = None,
@@ -310,11 +364,9 @@ class RobotServer:
         if len(self.sessions) >= self.max_sessions:
             raise ServerFull(f"all {self.max_sessions} sessions are in use; DELETE a finished one or retry later "
                              f"(idle sessions expire after {self.session_timeout:g} s)")
-        agent = FutureNavAgent(self.model, self.chat, vocabulary=self.vocabulary, max_steps=self.max_steps,
-                               device=self.device, **self.agent_options)
-        agent.reset(instruction, episode_id=episode_id)
         session_id = secrets.token_hex(8)
-        session = RobotSession(session_id, agent, instruction, episode_id, last_used=self.clock())
+        session = RobotSession(session_id, self.agent.start(instruction, episode_id), instruction, episode_id,
+                               last_used=self.clock())
         self.sessions[session_id] = session
         return session
 
@@ -377,30 +429,135 @@ class RobotServer:
 
     def act(self, session: RobotSession, rgb: np.ndarray, encoded: bytes | None = None, *,
             queued_at: float | None = None) -> int:
-        """The session's action for ``rgb`` (blocking: run it on :attr:`model_executor`), decoded
-        from ``encoded`` when given (the session keeps those bytes). A frame the pixel path cannot
-        use is a :class:`BadRequest`, one that waited for the model (since ``queued_at``, on
-        ``time.monotonic``) over ``queue_timeout`` seconds :class:`ModelBusy`; either way the
-        session is as it was."""
+        """The session's action for ``rgb`` alone (blocking: run it on :attr:`model_executor`); see
+        :meth:`act_many`, whose refusal it raises."""
+        outcome = self.act_many([FrameStep(session, rgb, encoded, queued_at)])[0]
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
+
+    def act_many(self, steps: list[FrameStep]) -> list[int | Exception]:
+        """Each step's action, or the error it is answered with, in one batched model call where
+        they can share one (blocking: run it on :attr:`model_executor`; the steps are of different
+        sessions). A frame is decoded from its ``encoded`` bytes when given (the session keeps
+        them). One that waited for the model (since ``queued_at``, on ``time.monotonic``) over
+        ``queue_timeout`` seconds is a :class:`ModelBusy`, one of another size than its session's
+        first or that the pixel path cannot use a :class:`BadRequest`; a refused step leaves its
+        session as it was, and the others are answered as if it had not been sent."""
+        outcomes: list[int | Exception | None] = [None] * len(steps)
+        now, usable = time.monotonic(), []
+        for index, step in enumerate(steps):
+            waited = 0.0 if step.queued_at is None else now - step.queued_at
+            try:
+                if waited > self.queue_timeout:
+                    raise ModelBusy(f"the frame waited {waited:.1f} s for the model (busy with other robots' "
+                                    f"steps), over the queue timeout of {self.queue_timeout:g} s; it was not used: "
+                                    "send it again")
+                self.check_frame(step.session, step.rgb)
+            except ServeError as error:
+                outcomes[index] = error
+            else:
+                usable.append(index)
+        for index, outcome in zip(usable, self._answer([steps[index] for index in usable])):
+            outcomes[index] = outcome
+        return outcomes  # type: ignore[return-value]
+
+    def _answer(self, steps: list[FrameStep]) -> list[int | Exception]:
+        """One model call for ``steps``; if it fails, each step alone, so that a failure is only
+        the failing step's (the agent puts every episode back as it was when a call raises)."""
         from fnav_data import ImageError
 
-        waited = 0.0 if queued_at is None else time.monotonic() - queued_at
-        if waited > self.queue_timeout:
-            raise ModelBusy(f"the frame waited {waited:.1f} s for the model (busy with other robots' steps), over the "
-                            f"queue timeout of {self.queue_timeout:g} s; it was not used: send it again")
-        self.check_frame(session, rgb)
+        if not steps:
+            return []
         try:
-            action = session.agent.act(rgb, encoded=encoded)
-        except ImageError as error:
-            raise BadRequest(f"the frame ({rgb.shape[1]}x{rgb.shape[0]}) cannot be used: {error}") from None
-        session.frame_size = (rgb.shape[1], rgb.shape[0])
-        if action == STOP:
-            session.stopped_at = session.steps
-        return action
+            actions = self.agent.act_batch([step.session.episode for step in steps], [step.rgb for step in steps],
+                                           [step.encoded for step in steps])
+        except Exception as error:
+            if len(steps) > 1:
+                with self._batch_sizes_lock:
+                    self.split_batches += 1
+                return [outcome for step in steps for outcome in self._answer([step])]
+            if isinstance(error, ImageError):
+                rgb = steps[0].rgb
+                return [BadRequest(f"the frame ({rgb.shape[1]}x{rgb.shape[0]}) cannot be used: {error}")]
+            log.exception("session %s: the model failed on its frame", steps[0].session.id)
+            return [error]
+        with self._batch_sizes_lock:
+            self._batch_sizes[len(steps)] += 1
+        for step, action in zip(steps, actions):
+            session = step.session
+            session.frame_size = (step.rgb.shape[1], step.rgb.shape[0])
+            if action == STOP:
+                session.stopped_at = session.steps
+        return actions
+
+    def batch_sizes(self) -> dict[int, int]:
+        """Model calls so far by the number of frames each answered."""
+        with self._batch_sizes_lock:
+            return dict(sorted(self._batch_sizes.items()))
+
+
+class StepBatcher:
+    """Frames waiting for the model, answered in batches of up to ``max_batch`` by one task on the
+    event loop (:meth:`run`), which hands each batch to the model thread. :meth:`submit` gives
+    the future of a step's action (or of its refusal)."""
+
+    def __init__(self, server: RobotServer):
+        self.server = server
+        self.waiting: deque[tuple[FrameStep, asyncio.Future]] = deque()
+        self.arrived = asyncio.Event()
+
+    def submit(self, step: FrameStep) -> asyncio.Future:
+        future = asyncio.get_running_loop().create_future()
+        self.waiting.append((step, future))
+        self.arrived.set()
+        return future
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        batch: list[tuple[FrameStep, asyncio.Future]] = []
+        try:
+            while True:
+                while not self.waiting:
+                    self.arrived.clear()
+                    await self.arrived.wait()
+                await self._gather(loop)
+                count = min(len(self.waiting), self.server.max_batch)
+                batch = [self.waiting.popleft() for _ in range(count)]
+                try:
+                    outcomes = await loop.run_in_executor(self.server.model_executor, self.server.act_many,
+                                                          [step for step, _ in batch])
+                except Exception as error:  # never the batcher's end: the others keep being answered
+                    log.exception("a batch of %d frames failed", len(batch))
+                    outcomes = [error] * len(batch)
+                for (_, future), outcome in zip(batch, outcomes):
+                    if future.done():
+                        continue
+                    if isinstance(outcome, BaseException):
+                        future.set_exception(outcome)
+                    else:
+                        future.set_result(outcome)
+                batch = []
+        finally:  # shut down: the frames still waiting are dropped, unused
+            for _, future in [*batch, *self.waiting]:
+                future.cancel()
+            self.waiting.clear()
+
+    async def _gather(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Waits up to the batch window for more frames, until ``max_batch`` are waiting."""
+        deadline = loop.time() + self.server.batch_window
+        while len(self.waiting) < self.server.max_batch:
+            left = deadline - loop.time()
+            if left <= 0:
+                return
+            self.arrived.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.arrived.wait(), left)
 
 
 # ----------------------------------------------------------------------------- HTTP
 SERVER_KEY = web.AppKey("fnav_server", RobotServer)
+BATCHER_KEY = web.AppKey("fnav_batcher", StepBatcher)
 MAX_FRAME_BYTES_KEY = web.AppKey("fnav_max_frame_bytes", int)
 BODY_TIMEOUT_KEY = web.AppKey("fnav_body_timeout", float)
 
@@ -499,19 +656,27 @@ async def _post_frame(request: web.Request) -> web.Response:
     if request.content_length is not None and request.content_length > max_bytes:
         raise FrameTooLarge(f"the frame is {request.content_length} bytes, more than the limit of {max_bytes}")
     session.busy = True  # before the first await: a second frame meanwhile is refused, not interleaved
+    answered: asyncio.Future | None = None
+
+    def release(_=None) -> None:
+        session.busy = False
+        session.last_used = server.clock()
+
     try:
         body = await _read_body(request, max_bytes, "frame")
         started = time.perf_counter()  # the frame is here: decoding, waiting for the model, the step
-        loop = asyncio.get_running_loop()
-        rgb = await loop.run_in_executor(None, decode_frame, body)
+        rgb = await asyncio.get_running_loop().run_in_executor(None, decode_frame, body)
         server.check_frame(session, rgb)  # before it waits for the model
-        step = functools.partial(server.act, session, rgb, body, queued_at=time.monotonic())
-        action = await loop.run_in_executor(server.model_executor, step)
+        answered = request.app[BATCHER_KEY].submit(FrameStep(session, rgb, body, queued_at=time.monotonic()))
+        # Shielded: a request cancelled meanwhile leaves its session busy until the model is done with it.
+        action = await asyncio.shield(answered)
         latency_ms = (time.perf_counter() - started) * 1000
     finally:
-        session.busy = False
-        session.last_used = server.clock()
-    texts = session.agent.texts
+        if answered is None or answered.done():
+            release()
+        else:
+            answered.add_done_callback(release)
+    texts = session.texts
     return web.json_response({"action": action, "action_name": ACTION_NAMES[action], "step": session.steps,
                               "done": action == STOP, "latency_ms": round(latency_ms, 3),
                               "text": texts[-1] if texts else ""})
@@ -530,7 +695,10 @@ async def _health(request: web.Request) -> web.Response:
         "model": server.model_dir, "device": str(server.device), "sessions": len(server.sessions),
         "max_sessions": server.max_sessions, "session_timeout_s": server.session_timeout,
         "max_steps": server.max_steps, "max_frame_bytes": request.app[MAX_FRAME_BYTES_KEY],
-        "kept_bytes": sum(session.agent.kept_bytes() for session in list(server.sessions.values())),
+        "kept_bytes": sum(session.kept_bytes() for session in list(server.sessions.values())),
+        "max_batch": server.max_batch, "batch_window_ms": server.batch_window * 1000,
+        "batches": {str(size): calls for size, calls in server.batch_sizes().items()},
+        "split_batches": server.split_batches,
     })
 
 
@@ -555,24 +723,27 @@ def make_app(server: RobotServer, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BY
     app[SERVER_KEY] = server
     app[MAX_FRAME_BYTES_KEY] = int(max_frame_bytes)
     app[BODY_TIMEOUT_KEY] = float(body_timeout)
+    app[BATCHER_KEY] = batcher = StepBatcher(server)
     app.router.add_post("/sessions", _create_session)
     app.router.add_post("/sessions/{session}/frames", _post_frame)
     app.router.add_delete("/sessions/{session}", _delete_session)
     app.router.add_get("/health", _health)
 
-    async def sweep_idle_sessions(app: web.Application):
+    async def sweep_idle_sessions_and_batch_frames(app: web.Application):
         async def sweep():
             while True:
                 await asyncio.sleep(interval)
                 server.expire_idle()
 
-        task = asyncio.create_task(sweep())
+        tasks = [asyncio.create_task(sweep()), asyncio.create_task(batcher.run())]
         yield
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
 
-    app.cleanup_ctx.append(sweep_idle_sessions)
+    app.cleanup_ctx.append(sweep_idle_sessions_and_batch_frames)
     return app
 
 
@@ -592,7 +763,8 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
           tokenizer: str | Path | None = None, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
           session_timeout: float = DEFAULT_SESSION_TIMEOUT, max_sessions: int = DEFAULT_MAX_SESSIONS,
           max_steps: int = MAX_STEPS, token: str | None = None, body_timeout: float = DEFAULT_BODY_TIMEOUT,
-          queue_timeout: float = DEFAULT_QUEUE_TIMEOUT,
+          queue_timeout: float = DEFAULT_QUEUE_TIMEOUT, max_batch: int = DEFAULT_MAX_BATCH,
+          batch_window: float = DEFAULT_BATCH_WINDOW,
           report: Callable[[str], None] = print, **agent_options) -> None:
     """Loads ``model_dir`` onto ``device`` and serves it on ``host:port`` until interrupted.
     ``token``: the bearer token (required unless ``host`` is loopback)."""
@@ -606,11 +778,13 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
     started = time.perf_counter()
     server = RobotServer.from_model_dir(model_dir, device=device, tokenizer=tokenizer,
                                         session_timeout=session_timeout, queue_timeout=queue_timeout,
-                                        max_sessions=max_sessions, max_steps=max_steps, **agent_options)
+                                        max_sessions=max_sessions, max_steps=max_steps, max_batch=max_batch,
+                                        batch_window=batch_window, **agent_options)
     parameters = sum(p.numel() for p in server.model.parameters())
     dtype = next(server.model.parameters()).dtype
     report(f"fnav-train serve: loaded {model_dir} ({parameters / 1e6:.1f}M parameters, {dtype}) on {server.device} "
-           f"in {time.perf_counter() - started:.1f} s; up to {max_sessions} sessions, {session_timeout:g} s idle "
+           f"in {time.perf_counter() - started:.1f} s; up to {max_sessions} sessions, answered {max_batch} at a time "
+           f"(a {batch_window * 1000:g} ms batch window), {session_timeout:g} s idle "
            f"timeout, STOP after {max_steps} steps, frames up to {max_frame_bytes} bytes, "
            f"{'a bearer token required' if token is not None else 'no token (loopback only)'}")
     report(f"endpoints: POST http://{host}:{port}/sessions, POST .../sessions/ID/frames, DELETE .../sessions/ID, "
@@ -623,18 +797,23 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
 
 
 __all__ = [
+    "DEFAULT_BATCH_WINDOW",
     "DEFAULT_BODY_TIMEOUT",
     "DEFAULT_MAX_FRAME_BYTES",
     "DEFAULT_MAX_INSTRUCTION_BYTES",
+    "DEFAULT_MAX_BATCH",
     "DEFAULT_MAX_INSTRUCTION_TOKENS",
     "DEFAULT_MAX_SESSIONS",
+    "DEFAULT_PIXEL_THREADS",
     "DEFAULT_PORT",
     "DEFAULT_QUEUE_TIMEOUT",
     "DEFAULT_SESSION_TIMEOUT",
+    "FrameStep",
     "ModelBusy",
     "RobotServer",
     "RobotSession",
     "ServeError",
+    "StepBatcher",
     "TOKEN_ENVIRONMENT",
     "decode_frame",
     "is_loopback",

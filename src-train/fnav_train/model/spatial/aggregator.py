@@ -40,6 +40,11 @@ class StreamState:
     keep: tuple[int, int] | None = None
     frames: list[int] = field(default_factory=list)
 
+    def snapshot(self) -> StreamState:
+        """A copy to go back to: it shares the cached tensors, which a stream step replaces in
+        the lists and never writes into."""
+        return StreamState(list(self.past_kv), self.frames_seen, self.keep, list(self.frames))
+
 
 class VGGTAggregator(nn.Module):
     def __init__(self, config: VGGTConfig):
