@@ -403,14 +403,15 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
     slope = np.polyfit([t / 60 for t, _ in after], [b / 2**20 for _, b in after], 1)[0] if len(after) > 2 else None
     calls, answered = model_calls(health)
     print(f"\nsoak: {args.soak_robots} robots + {args.hostile_clients} hostile clients for {args.soak_seconds:g} s")
-    print("| episodes | steps | steps/s | wait p50 / p99 (ms) | mean batch | answers unlike alone | 5xx | "
-          f"RSS after {args.warm_up:g} s: first / last / max (MiB) | RSS slope (MiB/min) |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    p50, p99 = np.percentile(np.array(waits) * 1000, [50, 99]) if waits else (float("nan"),) * 2
+    print("| episodes | steps | steps/s | wait p50 / p99 / max (ms) | mean batch | split batches | answers unlike "
+          f"alone | 5xx | RSS after {args.warm_up:g} s: first / last / max (MiB) | RSS slope (MiB/min) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    p50, p99, longest = np.percentile(np.array(waits) * 1000, [50, 99, 100]) if waits else (float("nan"),) * 3
     sizes = [b / 2**20 for _, b in after] or [float("nan")]
     slope_text = "n/a" if slope is None else f"{slope:+.2f}"
-    print(f"| {counts.episodes} | {counts.steps} | {counts.steps / args.soak_seconds:.1f} | {p50:.1f} / {p99:.1f} | "
-          f"{answered / max(1, calls):.1f} | {len(counts.mismatched)} | {len(counts.server_errors)} | "
+    print(f"| {counts.episodes} | {counts.steps} | {counts.steps / args.soak_seconds:.1f} | {p50:.1f} / {p99:.1f} / "
+          f"{longest:.1f} | {answered / max(1, calls):.1f} | {health['split_batches']} | {len(counts.mismatched)} | "
+          f"{len(counts.server_errors)} | "
           f"{sizes[0]:.0f} / {sizes[-1]:.0f} / {max(sizes):.0f} | {slope_text} |")
     print("hostile requests by kind and status: " + ", ".join(f"{k} x{n}" for k, n in sorted(counts.statuses.items())))
     for problem in (counts.server_errors + [f"answers unlike alone: {m}" for m in counts.mismatched])[:10]:

@@ -322,8 +322,43 @@ def test_a_batch_that_fails_leaves_every_episode_as_it_was(loaded, model_dir, mo
         assert episode.texts == reference_episode.texts and episode.step == 4
 
 
-def test_a_frame_a_batch_cannot_use_is_refused_alone_and_the_others_are_answered_as_alone(make_server, loaded,
-                                                                                          model_dir):
+def test_a_batch_the_model_fails_on_is_answered_a_frame_at_a_time_as_alone(make_server, loaded, model_dir,
+                                                                         monkeypatch):
+    from fnav_train.serve import agent as agent_module
+
+    real = agent_module.predict_action
+
+    def fails_on_batches(model, batch, *args, **kwargs):  # a batch too large for the card, say
+        if batch["input_ids"].shape[0] > 1:
+            raise RuntimeError("out of memory (simulated)")
+        return real(model, batch, *args, **kwargs)
+
+    monkeypatch.setattr(agent_module, "predict_action", fails_on_batches)
+    server = make_server(max_steps=40, batch_window=0.3)
+    episodes = [(instruction, jpeg_frames(3, seed=50 + k, size=(64, 48))) for k, (instruction, _, _) in
+                enumerate(FLEET[:3])]
+
+    async def scenario(client):
+        sessions = [await open_session(client, instruction) for instruction, _ in episodes]
+        replies = [[] for _ in sessions]
+        for step in range(3):
+            answered = await asyncio.gather(*(post_frame(client, session, frames[step])
+                                              for session, (_, frames) in zip(sessions, episodes)))
+            for row, (status, reply) in enumerate(answered):
+                assert status == 200, reply
+                replies[row].append(reply)
+        return replies, (await call(client, "GET", "/health"))[1]
+
+    replies, health = over_http(server, scenario)
+    assert health["split_batches"] >= 1 and set(health_batches(health)) == {1}, health
+    monkeypatch.setattr(agent_module, "predict_action", real)
+    for (instruction, frames), served in zip(episodes, replies):
+        actions, texts = reference_run(loaded[0], model_dir, instruction, frames, max_steps=40)
+        assert [(r["action"], r["text"]) for r in served][: len(actions)] == list(zip(actions, texts)), instruction
+
+
+def test_a_frame_the_pixel_path_refuses_is_taken_out_of_its_batch_and_the_others_answered_as_alone(
+        make_server, loaded, model_dir):
     server = make_server(max_steps=40, batch_window=0.3)  # every first frame joins one batch
     flat = io.BytesIO()
     Image.fromarray(np.zeros((1, 4000, 3), np.uint8)).save(flat, "PNG")  # decodes; the pixel path refuses it
@@ -345,7 +380,9 @@ def test_a_frame_a_batch_cannot_use_is_refused_alone_and_the_others_are_answered
     status, error = first[0]
     assert status == 400 and "(4000x1) cannot be used" in error["error"], error
     assert all(status == 200 for status, _ in first[1:]), first
-    assert health["split_batches"] == 1, health  # the first frames were one batch, answered again one by one
+    # The four first frames were one batch: the refused one taken out, the other three one call.
+    assert health_batches(health)[3] >= 1 and 4 not in health_batches(health), health
+    assert health["split_batches"] == 0, health
     assert server.sessions[bad].steps == 0
     for (instruction, frames), served in zip(episodes, rest):
         actions, texts = reference_run(loaded[0], model_dir, instruction, frames, max_steps=40)

@@ -321,7 +321,10 @@ class FutureNavAgent:
     def _encode_frames(self, episodes: list[AgentEpisode], rgbs: list[np.ndarray],
                        encoded: list[bytes | None] | None = None) -> list[_Frame]:
         """The new frames' vision-tower outputs (one call per frame size) and their spatial
-        features, each streamed after its own episode's earlier frames."""
+        features, each streamed after its own episode's earlier frames. A frame the pixel path
+        refuses is a ``fnav_data.ImageError`` whose ``image`` is its position in ``rgbs``."""
+        from fnav_data import ImageError
+
         pngs = [self._png(rgb) if data is None else bytes(data)
                 for rgb, data in zip(rgbs, encoded if encoded is not None else [None] * len(rgbs))]
         groups: dict[tuple, list[int]] = {}
@@ -330,8 +333,16 @@ class FutureNavAgent:
         encoded: list[_Frame | None] = [None] * len(rgbs)
         streamed = self.model.config.spatial_context != "frame"  # else each frame on its own, as it trained
         for indices in groups.values():
-            grid, vision, features, streams = self._encode_pngs(
-                [pngs[index] for index in indices], [episodes[i].stream for i in indices] if streamed else None)
+            try:
+                grid, vision, features, streams = self._encode_pngs(
+                    [pngs[index] for index in indices], [episodes[i].stream for i in indices] if streamed else None)
+            except ImageError as error:  # its position in this size's group, made the batch's
+                if error.image is None or not 0 <= error.image < len(indices):
+                    raise
+                position = indices[error.image]
+                reason = str(error).removeprefix(f"image {error.image} of the batch: ")
+                raise ImageError(f"image {position} of the batch: {reason}", problem=error.problem, file=error.file,
+                                 record=error.record, field=error.field, image=position) from None
             for k, index in enumerate(indices):
                 episodes[index].stream = streams[k] if streamed else None
                 encoded[index] = _Frame(png=pngs[index], grid_thw=grid[k].clone(), image=vision.pooler_output[k],

@@ -40,9 +40,10 @@ size, one left-padded language-model batch), up to ``max_batch`` frames, first c
 served. When the model is free, the first frame waits up to ``batch_window`` seconds for others
 to join (a fleet's frames arrive milliseconds apart; a lone robot loses at most the window), and
 frames that arrive while a batch runs make the next one. Each session's answers are those it
-gets served alone; a frame a batch cannot use (a decoded frame the pixel path refuses) or a batch
-that fails is answered one frame at a time, so one session's failure is its own and the others
-are as they were. A session has at most one frame in flight (409 otherwise), so at most
+gets served alone; a frame the pixel path refuses (it decoded, but its geometry cannot be used)
+is answered 400 and the rest of its batch in one call again, and a batch the model fails on is
+answered one frame at a time, so one session's failure is its own and the others are as they
+were. A session has at most one frame in flight (409 otherwise), so at most
 ``max_sessions`` frames wait and a robot waits at most ``ceil(max_sessions / max_batch)`` batches;
 instructions are bounded, so a batch is too. ``GET /health`` counts the model calls by batch
 size (``batches``). On shutdown (SIGINT, SIGTERM) queued frames are dropped and only the running
@@ -317,7 +318,7 @@ class RobotServer:
         self.model_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fnav-model")
         self._batch_sizes: Counter[int] = Counter()  # model calls by frames answered; written by the model thread
         self._batch_sizes_lock = threading.Lock()
-        self.split_batches = 0  # batches that failed and were answered a frame at a time
+        self.split_batches = 0  # batches the model failed on, answered again a frame at a time
 
     @classmethod
     def from_model_dir(cls, model_dir: str | Path, *, device="cpu", tokenizer: str | Path | None = None,
@@ -463,8 +464,9 @@ class RobotServer:
         return outcomes  # type: ignore[return-value]
 
     def _answer(self, steps: list[FrameStep]) -> list[int | Exception]:
-        """One model call for ``steps``; if it fails, each step alone, so that a failure is only
-        the failing step's (the agent puts every episode back as it was when a call raises)."""
+        """One model call for ``steps`` (the agent puts every episode back as it was when a call
+        raises): a frame the pixel path refuses is answered 400 and the others in one call again;
+        if the model fails, each step alone, so that a failure is only the failing step's."""
         from fnav_data import ImageError
 
         if not steps:
@@ -472,14 +474,18 @@ class RobotServer:
         try:
             actions = self.agent.act_batch([step.session.episode for step in steps], [step.rgb for step in steps],
                                            [step.encoded for step in steps])
+        except ImageError as error:
+            refused = error.image if error.image is not None and 0 <= error.image < len(steps) else 0
+            rgb = steps[refused].rgb
+            reason = str(error).removeprefix(f"image {error.image} of the batch: ")
+            others = self._answer(steps[:refused] + steps[refused + 1:])
+            return [*others[:refused], BadRequest(f"the frame ({rgb.shape[1]}x{rgb.shape[0]}) cannot be used: "
+                                                  f"{reason}"), *others[refused:]]
         except Exception as error:
             if len(steps) > 1:
                 with self._batch_sizes_lock:
                     self.split_batches += 1
                 return [outcome for step in steps for outcome in self._answer([step])]
-            if isinstance(error, ImageError):
-                rgb = steps[0].rgb
-                return [BadRequest(f"the frame ({rgb.shape[1]}x{rgb.shape[0]}) cannot be used: {error}")]
             log.exception("session %s: the model failed on its frame", steps[0].session.id)
             return [error]
         with self._batch_sizes_lock:
