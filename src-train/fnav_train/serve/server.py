@@ -107,6 +107,10 @@ DEFAULT_MAX_BATCH = 16
 #: Seconds the first frame waits, the model being free, for other robots' frames to join its
 #: batch (robots answered together post their next frames ~1-3 ms apart on a LAN).
 DEFAULT_BATCH_WINDOW = 0.005
+#: Past the window, a batch still waits this long at most for frames the server has received and
+#: is decoding (a fleet answered together sends its next frames at once; they finish decoding
+#: within milliseconds of each other).
+DECODING_WAIT = 0.05
 #: Threads that decode and resize a batch's frames for the model (the model waits meanwhile).
 DEFAULT_PIXEL_THREADS = min(8, os.cpu_count() or 1)
 #: Where ``fnav-train serve`` reads the bearer token when ``--token`` is not given.
@@ -506,12 +510,24 @@ class RobotServer:
 class StepBatcher:
     """Frames waiting for the model, answered in batches of up to ``max_batch`` by one task on the
     event loop (:meth:`run`), which hands each batch to the model thread. :meth:`submit` gives
-    the future of a step's action (or of its refusal)."""
+    the future of a step's action (or of its refusal). A batch gathers for ``batch_window``
+    seconds, and while frames the server has received are still being decoded (``decoding()``
+    around their decode) up to :data:`DECODING_WAIT` longer: they are about to join."""
 
     def __init__(self, server: RobotServer):
         self.server = server
         self.waiting: deque[tuple[FrameStep, asyncio.Future]] = deque()
         self.arrived = asyncio.Event()
+        self.being_decoded = 0
+
+    @contextlib.contextmanager
+    def decoding(self):
+        self.being_decoded += 1
+        try:
+            yield
+        finally:
+            self.being_decoded -= 1
+            self.arrived.set()  # a gathering batch looks again: the frame joined, or will not
 
     def submit(self, step: FrameStep) -> asyncio.Future:
         future = asyncio.get_running_loop().create_future()
@@ -550,10 +566,12 @@ class StepBatcher:
             self.waiting.clear()
 
     async def _gather(self, loop: asyncio.AbstractEventLoop) -> None:
-        """Waits up to the batch window for more frames, until ``max_batch`` are waiting."""
-        deadline = loop.time() + self.server.batch_window
+        """Waits for more frames, until ``max_batch`` are waiting: up to the batch window, and
+        past it up to :data:`DECODING_WAIT` while received frames are being decoded."""
+        window_ends = loop.time() + self.server.batch_window
+        decoding_ends = window_ends + DECODING_WAIT
         while len(self.waiting) < self.server.max_batch:
-            left = deadline - loop.time()
+            left = (decoding_ends if self.being_decoded else window_ends) - loop.time()
             if left <= 0:
                 return
             self.arrived.clear()
@@ -671,9 +689,11 @@ async def _post_frame(request: web.Request) -> web.Response:
     try:
         body = await _read_body(request, max_bytes, "frame")
         started = time.perf_counter()  # the frame is here: decoding, waiting for the model, the step
-        rgb = await asyncio.get_running_loop().run_in_executor(None, decode_frame, body)
-        server.check_frame(session, rgb)  # before it waits for the model
-        answered = request.app[BATCHER_KEY].submit(FrameStep(session, rgb, body, queued_at=time.monotonic()))
+        batcher = request.app[BATCHER_KEY]
+        with batcher.decoding():
+            rgb = await asyncio.get_running_loop().run_in_executor(None, decode_frame, body)
+            server.check_frame(session, rgb)  # before it waits for the model
+            answered = batcher.submit(FrameStep(session, rgb, body, queued_at=time.monotonic()))
         # Shielded: a request cancelled meanwhile leaves its session busy until the model is done with it.
         action = await asyncio.shield(answered)
         latency_ms = (time.perf_counter() - started) * 1000
