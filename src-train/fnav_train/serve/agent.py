@@ -213,7 +213,7 @@ class FutureNavAgent:
         return AgentEpisode(instruction=instruction, episode_id=episode_id)
 
     @torch.inference_mode()  # ~12% faster than no_grad at 16 episodes (no version counting)
-    def act_batch(self, episodes: list[AgentEpisode], frames: list[np.ndarray],
+    def act_batch(self, episodes: list[AgentEpisode], frames: list[np.ndarray | None],
                   encoded: list[bytes | None] | None = None) -> list[int]:
         """Each episode's action for its current frame: the new frames through the vision tower in
         one call per frame size, the prompts through the language model in one batch per spatial
@@ -222,21 +222,22 @@ class FutureNavAgent:
         ``encoded``: the frames' JPEG/PNG bytes when the caller has them (a robot's frames), each
         the bytes ``frames[i]`` was decoded from by ``fnav_data.pixels.decode_rgb``; they are kept
         instead of a lossless PNG made from the pixels (smaller, the same pixels; None for a frame
-        without). When it raises (a frame the pixel path cannot use, the model failing) every
-        episode is as it was before the call."""
+        without). ``frames[i]`` may be None where ``encoded[i]`` is given: the bytes are decoded
+        here, once (their header gives the size). When it raises (a frame the pixel path cannot
+        use, the model failing) every episode is as it was before the call."""
         if len(episodes) != len(frames) or (encoded is not None and len(encoded) != len(frames)):
             raise ValueError(f"{len(episodes)} episodes but {len(frames)} frames"
                              + ("" if encoded is None else f" and {len(encoded)} encoded frames"))
         if len({id(episode) for episode in episodes}) != len(episodes):
             raise ValueError("an episode is given twice in one batch")
-        for episode, rgb in zip(episodes, frames):  # before anything changes: a refused frame leaves no trace
-            shape = np.asarray(rgb).shape
+        shapes = [_frame_shape(rgb, None if encoded is None else encoded[k]) for k, rgb in enumerate(frames)]
+        for episode, shape in zip(episodes, shapes):  # before anything changes: a refused frame leaves no trace
             if episode.frame_shape is not None and shape != episode.frame_shape:
                 raise ValueError(f"episode {episode.episode_id!r}: a frame of shape {shape} after frames of "
                                  f"{episode.frame_shape}; one episode's frames share one size")
         marks = [_EpisodeMark(episode) for episode in episodes]
         try:
-            actions = self._step_episodes(episodes, frames, encoded)
+            actions = self._step_episodes(episodes, frames, shapes, encoded)
         except BaseException:  # a frame the pixel path refuses, or the model failing: every episode as it was
             for mark in marks:
                 mark.restore()
@@ -245,12 +246,12 @@ class FutureNavAgent:
             self._drop_unneeded(episode)
         return actions
 
-    def _step_episodes(self, episodes: list[AgentEpisode], frames: list[np.ndarray],
-                       encoded: list[bytes | None] | None) -> list[int]:
+    def _step_episodes(self, episodes: list[AgentEpisode], frames: list[np.ndarray | None],
+                       shapes: list[tuple[int, ...]], encoded: list[bytes | None] | None) -> list[int]:
         """:meth:`act_batch` after its checks, before anything is dropped."""
-        for episode, frame, rgb in zip(episodes, self._encode_frames(episodes, frames, encoded), frames):
+        for episode, frame, shape in zip(episodes, self._encode_frames(episodes, frames, shapes, encoded), shapes):
             episode.frames.append(frame)
-            episode.frame_shape = np.asarray(rgb).shape
+            episode.frame_shape = shape
         actions: list[int | None] = [None] * len(episodes)
         asking = []
         for index, episode in enumerate(episodes):
@@ -318,8 +319,8 @@ class FutureNavAgent:
 
         return process_images(pngs, qwen=True, vggt=True, return_tensors="pt", **self.image_options)
 
-    def _encode_frames(self, episodes: list[AgentEpisode], rgbs: list[np.ndarray],
-                       encoded: list[bytes | None] | None = None) -> list[_Frame]:
+    def _encode_frames(self, episodes: list[AgentEpisode], rgbs: list[np.ndarray | None],
+                       shapes: list[tuple[int, ...]], encoded: list[bytes | None] | None = None) -> list[_Frame]:
         """The new frames' vision-tower outputs (one call per frame size) and their spatial
         features, each streamed after its own episode's earlier frames. A frame the pixel path
         refuses is a ``fnav_data.ImageError`` whose ``image`` is its position in ``rgbs``."""
@@ -328,8 +329,8 @@ class FutureNavAgent:
         pngs = [self._png(rgb) if data is None else bytes(data)
                 for rgb, data in zip(rgbs, encoded if encoded is not None else [None] * len(rgbs))]
         groups: dict[tuple, list[int]] = {}
-        for index, rgb in enumerate(rgbs):
-            groups.setdefault(np.asarray(rgb).shape, []).append(index)
+        for index, shape in enumerate(shapes):
+            groups.setdefault(shape, []).append(index)
         encoded: list[_Frame | None] = [None] * len(rgbs)
         streamed = self.model.config.spatial_context != "frame"  # else each frame on its own, as it trained
         for indices in groups.values():
@@ -433,6 +434,18 @@ class FutureNavAgent:
         batch["image_grid_thw"] = pixels["image_grid_thw"].to(self.device)
         batch["spatial_features"] = self._spatial_of(frames)[None]
         return batch
+
+
+def _frame_shape(rgb: np.ndarray | None, data: bytes | None) -> tuple[int, ...]:
+    """A frame's ``[H, W, 3]`` shape: its pixels', or its bytes' header's (they decode to RGB)."""
+    if rgb is not None:
+        return tuple(np.asarray(rgb).shape)
+    if data is None:
+        raise ValueError("a frame needs its pixels or its encoded bytes")
+    from fnav_data.pixels import check_image
+
+    _, width, height = check_image(data)
+    return (height, width, 3)
 
 
 def _stack_padded(per_sample: list[torch.Tensor]) -> torch.Tensor:

@@ -17,8 +17,8 @@ streamed spatial cache. The protocol, all JSON except the frames::
 
 ``step`` counts the frames the episode has seen; ``done`` is true when the action is STOP (past
 ``max_steps`` frames the agent always says STOP, as the released agent does); ``latency_ms`` is
-the server's time from the whole frame received to the action (decoding, waiting for the model
-behind other robots' steps, the step); ``text`` is the policy's raw answer. Every error is
+the server's time from the whole frame received to the action (checking it, waiting for the
+model behind other robots' steps, the batch that answers it); ``text`` is the policy's raw answer. Every error is
 JSON ``{"error": message}``: 400 a bad request (no instruction, one over ``max_instruction_bytes``
 or ``max_instruction_tokens``, JSON nested too deeply, an empty or undecodable frame, a frame of
 another size than the session's first or one the pixel path cannot use), 401 a missing or wrong
@@ -40,21 +40,22 @@ size, one left-padded language-model batch), up to ``max_batch`` frames, first c
 served. When the model is free, the first frame waits up to ``batch_window`` seconds for others
 to join (a fleet's frames arrive milliseconds apart; a lone robot loses at most the window), and
 frames that arrive while a batch runs make the next one. Each session's answers are those it
-gets served alone; a frame the pixel path refuses (it decoded, but its geometry cannot be used)
-is answered 400 and the rest of its batch in one call again, and a batch the model fails on is
+gets served alone; a frame the pixel path refuses (its bytes do not decode, or its geometry
+cannot be used) is answered 400 and the rest of its batch in one call again, and a batch the model fails on is
 answered one frame at a time, so one session's failure is its own and the others are as they
 were. A session has at most one frame in flight (409 otherwise), so at most
 ``max_sessions`` frames wait and a robot waits at most ``ceil(max_sessions / max_batch)`` batches;
 instructions are bounded, so a batch is too. ``GET /health`` counts the model calls by batch
 size (``batches``). On shutdown (SIGINT, SIGTERM) queued frames are dropped and only the running
-batch is finished. Frames are decoded
-(fnav-data's native path, the one that decodes the training shards' frames) in the loop's default
-thread pool. A session keeps each frame's JPEG/PNG bytes as sent and the vision-tower output of
-at most ``max_encoded_frames`` frames (default ``max_history + 1``, one prompt's), encoding a frame
-again from its bytes when a later prompt shows it; spatial features are kept only while a prompt
-can use them (the released fusion: the newest frame's; per-frame features of each frame alone:
-as the vision output; streamed per-frame features, which cannot be made again: while the history
-rule can still show their frame). ``GET /health`` reports the bytes kept (``kept_bytes``).
+batch is finished. A frame's bytes are checked on arrival as the build checks frames (format,
+size, truncation: :func:`frame_size`, microseconds) and decoded once, in its batch, by fnav-data's
+native path, the one that decodes the training shards' frames. A session keeps each frame's
+JPEG/PNG bytes as sent and the vision-tower output of at most ``max_encoded_frames`` frames
+(default ``max_history + 1``, one prompt's), encoding a frame again from its bytes when a later
+prompt shows it; spatial features are kept only while a prompt can use them (the released fusion:
+the newest frame's; per-frame features of each frame alone: as the vision output; streamed per-
+frame features, which cannot be made again: while the history rule can still show their frame).
+``GET /health`` reports the bytes kept (``kept_bytes``).
 Sessions idle for ``session_timeout`` seconds
 expire: a periodic sweep drops them, and a session found idle too long on access is dropped there
 too; either way it then answers 404 "expired".
@@ -76,7 +77,7 @@ import time
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -107,10 +108,6 @@ DEFAULT_MAX_BATCH = 16
 #: Seconds the first frame waits, the model being free, for other robots' frames to join its
 #: batch (robots answered together post their next frames ~1-3 ms apart on a LAN).
 DEFAULT_BATCH_WINDOW = 0.005
-#: Past the window, a batch still waits this long at most for frames the server has received and
-#: is decoding (a fleet answered together sends its next frames at once; they finish decoding
-#: within milliseconds of each other).
-DECODING_WAIT = 0.05
 #: Threads that decode and resize a batch's frames for the model (the model waits meanwhile).
 DEFAULT_PIXEL_THREADS = min(8, os.cpu_count() or 1)
 #: Where ``fnav-train serve`` reads the bearer token when ``--token`` is not given.
@@ -171,28 +168,44 @@ class ServerFull(ServeError):
 
 
 # ----------------------------------------------------------------------------- frames
-def decode_frame(data: bytes, *, max_pixels: int = MAX_FRAME_PIXELS) -> np.ndarray:
-    """One JPEG or PNG frame as RGB uint8 ``[H, W, 3]`` (grey frames to RGB, transparency over
-    white), decoded by fnav-data's native path, the one that decodes the training shards' frames.
-    The header is checked first as the build checks frames (a truncated file, or a JPEG whose
-    header claims far more pixels than its bytes can hold, is refused, not padded with grey).
-    Raises :class:`BadRequest` naming what is wrong with the bytes."""
+def frame_size(data: bytes, *, max_pixels: int = MAX_FRAME_PIXELS) -> tuple[int, int]:
+    """The ``(width, height)`` of one JPEG or PNG frame, from its bytes checked as the build checks
+    frames, without decoding them (a few microseconds: the server decodes a frame once, in its
+    batch): a truncated file, or a JPEG whose header claims far more pixels than its bytes can
+    hold, is refused. Raises :class:`BadRequest` naming what is wrong with the bytes."""
     from fnav_data.errors import ImageError
-    from fnav_data.pixels import check_image, decode_rgb
+    from fnav_data.pixels import check_image
 
     if not data:
         raise BadRequest("the body is empty: send one frame as JPEG or PNG bytes")
     try:
         _, width, height = check_image(data)
-        if width * height > max_pixels:
-            raise BadRequest(f"the frame is {width}x{height}, more than {max_pixels} pixels")
+    except ImageError as error:
+        raise _undecodable(data, error) from None
+    if width * height > max_pixels:
+        raise BadRequest(f"the frame is {width}x{height}, more than {max_pixels} pixels")
+    return width, height
+
+
+def decode_frame(data: bytes, *, max_pixels: int = MAX_FRAME_PIXELS) -> np.ndarray:
+    """One JPEG or PNG frame as RGB uint8 ``[H, W, 3]`` (grey frames to RGB, transparency over
+    white), decoded by fnav-data's native path, the one that decodes the training shards' frames
+    (and the model's pixels), after :func:`frame_size`'s checks. Raises :class:`BadRequest`."""
+    from fnav_data.errors import ImageError
+    from fnav_data.pixels import decode_rgb
+
+    frame_size(data, max_pixels=max_pixels)
+    try:
         return decode_rgb(data)
     except ImageError as error:
-        reason = str(error).removeprefix("image 0 of the batch: ")
-        if "unknown magic bytes" in reason:
-            raise BadRequest(f"the body ({len(data)} bytes, starting {data[:8]!r}) is not a JPEG or PNG "
-                             "image") from None
-        raise BadRequest(f"the image ({len(data)} bytes) could not be decoded: {reason}") from None
+        raise _undecodable(data, error) from None
+
+
+def _undecodable(data: bytes, error: Exception) -> BadRequest:
+    reason = str(error).removeprefix("image 0 of the batch: ")
+    if "unknown magic bytes" in reason:
+        return BadRequest(f"the body ({len(data)} bytes, starting {data[:8]!r}) is not a JPEG or PNG image")
+    return BadRequest(f"the image ({len(data)} bytes) could not be decoded: {reason}")
 
 
 # ----------------------------------------------------------------------------- sessions
@@ -224,13 +237,23 @@ class RobotSession:
 
 @dataclass
 class FrameStep:
-    """One decoded frame waiting for the model: its session, pixels, the bytes it came as, and
-    when it started waiting (``time.monotonic``)."""
+    """One frame waiting for the model: its session, its pixels (``rgb``, uint8 ``[H, W, 3]``)
+    or the JPEG/PNG bytes it came as (``encoded``; the batch decodes them) or both, and when it
+    started waiting (``time.monotonic``)."""
 
     session: RobotSession
-    rgb: np.ndarray
+    rgb: np.ndarray | None = None
     encoded: bytes | None = None
     queued_at: float | None = None
+    size: tuple[int, int] = field(init=False)  # (width, height)
+
+    def __post_init__(self) -> None:
+        if self.rgb is not None:
+            self.size = (self.rgb.shape[1], self.rgb.shape[0])
+        elif self.encoded is not None:
+            self.size = frame_size(self.encoded)
+        else:
+            raise ValueError("a frame step needs its pixels or its encoded bytes")
 
 
 class RobotServer:
@@ -424,15 +447,15 @@ class RobotServer:
 
     # -- one step -----------------------------------------------------------------------------
 
-    def check_frame(self, session: RobotSession, rgb: np.ndarray) -> None:
-        """Refuses a frame of another size than the session's first: its prompt could not hold both."""
-        size = (rgb.shape[1], rgb.shape[0])
+    def check_frame(self, session: RobotSession, size: tuple[int, int]) -> None:
+        """Refuses a frame of another size (``(width, height)``) than the session's first: its
+        prompt could not hold both."""
         if session.frame_size is not None and size != session.frame_size:
             raise BadRequest(f"the frame is {size[0]}x{size[1]}, but session {session.id}'s frames are "
                              f"{session.frame_size[0]}x{session.frame_size[1]} (its first frame's size); send every "
                              "frame of an episode at one size")
 
-    def act(self, session: RobotSession, rgb: np.ndarray, encoded: bytes | None = None, *,
+    def act(self, session: RobotSession, rgb: np.ndarray | None, encoded: bytes | None = None, *,
             queued_at: float | None = None) -> int:
         """The session's action for ``rgb`` alone (blocking: run it on :attr:`model_executor`); see
         :meth:`act_many`, whose refusal it raises."""
@@ -458,7 +481,7 @@ class RobotServer:
                     raise ModelBusy(f"the frame waited {waited:.1f} s for the model (busy with other robots' "
                                     f"steps), over the queue timeout of {self.queue_timeout:g} s; it was not used: "
                                     "send it again")
-                self.check_frame(step.session, step.rgb)
+                self.check_frame(step.session, step.size)
             except ServeError as error:
                 outcomes[index] = error
             else:
@@ -480,11 +503,11 @@ class RobotServer:
                                            [step.encoded for step in steps])
         except ImageError as error:
             refused = error.image if error.image is not None and 0 <= error.image < len(steps) else 0
-            rgb = steps[refused].rgb
+            width, height = steps[refused].size
             reason = str(error).removeprefix(f"image {error.image} of the batch: ")
             others = self._answer(steps[:refused] + steps[refused + 1:])
-            return [*others[:refused], BadRequest(f"the frame ({rgb.shape[1]}x{rgb.shape[0]}) cannot be used: "
-                                                  f"{reason}"), *others[refused:]]
+            return [*others[:refused], BadRequest(f"the frame ({width}x{height}) cannot be used: {reason}"),
+                    *others[refused:]]
         except Exception as error:
             if len(steps) > 1:
                 with self._batch_sizes_lock:
@@ -496,7 +519,7 @@ class RobotServer:
             self._batch_sizes[len(steps)] += 1
         for step, action in zip(steps, actions):
             session = step.session
-            session.frame_size = (step.rgb.shape[1], step.rgb.shape[0])
+            session.frame_size = step.size
             if action == STOP:
                 session.stopped_at = session.steps
         return actions
@@ -510,24 +533,12 @@ class RobotServer:
 class StepBatcher:
     """Frames waiting for the model, answered in batches of up to ``max_batch`` by one task on the
     event loop (:meth:`run`), which hands each batch to the model thread. :meth:`submit` gives
-    the future of a step's action (or of its refusal). A batch gathers for ``batch_window``
-    seconds, and while frames the server has received are still being decoded (``decoding()``
-    around their decode) up to :data:`DECODING_WAIT` longer: they are about to join."""
+    the future of a step's action (or of its refusal)."""
 
     def __init__(self, server: RobotServer):
         self.server = server
         self.waiting: deque[tuple[FrameStep, asyncio.Future]] = deque()
         self.arrived = asyncio.Event()
-        self.being_decoded = 0
-
-    @contextlib.contextmanager
-    def decoding(self):
-        self.being_decoded += 1
-        try:
-            yield
-        finally:
-            self.being_decoded -= 1
-            self.arrived.set()  # a gathering batch looks again: the frame joined, or will not
 
     def submit(self, step: FrameStep) -> asyncio.Future:
         future = asyncio.get_running_loop().create_future()
@@ -566,12 +577,10 @@ class StepBatcher:
             self.waiting.clear()
 
     async def _gather(self, loop: asyncio.AbstractEventLoop) -> None:
-        """Waits for more frames, until ``max_batch`` are waiting: up to the batch window, and
-        past it up to :data:`DECODING_WAIT` while received frames are being decoded."""
-        window_ends = loop.time() + self.server.batch_window
-        decoding_ends = window_ends + DECODING_WAIT
+        """Waits up to the batch window for more frames, until ``max_batch`` are waiting."""
+        deadline = loop.time() + self.server.batch_window
         while len(self.waiting) < self.server.max_batch:
-            left = (decoding_ends if self.being_decoded else window_ends) - loop.time()
+            left = deadline - loop.time()
             if left <= 0:
                 return
             self.arrived.clear()
@@ -688,12 +697,10 @@ async def _post_frame(request: web.Request) -> web.Response:
 
     try:
         body = await _read_body(request, max_bytes, "frame")
-        started = time.perf_counter()  # the frame is here: decoding, waiting for the model, the step
-        batcher = request.app[BATCHER_KEY]
-        with batcher.decoding():
-            rgb = await asyncio.get_running_loop().run_in_executor(None, decode_frame, body)
-            server.check_frame(session, rgb)  # before it waits for the model
-            answered = batcher.submit(FrameStep(session, rgb, body, queued_at=time.monotonic()))
+        started = time.perf_counter()  # the frame is here: checking, waiting for the model, the step
+        step = FrameStep(session, encoded=body, queued_at=time.monotonic())  # its bytes checked, not decoded
+        server.check_frame(session, step.size)  # before it waits for the model
+        answered = request.app[BATCHER_KEY].submit(step)
         # Shielded: a request cancelled meanwhile leaves its session busy until the model is done with it.
         action = await asyncio.shield(answered)
         latency_ms = (time.perf_counter() - started) * 1000
@@ -842,6 +849,7 @@ __all__ = [
     "StepBatcher",
     "TOKEN_ENVIRONMENT",
     "decode_frame",
+    "frame_size",
     "is_loopback",
     "make_app",
     "serve",
