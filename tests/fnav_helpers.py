@@ -8,9 +8,13 @@ from all three source kinds, for tests that only read.
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 import os
+import subprocess
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,6 +78,40 @@ def chat_spec(fx, **options):
     return source_spec("chat", fx.path, **options)
 
 
+def svln_and_chat_specs(root, *, n_videos: int, instructions_per_video: int, n_episodes: int, seeds: tuple,
+                        episode_len=(20, 40)) -> list:
+    """The specs of a StreamVLN set (``svln``: several episodes share each trajectory) and a
+    per-step chat JSONL (``chat``) under ``root``, with tiny real JPEGs: the inputs of the tests
+    that stop, kill or starve a build run as a subprocess."""
+    root = Path(root)
+    s = synth.write_streamvln(root / "svln", n_videos=n_videos, instructions_per_video=instructions_per_video,
+                              size=SIZE, seed=seeds[0], episode_len=episode_len)
+    c = synth.write_chat(root / "chat", n_episodes=n_episodes, jsonl=True, size=SIZE, seed=seeds[1],
+                         episode_len=episode_len)
+    return [streamvln_spec(s, name="svln"), chat_spec(c, name="chat")]
+
+
+def fnav_data_cmd(*args) -> list:
+    """``python -m fnav_data ARGS``: the CLI as a subprocess."""
+    return [sys.executable, "-m", "fnav_data", *map(str, args)]
+
+
+def build_shards_cmd(specs: list, out, *flags) -> list:
+    """``fnav-data build-shards`` of ``specs`` into ``out`` with one worker (so that its stages
+    last long enough to observe) and ``flags``."""
+    cmd = fnav_data_cmd("build-shards", "--workers", 1, "--out", out, *flags)
+    for spec in specs:
+        cmd += ["--source", spec]
+    return cmd
+
+
+def run_ok(cmd: list, env: dict | None = None, timeout_s: float = 120) -> subprocess.CompletedProcess:
+    """Runs ``cmd``, which must succeed; its output, captured."""
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
+    assert proc.returncode == 0, f"{cmd[:4]} failed (exit {proc.returncode}):\n{proc.stderr}"
+    return proc
+
+
 def no_manifest(out) -> bool:
     return not (Path(out) / "manifest.json").exists()
 
@@ -125,6 +163,51 @@ def dataset_files(out) -> dict:
 
 def listdir(path) -> list:
     return sorted(os.listdir(path))
+
+
+def tree(root) -> dict:
+    """Every entry under ``root``: relative path → "dir", or (size, sha256) for a file."""
+    entries = {}
+    for dirpath, dirnames, filenames in os.walk(root):
+        rel = Path(dirpath).relative_to(root)
+        for d in dirnames:
+            entries[f"{(rel / d).as_posix()}/"] = "dir"
+        for f in filenames:
+            data = (Path(dirpath) / f).read_bytes()
+            entries[(rel / f).as_posix()] = (len(data), hashlib.sha256(data).hexdigest())
+    return entries
+
+
+def hidden(entries) -> list:
+    """The entries of a :func:`tree` whose name starts with a dot (temporary files)."""
+    return [p for p in entries if p.rstrip("/").rsplit("/", 1)[-1].startswith(".")]
+
+
+def signal_when(cmd: list, log: Path, observed, signum: int, *, settle: float = 0.0, describe=lambda: "",
+                env: dict | None = None, poll_s: float = 0.0005, timeout_s: float = 120) -> int:
+    """Starts ``cmd`` (stderr to ``log``), sends it ``signum`` as soon as ``observed()`` holds
+    (``settle`` seconds later, if given) and returns its exit status. The point is observed, never
+    guessed from timing alone; the test fails if the command ends first (``describe()`` says what
+    it had left)."""
+    with open(log, "wb") as err:
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, env=env)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not observed():
+            if proc.poll() is not None:
+                pytest.fail(f"{cmd[:4]} ended (exit {proc.returncode}) before the point was observed: {describe()}\n"
+                            f"stderr:\n{Path(log).read_text(errors='replace')}")
+            if time.monotonic() > deadline:
+                pytest.fail(f"point not reached in {timeout_s} s: {describe()}")
+            time.sleep(poll_s)
+        if settle:
+            time.sleep(settle)
+        os.kill(proc.pid, signum)
+        return proc.wait(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def tiny_world_run(root, options, *, history: int, config: str = "world-cpu.yaml", settings=()):
@@ -181,3 +264,25 @@ def run_ranks(world_size: int, argv: list[str]) -> None:
     import torch.multiprocessing as mp
 
     mp.start_processes(_rank_main, args=(world_size, _free_port(), argv), nprocs=world_size, start_method="fork")
+
+
+#: The trainer's tiny CPU recipe: what the trainer's run tests train.
+SMOKE_RECIPE = Path(__file__).resolve().parents[1] / "src-train" / "configs" / "smoke-cpu.yaml"
+
+
+def smoke_train_args(dataset, out, settings=()) -> list[str]:
+    """``fnav-train train`` of :data:`SMOKE_RECIPE` on ``dataset`` into ``out``, with ``settings``
+    (``KEY=VALUE`` each)."""
+    args = ["train", "--config", str(SMOKE_RECIPE), "--out", str(out), "--set", f"data.datasets=[{dataset}]"]
+    return args + [part for setting in settings for part in ("--set", setting)]
+
+
+def read_log(run) -> list[dict]:
+    """The lines of ``RUN/log.jsonl`` (none before the first is written)."""
+    path = Path(run) / "log.jsonl"
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()] if path.exists() else []
+
+
+def log_losses(run) -> list[tuple]:
+    """Each logged step's losses, gradient norm and learning rates: what an exact resume repeats."""
+    return [(line["step"], line["loss"], line["losses"], line["grad_norm"], line["lr"]) for line in read_log(run)]

@@ -18,13 +18,10 @@ and a per-step chat JSONL, with tiny real JPEGs. Sized so that with `--workers 1
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import signal
 import subprocess
-import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,8 +29,7 @@ from pathlib import Path
 import pytest
 
 import fnav_data
-from fnav_data import synth
-from fnav_helpers import SIZE, chat_spec, streamvln_spec
+from fnav_helpers import build_shards_cmd, hidden, signal_when, svln_and_chat_specs, tree
 
 SHARD_SIZE = "512K"
 POLL_S = 0.0005
@@ -57,11 +53,7 @@ class Reference:
 
 def build_cmd(inputs: Inputs, out: Path, *extra: str) -> list:
     # No -q: the progress bars on stderr are how some kill points are observed.
-    cmd = [sys.executable, "-m", "fnav_data", "build-shards", "--workers", "1", "--shard-size", SHARD_SIZE,
-           "--out", str(out)]
-    for spec in inputs.specs:
-        cmd += ["--source", spec]
-    return cmd + list(extra)
+    return build_shards_cmd(inputs.specs, out, "--shard-size", SHARD_SIZE, *extra)
 
 
 def run_build(cmd: list) -> subprocess.CompletedProcess:
@@ -71,33 +63,17 @@ def run_build(cmd: list) -> subprocess.CompletedProcess:
     return proc
 
 
-def tree(root: Path) -> dict:
-    """Every entry under ``root``: relative path → "dir", or (size, sha256) for a file."""
-    entries = {}
-    for dirpath, dirnames, filenames in os.walk(root):
-        rel = Path(dirpath).relative_to(root)
-        for d in dirnames:
-            entries[f"{(rel / d).as_posix()}/"] = "dir"
-        for f in filenames:
-            data = (Path(dirpath) / f).read_bytes()
-            entries[(rel / f).as_posix()] = (len(data), hashlib.sha256(data).hexdigest())
-    return entries
-
-
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory) -> Inputs:
     root = tmp_path_factory.mktemp("kill-inputs")
-    s = synth.write_streamvln(root / "svln", n_videos=200, instructions_per_video=4, size=SIZE, seed=11,
-                              episode_len=(20, 40))
-    c = synth.write_chat(root / "chat", n_episodes=300, jsonl=True, size=SIZE, seed=12, episode_len=(20, 40))
-    return Inputs([streamvln_spec(s, name="svln"), chat_spec(c, name="chat")])
+    return Inputs(svln_and_chat_specs(root, n_videos=200, instructions_per_video=4, n_episodes=300, seeds=(11, 12)))
 
 
 def make_reference(inputs: Inputs, out: Path) -> Reference:
     run_build(build_cmd(inputs, out))
     ref_tree = tree(out)
     # The uninterrupted build leaves no temporary files either.
-    assert not [p for p in ref_tree if p.rsplit("/", 1)[-1].startswith(".")], ref_tree
+    assert not hidden(ref_tree), ref_tree
     return Reference(out, ref_tree, fnav_data.open_dataset(out).manifest["counts"]["shards"])
 
 
@@ -113,10 +89,8 @@ def small(tmp_path_factory) -> tuple:
     """Small inputs and their reference, for the build that runs under strace (every syscall of a
     traced process stops it, so the big inputs would take seconds)."""
     root = tmp_path_factory.mktemp("kill-small-inputs")
-    s = synth.write_streamvln(root / "svln", n_videos=6, instructions_per_video=2, size=SIZE, seed=13,
-                              episode_len=(8, 16))
-    c = synth.write_chat(root / "chat", n_episodes=6, jsonl=True, size=SIZE, seed=14, episode_len=(8, 16))
-    inputs = Inputs([streamvln_spec(s, name="svln"), chat_spec(c, name="chat")])
+    inputs = Inputs(svln_and_chat_specs(root, n_videos=6, instructions_per_video=2, n_episodes=6, seeds=(13, 14),
+                                        episode_len=(8, 16)))
     return inputs, make_reference(inputs, tmp_path_factory.mktemp("kill-small-reference") / "ds")
 
 
@@ -177,25 +151,8 @@ class Build:
 def kill_when(cmd: list, build: Build, observed: Callable[[Build], bool], settle: float = 0.0) -> None:
     """Starts ``cmd`` and SIGKILLs it as soon as ``observed(build)`` holds (``settle`` seconds
     later, if given). Fails if the build ends first, or was not killed by the signal."""
-    with open(build.log, "wb") as err:
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
-    try:
-        deadline = time.monotonic() + TIMEOUT_S
-        while not observed(build):
-            if proc.poll() is not None:
-                pytest.fail(f"the build ended (exit {proc.returncode}) before the kill point was observed: "
-                            f"{build.describe()}\nstderr:\n{build.stderr()}")
-            if time.monotonic() > deadline:
-                pytest.fail(f"kill point not reached in {TIMEOUT_S} s: {build.describe()}")
-            time.sleep(POLL_S)
-        if settle:
-            time.sleep(settle)
-        os.kill(proc.pid, signal.SIGKILL)
-        rc = proc.wait(timeout=TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    rc = signal_when(cmd, build.log, lambda: observed(build), signal.SIGKILL, settle=settle, describe=build.describe,
+                     poll_s=POLL_S, timeout_s=TIMEOUT_S)
     assert rc == -signal.SIGKILL, f"the build was not killed (exit {rc}): {build.describe()}"
 
 
@@ -320,7 +277,7 @@ def assert_rerun_is_identical(cmd: list, out: Path, ref: Reference) -> None:
     reference's, file for file and byte for byte (no stale .tmp left)."""
     run_build(cmd)
     got = tree(out)
-    stale = [p for p in got if p.rstrip("/").rsplit("/", 1)[-1].startswith(".")]
+    stale = hidden(got)
     assert not stale, f"temporary files of the killed build survived the rerun: {stale}"
     assert got == ref.tree
     assert len(fnav_data.open_dataset(out)) == len(fnav_data.open_dataset(ref.out))

@@ -44,8 +44,12 @@ def test_every_exception_pickles_with_its_fields_and_has_an_importable_name(name
     assert cls.__module__ == "fnav_data.errors" and cls.__name__ == name
     assert getattr(importlib.import_module(cls.__module__), cls.__qualname__) is cls
     assert getattr(fnav_data, name) is cls, "exported from fnav_data"
-    assert issubclass(cls, fnav_data.FnavError)
-    fields = {f: FIELD_VALUES[f] for f in cls.fields}
+    if cls is errors.Interrupted:
+        # A Ctrl-C that stopped a call: `except Exception` must not swallow it.
+        assert issubclass(cls, KeyboardInterrupt) and not issubclass(cls, Exception)
+    else:
+        assert issubclass(cls, fnav_data.FnavError)
+    fields = {f: FIELD_VALUES[f] for f in getattr(cls, "fields", ())}
     err = cls(f"something went wrong ({name})", **fields)
     back = pickle.loads(pickle.dumps(err))
     assert type(back) is cls and str(back) == str(err)

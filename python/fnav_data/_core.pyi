@@ -130,7 +130,8 @@ def build_shards(
     part: str | None = None,
     progress: _Progress | None = None,
 ) -> str:
-    """Builds a dataset (or part ``"i/N"`` of one); returns manifest.json's text."""
+    """Builds a dataset (or part ``"i/N"`` of one); returns manifest.json's text. A signal whose
+    handler raises (Ctrl-C) stops it at a safe point: ``fnav_data.errors.Interrupted``."""
 
 def merge(
     parts: Sequence[_Path],
@@ -140,7 +141,8 @@ def merge(
     overwrite: bool = False,
     progress: _Progress | None = None,
 ) -> str:
-    """Joins the parts of a partitioned build; returns the merged manifest.json's text."""
+    """Joins the parts of a partitioned build; returns the merged manifest.json's text. A signal
+    whose handler raises stops it: ``fnav_data.errors.Interrupted``."""
 
 def verify(path: _Path, *, progress: _Progress | None = None) -> str:
     """Returns the verify report as JSON (``problems`` empty when sound)."""
@@ -189,6 +191,7 @@ class FeatureWriter:
         overwrite: bool = False,
     ) -> Self: ...
     def meta_json(self) -> str: ...
+    def num_blocks(self) -> int: ...
     def pending_blocks(self) -> list[int]: ...
     def block_range(self, block: int) -> tuple[int, int]: ...
     def write_patches(self, first: int, patches: _Float32Buffer, n: int, n_patches: int) -> None:
@@ -196,7 +199,9 @@ class FeatureWriter:
     def write_pooled(self, first: int, rows: _Float32Buffer) -> None:
         """``rows``: a C-contiguous float32 buffer of shape [n, dim]."""
     def commit_block(self, block: int) -> None: ...
-    def finish(self) -> str: ...
+    def finish(self, *, progress: _Progress | None = None) -> str:
+        """Statistics and ``complete`` once every block is valid; a signal whose handler raises
+        stops it (``fnav_data.errors.Interrupted``), the blocks kept."""
 
 @final
 class FeatureStore:

@@ -21,13 +21,16 @@ class                      what went wrong                         fields
 ``UsageError``             an API used in a way it cannot be       —
 ``EncoderOutputError``     a feature encoder's output is unusable  —
 ``OutOfRangeError``        an index past the end                   what, index, len
+``Interrupted``            a long call stopped on a signal         —
 =========================  ======================================  ============================
 
-All are subclasses of :class:`FnavError`; some also of the built-in a caller would catch
-(``OptionError`` and ``UsageError`` of ``ValueError``, ``ResourceError`` of ``OSError``,
-``OutOfRangeError`` of ``IndexError``, ``NotFoundError`` of ``LookupError``). File system errors
-are the built-in ``OSError`` subclasses (``FileNotFoundError``, ``PermissionError``, ...) with
-``.filename`` set to the path.
+All but ``Interrupted`` are subclasses of :class:`FnavError`; some also of the built-in a caller
+would catch (``OptionError`` and ``UsageError`` of ``ValueError``, ``ResourceError`` of
+``OSError``, ``OutOfRangeError`` of ``IndexError``, ``NotFoundError`` of ``LookupError``).
+``Interrupted`` is a ``KeyboardInterrupt`` and not an ``Exception``, so that ``except Exception``
+does not swallow a Ctrl-C. File system errors are the built-in ``OSError`` subclasses
+(``FileNotFoundError``, ``PermissionError``, ...) with ``.filename`` set to the path; a full disk is
+``OSError`` with ``errno.ENOSPC``.
 """
 
 from __future__ import annotations
@@ -145,6 +148,13 @@ class OutOfRangeError(FnavError, IndexError):
     fields = ("what", "index", "len")
 
 
+class Interrupted(KeyboardInterrupt):
+    """A long call (``build_shards``, ``merge``, ``encode_features``) stopped at a safe point
+    because a signal handler raised (Ctrl-C's ``KeyboardInterrupt``, its ``__cause__``); the message
+    says where it stopped and what became of the work done (a build or merge keeps nothing, a
+    feature cache its finished blocks)."""
+
+
 __all__ = [
     "CorruptDatasetError",
     "DatasetExistsError",
@@ -152,6 +162,7 @@ __all__ = [
     "FnavError",
     "ImageError",
     "InputError",
+    "Interrupted",
     "LostSlotError",
     "MissingTargetError",
     "NotADatasetError",

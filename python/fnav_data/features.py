@@ -23,7 +23,7 @@ import numpy as np
 
 from fnav_data import _core
 from fnav_data.dataset import open_dataset
-from fnav_data.errors import CorruptDatasetError, EncoderOutputError, ImageError, OptionError
+from fnav_data.errors import CorruptDatasetError, EncoderOutputError, ImageError, Interrupted, OptionError
 
 #: Frames per encoder call (``encode-features --batch``).
 DEFAULT_ENCODE_BATCH = 64
@@ -111,6 +111,8 @@ def encode_features(
 
     Resumable: finished blocks are skipped on a rerun; a killed run never leaves a block marked
     valid whose rows are not on disk. ``progress`` is an object with ``stage``/``advance``.
+    A ``KeyboardInterrupt`` (Ctrl-C) raises :class:`fnav_data.errors.Interrupted` saying how many
+    blocks are finished (they are kept; a rerun encodes the others).
     """
     if batch < 1:
         raise OptionError.invalid("batch", f"must be at least 1, not {batch}")
@@ -125,8 +127,9 @@ def encode_features(
         "pooling": pooling,
         "dim": int(encoder.feature_dim),
     }
+    name = name or encoder.name
     writer = _core.FeatureWriter(
-        dataset, name or encoder.name, json.dumps(spec, sort_keys=True, default=str),
+        dataset, name, json.dumps(spec, sort_keys=True, default=str),
         block_frames=block_frames, threads=threads, overwrite=overwrite,
     )
     pending = writer.pending_blocks()
@@ -138,24 +141,32 @@ def encode_features(
     if progress is not None:
         progress.stage("encoding frames", sum(len(r) for _, r, _ in batches))
     dim = int(encoder.feature_dim)
-    with ThreadPoolExecutor(max_workers=max(1, decode_workers)) as pool:
-        ahead = [pool.submit(_prepare, ds, r, encoder) for _, r, _ in batches[:2]]
-        for i, (block, frames, last_in_block) in enumerate(batches):
-            runs = ahead.pop(0).result()
-            if i + 2 < len(batches):
-                ahead.append(pool.submit(_prepare, ds, batches[i + 2][1], encoder))
-            for offset, inputs in runs:
-                run = range(frames.start + offset, frames.start + offset + len(inputs))
-                out = _as_float32(encoder(inputs), run, dim, encoder.name)
-                if out.ndim == 3:
-                    writer.write_patches(run.start, out, len(run), out.shape[1])
-                else:
-                    writer.write_pooled(run.start, out)
-            if last_in_block:
-                writer.commit_block(block)
-            if progress is not None:
-                progress.advance(len(frames))
-    return json.loads(writer.finish())
+    try:
+        with ThreadPoolExecutor(max_workers=max(1, decode_workers)) as pool:
+            ahead = [pool.submit(_prepare, ds, r, encoder) for _, r, _ in batches[:2]]
+            for i, (block, frames, last_in_block) in enumerate(batches):
+                runs = ahead.pop(0).result()
+                if i + 2 < len(batches):
+                    ahead.append(pool.submit(_prepare, ds, batches[i + 2][1], encoder))
+                for offset, inputs in runs:
+                    run = range(frames.start + offset, frames.start + offset + len(inputs))
+                    out = _as_float32(encoder(inputs), run, dim, encoder.name)
+                    if out.ndim == 3:
+                        writer.write_patches(run.start, out, len(run), out.shape[1])
+                    else:
+                        writer.write_pooled(run.start, out)
+                if last_in_block:
+                    writer.commit_block(block)
+                if progress is not None:
+                    progress.advance(len(frames))
+    except KeyboardInterrupt as e:
+        # Wherever it lands, the cache on disk is sound (as after a kill); this says how far it got.
+        total, left = writer.num_blocks(), len(writer.pending_blocks())
+        raise Interrupted(
+            f"stopped while encoding feature cache `{name}`: {total - left} of {total} blocks "
+            f"({block_frames} frames each) are encoded and kept, {left} left"
+        ) from e
+    return json.loads(writer.finish(progress=progress))
 
 
 class FeatureCache:

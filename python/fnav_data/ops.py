@@ -32,6 +32,8 @@ def build_shards(
     checks and writes only its own run of whole trajectories (balanced by frames). Each part is a
     dataset of its own; :func:`merge` joins all ``N`` into the dataset one build would make.
     ``progress`` is an object with ``stage(name, total)`` and ``advance(n)`` (see the CLI).
+    Ctrl-C (a signal handler that raises) stops it at a safe point and raises
+    :class:`fnav_data.Interrupted`; a stopped or failed build (a full disk) removes what it wrote.
     """
     manifest = _core.build_shards(
         [str(s) for s in sources],
@@ -63,7 +65,8 @@ def merge(
     builds, a missing or repeated part, a whole dataset, or an output that is, holds or lies
     inside a part raise :class:`fnav_data.OptionError`; a part's shard that does not match its
     manifest's size or checksum raises :class:`fnav_data.CorruptDatasetError` naming the shard and
-    its part. Both before anything is written.
+    its part. Both before anything is written. Ctrl-C raises :class:`fnav_data.Interrupted`; a
+    stopped or failed merge (a full disk) removes what it wrote, and never writes to the parts.
     """
     manifest = _core.merge([os.fspath(p) for p in parts], os.fspath(out), shards=shards,
                            overwrite=overwrite, progress=progress)

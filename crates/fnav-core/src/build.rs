@@ -8,6 +8,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use rayon::prelude::*;
@@ -65,11 +66,26 @@ impl BuildOptions {
     }
 }
 
-/// Progress of a long build, reported per stage. Implementations must be cheap: `advance`
-/// is called from worker threads once per frame.
+/// Progress of a long call, reported per stage, and the caller's way to stop it. Implementations
+/// must be cheap: `advance` and `stop_requested` are called from worker threads once per frame
+/// or trajectory.
 pub trait Progress: Sync {
     fn stage(&self, name: &str, total: u64);
     fn advance(&self, done: u64);
+    /// True once the caller wants the call to stop (a signal): the call then returns
+    /// [`FnavError::Interrupted`] from its next safe point.
+    fn stop_requested(&self) -> bool {
+        false
+    }
+}
+
+/// [`FnavError::Interrupted`] (stopped `at`) if the caller asked to stop; called at safe points.
+pub fn check_stop(progress: &dyn Progress, at: impl FnOnce() -> String) -> Result<()> {
+    if progress.stop_requested() {
+        Err(FnavError::Interrupted { at: at() })
+    } else {
+        Ok(())
+    }
 }
 
 pub struct NoProgress;
@@ -143,7 +159,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     let mut read = Vec::with_capacity(opts.sources.len());
     for spec in &opts.sources {
         // In the build's pool: a reader that works in parallel (ros2) keeps to --workers.
-        read.push(pool.install(|| readers::read_source_spilled(spec, opts.on_error, &mut spill))?);
+        read.push(pool.install(|| readers::read_source_spilled(spec, opts.on_error, &mut spill, progress))?);
         progress.advance(1);
     }
     let spilled = spill.finish()?;
@@ -206,8 +222,10 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         live.par_iter()
             .map(|&(s, t)| {
                 let summary = &read[s].trajectories[t];
-                // Outer: the scratch file (fatal); inner: the frames (an input problem).
-                let bytes = spilled.load_trajectory(summary.at).map(|trajectory| {
+                // Outer: the scratch file or a stop (fatal); inner: the frames (an input problem).
+                let loaded = check_stop(progress, || format!("while checking frames; {NOTHING_WRITTEN}"))
+                    .and_then(|()| spilled.load_trajectory(summary.at));
+                let bytes = loaded.map(|trajectory| {
                     (0..trajectory.frames.len()).map(|k| check_frame(&trajectory, k).map(|info| info.bytes)).sum()
                 });
                 progress.advance(summary.frames as u64);
@@ -308,18 +326,23 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     drop(users);
     drop(read);
 
+    // 5-7. The output: complete, or (an error, a full disk, a stop) removed.
+    let output = Output::prepare(&opts.out)?;
     // 5. Write shards in parallel, each with its part of the index (in the scratch directory).
-    prepare_output(&opts.out)?;
     let shard_dir = shard::shards_dir(&opts.out);
     progress.stage("writing shards", next_frame);
     let names: Vec<&str> = opts.sources.iter().map(|s| s.name.as_str()).collect();
+    let done = AtomicUsize::new(0);
+    let stopped_at =
+        || format!("while writing shards ({} of {} written; {REMOVED})", done.load(Ordering::Relaxed), shards.len());
     let written: Vec<ShardDone> = pool.install(|| {
         shards
             .par_iter()
             .enumerate()
             .map(|(i, plan)| {
-                let shard = write_planned_shard(&shard_dir, i, plan, &spilled, &names, opts, progress)?;
+                let shard = write_planned_shard(&shard_dir, i, plan, &spilled, &names, opts, progress, &stopped_at)?;
                 write_index_segment(&segment_dir(&scratch, i), i as u32, plan, &shard, &spilled, opts.max_history)?;
+                done.fetch_add(1, Ordering::Relaxed);
                 Ok(ShardDone {
                     frames: shard.count(Kind::Frame),
                     episodes: shard.count(Kind::Episode),
@@ -340,6 +363,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     let index_dir = opts.out.join("index");
     let mut writers = Vec::with_capacity(index::INDEX_FILES.len());
     for name in index::INDEX_FILES {
+        check_stop(progress, || format!("while writing the index ({REMOVED})"))?;
         let mut writer = IndexWriter::create_named(&index_dir, name)?;
         for i in 0..written.len() {
             writer.append_segment(&segment_dir(&scratch, i).join(name))?;
@@ -411,8 +435,14 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
         part: part_record,
     };
     manifest.write(&opts.out)?;
+    output.finished();
     Ok(manifest)
 }
+
+/// What a stop while reading or checking says: the output is not touched before the shards.
+pub(crate) const NOTHING_WRITTEN: &str = "nothing was written";
+/// What a stop once the output is being written says: see [`Output`].
+pub(crate) const REMOVED: &str = "the output is removed";
 
 fn segment_dir(scratch: &ScratchDir, shard: usize) -> PathBuf {
     scratch.path().join(format!("index-{shard:05}"))
@@ -509,9 +539,46 @@ pub(crate) fn check_output(out: &Path, overwrite: bool) -> Result<()> {
     Ok(())
 }
 
+/// The output directory while a build or merge writes it: once prepared ([`prepare_output`]),
+/// dropped before [`Output::finished`] (an error, a full disk, a stop) it removes the shards and
+/// index written (and the directory, if this made it and it is empty): the output is complete or
+/// absent, and a failed write does not keep the space it took.
+pub(crate) struct Output<'a> {
+    out: &'a Path,
+    existed: bool,
+    finished: bool,
+}
+
+impl<'a> Output<'a> {
+    pub(crate) fn prepare(out: &'a Path) -> Result<Self> {
+        let output = Output { out, existed: out.exists(), finished: false };
+        prepare_output(out)?;
+        Ok(output)
+    }
+
+    /// Called once the manifest is in place: the output is the dataset.
+    pub(crate) fn finished(mut self) {
+        self.finished = true;
+    }
+}
+
+impl Drop for Output<'_> {
+    fn drop(&mut self) {
+        if self.finished {
+            return;
+        }
+        for dir in [shard::shards_dir(self.out), self.out.join("index")] {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        if !self.existed {
+            let _ = std::fs::remove_dir(self.out);
+        }
+    }
+}
+
 /// Removes the old manifest first (so a failed rebuild is never mistaken for a dataset), then
 /// the old shards and index. Anything else in the directory is left alone.
-pub(crate) fn prepare_output(out: &Path) -> Result<()> {
+fn prepare_output(out: &Path) -> Result<()> {
     let manifest_path = out.join(manifest::MANIFEST_FILE);
     if manifest_path.exists() {
         std::fs::remove_file(&manifest_path).at(&manifest_path)?;
@@ -528,6 +595,7 @@ pub(crate) fn prepare_output(out: &Path) -> Result<()> {
 /// The trajectory of `t` and the episodes over it, as spilled, with `t`'s placed episodes.
 type Loaded = Arc<(Trajectory, Vec<Episode>)>;
 
+#[allow(clippy::too_many_arguments)]
 fn write_planned_shard(
     dir: &Path,
     index: usize,
@@ -536,50 +604,56 @@ fn write_planned_shard(
     source_names: &[&str],
     opts: &BuildOptions,
     progress: &dyn Progress,
+    stopped_at: &dyn Fn() -> String,
 ) -> Result<WrittenShard> {
-    let prompt = opts.prompt.as_str();
-    // A scratch read that fails ends the items; the error is returned once the writer stops.
-    let failed = std::cell::RefCell::new(None);
-    // One trajectory loaded at a time; its items are made as the writer takes them.
-    let items = plan.trajectories.iter().map_while(|t| match spilled.load(t.at) {
-        Ok(loaded) => Some((t, loaded)),
-        Err(err) => {
-            *failed.borrow_mut() = Some(err);
-            None
-        }
-    });
-    let items = items.flat_map(|(t, loaded)| {
-        let loaded: Loaded = Arc::new(loaded);
-        let frames = {
-            let loaded = loaded.clone();
-            (0..t.num_frames).map(move |k| {
-                progress.advance(1);
-                ShardItem::Frame { index: k, data: loaded.0.frame_data(k as usize) }
-            })
+    // One trajectory loaded at a time (a stop is checked before each); its items are made as the
+    // writer takes them. A failed load or a stop is the writer's last item: it abandons the shard.
+    let items = plan.trajectories.iter().flat_map(|t| {
+        let loaded = check_stop(progress, stopped_at).and_then(|()| spilled.load(t.at));
+        let (loaded, failed) = match loaded {
+            Ok(loaded) => (Some(Arc::new(loaded)), None),
+            Err(err) => (None, Some(Err(err))),
         };
-        let text = t.episodes.iter().enumerate().flat_map(move |(e, p)| {
-            let loaded = loaded.clone();
-            let episode = &loaded.1[p.slot as usize];
-            let json = episode_json(&loaded.0, episode, p, source_names);
-            let steps = planner::plan_episode(episode, loaded.0.frames.len(), opts.max_history);
-            let samples = steps.into_iter().map(move |step| {
-                let episode = &loaded.1[p.slot as usize];
-                ShardItem::Sample { step: step.step, json: sample_json(&loaded.0, episode, &step, prompt) }
-            });
-            std::iter::once(ShardItem::Episode { index: e as u32, json }).chain(samples)
-        });
-        frames.chain(text)
+        let items =
+            loaded.into_iter().flat_map(move |loaded| trajectory_items(t, loaded, source_names, opts, progress));
+        failed.into_iter().chain(items.map(Ok))
     });
     let messages: usize = plan
         .trajectories
         .iter()
         .map(|t| t.num_frames as usize + t.episodes.iter().map(|p| 1 + p.num_samples as usize).sum::<usize>())
         .sum();
-    let written = shard::write_shard(dir, &shard::shard_file_name(index), messages, items)?;
-    match failed.into_inner() {
-        Some(err) => Err(err),
-        None => Ok(written),
-    }
+    shard::write_shard(dir, &shard::shard_file_name(index), messages, items)
+}
+
+/// The shard messages of one placed trajectory: its frames, then each episode and its samples.
+fn trajectory_items<'a>(
+    t: &'a PlacedTrajectory,
+    loaded: Loaded,
+    source_names: &'a [&str],
+    opts: &'a BuildOptions,
+    progress: &'a dyn Progress,
+) -> impl Iterator<Item = ShardItem> + 'a {
+    let prompt = opts.prompt.as_str();
+    let frames = {
+        let loaded = loaded.clone();
+        (0..t.num_frames).map(move |k| {
+            progress.advance(1);
+            ShardItem::Frame { index: k, data: loaded.0.frame_data(k as usize) }
+        })
+    };
+    let text = t.episodes.iter().enumerate().flat_map(move |(e, p)| {
+        let loaded = loaded.clone();
+        let episode = &loaded.1[p.slot as usize];
+        let json = episode_json(&loaded.0, episode, p, source_names);
+        let steps = planner::plan_episode(episode, loaded.0.frames.len(), opts.max_history);
+        let samples = steps.into_iter().map(move |step| {
+            let episode = &loaded.1[p.slot as usize];
+            ShardItem::Sample { step: step.step, json: sample_json(&loaded.0, episode, &step, prompt) }
+        });
+        std::iter::once(ShardItem::Episode { index: e as u32, json }).chain(samples)
+    });
+    frames.chain(text)
 }
 
 fn episode_json(trajectory: &Trajectory, e: &Episode, p: &Placed, source_names: &[&str]) -> Vec<u8> {

@@ -240,6 +240,11 @@ pub enum FnavError {
 
     #[error("{index} is out of range (the dataset has {len} {what})")]
     OutOfRange { what: &'static str, index: u64, len: u64 },
+
+    /// A long call stopped at a safe point because its caller asked it to (a signal); `at` says
+    /// where, and what became of the work done so far.
+    #[error("stopped {at}")]
+    Interrupted { at: String },
 }
 
 pub type Result<T, E = FnavError> = std::result::Result<T, E>;

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::TempFile;
 use crate::build::Progress;
 use crate::dataset::Dataset;
 use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
@@ -28,11 +29,9 @@ struct Turn {
 /// Writes every sample to `out` through a temporary file; returns the record count.
 pub fn export_futurenav_json(root: &Path, out: &Path, progress: &dyn Progress) -> Result<u64> {
     let dataset = Dataset::open(root)?;
-    let tmp = out.with_file_name(format!(
-        ".{}.tmp",
-        out.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default()
-    ));
-    let mut writer = BufWriter::with_capacity(1 << 20, std::fs::File::create(&tmp).at(&tmp)?);
+    let temp = TempFile::for_path(out);
+    let tmp = temp.tmp().to_path_buf();
+    let mut writer = BufWriter::with_capacity(1 << 20, temp.create()?);
     let n = dataset.num_samples();
     progress.stage("exporting", n);
     writer.write_all(b"[").at(&tmp)?;
@@ -51,6 +50,7 @@ pub fn export_futurenav_json(root: &Path, out: &Path, progress: &dyn Progress) -
     writer.write_all(b"\n]\n").at(&tmp)?;
     let file = writer.into_inner().map_err(|e| FnavError::io(&tmp, e.into_error()))?;
     file.sync_all().at(&tmp)?;
-    std::fs::rename(&tmp, out).at(out)?;
+    drop(file);
+    temp.commit()?;
     Ok(n)
 }

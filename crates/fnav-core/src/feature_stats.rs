@@ -31,8 +31,6 @@
 //! Why one module of ~660 lines (a sixth of it tests): the streamed product, the decomposition and
 //! the files they become are one computation whose determinism rules above hold across all of it.
 
-use std::fs::File;
-use std::io::Write;
 use std::path::Path;
 
 use faer::diag::Diag;
@@ -390,10 +388,7 @@ fn npy_f64(values: &[f64], shape: &[u64]) -> Vec<u8> {
 
 /// Writes `bytes` to `dir/name` through a temporary file and a rename; returns their checksum.
 fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<String> {
-    let path = dir.join(name);
-    let tmp = dir.join(format!(".{name}.tmp"));
-    File::create(&tmp).and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all())).at(&tmp)?;
-    std::fs::rename(&tmp, &path).at(&path)?;
+    crate::atomic::write_file(&dir.join(name), bytes)?;
     Ok(manifest::crc_hex(checksum::of(bytes)))
 }
 

@@ -12,7 +12,6 @@
 //! `feature_stats`.
 
 use std::fs::{File, OpenOptions};
-use std::io::Write;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -21,6 +20,7 @@ use half::f16;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::build::{check_stop, Progress};
 use crate::checksum;
 use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
 use crate::manifest::{self, Manifest};
@@ -132,14 +132,10 @@ pub(crate) fn read_meta(dir: &Path) -> Result<FeatureMeta> {
 }
 
 pub(crate) fn write_meta(dir: &Path, meta: &FeatureMeta) -> Result<()> {
-    let path = dir.join(META_FILE);
-    let tmp = dir.join(format!(".{META_FILE}.tmp"));
     #[allow(clippy::expect_used)] // a struct of strings and numbers: serialising cannot fail
     let mut bytes = serde_json::to_vec_pretty(meta).expect("feature metadata serialises");
     bytes.push(b'\n');
-    std::fs::write(&tmp, &bytes).at(&tmp)?;
-    File::open(&tmp).and_then(|f| f.sync_all()).at(&tmp)?;
-    std::fs::rename(&tmp, &path).at(&path)
+    crate::atomic::write_file(&dir.join(META_FILE), &bytes)
 }
 
 /// The `.npy` v1.0 header for a C-ordered array, padded so the data starts 64-byte aligned.
@@ -297,9 +293,11 @@ impl FeatureWriter {
         let targets_header = targets_header(&meta);
         let valid_header = valid_header(meta.frames);
         let checks_header = checks_header(meta.frames);
+        // A new cache starts from empty files: one left by a creation that failed before its
+        // meta.json (a full disk) is never taken for rows.
         let open_rw = |name: &str| {
             let path = dir.join(name);
-            OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).at(&path)
+            OpenOptions::new().read(true).write(true).create(true).truncate(!resume).open(&path).at(&path)
         };
         let targets = open_rw(TARGETS_FILE)?;
         let valid = open_rw(VALID_FILE)?;
@@ -312,16 +310,23 @@ impl FeatureWriter {
                 *c = *f == 1;
             }
         } else {
-            // Full size up front (sparse), so readers always map [frames, dim]; rows fill in.
+            // Full size up front, so readers always map [frames, dim]; rows fill in. The targets
+            // stay sparse (a row is read once valid, so once written); the mask and checksums are
+            // written out, as readers map them whole: on tmpfs a read of a hole takes a page, which
+            // a full disk cannot give (SIGBUS).
             let sized = [
-                (&targets, TARGETS_FILE, &targets_header, meta.frames * meta.spec.dim as u64 * 2),
-                (&valid, VALID_FILE, &valid_header, meta.frames),
-                (&checks, CHECKS_FILE, &checks_header, meta.frames * 4),
+                (&targets, TARGETS_FILE, &targets_header, meta.frames * meta.spec.dim as u64 * 2, false),
+                (&valid, VALID_FILE, &valid_header, meta.frames, true),
+                (&checks, CHECKS_FILE, &checks_header, meta.frames * 4, true),
             ];
-            for (file, name, header, body) in sized {
+            for (file, name, header, body, written) in sized {
                 let path = dir.join(name);
                 file.write_all_at(header, 0).at(&path)?;
-                file.set_len(header.len() as u64 + body).at(&path)?;
+                if written {
+                    file.write_all_at(&vec![0u8; body as usize], header.len() as u64).at(&path)?;
+                } else {
+                    file.set_len(header.len() as u64 + body).at(&path)?;
+                }
                 file.sync_all().at(&path)?;
             }
             write_meta(&dir, &meta)?;
@@ -450,22 +455,20 @@ impl FeatureWriter {
     }
 
     /// When every block is valid: per-dimension statistics (their checksum in `meta.json`) and
-    /// `complete`. Returns the metadata either way.
-    pub fn finish(mut self) -> Result<FeatureMeta> {
+    /// `complete`. Returns the metadata either way. A stop asked of `progress` leaves the cache
+    /// incomplete, its blocks valid; finishing again computes the statistics.
+    pub fn finish(mut self, progress: &dyn Progress) -> Result<FeatureMeta> {
         if !self.pending_blocks().is_empty() {
             return Ok(self.meta);
         }
         let dim = self.meta.spec.dim as u64;
         let store = FeatureStore::open_dir(&self.dir, &self.meta)?;
-        let (mean, std) = store.statistics()?;
+        let (mean, std) = store.statistics(progress)?;
         let mut stats = npy_header("<f4", &[2, dim]);
         for v in mean.iter().chain(&std) {
             stats.extend(v.to_le_bytes());
         }
-        let stats_path = self.dir.join(STATS_FILE);
-        let tmp = self.dir.join(format!(".{STATS_FILE}.tmp"));
-        File::create(&tmp).and_then(|mut f| f.write_all(&stats).and_then(|_| f.sync_all())).at(&tmp)?;
-        std::fs::rename(&tmp, &stats_path).at(&stats_path)?;
+        crate::atomic::write_file(&self.dir.join(STATS_FILE), &stats)?;
         self.meta.complete = true;
         self.meta.stats_checksum = Some(manifest::crc_hex(checksum::of(&stats)));
         write_meta(&self.dir, &self.meta)?;
@@ -719,14 +722,29 @@ impl FeatureStore {
         Ok(mask)
     }
 
-    /// Per-dimension mean and standard deviation over the valid rows (each checked).
-    pub fn statistics(&self) -> Result<(Vec<f32>, Vec<f32>)> {
+    /// Per-dimension mean and standard deviation over the valid rows (each checked), reported as
+    /// a stage of `progress`, which may stop it.
+    pub fn statistics(&self, progress: &dyn Progress) -> Result<(Vec<f32>, Vec<f32>)> {
+        const STEP: u64 = 4096;
         let dim = self.dim();
         let mut sum = vec![0f64; dim];
         let mut sq = vec![0f64; dim];
         let mut n = 0u64;
         let mut row = vec![0u8; self.row_bytes()];
+        let mut reported = 0;
+        progress.stage("computing statistics", self.meta.frames);
         for frame in 0..self.meta.frames {
+            if frame % STEP == 0 {
+                progress.advance(frame - reported);
+                reported = frame;
+                check_stop(progress, || {
+                    format!(
+                        "while computing the statistics of feature cache `{}`; every block is encoded, only the \
+                         statistics are left",
+                        self.meta.name
+                    )
+                })?;
+            }
             if !self.is_valid(frame) {
                 continue;
             }
@@ -738,6 +756,7 @@ impl FeatureStore {
             }
             n += 1;
         }
+        progress.advance(self.meta.frames - reported);
         let n = n.max(1) as f64;
         let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
         let std = sq.iter().zip(&sum).map(|(q, s)| ((q / n - (s / n).powi(2)).max(0.0)).sqrt() as f32).collect();

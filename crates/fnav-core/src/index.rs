@@ -12,6 +12,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
+use crate::atomic::TempFile;
 use crate::checksum;
 use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
 
@@ -203,12 +204,13 @@ pub fn finish_files(
     Ok(files)
 }
 
-/// Streams records to `dir/name` through a temporary file; `finish` renames it into place.
+/// Streams records to `dir/name` through a temporary file; `finish` renames it into place (a
+/// writer dropped unfinished removes it).
 pub struct IndexWriter {
     name: String,
     record_size: usize,
     tmp: PathBuf,
-    path: PathBuf,
+    temp: TempFile,
     out: BufWriter<File>,
     buf: Vec<u8>,
     count: u64,
@@ -232,15 +234,15 @@ impl IndexWriter {
     }
 
     fn with_record_size(dir: &Path, name: &str, record_size: usize) -> Result<Self> {
-        let path = dir.join(name);
-        let tmp = dir.join(format!(".{name}.tmp"));
-        let mut out = BufWriter::with_capacity(1 << 20, File::create(&tmp).at(&tmp)?);
+        let temp = TempFile::for_path(dir.join(name));
+        let tmp = temp.tmp().to_path_buf();
+        let mut out = BufWriter::with_capacity(1 << 20, temp.create()?);
         let mut header = Vec::with_capacity(HEADER_BYTES);
         header.extend(MAGIC);
         header.extend(VERSION.to_le_bytes());
         header.extend((record_size as u32).to_le_bytes());
         out.write_all(&header).at(&tmp)?;
-        Ok(IndexWriter { name: name.to_string(), record_size, tmp, path, out, buf: Vec::with_capacity(64), count: 0 })
+        Ok(IndexWriter { name: name.to_string(), record_size, tmp, temp, out, buf: Vec::with_capacity(64), count: 0 })
     }
 
     /// Appends the records of a finished index file of the same kind, as they are (a segment
@@ -279,7 +281,8 @@ impl IndexWriter {
     pub fn finish(self) -> Result<u64> {
         let file = self.out.into_inner().map_err(|e| FnavError::io(&self.tmp, e.into_error()))?;
         file.sync_all().at(&self.tmp)?;
-        std::fs::rename(&self.tmp, &self.path).at(&self.path)?;
+        drop(file);
+        self.temp.commit()?;
         Ok(self.count)
     }
 }

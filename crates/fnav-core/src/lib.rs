@@ -5,6 +5,7 @@
 //! an invariant of the core's own making, each allowed where it stands with the reason.
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
+pub mod atomic;
 pub mod build;
 pub mod checksum;
 pub mod dataset;

@@ -133,14 +133,10 @@ impl Manifest {
 
     /// Writes through a temporary file and a rename, so a reader never sees half a manifest.
     pub fn write(&self, root: &Path) -> Result<()> {
-        let path = root.join(MANIFEST_FILE);
-        let tmp = root.join(format!(".{MANIFEST_FILE}.tmp"));
         #[allow(clippy::expect_used)] // a struct of strings, numbers and string-keyed maps: cannot fail
         let mut bytes = serde_json::to_vec_pretty(self).expect("manifest serialises");
         bytes.push(b'\n');
-        std::fs::write(&tmp, &bytes).at(&tmp)?;
-        std::fs::File::open(&tmp).and_then(|f| f.sync_all()).at(&tmp)?;
-        std::fs::rename(&tmp, &path).at(&path)
+        crate::atomic::write_file(&root.join(MANIFEST_FILE), &bytes)
     }
 }
 

@@ -6,7 +6,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use crate::build::{check_output, prepare_output, Progress};
+use crate::atomic::TempFile;
+use crate::build::{check_output, check_stop, Output, Progress, NOTHING_WRITTEN, REMOVED};
 use crate::dataset::Dataset;
 use crate::error::{FnavError, IoContext, Result};
 use crate::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
@@ -51,6 +52,7 @@ struct Part {
     dataset: Dataset,
 }
 
+/// A stop asked of `progress` ([`FnavError::Interrupted`]) removes what the merge had written.
 pub fn merge(opts: &MergeOptions, progress: &dyn Progress) -> Result<Manifest> {
     refuse_overlap(&opts.out, &opts.parts)?;
     check_output(&opts.out, opts.overwrite)?;
@@ -71,17 +73,22 @@ pub fn merge(opts: &MergeOptions, progress: &dyn Progress) -> Result<Manifest> {
     progress.stage("checking the parts' shards", total_shards);
     for part in &parts {
         for record in &part.dataset.manifest().shards {
+            check_stop(progress, || format!("while checking the parts' shards; {NOTHING_WRITTEN}"))?;
             check_part_shard(part, record)?;
             progress.advance(1);
         }
     }
 
-    prepare_output(&opts.out)?;
+    // The output: complete, or (an error, a full disk, a stop) removed; the parts are only read.
+    let output = Output::prepare(&opts.out)?;
     progress.stage("linking shards", total_shards);
     let shard_dir = shard::shards_dir(&opts.out);
     let mut shard_records = Vec::with_capacity(total_shards as usize);
     for part in &parts {
         for record in &part.dataset.manifest().shards {
+            check_stop(progress, || {
+                format!("while linking shards ({} of {total_shards} done; {REMOVED})", shard_records.len())
+            })?;
             let file = shard::shard_file_name(shard_records.len());
             transfer(&shard::shards_dir(&part.path).join(&record.file), &shard_dir.join(&file), opts.transfer)?;
             shard_records.push(ShardRecord { file, ..record.clone() });
@@ -131,6 +138,7 @@ pub fn merge(opts: &MergeOptions, progress: &dyn Progress) -> Result<Manifest> {
         part: None,
     };
     manifest.write(&opts.out)?;
+    output.finished();
     Ok(manifest)
 }
 
@@ -320,7 +328,11 @@ fn transfer(from: &Path, to: &Path, how: ShardTransfer) -> Result<()> {
                 FnavError::io(to, e)
             }
         }),
-        ShardTransfer::Copy => std::fs::copy(from, to).map(|_| ()).at(to),
+        ShardTransfer::Copy => {
+            let temp = TempFile::for_path(to);
+            std::fs::copy(from, temp.tmp()).and_then(|_| std::fs::File::open(temp.tmp())?.sync_all()).at(temp.tmp())?;
+            temp.commit()
+        }
     }
 }
 
@@ -335,6 +347,7 @@ fn write_index(dir: &Path, parts: &[Part], progress: &dyn Progress) -> Result<BT
     let mut history_len = 0u64;
     let mut ids_bytes = Vec::new();
     for part in parts {
+        check_stop(progress, || format!("while writing the index ({REMOVED})"))?;
         let ds = &part.dataset;
         for id in 0..ds.num_frames() {
             let mut entry = ds.frame_entry(id)?;

@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 use mcap::records::MessageHeader;
 use serde::Serialize;
 
+use crate::atomic::TempFile;
 use crate::checksum;
 use crate::episode::FrameData;
 use crate::error::{CorruptProblem, FnavError, IoContext, Result};
@@ -130,16 +131,18 @@ fn mcap_error(path: &Path, e: mcap::McapError) -> FnavError {
 }
 
 /// Writes `items` to `dir/file` through a temporary file and a rename. `messages` is how many
-/// items there are (to size the span list once; a shard of tiny frames holds a million).
+/// items there are (to size the span list once; a shard of tiny frames holds a million). An item
+/// that is an error (a failed read upstream, a stop) ends the shard: the error is returned and the
+/// temporary file removed, as on a failed write.
 pub fn write_shard(
     dir: &Path,
     file: &str,
     messages: usize,
-    items: impl IntoIterator<Item = ShardItem>,
+    items: impl IntoIterator<Item = Result<ShardItem>>,
 ) -> Result<WrittenShard> {
-    let final_path = dir.join(file);
-    let tmp_path = dir.join(format!(".{file}.tmp"));
-    let handle = File::create(&tmp_path).at(&tmp_path)?;
+    let temp = TempFile::for_path(dir.join(file));
+    let tmp_path = temp.tmp().to_path_buf();
+    let handle = temp.create()?;
     let mut writer = mcap::WriteOptions::new()
         .compression(None)
         .chunk_size(Some(CHUNK_BYTES))
@@ -160,6 +163,7 @@ pub fn write_shard(
     };
     // log_time counts messages in write order, so log-time order is file order.
     for (log_time, item) in (0u64..).zip(items) {
+        let item = item?;
         let (kind, channel_id, sequence, data): (Kind, u16, u32, &[u8]) = match &item {
             ShardItem::Frame { index, data: FrameData::File(path) } => {
                 frame_buf.clear();
@@ -198,7 +202,7 @@ pub fn write_shard(
     let (bytes, crc32) = file_crc32(&tmp_path)?;
     shard.bytes = bytes;
     shard.crc32 = crc32;
-    std::fs::rename(&tmp_path, &final_path).at(&final_path)?;
+    temp.commit()?;
     Ok(shard)
 }
 

@@ -1,9 +1,11 @@
 //! End-to-end through the core alone: build a StreamVLN source, read every frame and record
-//! back through the index, verify, and check that the thread count does not change a byte.
+//! back through the index, verify, check that the thread count does not change a byte, and that
+//! a stop asked of a build, a merge or a feature cache's last pass lands where asked.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
 
-use fnav_core::build::{build, BuildOptions, NoProgress};
+use fnav_core::build::{build, BuildOptions, NoProgress, Progress};
 use fnav_core::dataset::Dataset;
 use fnav_core::index::{FrameEntry, IndexRecord, HEADER_BYTES};
 use fnav_core::source::SourceSpec;
@@ -213,4 +215,111 @@ fn merged_parts_are_the_one_build_byte_for_byte() {
         assert_eq!(merged, whole, "{n} parts");
         assert_eq!(dataset_bytes(&out), dataset_bytes(&tmp.path().join("whole")), "{n} parts");
     }
+}
+
+/// Asks to stop once `stage` begins, as the bindings do when a signal arrives.
+struct StopAt {
+    stage: &'static str,
+    stop: AtomicBool,
+}
+
+impl StopAt {
+    fn new(stage: &'static str) -> Self {
+        StopAt { stage, stop: AtomicBool::new(false) }
+    }
+}
+
+impl Progress for StopAt {
+    fn stage(&self, name: &str, _: u64) {
+        if name == self.stage {
+            self.stop.store(true, Ordering::Relaxed);
+        }
+    }
+    fn advance(&self, _: u64) {}
+    fn stop_requested(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+}
+
+#[test]
+fn a_build_asked_to_stop_at_any_stage_stops_there_and_leaves_no_output() {
+    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let src = tmp.path().join("R2R");
+    write_streamvln(&src, &[(1, 4), (2, 9), (3, 3), (4, 7)]);
+    let spec = SourceSpec::parse(&format!("streamvln:{}", src.display())).unwrap();
+    for (stage, at) in [
+        ("reading sources", "while reading source `R2R`; nothing was written"),
+        ("checking frames", "while checking frames; nothing was written"),
+        ("writing shards", "while writing shards (0 of 4 written; the output is removed)"),
+        ("writing index", "while writing the index (the output is removed)"),
+    ] {
+        let out = tmp.path().join(stage.replace(' ', "-"));
+        let mut opts = BuildOptions::new(vec![spec.clone()], &out);
+        opts.shard_bytes = 1;
+        let err = build(&opts, &StopAt::new(stage)).unwrap_err();
+        assert!(matches!(&err, FnavError::Interrupted { at: a } if a == at), "{stage}: {err}");
+        assert!(!out.exists(), "{stage}: a stopped build leaves nothing");
+    }
+}
+
+#[test]
+fn a_merge_asked_to_stop_stops_there_leaves_no_output_and_the_parts_as_they_were() {
+    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let src = tmp.path().join("R2R");
+    write_streamvln(&src, &[(1, 4), (2, 9), (3, 3)]);
+    let parts: Vec<_> = (0..2)
+        .map(|i| {
+            let dir = tmp.path().join(format!("part{i}"));
+            build_part(&src, &dir, Some(&format!("{i}/2")));
+            dir
+        })
+        .collect();
+    let before: Vec<_> = parts.iter().map(|p| dataset_bytes(p)).collect();
+    for (stage, at) in [
+        ("checking the parts' shards", "while checking the parts' shards; nothing was written"),
+        ("linking shards", "while linking shards (0 of 3 done; the output is removed)"),
+        ("writing index", "while writing the index (the output is removed)"),
+    ] {
+        let out = tmp.path().join(stage.replace(' ', "-"));
+        let opts = fnav_core::merge::MergeOptions {
+            parts: parts.clone(),
+            out: out.clone(),
+            transfer: Default::default(),
+            overwrite: false,
+        };
+        let err = fnav_core::merge::merge(&opts, &StopAt::new(stage)).unwrap_err();
+        assert!(matches!(&err, FnavError::Interrupted { at: a } if a == at), "{stage}: {err}");
+        assert!(!out.exists(), "{stage}: a stopped merge leaves nothing");
+        assert_eq!(parts.iter().map(|p| dataset_bytes(p)).collect::<Vec<_>>(), before, "{stage}");
+    }
+}
+
+#[test]
+fn finishing_a_feature_cache_asked_to_stop_leaves_it_incomplete_and_finishes_later() {
+    use fnav_core::features::{FeatureSpec, FeatureWriter};
+
+    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let src = tmp.path().join("R2R");
+    write_streamvln(&src, &[(1, 4), (2, 9)]);
+    let out = tmp.path().join("ds");
+    build_with(&src, &out, 1);
+    let spec = FeatureSpec {
+        encoder: "test".into(),
+        layer: String::new(),
+        input: serde_json::json!({}),
+        pooling: "mean".into(),
+        dim: 2,
+    };
+    let open = || FeatureWriter::open(&out, "f", spec.clone(), 8, 1, false).unwrap();
+    let mut writer = open();
+    for block in writer.pending_blocks() {
+        let (start, end) = writer.block_range(block);
+        writer.write_pooled(start, &vec![1.0; 2 * (end - start) as usize]).unwrap();
+        writer.commit_block(block).unwrap();
+    }
+    let err = writer.finish(&StopAt::new("computing statistics")).unwrap_err();
+    assert!(matches!(err, FnavError::Interrupted { .. }), "{err}");
+    let writer = open();
+    assert!(!writer.meta().complete && writer.pending_blocks().is_empty());
+    assert!(writer.finish(&NoProgress).unwrap().complete);
 }

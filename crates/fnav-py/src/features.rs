@@ -14,7 +14,7 @@ use pyo3::ffi;
 use pyo3::prelude::*;
 use pyo3::types::{PyByteArray, PyBytes};
 
-use crate::{to_py, PyProgress};
+use crate::{run_stoppable, to_py, PyProgress};
 
 /// Little-endian bytes of float32 or float64 values, made in the bytes object itself.
 fn le_bytes<'py, T: Copy, const N: usize>(py: Python<'py>, values: &[T], f: fn(T) -> [u8; N]) -> Bound<'py, PyBytes> {
@@ -74,6 +74,10 @@ impl FeatureWriter {
         self.with(|w| Ok(serde_json::to_string(w.meta()).expect("meta serialises")))
     }
 
+    fn num_blocks(&self) -> PyResult<u64> {
+        self.with(|w| Ok(w.num_blocks()))
+    }
+
     fn pending_blocks(&self) -> PyResult<Vec<u64>> {
         self.with(|w| Ok(w.pending_blocks()))
     }
@@ -105,11 +109,14 @@ impl FeatureWriter {
         py.detach(|| self.with(|w| w.commit_block(block)))
     }
 
-    /// Statistics, checksum and `complete` once every block is valid; returns meta.json.
-    fn finish(&self, py: Python<'_>) -> PyResult<String> {
+    /// Statistics, checksum and `complete` once every block is valid; returns meta.json. A signal
+    /// whose handler raises stops it (`Interrupted`), the blocks kept valid.
+    #[pyo3(signature = (*, progress=None))]
+    fn finish(&self, py: Python<'_>, progress: Option<Py<PyAny>>) -> PyResult<String> {
         let writer = self.inner.lock().expect("writer lock").take();
         let writer = writer.ok_or_else(finished)?;
-        let meta = py.detach(|| writer.finish()).map_err(to_py)?;
+        let progress = PyProgress::new(progress);
+        let meta = run_stoppable(py, &progress, || writer.finish(&progress))?;
         Ok(serde_json::to_string(&meta).expect("meta serialises"))
     }
 }

@@ -6,7 +6,7 @@ mod pixels;
 mod sampler;
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -123,6 +123,7 @@ pub(crate) fn to_py(err: FnavError) -> PyErr {
             }
             FnavError::Misuse(_) => raise(py, "UsageError", message, &[]),
             FnavError::EncoderOutput(_) => raise(py, "EncoderOutputError", message, &[]),
+            FnavError::Interrupted { .. } => raise(py, "Interrupted", message, &[]),
             FnavError::OutOfRange { what, index, len } => raise(
                 py,
                 "OutOfRangeError",
@@ -134,16 +135,23 @@ pub(crate) fn to_py(err: FnavError) -> PyErr {
 }
 
 /// Forwards progress to a Python object with `stage(name, total)` and `advance(n)`, at most
-/// every 100 ms, so worker threads rarely take the GIL.
+/// every 100 ms, so worker threads rarely take the GIL; and carries [`run_stoppable`]'s request
+/// to stop to the core.
 struct PyProgress {
     target: Option<Py<PyAny>>,
     pending: AtomicU64,
     last: Mutex<Instant>,
+    stop: AtomicBool,
 }
 
 impl PyProgress {
     fn new(target: Option<Py<PyAny>>) -> Self {
-        PyProgress { target, pending: AtomicU64::new(0), last: Mutex::new(Instant::now()) }
+        PyProgress {
+            target,
+            pending: AtomicU64::new(0),
+            last: Mutex::new(Instant::now()),
+            stop: AtomicBool::new(false),
+        }
     }
 
     fn flush(&self) {
@@ -181,6 +189,10 @@ impl Progress for PyProgress {
             }
         }
     }
+
+    fn stop_requested(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
 }
 
 impl Drop for PyProgress {
@@ -189,7 +201,61 @@ impl Drop for PyProgress {
     }
 }
 
-/// Builds a dataset; returns the manifest as JSON.
+/// How often a call that can be stopped runs Python's signal handlers.
+const SIGNAL_POLL: Duration = Duration::from_millis(20);
+/// The stack of the thread that does the work: the size of a main thread's.
+const WORK_STACK_BYTES: usize = 8 << 20;
+
+/// Runs `work` with the GIL released on a thread of its own, while the calling thread runs
+/// Python's signal handlers every [`SIGNAL_POLL`] (Python runs them only in the main thread, and
+/// otherwise not before the call returns). An exception a handler raises (`KeyboardInterrupt` on
+/// Ctrl-C) asks the work, through `progress`, to stop at its next safe point; the call then raises
+/// `fnav_data.errors.Interrupted` (a `KeyboardInterrupt` saying where the work stopped) caused by
+/// that exception, or the exception itself if the work had finished.
+fn run_stoppable<T: Send>(
+    py: Python<'_>,
+    progress: &PyProgress,
+    work: impl FnOnce() -> fnav_core::Result<T> + Send,
+) -> PyResult<T> {
+    use std::sync::mpsc::{channel, RecvTimeoutError};
+    let mut raised: Option<PyErr> = None;
+    let result = py.detach(|| {
+        std::thread::scope(|scope| {
+            let (done, finished) = channel::<()>();
+            let worker = std::thread::Builder::new()
+                .name("fnav-call".into())
+                .stack_size(WORK_STACK_BYTES)
+                .spawn_scoped(scope, move || {
+                    let result = work();
+                    let _ = done.send(());
+                    result
+                })
+                .map_err(|e| FnavError::Resource { message: "cannot start the call's thread".into(), source: e })?;
+            // Disconnected: the work panicked; join passes the panic on.
+            while let Err(RecvTimeoutError::Timeout) = finished.recv_timeout(SIGNAL_POLL) {
+                if raised.is_none() {
+                    if let Err(e) = Python::attach(|py| py.check_signals()) {
+                        raised = Some(e);
+                        progress.stop.store(true, Ordering::Relaxed);
+                    }
+                }
+            }
+            worker.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+        })
+    });
+    match (result, raised) {
+        (Err(err @ FnavError::Interrupted { .. }), Some(cause)) => {
+            let err = to_py(err);
+            err.set_cause(py, Some(cause));
+            Err(err)
+        }
+        (Ok(_), Some(cause)) => Err(cause),
+        (result, _) => result.map_err(to_py),
+    }
+}
+
+/// Builds a dataset; returns the manifest as JSON. A signal whose handler raises (Ctrl-C) stops
+/// it at a safe point: `Interrupted`, with nothing of the build kept.
 #[pyfunction]
 #[pyo3(signature = (sources, out, *, workers=fnav_core::build::DEFAULT_WORKERS,
     shard_bytes=fnav_core::build::DEFAULT_SHARD_BYTES, max_history=fnav_core::planner::DEFAULT_MAX_HISTORY,
@@ -216,11 +282,12 @@ fn build_shards(
     opts.overwrite = overwrite;
     opts.part = part.map(Part::parse).transpose().map_err(to_py)?;
     let progress = PyProgress::new(progress);
-    let manifest = py.detach(|| fnav_core::build::build(&opts, &progress)).map_err(to_py)?;
+    let manifest = run_stoppable(py, &progress, || fnav_core::build::build(&opts, &progress))?;
     Ok(serde_json::to_string(&manifest).expect("manifest serialises"))
 }
 
-/// Joins the parts of a partitioned build; returns the merged manifest as JSON.
+/// Joins the parts of a partitioned build; returns the merged manifest as JSON. A signal whose
+/// handler raises stops it: `Interrupted`, the output removed.
 #[pyfunction]
 #[pyo3(signature = (parts, out, *, shards=ShardTransfer::CHOICES[0], overwrite=false, progress=None))]
 fn merge(
@@ -233,7 +300,7 @@ fn merge(
 ) -> PyResult<String> {
     let opts = MergeOptions { parts, out, transfer: ShardTransfer::parse(shards).map_err(to_py)?, overwrite };
     let progress = PyProgress::new(progress);
-    let manifest = py.detach(|| fnav_core::merge::merge(&opts, &progress)).map_err(to_py)?;
+    let manifest = run_stoppable(py, &progress, || fnav_core::merge::merge(&opts, &progress))?;
     Ok(serde_json::to_string(&manifest).expect("manifest serialises"))
 }
 

@@ -7,6 +7,7 @@ pub mod ros2;
 pub mod streamvln;
 pub mod vlnce;
 
+use crate::build::{check_stop, Progress, NOTHING_WRITTEN};
 use crate::episode::{Episode, Trajectory, STOP};
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::source::{OnError, SourceKind, SourceSpec};
@@ -14,9 +15,15 @@ use crate::spill::{EpisodeSummary, SourceSummary, SpillWriter, TrajectorySummary
 
 /// Reads one source for a build: each trajectory goes to `spill` as it is made, and only its
 /// summary is kept. File-level problems (unreadable or malformed files) always fail;
-/// episode-level problems fail or are skipped and listed, as `on_error` says.
-pub fn read_source_spilled(spec: &SourceSpec, on_error: OnError, spill: &mut SpillWriter) -> Result<SourceSummary> {
-    let mut collector = Collector::new(spec, on_error, spill);
+/// episode-level problems fail or are skipped and listed, as `on_error` says. A stop asked of
+/// `progress` is checked before each trajectory.
+pub fn read_source_spilled(
+    spec: &SourceSpec,
+    on_error: OnError,
+    spill: &mut SpillWriter,
+    progress: &dyn Progress,
+) -> Result<SourceSummary> {
+    let mut collector = Collector::new(spec, on_error, spill, progress);
     read_into(spec, &mut collector)?;
     Ok(collector.summary)
 }
@@ -31,22 +38,29 @@ fn read_into(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
     }
 }
 
-/// Collects episodes as a reader makes them, applying the source's id prefix and the error
-/// policy in one place; it spills each trajectory and keeps its summary.
+/// Collects episodes as a reader makes them, applying the source's id prefix, the error policy
+/// and the caller's stop request in one place; it spills each trajectory and keeps its summary.
 pub struct Collector<'a> {
     source: &'a SourceSpec,
     on_error: OnError,
     spill: &'a mut SpillWriter,
+    progress: &'a dyn Progress,
     summary: SourceSummary,
 }
 
 impl<'a> Collector<'a> {
-    pub fn new(source: &'a SourceSpec, on_error: OnError, spill: &'a mut SpillWriter) -> Self {
-        Collector { source, on_error, spill, summary: SourceSummary::default() }
+    pub fn new(
+        source: &'a SourceSpec,
+        on_error: OnError,
+        spill: &'a mut SpillWriter,
+        progress: &'a dyn Progress,
+    ) -> Self {
+        Collector { source, on_error, spill, progress, summary: SourceSummary::default() }
     }
 
     /// Adds a trajectory and the episodes over it, or records why they were skipped.
     pub fn add(&mut self, label: &str, made: Result<(Trajectory, Vec<Episode>)>) -> Result<()> {
+        check_stop(self.progress, || format!("while reading source `{}`; {NOTHING_WRITTEN}", self.source.name))?;
         match made {
             Ok((trajectory, mut episodes)) => {
                 for episode in &mut episodes {
@@ -140,7 +154,7 @@ pub(crate) type Read = Vec<(Trajectory, Vec<Episode>)>;
 pub(crate) fn read_back(spec: &SourceSpec, on_error: OnError) -> Result<(SourceSummary, Read)> {
     let scratch = crate::spill::ScratchDir::create()?;
     let mut spill = SpillWriter::create(&scratch)?;
-    let summary = read_source_spilled(spec, on_error, &mut spill)?;
+    let summary = read_source_spilled(spec, on_error, &mut spill, &crate::build::NoProgress)?;
     let spilled = spill.finish()?;
     let loaded = summary.trajectories.iter().map(|t| spilled.load(t.at)).collect::<Result<Vec<_>>>()?;
     Ok((summary, loaded))
