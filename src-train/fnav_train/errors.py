@@ -5,10 +5,17 @@ worker or another rank can send it on."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 
 class FnavTrainError(Exception):
     """Base class of fnav_train's errors; ``str(e)`` is the whole message, naming the file, run,
     checkpoint or request and the setting or field at fault."""
+
+
+class DiskFullError(FnavTrainError, OSError):
+    """A file that could not be written for want of space (ENOSPC, or a full quota): names the
+    file, what it needed and what is free, and says that nothing half-written was left."""
 
 
 class HabitatObservationError(FnavTrainError, ValueError):
@@ -26,4 +33,23 @@ class RemoteAgentError(FnavTrainError, RuntimeError):
     server, the request and the server's reason."""
 
 
-__all__ = ["FnavTrainError", "HabitatObservationError", "HabitatUnavailableError", "RemoteAgentError"]
+def causes(error: BaseException) -> Iterator[BaseException]:
+    """``error`` and what led to it: its ``__cause__`` and ``__context__`` chains, and each rank's own
+    error of an error that gathers them (``torch.distributed.checkpoint``'s ``CheckpointException``
+    keeps them in ``failures``: rank -> (error, traceback))."""
+    seen: set[int] = set()
+    waiting: list[BaseException | None] = [error]
+    while waiting:
+        current = waiting.pop()
+        if current is None or id(current) in seen:
+            continue
+        seen.add(id(current))
+        yield current
+        waiting += [current.__cause__, current.__context__]
+        failures = getattr(current, "failures", None)
+        if isinstance(failures, dict):
+            waiting += [failure[0] if isinstance(failure, tuple) else failure for failure in failures.values()]
+
+
+__all__ = ["DiskFullError", "FnavTrainError", "HabitatObservationError", "HabitatUnavailableError", "RemoteAgentError",
+           "causes"]

@@ -25,6 +25,15 @@ def memory_back_to_the_system():
 
 
 @pytest.fixture(scope="session")
+def smoke_dataset(tmp_path_factory):
+    """36 samples with a 64-d ``targets`` cache: what the fault tests (signals, a lost rank, a full
+    disk) train smoke-cpu.yaml on."""
+    from fnav_helpers import build_with_targets
+
+    return build_with_targets(tmp_path_factory.mktemp("smoke-data"), n_videos=3, seed=7, episode_len=(4, 11))
+
+
+@pytest.fixture(scope="session")
 def qwen_config():
     return tiny_qwen3vl_config()
 

@@ -23,9 +23,12 @@ the goal, and training continues on the expert data and those states together. P
      shards so far, from the previous model's weights (model.init_checkpoint): a run of its own,
      RUN/dagger/round-R/run, that eval, export and serve take like any other.
 
-Each stage is kept, so a rerun (after a stop, or with more --rounds) continues where it stopped;
-round.json marks a finished round. The same options give the same files. See fnav_train/dagger.py
-(what the labels mean for the inverse and forward heads)."""
+Each stage is kept (each rollout as it ends), so a rerun (after a stop, or with more --rounds)
+continues where it stopped; round.json marks a finished round. SIGTERM or SIGINT (Ctrl-C) stops
+at a safe point (the rollouts that ended are kept, training stops after its step with a
+checkpoint; exit status 143 / 130), saying where a rerun continues; a second Ctrl-C stops at
+once. The same options give the same files. See fnav_train/train/dagger.py (what the labels mean
+for the inverse and forward heads)."""
 
 
 DAGGER_EXAMPLES = """\
@@ -69,8 +72,12 @@ def run_dagger_command(args: argparse.Namespace) -> int:
     options = DaggerOptions(rounds=args.rounds, steps=args.steps, beta=args.beta, episodes=args.episodes,
                             max_steps=args.max_steps, parallel=args.parallel, seed=args.seed)
     try:
-        summaries = run_dagger(args.run, args.world, options, report=say)
+        outcome = run_dagger(args.run, args.world, options, report=say)
     except DaggerError as e:
         raise RunError(str(e)) from None
-    say(f"DAgger done: {len(summaries)} round(s); the newest model: {summaries[-1].run}")
+    if outcome.stopped_by:
+        from fnav_train.train.distributed import exit_status
+
+        return exit_status(outcome.stopped_by)
+    say(f"DAgger done: {len(outcome.rounds)} round(s); the newest model: {outcome.rounds[-1].run}")
     return 0

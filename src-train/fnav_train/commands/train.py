@@ -13,7 +13,11 @@ TRAIN_HELP = """\
 Train from --config (a YAML file of the run-config tree: model, objectives, data, optim, schedule,
 train, distributed, logging, checkpoint; see fnav_train/run_config.py) into --out. The config is
 checked completely before any work: an unknown key, a wrong type or a missing file is an error
-naming the key. Run it as one process or under torchrun (one process per GPU)."""
+naming the key. Run it as one process or under torchrun (one process per GPU). A --out that
+holds a run already is refused (continue it with resume), except under torchrun --max-restarts:
+a restart of the job that started the run continues it from its newest checkpoint.
+SIGTERM or SIGINT (Ctrl-C) stops after the step with a checkpoint (exit status 143 / 130; a
+second Ctrl-C stops at once); resume continues from there."""
 
 
 RESUME_HELP = """\
@@ -49,7 +53,15 @@ def run_train(args: argparse.Namespace) -> int:
     from fnav_train.train.loop import train
 
     result = train(config, out, until_step=args.until_step)
+    if result.stopped_by:
+        return _stopped(result.stopped_by)
     return 0 if result.step >= 1 else 1
+
+
+def _stopped(signum: int) -> int:
+    from fnav_train.train.distributed import exit_status
+
+    return exit_status(signum)
 
 
 def add_resume_command(subcommands) -> None:
@@ -70,5 +82,5 @@ def run_resume(args: argparse.Namespace) -> int:
     config = load_run_config(config_path, check_paths=True)
     from fnav_train.train.loop import train
 
-    train(config, run, resume=True, until_step=args.until_step)
-    return 0
+    result = train(config, run, resume=True, until_step=args.until_step)
+    return _stopped(result.stopped_by) if result.stopped_by else 0

@@ -23,6 +23,11 @@ is otherwise loaded silently), and loads it; each one skipped is reported with w
 naming the file. A checkpoint that fails while loading is skipped the same way (DCP's
 ``CheckpointException`` derives from ``BaseException``; only ``KeyboardInterrupt`` and
 ``SystemExit`` are let through).
+
+A save that fails for want of space (ENOSPC on any rank, in DCP's files, checkpoint.json or
+``latest``) raises :class:`CheckpointError` on every rank, saying what it needed and what is free;
+its temporary directory is removed and every earlier checkpoint stays as it was, so ``load`` takes
+the newest of those (``tests/train/test_train_disk_full.py``).
 """
 
 from __future__ import annotations
@@ -53,7 +58,7 @@ from torch.distributed.checkpoint.state_dict import (
 )
 from torch.distributed.checkpoint.stateful import Stateful
 
-from fnav_train.atomic import fsync_dir, write_text
+from fnav_train.atomic import fsync_dir, no_space_reason, space_report, write_text
 from fnav_train.errors import FnavTrainError
 
 __all__ = [
@@ -282,7 +287,10 @@ class CheckpointManager:
     # -- saving ---------------------------------------------------------------------------
     def save(self, step: int, app_state: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> Path:
         """Writes ``app_state`` as checkpoint ``step``; returns its final directory. ``extra`` goes
-        into checkpoint.json (e.g. the world size or the config)."""
+        into checkpoint.json (e.g. the world size or the config). A checkpoint that cannot be
+        written for want of space (on any rank) raises :class:`CheckpointError` on every rank,
+        saying so, with its half-written directory removed and the checkpoints before it as they
+        were; so does one whose checkpoint.json or rename fails on rank 0."""
         final = self.directory / step_dir_name(step)
         temporary = self.directory / f"{TEMPORARY_PREFIX}{final.name}"
         if self._rank == 0:
@@ -290,26 +298,68 @@ class CheckpointManager:
             if temporary.exists():  # left by a run killed while writing this step
                 shutil.rmtree(temporary)
         self._barrier()
-        with _single_process_quiet():
-            dcp.save(dict(app_state), checkpoint_id=str(temporary), no_dist=not self._distributed)
+        try:
+            with _single_process_quiet():
+                dcp.save(dict(app_state), checkpoint_id=str(temporary), no_dist=not self._distributed)
+        except BaseException as e:  # DCP's CheckpointException: every rank gets every rank's error
+            # Rank 0 judges (its disk, before anything is removed), so every rank does the same.
+            reason = self._broadcast(no_space_reason(e, self.directory) if self._rank == 0 else None)
+            if reason is None:
+                raise
+            raise CheckpointError(self._broadcast(self._not_written(final, temporary, reason, space=True)
+                                                  if self._rank == 0 else None)) from e
         self._barrier()  # every rank's files are on disk (DCP's writer syncs them)
         digests = self._file_digests(temporary)
+        problem = None
         if self._rank == 0:
-            files = {p.name: p.stat().st_size for p in sorted(temporary.iterdir()) if p.is_file()}
-            manifest = {"format": FORMAT, "version": VERSION, "step": step, "files": files, CHECKSUM: digests,
-                        **(extra or {})}
-            write_text(temporary / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
-            if final.exists():
-                problem = checkpoint_problem(final)
-                why = f" (it was unusable: {problem})" if problem else ""
-                self.report(f"replacing checkpoint {final.name}{why}")
-                shutil.rmtree(final)
-            temporary.replace(final)
-            fsync_dir(self.directory)
-            write_text(self.directory / LATEST, final.name + "\n")
-            self._prune(keep=final)
-        self._barrier()
+            try:
+                self._complete(step, final, temporary, digests, extra)
+            except OSError as e:  # a full disk (DiskFullError from write_text), or another file error
+                reason = no_space_reason(e, self.directory)
+                problem = self._not_written(final, temporary, reason or _error_line(e), space=reason is not None)
+        # Every rank stops if rank 0 could not finish it (the broadcast is the barrier too).
+        problem = self._broadcast(problem)
+        if problem is not None:
+            raise CheckpointError(problem)
         return final
+
+    def _complete(self, step: int, final: Path, temporary: Path, digests: dict[str, str],
+                  extra: Mapping[str, Any] | None) -> None:
+        """Rank 0: checkpoint.json, the rename, the ``latest`` pointer, the pruning."""
+        files = {p.name: p.stat().st_size for p in sorted(temporary.iterdir()) if p.is_file()}
+        manifest = {"format": FORMAT, "version": VERSION, "step": step, "files": files, CHECKSUM: digests,
+                    **(extra or {})}
+        write_text(temporary / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
+        if final.exists():
+            problem = checkpoint_problem(final)
+            why = f" (it was unusable: {problem})" if problem else ""
+            self.report(f"replacing checkpoint {final.name}{why}")
+            shutil.rmtree(final)
+        temporary.replace(final)
+        fsync_dir(self.directory)
+        write_text(self.directory / LATEST, final.name + "\n")
+        self._prune(keep=final)
+
+    def _not_written(self, final: Path, temporary: Path, reason: str, space: bool) -> str:
+        """Rank 0: why checkpoint ``final`` is not there (``reason``; ``space``: a full disk) and
+        what is; removes what it left."""
+        fix = "free space there" if space else "fix that"
+        written = _tree_size(temporary)
+        shutil.rmtree(temporary, ignore_errors=True)
+        if final.is_dir() and checkpoint_problem(final) is None:  # renamed; only ``latest`` failed
+            return (f"checkpoint {final} is complete, but {self.directory / LATEST} could not be written "
+                    f"({reason}); resume takes the newest complete checkpoint, this one; {fix}")
+        earlier = [path for _, path in self.step_dirs() if path != final and checkpoint_problem(path) is None]
+        if space:
+            needed = _tree_size(earlier[0]) if earlier else None
+            known = f" (the size of {earlier[0].name})" if earlier else ""
+            report = space_report(reason, self.directory, written, needed, known)
+            what = f"checkpoint {final.name} could not be written: {report}"
+        else:
+            what = f"checkpoint {final.name} could not be written in {self.directory}: {reason}"
+        before = (f"the checkpoints before it are as they were (the newest complete: {earlier[0].name})" if earlier
+                  else "there is no earlier checkpoint")
+        return f"{what}; its half-written {temporary.name} is removed and {before}; {fix}"
 
     def _file_digests(self, directory: Path) -> dict[str, str]:
         """Every file's SHA-256, the files dealt round-robin to the ranks (each reads its share once)."""
@@ -460,6 +510,16 @@ def saved_keys(path: Path) -> set[str]:
     """Top-level keys of the app state saved in the checkpoint (``model``'s FQNs count as ``model``)."""
     metadata = dcp.FileSystemReader(str(path)).read_metadata()
     return {name.split(".", 1)[0] for name in metadata.state_dict_metadata}
+
+
+def _tree_size(path: Path) -> int:
+    """The bytes of the files under ``path`` (0 when it is gone)."""
+    return sum(entry.stat().st_size for entry in path.rglob("*") if entry.is_file()) if path.is_dir() else 0
+
+
+def _error_line(error: OSError) -> str:
+    where = f" ({error.filename})" if error.filename else ""
+    return f"{type(error).__name__}: {error.strerror or error}{where}"
 
 
 def _first_line(error: BaseException) -> str:

@@ -77,6 +77,9 @@ TINY_TOKENIZER = "tiny"
 RUN_TOKENIZER = "tokenizer.json"
 #: The resolved config a run directory holds (every setting the run used).
 CONFIG_NAME = "config.yaml"
+#: The file of a run started under torchrun that names its job
+#: (:func:`fnav_train.train.distributed.torchrun_job`): a restart of that job continues the run.
+TORCHRUN_JOB_NAME = "torchrun-job"
 
 
 class ConfigError(FnavTrainError, ValueError):
@@ -259,11 +262,14 @@ class TrainConfig:
 @dataclass
 class DistributedConfig:
     """``backend: auto`` is nccl on GPU, gloo on CPU. ``strategy``: ``ddp`` (replicated) or
-    ``fsdp`` (``torch.distributed.fsdp.fully_shard`` per decoder layer, the vision tower and the rest)."""
+    ``fsdp`` (``torch.distributed.fsdp.fully_shard`` per decoder layer, the vision tower and the rest).
+    ``timeout_minutes``: how long a rank waits in a collective (and in joining the job) for a rank
+    that does not answer before it stops with an error naming it (fractions allowed: 0.5 is 30 s).
+    A rank whose process ended is noticed at once on gloo; one that hangs takes this long."""
 
     backend: str = field(default="auto", metadata=_choices("auto", "gloo", "nccl"))
     strategy: str = field(default="ddp", metadata=_choices("ddp", "fsdp"))
-    timeout_minutes: int = 30
+    timeout_minutes: float = 30.0
     find_unused_parameters: bool = False
 
 
@@ -631,27 +637,60 @@ class RunStart:
     """What starting (or resuming) a run resolves once: ``settings``, the config as plain values
     (``config.yaml``, and the copy each checkpoint keeps); ``tokenizer``, the tokenizer file it
     uses (:func:`tokenizer_path`); ``history``, the history length of its prompts
-    (:func:`training_history`, for the agent that evaluates it while training)."""
+    (:func:`training_history`, for the agent that evaluates it while training); ``resume``, whether
+    it continues from its checkpoints (asked for, or a torchrun restart of the job that started it)."""
 
     settings: dict
     tokenizer: str
     history: int | None
+    resume: bool = False
 
 
 def start_run_directory(config: RunConfig, run_dir: Path, context, *, resume: bool) -> RunStart:
     """Makes ``run_dir`` and writes its ``config.yaml`` (rank 0), refusing a directory that holds
-    a run already unless ``resume``. Collective: ``context`` (a
-    :class:`fnav_train.train.distributed.DistributedContext`) waits for every rank."""
-    if not resume and (run_dir / CONFIG_NAME).exists():  # every rank checks before anyone writes
-        raise ConfigError(f"{run_dir}: already holds a run ({CONFIG_NAME}); continue it with "
-                          f"`fnav-train resume {run_dir}`, or choose a new --out")
-    context.barrier()
+    a run already unless ``resume``. One exception: torchrun ``--max-restarts`` re-launches every
+    worker with the same ``train`` command, so a restart (``context.restart`` > 0) of the torchrun
+    job that started the run (``RUN/`` :data:`TORCHRUN_JOB_NAME`) continues it from its newest
+    checkpoint, said so; a restart of another job (a rerun of ``train`` into a used ``--out``) is
+    refused as any start is. Collective: rank 0 decides and ``context`` (a
+    :class:`fnav_train.train.distributed.DistributedContext`) tells every rank."""
+    refusal, restarted = context.broadcast(_existing_run(run_dir, context) if context.is_main and not resume
+                                           else (None, None))
+    if refusal is not None:
+        raise ConfigError(refusal)
+    if restarted is not None:
+        context.print(restarted)
+        resume = True
     if context.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         if not resume:
             save_run_config(config, run_dir / CONFIG_NAME)
+            if context.job is not None:
+                write_text(run_dir / TORCHRUN_JOB_NAME, context.job + "\n")
     context.barrier()
-    return RunStart(run_config_to_dict(config), tokenizer_path(config, run_dir), training_history(config)[0])
+    return RunStart(run_config_to_dict(config), tokenizer_path(config, run_dir), training_history(config)[0],
+                    resume=resume)
+
+
+def _existing_run(run_dir: Path, context) -> tuple[str | None, str | None]:
+    """For ``train`` into ``run_dir``: (why it is refused, None), (None, the line saying a torchrun
+    restart continues it), or (None, None) for a new run."""
+    if not (run_dir / CONFIG_NAME).exists():
+        return None, None
+    refusal = (f"{run_dir}: already holds a run ({CONFIG_NAME}); continue it with `fnav-train resume {run_dir}`, "
+               "or choose a new --out")
+    if context.restart == 0:
+        return refusal, None
+    try:
+        started_by = (run_dir / TORCHRUN_JOB_NAME).read_text(encoding="utf-8").strip()
+    except OSError:
+        started_by = None
+    if started_by != context.job:
+        other = f"job {started_by}" if started_by else "no torchrun job (no torchrun-job file)"
+        return (f"{refusal} (this is restart {context.restart} of torchrun job {context.job}; the run was started "
+                f"by {other})"), None
+    return None, (f"torchrun restart {context.restart} of at most {context.max_restarts} (job {context.job}): "
+                  f"continuing {run_dir} from its newest complete checkpoint")
 
 
 # ------------------------------------------------------------------------------ semantic checks
@@ -705,7 +744,7 @@ def check_run_config(config: RunConfig) -> list[tuple[str, str]]:
          f"must be in [0, schedule.total_steps = {schedule.total_steps})")
     need(0 <= schedule.min_lr_ratio <= 1, "schedule.min_lr_ratio", "must be in [0, 1]")
     need(config.train.grad_accumulation >= 1, "train.grad_accumulation", "must be >= 1")
-    need(config.distributed.timeout_minutes >= 1, "distributed.timeout_minutes", "must be >= 1")
+    need(config.distributed.timeout_minutes > 0, "distributed.timeout_minutes", "must be > 0")
     need(config.logging.every >= 1, "logging.every", "must be >= 1")
     need(config.logging.peak_tflops is None or config.logging.peak_tflops > 0, "logging.peak_tflops",
          "must be > 0 (TFLOP/s per device), or null for the device table")

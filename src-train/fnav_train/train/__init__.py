@@ -2,7 +2,8 @@
 
 - :mod:`.loop`: ``train``, the recipe of a run (each part below, in order), the optimizer steps,
   the checkpoints and exact resume;
-- :mod:`.distributed`: joining a ``torchrun`` job, and the ranks' agreement to stop (SIGTERM);
+- :mod:`.distributed`: joining a ``torchrun`` job (and its restarts), the ranks' agreement to stop
+  (SIGTERM, SIGINT), and a rank that is gone;
 - :mod:`.parallel`: the model made ready for the job (checkpointing, compile, DDP or FSDP);
 - :mod:`.data`: the run's datasets as one index space (the first opens the run's tokenizer), this
   rank's micro-batches and their position;

@@ -24,7 +24,11 @@ checkpoint) and:
 
 Every stage is kept under ``RUN/dagger/round-R/`` (``rollouts/``, ``shards/``, ``run/``, and
 ``round.json`` once the round is complete), so a rerun continues where it stopped, and the same
-options give the same files (the mixing is seeded by ``seed``, the round and the episode).
+options give the same files (the mixing is seeded by ``seed``, the round and the episode). Each
+rollout is kept as it ends (``rollouts/ended/``), so a round stopped while rolling out loses only
+the rollouts still running. SIGTERM and SIGINT stop a round at a safe point (after the batched step
+of the rollouts, between stages, or after a training step with a checkpoint) and say where a rerun
+continues (``tests/train/test_signals.py``).
 
 What the labels mean for the other objectives: the policy learns the expert's label at every
 visited state; the inverse-dynamics label of a sample is the action the agent took before it (the
@@ -34,20 +38,31 @@ no outcome of the labelled action, so that sample has no forward/generation targ
 
 from __future__ import annotations
 
+import contextlib
 import json
+import shutil
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fnav_train.actions import ACTION_NAMES, STOP
 from fnav_train.errors import FnavTrainError
 
+if TYPE_CHECKING:
+    from fnav_train.train.distributed import StopRequest
+
 ROUNDS_DIR = "dagger"
 ROUND_FILE = "round.json"
 STREAMVLN_NAME = "FnavDagger"
+#: ``ROUND/rollouts/ended/``: each rollout's record as it ends (a stopped round keeps them).
+ENDED_DIR = "ended"
+#: Where a DAgger round's signal stops it (the line printed when the signal comes).
+SAFE_POINT = ("the next safe point of the DAgger round (the rollouts that ended are kept; training stops at the "
+              "end of its step, with a checkpoint)")
 #: At most this many expert steps finish a rollout after the policy's ``max_steps``.
 EXPERT_TAIL_STEPS = 400
 
@@ -107,19 +122,22 @@ class _Slot:
 
 
 def roll_out(agent, envs: Sequence, episodes: Sequence, *, beta: float, seed: int, round_index: int,
-             max_steps: int, done: Callable[[Rollout | None, object], None] | None = None) -> list[Rollout | None]:
+             max_steps: int, done: Callable[[int, Rollout | None], None] | None = None,
+             stop: Callable[[], bool] | None = None) -> list[Rollout | None] | None:
     """The rollouts of ``episodes`` (world episodes) on ``envs`` (:class:`WorldEnvironment`s) side
     by side, one batched policy step for all of them; None for a rollout the expert could not
-    finish. ``done(rollout, episode)`` is called as each ends."""
+    finish. ``done(index, rollout)`` is called as each ends (``index`` into ``episodes``). When
+    ``stop()`` turns true (checked after each batched step) the rollouts still running are dropped
+    and None is returned: each one's own seed makes it the same when it is run again."""
     waiting = list(enumerate(episodes))
     results: dict[int, Rollout | None] = {}
     slots: list[tuple[int, _Slot] | None] = [None] * len(envs)
 
     def finish(k: int, rollout: Rollout | None) -> None:
-        index, slot = slots[k]  # type: ignore[misc]
+        index, _ = slots[k]  # type: ignore[misc]
         results[index] = rollout
         if done is not None:
-            done(rollout, slot.episode)
+            done(index, rollout)
         slots[k] = None
 
     while waiting or any(slot is not None for slot in slots):
@@ -143,6 +161,8 @@ def roll_out(agent, envs: Sequence, episodes: Sequence, *, beta: float, seed: in
             slot.previous = taken
             if len(slot.rollout.labels) >= max_steps:
                 finish(k, _expert_tail(slot))
+        if stop is not None and stop() and len(results) < len(episodes):
+            return None
     return [results[index] for index in range(len(episodes))]
 
 
@@ -158,28 +178,64 @@ def _expert_tail(slot: _Slot) -> Rollout | None:
     return None
 
 
-def write_streamvln(rollouts: Sequence[Rollout], out: Path, round_index: int) -> Path:
-    """The rollouts as a StreamVLN dataset folder (``out/FnavDagger``: ``annotations.json`` and
-    ``images/<name>/rgb/NNN.png``), ``actions[k]`` the label of frame ``k - 1`` (a dummy -1
-    first; the STOP after the last frame implied) and ``taken_actions[k]`` what the agent did
-    after it, in the same convention (the readers' DAgger field: previous-action labels and
-    next-frame links follow it). ``annotations.json`` is written last."""
+def write_rollout(rollout: Rollout, root: Path, round_index: int) -> dict:
+    """One rollout's frames in the StreamVLN layout under ``root`` (``images/<name>/rgb/NNN.png``);
+    its ``annotations.json`` entry: ``actions[k]`` the label of frame ``k - 1`` (a dummy -1 first;
+    the STOP after the last frame implied) and ``taken_actions[k]`` what the agent did after it,
+    in the same convention (the readers' DAgger field: previous-action labels and next-frame links
+    follow it)."""
+    name = f"round{round_index}_{rollout.episode_id}"
+    rgb_dir = root / "images" / name / "rgb"
+    shutil.rmtree(rgb_dir, ignore_errors=True)  # frames of a run stopped while writing them
+    rgb_dir.mkdir(parents=True)
+    for t, data in enumerate(rollout.frames):
+        (rgb_dir / f"{t:03d}.png").write_bytes(data)
+    if rollout.labels[-1] != STOP:
+        raise AssertionError(f"rollout of episode {rollout.episode_id} does not end with the expert's STOP")
+    return {"id": name, "video": f"images/{name}", "instructions": [rollout.instruction],
+            "actions": [-1] + rollout.labels[:-1], "taken_actions": [-1] + rollout.taken[:-1]}
+
+
+def write_annotations(entries: Sequence[dict], root: Path) -> Path:
+    """``root/annotations.json`` (the StreamVLN folder ``fnav-data build-shards`` reads), written
+    once every rollout's frames are (:func:`write_rollout`)."""
     from fnav_train.atomic import write_text
 
-    root = out / STREAMVLN_NAME
-    annotations = []
-    for rollout in rollouts:
-        name = f"round{round_index}_{rollout.episode_id}"
-        rgb_dir = root / "images" / name / "rgb"
-        rgb_dir.mkdir(parents=True, exist_ok=True)
-        for t, data in enumerate(rollout.frames):
-            (rgb_dir / f"{t:03d}.png").write_bytes(data)
-        if rollout.labels[-1] != STOP:
-            raise AssertionError(f"rollout of episode {rollout.episode_id} does not end with the expert's STOP")
-        annotations.append({"id": name, "video": f"images/{name}", "instructions": [rollout.instruction],
-                            "actions": [-1] + rollout.labels[:-1], "taken_actions": [-1] + rollout.taken[:-1]})
-    write_text(root / "annotations.json", json.dumps(annotations, indent=1) + "\n")
-    return root
+    return write_text(root / "annotations.json", json.dumps(list(entries), indent=1) + "\n")
+
+
+class _EndedRollouts:
+    """``ROUND/rollouts/ended/NNNNN.json``: each rollout of a round as it ends (its frames written
+    first, the record last), so a round stopped while rolling out keeps them and a rerun runs
+    only the others. A record names the options it was made with; a rerun with others is refused."""
+
+    def __init__(self, rollouts_dir: Path, made_with: dict):
+        self.directory = rollouts_dir / ENDED_DIR
+        self.made_with = made_with
+
+    def read(self, episodes: Sequence) -> dict[int, dict]:
+        """Index into ``episodes`` -> the record of its rollout, for those that ended."""
+        records = {}
+        for path in sorted(self.directory.glob("*.json")) if self.directory.is_dir() else []:
+            record = json.loads(path.read_text(encoding="utf-8"))
+            index = record["index"]
+            episode_id = episodes[index].episode_id if index < len(episodes) else None
+            if record["made_with"] != self.made_with or record["episode_id"] != str(episode_id):
+                raise DaggerError(f"{path}: this rollout was made for episode {record['episode_id']} with "
+                                  f"{record['made_with']}, this run asks for episode {episode_id} with "
+                                  f"{self.made_with}; rerun with the options it was made with, or remove "
+                                  f"{self.directory.parent.parent} to make the round anew")
+            records[index] = record
+        return records
+
+    def write(self, index: int, episode, rollout: Rollout | None, root: Path, round_index: int) -> None:
+        from fnav_train.atomic import write_text
+
+        annotation = None if rollout is None else write_rollout(rollout, root, round_index)
+        record = {"index": index, "episode_id": str(episode.episode_id), "made_with": self.made_with,
+                  "annotation": annotation, "steps": 0 if rollout is None else len(rollout.labels),
+                  "disagreements": 0 if rollout is None else rollout.disagreements}
+        write_text(self.directory / f"{index:05d}.json", json.dumps(record) + "\n")
 
 
 @dataclass
@@ -201,20 +257,27 @@ class RoundSummary:
                 f"could not finish them); shards {self.shards}; trained {self.run}")
 
 
-def run_dagger(run_dir: str | Path, world_dir: str | Path, options: DaggerOptions, *,
-               report: Callable[[str], None] = print, progress: bool = True) -> list[RoundSummary]:
-    """Runs (or continues) ``options.rounds`` DAgger rounds for the run in ``run_dir`` in the
-    world ``world_dir``; returns every round's summary. See the module doc."""
-    import fnav_data
-    from fnav_data.layouts import source_spec
-    from fnav_data.world import WorldEnvironment, WorldError
-    from tqdm import tqdm
+@dataclass
+class DaggerOutcome:
+    """What :func:`run_dagger` did: every round done (``rounds``), and the signal that stopped it
+    before the last was (``stopped_by``: SIGTERM, SIGINT), or None."""
 
-    from fnav_train.run.checkpoints import step_dir_name
-    from fnav_train.train.loop import train
+    rounds: list[RoundSummary]
+    stopped_by: int | None = None
+
+
+def run_dagger(run_dir: str | Path, world_dir: str | Path, options: DaggerOptions, *,
+               report: Callable[[str], None] = print, progress: bool = True,
+               stop: StopRequest | None = None) -> DaggerOutcome:
+    """Runs (or continues) ``options.rounds`` DAgger rounds for the run in ``run_dir`` in the
+    world ``world_dir``. SIGTERM and SIGINT stop it at a safe point (``stop``, else one installed
+    for the call): the rollouts that ended are kept, training stops after its step with a
+    checkpoint, and the report says where a rerun continues. See the module doc."""
+    from fnav_data.world import WorldEnvironment, WorldError
+
     from fnav_train.run.config import training_history
-    from fnav_train.run.model import load_run_model, read_run_config
-    from fnav_train.serve.agent import run_agent
+    from fnav_train.run.model import read_run_config
+    from fnav_train.train.distributed import StopRequest
 
     run = Path(run_dir)
     base = read_run_config(run)
@@ -230,63 +293,115 @@ def run_dagger(run_dir: str | Path, world_dir: str | Path, options: DaggerOption
     summaries: list[RoundSummary] = []
     previous_run = run
     datasets = list(base.data.datasets)
-    for round_index in range(1, options.rounds + 1):
-        directory = run / ROUNDS_DIR / f"round-{round_index}"
-        marker = directory / ROUND_FILE
-        beta = options.beta ** round_index
-        shards, round_run = directory / "shards", directory / "run"
-        if marker.exists():
-            summary = RoundSummary(**json.loads(marker.read_text(encoding="utf-8")))
-            report(f"{summary.line()} (done before)")
+    with contextlib.ExitStack() as stack:
+        stop = stop if stop is not None else stack.enter_context(StopRequest(SAFE_POINT))
+        for round_index in range(1, options.rounds + 1):
+            directory = run / ROUNDS_DIR / f"round-{round_index}"
+            marker = directory / ROUND_FILE
+            if marker.exists():
+                summary = RoundSummary(**json.loads(marker.read_text(encoding="utf-8")))
+                report(f"{summary.line()} (done before)")
+            else:
+                summary = _round(base, history, env, world_dir, options, round_index, directory, previous_run,
+                                 datasets, stop, report, progress)
+                if summary is None:
+                    return DaggerOutcome(summaries, stopped_by=stop.signal)
+                marker.write_text(json.dumps(asdict(summary), indent=1) + "\n", encoding="utf-8")
+                report(summary.line())
+            datasets = list(read_run_config(Path(summary.run)).data.datasets)
+            previous_run = Path(summary.run)
+            summaries.append(summary)
+    return DaggerOutcome(summaries)
+
+
+def _round(base, history: int | None, env, world_dir, options: DaggerOptions, round_index: int, directory: Path,
+           previous_run: Path, datasets: list[str], stop: StopRequest, report: Callable[[str], None],
+           progress: bool) -> RoundSummary | None:
+    """Round ``round_index``'s stages (in ``directory``) that are not done yet: rollouts, shards,
+    feature targets, training; its summary, or None when a signal stopped it (reported, with where
+    a rerun goes on)."""
+    import fnav_data
+    from fnav_data.layouts import source_spec
+    from tqdm import tqdm
+
+    from fnav_train.run.checkpoints import step_dir_name
+    from fnav_train.run.model import load_run_model, read_run_config
+    from fnav_train.serve.agent import run_agent
+    from fnav_train.train.distributed import signal_name
+    from fnav_train.train.loop import train
+
+    beta = options.beta ** round_index
+    rollouts_dir, shards, round_run = directory / "rollouts", directory / "shards", directory / "run"
+    root = rollouts_dir / STREAMVLN_NAME
+    annotations = root / "annotations.json"
+
+    def stopped(doing: str, then: str) -> None:
+        report(f"round {round_index} stopped by {signal_name(stop.signal)} {doing}; rerun the same command to "
+               f"continue: {then}")
+
+    if not annotations.exists():
+        episodes = env.episodes()
+        ended = _EndedRollouts(rollouts_dir, {"beta": beta, "seed": options.seed, "max_steps": options.max_steps})
+        records = ended.read(episodes)
+        pending = [index for index in range(len(episodes)) if index not in records]
+        if pending:
+            model, config, step = load_run_model(previous_run, report=None)
+            agent, _ = run_agent(model, config, previous_run, max_steps=options.max_steps + EXPERT_TAIL_STEPS + 1)
+            before = f" ({len(records)} ended before)" if records else ""
+            report(f"round {round_index}: rolling out {previous_run} (step {step}) on {len(pending)} of "
+                   f"{len(episodes)} train episodes of {world_dir}{before}, beta {beta:g}")
+
+            def done(position: int, rollout: Rollout | None) -> None:
+                index = pending[position]
+                ended.write(index, episodes[index], rollout, root, round_index)
+                bar.update(1)
+
+            with tqdm(total=len(episodes), initial=len(records), desc=f"dagger round {round_index}",
+                      unit="rollout", disable=None if progress else True, dynamic_ncols=True) as bar:
+                results = roll_out(agent, env.parallel(options.parallel), [episodes[i] for i in pending], beta=beta,
+                                   seed=options.seed, round_index=round_index, max_steps=options.max_steps,
+                                   done=done, stop=lambda: stop.requested)
+            if results is None:
+                now = ended.read(episodes)
+                stopped("while rolling out", f"{len(now)} of {len(episodes)} rollouts ended and are kept in "
+                        f"{ended.directory}; the other {len(episodes) - len(now)} run again")
+                return None
+            records = ended.read(episodes)
+        kept = [records[index] for index in range(len(episodes)) if records[index]["annotation"] is not None]
+        if not kept:
+            raise DaggerError(f"round {round_index}: the expert finished none of the {len(records)} rollouts")
+        write_annotations([record["annotation"] for record in kept], root)
+        (directory / "rollouts.json").write_text(json.dumps(
+            {"left_out": len(records) - len(kept), "steps": sum(record["steps"] for record in kept),
+             "disagreements": sum(record["disagreements"] for record in kept), "rollouts": len(kept)}) + "\n",
+            encoding="utf-8")
+    counts = json.loads((directory / "rollouts.json").read_text(encoding="utf-8"))
+    if stop.requested:
+        stopped("after its rollouts", f"they are kept ({annotations}); their shards are built next")
+        return None
+    if not (shards / "manifest.json").exists():
+        spec = source_spec("streamvln", str(root), name=f"dagger-round-{round_index}")
+        options_ = {} if history is None else {"max_history": history}
+        fnav_data.build_shards([spec], shards, overwrite=True, **options_)
+    if base.data.features is not None:
+        _encode_targets(base, shards)
+    if stop.requested:
+        stopped("after building its shards", f"they are kept ({shards}); its training starts next")
+        return None
+    datasets = datasets + [str(shards)]
+    checkpoint = round_run / "checkpoints" / step_dir_name(options.steps)
+    if not checkpoint.exists():
+        if (round_run / "config.yaml").exists():
+            result = train(read_run_config(round_run), round_run, resume=True, stop=stop)
         else:
-            rollouts_dir = directory / "rollouts"
-            annotations = rollouts_dir / STREAMVLN_NAME / "annotations.json"
-            left_out = steps = disagreements = 0
-            if not annotations.exists():
-                model, config, step = load_run_model(previous_run, report=None)
-                agent, _ = run_agent(model, config, previous_run, max_steps=options.max_steps + EXPERT_TAIL_STEPS + 1)
-                report(f"round {round_index}: rolling out {previous_run} (step {step}) on {len(env.episodes())} train "
-                       f"episodes of {world_dir}, beta {beta:g}")
-                with tqdm(total=len(env.episodes()), desc=f"dagger round {round_index}", unit="rollout",
-                          disable=None if progress else True, dynamic_ncols=True) as bar:
-                    results = roll_out(agent, env.parallel(options.parallel), env.episodes(), beta=beta,
-                                       seed=options.seed, round_index=round_index, max_steps=options.max_steps,
-                                       done=lambda rollout, episode: bar.update(1))
-                kept = [rollout for rollout in results if rollout is not None]
-                if not kept:
-                    raise DaggerError(f"round {round_index}: the expert finished none of the {len(results)} rollouts")
-                write_streamvln(kept, rollouts_dir, round_index)
-                left_out = len(results) - len(kept)
-                steps = sum(len(rollout.labels) for rollout in kept)
-                disagreements = sum(rollout.disagreements for rollout in kept)
-                (directory / "rollouts.json").write_text(json.dumps(
-                    {"left_out": left_out, "steps": steps, "disagreements": disagreements,
-                     "rollouts": len(kept)}) + "\n", encoding="utf-8")
-            counts = json.loads((directory / "rollouts.json").read_text(encoding="utf-8"))
-            if not (shards / "manifest.json").exists():
-                spec = source_spec("streamvln", str(annotations.parent), name=f"dagger-round-{round_index}")
-                options_ = {} if history is None else {"max_history": history}
-                fnav_data.build_shards([spec], shards, overwrite=True, **options_)
-            if base.data.features is not None:
-                _encode_targets(base, shards)
-            datasets = datasets + [str(shards)]
-            if not (round_run / "checkpoints" / step_dir_name(options.steps)).exists():
-                config = _round_config(base, datasets, previous_run, options.steps)
-                if (round_run / "config.yaml").exists():
-                    train(read_run_config(round_run), round_run, resume=True)
-                else:
-                    train(config, round_run)
-            checkpoint = round_run / "checkpoints" / step_dir_name(options.steps)
-            summary = RoundSummary(round=round_index, beta=beta, rollouts=counts["rollouts"],
-                                   left_out=counts["left_out"], steps=counts["steps"],
-                                   disagreements=counts["disagreements"], shards=str(shards), run=str(round_run),
-                                   checkpoint=str(checkpoint))
-            marker.write_text(json.dumps(asdict(summary), indent=1) + "\n", encoding="utf-8")
-            report(summary.line())
-        datasets = list(read_run_config(Path(summary.run)).data.datasets)
-        previous_run = Path(summary.run)
-        summaries.append(summary)
-    return summaries
+            result = train(_round_config(base, datasets, previous_run, options.steps), round_run, stop=stop)
+        if result.stopped_by:
+            stopped(f"while training {round_run}", f"its training resumes from step {result.step} of "
+                    f"{options.steps} (the checkpoint it saved)")
+            return None
+    return RoundSummary(round=round_index, beta=beta, rollouts=counts["rollouts"], left_out=counts["left_out"],
+                        steps=counts["steps"], disagreements=counts["disagreements"], shards=str(shards),
+                        run=str(round_run), checkpoint=str(checkpoint))
 
 
 def _round_config(base, datasets: list[str], previous_run: Path, steps: int):
@@ -334,5 +449,5 @@ def _encode_targets(config, shards: Path) -> None:
                           f"the run's is {reference.dim}-d")
 
 
-__all__ = ["ACTION_NAMES", "DaggerError", "DaggerOptions", "Rollout", "RoundSummary", "roll_out", "run_dagger",
-           "write_streamvln"]
+__all__ = ["ACTION_NAMES", "DaggerError", "DaggerOptions", "DaggerOutcome", "Rollout", "RoundSummary", "roll_out",
+           "run_dagger", "write_annotations", "write_rollout"]

@@ -22,6 +22,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from fnav_train.atomic import append_text, write_text
 from fnav_train.run.config import RunConfig
 from fnav_train.train.distributed import DistributedContext
 
@@ -141,8 +142,7 @@ class RunLogger:
         return record
 
     def _write(self, record: dict) -> None:
-        with open(self.log_path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(record) + "\n")
+        append_text(self.log_path, json.dumps(record) + "\n")  # a whole line or none (a full disk)
         step = record["step"]
         if self.writer is not None:
             self.writer.add_scalar("loss/total", record["loss"], step)
@@ -220,4 +220,4 @@ def truncate_log(path: Path, last_step: int) -> None:
         return
     kept = [line for line in path.read_text(encoding="utf-8").splitlines()
             if line.strip() and json.loads(line)["step"] <= last_step]
-    path.write_text("".join(f"{line}\n" for line in kept), encoding="utf-8")
+    write_text(path, "".join(f"{line}\n" for line in kept))

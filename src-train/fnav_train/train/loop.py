@@ -22,6 +22,13 @@ gives, step for step, the losses of an uninterrupted run; on another world size 
 continues where it stopped (no sample repeated or skipped beyond the sampler's padding). See
 ``tests/train/test_train_loop.py``.
 
+Stops and failures: SIGTERM or SIGINT stops the run after the step, with a checkpoint (a second
+SIGINT at once; ``tests/train/test_signals.py``); a torchrun ``--max-restarts`` restart re-runs
+``train`` with the same command, which continues from the newest checkpoint; a collective that
+fails because another rank is gone raises ``RankLostError`` naming it (``test_rank_death.py``); a
+checkpoint that cannot be written (a full disk) stops the run with a ``CheckpointError`` that says
+so, the earlier checkpoints intact (``test_train_disk_full.py``).
+
 The run directory::
 
     RUN/config.yaml            the resolved config (every field)
@@ -32,16 +39,25 @@ The run directory::
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from fnav_train.run.checkpoints import step_dir_name
+from fnav_train.run.checkpoints import CheckpointError, CheckpointManager, step_dir_name
 from fnav_train.run.config import RunConfig, RunStart, settings_differences, start_run_directory
 from fnav_train.run.model import autocast, build_model, low_precision_weights_warning
 from fnav_train.run.tokenizer import check_instructions_readable, write_run_tokenizer
 from fnav_train.train.data import DataStream
-from fnav_train.train.distributed import DistributedContext, StopRequest, init_distributed
+from fnav_train.train.distributed import (
+    DistributedContext,
+    StopRequest,
+    collective_failure,
+    init_distributed,
+    rank_lost,
+    restart_store_warning,
+    signal_name,
+)
 from fnav_train.train.during_training import evaluate_during_training
 from fnav_train.train.logger import RunLogger
 from fnav_train.train.optim import build_optimizer, build_schedule
@@ -58,66 +74,112 @@ class TrainResult:
     step: int
     stopped_early: bool
     run_dir: Path
+    #: The signal the run stopped for (SIGTERM, SIGINT), or None.
+    stopped_by: int | None = None
 
 
 def train(config: RunConfig, run_dir: str | Path, *, resume: bool = False,
-          until_step: int | None = None) -> TrainResult:
+          until_step: int | None = None, stop: StopRequest | None = None) -> TrainResult:
     """Trains to ``schedule.total_steps`` (or ``until_step``), writing the run directory.
 
     ``resume=True`` continues from the newest usable checkpoint in ``run_dir/checkpoints`` (the
-    config should be the run's own config.yaml). Collective: every rank calls it."""
+    config should be the run's own config.yaml); so does a torchrun restart of the job that
+    started the run (:func:`fnav_train.run.config.start_run_directory`). SIGTERM and SIGINT stop
+    it after the step, with a checkpoint (``stop``: a :class:`StopRequest` the caller installed,
+    say for a whole DAgger round; else one for the call). A collective that fails because another
+    rank is gone raises :class:`fnav_train.train.distributed.RankLostError`. Collective: every
+    rank calls it."""
     run_dir = Path(run_dir)
-    context = init_distributed(config)
-    try:
-        start = start_run_directory(config, run_dir, context, resume=resume)
-        write_run_tokenizer(config, start.tokenizer, context)
-        stream = DataStream(config, start.tokenizer, context)
-        check_instructions_readable(config, stream.chat, context)
-        precision = autocast(config, context.device)
-        if (warning := low_precision_weights_warning(config)) is not None:
-            context.print(warning)
-        model = build_model(config, stream.chat)
-        seed_everything(config.train.seed + context.rank)
-        module = parallelize(model, config, context)
-        model.train()
-        optimizer = build_optimizer(model, config)
-        scheduler = build_schedule(optimizer, config)
-        state = TrainingState(config, run_dir, context, start.settings, model, optimizer, scheduler, stream)
-        if resume:
-            _resume(state, config, run_dir, context, start)
+    with contextlib.ExitStack() as stack:
+        # Installed first: a signal while the run starts stops it after its first step.
+        stop = stop if stop is not None else stack.enter_context(StopRequest())
+        context = init_distributed(config)
+        stage = "starting the run"
+        try:
+            start = start_run_directory(config, run_dir, context, resume=resume)
+            write_run_tokenizer(config, start.tokenizer, context)
+            stream = DataStream(config, start.tokenizer, context)
+            check_instructions_readable(config, stream.chat, context)
+            precision = autocast(config, context.device)
+            for warning in (low_precision_weights_warning(config), restart_store_warning(context)):
+                if warning is not None:
+                    context.print(warning)
+            model = build_model(config, stream.chat)
+            seed_everything(config.train.seed + context.rank)
+            module = parallelize(model, config, context)
+            model.train()
+            optimizer = build_optimizer(model, config)
+            scheduler = build_schedule(optimizer, config)
+            state = TrainingState(config, run_dir, context, start.settings, model, optimizer, scheduler, stream)
+            if start.resume:
+                stage = "loading the newest checkpoint"
+                _resume(state, config, run_dir, context, start)
 
-        total_steps = config.schedule.total_steps
-        last_step = total_steps if until_step is None else min(total_steps, until_step)
-        if state.step >= last_step:
-            context.print(f"already at step {state.step} of {total_steps}: nothing to do")
-            return TrainResult(state.step, stopped_early=state.step < total_steps, run_dir=run_dir)
-        with RunLogger(run_dir, config, context, model, state.step, resumed=resume) as logger, StopRequest() as stop:
-            while state.step < last_step:
-                result = optimizer_step(state, module, config, context, precision)
-                step = state.step
-                closed_loop, evaluation_s = None, 0.0
-                evaluate = config.eval.world is not None and (step % config.eval.every == 0 or step == last_step)
-                if evaluate:
-                    started = time.perf_counter()
-                    closed_loop = evaluate_during_training(model, stream.chat, start.history, config, run_dir,
-                                                           context, step, precision)
-                    evaluation_s = time.perf_counter() - started
-                logger.step_done(result, state, log=step % config.logging.every == 0 or step == last_step or evaluate,
-                                 closed_loop=closed_loop, evaluation_s=evaluation_s)
-                stopping = stop.agreed(context)
-                if step % config.checkpoint.every == 0 or step == last_step or stopping:
-                    state.save()
-                if stopping:
-                    context.print(f"stopped by SIGTERM after step {step}; continue with: fnav-train resume {run_dir}")
-                    break
-        if state.step < total_steps:
-            context.print(f"stopped at step {state.step} of {total_steps}; continue with: fnav-train resume {run_dir}")
-        else:
-            context.print(f"finished: {total_steps} steps; checkpoint "
-                          f"{state.manager.directory / step_dir_name(state.step)}")
-        return TrainResult(state.step, stopped_early=state.step < total_steps, run_dir=run_dir)
-    finally:
-        context.close()
+            total_steps = config.schedule.total_steps
+            last_step = total_steps if until_step is None else min(total_steps, until_step)
+            if state.step >= last_step:
+                context.print(f"already at step {state.step} of {total_steps}: nothing to do")
+                return TrainResult(state.step, stopped_early=state.step < total_steps, run_dir=run_dir)
+            stopped_by = None
+            with RunLogger(run_dir, config, context, model, state.step, resumed=start.resume) as logger:
+                while state.step < last_step:
+                    stage = f"step {state.step + 1}"
+                    result = optimizer_step(state, module, config, context, precision)
+                    step = state.step
+                    closed_loop, evaluation_s = None, 0.0
+                    evaluate = config.eval.world is not None and (step % config.eval.every == 0 or step == last_step)
+                    if evaluate:
+                        stage = f"the closed-loop evaluation after step {step}"
+                        started = time.perf_counter()
+                        closed_loop = evaluate_during_training(model, stream.chat, start.history, config, run_dir,
+                                                               context, step, precision)
+                        evaluation_s = time.perf_counter() - started
+                    stage = f"logging step {step}"
+                    logger.step_done(result, state,
+                                     log=step % config.logging.every == 0 or step == last_step or evaluate,
+                                     closed_loop=closed_loop, evaluation_s=evaluation_s)
+                    stage = f"the agreement after step {step} whether to stop"
+                    stopped_by = stop.agreed(context)
+                    if step % config.checkpoint.every == 0 or step == last_step or stopped_by:
+                        stage = f"saving checkpoint {step_dir_name(step)}"
+                        _save(state, run_dir)
+                    if stopped_by:
+                        context.print(f"stopped by {signal_name(stopped_by)} after step {step}; continue with: "
+                                      f"fnav-train resume {run_dir}")
+                        break
+            if state.step < total_steps:
+                if not stopped_by:
+                    context.print(f"stopped at step {state.step} of {total_steps}; continue with: "
+                                  f"fnav-train resume {run_dir}")
+            else:
+                context.print(f"finished: {total_steps} steps; checkpoint "
+                              f"{state.manager.directory / step_dir_name(state.step)}")
+            return TrainResult(state.step, stopped_early=state.step < total_steps, run_dir=run_dir,
+                               stopped_by=stopped_by)
+        except BaseException as e:
+            # DCP's CheckpointException is a BaseException too; only the program's own exits pass.
+            stopping = isinstance(e, KeyboardInterrupt | SystemExit | GeneratorExit)
+            failure = collective_failure(e) if context.several_ranks and not stopping else None
+            if failure is None:
+                raise
+            raise rank_lost(context, failure, stage, _newest_checkpoint(config, run_dir), run_dir) from e
+        finally:
+            context.close()
+
+
+def _save(state: TrainingState, run_dir: Path) -> None:
+    """The step's checkpoint; one that cannot be written (a full disk) stops the run, saying how
+    to continue once it can."""
+    try:
+        state.save()
+    except CheckpointError as e:
+        raise CheckpointError(f"{e}; then continue with: fnav-train resume {run_dir}") from None
+
+
+def _newest_checkpoint(config: RunConfig, run_dir: Path) -> str | None:
+    """The newest complete checkpoint of the run (read here, no collective), for a message."""
+    usable, _ = CheckpointManager(run_dir / "checkpoints", config.checkpoint.keep_last, report=None).candidates()
+    return str(usable[0][1]) if usable else None
 
 
 def _resume(state: TrainingState, config: RunConfig, run_dir: Path, context: DistributedContext,
