@@ -26,7 +26,8 @@ The reference agents are evaluated once on the same episodes.
 
 Every run's result is kept in --work (``results/*.json``), so the bench resumes and can be filled
 in over several sittings; ``--table-only`` writes the table and curve from what is there.
-Writes ``table.md``, ``results.json`` and ``curve.png`` to --out.
+Writes ``table.md``, ``results.json`` and ``curve.png`` to --out, and the runs' report
+(``fnav-train report``) to ``--work/report/index.html``.
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ CURVE_ROWS = ("policy only", "all four")
 #: Held fixed for every row, kept and future, so that the rows compare: the recipe's STOP weight
 #: when the ablation ran (8; the demo's is now 12, which brought STOP recall over 0.5, issue 25).
 ABLATION_SETTINGS = ["objectives.policy_class_weights=[8.0,1.0,1.5,1.5]"]
+#: Episodes per run shown as cards in the report (its tables cover every episode).
+REPORT_CARDS = 24
 
 
 def _slug(label: str, seed: int) -> str:
@@ -311,8 +314,16 @@ def main() -> None:
     (args.out / "table.md").write_text(text + "\n")
     (args.out / "results.json").write_text(json.dumps({"results": results, "baselines": baselines}, indent=1))
     plot_curve(results, args.out / "curve.png")
+    # The runs' page: their recipes, curves and closed-loop tables side by side, and the first
+    # REPORT_CARDS episodes of each as cards saying which rows solved them. In --work: its images
+    # are many, and --out is kept in the repository.
+    runs = [result["run"] for result in results if (Path(result["run"]) / "config.yaml").exists()]
+    if runs:
+        _cli("report", *runs, "--world", str(prepared.world), "--evaluation", f"bench-{args.episodes}",
+             "--episodes", str(REPORT_CARDS), "--out", str(args.work / "report"))
     print(text)
-    print(f"wrote {args.out / 'table.md'}, results.json, curve.png")
+    print(f"wrote {args.out / 'table.md'}, results.json, curve.png"
+          + (f"; the runs' report: {args.work / 'report' / 'index.html'}" if runs else ""))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@
 #   model from scratch, all four objectives, the closed-loop learning curve while it trains) ->
 #   open-loop and closed-loop evaluation on held-out houses (VLN-CE metrics with 95% intervals,
 #   against the random and forward-then-stop agents, and with the instructions shuffled) ->
-#   tables and pictures.
+#   tables, pictures and the report page.
 # Usage: scripts/demo.sh [OUT_DIR]   (default: ./fnav-demo; its contents are replaced)
 # Environment: FNAV_DEMO_STEPS (training steps, default: the recipe's), FNAV_DEMO_EPISODES
 # (closed-loop episodes, default 100), FNAV_DEMO_MAX_STEPS (closed-loop step limit, default 120:
@@ -54,8 +54,12 @@ fnav-train eval "$out/run" --dataset "$out/datasets/val_unseen" --batch-size 32
 fnav-train eval "$out/run" --world "$world" --split val_unseen --episodes "$episodes" --max-steps "$max_steps"
 fnav-train eval "$out/run" --world "$world" --split val_unseen --episodes "$episodes" --max-steps "$max_steps" \
   --shuffle-instructions --no-baselines --maps 0
+# 6. The report: recipe, curves, tables and one card per held-out episode and agent (its map, the
+#    frames the agent saw, the actions it took), one page to open from the file system.
+fnav-train report "$out/run" --out "$out/run/report"
 set +x
 echo
 echo "demo done in $(( $(date +%s) - started )) s. Pictures: $out/run/plots/losses.png, $out/run/eval/closed_loop/val_unseen/maps.png"
 echo "Tables: $out/run/eval/open_loop.json, $out/run/eval/closed_loop/val_unseen/table.md," \
   "$out/run/eval/closed_loop/val_unseen-shuffled/table.md"
+echo "Report: $out/run/report/index.html (open it in a browser: file://$out/run/report/index.html)"

@@ -35,6 +35,8 @@ gate() {
 }
 
 gate "set-up" bash "$root/scripts/setup.sh"
+# Headless Chromium and chromedriver for the page tests (tests/test_view.py, tests/train/test_report.py).
+gate "set-up (browser)" bash "$root/scripts/setup-browser.sh"
 # The released FutureNav stack (transformers 4.57) for the parity tests against ../shared/reference;
 # without that folder (a user's fresh clone) those tests skip and the stack is not needed.
 if [[ -d "$root/../shared/reference/futurenav-release" ]]; then

@@ -13,6 +13,7 @@ import fnav_data
 from fnav_data import synth
 from fnav_helpers import SIZE, Sample, build, make_inputs
 from strict_skips import pytest_make_collect_report, pytest_runtest_makereport  # noqa: F401 (hooks)
+from browser import browser  # noqa: F401 (the fixture of the page tests)
 
 
 @pytest.fixture(scope="session")

@@ -16,8 +16,9 @@ PACKAGES = {"fnav_data": ROOT / "python" / "fnav_data", "fnav_train": ROOT / "sr
 #: ``actions`` and ``atomic``, which import no wing). The README's Layout section draws this.
 TRAINER_WINGS = {
     "cli": {"commands", "run"},
-    "commands": {"train", "serve", "evaluate", "run", "model"},
+    "commands": {"train", "serve", "evaluate", "report", "run", "model"},
     "train": {"serve", "evaluate", "run", "model"},
+    "report": {"evaluate", "run", "model"},
     "serve": {"run", "model"},
     "evaluate": {"model"},
     "run": {"model"},

@@ -12,9 +12,13 @@ library call, and the hints that name their flags; split, the hints would import
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import os
+import signal
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +26,7 @@ from pathlib import Path
 from fnav_data import _core, errors
 from fnav_data.encoders import DEFAULT_DEVICE
 from fnav_data.features import DEFAULT_ENCODE_BATCH
+from fnav_data.view import add_view_command
 
 PROG = "fnav-data"
 
@@ -72,6 +77,9 @@ partitioned builds (one machine per part, e.g. a Slurm array; then merge):
   fnav-data merge parts/* --out data/full
   Every part reads all the inputs and writes its own run of whole trajectories, balanced by
   frames; each part is a dataset of its own. The merge is the dataset one build would make.
+
+stopping: SIGINT (Ctrl-C) or SIGTERM stops the build at the next trajectory or shard (exit 130 or
+  143); it removes what it wrote, and the same command builds again from the beginning.
 """.replace("{languages}", _core.DEFAULT_RXR_LANGUAGES)
 
 
@@ -496,6 +504,7 @@ def add_encode_features_command(subcommands) -> None:
 
             output: DIR/features/NAME/{targets.npy (float16 [frames, dim]), valid.npy, stats.npy, meta.json}.
             A rerun skips finished blocks; a killed run never leaves a block marked valid that is not.
+            SIGINT or SIGTERM stops it after the current batch, its finished blocks kept (exit 130 or 143).
 
             examples:
               fnav-data encode-features data/r2r --encoder random-projection
@@ -639,6 +648,7 @@ COMMANDS: list[Callable] = [
     add_feature_stats_command,
     add_synth_world_command,
     add_make_sample_command,
+    add_view_command,
 ]
 
 
@@ -658,7 +668,10 @@ def build_parser() -> argparse.ArgumentParser:
               fnav-data feature-stats DIR NAME                  # their covariance and whitening
               fnav-data verify DIR                              # every CRC and index entry
               fnav-data export DIR --format futurenav-json OUT.json
-            run `fnav-data COMMAND --help` for each command's options."""),
+            run `fnav-data COMMAND --help` for each command's options.
+
+            SIGINT (Ctrl-C) or SIGTERM stops a command, saying where (exit 130 or 143); build-shards, merge
+            and encode-features, stopped or failing (a full disk), leave their output complete or absent."""),
     )
     p.add_argument("--version", action="version", version=f"fnav-data {_core.__version__}")
     subcommands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -675,11 +688,36 @@ _FLAGS = {
 }
 
 
+#: A full disk (or quota): what was being written is removed, and a rerun with space does the rest.
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+#: What rerunning the same command does after a stop or a full disk, per command.
+_RERUN = {
+    "build-shards": "a build starts again from the beginning (and writes the same bytes)",
+    "merge": "the parts are untouched",
+    "encode-features": "it keeps the blocks already encoded and encodes the others",
+}
+
+#: The signals that stop a command at a safe point; its exit status is then 128 + the signal's
+#: number, as a shell reports a process the signal ended (130 for SIGINT, 143 for SIGTERM).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 def _describe(e: BaseException) -> str:
     """The message, with a library option named by its flag."""
     if isinstance(e, errors.OptionError) and e.option in _FLAGS:
         return f"{_FLAGS[e.option]}: {e.detail}"
+    if isinstance(e, OSError) and e.errno in _NO_SPACE:
+        return f"{e.filename}: {os.strerror(e.errno)} ({errno.errorcode[e.errno]})"
     return str(e)
+
+
+def _existing_ancestor(path: str) -> Path:
+    """``path`` or its nearest ancestor that exists (what a failed write removed is gone)."""
+    p = Path(path).absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
 
 
 def _part_holding(file: str | None, parts: list[str]) -> str | None:
@@ -693,6 +731,10 @@ def _part_holding(file: str | None, parts: list[str]) -> str | None:
 def _hint(e: BaseException, args: argparse.Namespace) -> str | None:
     """What to do next, in terms of this command line (the library's messages name no flags)."""
     path = getattr(args, "path", None) or getattr(args, "out", None) or "DIR"
+    if isinstance(e, OSError) and e.errno in _NO_SPACE:
+        then = f"; {_RERUN[args.command]}" if args.command in _RERUN else ""
+        where = _existing_ancestor(e.filename) if e.filename else path
+        return f"free space on the file system of {where}, then rerun the same command{then}"
     if isinstance(e, errors.InputError) and getattr(args, "on_error", None) == "fail":
         return "fix the input, or pass --on-error skip to leave bad episodes out (they are listed)"
     if isinstance(e, errors.DatasetExistsError):
@@ -720,11 +762,55 @@ def _hint(e: BaseException, args: argparse.Namespace) -> str | None:
     return None
 
 
+class _StopOnSignals:
+    """While a command runs, SIGINT and SIGTERM raise ``KeyboardInterrupt`` in the main thread
+    (a long native call stops at its next safe point, see ``fnav_data.errors.Interrupted``) and are
+    recorded; after the first, both are back to their default, so a second one ends the process
+    at once (as a kill would, which leaves the output sound too)."""
+
+    def __init__(self):
+        self.received: list[int] = []
+        self._previous: dict[int, object] = {}
+
+    def _on_signal(self, signum, frame) -> None:
+        self.received.append(signum)
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_DFL)
+        raise KeyboardInterrupt
+
+    def __enter__(self) -> _StopOnSignals:
+        if threading.current_thread() is threading.main_thread():  # only it may set handlers
+            for s in STOP_SIGNALS:
+                self._previous[s] = signal.signal(s, self._on_signal)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+    def report(self, e: KeyboardInterrupt, args: argparse.Namespace) -> int:
+        """Prints where the command stopped and what a rerun does; returns the exit status."""
+        signum = self.received[0] if self.received else signal.SIGINT
+        name = signal.Signals(signum).name
+        if not isinstance(e, errors.Interrupted):  # not inside a stoppable call: nothing to say of it
+            print(f"{PROG}: {name} received", file=sys.stderr)
+            return 128 + signum
+        print(f"{PROG}: {name} received: {e}", file=sys.stderr)
+        if args.command in _RERUN:
+            print(f"{PROG}: hint: rerun the same command; {_RERUN[args.command]}", file=sys.stderr)
+        return 128 + signum
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Runs one subcommand; its exit code: 1 on an error, with its message and what to do next."""
+    """Runs one subcommand; its exit code: 1 on an error, with its message and what to do next;
+    128 + the signal's number when SIGINT or SIGTERM stopped it."""
     args = build_parser().parse_args(argv)
+    stop = _StopOnSignals()
     try:
-        return args.handler(args)
+        with stop:
+            return args.handler(args)
+    except KeyboardInterrupt as e:
+        return stop.report(e, args)
     except (errors.FnavError, OSError, ValueError, TypeError) as e:
         print(f"{PROG}: error: {_describe(e)}", file=sys.stderr)
         hint = _hint(e, args)

@@ -5,8 +5,9 @@ Subcommands, one module each in :mod:`fnav_train.commands`: ``train``, ``resume`
 :mod:`fnav_train.evaluate`), ``export`` (a checkpoint as a released-style model directory,
 :mod:`fnav_train.model.export`), ``serve`` (an exported model to robots over HTTP,
 :mod:`fnav_train.serve.server`), ``spatial-weights``, ``tokenizer``, ``dagger``, ``plan`` (memory and FLOPs of a recipe,
-:mod:`fnav_train.run.plan`) and ``plot`` (the
-losses and learning rates of ``RUN/log.jsonl``). ``eval`` and ``export`` rebuild the model of a
+:mod:`fnav_train.run.plan`), ``plot`` (the
+losses and learning rates of ``RUN/log.jsonl``) and ``report`` (runs as a page for the browser,
+:mod:`fnav_train.report`). ``eval`` and ``export`` rebuild the model of a
 checkpoint with :func:`fnav_train.run.model.load_run_model`, on one process.
 
 Each subcommand's module has one ``add_<name>_command(subcommands)`` function that registers its
@@ -28,6 +29,7 @@ from fnav_train.commands.evaluate import add_eval_command
 from fnav_train.commands.export import add_export_command
 from fnav_train.commands.plan import add_plan_command
 from fnav_train.commands.plot import add_plot_command
+from fnav_train.commands.report import add_report_command
 from fnav_train.commands.train import add_resume_command, add_train_command
 from fnav_train.commands.serve import add_serve_command
 from fnav_train.commands.spatial_weights import add_spatial_weights_command
@@ -37,7 +39,7 @@ from fnav_train.commands.tokenizer import add_tokenizer_command
 #: Every subcommand's registration, in the order --help lists them.
 COMMANDS: list[Callable] = [add_train_command, add_resume_command, add_eval_command, add_export_command,
                             add_serve_command, add_spatial_weights_command, add_tokenizer_command, add_dagger_command,
-                            add_plan_command, add_plot_command]
+                            add_plan_command, add_plot_command, add_report_command]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,8 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _is_main_process() -> bool:
-    return os.environ.get("RANK", "0") == "0"
+def _reports(error: Exception) -> bool:
+    """Whether this process prints ``error``: rank 0 (every rank raises it), or the rank the error
+    names (rank 0 may be the one that is gone)."""
+    return os.environ.get("RANK", "0") == str(getattr(error, "reporting_rank", 0))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,8 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.handler(args)
     except FnavTrainError as e:
-        if _is_main_process():
-            print(f"{PROG}: error: {e}", file=sys.stderr)
+        if _reports(e):
+            print(f"{PROG}: error: {e}", file=sys.stderr, flush=True)
         return 2 if isinstance(e, ConfigError) else 1
 
 
