@@ -413,6 +413,10 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
           f"{longest:.1f} | {answered / max(1, calls):.1f} | {health['split_batches']} | {len(counts.mismatched)} | "
           f"{len(counts.server_errors)} | "
           f"{sizes[0]:.0f} / {sizes[-1]:.0f} / {max(sizes):.0f} | {slope_text} |")
+    minutes = {}
+    for t, b in rss:
+        minutes.setdefault(int(t // 60), b)
+    print("RSS at each minute (MiB): " + ", ".join(f"{m}: {b / 2**20:.0f}" for m, b in sorted(minutes.items())))
     print("hostile requests by kind and status: " + ", ".join(f"{k} x{n}" for k, n in sorted(counts.statuses.items())))
     for problem in (counts.server_errors + [f"answers unlike alone: {m}" for m in counts.mismatched])[:10]:
         print(f"  PROBLEM {problem}")

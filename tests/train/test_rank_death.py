@@ -92,8 +92,9 @@ def test_without_restarts_the_survivor_names_the_lost_rank_in_time_and_resume_co
     assert time.monotonic() - killed < TIMEOUT_S  # the peer's closed connection, not the timeout, ends it
     err = watched.err
     assert re.search(rf"fnav-train: error: rank 1 of 2 is gone \(its process ended\): rank 0's collective in "
-                     rf"{IN_STEP_5} failed \(.*Connection reset by peer\); the newest complete checkpoint is "
-                     rf"{re.escape(str(run / 'checkpoints' / 'step-0000003'))}; continue with: fnav-train resume "
+                     rf"{IN_STEP_5} failed \(.*Connection (reset|closed) by peer.*\); "  # gloo says either
+                     rf"the newest complete checkpoint is {re.escape(str(run / 'checkpoints' / 'step-0000003'))}; "
+                     r"continue with: fnav-train resume "
                      rf"{re.escape(str(run))}\n", err), err
     assert re.search(r"Root Cause.*\n(.*\n)*?\s+rank\s+: 1 .*\n(.*\n)*?\s+exitcode\s+: -9", err), err  # torchrun's
     assert [line["step"] for line in read_log(run)] == [1, 2, 3, 4]  # step 5 never ended

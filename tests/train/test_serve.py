@@ -132,6 +132,18 @@ async def post_frame(client, session: str, frame: bytes, content_type: str = "im
                       headers={"Content-Type": content_type})
 
 
+async def post_until_stop(client, session: str, frames: list[bytes]) -> list[dict]:
+    """Posts ``frames`` one at a time, each answered 200, until the one answered STOP; the replies."""
+    replies = []
+    for frame in frames:
+        status, reply = await post_frame(client, session, frame)
+        assert status == 200, reply
+        replies.append(reply)
+        if reply["done"]:
+            break
+    return replies
+
+
 # ----------------------------------------------------------------------------- frames
 def test_decode_frame_gives_the_pixels_the_training_frames_decode_to_as_rgb_uint8():
     jpeg = jpeg_frames(1, seed=3)[0]
@@ -157,13 +169,7 @@ def test_an_episode_over_http_acts_exactly_like_the_agent_run_directly(model_dir
         assert health["sessions"] == 0
         session = await open_session(client, episode_id="ep-7")
         assert (await call(client, "GET", "/health"))[1]["sessions"] == 1
-        replies = []
-        for frame in frames:
-            status, reply = await post_frame(client, session, frame)
-            assert status == 200, reply
-            replies.append(reply)
-            if reply["done"]:
-                break
+        replies = await post_until_stop(client, session, frames)
         status, after_stop = await post_frame(client, session, frames[-1])
         assert status == 409 and "STOP" in after_stop["error"], after_stop
         status, closed = await call(client, "DELETE", f"/sessions/{session}")
@@ -262,14 +268,7 @@ def test_concurrent_sessions_are_answered_in_batches_each_exactly_as_alone(make_
                 for k, (instruction, count, size) in enumerate(FLEET)]
 
     async def robot(client, instruction, frames):
-        session, replies = await open_session(client, instruction, episode_id=instruction), []
-        for frame in frames:
-            status, reply = await post_frame(client, session, frame)
-            assert status == 200, reply
-            replies.append(reply)
-            if reply["done"]:
-                break
-        return replies
+        return await post_until_stop(client, await open_session(client, instruction, episode_id=instruction), frames)
 
     async def scenario(client):
         replies = await asyncio.gather(*(robot(client, instruction, frames) for instruction, frames in episodes))
