@@ -75,6 +75,16 @@ class ImageError(InputError):
 
     fields = InputError.fields + ("image",)
 
+    @property
+    def reason(self) -> str:
+        """What is wrong with the image, without the message's "image N of the batch: "."""
+        return self.message.removeprefix(f"image {self.image} of the batch: ")
+
+    def at(self, position: int) -> ImageError:
+        """The same error for the image at ``position`` of a larger batch."""
+        fields = {name: getattr(self, name) for name in self.fields}
+        return ImageError(f"image {position} of the batch: {self.reason}", **{**fields, "image": position})
+
 
 class DatasetExistsError(FnavError):
     """The output directory already holds a dataset (``file``); pass ``overwrite=True`` to replace it."""

@@ -230,7 +230,7 @@ class FutureNavAgent:
                              + ("" if encoded is None else f" and {len(encoded)} encoded frames"))
         if len({id(episode) for episode in episodes}) != len(episodes):
             raise ValueError("an episode is given twice in one batch")
-        shapes = [_frame_shape(rgb, None if encoded is None else encoded[k]) for k, rgb in enumerate(frames)]
+        shapes = [_frame_shape(rgb, None if encoded is None else encoded[k], k) for k, rgb in enumerate(frames)]
         for episode, shape in zip(episodes, shapes):  # before anything changes: a refused frame leaves no trace
             if episode.frame_shape is not None and shape != episode.frame_shape:
                 raise ValueError(f"episode {episode.episode_id!r}: a frame of shape {shape} after frames of "
@@ -340,10 +340,7 @@ class FutureNavAgent:
             except ImageError as error:  # its position in this size's group, made the batch's
                 if error.image is None or not 0 <= error.image < len(indices):
                     raise
-                position = indices[error.image]
-                reason = str(error).removeprefix(f"image {error.image} of the batch: ")
-                raise ImageError(f"image {position} of the batch: {reason}", problem=error.problem, file=error.file,
-                                 record=error.record, field=error.field, image=position) from None
+                raise error.at(indices[error.image]) from None
             for k, index in enumerate(indices):
                 episodes[index].stream = streams[k] if streamed else None
                 encoded[index] = _Frame(png=pngs[index], grid_thw=grid[k].clone(), image=vision.pooler_output[k],
@@ -436,15 +433,20 @@ class FutureNavAgent:
         return batch
 
 
-def _frame_shape(rgb: np.ndarray | None, data: bytes | None) -> tuple[int, ...]:
-    """A frame's ``[H, W, 3]`` shape: its pixels', or its bytes' header's (they decode to RGB)."""
+def _frame_shape(rgb: np.ndarray | None, data: bytes | None, position: int) -> tuple[int, ...]:
+    """A frame's ``[H, W, 3]`` shape: its pixels', or its bytes' header's (they decode to RGB);
+    a header that does not check is an ``ImageError`` naming the frame's ``position``."""
     if rgb is not None:
         return tuple(np.asarray(rgb).shape)
     if data is None:
         raise ValueError("a frame needs its pixels or its encoded bytes")
+    from fnav_data import ImageError
     from fnav_data.pixels import check_image
 
-    _, width, height = check_image(data)
+    try:
+        _, width, height = check_image(data)
+    except ImageError as error:
+        raise error.at(position) from None
     return (height, width, 3)
 
 

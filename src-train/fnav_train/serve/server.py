@@ -201,8 +201,9 @@ def decode_frame(data: bytes, *, max_pixels: int = MAX_FRAME_PIXELS) -> np.ndarr
         raise _undecodable(data, error) from None
 
 
-def _undecodable(data: bytes, error: Exception) -> BadRequest:
-    reason = str(error).removeprefix("image 0 of the batch: ")
+def _undecodable(data: bytes, error) -> BadRequest:
+    """The refusal of one frame's bytes, from the ``fnav_data.ImageError`` of checking or decoding them."""
+    reason = error.reason
     if "unknown magic bytes" in reason:
         return BadRequest(f"the body ({len(data)} bytes, starting {data[:8]!r}) is not a JPEG or PNG image")
     return BadRequest(f"the image ({len(data)} bytes) could not be decoded: {reason}")
@@ -501,15 +502,16 @@ class RobotServer:
         try:
             actions = self.agent.act_batch([step.session.episode for step in steps], [step.rgb for step in steps],
                                            [step.encoded for step in steps])
-        except ImageError as error:
-            refused = error.image if error.image is not None and 0 <= error.image < len(steps) else 0
-            width, height = steps[refused].size
-            reason = str(error).removeprefix(f"image {error.image} of the batch: ")
-            others = self._answer(steps[:refused] + steps[refused + 1:])
-            return [*others[:refused], BadRequest(f"the frame ({width}x{height}) cannot be used: {reason}"),
-                    *others[refused:]]
         except Exception as error:
-            if len(steps) > 1:
+            refused = error.image if isinstance(error, ImageError) else None
+            if isinstance(error, ImageError) and len(steps) == 1:
+                refused = 0
+            if refused is not None and 0 <= refused < len(steps):
+                width, height = steps[refused].size
+                others = self._answer(steps[:refused] + steps[refused + 1:])
+                return [*others[:refused], BadRequest(f"the frame ({width}x{height}) cannot be used: {error.reason}"),
+                        *others[refused:]]
+            if len(steps) > 1:  # the model failed, or a refused frame it could not name: each alone
                 with self._batch_sizes_lock:
                     self.split_batches += 1
                 return [outcome for step in steps for outcome in self._answer([step])]
