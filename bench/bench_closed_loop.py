@@ -22,17 +22,19 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "train"))  # learning_world: the test scaffolding
 WORLD_CPU = ROOT / "src-train" / "configs" / "world-cpu.yaml"
 
 
 def prepare(work: Path) -> tuple[Path, Path]:
     from fnav_data.world import WorldOptions
     from fnav_train import cli
-    from fnav_train.train.learning_world import prepare_learning_world
+    from learning_world import prepare_learning_world
 
     prepared = prepare_learning_world(work, WorldOptions(episodes={"train": 160, "val_unseen": 40}))
     run = work / "run"

@@ -4,7 +4,7 @@
         [--rows all] [--dagger-seeds 1] [--out bench/results/world_ablation] [--table-only]
 
 The world, shards and frozen random tiny-VGGT feature cache are the demo's
-(``fnav_train.train.learning_world.prepare_learning_world``: ``fnav-data synth-world``'s defaults), made
+(``tests/train/learning_world.py``'s ``prepare_learning_world``: ``fnav-data synth-world``'s defaults), made
 once under --work. The recipe is the demo's, ``src-train/configs/world-cpu.yaml``, with STOP's class
 weight held at 8 (:data:`ABLATION_SETTINGS`), with the
 objectives switched per row and ``model.init_seed`` = ``data.seed`` = the seed:
@@ -35,10 +35,12 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "train"))  # learning_world: the test scaffolding
 WORLD_CPU = ROOT / "src-train" / "configs" / "world-cpu.yaml"
 ROWS = {
     "policy only": {"inverse": False, "forward": False, "gen": False},
@@ -276,7 +278,7 @@ def main() -> None:
                         "default all): " + "; ".join(ORDER))
     parser.add_argument("--table-only", action="store_true", help="write the table and curve of what --work holds")
     args = parser.parse_args()
-    from fnav_train.train.learning_world import prepare_learning_world
+    from learning_world import prepare_learning_world
     from fnav_train.run.config import load_run_config
 
     args.work.mkdir(parents=True, exist_ok=True)

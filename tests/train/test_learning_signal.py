@@ -25,7 +25,7 @@ import pytest
 
 from fnav_data.world import WorldOptions
 from fnav_train import cli
-from fnav_train.train.learning_world import prepare_learning_world
+from learning_world import prepare_learning_world
 
 WORLD_CPU = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "world-cpu.yaml"
 #: Smaller than the demo's world (fnav-data synth-world's defaults), for minutes, not a quarter hour.

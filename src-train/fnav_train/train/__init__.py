@@ -12,7 +12,6 @@
 - :mod:`.step`: one optimizer step (gradient accumulation, clipping);
 - :mod:`.logger`: the run's log, throughput and FLOPs utilisation; :mod:`.rng`: random state;
 - :mod:`.during_training`: the closed loop in the built-in world while training (``eval.world``);
-- :mod:`.dagger`: DAgger rounds in the built-in world on top of a run;
-- :mod:`.learning_world`: the built-in world prepared for training (tests, benchmarks).
+- :mod:`.dagger`: DAgger rounds in the built-in world on top of a run.
 
 Imports the model, run, serve and evaluate wings."""

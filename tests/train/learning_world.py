@@ -1,11 +1,13 @@
-"""The built-in world prepared for training: the world, the frozen random tiny-VGGT weights, the
-train and val_unseen shards and their ``targets`` feature caches, made step by step (what is
-already complete under the root is reused).
+"""Test scaffolding: the built-in world prepared for training, what ``scripts/demo.sh`` does with the
+command line, as one function: the world, the frozen random tiny-VGGT weights, the train and
+val_unseen shards and their ``targets`` feature caches, made step by step (what is already
+complete under the root is reused).
 
-``scripts/demo.sh`` does the same with the command line; the miniature ablation
-(``bench/bench_world_ablation.py``) and the learning test (``tests/train/test_learning_signal.py``)
-use this function, the first with the demo's world (``fnav-data synth-world``'s defaults), the
-second with a smaller one, and both with the demo's recipe (``src-train/configs/world-cpu.yaml``).
+The learning test (``tests/train/test_learning_signal.py``) uses it with a small world, the
+miniature ablation (``bench/bench_world_ablation.py``) and the closed-loop bench
+(``bench/bench_closed_loop.py``) with the demo's (``fnav-data synth-world``'s defaults) or their
+own; all with the demo's recipe (``src-train/configs/world-cpu.yaml``). No product module imports
+it (``tests/test_layout.py``).
 """
 
 from __future__ import annotations
