@@ -15,13 +15,18 @@ from __future__ import annotations
 import argparse
 import functools
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 from transformers import Qwen3VLForConditionalGeneration
 
 from fnav_train import FutureNavModel, ObjectiveConfig
-from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
+from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "train"))
+from tiny_batches import synthetic_batch  # noqa: E402 (test scaffolding, from tests/train)
 
 POLICY_ONLY = ObjectiveConfig(forward=False, inverse=False, gen=False)
 ALL_FOUR = ObjectiveConfig()

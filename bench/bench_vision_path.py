@@ -14,14 +14,19 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionAttention, Qwen3VLVisionPatchEmbed
 
 from fnav_train import FutureNavModel
-from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
+from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config
 from fnav_train.model.vision_tower import BatchedVisionAttention, MatmulPatchEmbed
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "train"))
+from tiny_batches import synthetic_batch  # noqa: E402 (test scaffolding, from tests/train)
 
 
 class Paths:

@@ -10,7 +10,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 torch.set_num_threads(2)
 
 from fnav_train import FutureNavModel  # noqa: E402
-from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
+from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
+from tiny_batches import synthetic_batch  # noqa: E402
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -19,7 +19,8 @@ from fnav_train.model.export import (
     load_exported,
     parse_size,
 )
-from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config, tiny_qwen3vl_config
+from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config
+from tiny_batches import synthetic_batch
 
 SETTINGS = dict(fusion_alpha=0.3, merger_hidden_dim=48, reference_frame="first", target_norm="standardise")
 

@@ -9,7 +9,8 @@ import torch
 
 from fnav_train import FutureNavModel
 from fnav_train.model.batch import locate_sequence_layout
-from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config
+from fnav_train.model.tiny import tiny_futurenav_config
+from tiny_batches import synthetic_batch
 
 MODES = [("per_frame", "last"), ("per_frame", "first"), ("released", "last"), ("released", "first")]
 

@@ -5,7 +5,8 @@ import torch
 
 from fnav_train import BatchContractError, parse_action_text
 from fnav_train.serve.inference import ActionVocabulary, predict_action
-from fnav_train.model.tiny import IM_END, TINY_ACTION_TOKENS, synthetic_batch
+from fnav_train.model.tiny import IM_END
+from tiny_batches import TINY_ACTION_TOKENS, synthetic_batch
 
 PROMPT_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids")
 

@@ -3,7 +3,8 @@ import torch
 
 from fnav_train import BatchContractError, ObjectiveConfig
 from fnav_train.model.batch import BATCH_KEYS
-from fnav_train.model.tiny import IM_END, synthetic_batch
+from fnav_train.model.tiny import IM_END
+from tiny_batches import synthetic_batch
 
 LOADER_KEYS = {
     "input_ids", "attention_mask", "labels", "mm_token_type_ids", "pixel_values", "image_grid_thw",

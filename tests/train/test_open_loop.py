@@ -15,9 +15,10 @@ from fnav_train.evaluate.open_loop import (
     merge_open_loop,
     write_open_loop,
 )
-from fnav_train.model.tiny import IM_END, synthetic_batch
+from fnav_train.model.tiny import IM_END
+from tiny_batches import synthetic_batch
 
-# Tiny answer tokens (fnav_train.model.tiny.TINY_ACTION_TOKENS): STOP [10], MOVE_FORWARD [11, 12],
+# Tiny answer tokens (tests/train/tiny_batches.py, TINY_ACTION_TOKENS): STOP [10], MOVE_FORWARD [11, 12],
 # TURN_LEFT [13, 14], TURN_RIGHT [13, 15]; one LM-head slot each, so a hidden state picks its argmax.
 SLOT_OF_TOKEN = {10: 0, 11: 1, 12: 2, 13: 3, 14: 4, 15: 5, IM_END: 6}
 DIM = 64  # the tiny spatial encoder's feature width

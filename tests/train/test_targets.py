@@ -18,7 +18,8 @@ from fnav_data.features import feature_stats, open_features
 from fnav_helpers import SIZE, build, streamvln_spec
 from fnav_train import FutureNavModel
 from fnav_train.model.targets import TargetNormaliser, TargetStatisticsError
-from fnav_train.model.tiny import synthetic_batch, tiny_futurenav_config
+from fnav_train.model.tiny import tiny_futurenav_config
+from tiny_batches import synthetic_batch
 
 DIM = 64  # the tiny spatial encoder's feature width
 
