@@ -38,7 +38,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from fnav_data import layouts, synth
+from fnav_data import conventions, synth
 
 REPO = Path(__file__).resolve().parents[1]
 SYNTH_PATH = REPO / "python" / "fnav_data" / "synth.py"  # its hash keys the cached slices
@@ -61,7 +61,7 @@ def fnav_data_prefix() -> list[str] | None:
 
 
 def build_shards_command(prefix: list[str], sl: dict, out_dir: Path, workers: int) -> list[str]:
-    spec = layouts.source_spec("vlnce", sl["episodes_path"], gt=sl["gt_path"], frames=sl["frames_root"])
+    spec = conventions.source_spec("vlnce", sl["episodes_path"], gt=sl["gt_path"], frames=sl["frames_root"])
     return [*prefix, "build-shards", "--source", spec, "--out", str(out_dir), "--workers", str(workers), "--overwrite"]
 
 
@@ -297,7 +297,7 @@ def main(argv=None) -> int:
     slices = make_slices(a.work, a.episodes, (lo, hi), (w, h), a.seed, a.pool_size)
     if a.generate_only:
         for name, sl in slices.items():
-            spec = layouts.source_spec("vlnce", sl["episodes_path"], gt=sl["gt_path"], frames=sl["frames_root"])
+            spec = conventions.source_spec("vlnce", sl["episodes_path"], gt=sl["gt_path"], frames=sl["frames_root"])
             print(f"{name}: {spec}")
         return 0
 

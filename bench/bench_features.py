@@ -28,8 +28,8 @@ import time
 import numpy as np
 
 import fnav_data
-from fnav_data import _core, encoders, layouts, synth
-from fnav_data.features import encode_features
+from fnav_data import _core, conventions, synth
+from fnav_data.features import encode_features, encoders
 
 DIM = 2048
 BATCH = 64
@@ -142,7 +142,7 @@ def bench_encode(args, work):
     src = synth.write_vlnce(os.path.join(work, "enc-src"), n_episodes=args.encode_episodes, size=(640, 480),
                             seed=1, episode_len=(40, 60))
     out = os.path.join(work, "enc-ds")
-    spec = layouts.source_spec("vlnce", src.episodes_path, gt=src.gt_path, frames=src.frames_root)
+    spec = conventions.source_spec("vlnce", src.episodes_path, gt=src.gt_path, frames=src.frames_root)
     fnav_data.build_shards([spec], out)
     ds = fnav_data.open_dataset(out)
     n = ds.num_frames

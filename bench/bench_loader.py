@@ -1,4 +1,4 @@
-"""Training DataLoader throughput: ``fnav_data.torch.FutureNavDataset`` vs the released FutureNav
+"""Training DataLoader throughput: ``fnav_data.loader.FutureNavDataset`` vs the released FutureNav
 data path, and vs a decode-only ceiling, 9 frames per sample, at 0/1/2 DataLoader workers.
 
     python bench/bench_loader.py                       # everything (~5 min on 2 cores; data cached)
@@ -127,8 +127,8 @@ def _cached(marker: Path, params: dict) -> bool:
 
 def prepare_small(work: Path) -> dict:
     import fnav_data
-    from fnav_data import encoders, layouts, synth
-    from fnav_data.features import encode_features
+    from fnav_data import conventions, synth
+    from fnav_data.features import encode_features, encoders
 
     root = work / "small"
     marker = root / "done.json"
@@ -145,7 +145,7 @@ def prepare_small(work: Path) -> dict:
     t0 = time.perf_counter()
     fx = synth.write_vlnce(root / "src", **SMALL)
     ds_path = root / "ds"
-    fnav_data.build_shards([layouts.source_spec("vlnce", fx.episodes_path, frames=fx.frames_root)], ds_path)
+    fnav_data.build_shards([conventions.source_spec("vlnce", fx.episodes_path, frames=fx.frames_root)], ds_path)
     encode_features(ds_path, encoders.RandomPatchProjection(dim=2048), name="vggt")
     json_path = root / "futurenav.json"
     fnav_data.export_futurenav_json(ds_path, json_path)
@@ -171,8 +171,8 @@ def prepare_small(work: Path) -> dict:
 
 def prepare_big(work: Path) -> dict:
     import fnav_data
-    from fnav_data import encoders, synth
-    from fnav_data.features import encode_features
+    from fnav_data import synth
+    from fnav_data.features import encode_features, encoders
 
     root = work / "big"
     marker = root / "done.json"
@@ -196,9 +196,8 @@ def prepare_big(work: Path) -> dict:
 
 def ensure_text_cache(ds_path: Path) -> None:
     """The dataset's text cache for the default prompt (``fnav-data tokenize``), for the first-batch rows."""
-    from fnav_data.text import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
-    from fnav_data.text_cache import find_text_cache
-    from fnav_data.text_cache_writer import write_text_cache
+    from fnav_data.text.chat import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
+    from fnav_data.text import find_text_cache, write_text_cache
 
     if find_text_cache(ds_path, tokenizer_json(), DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE) is None:
         write_text_cache(ds_path, tokenizer_json())
@@ -449,8 +448,7 @@ def batch_size_of(batch, default):
 
 def make_loader(kind: str, info: dict, workers: int, batch: int, seed: int = 0, qwen_source: str = "frame",
                 dtype: str = "float32", shared_slots: int = 16):
-    from fnav_data.sampler import ElasticSampler
-    from fnav_data.torch import FutureNavDataset, make_dataloader
+    from fnav_data.loader import ElasticSampler, FutureNavDataset, make_dataloader
 
     if kind == "ours":
         data = FutureNavDataset(info["dataset"], str(tokenizer_json()), features="vggt", vggt=True,
@@ -502,7 +500,7 @@ def child_throughput(cfg: dict) -> dict:
 
 def child_first_batch(cfg: dict) -> dict:
     from fnav_data.text import ChatTokenizer
-    from fnav_data.torch import FutureNavDataset, make_dataloader
+    from fnav_data.loader import FutureNavDataset, make_dataloader
 
     t_imports = time.perf_counter() - T_START
     t0 = time.perf_counter()
@@ -526,10 +524,9 @@ def child_first_batch(cfg: dict) -> dict:
 
 
 def child_profile(cfg: dict) -> dict:
-    from fnav_data.model_inputs import per_sample_images
+    from fnav_data.loader import FutureNavDataset, per_sample_images
     from fnav_data.pixels import process_images
     from fnav_data.text import image_token_counts
-    from fnav_data.torch import FutureNavDataset
 
     info = json.loads(Path(cfg["info"]).read_text())
     batch = cfg["batch"]
@@ -635,7 +632,7 @@ def child_released_stages(cfg: dict) -> dict:
 def child_host_bytes(cfg: dict) -> dict:
     """Bytes of tensors per batch (what a worker hands over) for each pixel dtype, and the CPU
     time of ``to_model_inputs`` on the uint8 batch (on a GPU that work is the device's)."""
-    from fnav_data.torch import FutureNavDataset
+    from fnav_data.loader import FutureNavDataset
 
     info = json.loads(Path(cfg["info"]).read_text())
     rng = np.random.default_rng(2)

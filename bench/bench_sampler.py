@@ -30,8 +30,8 @@ import time
 from pathlib import Path
 
 import fnav_data
-from fnav_data import layouts, synth
-from fnav_data.sampler import ElasticSampler
+from fnav_data import conventions, synth
+from fnav_data.loader import ElasticSampler
 
 REGION = 4 << 20
 
@@ -42,7 +42,7 @@ def build_dataset(work: Path, episodes: int) -> Path:
         return out
     src = synth.write_vlnce(work / f"src-{episodes}", n_episodes=episodes, size=(640, 480), seed=0,
                             episode_len=(20, 60), pool_size=64)
-    spec = layouts.source_spec("vlnce", src.episodes_path, gt=src.gt_path, frames=src.frames_root)
+    spec = conventions.source_spec("vlnce", src.episodes_path, gt=src.gt_path, frames=src.frames_root)
     fnav_data.build_shards([spec], out, workers=2)
     return out
 

@@ -124,7 +124,7 @@ def child_open(cfg: dict) -> dict:
 
 
 def child_first_batch(cfg: dict) -> dict:
-    from fnav_data.torch import FutureNavDataset, make_dataloader
+    from fnav_data.loader import FutureNavDataset, make_dataloader
 
     t0 = time.perf_counter()
     data = FutureNavDataset(cfg["out"], str(tokenizer_json()), dtype="uint8", threads=1)
@@ -139,7 +139,7 @@ def child_first_batch(cfg: dict) -> dict:
 
 
 def child_sampler(cfg: dict) -> dict:
-    from fnav_data.sampler import ElasticSampler
+    from fnav_data.loader import ElasticSampler
 
     before = rss_status()["VmRSS"]
     t0 = time.perf_counter()
@@ -179,7 +179,7 @@ def main() -> None:
         print(json.dumps(CHILDREN[cfg["mode"]](cfg)))
         return
 
-    from fnav_data.text_cache_writer import write_text_cache
+    from fnav_data.text import write_text_cache
 
     work = Path(args.work)
     results = []

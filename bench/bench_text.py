@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from fnav_data.text import ACTIONS, DEFAULT_SYSTEM_PROMPT, IGNORE_INDEX, ChatTokenizer, collate_text  # noqa: E402
+from fnav_data.text.chat import ACTIONS, DEFAULT_SYSTEM_PROMPT, IGNORE_INDEX, ChatTokenizer, collate_text  # noqa: E402
 
 # The Qwen3-VL-Instruct template's behaviour for these message shapes (see tests/test_text.py).
 TEMPLATE = (

@@ -40,8 +40,8 @@ PREPARE = r"""
 import json, os, sys
 import numpy as np
 import fnav_data
-from fnav_data import _core, encoders, layouts, synth
-from fnav_data.features import encode_features
+from fnav_data import _core, conventions, synth
+from fnav_data.features import encode_features, encoders
 work, frames, hot_frames, src_root = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 DIM = 2048
 small = synth.write_streamvln(os.path.join(work, "tiny-src"), n_videos=1, instructions_per_video=1,
@@ -67,7 +67,7 @@ for name, n in (("store", frames), ("store-hot", hot_frames)):
 # loader: the generated VLN-CE slice, built by this build, with a 2048-d cache.
 fx = json.load(open(os.path.join(src_root, "fixture.json")))
 loader_ds = os.path.join(work, "loader")
-fnav_data.build_shards([layouts.source_spec("vlnce", fx["episodes"], gt=fx["gt"], frames=fx["frames"])], loader_ds,
+fnav_data.build_shards([conventions.source_spec("vlnce", fx["episodes"], gt=fx["gt"], frames=fx["frames"])], loader_ds,
                        overwrite=True)
 encode_features(loader_ds, encoders.RandomPatchProjection(dim=DIM), name="targets", overwrite=True)
 print("ok")
@@ -145,7 +145,7 @@ print(json.dumps({"us_per_batch": 1e6 * (time.perf_counter() - t0) / batches}))
 
 LOADER = r"""
 import json, sys, time, itertools
-from fnav_data.torch import FutureNavDataset, make_dataloader
+from fnav_data.loader import FutureNavDataset, make_dataloader
 path, tokenizer, workers, batches = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 data = FutureNavDataset(path, tokenizer, features="targets", vggt=True, vggt_width=644, threads=1)
 loader = make_dataloader(data, batch_size=4, num_workers=workers, seed=0)

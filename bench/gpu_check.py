@@ -80,9 +80,9 @@ def build_dataset(work: Path, scale: Scale) -> tuple[Path, object]:
     """Generated R2R-CE episodes (JPEG frames), sharded, with a random target cache named ``vggt``
     (the recipes' ``data.features``); kept under ``work`` and reused when its parameters match."""
     import fnav_data
-    from fnav_data import encoders, synth
-    from fnav_data.features import encode_features
-    from fnav_data.layouts import source_spec
+    from fnav_data import synth
+    from fnav_data.features import encode_features, encoders
+    from fnav_data.conventions import source_spec
 
     params = {"frame": list(scale.frame), "feature_dim": scale.feature_dim, "episodes": scale.episodes,
               "episode_steps": scale.episode_steps, "fnav_data": fnav_data.__version__}
@@ -198,7 +198,7 @@ def plan_of(config, device: torch.device, frame: tuple[int, int], text_tokens: i
 def loader_alone(stream, config, device: torch.device, batches: int) -> dict:
     """Samples/s of the run's data stream, each batch made into the model's inputs on ``device``
     (the uint8 path resamples there); the first batch (workers starting) is not timed."""
-    from fnav_data.model_inputs import to_model_inputs
+    from fnav_data.loader import to_model_inputs
 
     stream.next_batch()
     samples = images = 0
@@ -216,7 +216,7 @@ def loader_alone(stream, config, device: torch.device, batches: int) -> dict:
 def device_inputs(config, dataset: Path, index: int, device: torch.device) -> dict:
     """The uint8 path's inputs made on ``device`` against the CPU float32 path's, for one sample:
     equal bit for bit on the CPU (tests/test_model_inputs.py); what the device's kernels give."""
-    from fnav_data.model_inputs import to_model_inputs
+    from fnav_data.loader import to_model_inputs
     from fnav_train.train.data import training_dataset
 
     made = {dtype: training_dataset(config, str(tokenizer_json()), str(dataset), dtype=dtype,

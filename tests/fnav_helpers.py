@@ -22,7 +22,7 @@ import pytest
 
 import fnav_data
 from fnav_data import synth
-from fnav_data.layouts import source_spec
+from fnav_data.conventions import source_spec
 from strict_skips import MISSING_DEPENDENCY
 
 
@@ -56,8 +56,7 @@ def build(tmp_path, *sources, out=None, **opts):
 def build_with_targets(root, *, n_videos: int, seed: int, episode_len: tuple[int, int]) -> Path:
     """A StreamVLN dataset (two instructions per video) under ``root`` with a 64-d ``targets``
     feature cache: the tiny spatial encoder's width, what the trainer's CPU tests train on."""
-    from fnav_data import encoders
-    from fnav_data.features import encode_features
+    from fnav_data.features import encode_features, encoders
 
     fx = synth.write_streamvln(Path(root) / "src", n_videos=n_videos, instructions_per_video=2, size=SIZE,
                                seed=seed, episode_len=episode_len)

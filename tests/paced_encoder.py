@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 
-from fnav_data.encoders import RandomPatchProjection
+from fnav_data.features.encoders import RandomPatchProjection
 
 
 class Paced:

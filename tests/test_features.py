@@ -15,9 +15,10 @@ import pytest
 from PIL import Image
 
 import fnav_data
-from fnav_data import encoders, synth
+from fnav_data import synth
+from fnav_data.features import encode_features, encoders, open_features
 from fnav_data.cli import main
-from fnav_data.features import EncoderOutputError, encode_features, open_features
+from fnav_data.errors import EncoderOutputError
 from fnav_helpers import SIZE, build, streamvln_spec
 
 DIM = 64
@@ -144,8 +145,7 @@ def test_a_rerun_resumes_after_a_crash_and_matches_a_clean_run(dataset, tmp_path
 
 KILL_SCRIPT = textwrap.dedent("""
     import os, signal, sys
-    from fnav_data import encoders
-    from fnav_data.features import encode_features
+    from fnav_data.features import encode_features, encoders
     inner = encoders.RandomPatchProjection(dim={dim})
     calls = [0]
     class Killer:

@@ -30,7 +30,7 @@ from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 import fnav_data  # noqa: E402
-from fnav_data import layouts, synth  # noqa: E402
+from fnav_data import conventions, synth  # noqa: E402
 from fnav_helpers import SIZE, build, chat_spec, vlnce_spec  # noqa: E402
 from ros2_bags import write_bag  # noqa: E402
 
@@ -165,7 +165,7 @@ def test_vlnce_json_fields_mutated(vlnce, edit, target):
         victim = episodes if target == "episodes" else gt
         value = json.loads(gzip.decompress(victim.read_bytes()))
         victim.write_bytes(gzip.compress(_dumps(_mutate_json(value, path, new, delete)).encode(), mtime=0))
-        spec = layouts.source_spec("vlnce", episodes, gt=gt, frames=fx.frames_root)
+        spec = conventions.source_spec("vlnce", episodes, gt=gt, frames=fx.frames_root)
         result = attempt("VLN-CE json.gz fields", [episodes, gt, Path(fx.frames_root)],
                          lambda: _fingerprint(build(work, spec)[0]))
         record("VLN-CE json.gz fields", result, baseline, may_change=True)
@@ -179,7 +179,7 @@ def test_vlnce_gzip_bytes_mutated(vlnce, edit):
         work = Path(work)
         episodes = work / Path(fx.episodes_path).name
         episodes.write_bytes(_byte_edit(Path(fx.episodes_path).read_bytes(), edit))
-        spec = layouts.source_spec("vlnce", episodes, gt=fx.gt_path, frames=fx.frames_root)
+        spec = conventions.source_spec("vlnce", episodes, gt=fx.gt_path, frames=fx.frames_root)
         result = attempt("VLN-CE json.gz bytes", [episodes], lambda: _fingerprint(build(work, spec)[0]))
         # gzip's CRC-32 covers the JSON; the header's time and OS bytes are not part of it.
         record("VLN-CE json.gz bytes", result, baseline, may_change=False)
@@ -191,7 +191,7 @@ def lerobot(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz-lerobot")
     fx = synth.write_lerobot(root / "src", n_scenes=1, episodes_per_scene=2, instructions_per_episode=1, size=SIZE,
                              seed=3, episode_len=(3, 5))
-    out, _ = build(root, layouts.source_spec("lerobot", fx.root))
+    out, _ = build(root, conventions.source_spec("lerobot", fx.root))
     return fx, _fingerprint(out)
 
 
@@ -220,7 +220,7 @@ def test_lerobot_metadata_mutated(lerobot, edit, target):
                                                                               else [lines])))
         else:
             victim.write_text(_dumps(_mutate_json(json.loads(victim.read_text()), path, new, delete)))
-        spec = layouts.source_spec("lerobot", root)
+        spec = conventions.source_spec("lerobot", root)
         result = attempt("LeRobot metadata", [root], lambda: _fingerprint(build(Path(work), spec)[0]))
         record("LeRobot metadata", result, baseline, may_change=True)
 
@@ -235,7 +235,7 @@ def test_lerobot_tables_and_frames_mutated(lerobot, edit, which, kind):
         files = sorted(root.rglob(f"*.{kind}"))
         victim = files[which % len(files)]
         victim.write_bytes(_byte_edit(victim.read_bytes(), edit))
-        spec = layouts.source_spec("lerobot", root)
+        spec = conventions.source_spec("lerobot", root)
         result = attempt(f"LeRobot {kind} bytes", [root], lambda: _fingerprint(build(Path(work), spec)[0]))
         # A flipped bit inside a JPEG's entropy-coded data is a valid, different picture (JPEG has
         # no checksum); a parquet page change may be a valid different value (no CRC written).
@@ -295,7 +295,7 @@ def test_chat_jsonl_mutated(chat, edit, line_edit):
                                                                       else [mutated])))
         else:
             victim.write_bytes(_byte_edit(Path(fx.path).read_bytes(), line_edit))
-        spec = layouts.source_spec("chat", victim)
+        spec = conventions.source_spec("chat", victim)
         result = attempt("chat JSONL", [work / "src"], lambda: _fingerprint(build(work, spec)[0]))
         record("chat JSONL", result, baseline, may_change=True)
 

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import fnav_data
-from fnav_data import cli, layouts, synth
+from fnav_data import cli, conventions, synth
 from fnav_helpers import SIZE, build, needs_qwen_tokenizer, qwen_tokenizer_json
 
 TOKENIZER = qwen_tokenizer_json()
@@ -27,7 +27,7 @@ def scenes(tmp_path_factory):
 
 
 def lerobot_spec(fx, **options) -> str:
-    return layouts.source_spec("lerobot", fx.root, **options)
+    return conventions.source_spec("lerobot", fx.root, **options)
 
 
 def test_scene_roots_build_into_one_episode_per_instruction_over_frames_stored_once(tmp_path, scenes):
@@ -67,7 +67,7 @@ def test_the_camera_option_picks_the_frames_and_an_absent_camera_is_named(tmp_pa
 
 def test_one_scene_root_is_a_source_too(tmp_path, scenes):
     scene = scenes.scenes[0]
-    _, m = build(tmp_path, layouts.source_spec("lerobot", Path(scenes.root) / scene))
+    _, m = build(tmp_path, conventions.source_spec("lerobot", Path(scenes.root) / scene))
     assert m["counts"]["trajectories"] == 3 - sum(1 for s, _ in scenes.look_down if s == scene)
 
 
@@ -209,7 +209,7 @@ def test_a_v3_root_is_refused_with_what_the_reader_takes(tmp_path, one_scene):
 
 @needs_qwen_tokenizer
 def test_a_built_interndata_set_trains_through_the_loader(tmp_path, scenes, capsys):
-    from fnav_data.torch import FutureNavDataset, make_dataloader
+    from fnav_data.loader import FutureNavDataset, make_dataloader
 
     out = tmp_path / "ds"
     assert cli.main(["build-shards", "--source", lerobot_spec(scenes), "--out", str(out), "-q"]) == 0

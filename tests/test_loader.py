@@ -10,9 +10,10 @@ import pytest
 import torch
 
 import fnav_data
-from fnav_data import encoders, synth
-from fnav_data.features import encode_features
-from fnav_data.torch import BATCH_KEYS, OPTIONAL_BATCH_KEYS, FutureNavDataset, MissingTargetError, make_dataloader
+from fnav_data import synth
+from fnav_data.features import encode_features, encoders
+from fnav_data.errors import MissingTargetError
+from fnav_data.loader import BATCH_KEYS, OPTIONAL_BATCH_KEYS, FutureNavDataset, make_dataloader
 from fnav_helpers import SIZE, build, needs_qwen_tokenizer, qwen_tokenizer_json, streamvln_spec
 
 
@@ -199,10 +200,10 @@ def test_worker_batches_equal_in_process_batches_through_shared_slots_or_not(dat
 
 
 def test_a_shared_slot_is_held_while_its_tensors_live_and_then_reused(dataset):
-    from fnav_data import torch as fnav_torch
+    from fnav_data.loader import batches
 
     data = make(dataset, shared_slots=4)
-    slots = fnav_torch._SHARED_SLOTS[data._slots_key]
+    slots = batches._SHARED_SLOTS[data._slots_key]
     it = iter(make_dataloader(data, batch_size=2, num_workers=1, seed=0, prefetch_factor=1, persistent_workers=True))
     first = next(it)
     held = [s for s in range(slots.slots) if slots.status(s)[1] == 0xFFFFFFFF]
@@ -222,16 +223,16 @@ def test_a_shared_slot_is_held_while_its_tensors_live_and_then_reused(dataset):
 
 
 def test_a_batch_whose_slot_changed_hands_is_refused_not_read(dataset):
-    from fnav_data import torch as fnav_torch
+    from fnav_data.loader import batches
 
     data = make(dataset, shared_slots=2)
-    slots = fnav_torch._SHARED_SLOTS[data._slots_key]
+    slots = batches._SHARED_SLOTS[data._slots_key]
     lease = slots.claim(4096)
     assert lease is not None
     dead_pid = (1 << 22) + 77  # never a live pid: a sender that died with its batch unsent
     lease.abandon()
     with pytest.raises(fnav_data.LostSlotError, match="changed hands") as e:
-        fnav_torch._rebuild_slot_batch(data._slots_key, lease.slot, lease.generation, dead_pid, {}, {}, [])
+        batches._rebuild_slot_batch(data._slots_key, lease.slot, lease.generation, dead_pid, {}, {}, [])
     assert e.value.slot == lease.slot
 
 

@@ -13,10 +13,10 @@ import pytest
 import torch
 from PIL import Image
 
-from fnav_data import encoders, synth
-from fnav_data.features import encode_features
+from fnav_data import synth
+from fnav_data.features import encode_features, encoders
 from fnav_data.pixels import decode_rgb, process_images
-from fnav_data.torch import BATCH_KEYS, FutureNavDataset, make_dataloader, to_model_inputs
+from fnav_data.loader import BATCH_KEYS, FutureNavDataset, make_dataloader, to_model_inputs
 from fnav_helpers import build, needs_qwen_tokenizer, qwen_tokenizer_json, streamvln_spec
 
 TOKENIZER = qwen_tokenizer_json()
@@ -73,7 +73,7 @@ def test_the_device_resample_is_pillows_bicubic_bit_for_bit(size):
     and every Pillow before 13 do; Pillow 13 runs the height pass first where the height shrinks
     as much as the width or more on a tall frame (python-pillow/Pillow#9549), which these sizes
     leave out: the float path (the core) is what the device must equal, tested above."""
-    from fnav_data.model_inputs import _pillow_resize
+    from fnav_data.loader.model_inputs import _pillow_resize
 
     rgb = np.asarray(Image.open(io.BytesIO(scene(*size, seed=11))).convert("RGB"))
     planes = torch.from_numpy(rgb.copy()).permute(2, 0, 1).unsqueeze(0)

@@ -12,7 +12,7 @@ import pytest
 import fnav_data
 from fnav_data import synth
 from fnav_helpers import SIZE, build, chat_spec, file_bytes, streamvln_spec, vlnce_spec, write_json
-from fnav_data.layouts import source_spec
+from fnav_data.conventions import source_spec
 
 
 def episodes_by_id(out):

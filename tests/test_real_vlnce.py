@@ -12,7 +12,7 @@ import pytest
 
 import fnav_data
 from fnav_data import synth
-from fnav_data.layouts import derived_rng, source_spec
+from fnav_data.conventions import derived_rng, source_spec
 from fnav_helpers import build, file_bytes
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "vlnce-r2r"

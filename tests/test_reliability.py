@@ -19,8 +19,8 @@ import torch
 import fnav_data
 from fnav_data import _core, errors, synth
 from fnav_data.features import encode_features, open_features
-from fnav_data.encoders import RandomPatchProjection
-from fnav_data.torch import FutureNavDataset, make_dataloader
+from fnav_data.features.encoders import RandomPatchProjection
+from fnav_data.loader import FutureNavDataset, make_dataloader
 from fnav_helpers import SIZE, build, needs_qwen_tokenizer, qwen_tokenizer_json, streamvln_spec
 
 TOKENIZER = qwen_tokenizer_json()

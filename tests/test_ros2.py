@@ -58,7 +58,7 @@ def test_a_recording_becomes_an_episode_that_inspect_and_the_loader_read(tmp_pat
     assert "ros2" in text and "TURN_LEFT             3" in text and "TURN_RIGHT            2" in text
 
     torch = pytest.importorskip("torch")
-    from fnav_data.torch import FutureNavDataset
+    from fnav_data.loader import FutureNavDataset
     from fnav_helpers import NO_QWEN_TOKENIZER, qwen_tokenizer_json
 
     tokenizer = qwen_tokenizer_json()

@@ -12,7 +12,7 @@ import pytest
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from fnav_data import _core
-from fnav_data.sampler import ElasticSampler
+from fnav_data.loader import ElasticSampler
 
 # 3 DataLoader workers on a 2-core machine: torch warns, the tests only check indices.
 pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create:UserWarning")

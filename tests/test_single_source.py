@@ -9,7 +9,8 @@ import re
 import pytest
 
 import fnav_data
-from fnav_data import _core, cli, encoders, features, pixels, synth, text
+from fnav_data import _core, cli, features, pixels, synth, text
+from fnav_data.features import encoders
 
 
 def subcommand(name: str):
@@ -76,7 +77,7 @@ def test_pixel_defaults_come_from_the_core():
     assert got["qwen_source"] == _core.DEFAULT_QWEN_SOURCE and got["vggt_width"] == _core.VGGT_WIDTH
     assert defaults(pixels.smart_resize)["factor"] == _core.PATCH_SIZE * _core.MERGE_SIZE
     torch = pytest.importorskip("torch")  # noqa: F841
-    from fnav_data.torch import FutureNavDataset
+    from fnav_data.loader import FutureNavDataset
 
     ds = defaults(FutureNavDataset.__init__)
     assert ds["vggt_width"] == _core.VGGT_WIDTH and ds["qwen_source"] == _core.DEFAULT_QWEN_SOURCE
@@ -99,7 +100,7 @@ def test_the_trainer_takes_the_cores_facts():
     from fnav_train.model import batch, objectives
     from fnav_train.model.spatial import preprocess
     from fnav_train.run.config import DataConfig
-    from fnav_data.torch import BATCH_KEYS, OPTIONAL_BATCH_KEYS
+    from fnav_data.loader import BATCH_KEYS, OPTIONAL_BATCH_KEYS
 
     assert actions.ACTION_NAMES is _core.ACTION_NAMES
     assert (actions.STOP, actions.MOVE_FORWARD, actions.TURN_LEFT, actions.TURN_RIGHT) == (

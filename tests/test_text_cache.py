@@ -12,9 +12,8 @@ import torch
 import fnav_data
 from fnav_data import synth
 from fnav_data.cli import main
-from fnav_data.text import ChatTokenizer
-from fnav_data.text_cache_writer import write_text_cache
-from fnav_data.torch import FutureNavDataset, make_dataloader
+from fnav_data.text import ChatTokenizer, write_text_cache
+from fnav_data.loader import FutureNavDataset, make_dataloader
 from fnav_helpers import build, needs_qwen_tokenizer, qwen_tokenizer_json, streamvln_spec
 
 TOKENIZER = qwen_tokenizer_json()

@@ -12,9 +12,9 @@ import pytest
 
 import fnav_data
 from browser import load, screenshot, visible
-from fnav_data import cli, encoders, synth
-from fnav_data.features import encode_features
-from fnav_data.torch import FutureNavDataset
+from fnav_data import cli, synth
+from fnav_data.features import encode_features, encoders
+from fnav_data.loader import FutureNavDataset
 from fnav_helpers import SIZE, build, needs_qwen_tokenizer, qwen_tokenizer_json, streamvln_spec, vlnce_spec
 
 pytestmark = needs_qwen_tokenizer

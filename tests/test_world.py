@@ -146,7 +146,7 @@ def test_instructions_name_the_goal_room_or_landmark(world):
 
 
 def test_the_readers_build_shards_from_it(world, tmp_path):
-    from fnav_data.dataset import Dataset
+    from fnav_data.shards import Dataset
 
     summary = load_world(world)["summary"]
     sources = world_sources(world, summary)

@@ -19,10 +19,9 @@ from fnav_data._core import (
     TURN_RIGHT,
     __version__,
 )
-from fnav_data.dataset import Dataset, open_dataset
+from fnav_data.shards import Dataset, build_shards, export_futurenav_json, inspect, merge, open_dataset, verify
 from fnav_data import errors
 from fnav_data.errors import *  # noqa: F403 (every exception; errors.__all__ lists them)
-from fnav_data.ops import build_shards, export_futurenav_json, inspect, merge, verify
 
 __all__ = [
     "ACTION_NAMES",

@@ -24,9 +24,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 from fnav_data import _core, errors
-from fnav_data.encoders import DEFAULT_DEVICE
+from fnav_data.features.encoders import DEFAULT_DEVICE
 from fnav_data.features import DEFAULT_ENCODE_BATCH
-from fnav_data.view import add_view_command
+from fnav_data.pages.dataset_page import add_view_command
 
 PROG = "fnav-data"
 
@@ -137,7 +137,7 @@ def _human(n: float) -> str:
 
 
 def _cmd_build(args) -> int:
-    from fnav_data.ops import build_shards
+    from fnav_data.shards import build_shards
 
     progress = _TqdmProgress(not args.quiet)
     try:
@@ -181,7 +181,7 @@ def _cmd_build(args) -> int:
 
 
 def _cmd_merge(args) -> int:
-    from fnav_data.ops import merge
+    from fnav_data.shards import merge
 
     progress = _TqdmProgress(not args.quiet)
     try:
@@ -199,7 +199,7 @@ def _cmd_merge(args) -> int:
 
 def _print_discretisation(out) -> None:
     """Per recorded episode: how far its discrete steps stray from the recorded path."""
-    from fnav_data.dataset import open_dataset
+    from fnav_data.shards import open_dataset
 
     rows = [(e["episode_id"], len(e["actions"]), e["extra"]["ros2"]) for e in open_dataset(out).episodes()
             if "ros2" in e.get("extra", {})]
@@ -249,8 +249,7 @@ def _print_inspection(info: dict) -> None:
 
 
 def _cmd_inspect(args) -> int:
-    from fnav_data.dataset import open_dataset
-    from fnav_data.ops import inspect
+    from fnav_data.shards import inspect, open_dataset
 
     if args.sample is not None:
         ds = open_dataset(args.path)
@@ -276,7 +275,7 @@ def _cmd_inspect(args) -> int:
 
 
 def _cmd_verify(args) -> int:
-    from fnav_data.ops import verify
+    from fnav_data.shards import verify
 
     progress = _TqdmProgress(not args.quiet)
     try:
@@ -300,7 +299,7 @@ def _cmd_verify(args) -> int:
 
 
 def _cmd_export(args) -> int:
-    from fnav_data.ops import export_futurenav_json
+    from fnav_data.shards import export_futurenav_json
 
     progress = _TqdmProgress(not args.quiet)
     try:
@@ -312,8 +311,7 @@ def _cmd_export(args) -> int:
 
 
 def _cmd_encode(args) -> int:
-    from fnav_data import encoders
-    from fnav_data.features import encode_features
+    from fnav_data.features import encode_features, encoders
 
     encoder = encoders.resolve(args.encoder, device=args.device, **encoders.parse_options(args.option))
     progress = _TqdmProgress(not args.quiet)
@@ -331,8 +329,8 @@ def _cmd_encode(args) -> int:
 
 
 def _cmd_tokenize(args) -> int:
-    from fnav_data.text import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
-    from fnav_data.text_cache_writer import write_text_cache
+    from fnav_data.text.chat import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
+    from fnav_data.text import write_text_cache
 
     system_prompt = None if args.no_system_prompt else (args.system_prompt or DEFAULT_SYSTEM_PROMPT)
     t0 = time.perf_counter()

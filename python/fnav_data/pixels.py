@@ -7,7 +7,7 @@ safe. The output arrays are writable views of native buffers; once a batch's arr
 gone their memory is kept (a few buffers per process) and reused by the next batch of the same
 size, which spares the page faults of mapping ~95 MB afresh per 9 frames. A caller may give fnav output
 memory of its own instead (``into=``): the torch dataset gives DataLoader workers slots of shared
-memory (``fnav_data.torch``), so a batch crosses to the main process without a copy. The native
+memory (``fnav_data.loader.batches``), so a batch crosses to the main process without a copy. The native
 call writes only memory that nothing else views while it runs (it refuses memory with live arrays
 over it), which is what makes writing it with the GIL released sound.
 
@@ -41,7 +41,7 @@ batch has ``frames`` (uint8, every image's ``[h, w, 3]`` RGB bytes one after ano
 image's size, its VGGT resize and crop, the size Qwen's pixels start from), ``image_grid_thw`` as
 before, and ``images_vggt_shape`` (int64 ``[4]``, the shape ``images_vggt`` would have): a twelfth
 of the float32 bytes for 640x480 frames, for what crosses from DataLoader workers, and the CPU's
-work is the decode alone. :func:`fnav_data.torch.to_model_inputs` makes exactly the float tensors
+work is the decode alone. :func:`fnav_data.loader.to_model_inputs` makes exactly the float tensors
 from them on the training device, the resampling included (Pillow's fixed-point filter is exact
 in integers).
 """

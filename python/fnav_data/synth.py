@@ -13,7 +13,7 @@ accept (DESIGN.md §3), with the exact field layout of the real files:
 * the built-in demo dataset, all three at once (:func:`write_sample`).
 
 The VLN-CE facts and file conventions these writers share with the built-in world live in
-:mod:`fnav_data.layouts`; this module holds the synthetic content (frames, actions,
+:mod:`fnav_data.conventions`; this module holds the synthetic content (frames, actions,
 instructions) and the fixtures' writers.
 
 Every writer is deterministic: the same arguments and seed give byte-identical files (no time
@@ -55,7 +55,7 @@ from fnav_data._core import (
     TURN_LEFT,
     TURN_RIGHT,
 )
-from fnav_data.layouts import (
+from fnav_data.conventions import (
     FORWARD_STEP_M,
     GOAL_RADIUS_M,
     R2R_TOKEN_PAD,

@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from fnav_data.torch import FutureNavDataset, identity
+from fnav_data.loader import FutureNavDataset, identity
 from fnav_helpers import build_with_targets
 from fnav_train import cli
 from fnav_train.commands.export import export_assets_dir

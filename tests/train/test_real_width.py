@@ -28,7 +28,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from fnav_data.model_inputs import to_model_inputs
+from fnav_data.loader import to_model_inputs
 from fnav_train.model.futurenav import FutureNavModel
 from fnav_train.model.parameters import param_group_of
 from fnav_train.model.presets import qwen3vl_4b_config
@@ -93,9 +93,9 @@ def _sample(tensor: torch.Tensor) -> torch.Tensor:
 def _episode_dataset(root):
     """One generated 640x480 R2R-CE episode of 10 steps, sharded, with a 2048-d target cache."""
     import fnav_data
-    from fnav_data import encoders, synth
-    from fnav_data.features import encode_features
-    from fnav_data.layouts import source_spec
+    from fnav_data import synth
+    from fnav_data.features import encode_features, encoders
+    from fnav_data.conventions import source_spec
 
     fx = synth.write_vlnce(root / "src", n_episodes=1, size=FRAME, episode_len=(10, 10), seed=3)
     out = root / "ds"

@@ -46,7 +46,7 @@ from released_stack import needs_release, released_python
 
 import fnav_data
 from fnav_data import synth
-from fnav_data.features import _vggt_input
+from fnav_data.features.cache import _vggt_input
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT, IGNORE_INDEX
 
 pytestmark = [needs_release, needs_qwen_tokenizer]

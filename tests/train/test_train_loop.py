@@ -432,7 +432,7 @@ def test_mfu_is_logged_against_the_peak_given(dataset, tmp_path):
 
 def test_uint8_frames_from_workers_train_exactly_as_float32_batches(dataset, tmp_path):
     """data.pixel_dtype uint8: the workers hand over 8-bit frames and the loop makes the float
-    inputs on the device (fnav_data.torch.to_model_inputs); the losses are the float32 run's."""
+    inputs on the device (fnav_data.loader.to_model_inputs); the losses are the float32 run's."""
     sets = ["schedule.total_steps=3", "schedule.warmup_steps=0", "checkpoint.every=5", "data.num_workers=1",
             "logging.tensorboard=false"]
     logs = {}

@@ -103,9 +103,9 @@ def test_baselines_score_in_the_world(world_run, tmp_path):
 def test_loader_gives_each_samples_previous_frame_gap(world_run):
     """With current_targets=True the batch says how far back the previous shown frame is: 1 while
     the history shows every frame, the linspace spacing after step 8, 0 at an episode's start."""
-    from fnav_data.dataset import Dataset
+    from fnav_data.shards import Dataset
     from fnav_data.text import ChatTokenizer
-    from fnav_data.torch import FutureNavDataset
+    from fnav_data.loader import FutureNavDataset
     from fnav_train.model.word_tokenizer import build_word_tokenizer
 
     shards = world_run[1].parent / "train"

@@ -36,7 +36,7 @@ import numpy as np
 from PIL import Image
 
 from fnav_data._core import ACTION_NAMES, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
-from fnav_data.layouts import (
+from fnav_data.conventions import (
     GOAL_RADIUS_M,
     R2R_TOKEN_PAD,
     derived_rng,

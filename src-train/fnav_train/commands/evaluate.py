@@ -99,7 +99,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
     import torch
 
-    from fnav_data.torch import identity, to_model_inputs
+    from fnav_data.loader import identity, to_model_inputs
 
     from fnav_train.train.data import ConcatenatedDatasets, training_dataset
     from fnav_train.run.model import autocast

@@ -29,7 +29,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from fnav_data.layouts import MAX_EPISODE_STEPS  # VLN-CE's episode limit, 500
+from fnav_data.conventions import MAX_EPISODE_STEPS  # VLN-CE's episode limit, 500
 
 from fnav_train.actions import ACTION_NAMES, STOP
 from fnav_train.atomic import write_text

@@ -32,7 +32,7 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from fnav_data.text import ACTIONS, DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
+from fnav_data.text.chat import ACTIONS, DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
 
 PAD, UNK = "<|endoftext|>", "[UNK]"
 #: The chat template's added tokens, in id order after the pad token.

@@ -7,6 +7,6 @@
 - :mod:`.replay`: an episode record replayed in the built-in world: the frames the agent saw,
   its top-down map;
 - :mod:`.run_page`: the report page of one or several runs (``fnav-train report``), written with
-  :mod:`fnav_data.page`.
+  :mod:`fnav_data.pages.writer`.
 
 Imports the evaluate, run and model wings."""

@@ -1,4 +1,4 @@
-"""The run report (``fnav-train report``): one page (:mod:`fnav_data.page`) showing one or
+"""The run report (``fnav-train report``): one page (:mod:`fnav_data.pages.writer`) showing one or
 several runs: each run's recipe in brief, its curves (:mod:`.curves`, the picture ``fnav-train
 plot`` draws), the table of every closed-loop evaluation as ``table.md`` has it (runs side by
 side), and one card per episode and agent: its top-down map, the instruction, the frames the
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fnav_data.errors import OptionError
-from fnav_data.page import Page, card, controls, esc, facts, table
+from fnav_data.pages import Page, card, controls, esc, facts, table
 
 from fnav_train.actions import ACTION_NAMES
 from fnav_train.evaluate.world import FORWARD_LABEL, RANDOM_LABEL

@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from fnav_data.layouts import MAX_EPISODE_STEPS
+from fnav_data.conventions import MAX_EPISODE_STEPS
 
 from fnav_train.actions import STOP
 from fnav_train.serve.inference import MAX_NEW_TOKENS, ActionVocabulary, predict_action

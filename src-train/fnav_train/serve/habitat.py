@@ -61,7 +61,7 @@ DEFAULT_MAX_STEPS = 400
 TOKEN_ENVIRONMENT = "FNAV_SERVE_TOKEN"
 DEFAULT_SERVER = "http://127.0.0.1:8765"
 SETUP_PAGE = "docs/habitat.md"
-#: ``HabitatAgent.from_export``'s default prompt: the released system prompt (fnav_data.text's, which
+#: ``HabitatAgent.from_export``'s default prompt: the released system prompt (fnav_data.text.chat's, which
 #: this module does not import at import time).
 RELEASED_SYSTEM_PROMPT = object()
 

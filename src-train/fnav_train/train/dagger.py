@@ -321,7 +321,7 @@ def _round(base, history: int | None, env, world_dir, options: DaggerOptions, ro
     feature targets, training; its summary, or None when a signal stopped it (reported, with where
     a rerun goes on)."""
     import fnav_data
-    from fnav_data.layouts import source_spec
+    from fnav_data.conventions import source_spec
     from tqdm import tqdm
 
     from fnav_train.run.checkpoints import step_dir_name

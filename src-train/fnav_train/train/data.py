@@ -15,7 +15,7 @@ from fnav_train.train.distributed import DistributedContext
 
 
 class ConcatenatedDatasets(torch.utils.data.Dataset):
-    """Several :class:`fnav_data.torch.FutureNavDataset` as one index space; a batch is read from
+    """Several :class:`fnav_data.loader.FutureNavDataset` as one index space; a batch is read from
     each dataset its samples are in (one native call each) and joined (text right-padded)."""
 
     def __init__(self, parts: list, pad_id: int):
@@ -64,12 +64,12 @@ def leave_launcher_process_group(worker_id: int) -> None:
 
 
 def training_dataset(config: RunConfig, tokenizer, directory: str, **overrides):
-    """The :class:`fnav_data.torch.FutureNavDataset` of one of the run's datasets, made as training
+    """The :class:`fnav_data.loader.FutureNavDataset` of one of the run's datasets, made as training
     makes it (the run's features, pixel settings, pixel dtype and prompt); ``tokenizer`` is a
     :class:`fnav_data.text.ChatTokenizer` or the run's tokenizer file (opened with the run's
     prompt and ``directory``'s text cache); ``overrides`` change its other options (evaluation asks
     for the current frame's targets, say)."""
-    from fnav_data.torch import FutureNavDataset
+    from fnav_data.loader import FutureNavDataset
 
     data = config.data
     options = dict(features=data.features, qwen_source=data.qwen_source, min_pixels=data.min_pixels,
@@ -88,8 +88,7 @@ class DataStream:
     ``state_dict``. Batches the DataLoader prefetched past it are simply read again on resume."""
 
     def __init__(self, config: RunConfig, tokenizer: str, context: DistributedContext):
-        from fnav_data.sampler import ElasticSampler
-        from fnav_data.torch import identity
+        from fnav_data.loader import ElasticSampler, identity
 
         data = config.data
         # Joined batches are copies: shared-memory slots would only be claimed and never sent.

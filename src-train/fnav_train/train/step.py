@@ -11,7 +11,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from fnav_data.model_inputs import to_model_inputs
+from fnav_data.loader import to_model_inputs
 from fnav_train.run.config import RunConfig
 from fnav_train.train.distributed import DistributedContext
 from fnav_train.train.optim import group_lrs

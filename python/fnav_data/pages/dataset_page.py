@@ -1,14 +1,14 @@
-"""``fnav-data view``: a built dataset as a page to look at in a browser (:mod:`fnav_data.page`).
+"""``fnav-data view``: a built dataset as a page to look at in a browser (:mod:`fnav_data.pages.writer`).
 
 Per episode: its frames with the action each is labelled with, the instruction, the prompt of
 every step exactly as the model gets it (the tokens of the training loader,
-:class:`fnav_data.torch.FutureNavDataset`, decoded one by one, and the history frames it shows)
+:class:`fnav_data.loader.FutureNavDataset`, decoded one by one, and the history frames it shows)
 and its feature target's statistics; above them the manifest's sources and counts
 (:func:`fnav_data.inspect`) and the feature caches. Everything is read through the loader's own
 index and verified reads: an episode whose bytes fail their checksum is shown as the error,
 naming file, sample and frame, and the command exits 1.
 
->>> from fnav_data.view import view_dataset
+>>> from fnav_data.pages.dataset_page import view_dataset
 >>> result = view_dataset("datasets/mix", "views/mix", "Qwen3-VL-4B/tokenizer.json")  # doctest: +SKIP
 >>> result.page, result.problems                                                   # doctest: +SKIP
 """
@@ -26,11 +26,10 @@ from typing import Any
 import numpy as np
 
 from fnav_data import _core
-from fnav_data.dataset import open_dataset
+from fnav_data.shards import inspect, open_dataset
 from fnav_data.errors import FnavError, NotFoundError
-from fnav_data.ops import inspect
-from fnav_data.page import Page, card, controls, esc, facts, problem, table
-from fnav_data.text import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE, IGNORE_INDEX
+from fnav_data.pages.writer import Page, card, controls, esc, facts, problem, table
+from fnav_data.text.chat import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE, IGNORE_INDEX
 
 #: Episodes shown when none are named.
 DEFAULT_EPISODES = 12
@@ -56,9 +55,9 @@ def view_dataset(path: str | os.PathLike, out: str | os.PathLike, tokenizer: Any
     """Writes the page of ``path`` to ``out`` (``out/index.html``). ``episodes``: episode ids to
     show (default: the first ``first``); ``features``: the feature cache whose targets are shown
     (default: the first the dataset has); ``tokenizer`` and ``loader_options`` (prompt options,
-    pixel limits, ``qwen_source``) go to :class:`fnav_data.torch.FutureNavDataset`, so the
+    pixel limits, ``qwen_source``) go to :class:`fnav_data.loader.FutureNavDataset`, so the
     prompts are the ones that loader gives."""
-    from fnav_data.torch import FutureNavDataset
+    from fnav_data.loader import FutureNavDataset
 
     info = inspect(path)  # a path that is no dataset fails here, before any page is written
     caches = [cache for cache in info["features"] if not cache["problem"]]

@@ -1,7 +1,7 @@
 """PyTorch loading: a map-style dataset whose batches are exactly what ``FutureNavModel.forward``
 takes, built one batch at a time (one native image call per batch, GIL released).
 
->>> from fnav_data.torch import FutureNavDataset, make_dataloader
+>>> from fnav_data.loader.batches import FutureNavDataset, make_dataloader
 >>> data = FutureNavDataset("datasets/mix", "Qwen3-VL-4B/tokenizer.json", features="vggt")  # doctest: +SKIP
 >>> loader = make_dataloader(data, batch_size=8, num_workers=4, seed=0)                     # doctest: +SKIP
 >>> batch = next(iter(loader)); loss = model(**batch)                                       # doctest: +SKIP
@@ -47,12 +47,12 @@ import numpy as np
 import torch
 
 from fnav_data import _core
-from fnav_data.dataset import open_dataset
+from fnav_data.shards import open_dataset
 from fnav_data.errors import CorruptDatasetError, ImageError, LostSlotError, MissingTargetError, OptionError
 from fnav_data.features import open_features
-from fnav_data.model_inputs import per_sample_images, to_model_inputs
+from fnav_data.loader.model_inputs import per_sample_images, to_model_inputs
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS, process_images
-from fnav_data.sampler import ElasticSampler
+from fnav_data.loader.sampler import ElasticSampler
 from fnav_data.text import ChatTokenizer, image_token_counts, instruction_donors
 
 BATCH_KEYS = (
@@ -166,7 +166,7 @@ class FutureNavDataset(torch.utils.data.Dataset):
 
     def to_model_inputs(self, batch: dict[str, Any], device: torch.device | str,
                         dtype: torch.dtype = torch.float32) -> dict[str, Any]:
-        """:func:`fnav_data.torch.to_model_inputs` with this dataset's image options."""
+        """:func:`fnav_data.loader.batches.to_model_inputs` with this dataset's image options."""
         return to_model_inputs(batch, device, dtype, qwen_source=self.image_options["qwen_source"])
 
     def _instruction(self, episode: int) -> str:
@@ -368,13 +368,21 @@ def make_dataloader(
     shuffle: bool = True,
     drop_last: bool = False,
     block_size: int = 1,
+    num_replicas: int | None = None,
+    rank: int | None = None,
     stateful: bool = False,
     **loader_options: Any,
 ):
     """A DataLoader (``stateful=True``: torchdata's ``StatefulDataLoader``) with the elastic,
-    rank-aware :class:`fnav_data.sampler.ElasticSampler`; exact mid-epoch resume through the
-    sampler's ``state_dict``."""
-    sampler = ElasticSampler(len(dataset), seed=seed, shuffle=shuffle, drop_last=drop_last, block_size=block_size)
+    rank-aware :class:`fnav_data.loader.sampler.ElasticSampler` (``num_replicas`` / ``rank``: its
+    defaults, ``torch.distributed``'s, unless given); exact mid-epoch resume through the sampler's
+    ``state_dict``. The loader has its own random generator, seeded with ``seed`` (unless
+    ``generator`` is given): making an iterator draws nothing from torch's global random state, so
+    a resumed training run draws what an uninterrupted one does. ``dataset``: a
+    :class:`FutureNavDataset`, or any map-style dataset whose ``__getitems__`` makes whole batches."""
+    sampler = ElasticSampler(len(dataset), seed=seed, shuffle=shuffle, num_replicas=num_replicas, rank=rank,
+                             drop_last=drop_last, block_size=block_size)
+    loader_options.setdefault("generator", torch.Generator().manual_seed(seed))
     if stateful:
         from torchdata.stateful_dataloader import StatefulDataLoader as Loader
     else:

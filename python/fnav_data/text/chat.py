@@ -4,7 +4,7 @@
 for the Qwen3-VL-Instruct chat template followed by the processor's ``<|image_pad|>``
 expansion, without rendering Jinja or re-tokenising the whole prompt per sample:
 
->>> from fnav_data.text import ChatTokenizer, collate_text
+>>> from fnav_data.text.chat import ChatTokenizer, collate_text
 >>> chat = ChatTokenizer("tokenizer.json")                                   # doctest: +SKIP
 >>> s = chat.encode("walk past the sofa", [300] * 9, "MOVE_FORWARD", instruction_key=17)  # doctest: +SKIP
 >>> batch = collate_text([s, s2], chat.pad_id)                               # doctest: +SKIP
@@ -145,7 +145,7 @@ class ChatTokenizer:
         label_newline: also train on the ``\\n`` after that ``<|im_end|>`` (default False; the
             released trainer does, which changes the mean the policy loss is taken over).
         cache_size: entries of the per-episode user-text LRU.
-        dataset: a dataset directory: where it has a text cache (``fnav_data.text_cache``,
+        dataset: a dataset directory: where it has a text cache (``fnav_data.text.cache``,
             ``fnav-data tokenize``) for this ``tokenizer.json`` file and these prompt options, the
             ids come from it and the tokenizer file is parsed only for a text the cache does not
             hold (the same ids either way). Only for a ``tokenizer`` given as a path.
@@ -164,7 +164,7 @@ class ChatTokenizer:
         image_placeholder: str = IMAGE_PLACEHOLDER,
         dataset: str | os.PathLike | None = None,
     ) -> None:
-        from fnav_data.text_cache import TextCache, find_text_cache
+        from fnav_data.text.cache import TextCache, find_text_cache
 
         is_path = isinstance(tokenizer, (str, os.PathLike))
         self._source = os.fspath(tokenizer) if is_path else None

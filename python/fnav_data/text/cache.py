@@ -3,15 +3,15 @@
 Loading Qwen3's 11 MB ``tokenizer.json`` takes 0.5-0.8 s, most of the time to a loader's first
 batch. A loader needs the tokenizer for only a few things: the special tokens' ids, the prompt's
 fixed pieces, the four answers and each episode's user text (the template with the
-instruction). :func:`fnav_data.text_cache_writer.write_text_cache` tokenises those once into
+instruction). :func:`fnav_data.text.cache_writer.write_text_cache` tokenises those once into
 ``DATASET/text/<key>/`` (``key`` names the tokenizer file's bytes and the prompt options), and
-:class:`fnav_data.text.ChatTokenizer` given that directory takes them from there (this module
+:class:`fnav_data.text.chat.ChatTokenizer` given that directory takes them from there (this module
 is the format and its reader), loading the tokenizer only for a text the cache does not hold (a
 changed instruction, a new answer): the ids are the tokenizer's either way.
 
     fnav-data tokenize DATASET --tokenizer Qwen3-VL-4B/tokenizer.json
 
-``fnav_data.torch.FutureNavDataset(path, "tokenizer.json")`` finds the cache by itself
+``fnav_data.loader.FutureNavDataset(path, "tokenizer.json")`` finds the cache by itself
 (``ChatTokenizer(path, dataset=DIR)``); a dataset without one loads as before.
 
 Files: ``meta.json`` (format, tokenizer digest, prompt options, special ids, fixed pieces,

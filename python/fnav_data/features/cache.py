@@ -4,7 +4,7 @@ Layout, resumability and checks live in the native core (``features/<name>/``: t
 float16 [frames, dim], valid.npy, checks.npy, stats.npy, meta.json); this module runs the
 encoder loop: prepare frames in a thread pool while the encoder works on the previous batch.
 
-An encoder's ``preprocess`` says what it is given (see :mod:`fnav_data.encoders`): ``"uint8"``
+An encoder's ``preprocess`` says what it is given (see :mod:`fnav_data.features.encoders`): ``"uint8"``
 frames decoded by Pillow (resized to its ``input_size``), or ``"vggt"``: float32 ``[N, 3, H, W]``
 from the native image path with the encoder's ``vggt_width``, bit for bit the ``images_vggt``
 the training loader gives the model, so targets and inputs come from one pixel path.
@@ -22,12 +22,12 @@ from typing import Any
 import numpy as np
 
 from fnav_data import _core
-from fnav_data.dataset import open_dataset
+from fnav_data.shards import open_dataset
 from fnav_data.errors import CorruptDatasetError, EncoderOutputError, ImageError, Interrupted, OptionError
 
 #: Frames per encoder call (``encode-features --batch``).
 DEFAULT_ENCODE_BATCH = 64
-#: What an encoder may declare as its ``preprocess`` (see :mod:`fnav_data.encoders`).
+#: What an encoder may declare as its ``preprocess`` (see :mod:`fnav_data.features.encoders`).
 PREPROCESS = ("uint8", "vggt")
 
 

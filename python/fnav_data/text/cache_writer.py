@@ -1,4 +1,4 @@
-"""Writes a dataset's text cache (the format and its reader: :mod:`fnav_data.text_cache`): the
+"""Writes a dataset's text cache (the format and its reader: :mod:`fnav_data.text.cache`): the
 prompts' fixed pieces, the four answers and every episode's user text, tokenised once.
 
     fnav-data tokenize DATASET --tokenizer Qwen3-VL-4B/tokenizer.json
@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from fnav_data.text import ACTIONS, ChatTokenizer
-from fnav_data.text_cache import (
+from fnav_data.text.chat import ACTIONS, ChatTokenizer
+from fnav_data.text.cache import (
     FORMAT,
     TEXT_DIR,
     cache_key,
@@ -29,9 +29,9 @@ from fnav_data.text_cache import (
 def write_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, *, progress: bool = False,
                      **prompt_options: Any) -> Path:
     """Tokenises the dataset's prompts for ``tokenizer`` (a ``tokenizer.json`` path) and the
-    prompt options (``system_prompt``, ``user_template``, as :class:`~fnav_data.text.ChatTokenizer`
+    prompt options (``system_prompt``, ``user_template``, as :class:`~fnav_data.text.chat.ChatTokenizer`
     takes them) into ``DATASET/text/<key>/``, written whole or not at all; returns the directory."""
-    from fnav_data.dataset import open_dataset
+    from fnav_data.shards import open_dataset
 
     chat = ChatTokenizer(os.fspath(tokenizer), **prompt_options)
     if chat.use_human_text:

@@ -133,5 +133,5 @@ def resolve(spec: str, *, device: str = DEFAULT_DEVICE, **options) -> Any:
     encoder = factory(**options)
     for attr in ("name", "feature_dim"):
         if not hasattr(encoder, attr):
-            raise TypeError(f"encoder from {spec!r} has no `{attr}` attribute (see fnav_data.encoders)")
+            raise TypeError(f"encoder from {spec!r} has no `{attr}` attribute (see fnav_data.features.encoders)")
     return encoder
