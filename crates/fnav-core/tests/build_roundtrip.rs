@@ -5,10 +5,11 @@
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use fnav_core::build::{build, BuildOptions, NoProgress, Progress};
-use fnav_core::dataset::Dataset;
-use fnav_core::index::{FrameEntry, IndexRecord, HEADER_BYTES};
-use fnav_core::source::SourceSpec;
+use fnav_core::build::{build, BuildOptions};
+use fnav_core::progress::{NoProgress, Progress};
+use fnav_core::readers::source::SourceSpec;
+use fnav_core::store::dataset::Dataset;
+use fnav_core::store::index::{FrameEntry, IndexRecord, HEADER_BYTES};
 use fnav_core::{CorruptProblem, FnavError};
 
 /// A structurally valid JPEG (SOI, SOF0, EOI) tagged with `id` so that files differ.
@@ -43,7 +44,7 @@ fn write_streamvln(root: &Path, videos: &[(u32, usize)]) {
     std::fs::write(root.join("annotations.json"), serde_json::to_vec(&annotations).unwrap()).unwrap();
 }
 
-fn build_with(src: &Path, out: &Path, workers: usize) -> fnav_core::manifest::Manifest {
+fn build_with(src: &Path, out: &Path, workers: usize) -> fnav_core::store::manifest::Manifest {
     let spec = SourceSpec::parse(&format!("streamvln:{}", src.display())).unwrap();
     let mut opts = BuildOptions::new(vec![spec], out);
     opts.workers = workers;
@@ -66,7 +67,7 @@ fn dataset_bytes(root: &Path) -> Vec<(String, Vec<u8>)> {
 
 #[test]
 fn frames_and_records_resolve_through_the_index() {
-    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let tmp = fnav_core::readers::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(7, 5), (8, 12)]);
     let manifest = build_with(&src, &tmp.path().join("ds"), 2);
@@ -89,13 +90,13 @@ fn frames_and_records_resolve_through_the_index() {
     assert_eq!(record["images"][6], "images/v8/rgb/007.jpg");
     assert_eq!(record["conversations"][1]["value"], "MOVE_FORWARD");
 
-    let report = fnav_core::verify::verify(&tmp.path().join("ds"), &NoProgress).unwrap();
+    let report = fnav_core::audit::verify::verify(&tmp.path().join("ds"), &NoProgress).unwrap();
     assert!(report.problems.is_empty(), "{:?}", report.problems);
 }
 
 #[test]
 fn output_is_byte_identical_at_any_worker_count() {
-    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let tmp = fnav_core::readers::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 9), (2, 4), (3, 14), (4, 6)]);
     build_with(&src, &tmp.path().join("one"), 1);
@@ -105,7 +106,7 @@ fn output_is_byte_identical_at_any_worker_count() {
 
 #[test]
 fn a_flipped_byte_in_a_shard_is_reported() {
-    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let tmp = fnav_core::readers::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 6)]);
     let out = tmp.path().join("ds");
@@ -114,7 +115,7 @@ fn a_flipped_byte_in_a_shard_is_reported() {
     let mut bytes = std::fs::read(&shard).unwrap();
     bytes[200] ^= 0x40;
     std::fs::write(&shard, bytes).unwrap();
-    let report = fnav_core::verify::verify(&out, &NoProgress).unwrap();
+    let report = fnav_core::audit::verify::verify(&out, &NoProgress).unwrap();
     assert!(
         report.problems.iter().any(|p| p.contains("shard-00000.mcap") && p.contains("CRC")),
         "{:?}",
@@ -137,7 +138,7 @@ fn corruption(err: FnavError) -> Box<fnav_core::Corruption> {
 
 #[test]
 fn every_read_checks_what_it_returns() {
-    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let tmp = fnav_core::readers::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 6), (2, 5)]);
     let out = tmp.path().join("ds");
@@ -159,7 +160,7 @@ fn every_read_checks_what_it_returns() {
     let holder = holder as u64;
     let c = corruption(ds.sample_frames(holder, &ds.sample(holder).unwrap().history).unwrap_err());
     assert_eq!((c.sample, c.frame), (Some(holder), Some(3)));
-    let report = fnav_core::verify::verify(&out, &NoProgress).unwrap();
+    let report = fnav_core::audit::verify::verify(&out, &NoProgress).unwrap();
     assert!(report.problems.iter().any(|p| p.contains("frame 3") && p.contains("checksum")), "{:?}", report.problems);
     flip(&shard(frame.shard), frame.offset + 5);
 
@@ -180,21 +181,21 @@ fn every_read_checks_what_it_returns() {
     flip(&history, HEADER_BYTES as u64 + sample.entry.history_start * 4);
     let c = corruption(Dataset::open(&out).unwrap().sample(4).unwrap_err());
     assert_eq!((c.sample, c.file), (Some(4), out.join("index/samples.bin")));
-    let report = fnav_core::verify::verify(&out, &NoProgress).unwrap();
+    let report = fnav_core::audit::verify::verify(&out, &NoProgress).unwrap();
     assert!(report.problems.iter().any(|p| p.contains("history.bin")), "{:?}", report.problems);
 }
 
-fn build_part(src: &Path, out: &Path, part: Option<&str>) -> fnav_core::manifest::Manifest {
+fn build_part(src: &Path, out: &Path, part: Option<&str>) -> fnav_core::store::manifest::Manifest {
     let spec = SourceSpec::parse(&format!("streamvln:{}", src.display())).unwrap();
     let mut opts = BuildOptions::new(vec![spec], out);
     opts.shard_bytes = 1; // one shard per trajectory, so that shard boundaries coincide
-    opts.part = part.map(|p| fnav_core::part::Part::parse(p).unwrap());
+    opts.part = part.map(|p| fnav_core::build::part::Part::parse(p).unwrap());
     build(&opts, &NoProgress).unwrap()
 }
 
 #[test]
 fn merged_parts_are_the_one_build_byte_for_byte() {
-    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let tmp = fnav_core::readers::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 4), (2, 9), (3, 3), (4, 7), (5, 6)]);
     let whole = build_part(&src, &tmp.path().join("whole"), None);
@@ -209,9 +210,13 @@ fn merged_parts_are_the_one_build_byte_for_byte() {
             })
             .collect();
         let out = tmp.path().join(format!("merged{n}"));
-        let opts =
-            fnav_core::merge::MergeOptions { parts, out: out.clone(), transfer: Default::default(), overwrite: false };
-        let merged = fnav_core::merge::merge(&opts, &NoProgress).unwrap();
+        let opts = fnav_core::build::merge::MergeOptions {
+            parts,
+            out: out.clone(),
+            transfer: Default::default(),
+            overwrite: false,
+        };
+        let merged = fnav_core::build::merge::merge(&opts, &NoProgress).unwrap();
         assert_eq!(merged, whole, "{n} parts");
         assert_eq!(dataset_bytes(&out), dataset_bytes(&tmp.path().join("whole")), "{n} parts");
     }
@@ -243,7 +248,7 @@ impl Progress for StopAt {
 
 #[test]
 fn a_build_asked_to_stop_at_any_stage_stops_there_and_leaves_no_output() {
-    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let tmp = fnav_core::readers::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 4), (2, 9), (3, 3), (4, 7)]);
     let spec = SourceSpec::parse(&format!("streamvln:{}", src.display())).unwrap();
@@ -264,7 +269,7 @@ fn a_build_asked_to_stop_at_any_stage_stops_there_and_leaves_no_output() {
 
 #[test]
 fn a_merge_asked_to_stop_stops_there_leaves_no_output_and_the_parts_as_they_were() {
-    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let tmp = fnav_core::readers::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 4), (2, 9), (3, 3)]);
     let parts: Vec<_> = (0..2)
@@ -281,13 +286,13 @@ fn a_merge_asked_to_stop_stops_there_leaves_no_output_and_the_parts_as_they_were
         ("writing index", "while writing the index (the output is removed)"),
     ] {
         let out = tmp.path().join(stage.replace(' ', "-"));
-        let opts = fnav_core::merge::MergeOptions {
+        let opts = fnav_core::build::merge::MergeOptions {
             parts: parts.clone(),
             out: out.clone(),
             transfer: Default::default(),
             overwrite: false,
         };
-        let err = fnav_core::merge::merge(&opts, &StopAt::new(stage)).unwrap_err();
+        let err = fnav_core::build::merge::merge(&opts, &StopAt::new(stage)).unwrap_err();
         assert!(matches!(&err, FnavError::Interrupted { at: a } if a == at), "{stage}: {err}");
         assert!(!out.exists(), "{stage}: a stopped merge leaves nothing");
         assert_eq!(parts.iter().map(|p| dataset_bytes(p)).collect::<Vec<_>>(), before, "{stage}");
@@ -296,9 +301,9 @@ fn a_merge_asked_to_stop_stops_there_leaves_no_output_and_the_parts_as_they_were
 
 #[test]
 fn finishing_a_feature_cache_asked_to_stop_leaves_it_incomplete_and_finishes_later() {
-    use fnav_core::features::{FeatureSpec, FeatureWriter};
+    use fnav_core::features::cache::{FeatureSpec, FeatureWriter};
 
-    let tmp = fnav_core::spill::ScratchDir::create().unwrap();
+    let tmp = fnav_core::readers::spill::ScratchDir::create().unwrap();
     let src = tmp.path().join("R2R");
     write_streamvln(&src, &[(1, 4), (2, 9)]);
     let out = tmp.path().join("ds");

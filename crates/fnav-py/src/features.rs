@@ -1,12 +1,12 @@
-//! Bindings of the feature cache (fnav_core::features): a writer driven by the Python encode
+//! Bindings of the feature cache (fnav_core::features::cache): a writer driven by the Python encode
 //! loop, and a store whose whole target array is a read-only, zero-copy buffer.
 
 use std::ffi::{c_int, c_void};
 use std::path::PathBuf;
 use std::sync::Mutex;
 
-use fnav_core::feature_stats::{self as stats, StatsOptions};
-use fnav_core::features::{FeatureSpec, FeatureStore as CoreStore, FeatureWriter as CoreWriter};
+use fnav_core::features::cache::{FeatureSpec, FeatureStore as CoreStore, FeatureWriter as CoreWriter};
+use fnav_core::features::stats::{self as stats, StatsOptions};
 use fnav_core::FnavError;
 use pyo3::buffer::PyBuffer;
 use pyo3::exceptions::PyBufferError;
@@ -52,8 +52,8 @@ impl FeatureWriter {
 impl FeatureWriter {
     /// Creates `features/<name>` of a dataset, or resumes it (same spec, same dataset).
     #[new]
-    #[pyo3(signature = (dataset, name, spec_json, *, block_frames=fnav_core::features::DEFAULT_BLOCK_FRAMES,
-        threads=fnav_core::features::DEFAULT_THREADS, overwrite=false))]
+    #[pyo3(signature = (dataset, name, spec_json, *, block_frames=fnav_core::features::cache::DEFAULT_BLOCK_FRAMES,
+        threads=fnav_core::features::cache::DEFAULT_THREADS, overwrite=false))]
     fn new(
         py: Python<'_>,
         dataset: PathBuf,

@@ -10,12 +10,13 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use fnav_core::build::{BuildOptions, Progress};
-use fnav_core::dataset::{Dataset as CoreDataset, Sample};
-use fnav_core::index::NO_FRAME;
-use fnav_core::merge::{MergeOptions, ShardTransfer};
-use fnav_core::part::Part;
-use fnav_core::source::{OnError, SourceSpec};
+use fnav_core::build::merge::{MergeOptions, ShardTransfer};
+use fnav_core::build::part::Part;
+use fnav_core::build::BuildOptions;
+use fnav_core::progress::Progress;
+use fnav_core::readers::source::{OnError, SourceSpec};
+use fnav_core::store::dataset::{Dataset as CoreDataset, Sample};
+use fnav_core::store::index::NO_FRAME;
 use fnav_core::FnavError;
 use pyo3::exceptions::{
     PyFileExistsError, PyFileNotFoundError, PyIsADirectoryError, PyNotADirectoryError, PyOSError, PyPermissionError,
@@ -258,7 +259,7 @@ fn run_stoppable<T: Send>(
 /// it at a safe point: `Interrupted`, with nothing of the build kept.
 #[pyfunction]
 #[pyo3(signature = (sources, out, *, workers=fnav_core::build::DEFAULT_WORKERS,
-    shard_bytes=fnav_core::build::DEFAULT_SHARD_BYTES, max_history=fnav_core::planner::DEFAULT_MAX_HISTORY,
+    shard_bytes=fnav_core::build::DEFAULT_SHARD_BYTES, max_history=fnav_core::build::samples::DEFAULT_MAX_HISTORY,
     on_error=OnError::default().as_str(), overwrite=false, part=None, progress=None))]
 #[allow(clippy::too_many_arguments)]
 fn build_shards(
@@ -300,7 +301,7 @@ fn merge(
 ) -> PyResult<String> {
     let opts = MergeOptions { parts, out, transfer: ShardTransfer::parse(shards).map_err(to_py)?, overwrite };
     let progress = PyProgress::new(progress);
-    let manifest = run_stoppable(py, &progress, || fnav_core::merge::merge(&opts, &progress))?;
+    let manifest = run_stoppable(py, &progress, || fnav_core::build::merge::merge(&opts, &progress))?;
     Ok(serde_json::to_string(&manifest).expect("manifest serialises"))
 }
 
@@ -309,14 +310,14 @@ fn merge(
 #[pyo3(signature = (path, *, progress=None))]
 fn verify(py: Python<'_>, path: PathBuf, progress: Option<Py<PyAny>>) -> PyResult<String> {
     let progress = PyProgress::new(progress);
-    let report = py.detach(|| fnav_core::verify::verify(&path, &progress)).map_err(to_py)?;
+    let report = py.detach(|| fnav_core::audit::verify::verify(&path, &progress)).map_err(to_py)?;
     Ok(serde_json::to_string(&report).expect("report serialises"))
 }
 
 /// What a dataset holds, as JSON.
 #[pyfunction]
 fn inspect(py: Python<'_>, path: PathBuf) -> PyResult<String> {
-    let inspection = py.detach(|| fnav_core::inspect::inspect(&path)).map_err(to_py)?;
+    let inspection = py.detach(|| fnav_core::audit::inspect::inspect(&path)).map_err(to_py)?;
     Ok(serde_json::to_string(&inspection).expect("inspection serialises"))
 }
 
@@ -325,22 +326,22 @@ fn inspect(py: Python<'_>, path: PathBuf) -> PyResult<String> {
 #[pyo3(signature = (path, out, *, progress=None))]
 fn export_futurenav_json(py: Python<'_>, path: PathBuf, out: PathBuf, progress: Option<Py<PyAny>>) -> PyResult<u64> {
     let progress = PyProgress::new(progress);
-    py.detach(|| fnav_core::export::export_futurenav_json(&path, &out, &progress)).map_err(to_py)
+    py.detach(|| fnav_core::store::futurenav_json::export_futurenav_json(&path, &out, &progress)).map_err(to_py)
 }
 
 /// The checksum the core records for every stored record (frames, records, index records,
 /// feature rows), for tools that write or check them.
 #[pyfunction]
 fn record_checksum(data: &[u8]) -> u32 {
-    fnav_core::checksum::of(data)
+    fnav_core::store::checksum::of(data)
 }
 
 /// The frames a sample at step `t` shows (the released history rule, the current frame last):
-/// the planner's rule, for agents that build prompts step by step.
+/// the build's sample rule (`fnav_core::build::samples`), for agents that build prompts step by step.
 #[pyfunction]
-#[pyo3(signature = (t, max_history=fnav_core::planner::DEFAULT_MAX_HISTORY))]
+#[pyo3(signature = (t, max_history=fnav_core::build::samples::DEFAULT_MAX_HISTORY))]
 fn history_frames(t: usize, max_history: usize) -> Vec<u32> {
-    fnav_core::planner::history_frames(t, max_history)
+    fnav_core::build::samples::history_frames(t, max_history)
 }
 
 /// A built dataset: O(1) access to samples, episodes and frames through the mapped index.
@@ -494,26 +495,28 @@ fn columns_dict<'py, const N: usize>(
 /// The facts and defaults the core owns; the Python modules, the CLI and the stubs take them
 /// from here (one place each).
 fn add_constants(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    use fnav_core::{build, episode, feature_stats, features, pixels, planner, readers};
+    use fnav_core::build::{self, samples};
+    use fnav_core::features::{cache, stats};
+    use fnav_core::{episode, pixels, readers};
     m.add("ACTION_NAMES", PyTuple::new(m.py(), episode::ACTION_NAMES)?)?;
     m.add("STOP", episode::STOP)?;
     m.add("MOVE_FORWARD", episode::MOVE_FORWARD)?;
     m.add("TURN_LEFT", episode::TURN_LEFT)?;
     m.add("TURN_RIGHT", episode::TURN_RIGHT)?;
     m.add("NO_PREVIOUS_ACTION", episode::NO_PREVIOUS_ACTION)?;
-    m.add("DEFAULT_PROMPT", planner::DEFAULT_PROMPT)?;
-    m.add("DEFAULT_MAX_HISTORY", planner::DEFAULT_MAX_HISTORY)?;
+    m.add("DEFAULT_PROMPT", samples::DEFAULT_PROMPT)?;
+    m.add("DEFAULT_MAX_HISTORY", samples::DEFAULT_MAX_HISTORY)?;
     m.add("DEFAULT_SHARD_BYTES", build::DEFAULT_SHARD_BYTES)?;
     m.add("DEFAULT_WORKERS", build::DEFAULT_WORKERS)?;
     m.add("DEFAULT_ON_ERROR", OnError::default().as_str())?;
     m.add("ON_ERROR_CHOICES", PyTuple::new(m.py(), OnError::CHOICES)?)?;
     m.add("SHARD_TRANSFER_CHOICES", PyTuple::new(m.py(), ShardTransfer::CHOICES)?)?;
     m.add("DEFAULT_RXR_LANGUAGES", readers::vlnce::DEFAULT_LANGUAGES)?;
-    m.add("DEFAULT_BLOCK_FRAMES", features::DEFAULT_BLOCK_FRAMES)?;
-    m.add("DEFAULT_POOL_THREADS", features::DEFAULT_THREADS)?;
-    m.add("POOLINGS", PyTuple::new(m.py(), features::POOLINGS)?)?;
-    m.add("DEFAULT_STATS_EPS", feature_stats::DEFAULT_EPS)?;
-    m.add("DEFAULT_STATS_THREADS", feature_stats::DEFAULT_THREADS)?;
+    m.add("DEFAULT_BLOCK_FRAMES", cache::DEFAULT_BLOCK_FRAMES)?;
+    m.add("DEFAULT_POOL_THREADS", cache::DEFAULT_THREADS)?;
+    m.add("POOLINGS", PyTuple::new(m.py(), cache::POOLINGS)?)?;
+    m.add("DEFAULT_STATS_EPS", stats::DEFAULT_EPS)?;
+    m.add("DEFAULT_STATS_THREADS", stats::DEFAULT_THREADS)?;
     m.add("PATCH_SIZE", pixels::PATCH_SIZE)?;
     m.add("TEMPORAL_PATCH_SIZE", pixels::TEMPORAL_PATCH_SIZE)?;
     m.add("MERGE_SIZE", pixels::MERGE_SIZE)?;

@@ -16,9 +16,9 @@
 //! shared slots, the fill guard) are one soundness argument, stated above; splitting them would
 //! spread it over files.
 
-use fnav_core::page_buffer::PageBuffer;
+use fnav_core::loader::page_buffer::PageBuffer;
+use fnav_core::loader::shared_slots::{Claim, SharedSlots as CoreSlots};
 use fnav_core::pixels::{self as px, BatchOptions, BatchPlan, QwenOptions, QwenSource, VggtOptions};
-use fnav_core::shared_slots::{Claim, SharedSlots as CoreSlots};
 use fnav_core::FnavError;
 use std::ffi::{c_int, c_void};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -204,7 +204,7 @@ fn output_buffer(nbytes: usize) -> PyResult<OutputBuffer> {
 
 /// Shared memory made before DataLoader workers fork: a worker claims a slot, writes a batch into
 /// the lease the claim returns and sends only the slot's number; the main process reads it in
-/// place and hands it back when the last tensor over it is gone (see fnav_core::shared_slots).
+/// place and hands it back when the last tensor over it is gone (see fnav_core::loader::shared_slots).
 /// A slot's memory is reachable only through a claim's lease (writable, in the claiming process)
 /// or a receive (in the main process), so no process can view a slot it does not hold.
 #[pyclass(name = "SharedSlots", module = "fnav_data._core", frozen)]
@@ -713,8 +713,8 @@ fn decode_rgb<'py>(py: Python<'py>, image: &[u8]) -> PyResult<(Bound<'py, PyByte
 /// a header of no or too many pixels, a JPEG too small for its header).
 #[pyfunction]
 fn check_image(image: &[u8]) -> PyResult<(&'static str, u32, u32)> {
-    let info =
-        fnav_core::image::check_bytes(image).map_err(|message| to_py(FnavError::BadImage { index: 0, message }))?;
+    let info = fnav_core::pixels::frame_check::check_bytes(image)
+        .map_err(|message| to_py(FnavError::BadImage { index: 0, message }))?;
     Ok((info.format.as_str(), info.width, info.height))
 }
 

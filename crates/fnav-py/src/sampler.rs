@@ -3,7 +3,7 @@
 //! `Permutation(n, seed, epoch, block_size=1, shuffle=True)` holds only the key (O(1) memory);
 //! lookups of many positions run with the GIL released.
 
-use fnav_core::permutation::BlockPermutation;
+use fnav_core::loader::permutation::BlockPermutation;
 use pyo3::prelude::*;
 
 use crate::to_py;

@@ -70,8 +70,10 @@ pub(super) fn decode_rgb_with<'a>(
             let mut d = zune_jpeg::JpegDecoder::new_with_options(zune_core::bytestream::ZCursor::new(bytes), options);
             d.decode_headers().map_err(|e| format!("bad JPEG: {e}"))?;
             let (width, height) = d.dimensions().ok_or("bad JPEG: no frame header")?;
-            crate::image::check_frame_size(width as u64, height as u64)
-                .and_then(|()| crate::image::check_jpeg_data(width as u64, height as u64, bytes.len() as u64))
+            crate::pixels::frame_check::check_frame_size(width as u64, height as u64)
+                .and_then(|()| {
+                    crate::pixels::frame_check::check_jpeg_data(width as u64, height as u64, bytes.len() as u64)
+                })
                 .map_err(|e| format!("bad JPEG: {e}"))?;
             let size = d.output_buffer_size().ok_or("bad JPEG: image too large")?;
             if size != width * height * 3 {
@@ -96,7 +98,8 @@ pub(super) fn decode_png(bytes: &[u8]) -> std::result::Result<Rgb8, String> {
     decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
     let mut reader = decoder.read_info().map_err(|e| format!("bad PNG: {e}"))?;
     let header = reader.info();
-    crate::image::check_frame_size(header.width.into(), header.height.into()).map_err(|e| format!("bad PNG: {e}"))?;
+    crate::pixels::frame_check::check_frame_size(header.width.into(), header.height.into())
+        .map_err(|e| format!("bad PNG: {e}"))?;
     let mut buf = vec![0u8; reader.output_buffer_size().ok_or("bad PNG: image too large")?];
     let info = reader.next_frame(&mut buf).map_err(|e| format!("bad PNG: {e}"))?;
     let (width, height) = (info.width as usize, info.height as usize);

@@ -1,5 +1,6 @@
-//! The native image batch path: encoded JPEG/PNG frames in, model tensors out, one call per
-//! batch.
+//! Encoded frames: the cheap structural check every frame gets (`frame_check`: format, header
+//! size, end marker, without decoding; the build, `verify` and the ros2 reader use it), and the
+//! native image batch path: encoded JPEG/PNG frames in, model tensors out, one call per batch.
 //!
 //! Two outputs, each optional:
 //! - **Qwen3-VL** `pixel_values` `[sum of patches, C·T·P·P]` and `image_grid_thw` `[n, 3]`,
@@ -35,29 +36,30 @@
 //! call and drops it after. Rayon's global pool is never touched, so the path is safe in forked
 //! DataLoader workers.
 //!
-//! Parts: the options and constants here; `geometry` (output sizes), `decode` (JPEG/PNG to
+//! Parts: the options and constants here; `frame_check` (above); `geometry` (output sizes), `decode` (JPEG/PNG to
 //! RGB), `resample` (the bicubic filters and their tables), `kernels` (their fast
-//! versions), `plan` (a batch's layout, then one pass that fills it); the tests and an ignored
+//! versions), `batch` (a batch's layout, then one pass that fills it); the tests and an ignored
 //! timing harness beside them.
 
 use std::io::Cursor;
 
 use crate::error::{FnavError, Result};
-use crate::image::ImageFormat;
+use crate::pixels::frame_check::ImageFormat;
 
+mod batch;
 mod decode;
+pub mod frame_check;
 mod geometry;
 mod kernels;
-mod plan;
 mod resample;
 #[cfg(test)]
 mod tests;
 #[cfg(test)]
 mod timing;
 
+pub use batch::{BatchPlan, ImageGeometry, Sample};
 pub use decode::{decode_rgb, decode_rgb_into, decode_rgb_to, header_size, over_white, Rgb8};
 pub use geometry::{smart_resize, vggt_geometry};
-pub use plan::{BatchPlan, ImageGeometry, Sample};
 pub use resample::{
     fixed_resample_taps, float_resample_taps, qwen_frame_table, resize_planar_f32, resize_rgb8, unit_table,
     ResampleTaps, PRECISION_BITS,

@@ -1,6 +1,6 @@
 //! The batch path against its per-pixel references and transformers' numbers.
 
-use super::plan::planar_lut;
+use super::batch::planar_lut;
 use super::*;
 
 fn png_bytes(w: u32, h: u32, color: png::ColorType, data: &[u8]) -> Vec<u8> {

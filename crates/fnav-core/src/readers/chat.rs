@@ -14,7 +14,7 @@ use super::common::{self, Record};
 use super::{check_episode, Collector};
 use crate::episode::{action_from_name, ChatStep, Episode, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, Location, Result};
-use crate::source::SourceSpec;
+use crate::readers::source::SourceSpec;
 
 /// One parsed record before regrouping.
 struct StepRecord {

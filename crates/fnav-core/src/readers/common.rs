@@ -561,7 +561,7 @@ mod tests {
 
     #[test]
     fn a_json_line_out_of_range_names_its_line_and_field() -> Result<()> {
-        let dir = crate::spill::ScratchDir::create()?;
+        let dir = crate::readers::spill::ScratchDir::create()?;
         let path = dir.path().join("steps.jsonl");
         std::fs::write(&path, "{\"a\": 1}\n{\"id\": \"1/0.jpg\", \"b\": {\"c\": 1e400}}\n").at(&path)?;
         let err = stream_json_lines(&path, |_, _| Ok(())).expect_err("out of range");
@@ -581,7 +581,7 @@ mod tests {
     #[test]
     fn lists_stream_element_by_element_from_plain_gzipped_and_keyed_files() {
         use std::io::Write;
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let plain = dir.path().join("a.json");
         std::fs::write(&plain, br#"[{"id": 1}, [2, 3], "four"]"#).unwrap();
         assert_eq!(streamed(&plain, None).unwrap(), ["0:{\"id\": 1}", "1:[2, 3]", "2:\"four\""]);
@@ -597,7 +597,7 @@ mod tests {
 
     #[test]
     fn a_bad_stream_names_what_is_wrong_and_a_reader_error_comes_back_whole() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let path = dir.path().join("a.json");
         std::fs::write(&path, b"[1, 2,\n 3").unwrap();
         let e = streamed(&path, None).unwrap_err();
@@ -643,7 +643,7 @@ mod tests {
 
     #[test]
     fn truncated_gzip_names_the_file() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let path = dir.path().join("val_seen.json.gz");
         let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
         std::io::Write::write_all(&mut enc, br#"{"episodes": [1, 2, 3, 4, 5, 6, 7, 8]}"#).unwrap();
@@ -656,7 +656,7 @@ mod tests {
 
     #[test]
     fn malformed_json_reports_line_and_column() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let path = dir.path().join("train.json");
         std::fs::write(&path, "[\n {\"id\": 1},\n {\"id\": }\n]").unwrap();
         let err = read_json(&path).unwrap_err().to_string();

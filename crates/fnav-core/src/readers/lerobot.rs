@@ -23,7 +23,7 @@ use super::common::{self, Record};
 use super::{check_episode, Collector};
 use crate::episode::{Episode, Extra, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, IoContext, Location, Result};
-use crate::source::SourceSpec;
+use crate::readers::source::SourceSpec;
 
 /// VLN-CE's agent camera: 1.25 m high, level.
 pub const DEFAULT_CAMERA: &str = "125cm_0deg";

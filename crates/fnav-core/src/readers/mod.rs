@@ -1,17 +1,28 @@
 //! Readers: each turns one input format into the episode model.
+//!
+//! - `source`: source specifications (`KIND:PATH[,key=value...]`) and the error policy;
+//! - `spill`: the scratch space readers spill each trajectory to as they read it, and the
+//!   summaries the build keeps instead;
+//! - `common`: what the readers share: (gzipped) JSON with precise error positions, typed field
+//!   access, paths that stay inside their root;
+//! - one module per input format: `vlnce`, `streamvln`, `chat`, `lerobot` (InternData-N1 in
+//!   LeRobot v2.1) and `ros2` (recorded ROS 2 bags);
+//! - here: reading one source into the spill, the kind's reader picked by its `source` spec.
 
 pub mod chat;
 pub mod common;
 pub mod lerobot;
 pub mod ros2;
+pub mod source;
+pub mod spill;
 pub mod streamvln;
 pub mod vlnce;
 
-use crate::build::{check_stop, Progress, NOTHING_WRITTEN};
 use crate::episode::{Episode, Trajectory, STOP};
 use crate::error::{FnavError, InputProblem, Location, Result};
-use crate::source::{OnError, SourceKind, SourceSpec};
-use crate::spill::{EpisodeSummary, SourceSummary, SpillWriter, TrajectorySummary};
+use crate::progress::{check_stop, Progress, NOTHING_WRITTEN};
+use crate::readers::source::{OnError, SourceKind, SourceSpec};
+use crate::readers::spill::{EpisodeSummary, SourceSummary, SpillWriter, TrajectorySummary};
 
 /// Reads one source for a build: each trajectory goes to `spill` as it is made, and only its
 /// summary is kept. File-level problems (unreadable or malformed files) always fail;
@@ -152,9 +163,9 @@ pub(crate) type Read = Vec<(Trajectory, Vec<Episode>)>;
 /// What tests of a reader look at: a source read through a scratch spill, loaded back.
 #[cfg(test)]
 pub(crate) fn read_back(spec: &SourceSpec, on_error: OnError) -> Result<(SourceSummary, Read)> {
-    let scratch = crate::spill::ScratchDir::create()?;
+    let scratch = crate::readers::spill::ScratchDir::create()?;
     let mut spill = SpillWriter::create(&scratch)?;
-    let summary = read_source_spilled(spec, on_error, &mut spill, &crate::build::NoProgress)?;
+    let summary = read_source_spilled(spec, on_error, &mut spill, &crate::progress::NoProgress)?;
     let spilled = spill.finish()?;
     let loaded = summary.trajectories.iter().map(|t| spilled.load(t.at)).collect::<Result<Vec<_>>>()?;
     Ok((summary, loaded))

@@ -17,7 +17,7 @@ use super::common::{self, Record};
 use super::{check_episode, Collector};
 use crate::episode::{Episode, Extra, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, Location, Result};
-use crate::source::SourceSpec;
+use crate::readers::source::SourceSpec;
 
 pub fn read(spec: &SourceSpec, collector: &mut Collector) -> Result<()> {
     let (root, annotations_path) = locate(&spec.path);

@@ -13,7 +13,7 @@ use super::common::{self, Record};
 use super::{check_episode, Collector};
 use crate::episode::{Episode, Extra, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, Location, Result};
-use crate::source::SourceSpec;
+use crate::readers::source::SourceSpec;
 
 /// RxR's default language filter, as the VLN-CE RxR task uses it.
 pub const DEFAULT_LANGUAGES: &str = "en-US+en-IN";

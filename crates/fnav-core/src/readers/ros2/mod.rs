@@ -45,8 +45,8 @@ use self::discretise::{discretise, StepSizes};
 use super::{check_episode, Collector};
 use crate::episode::{Episode, Extra, FrameFile, Trajectory};
 use crate::error::{FnavError, InputProblem, Location, Result};
-use crate::image::ImageFormat;
-use crate::source::SourceSpec;
+use crate::pixels::frame_check::ImageFormat;
+use crate::readers::source::SourceSpec;
 
 /// The metadata record (name, key) that holds a recording's instruction.
 const INSTRUCTION_METADATA: (&str, &str) = ("fnav", "instruction");
@@ -674,12 +674,12 @@ mod tests {
 
     #[test]
     fn a_bag_becomes_an_episode_with_the_nearest_frames() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         for (name, compression) in [("plain", None), ("zstd", Some(mcap::Compression::Zstd))] {
             let path = dir.path().join(format!("{name}.mcap"));
             write_bag(&path, compression);
             let spec = SourceSpec::parse(&format!("ros2:{}", path.display())).unwrap();
-            let (_, read) = crate::readers::read_back(&spec, crate::source::OnError::Fail).unwrap();
+            let (_, read) = crate::readers::read_back(&spec, crate::readers::source::OnError::Fail).unwrap();
             let (trajectory, episodes) = &read[0];
             let episode = &episodes[0];
             assert_eq!(episode.id, name);

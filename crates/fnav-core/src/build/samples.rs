@@ -1,4 +1,4 @@
-//! The sample planner: one training sample per step of an episode, with the released history
+//! The samples of an episode: one training sample per step, with the released history
 //! rule, the action taken, the previous action and the next frame.
 
 use crate::episode::{Episode, NO_PREVIOUS_ACTION, STOP};

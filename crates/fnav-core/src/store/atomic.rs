@@ -65,7 +65,7 @@ mod tests {
 
     #[test]
     fn a_committed_file_replaces_the_old_one_and_leaves_no_temporary() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let path = dir.path().join("meta.json");
         std::fs::write(&path, b"old").unwrap();
         write_file(&path, b"new").unwrap();
@@ -75,7 +75,7 @@ mod tests {
 
     #[test]
     fn a_write_abandoned_before_the_rename_leaves_the_old_file_and_no_temporary() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let path = dir.path().join("shard.mcap");
         std::fs::write(&path, b"complete").unwrap();
         {

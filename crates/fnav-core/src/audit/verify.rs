@@ -4,14 +4,14 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use crate::build::Progress;
-use crate::dataset::Dataset;
 use crate::error::{IoContext, Result};
-use crate::features;
-use crate::image;
-use crate::index::NO_FRAME;
-use crate::manifest::{self, Manifest};
-use crate::shard;
+use crate::features::cache;
+use crate::pixels::frame_check;
+use crate::progress::Progress;
+use crate::store::dataset::Dataset;
+use crate::store::index::NO_FRAME;
+use crate::store::manifest::{self, Manifest};
+use crate::store::shard;
 
 /// What verify found: every problem, in the order found.
 #[derive(Debug, Default, serde::Serialize)]
@@ -53,8 +53,8 @@ pub fn verify(root: &Path, progress: &dyn Progress) -> Result<Report> {
     }
     let dataset = Dataset::open(root)?;
     check_index(&dataset, &mut report, progress);
-    for name in features::list_caches(root)? {
-        match features::FeatureStore::open(root, &name) {
+    for name in cache::list_caches(root)? {
+        match cache::FeatureStore::open(root, &name) {
             Ok(store) => report.problems.extend(store.check()),
             Err(e) => report.problems.push(e.to_string()),
         }
@@ -90,7 +90,7 @@ fn check_file(path: &Path, bytes: u64, crc: &str, problems: &mut Vec<String>) ->
 
 fn check_mcap(path: &Path, record: &manifest::ShardRecord, report: &mut Report) -> Result<()> {
     let file = std::fs::File::open(path).at(path)?;
-    let map = crate::mapped::map_immutable(&file, path)?;
+    let map = crate::store::mapped::map_immutable(&file, path)?;
     let summary = match mcap::Summary::read(&map) {
         Ok(Some(summary)) => summary,
         Ok(None) => {
@@ -141,7 +141,7 @@ fn check_index(dataset: &Dataset, report: &mut Report, progress: &dyn Progress) 
     for id in 0..n_frames {
         match dataset.frame(id) {
             Ok(bytes) => {
-                if let Err(e) = image::check_bytes(bytes) {
+                if let Err(e) = frame_check::check_bytes(bytes) {
                     report.problems.push(format!("frame {id} in {}: {e}", shard_of(dataset, id)));
                 }
             }

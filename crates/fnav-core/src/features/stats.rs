@@ -41,11 +41,11 @@ use faer::{Accum, Mat, MatRef, Par};
 use half::f16;
 use rayon::prelude::*;
 
-use crate::build::Progress;
-use crate::checksum;
 use crate::error::{CorruptProblem, FnavError, IoContext, Result};
-use crate::features::{self, npy_header, CovarianceMeta, FeatureMeta, FeatureStore};
-use crate::manifest;
+use crate::features::cache::{self, npy_header, CovarianceMeta, FeatureMeta, FeatureStore};
+use crate::progress::Progress;
+use crate::store::checksum;
+use crate::store::manifest;
 
 pub const COVARIANCE_FILE: &str = "covariance.npy";
 pub const WHITENING_FILE: &str = "whitening.npy";
@@ -388,7 +388,7 @@ fn npy_f64(values: &[f64], shape: &[u64]) -> Vec<u8> {
 
 /// Writes `bytes` to `dir/name` through a temporary file and a rename; returns their checksum.
 fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<String> {
-    crate::atomic::write_file(&dir.join(name), bytes)?;
+    crate::store::atomic::write_file(&dir.join(name), bytes)?;
     Ok(manifest::crc_hex(checksum::of(bytes)))
 }
 
@@ -409,7 +409,7 @@ pub fn feature_stats(root: &Path, name: &str, opts: StatsOptions, progress: &dyn
     let dir = store.dir().to_path_buf();
     let dim = stats.dim as u64;
     // Forget the old statistics first: a crash below leaves none, never a checksum of other bytes.
-    let mut meta = features::read_meta(&dir)?;
+    let mut meta = cache::read_meta(&dir)?;
     if meta.dataset_id != store.meta().dataset_id {
         return Err(FnavError::corrupt(
             CorruptProblem::Stale,
@@ -418,7 +418,7 @@ pub fn feature_stats(root: &Path, name: &str, opts: StatsOptions, progress: &dyn
         ));
     }
     if meta.covariance.take().is_some() {
-        features::write_meta(&dir, &meta)?;
+        cache::write_meta(&dir, &meta)?;
     }
     let covariance_checksum = write_atomic(&dir, COVARIANCE_FILE, &npy_f32(&stats.covariance, &[dim, dim]))?;
     let whitening_checksum = write_atomic(&dir, WHITENING_FILE, &npy_f32(&stats.whitening, &[dim, dim]))?;
@@ -435,7 +435,7 @@ pub fn feature_stats(root: &Path, name: &str, opts: StatsOptions, progress: &dyn
         eigenvalues_checksum,
         eigenvectors_checksum,
     });
-    features::write_meta(&dir, &meta)?;
+    cache::write_meta(&dir, &meta)?;
     Ok(meta)
 }
 
@@ -443,7 +443,7 @@ impl FeatureStore {
     /// The recorded second-order statistics, read from `meta.json` now (so statistics computed
     /// after the store was opened are seen); refused when absent or made for another dataset.
     pub fn covariance_meta(&self) -> Result<CovarianceMeta> {
-        let meta = features::read_meta(self.dir())?;
+        let meta = cache::read_meta(self.dir())?;
         let name = &self.meta().name;
         let Some(cov) = meta.covariance else {
             return Err(FnavError::NotFound {
@@ -455,7 +455,7 @@ impl FeatureStore {
         if cov.dataset_id != self.meta().dataset_id || meta.dataset_id != self.meta().dataset_id {
             return Err(FnavError::corrupt(
                 CorruptProblem::Stale,
-                self.dir().join(features::META_FILE),
+                self.dir().join(cache::META_FILE),
                 format!(
                     "the covariance statistics were computed for dataset {}, not {}; compute them again",
                     cov.dataset_id,

@@ -31,7 +31,21 @@ pub struct Manifest {
     pub skipped: Vec<Skipped>,
     /// Set on one part of a partitioned build (`build-shards --part`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub part: Option<crate::part::PartRecord>,
+    pub part: Option<PartRecord>,
+}
+
+/// What a part's manifest records, so that `merge` can check it has every part of one build.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PartRecord {
+    pub index: u32,
+    pub count: u32,
+    /// A digest of the inputs as every part read them (each trajectory's source and frame
+    /// count, each episode's id and length) and of the part count: parts of one build agree.
+    pub plan: String,
+    /// `[first, count]` of the build's trajectories (in input order) this part holds.
+    pub trajectories: [u64; 2],
+    /// Of all the build's trajectories.
+    pub total_trajectories: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -136,7 +150,7 @@ impl Manifest {
         #[allow(clippy::expect_used)] // a struct of strings, numbers and string-keyed maps: cannot fail
         let mut bytes = serde_json::to_vec_pretty(self).expect("manifest serialises");
         bytes.push(b'\n');
-        crate::atomic::write_file(&root.join(MANIFEST_FILE), &bytes)
+        crate::store::atomic::write_file(&root.join(MANIFEST_FILE), &bytes)
     }
 }
 

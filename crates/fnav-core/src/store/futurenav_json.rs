@@ -6,10 +6,10 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::atomic::TempFile;
-use crate::build::Progress;
-use crate::dataset::Dataset;
 use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
+use crate::progress::Progress;
+use crate::store::atomic::TempFile;
+use crate::store::dataset::Dataset;
 
 #[derive(Serialize, Deserialize)]
 struct ReleasedRecord<'a> {

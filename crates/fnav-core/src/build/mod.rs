@@ -6,6 +6,11 @@
 //! policy, and run in this order; the readers, planner, shard writer, index and manifest they call
 //! are modules of their own.
 
+pub mod merge;
+mod output;
+pub mod part;
+pub mod samples;
+
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -15,15 +20,17 @@ use rayon::prelude::*;
 
 use crate::episode::{action_name, Episode, FrameData, Skipped, Trajectory};
 use crate::error::{FnavError, InputProblem, IoContext, Location, Result};
-use crate::image::{self, FrameInfo};
-use crate::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
-use crate::manifest::{self, BuildRecord, Counts, Manifest, ShardRecord, SourceRecord};
-use crate::part::{Part, PartRecord};
-use crate::planner::{self, PlannedStep};
+use crate::pixels::frame_check::{self, FrameInfo};
+use crate::progress::{check_stop, Progress, NOTHING_WRITTEN};
 use crate::readers;
-use crate::shard::{self, EpisodeMessage, Kind, SampleMessage, ShardItem, Turn, WrittenShard};
-use crate::source::{OnError, SourceSpec};
-use crate::spill::{ScratchDir, SourceSummary, SpillRef, SpillWriter, Spilled};
+use crate::readers::source::{OnError, SourceSpec};
+use crate::readers::spill::{ScratchDir, SourceSummary, SpillRef, SpillWriter, Spilled};
+use crate::store::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
+use crate::store::manifest::{self, BuildRecord, Counts, Manifest, PartRecord, ShardRecord, SourceRecord};
+use crate::store::shard::{self, EpisodeMessage, Kind, SampleMessage, ShardItem, Turn, WrittenShard};
+use output::{check_output, Output, REMOVED};
+use part::Part;
+use samples::PlannedStep;
 
 pub const DEFAULT_SHARD_BYTES: u64 = 1 << 30;
 /// A sample record's fixed JSON (field names, action, step numbers), for sizing shards.
@@ -57,42 +64,13 @@ impl BuildOptions {
             out: out.into(),
             workers: DEFAULT_WORKERS,
             shard_bytes: DEFAULT_SHARD_BYTES,
-            max_history: planner::DEFAULT_MAX_HISTORY,
+            max_history: samples::DEFAULT_MAX_HISTORY,
             on_error: OnError::Fail,
             overwrite: false,
-            prompt: planner::DEFAULT_PROMPT.to_string(),
+            prompt: samples::DEFAULT_PROMPT.to_string(),
             part: None,
         }
     }
-}
-
-/// Progress of a long call, reported per stage, and the caller's way to stop it. Implementations
-/// must be cheap: `advance` and `stop_requested` are called from worker threads once per frame
-/// or trajectory.
-pub trait Progress: Sync {
-    fn stage(&self, name: &str, total: u64);
-    fn advance(&self, done: u64);
-    /// True once the caller wants the call to stop (a signal): the call then returns
-    /// [`FnavError::Interrupted`] from its next safe point.
-    fn stop_requested(&self) -> bool {
-        false
-    }
-}
-
-/// [`FnavError::Interrupted`] (stopped `at`) if the caller asked to stop; called at safe points.
-pub fn check_stop(progress: &dyn Progress, at: impl FnOnce() -> String) -> Result<()> {
-    if progress.stop_requested() {
-        Err(FnavError::Interrupted { at: at() })
-    } else {
-        Ok(())
-    }
-}
-
-pub struct NoProgress;
-
-impl Progress for NoProgress {
-    fn stage(&self, _: &str, _: u64) {}
-    fn advance(&self, _: u64) {}
 }
 
 /// An episode placed in the dataset: where it sits among its trajectory's spilled episodes and
@@ -271,7 +249,7 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
             let episode = &read[s].episodes[e as usize];
             let history = episode
                 .chat_history
-                .unwrap_or_else(|| planner::history_entries(episode.samples as usize, opts.max_history));
+                .unwrap_or_else(|| samples::history_entries(episode.samples as usize, opts.max_history));
             placed.episodes.push(Placed {
                 source: s as u32,
                 slot: e - summary.first_episode,
@@ -439,11 +417,6 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> Result<Manifest> {
     Ok(manifest)
 }
 
-/// What a stop while reading or checking says: the output is not touched before the shards.
-pub(crate) const NOTHING_WRITTEN: &str = "nothing was written";
-/// What a stop once the output is being written says: see [`Output`].
-pub(crate) const REMOVED: &str = "the output is removed";
-
 fn segment_dir(scratch: &ScratchDir, shard: usize) -> PathBuf {
     scratch.path().join(format!("index-{shard:05}"))
 }
@@ -482,8 +455,8 @@ fn select_part(
 
 fn check_frame(trajectory: &Trajectory, k: usize) -> Result<FrameInfo> {
     match trajectory.frame_data(k) {
-        FrameData::File(path) => image::check_file(&path),
-        FrameData::Bytes(bytes) => image::check_bytes(&bytes).map_err(|message| {
+        FrameData::File(path) => frame_check::check_file(&path),
+        FrameData::Bytes(bytes) => frame_check::check_bytes(&bytes).map_err(|message| {
             FnavError::input(InputProblem::UnreadableImage, Location::file(&trajectory.frames[k].name), message)
         }),
     }
@@ -524,70 +497,6 @@ fn check_source_names(sources: &[SourceSpec]) -> Result<()> {
                 ),
             ));
         }
-    }
-    Ok(())
-}
-
-/// Refuses an existing dataset unless `overwrite`; nothing is written yet.
-pub(crate) fn check_output(out: &Path, overwrite: bool) -> Result<()> {
-    if out.join(manifest::MANIFEST_FILE).exists() && !overwrite {
-        return Err(FnavError::DatasetExists { path: out.to_path_buf() });
-    }
-    if out.exists() && !out.is_dir() {
-        return Err(FnavError::option("out", format!("{} exists and is not a directory", out.display())));
-    }
-    Ok(())
-}
-
-/// The output directory while a build or merge writes it: once prepared ([`prepare_output`]),
-/// dropped before [`Output::finished`] (an error, a full disk, a stop) it removes the shards and
-/// index written (and the directory, if this made it and it is empty): the output is complete or
-/// absent, and a failed write does not keep the space it took.
-pub(crate) struct Output<'a> {
-    out: &'a Path,
-    existed: bool,
-    finished: bool,
-}
-
-impl<'a> Output<'a> {
-    pub(crate) fn prepare(out: &'a Path) -> Result<Self> {
-        let output = Output { out, existed: out.exists(), finished: false };
-        prepare_output(out)?;
-        Ok(output)
-    }
-
-    /// Called once the manifest is in place: the output is the dataset.
-    pub(crate) fn finished(mut self) {
-        self.finished = true;
-    }
-}
-
-impl Drop for Output<'_> {
-    fn drop(&mut self) {
-        if self.finished {
-            return;
-        }
-        for dir in [shard::shards_dir(self.out), self.out.join("index")] {
-            let _ = std::fs::remove_dir_all(&dir);
-        }
-        if !self.existed {
-            let _ = std::fs::remove_dir(self.out);
-        }
-    }
-}
-
-/// Removes the old manifest first (so a failed rebuild is never mistaken for a dataset), then
-/// the old shards and index. Anything else in the directory is left alone.
-fn prepare_output(out: &Path) -> Result<()> {
-    let manifest_path = out.join(manifest::MANIFEST_FILE);
-    if manifest_path.exists() {
-        std::fs::remove_file(&manifest_path).at(&manifest_path)?;
-    }
-    for dir in [shard::shards_dir(out), out.join("index")] {
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir).at(&dir)?;
-        }
-        std::fs::create_dir_all(&dir).at(&dir)?;
     }
     Ok(())
 }
@@ -646,7 +555,7 @@ fn trajectory_items<'a>(
         let loaded = loaded.clone();
         let episode = &loaded.1[p.slot as usize];
         let json = episode_json(&loaded.0, episode, p, source_names);
-        let steps = planner::plan_episode(episode, loaded.0.frames.len(), opts.max_history);
+        let steps = samples::plan_episode(episode, loaded.0.frames.len(), opts.max_history);
         let samples = steps.into_iter().map(move |step| {
             let episode = &loaded.1[p.slot as usize];
             ShardItem::Sample { step: step.step, json: sample_json(&loaded.0, episode, &step, prompt) }
@@ -683,7 +592,7 @@ fn sample_json(trajectory: &Trajectory, e: &Episode, step: &PlannedStep, prompt:
         None => {
             let current = &frames[step.step as usize].name;
             let file = current.rsplit_once('/').map_or(current.as_str(), |(_, f)| f);
-            rendered = planner::render_prompt(prompt, &e.instruction, step.history.len());
+            rendered = samples::render_prompt(prompt, &e.instruction, step.history.len());
             (
                 format!("{}/{}", e.id, file).into(),
                 step.history.iter().map(|&k| frames[k as usize].name.as_str()).collect(),
@@ -745,7 +654,7 @@ fn write_index_segment(
             };
             episodes.push(&episode, &[])?;
             let mut history_start = p.history_start;
-            let steps = planner::plan_episode(&spilled_episodes[p.slot as usize], trajectory.frames.len(), max_history);
+            let steps = samples::plan_episode(&spilled_episodes[p.slot as usize], trajectory.frames.len(), max_history);
             for step in &steps {
                 #[allow(clippy::expect_used)] // ... and one per planned sample
                 let span = sample_spans.next().expect("one span per sample");

@@ -4,11 +4,11 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::dataset::Dataset;
 use crate::episode::Skipped;
 use crate::error::Result;
-use crate::features;
-use crate::manifest::{Counts, ShardRecord, SourceRecord};
+use crate::features::cache;
+use crate::store::dataset::Dataset;
+use crate::store::manifest::{Counts, ShardRecord, SourceRecord};
 
 #[derive(Debug, Serialize)]
 pub struct Inspection {
@@ -92,8 +92,8 @@ pub fn inspect(root: &Path) -> Result<Inspection> {
 
 fn feature_coverage(root: &Path) -> Result<Vec<FeatureCoverage>> {
     let mut out = Vec::new();
-    for name in features::list_caches(root)? {
-        out.push(match features::FeatureStore::open(root, &name) {
+    for name in cache::list_caches(root)? {
+        out.push(match cache::FeatureStore::open(root, &name) {
             Ok(store) => {
                 let meta = store.meta();
                 FeatureCoverage {

@@ -3,7 +3,7 @@
 //! O(1) and nothing is ever loaded whole.
 //!
 //! Each file starts with a 16-byte header: `FNAVIDX\0`, format version (u32), record size (u32).
-//! Frame, episode and sample records end in a checksum ([`crate::checksum`]) of their other
+//! Frame, episode and sample records end in a checksum ([`crate::store::checksum`]) of their other
 //! bytes, so a flipped bit in the index is caught when the record is read; a sample's checksum
 //! also covers its history entries in `history.bin`. Frame, episode and sample records also
 //! carry the checksum of the bytes they point at in the shard, checked on every read.
@@ -12,9 +12,9 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use crate::atomic::TempFile;
-use crate::checksum;
 use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
+use crate::store::atomic::TempFile;
+use crate::store::checksum;
 
 pub const MAGIC: &[u8; 8] = b"FNAVIDX\0";
 /// 2: records carry checksums. Version 1 (no checksums) is refused with a message to rebuild.
@@ -193,13 +193,16 @@ impl IndexRecord for u32 {
 pub fn finish_files(
     dir: &Path,
     writers: impl IntoIterator<Item = IndexWriter>,
-) -> Result<std::collections::BTreeMap<String, crate::manifest::FileRecord>> {
+) -> Result<std::collections::BTreeMap<String, crate::store::manifest::FileRecord>> {
     let mut files = std::collections::BTreeMap::new();
     for writer in writers {
         let name = writer.name.clone();
         let records = writer.finish()?;
-        let (bytes, crc) = crate::shard::file_crc32(&dir.join(&name))?;
-        files.insert(name, crate::manifest::FileRecord { records, bytes, crc32: crate::manifest::crc_hex(crc) });
+        let (bytes, crc) = crate::store::shard::file_crc32(&dir.join(&name))?;
+        files.insert(
+            name,
+            crate::store::manifest::FileRecord { records, bytes, crc32: crate::store::manifest::crc_hex(crc) },
+        );
     }
     Ok(files)
 }
@@ -298,7 +301,7 @@ pub struct IndexFile<R> {
 impl<R: IndexRecord> IndexFile<R> {
     pub fn open(path: &Path) -> Result<Self> {
         let file = File::open(path).at(path)?;
-        let map = crate::mapped::map_immutable(&file, path)?;
+        let map = crate::store::mapped::map_immutable(&file, path)?;
         if map.len() < HEADER_BYTES || &map[..8] != MAGIC {
             return Err(FnavError::corrupt(CorruptProblem::Format, path, "not an fnav index file (bad magic)"));
         }
@@ -400,7 +403,7 @@ mod tests {
 
     #[test]
     fn records_round_trip_through_a_mapped_file() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let sample = SampleEntry {
             episode: 3,
             step: 7,
@@ -437,7 +440,7 @@ mod tests {
 
     #[test]
     fn a_flipped_bit_in_a_record_is_caught_when_it_is_read() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let mut writer = IndexWriter::create::<FrameEntry>(dir.path(), FRAMES_FILE).unwrap();
         for k in 0..3u32 {
             writer.push(&FrameEntry { shard: 0, len: 100 + k, offset: 1000 * k as u64, crc: k }, b"").unwrap();
@@ -457,7 +460,7 @@ mod tests {
 
     #[test]
     fn an_index_without_checksums_is_refused_with_a_rebuild_message() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let path = dir.path().join(HISTORY_FILE);
         let mut old = MAGIC.to_vec();
         old.extend(1u32.to_le_bytes());
@@ -470,7 +473,7 @@ mod tests {
 
     #[test]
     fn a_record_size_mismatch_is_refused() {
-        let dir = crate::spill::ScratchDir::create().unwrap();
+        let dir = crate::readers::spill::ScratchDir::create().unwrap();
         let writer = IndexWriter::create::<FrameEntry>(dir.path(), FRAMES_FILE).unwrap();
         writer.finish().unwrap();
         let err = IndexFile::<SampleEntry>::open(&dir.path().join(FRAMES_FILE)).err().unwrap();

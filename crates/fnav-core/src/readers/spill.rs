@@ -87,7 +87,7 @@ pub struct EpisodeSummary {
     /// Index of its trajectory among the source's.
     pub trajectory: u32,
     pub samples: u32,
-    /// For chat episodes, their steps' history frames in all; others follow the planner's rule.
+    /// For chat episodes, their steps' history frames in all; others follow the sample rule (`build::samples`).
     pub chat_history: Option<u64>,
     /// The bytes of text every sample record repeats (instruction or chat prompt, and id), on
     /// average: shards are sized with records as well as frames.

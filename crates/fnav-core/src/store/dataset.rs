@@ -6,12 +6,12 @@
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
-use crate::checksum;
 use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
-use crate::index::{self, EpisodeEntry, FrameEntry, IndexFile, SampleEntry};
-use crate::manifest::Manifest;
-use crate::mapped;
-use crate::shard;
+use crate::store::checksum;
+use crate::store::index::{self, EpisodeEntry, FrameEntry, IndexFile, SampleEntry};
+use crate::store::manifest::Manifest;
+use crate::store::mapped;
+use crate::store::shard;
 
 pub struct Dataset {
     root: PathBuf,

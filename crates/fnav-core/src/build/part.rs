@@ -4,8 +4,6 @@
 //! only its own contiguous run of trajectories. `merge` joins the parts in order into the
 //! dataset one build of all inputs would make.
 
-use serde::{Deserialize, Serialize};
-
 use crate::error::{FnavError, Result};
 
 /// Part `index` of `count` (0-based, as a Slurm array task id or a Ray task index gives it).
@@ -64,20 +62,6 @@ impl std::fmt::Display for Part {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}/{}", self.index, self.count)
     }
-}
-
-/// What a part's manifest records, so that `merge` can check it has every part of one build.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct PartRecord {
-    pub index: u32,
-    pub count: u32,
-    /// A digest of the inputs as every part read them (each trajectory's source and frame
-    /// count, each episode's id and length) and of the part count: parts of one build agree.
-    pub plan: String,
-    /// `[first, count]` of the build's trajectories (in input order) this part holds.
-    pub trajectories: [u64; 2],
-    /// Of all the build's trajectories.
-    pub total_trajectories: u64,
 }
 
 #[cfg(test)]

@@ -5,11 +5,11 @@
 //! in blocks of frames; a block is marked valid only after its rows and checksums are on disk, so
 //! a killed or failed run never leaves a valid block that is not, and a rerun resumes. A valid
 //! row is never written again, so readers may read valid rows while a resumed encode writes the
-//! others (see [`crate::mapped`]).
+//! others (see [`crate::store::mapped`]).
 //!
 //! Why one module of ~830 lines: the cache's format, writer and reader must agree byte for byte
 //! (headers, validity and checksums), so they live together; the statistics over it are
-//! `feature_stats`.
+//! `stats`.
 
 use std::fs::{File, OpenOptions};
 use std::os::unix::fs::FileExt;
@@ -20,10 +20,10 @@ use half::f16;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::build::{check_stop, Progress};
-use crate::checksum;
 use crate::error::{CorruptProblem, Corruption, FnavError, IoContext, Result};
-use crate::manifest::{self, Manifest};
+use crate::progress::{check_stop, Progress};
+use crate::store::checksum;
+use crate::store::manifest::{self, Manifest};
 
 pub const FEATURES_DIR: &str = "features";
 pub const META_FILE: &str = "meta.json";
@@ -66,14 +66,14 @@ pub struct FeatureMeta {
     pub complete: bool,
     /// The checksum of `stats.npy`, written once the cache is complete.
     pub stats_checksum: Option<String>,
-    /// The covariance, its eigendecomposition and whitening matrix, once `feature_stats` has
+    /// The covariance, its eigendecomposition and whitening matrix, once `stats::feature_stats` has
     /// computed them (absent before, and in caches written by older versions).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub covariance: Option<CovarianceMeta>,
 }
 
 /// What `meta.json` records about the second-order statistics (its `covariance` field), which
-/// [`crate::feature_stats`] computes.
+/// [`crate::features::stats`] computes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CovarianceMeta {
     /// Valid rows the statistics are over.
@@ -135,7 +135,7 @@ pub(crate) fn write_meta(dir: &Path, meta: &FeatureMeta) -> Result<()> {
     #[allow(clippy::expect_used)] // a struct of strings and numbers: serialising cannot fail
     let mut bytes = serde_json::to_vec_pretty(meta).expect("feature metadata serialises");
     bytes.push(b'\n');
-    crate::atomic::write_file(&dir.join(META_FILE), &bytes)
+    crate::store::atomic::write_file(&dir.join(META_FILE), &bytes)
 }
 
 /// The `.npy` v1.0 header for a C-ordered array, padded so the data starts 64-byte aligned.
@@ -468,7 +468,7 @@ impl FeatureWriter {
         for v in mean.iter().chain(&std) {
             stats.extend(v.to_le_bytes());
         }
-        crate::atomic::write_file(&self.dir.join(STATS_FILE), &stats)?;
+        crate::store::atomic::write_file(&self.dir.join(STATS_FILE), &stats)?;
         self.meta.complete = true;
         self.meta.stats_checksum = Some(manifest::crc_hex(checksum::of(&stats)));
         write_meta(&self.dir, &self.meta)?;
@@ -498,7 +498,7 @@ impl RawFile {
     fn open(dir: &Path, name: &str, header: usize, body: usize, populate: bool) -> Result<Self> {
         let path = dir.join(name);
         let file = File::open(&path).at(&path)?;
-        let map = crate::mapped::map_raw(&file, &path, populate)?;
+        let map = crate::store::mapped::map_raw(&file, &path, populate)?;
         if map.len() != header + body {
             return Err(FnavError::corrupt(
                 CorruptProblem::Truncated,
@@ -510,7 +510,7 @@ impl RawFile {
     }
 
     /// Copies `out.len()` bytes at `offset` past the header. The caller guarantees the range is
-    /// inside the file and is not being written (see [`crate::mapped`]).
+    /// inside the file and is not being written (see [`crate::store::mapped`]).
     fn copy_out(&self, offset: usize, out: &mut [u8]) {
         assert!(self.header + offset + out.len() <= self.map.len(), "read past the mapped file");
         // SAFETY: the range is inside the mapping (asserted), `out` is our own memory, so they do

@@ -6,14 +6,15 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use crate::atomic::TempFile;
-use crate::build::{check_output, check_stop, Output, Progress, NOTHING_WRITTEN, REMOVED};
-use crate::dataset::Dataset;
+use super::output::{check_output, Output, REMOVED};
 use crate::error::{FnavError, IoContext, Result};
-use crate::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
-use crate::manifest::{self, Counts, FileRecord, Manifest, ShardRecord};
-use crate::part::PartRecord;
-use crate::shard;
+use crate::progress::{check_stop, Progress, NOTHING_WRITTEN};
+use crate::store::atomic::TempFile;
+use crate::store::dataset::Dataset;
+use crate::store::index::{self, EpisodeEntry, FrameEntry, IndexWriter, SampleEntry, NO_FRAME};
+use crate::store::manifest::PartRecord;
+use crate::store::manifest::{self, Counts, FileRecord, Manifest, ShardRecord};
+use crate::store::shard;
 
 /// How a part's shard files reach the merged dataset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -394,7 +395,7 @@ mod tests {
 
     #[test]
     fn an_output_that_is_holds_or_lies_in_a_part_is_refused_however_spelled() {
-        let root = crate::spill::ScratchDir::create().unwrap();
+        let root = crate::readers::spill::ScratchDir::create().unwrap();
         let part = root.path().join("parts/0");
         std::fs::create_dir_all(&part).unwrap();
         let other = root.path().join("parts/1");

@@ -15,10 +15,10 @@ use std::path::{Path, PathBuf};
 use mcap::records::MessageHeader;
 use serde::Serialize;
 
-use crate::atomic::TempFile;
-use crate::checksum;
 use crate::episode::FrameData;
 use crate::error::{CorruptProblem, FnavError, IoContext, Result};
+use crate::store::atomic::TempFile;
+use crate::store::checksum;
 
 pub const EPISODE_TOPIC: &str = "/fnav/episodes";
 pub const SAMPLE_TOPIC: &str = "/fnav/samples";
