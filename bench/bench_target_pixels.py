@@ -1,7 +1,8 @@
 """How far the old target preprocessing was from the loader's pixels: Pillow decode + torch bicubic
-(``fnav_train.model.spatial.preprocess_frames_644``, what ``encode-features --encoder vggt`` used to
-run) against the native image path (``fnav_data.pixels.process_images(..., vggt=True)``, the
-loader's ``images_vggt``, which ``encode-features`` now feeds the VGGT encoder), per frame size.
+(:func:`old_torch_bicubic`, what ``encode-features --encoder vggt`` used to run; kept here, the
+product has only the native path) against the native image path
+(``fnav_data.pixels.process_images(..., vggt=True)``, the loader's ``images_vggt``, which
+``encode-features`` now feeds the VGGT encoder), per frame size.
 
     python bench/bench_target_pixels.py [--frames 8]
 
@@ -16,10 +17,10 @@ import io
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from PIL import Image
 
-from fnav_data.pixels import decode_rgb, process_images
-from fnav_train.model.spatial.preprocess import preprocess_frames_644
+from fnav_data.pixels import decode_rgb, process_images, vggt_geometry
 
 
 def frames(width: int, height: int, n: int, fmt: str) -> list[bytes]:
@@ -37,6 +38,15 @@ def frames(width: int, height: int, n: int, fmt: str) -> list[bytes]:
     return out
 
 
+def old_torch_bicubic(frames: np.ndarray) -> torch.Tensor:
+    """The old path: uint8 ``[N, H, W, 3]`` (Pillow-decoded) to float ``[N, 3, H', 644]`` by torch's
+    bicubic resize to the core's VGGT geometry, clamped to [0, 1], then its centre crop."""
+    resized_height, resized_width, top, cropped_height = vggt_geometry(*frames.shape[1:3])
+    scaled = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
+    resized = F.interpolate(scaled, size=(resized_height, resized_width), mode="bicubic", align_corners=False)
+    return resized.clamp(0.0, 1.0)[:, :, top : top + cropped_height]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--frames", type=int, default=8)
@@ -49,7 +59,7 @@ def main() -> None:
             encoded = frames(width, height, a.frames, fmt)
             native = process_images(encoded, qwen=False, vggt=True, return_tensors="pt")["images_vggt"]
             pil = np.stack([np.asarray(Image.open(io.BytesIO(e)).convert("RGB")) for e in encoded])
-            old = preprocess_frames_644(torch.from_numpy(pil))
+            old = old_torch_bicubic(pil)
             assert old.shape == native.shape, (old.shape, native.shape)
             diff = (old - native).abs() * 255
             decoders = np.abs(np.stack([decode_rgb(e) for e in encoded]).astype(int) - pil.astype(int))

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 from PIL import Image
 
-from fnav_data._core import VGGT_WIDTH as RELEASED_VGGT_WIDTH  # FutureNav's VGGT input width, 644
+from fnav_data._core import VGGT_WIDTH  # FutureNav's VGGT input width, 644
 
 
-def released_vggt_image(image, width: int = RELEASED_VGGT_WIDTH) -> torch.Tensor:
+def released_vggt_image(image, width: int = VGGT_WIDTH) -> torch.Tensor:
     """``[3, H, W]`` float32 for one image: encoded bytes, a path or a PIL image."""
     if isinstance(image, (bytes, bytearray, memoryview)):
         image = Image.open(io.BytesIO(bytes(image)))
@@ -40,6 +40,6 @@ def released_vggt_image(image, width: int = RELEASED_VGGT_WIDTH) -> torch.Tensor
     return tensor
 
 
-def released_load_and_preprocess_images(images, width: int = RELEASED_VGGT_WIDTH) -> torch.Tensor:
+def released_load_and_preprocess_images(images, width: int = VGGT_WIDTH) -> torch.Tensor:
     """``[n, 3, H, W]``: the images of one call (all of one size, as the released loader's)."""
     return torch.stack([released_vggt_image(image, width) for image in images])

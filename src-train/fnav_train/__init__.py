@@ -6,15 +6,15 @@ feature-encoder entry point do not wait for transformers and the model to import
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-#: Where each public name lives.
+#: Where each public name lives: the package's one list of its exports.
 _EXPORTS = {
     "ACTION_IDS": "actions",
     "ACTION_NAMES": "actions",
     "parse_action_text": "actions",
     "FutureNavAgent": "serve.agent",
-    "BATCH_KEYS": "model.batch",
+    "INPUT_KEYS": "model.batch",
     "BatchContractError": "model.batch",
     "CheckpointMismatchError": "model.weights",
     "LoadReport": "model.weights",
@@ -41,32 +41,9 @@ _EXPORTS = {
     "TargetStatisticsError": "model.targets",
     "VGGTConfig": "model.spatial",
     "VGGTSpatialEncoder": "model.spatial",
-    "preprocess_frames_644": "model.spatial",
 }
 
 __all__ = sorted(_EXPORTS)
-
-if TYPE_CHECKING:
-    from fnav_train.evaluate.closed_loop import ClosedLoopError, NavigationEpisode, evaluate_closed_loop  # noqa: F401
-    from fnav_train.actions import ACTION_IDS, ACTION_NAMES, parse_action_text  # noqa: F401
-    from fnav_train.serve.agent import FutureNavAgent  # noqa: F401
-    from fnav_train.model.batch import BATCH_KEYS, BatchContractError  # noqa: F401
-    from fnav_train.model.weights import CheckpointMismatchError, LoadReport  # noqa: F401
-    from fnav_train.model.config import FutureNavConfig, ObjectiveConfig  # noqa: F401
-    from fnav_train.errors import FnavTrainError  # noqa: F401
-    from fnav_train.model.export import ExportError, export_released, load_exported  # noqa: F401
-    from fnav_train.evaluate.metrics import (  # noqa: F401
-        EpisodeMetrics,
-        EpisodeTrajectory,
-        MetricsInputError,
-        aggregate_metrics,
-        compute_episode_metrics,
-        format_metrics_table,
-    )
-    from fnav_train.model.futurenav import FutureNavModel, FutureNavOutput  # noqa: F401
-    from fnav_train.evaluate.open_loop import evaluate_open_loop, format_open_loop  # noqa: F401
-    from fnav_train.model.targets import TargetNormaliser, TargetStatisticsError  # noqa: F401
-    from fnav_train.model.spatial import VGGTConfig, VGGTSpatialEncoder, preprocess_frames_644  # noqa: F401
 
 
 def __getattr__(name: str) -> Any:

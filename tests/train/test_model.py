@@ -2,19 +2,13 @@ import pytest
 import torch
 
 from fnav_train import BatchContractError, ObjectiveConfig
-from fnav_train.model.batch import BATCH_KEYS
+from fnav_data.loader import BATCH_KEYS
 from fnav_train.model.tiny import IM_END
 from tiny_batches import synthetic_batch
 
-LOADER_KEYS = {
-    "input_ids", "attention_mask", "labels", "mm_token_type_ids", "pixel_values", "image_grid_thw",
-    "images_vggt", "action_labels", "prev_action_labels", "next_targets", "next_target_mask",
-}
-
 
 def test_synthetic_batch_has_exactly_the_loader_keys(batch):
-    assert set(batch) == LOADER_KEYS
-    assert LOADER_KEYS <= set(BATCH_KEYS)
+    assert set(batch) == set(BATCH_KEYS)
 
 
 def test_forward_returns_every_enabled_loss_finite(make_model, batch):

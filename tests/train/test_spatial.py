@@ -3,8 +3,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from fnav_train import CheckpointMismatchError, VGGTConfig, VGGTSpatialEncoder, preprocess_frames_644
-from fnav_train.model.spatial import released_frame_size
+from fnav_train import CheckpointMismatchError, VGGTConfig, VGGTSpatialEncoder
 
 
 @pytest.fixture
@@ -46,18 +45,6 @@ def test_encoder_is_frozen_and_stays_in_eval_mode(encoder):
     encoder.train()
     assert not encoder.training
     assert not any(p.requires_grad for p in encoder.parameters())
-
-
-def test_released_644_preprocessing_geometry():
-    assert released_frame_size(480, 640) == (490, 644)
-    frames = torch.rand(2, 3, 480, 640)
-    out = preprocess_frames_644(frames)
-    assert out.shape == (2, 3, 490, 644)
-    assert (out.shape[-2] // 14, out.shape[-1] // 14) == (35, 46)
-    tall = preprocess_frames_644(torch.rand(1, 3, 1000, 500))
-    assert tall.shape == (1, 3, 644, 644)
-    uint8 = preprocess_frames_644(torch.randint(0, 256, (1, 480, 640, 3), dtype=torch.uint8))
-    assert uint8.shape == (1, 3, 490, 644) and 0 <= float(uint8.min()) and float(uint8.max()) <= 1
 
 
 def test_load_weights_ignores_vggt_heads_and_names_missing_keys(tmp_path, encoder):

@@ -433,7 +433,7 @@ def evaluate_open_loop(
     max_batches: int | None = None,
     end_token_ids: Iterable[int] | None = None,
 ) -> dict[str, Any]:
-    """Evaluates ``model`` over loader batches (keys of ``fnav_train.model.batch.BATCH_KEYS``, plus
+    """Evaluates ``model`` over loader batches (keys of ``fnav_data.loader.BATCH_KEYS``, plus
     optional ``current_targets`` / ``current_target_mask`` for the copy-current baseline).
     Returns a JSON-serialisable dict (see the module doc; :func:`format_open_loop` prints it).
     The heads of disabled objectives are untrained and not evaluated (their entries are None).

@@ -7,45 +7,33 @@ from dataclasses import dataclass
 
 import torch
 
+from fnav_data.loader import BATCH_KEYS, OPTIONAL_BATCH_KEYS
 from fnav_data.text import IGNORE_INDEX
 from fnav_train.errors import FnavTrainError
 
 #: ``mm_token_type_ids`` values (transformers' processor convention): 0 text, 1 image, 2 video.
 IMAGE_TOKEN_TYPE, VIDEO_TOKEN_TYPE = 1, 2
 
-BATCH_KEYS = {
-    "input_ids": "[B, L] long",
-    "attention_mask": "[B, L] (1 = token, 0 = padding)",
-    "labels": "[B, L] long, -100 except the assistant's action tokens",
-    "mm_token_type_ids": "[B, L] (1 on image tokens, 0 elsewhere)",
-    "pixel_values": "[sum patches, C*T*P*P] float (Qwen3-VL layout)",
-    "image_grid_thw": "[n_images, 3] long",
-    "images_vggt": "[B, S, 3, H, W] float in [0, 1]; frames of each sample's images in order (optional)",
-    # Not produced by the loader: features an agent streamed already (replaces images_vggt).
-    "spatial_features": "[B, S, rows, columns, D] spatial features of each sample's images, streamed in time order",
-    "action_labels": "[B] long, action at t (0..3)",
-    "prev_action_labels": "[B] long, action from t-1 to t; -1 at episode start",
-    "next_targets": "[B, D] float, pooled spatial feature of frame t+1 (optional)",
-    "next_target_mask": "[B] bool, False where there is no next-frame target",
-    # Only with the loader's current_targets=True: the copy-current-frame baseline of open-loop
-    # evaluation. The model accepts and ignores them (no objective reads the current frame's target).
-    "current_targets": "[B, D] float, pooled spatial feature of frame t (optional, evaluation)",
-    "current_target_mask": "[B] bool, False where frame t has no cached feature (optional)",
-    "previous_frame_gap": "[B] long, steps from the previous shown frame to frame t (optional, evaluation)",
-    # Not produced by the loader; lets the frozen encoder compute targets online.
-    "next_images_vggt": "[B, 3, H, W] float in [0, 1], frame t+1 (optional, online targets)",
-}
+#: Keys the model takes that no loader batch holds (the loader's keys, ``BATCH_KEYS`` and
+#: ``OPTIONAL_BATCH_KEYS``, and their shapes are :mod:`fnav_data.loader`'s):
+#: ``spatial_features`` ``[B, S, rows, columns, D]``, the spatial features of each sample's images
+#: that an agent streamed already, in time order (in place of ``images_vggt``); ``next_images_vggt``
+#: ``[B, 3, H, W]`` in [0, 1], frame t+1, for targets the frozen encoder computes online.
+MODEL_ONLY_KEYS = ("spatial_features", "next_images_vggt")
+#: Every batch key ``FutureNavModel.forward`` takes. It accepts and ignores the loader's optional
+#: evaluation keys (no objective reads the current frame's target).
+INPUT_KEYS = frozenset(BATCH_KEYS + OPTIONAL_BATCH_KEYS + MODEL_ONLY_KEYS)
 
 
 class BatchContractError(FnavTrainError, ValueError):
-    """The batch does not follow the loader contract (see ``BATCH_KEYS``)."""
+    """The batch does not follow the loader contract (see ``INPUT_KEYS``)."""
 
 
 def check_batch_keys(keys) -> None:
-    unknown = sorted(set(keys) - set(BATCH_KEYS))
+    unknown = sorted(set(keys) - INPUT_KEYS)
     if unknown:
         raise BatchContractError(
-            f"unknown batch keys {unknown}; FutureNavModel.forward takes {sorted(BATCH_KEYS)}"
+            f"unknown batch keys {unknown}; FutureNavModel.forward takes {sorted(INPUT_KEYS)}"
         )
 
 

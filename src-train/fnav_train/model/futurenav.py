@@ -76,7 +76,7 @@ class FutureNavModel(nn.Module):
     """Qwen3-VL + frozen VGGT spatial encoder + ``merger_vggt`` + the four heads.
 
     ``forward(**batch)`` takes the data loader's batch unchanged (keys in
-    ``fnav_train.model.batch.BATCH_KEYS``) and returns a :class:`FutureNavOutput`.
+    ``fnav_train.model.batch.INPUT_KEYS``) and returns a :class:`FutureNavOutput`.
     Trainable (the paper: "the language model, multimodal merger, and four world-action heads"):
     language model, LM head, Qwen3-VL's multimodal merger (``visual.merger`` and the deepstack
     mergers; ``train_visual_merger=False`` freezes them), ``merger_vggt`` and the heads of
@@ -315,7 +315,7 @@ class FutureNavModel(nn.Module):
     ) -> FutureNavOutput:
         """One training step's forward over a loader batch.
 
-        Keys (see ``fnav_train.model.batch.BATCH_KEYS``): ``input_ids, attention_mask, labels,
+        Keys (see ``fnav_train.model.batch.INPUT_KEYS``): ``input_ids, attention_mask, labels,
         mm_token_type_ids, pixel_values, image_grid_thw`` (Qwen3-VL inputs; labels -100
         except the action tokens), ``images_vggt [B,S,3,H,W]`` (frames for fusion),
         ``action_labels [B]`` (action at t; not used by a loss), ``prev_action_labels [B]``

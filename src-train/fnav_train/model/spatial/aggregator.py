@@ -86,7 +86,7 @@ class VGGTAggregator(nn.Module):
         if images.shape[-2] % patch or images.shape[-1] % patch:
             raise ValueError(
                 f"frame size {tuple(images.shape[-2:])} is not a multiple of the patch size {patch}; "
-                "use fnav_train.model.spatial.preprocess_frames_644"
+                "the loader's images_vggt (fnav_data.pixels.process_images) are"
             )
         # Normalised in float32 whatever the frames' dtype (the loader may send bfloat16), then in
         # the encoder's own dtype.

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fnav_data._core import VGGT_WIDTH
 from fnav_train.model.spatial.config import VGGTConfig
 from fnav_train.model.spatial.encoder import VGGTSpatialEncoder
-from fnav_train.model.spatial.preprocess import RELEASED_WIDTH
 
 
 class VGGTFeatureEncoder:
@@ -27,7 +27,7 @@ class VGGTFeatureEncoder:
 
     name = "vggt"
     preprocess = "vggt"
-    vggt_width = RELEASED_WIDTH
+    vggt_width = VGGT_WIDTH
 
     def __init__(self, encoder: VGGTSpatialEncoder, device: str | torch.device = "cpu", vggt_width: int | None = None):
         self.encoder = encoder.to(device)
