@@ -139,3 +139,22 @@ def test_each_wing_names_its_modules():
         missing += [child.name for child in sorted(path.parent.iterdir())
                     if (child / "__init__.py").is_file() and f".{child.name}`" not in named]
         assert not missing, f"{path.relative_to(ROOT)}: its docstring does not name {missing}"
+
+
+def test_no_trainer_module_imports_test_scaffolding():
+    """Fixtures apart: the trainer's test and demo scaffolding lives in tests/ (e.g.
+    ``tests/train/tiny_batches.py``, ``tests/train/learning_world.py``), and no module of
+    ``fnav_train`` imports it, pytest, or a ``testing`` module (``fnav_data.testing``)."""
+    scaffolding = {path.stem for path in (ROOT / "tests").rglob("*.py")} | {"tests", "bench", "pytest"}
+    wrong = []
+    for module, path in modules("fnav_train").items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            else:
+                continue
+            wrong += [f"{module} imports {name}" for name in names
+                      if name.split(".")[0] in scaffolding or "testing" in name.split(".")]
+    assert not wrong, "product code importing test scaffolding: " + "; ".join(wrong)
