@@ -43,9 +43,11 @@ DEFAULT_DEVICE = "cpu"
 
 
 class RandomPatchProjection:
-    """DEMO/TEST ONLY, not a spatial model: frames resized to 112×112, cut into 14×14 patches,
-    each projected by a fixed random matrix (seeded) to ``dim`` values. Deterministic, fast on
-    CPU, and shaped like a real patch encoder, so the whole cache path can be exercised."""
+    """For demos and tests, not a spatial model: the built-in ``random-projection`` encoder of
+    ``fnav-data encode-features`` (``scripts/demo-formats.sh`` runs it; the tests' feature caches
+    use it), so it stays in the product. Frames resized to 112×112, cut into 14×14 patches, each
+    projected by a fixed random matrix (seeded) to ``dim`` values. Deterministic, fast on CPU, and
+    shaped like a real patch encoder, so the whole cache path can be exercised."""
 
     name = "random-projection"
     pooling = "mean"
