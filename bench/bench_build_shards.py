@@ -2,7 +2,7 @@
 """Benchmark: ``fnav-data build-shards`` against ``tar cf`` of the same frame files.
 
 Both tools read the same synthetic R2R-scale slice (VLN-CE R2R episodes + gt + 640x480 JPEG
-frames in the ``step_{NNNN}_{ACTION}.jpg`` layout, written by ``fnav_data/synth.py``) and write
+frames in the ``step_{NNNN}_{ACTION}.jpg`` layout, written by ``fnav_data/synthetic/``) and write
 to the same disk, in the same run. ``tar cf`` is the floor: it reads every frame file and writes
 it out once, which is what packing frames into shards must do at least.
 
@@ -20,7 +20,7 @@ Run by hand (not in CI):
     python bench/bench_build_shards.py --generate-only  # only write the cached slices
 
 The slices are cached under ``--work`` (default ``$TMPDIR/fnav-bench``) keyed by the generator
-parameters and a hash of ``synth.py``; about 5 GB for the full slice (the half slice hard-links
+parameters and a hash of ``fnav_data/synthetic/``; about 5 GB for the full slice (the half slice hard-links
 the same frames) plus ~10 GB of outputs while running.
 """
 
@@ -38,10 +38,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from fnav_data import conventions, synth
+from fnav_data import conventions, synthetic
 
 REPO = Path(__file__).resolve().parents[1]
-SYNTH_PATH = REPO / "python" / "fnav_data" / "synth.py"  # its hash keys the cached slices
+SYNTHETIC = REPO / "python" / "fnav_data" / "synthetic"  # its sources' hash keys the cached slices
 
 
 # ---------------------------------------------------------------------------------------------
@@ -74,7 +74,10 @@ def tar_command(sl: dict, out_tar: Path) -> list[str]:
 
 
 def _synth_hash() -> str:
-    return hashlib.sha256(SYNTH_PATH.read_bytes()).hexdigest()[:16]
+    digest = hashlib.sha256()
+    for source in sorted(SYNTHETIC.glob("*.py")):
+        digest.update(source.name.encode() + source.read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def _load_marker(path: Path, params: dict) -> dict | None:
@@ -106,8 +109,8 @@ def make_slices(work: Path, n_episodes: int, episode_len: tuple[int, int], size:
         shutil.rmtree(full_dir, ignore_errors=True)
         print(f"generating {n_episodes} episodes of {size[0]}x{size[1]} JPEG frames under {full_dir} ...", flush=True)
         t0 = time.perf_counter()
-        fx = synth.write_vlnce(full_dir, n_episodes=n_episodes, split="val_seen", frames="steps", size=size,
-                               seed=seed, episode_len=episode_len, pool_size=pool_size)
+        fx = synthetic.write_vlnce(full_dir, n_episodes=n_episodes, split="val_seen", frames="steps", size=size,
+                                   seed=seed, episode_len=episode_len, pool_size=pool_size)
         dt = time.perf_counter() - t0
         full = {"params": full_params, "episodes_path": fx.episodes_path, "gt_path": fx.gt_path,
                 "frames_root": fx.frames_root, "n_episodes": len(fx.episode_ids), "n_frames": fx.n_frames,
@@ -125,8 +128,8 @@ def make_slices(work: Path, n_episodes: int, episode_len: tuple[int, int], size:
     if half is None:
         shutil.rmtree(half_dir, ignore_errors=True)
         print(f"making the half slice ({half_n} episodes, frames hard-linked) under {half_dir} ...", flush=True)
-        fx = synth.write_vlnce(half_dir, n_episodes=half_n, split="val_seen", frames=None, size=size,
-                               seed=seed, episode_len=episode_len, pool_size=pool_size)
+        fx = synthetic.write_vlnce(half_dir, n_episodes=half_n, split="val_seen", frames=None, size=size,
+                                   seed=seed, episode_len=episode_len, pool_size=pool_size)
         frames_root = half_dir / "frames" / "val_seen"
         n_frames = frame_bytes = 0
         for eid in fx.episode_ids:

@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 import fnav_data
-from fnav_data import _core, conventions, synth
+from fnav_data import _core, conventions, synthetic
 from fnav_data.features import encode_features, encoders
 
 DIM = 2048
@@ -37,8 +37,8 @@ BATCH = 64
 
 def fake_dataset(root: str, frames: int) -> str:
     """A dataset directory whose manifest says `frames` frames (the cache needs only that)."""
-    src = synth.write_streamvln(os.path.join(root, "src"), n_videos=1, instructions_per_video=1,
-                                size=(32, 24), episode_len=(3, 3))
+    src = synthetic.write_streamvln(os.path.join(root, "src"), n_videos=1, instructions_per_video=1,
+                                    size=(32, 24), episode_len=(3, 3))
     out = os.path.join(root, "ds")
     fnav_data.build_shards([f"streamvln:{src.dataset_root}"], out)
     manifest = json.load(open(os.path.join(out, "manifest.json")))
@@ -139,8 +139,8 @@ def bench_store(args, work):
 
 
 def bench_encode(args, work):
-    src = synth.write_vlnce(os.path.join(work, "enc-src"), n_episodes=args.encode_episodes, size=(640, 480),
-                            seed=1, episode_len=(40, 60))
+    src = synthetic.write_vlnce(os.path.join(work, "enc-src"), n_episodes=args.encode_episodes, size=(640, 480),
+                                seed=1, episode_len=(40, 60))
     out = os.path.join(work, "enc-ds")
     spec = conventions.source_spec("vlnce", src.episodes_path, gt=src.gt_path, frames=src.frames_root)
     fnav_data.build_shards([spec], out)

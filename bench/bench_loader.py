@@ -38,7 +38,7 @@ Loaders (same 9-frame samples, same shuffled order, batch ``--batch``, each run 
 - ``decode-only ceiling``: Pillow ``Image.open`` + ``load()`` of the 9 JPEG files, nothing else.
 
 Data (cached under ``--work``, default /tmp/fnav-bench-loader): a VLN-CE R2R-like slice from
-``fnav_data.synth.write_vlnce`` (640x480 q90 JPEGs, episodes of 40-60 steps) built into shards
+``fnav_data.synthetic.write_vlnce`` (640x480 q90 JPEGs, episodes of 40-60 steps) built into shards
 with a ``RandomPatchProjection`` feature cache (2048-d); and a 2.43M-sample dataset (StreamVLN
 layout, 20 trajectories x 250 frames of 640x480 shared by 486 instructions each = 2,430,000
 samples, its own feature cache) for the time to the first batch and per-worker RSS at scale.
@@ -80,7 +80,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from fnav_data._core import VGGT_WIDTH  # noqa: E402
+from released_reference import RELEASED_VGGT_WIDTH as VGGT_WIDTH  # noqa: E402
 from released_reference import released_load_and_preprocess_images  # noqa: E402
 
 N_FRAMES = 9
@@ -127,7 +127,7 @@ def _cached(marker: Path, params: dict) -> bool:
 
 def prepare_small(work: Path) -> dict:
     import fnav_data
-    from fnav_data import conventions, synth
+    from fnav_data import conventions, synthetic
     from fnav_data.features import encode_features, encoders
 
     root = work / "small"
@@ -143,7 +143,7 @@ def prepare_small(work: Path) -> dict:
 
     shutil.rmtree(root, ignore_errors=True)
     t0 = time.perf_counter()
-    fx = synth.write_vlnce(root / "src", **SMALL)
+    fx = synthetic.write_vlnce(root / "src", **SMALL)
     ds_path = root / "ds"
     fnav_data.build_shards([conventions.source_spec("vlnce", fx.episodes_path, frames=fx.frames_root)], ds_path)
     encode_features(ds_path, encoders.RandomPatchProjection(dim=2048), name="vggt")
@@ -171,7 +171,7 @@ def prepare_small(work: Path) -> dict:
 
 def prepare_big(work: Path) -> dict:
     import fnav_data
-    from fnav_data import synth
+    from fnav_data import synthetic
     from fnav_data.features import encode_features, encoders
 
     root = work / "big"
@@ -183,7 +183,7 @@ def prepare_big(work: Path) -> dict:
 
         shutil.rmtree(root, ignore_errors=True)
         t0 = time.perf_counter()
-        fx = synth.write_streamvln(root / "src", **BIG)
+        fx = synthetic.write_streamvln(root / "src", **BIG)
         fnav_data.build_shards([f"streamvln:{fx.dataset_root}"], ds_path)
         encode_features(ds_path, encoders.RandomPatchProjection(dim=2048), name="vggt")
         shutil.rmtree(root / "src")  # frames live in the shards now

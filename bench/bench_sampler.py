@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 import fnav_data
-from fnav_data import conventions, synth
+from fnav_data import conventions, synthetic
 from fnav_data.loader import ElasticSampler
 
 REGION = 4 << 20
@@ -40,8 +40,8 @@ def build_dataset(work: Path, episodes: int) -> Path:
     out = work / f"ds-{episodes}"
     if (out / "manifest.json").exists():
         return out
-    src = synth.write_vlnce(work / f"src-{episodes}", n_episodes=episodes, size=(640, 480), seed=0,
-                            episode_len=(20, 60), pool_size=64)
+    src = synthetic.write_vlnce(work / f"src-{episodes}", n_episodes=episodes, size=(640, 480), seed=0,
+                                episode_len=(20, 60), pool_size=64)
     spec = conventions.source_spec("vlnce", src.episodes_path, gt=src.gt_path, frames=src.frames_root)
     fnav_data.build_shards([spec], out, workers=2)
     return out

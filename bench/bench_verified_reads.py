@@ -40,12 +40,12 @@ PREPARE = r"""
 import json, os, sys
 import numpy as np
 import fnav_data
-from fnav_data import _core, conventions, synth
+from fnav_data import _core, conventions, synthetic
 from fnav_data.features import encode_features, encoders
 work, frames, hot_frames, src_root = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 DIM = 2048
-small = synth.write_streamvln(os.path.join(work, "tiny-src"), n_videos=1, instructions_per_video=1,
-                              size=(32, 24), episode_len=(3, 3))
+small = synthetic.write_streamvln(os.path.join(work, "tiny-src"), n_videos=1, instructions_per_video=1,
+                                  size=(32, 24), episode_len=(3, 3))
 # gather: datasets whose manifest claims `n` frames, each with a sparse cache of that size.
 for name, n in (("store", frames), ("store-hot", hot_frames)):
     store = os.path.join(work, name)
@@ -188,12 +188,12 @@ def main() -> None:
     sys.path.insert(0, os.path.join(HERE, "..", "tests"))
     from fnav_helpers import qwen_tokenizer_json
 
-    from fnav_data import synth
+    from fnav_data import synthetic
 
     tokenizer = qwen_tokenizer_json()
     src = os.path.join(a.work, "src")
     if not os.path.exists(os.path.join(src, "fixture.json")):
-        fx = synth.write_vlnce(src, n_episodes=12, size=(640, 480), seed=1, episode_len=(40, 60))
+        fx = synthetic.write_vlnce(src, n_episodes=12, size=(640, 480), seed=1, episode_len=(40, 60))
         json.dump({"episodes": fx.episodes_path, "gt": fx.gt_path, "frames": fx.frames_root},
                   open(os.path.join(src, "fixture.json"), "w"))
     builds = {"ours": None, "baseline": a.baseline}

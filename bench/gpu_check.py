@@ -16,7 +16,7 @@ random weights held in ``model.dtype`` (float32 master weights; ``FutureNavModel
    allocated and reserved, beside ``fnav_train.run.plan.plan_run`` for the same recipe, card and
    sequence (its memory at micro-batch 1 and FLOPs per sample). An out-of-memory step is reported,
    not fatal.
-2. The loader feeding it: a dataset the script builds (``fnav_data.synth`` episodes of 640x480
+2. The loader feeding it: a dataset the script builds (``fnav_data.synthetic`` episodes of 640x480
    JPEGs, sharded, a random 2048-d target cache), read through the run's ``DataStream`` (the
    recipe's workers, pinned memory) with ``data.pixel_dtype`` uint8 and bfloat16: samples/s of
    the loader alone (each batch made into the model's inputs on the device) and of the loader
@@ -80,7 +80,7 @@ def build_dataset(work: Path, scale: Scale) -> tuple[Path, object]:
     """Generated R2R-CE episodes (JPEG frames), sharded, with a random target cache named ``vggt``
     (the recipes' ``data.features``); kept under ``work`` and reused when its parameters match."""
     import fnav_data
-    from fnav_data import synth
+    from fnav_data import synthetic
     from fnav_data.features import encode_features, encoders
     from fnav_data.conventions import source_spec
 
@@ -88,7 +88,7 @@ def build_dataset(work: Path, scale: Scale) -> tuple[Path, object]:
               "episode_steps": scale.episode_steps, "fnav_data": fnav_data.__version__}
     marker, dataset = work / "done.json", work / "ds"
     steps = (scale.episode_steps, scale.episode_steps)
-    fx = synth.write_vlnce(work / "src", n_episodes=scale.episodes, size=scale.frame, episode_len=steps, seed=0)
+    fx = synthetic.write_vlnce(work / "src", n_episodes=scale.episodes, size=scale.frame, episode_len=steps, seed=0)
     if not (marker.exists() and json.loads(marker.read_text()) == params):
         fnav_data.build_shards([source_spec("vlnce", fx.episodes_path, gt=fx.gt_path, frames=fx.frames_root)],
                                dataset, overwrite=True)

@@ -11,7 +11,7 @@ out=$(realpath -m "${1:-fnav-demo-formats}")
 bash "$root/scripts/setup.sh"
 export PATH="$venv/bin:$PATH"
 rm -rf "$out/sources"
-mapfile -t sources < <(python -c "from fnav_data import synth; print('\n'.join(synth.write_sample('$out/sources')))")
+mapfile -t sources < <(python -c "from fnav_data.synthetic import write_sample; print('\n'.join(write_sample('$out/sources')))")
 args=()
 for s in "${sources[@]}"; do args+=(--source "$s"); done
 set -x

@@ -1,6 +1,6 @@
 """Helpers shared by the fnav-data tests (the fixtures live in conftest.py).
 
-Inputs are generated with :mod:`fnav_data.synth` in the real layouts, with tiny frames (32x24
+Inputs are generated with :mod:`fnav_data.synthetic` in the real layouts, with tiny frames (32x24
 JPEGs) so the whole suite runs in seconds. ``build(tmp_path, *sources, **opts)`` builds a dataset
 and returns ``(out_dir, manifest)``; the session-scoped ``sample`` fixture holds one dataset built
 from all three source kinds, for tests that only read.
@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_data.conventions import source_spec
 from strict_skips import MISSING_DEPENDENCY
 
@@ -58,8 +58,8 @@ def build_with_targets(root, *, n_videos: int, seed: int, episode_len: tuple[int
     feature cache: the tiny spatial encoder's width, what the trainer's CPU tests train on."""
     from fnav_data.features import encode_features, encoders
 
-    fx = synth.write_streamvln(Path(root) / "src", n_videos=n_videos, instructions_per_video=2, size=SIZE,
-                               seed=seed, episode_len=episode_len)
+    fx = synthetic.write_streamvln(Path(root) / "src", n_videos=n_videos, instructions_per_video=2, size=SIZE,
+                                   seed=seed, episode_len=episode_len)
     out, _ = build(root, streamvln_spec(fx))
     encode_features(out, encoders.RandomPatchProjection(dim=64), name="targets")
     return out
@@ -83,10 +83,10 @@ def svln_and_chat_specs(root, *, n_videos: int, instructions_per_video: int, n_e
     per-step chat JSONL (``chat``) under ``root``, with tiny real JPEGs: the inputs of the tests
     that stop, kill or starve a build run as a subprocess."""
     root = Path(root)
-    s = synth.write_streamvln(root / "svln", n_videos=n_videos, instructions_per_video=instructions_per_video,
-                              size=SIZE, seed=seeds[0], episode_len=episode_len)
-    c = synth.write_chat(root / "chat", n_episodes=n_episodes, jsonl=True, size=SIZE, seed=seeds[1],
-                         episode_len=episode_len)
+    s = synthetic.write_streamvln(root / "svln", n_videos=n_videos, instructions_per_video=instructions_per_video,
+                                  size=SIZE, seed=seeds[0], episode_len=episode_len)
+    c = synthetic.write_chat(root / "chat", n_episodes=n_episodes, jsonl=True, size=SIZE, seed=seeds[1],
+                             episode_len=episode_len)
     return [streamvln_spec(s, name="svln"), chat_spec(c, name="chat")]
 
 
@@ -132,19 +132,19 @@ class Sample:
     root: Path
     out: Path
     manifest: dict
-    vlnce: synth.VlnceFixture
-    streamvln: synth.StreamVlnFixture
-    chat: synth.ChatFixture
+    vlnce: synthetic.VlnceFixture
+    streamvln: synthetic.StreamVlnFixture
+    chat: synthetic.ChatFixture
     specs: list
 
 
 def make_inputs(root, *, episode_len=(4, 14)):
     root = Path(root)
-    v = synth.write_vlnce(root / "r2r", n_episodes=4, size=SIZE, seed=0, episode_len=episode_len)
-    s = synth.write_streamvln(root / "svln", n_videos=3, instructions_per_video=2, numbering_start=1,
-                              size=SIZE, seed=1, episode_len=episode_len)
-    c = synth.write_chat(root / "chat", n_episodes=3, jsonl=True, id_style="numbered", size=SIZE, seed=2,
-                         episode_len=episode_len)
+    v = synthetic.write_vlnce(root / "r2r", n_episodes=4, size=SIZE, seed=0, episode_len=episode_len)
+    s = synthetic.write_streamvln(root / "svln", n_videos=3, instructions_per_video=2, numbering_start=1,
+                                  size=SIZE, seed=1, episode_len=episode_len)
+    c = synthetic.write_chat(root / "chat", n_episodes=3, jsonl=True, id_style="numbered", size=SIZE, seed=2,
+                             episode_len=episode_len)
     specs = [vlnce_spec(v, name="r2r"), streamvln_spec(s, name="svln"), chat_spec(c, name="chat")]
     return v, s, c, specs
 

@@ -12,7 +12,7 @@ import shutil
 import pytest
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_helpers import (
     SIZE,
     build,
@@ -57,7 +57,7 @@ def rewrite(path, edit):
 
 
 def tiny_jpeg(seed=0) -> bytes:
-    return synth.make_frame(seed, size=SIZE)
+    return synthetic.make_frame(seed, size=SIZE)
 
 
 # ------------------------------------------------------------------------------ file-level errors
@@ -96,7 +96,7 @@ def test_malformed_json_names_line_and_column(tmp_path, tiny_chat):
 
 
 def test_malformed_json_lines_name_the_line(tmp_path):
-    fx = synth.write_chat(tmp_path / "c", n_episodes=2, jsonl=True, size=SIZE, episode_len=(3, 5))
+    fx = synthetic.write_chat(tmp_path / "c", n_episodes=2, jsonl=True, size=SIZE, episode_len=(3, 5))
     lines = open(fx.path, encoding="utf-8").read().splitlines()
     lines[3] = lines[3][: len(lines[3]) // 2]  # cut record 4 in half
     with open(fx.path, "w", encoding="utf-8") as f:
@@ -209,8 +209,8 @@ def test_empty_streamvln_instruction_names_the_instruction(tmp_path, tiny_stream
 
 
 def test_same_episode_id_from_two_sources_is_refused(tmp_path):
-    a = synth.write_chat(tmp_path / "a", n_episodes=2, size=SIZE, seed=1, episode_len=(3, 5))
-    b = synth.write_chat(tmp_path / "b", n_episodes=2, size=SIZE, seed=2, episode_len=(3, 5))
+    a = synthetic.write_chat(tmp_path / "a", n_episodes=2, size=SIZE, seed=1, episode_len=(3, 5))
+    b = synthetic.write_chat(tmp_path / "b", n_episodes=2, size=SIZE, seed=2, episode_len=(3, 5))
     err = refused(tmp_path, chat_spec(a, name="a"), chat_spec(b, name="b"))
     assert err.problem == "duplicate_episode"
     assert (err.file, err.record) == (b.path, "1")
@@ -218,8 +218,8 @@ def test_same_episode_id_from_two_sources_is_refused(tmp_path):
 
 
 def test_prefix_makes_ids_from_two_sources_unique(tmp_path):
-    a = synth.write_chat(tmp_path / "a", n_episodes=2, size=SIZE, seed=1, episode_len=(3, 5))
-    b = synth.write_chat(tmp_path / "b", n_episodes=2, size=SIZE, seed=2, episode_len=(3, 5))
+    a = synthetic.write_chat(tmp_path / "a", n_episodes=2, size=SIZE, seed=1, episode_len=(3, 5))
+    b = synthetic.write_chat(tmp_path / "b", n_episodes=2, size=SIZE, seed=2, episode_len=(3, 5))
     out, manifest = build(tmp_path, chat_spec(a, name="a"), chat_spec(b, name="b", prefix="b/"))
     ids = [e["episode_id"] for e in fnav_data.open_dataset(out).episodes()]
     assert ids == ["1", "2", "b/1", "b/2"]
@@ -252,7 +252,7 @@ def test_truncated_jpeg_is_an_unreadable_image(tmp_path, tiny_vlnce):
 
 
 def test_truncated_png_is_an_unreadable_image(tmp_path):
-    fx = synth.write_vlnce(tmp_path / "r2r", n_episodes=1, image_format="png", size=SIZE, episode_len=(3, 4))
+    fx = synthetic.write_vlnce(tmp_path / "r2r", n_episodes=1, image_format="png", size=SIZE, episode_len=(3, 4))
     bad = fx.frames[fx.episode_ids[0]][0]
     data = file_bytes(bad)
     with open(bad, "wb") as f:
@@ -339,10 +339,10 @@ def test_bad_on_error_value_is_an_option_error(tmp_path, tiny_chat):
 
 
 def test_skip_builds_the_good_episodes_and_lists_every_bad_one(tmp_path):
-    v = synth.write_vlnce(tmp_path / "r2r", n_episodes=4, size=SIZE, seed=1, episode_len=(3, 6))
-    s = synth.write_streamvln(tmp_path / "s", n_videos=3, instructions_per_video=2, size=SIZE, seed=2,
-                              episode_len=(3, 6))
-    c = synth.write_chat(tmp_path / "c", n_episodes=3, size=SIZE, seed=3, episode_len=(3, 6))
+    v = synthetic.write_vlnce(tmp_path / "r2r", n_episodes=4, size=SIZE, seed=1, episode_len=(3, 6))
+    s = synthetic.write_streamvln(tmp_path / "s", n_videos=3, instructions_per_video=2, size=SIZE, seed=2,
+                                  episode_len=(3, 6))
+    c = synthetic.write_chat(tmp_path / "c", n_episodes=3, size=SIZE, seed=3, episode_len=(3, 6))
     # vlnce: episode 1 loses its frames, episode 2 has an empty instruction.
     shutil.rmtree(os.path.join(v.frames_root, "1"))
     rewrite_gz(v.episodes_path, lambda d: d["episodes"][1]["instruction"].update(instruction_text=""))

@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_helpers import SIZE
 
 ENTRIES = 1500
@@ -19,7 +19,7 @@ PADDING = 50_000
 def write_annotations(root: Path, padding: int) -> Path:
     """A StreamVLN set whose entries all use one video's frames, with ``padding`` bytes of an
     extra (unread) field per entry."""
-    fx = synth.write_streamvln(root, n_videos=1, instructions_per_video=1, size=SIZE, seed=3, episode_len=(5, 5))
+    fx = synthetic.write_streamvln(root, n_videos=1, instructions_per_video=1, size=SIZE, seed=3, episode_len=(5, 5))
     (entry,) = json.loads(Path(fx.annotations_path).read_text())
     with open(fx.annotations_path, "w") as f:
         f.write("[")

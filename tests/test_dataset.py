@@ -10,7 +10,7 @@ import pyarrow as pa
 import pytest
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import _core, synthetic
 from fnav_helpers import SIZE, build, file_bytes, vlnce_spec
 
 
@@ -31,7 +31,7 @@ def test_sample_has_chat_record_labels_and_frames(sample_ds):
     for key in ("id", "images", "conversations", "action", "label", "prev_action", "frame_ids",
                 "next_frame_id", "frames", "episode", "step", "episode_id"):
         assert key in s, key
-    assert s["label"] == synth.ACTION_NAMES[s["action"]] == s["conversations"][1]["value"]
+    assert s["label"] == _core.ACTION_NAMES[s["action"]] == s["conversations"][1]["value"]
     assert len(s["frames"]) == len(s["frame_ids"]) == len(s["images"])
     assert all(isinstance(f, bytes) and f[:3] == b"\xff\xd8\xff" for f in s["frames"])
     assert sample_ds[-1]["index"] == len(sample_ds) - 1
@@ -64,11 +64,11 @@ def test_history_follows_the_released_rule(sample_ds):
 
 
 def test_max_history_option_changes_the_history(tmp_path):
-    fx = synth.write_vlnce(tmp_path / "r2r", n_episodes=1, size=SIZE, seed=4, episode_len=(12, 12))
+    fx = synthetic.write_vlnce(tmp_path / "r2r", n_episodes=1, size=SIZE, seed=4, episode_len=(12, 12))
     out, manifest = build(tmp_path, vlnce_spec(fx), max_history=3)
     assert manifest["options"]["max_history"] == 3
     ds = fnav_data.open_dataset(out)
-    assert ds[11]["frame_ids"] == synth.history_indices(11, 3) == [0, 3, 7, 11]
+    assert ds[11]["frame_ids"] == synthetic.history_indices(11, 3) == [0, 3, 7, 11]
     assert ds[2]["frame_ids"] == [0, 1, 2]
 
 
@@ -87,7 +87,7 @@ def test_next_frame_is_the_following_frame_and_the_current_one_for_the_final_sto
         for t in range(n):
             s = sample_ds.sample(e["first_sample"] + t, frames=False)
             assert s["next_frame_id"] == (first + t + 1 if t + 1 < n else first + t)
-        assert e["actions"][-1] == synth.STOP
+        assert e["actions"][-1] == _core.STOP
 
 
 def test_frame_bytes_equal_the_source_files(sample, sample_ds):
@@ -95,7 +95,7 @@ def test_frame_bytes_equal_the_source_files(sample, sample_ds):
         paths = sample.vlnce.frames[int(e["episode_id"])]
         for t in range(e["num_samples"]):
             s = sample_ds[e["first_sample"] + t]
-            want = [synth.history_indices(t)[k] for k in range(len(s["frames"]))]
+            want = [synthetic.history_indices(t)[k] for k in range(len(s["frames"]))]
             assert s["frames"] == [file_bytes(paths[k]) for k in want]
             assert s["images"][-1] == f"{e['episode_id']}/{Path(paths[t]).name}"
             assert s["id"] == f"{e['episode_id']}/{Path(paths[t]).name}"

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_data.features import open_features
 from fnav_helpers import (SIZE, build_shards_cmd, fnav_data_cmd, hidden, run_ok, streamvln_spec,
                           svln_and_chat_specs, tree)
@@ -164,8 +164,8 @@ def parts(specs, tmp_path_factory) -> tuple[list, Reference]:
 def many_frames(tmp_path_factory) -> Path:
     """A dataset of over 4096 frames: a feature cache's validity mask spans two pages."""
     root = tmp_path_factory.mktemp("disk-full-many")
-    s = synth.write_streamvln(root / "svln", n_videos=140, instructions_per_video=1, size=SIZE, seed=23,
-                              episode_len=(28, 34))
+    s = synthetic.write_streamvln(root / "svln", n_videos=140, instructions_per_video=1, size=SIZE, seed=23,
+                                  episode_len=(28, 34))
     run_ok(build_shards_cmd([streamvln_spec(s)], root / "ds", "-q"))
     assert fnav_data.open_dataset(root / "ds").num_frames > PAGE
     return root / "ds"

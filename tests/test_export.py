@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_helpers import SIZE, build, chat_spec, read_json, vlnce_spec
 
 
@@ -21,8 +21,8 @@ def export(out, path):
 @pytest.mark.parametrize("jsonl", [False, True], ids=["json", "jsonl"])
 @pytest.mark.parametrize("id_style", ["steps", "numbered"])
 def test_export_reproduces_the_chat_records(tmp_path, id_style, jsonl):
-    fx = synth.write_chat(tmp_path / "c", n_episodes=3, jsonl=jsonl, id_style=id_style, size=SIZE, seed=9,
-                          episode_len=(4, 14))
+    fx = synthetic.write_chat(tmp_path / "c", n_episodes=3, jsonl=jsonl, id_style=id_style, size=SIZE, seed=9,
+                              episode_len=(4, 14))
     out, _ = build(tmp_path, chat_spec(fx))
     assert export(out, tmp_path / "export.json") == fx.records  # same records, same order
     if id_style == "numbered":
@@ -31,8 +31,8 @@ def test_export_reproduces_the_chat_records(tmp_path, id_style, jsonl):
 
 @pytest.mark.parametrize("id_style", ["steps", "numbered"])
 def test_shuffled_records_regroup_into_their_episodes(tmp_path, id_style):
-    fx = synth.write_chat(tmp_path / "c", n_episodes=4, id_style=id_style, shuffle=True, size=SIZE, seed=11,
-                          episode_len=(4, 14))
+    fx = synthetic.write_chat(tmp_path / "c", n_episodes=4, id_style=id_style, shuffle=True, size=SIZE, seed=11,
+                              episode_len=(4, 14))
     out, _ = build(tmp_path, chat_spec(fx))
     records = export(out, tmp_path / "export.json")
     assert sorted(records, key=lambda r: r["id"]) == sorted(fx.records, key=lambda r: r["id"])
@@ -46,7 +46,8 @@ def test_shuffled_records_regroup_into_their_episodes(tmp_path, id_style):
 
 
 def test_export_rebuilds_into_the_same_samples(tmp_path):
-    fx = synth.write_chat(tmp_path / "c", n_episodes=3, id_style="numbered", size=SIZE, seed=12, episode_len=(4, 12))
+    fx = synthetic.write_chat(tmp_path / "c", n_episodes=3, id_style="numbered", size=SIZE, seed=12,
+                              episode_len=(4, 12))
     out, first = build(tmp_path, chat_spec(fx))
     exported = tmp_path / "c" / "exported.json"  # beside the images, so the paths resolve
     export(out, exported)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import fnav_data
-from fnav_data import _core, synth
+from fnav_data import _core, synthetic
 from fnav_data.cli import main
 from fnav_data.features import feature_stats, open_features
 from fnav_helpers import SIZE, build, streamvln_spec
@@ -25,8 +25,8 @@ FILES = ("covariance.npy", "whitening.npy", "eigenvalues.npy", "eigenvectors.npy
 def dataset(tmp_path_factory):
     """A real dataset with 4,800 frames: more than one 4,096-row block of the streamed product."""
     root = tmp_path_factory.mktemp("feature-stats")
-    fx = synth.write_streamvln(root / "src", n_videos=12, instructions_per_video=1, size=SIZE, seed=5,
-                               episode_len=(400, 400))
+    fx = synthetic.write_streamvln(root / "src", n_videos=12, instructions_per_video=1, size=SIZE, seed=5,
+                                   episode_len=(400, 400))
     out, manifest = build(root, streamvln_spec(fx))
     assert manifest["counts"]["frames"] > 4096
     return out

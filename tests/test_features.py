@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_data.features import encode_features, encoders, open_features
 from fnav_data.cli import main
 from fnav_data.errors import EncoderOutputError
@@ -27,8 +27,8 @@ DIM = 64
 @pytest.fixture
 def dataset(tmp_path):
     """A small dataset: 3 StreamVLN videos, 5-9 frames each."""
-    fx = synth.write_streamvln(tmp_path / "src", n_videos=3, instructions_per_video=1, size=SIZE, seed=11,
-                               episode_len=(5, 9))
+    fx = synthetic.write_streamvln(tmp_path / "src", n_videos=3, instructions_per_video=1, size=SIZE, seed=11,
+                                   episode_len=(5, 9))
     out, _ = build(tmp_path, streamvln_spec(fx))
     return out
 
@@ -300,8 +300,8 @@ def test_the_trainer_vggt_encoder_plugs_in_by_name(tmp_path):
     pytest.importorskip("fnav_train")
     from fnav_train.model.spatial.config import VGGTConfig
 
-    fx = synth.write_streamvln(tmp_path / "src", n_videos=1, instructions_per_video=1, size=SIZE, seed=2,
-                               episode_len=(3, 3))
+    fx = synthetic.write_streamvln(tmp_path / "src", n_videos=1, instructions_per_video=1, size=SIZE, seed=2,
+                                   episode_len=(3, 3))
     out, _ = build(tmp_path, streamvln_spec(fx))
     encoder = encoders.resolve("vggt", config=VGGTConfig.tiny())
     meta = encode_features(out, encoder, batch=3)

@@ -30,7 +30,8 @@ from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 import fnav_data  # noqa: E402
-from fnav_data import conventions, synth  # noqa: E402
+from fnav_data import conventions, synthetic  # noqa: E402
+from fnav_data.testing.lerobot import write_lerobot  # noqa: E402
 from fnav_helpers import SIZE, build, chat_spec, vlnce_spec  # noqa: E402
 from ros2_bags import write_bag  # noqa: E402
 
@@ -145,7 +146,7 @@ def _byte_edit(data: bytes, edit) -> bytes:
 @pytest.fixture(scope="module")
 def vlnce(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz-vlnce")
-    fx = synth.write_vlnce(root / "src", n_episodes=3, size=SIZE, episode_len=(3, 6), seed=2)
+    fx = synthetic.write_vlnce(root / "src", n_episodes=3, size=SIZE, episode_len=(3, 6), seed=2)
     out, _ = build(root, vlnce_spec(fx))
     return fx, out, _fingerprint(out)
 
@@ -189,8 +190,8 @@ def test_vlnce_gzip_bytes_mutated(vlnce, edit):
 @pytest.fixture(scope="module")
 def lerobot(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz-lerobot")
-    fx = synth.write_lerobot(root / "src", n_scenes=1, episodes_per_scene=2, instructions_per_episode=1, size=SIZE,
-                             seed=3, episode_len=(3, 5))
+    fx = write_lerobot(root / "src", n_scenes=1, episodes_per_scene=2, instructions_per_episode=1, size=SIZE,
+                       seed=3, episode_len=(3, 5))
     out, _ = build(root, conventions.source_spec("lerobot", fx.root))
     return fx, _fingerprint(out)
 
@@ -272,7 +273,7 @@ def test_ros2_bag_bytes_mutated(bag, edit):
 @pytest.fixture(scope="module")
 def chat(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz-chat")
-    fx = synth.write_chat(root / "src", n_episodes=2, jsonl=True, size=SIZE, episode_len=(3, 5), seed=5)
+    fx = synthetic.write_chat(root / "src", n_episodes=2, jsonl=True, size=SIZE, episode_len=(3, 5), seed=5)
     out, _ = build(root, chat_spec(fx))
     return fx, _fingerprint(out)
 

@@ -13,7 +13,8 @@ import pyarrow.parquet as pq
 import pytest
 
 import fnav_data
-from fnav_data import cli, conventions, synth
+from fnav_data import cli, conventions
+from fnav_data.testing.lerobot import LEROBOT_CAMERAS, write_lerobot
 from fnav_helpers import SIZE, build, needs_qwen_tokenizer, qwen_tokenizer_json
 
 TOKENIZER = qwen_tokenizer_json()
@@ -22,8 +23,8 @@ TOKENIZER = qwen_tokenizer_json()
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("interndata") / "vln_ce/traj_data/r2r"
-    return synth.write_lerobot(root, n_scenes=2, episodes_per_scene=3, instructions_per_episode=2, size=SIZE,
-                               seed=4, episode_len=(4, 9), look_down_episodes=(4,))
+    return write_lerobot(root, n_scenes=2, episodes_per_scene=3, instructions_per_episode=2, size=SIZE,
+                         seed=4, episode_len=(4, 9), look_down_episodes=(4,))
 
 
 def lerobot_spec(fx, **options) -> str:
@@ -46,7 +47,7 @@ def test_scene_roots_build_into_one_episode_per_instruction_over_frames_stored_o
             e = by_id[f"{scene}/{index}_{k}"]
             assert e["instruction"] == text and e["trajectory_id"] == f"{scene}/{index}"
             assert e["actions"] == scenes.actions[(scene, index)]
-            assert e["extra"]["camera"] == synth.LEROBOT_CAMERAS[0]
+            assert e["extra"]["camera"] == LEROBOT_CAMERAS[0]
             frames = [ds.frame(e["first_frame"] + f) for f in range(e["num_frames"])]
             assert frames == [Path(p).read_bytes() for p in scenes.frames[(scene, index, "125cm_0deg")]]
     assert fnav_data.verify(out)["problems"] == []
@@ -73,8 +74,8 @@ def test_one_scene_root_is_a_source_too(tmp_path, scenes):
 
 @pytest.fixture
 def one_scene(tmp_path):
-    fx = synth.write_lerobot(tmp_path / "src", n_scenes=1, episodes_per_scene=2, instructions_per_episode=1,
-                             size=SIZE, seed=5, episode_len=(4, 6))
+    fx = write_lerobot(tmp_path / "src", n_scenes=1, episodes_per_scene=2, instructions_per_episode=1,
+                       size=SIZE, seed=5, episode_len=(4, 6))
     return fx, Path(fx.root) / fx.scenes[0]
 
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_data.features import encode_features, encoders
 from fnav_data.errors import MissingTargetError
 from fnav_data.loader import BATCH_KEYS, OPTIONAL_BATCH_KEYS, FutureNavDataset, make_dataloader
@@ -24,8 +24,8 @@ TARGET_DIM = 64  # the tiny VGGT's feature width
 
 @pytest.fixture
 def dataset(tmp_path):
-    fx = synth.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=2, size=SIZE, seed=7,
-                               episode_len=(4, 11))
+    fx = synthetic.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=2, size=SIZE, seed=7,
+                                   episode_len=(4, 11))
     out, _ = build(tmp_path, streamvln_spec(fx))
     encode_features(out, encoders.RandomPatchProjection(dim=TARGET_DIM), name="targets")
     return out
@@ -134,8 +134,8 @@ def test_a_changed_frame_names_the_shard_offset_sample_and_frame(dataset):
 
 
 def test_a_missing_target_names_the_shard_and_sample_unless_masked(tmp_path):
-    fx = synth.write_streamvln(tmp_path / "src", n_videos=1, instructions_per_video=1, size=SIZE, seed=8,
-                               episode_len=(9, 9))
+    fx = synthetic.write_streamvln(tmp_path / "src", n_videos=1, instructions_per_video=1, size=SIZE, seed=8,
+                                   episode_len=(9, 9))
     out, _ = build(tmp_path, streamvln_spec(fx))
 
     class Crash(encoders.RandomPatchProjection):
@@ -251,8 +251,8 @@ def test_bfloat16_pixels_are_the_float32_pixels_rounded(dataset):
 def test_vggt_targets_are_computed_from_exactly_the_loaders_images_vggt(tmp_path):
     """encode-features gives a "vggt" encoder each frame through the native path: bit for bit
     the images_vggt the loader gives the model (one pixel path for inputs and targets)."""
-    fx = synth.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=1, size=(64, 48), seed=4,
-                               episode_len=(4, 6))
+    fx = synthetic.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=1, size=(64, 48), seed=4,
+                                   episode_len=(4, 6))
     out, _ = build(tmp_path, streamvln_spec(fx))
     seen = []
 

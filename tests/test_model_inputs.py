@@ -13,7 +13,7 @@ import pytest
 import torch
 from PIL import Image
 
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_data.features import encode_features, encoders
 from fnav_data.pixels import decode_rgb, process_images
 from fnav_data.loader import BATCH_KEYS, FutureNavDataset, make_dataloader, to_model_inputs
@@ -99,8 +99,8 @@ def test_a_batch_of_floats_is_only_moved_and_bad_frames_are_refused():
 
 @needs_qwen_tokenizer
 def test_uint8_batches_through_workers_become_the_float32_batches(tmp_path):
-    fx = synth.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=2, size=(64, 48), seed=7,
-                               episode_len=(4, 11))
+    fx = synthetic.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=2, size=(64, 48), seed=7,
+                                   episode_len=(4, 11))
     out, _ = build(tmp_path, streamvln_spec(fx))
     encode_features(out, encoders.RandomPatchProjection(dim=16), name="targets")
     make = lambda dtype: FutureNavDataset(out, str(TOKENIZER), features="targets", vggt_width=56, dtype=dtype)  # noqa: E731

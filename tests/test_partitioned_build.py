@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 import fnav_data
-from fnav_data import cli, synth
+from fnav_data import cli, synthetic
 from fnav_helpers import SIZE, build, read_json, streamvln_spec, write_json
 
 
@@ -19,10 +19,10 @@ from fnav_helpers import SIZE, build, read_json, streamvln_spec, write_json
 def inputs(tmp_path_factory):
     """Two StreamVLN sources of uneven trajectories (two instructions per video)."""
     root = tmp_path_factory.mktemp("inputs")
-    a = synth.write_streamvln(root / "a", n_videos=7, instructions_per_video=2, size=SIZE, seed=11,
-                              episode_len=(4, 19))
-    b = synth.write_streamvln(root / "b", n_videos=4, instructions_per_video=1, size=SIZE, seed=12,
-                              episode_len=(5, 9), dataset="RxR")
+    a = synthetic.write_streamvln(root / "a", n_videos=7, instructions_per_video=2, size=SIZE, seed=11,
+                                  episode_len=(4, 19))
+    b = synthetic.write_streamvln(root / "b", n_videos=4, instructions_per_video=1, size=SIZE, seed=12,
+                                  episode_len=(5, 9), dataset="RxR")
     return [streamvln_spec(a, prefix="a/"), streamvln_spec(b, prefix="b/")], (a, b)
 
 
@@ -109,10 +109,10 @@ def test_shards_are_hard_linked_not_copied_unless_asked(tmp_path, inputs):
 def test_skipped_episodes_and_counts_match_one_build(tmp_path):
     """A bad frame in a later part, an unreadable entry and a duplicate id (found while reading,
     which every part does alike) are skipped and listed once, as one build lists them."""
-    a = synth.write_streamvln(tmp_path / "a", n_videos=6, instructions_per_video=2, size=SIZE, seed=5,
-                              episode_len=(5, 9))
-    b = synth.write_streamvln(tmp_path / "b", n_videos=2, instructions_per_video=1, size=SIZE, seed=6,
-                              episode_len=(5, 9))
+    a = synthetic.write_streamvln(tmp_path / "a", n_videos=6, instructions_per_video=2, size=SIZE, seed=5,
+                                  episode_len=(5, 9))
+    b = synthetic.write_streamvln(tmp_path / "b", n_videos=2, instructions_per_video=1, size=SIZE, seed=6,
+                                  episode_len=(5, 9))
     bad = Path(a.frames[a.videos[4]][2])
     bad.write_bytes(bad.read_bytes()[:40])  # truncated: the build's frame check fails
     doc = read_json(a.annotations_path)
@@ -229,10 +229,10 @@ def readme_inputs(tmp_path, monkeypatch):
     """The inputs the README's examples name, under ``tmp_path``, and one build of them (from
     there, with the same relative paths)."""
     root = tmp_path / "data/trajectory_data"
-    synth.write_streamvln(root, n_videos=5, instructions_per_video=2, size=SIZE, seed=21, episode_len=(4, 12),
-                          dataset="ScaleVLN")
-    synth.write_streamvln(root, n_videos=3, instructions_per_video=1, size=SIZE, seed=22, episode_len=(4, 12),
-                          dataset="R2R")
+    synthetic.write_streamvln(root, n_videos=5, instructions_per_video=2, size=SIZE, seed=21, episode_len=(4, 12),
+                              dataset="ScaleVLN")
+    synthetic.write_streamvln(root, n_videos=3, instructions_per_video=1, size=SIZE, seed=22, episode_len=(4, 12),
+                              dataset="R2R")
     monkeypatch.chdir(tmp_path)
     sources = ["streamvln:data/trajectory_data/ScaleVLN,prefix=scalevln/",
                "streamvln:data/trajectory_data/R2R,prefix=r2r/"]

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import _core, synthetic
 from fnav_helpers import SIZE, build, chat_spec, file_bytes, streamvln_spec, vlnce_spec, write_json
 from fnav_data.conventions import source_spec
 
@@ -25,7 +25,7 @@ def episodes_by_id(out):
 
 @pytest.mark.parametrize("layout", ["steps", "streamvln"])
 def test_vlnce_episodes_keep_ids_instructions_and_gt_actions(tmp_path, layout):
-    fx = synth.write_vlnce(tmp_path / "r2r", n_episodes=3, frames=layout, size=SIZE, seed=1, episode_len=(4, 9))
+    fx = synthetic.write_vlnce(tmp_path / "r2r", n_episodes=3, frames=layout, size=SIZE, seed=1, episode_len=(4, 9))
     out, manifest = build(tmp_path, vlnce_spec(fx))
     ds, eps = episodes_by_id(out)
     assert sorted(eps) == sorted(str(i) for i in fx.episode_ids)
@@ -45,7 +45,7 @@ def test_vlnce_episodes_keep_ids_instructions_and_gt_actions(tmp_path, layout):
 
 def test_vlnce_kept_fields_round_trip_exactly(tmp_path):
     # Poses and goals are float32 values printed in full; they must come back bit for bit.
-    fx = synth.write_vlnce(tmp_path / "r2r", n_episodes=6, size=SIZE, seed=2, episode_len=(3, 4))
+    fx = synthetic.write_vlnce(tmp_path / "r2r", n_episodes=6, size=SIZE, seed=2, episode_len=(3, 4))
     with gzip.open(fx.episodes_path, "rt") as f:
         given = {str(e["episode_id"]): e for e in json.load(f)["episodes"]}
     out, _ = build(tmp_path, vlnce_spec(fx))
@@ -55,7 +55,7 @@ def test_vlnce_kept_fields_round_trip_exactly(tmp_path):
 
 
 def test_vlnce_png_frames_are_stored_as_png(tmp_path):
-    fx = synth.write_vlnce(tmp_path / "r2r", n_episodes=2, image_format="png", size=SIZE, episode_len=(3, 5))
+    fx = synthetic.write_vlnce(tmp_path / "r2r", n_episodes=2, image_format="png", size=SIZE, episode_len=(3, 5))
     out, _ = build(tmp_path, vlnce_spec(fx))
     ds = fnav_data.open_dataset(out)
     assert ds.frame(0).startswith(b"\x89PNG\r\n\x1a\n")
@@ -70,8 +70,8 @@ def test_vlnce_ground_truth_is_found_beside_the_episodes(tmp_path, tiny_vlnce):
 
 
 def test_vlnce_test_split_without_goals_or_gt_loads_actions_from_frame_names(tmp_path):
-    fx = synth.write_vlnce(tmp_path / "r2r", n_episodes=3, split="test", test_split=True, size=SIZE,
-                           episode_len=(3, 7))
+    fx = synthetic.write_vlnce(tmp_path / "r2r", n_episodes=3, split="test", test_split=True, size=SIZE,
+                               episode_len=(3, 7))
     assert fx.gt_path is None
     out, manifest = build(tmp_path, source_spec("vlnce", fx.episodes_path, frames=fx.frames_root))
     _, eps = episodes_by_id(out)
@@ -81,8 +81,8 @@ def test_vlnce_test_split_without_goals_or_gt_loads_actions_from_frame_names(tmp
 
 
 def test_vlnce_streamvln_layout_without_gt_is_refused_naming_the_episode(tmp_path):
-    fx = synth.write_vlnce(tmp_path / "r2r", n_episodes=2, frames="streamvln", test_split=True, size=SIZE,
-                           episode_len=(3, 5))
+    fx = synthetic.write_vlnce(tmp_path / "r2r", n_episodes=2, frames="streamvln", test_split=True, size=SIZE,
+                               episode_len=(3, 5))
     with pytest.raises(fnav_data.InputError) as err:
         build(tmp_path, source_spec("vlnce", fx.episodes_path, frames=fx.frames_root))
     assert err.value.file == fx.episodes_path
@@ -94,8 +94,8 @@ def test_vlnce_gt_disagreeing_with_frame_names_is_refused(tmp_path, tiny_vlnce):
     eid = tiny_vlnce.episode_ids[0]
     first = tiny_vlnce.frames[eid][0]
     action = tiny_vlnce.actions[eid][0]
-    other = synth.ACTION_NAMES[synth.TURN_RIGHT if action != synth.TURN_RIGHT else synth.TURN_LEFT]
-    os.rename(first, first.replace(synth.ACTION_NAMES[action], other))
+    other = _core.ACTION_NAMES[_core.TURN_RIGHT if action != _core.TURN_RIGHT else _core.TURN_LEFT]
+    os.rename(first, first.replace(_core.ACTION_NAMES[action], other))
     with pytest.raises(fnav_data.InputError) as err:
         build(tmp_path, vlnce_spec(tiny_vlnce))
     assert err.value.problem == "inconsistent_records"
@@ -109,7 +109,7 @@ def test_vlnce_without_frames_option_is_a_source_spec_error_naming_the_field(tmp
 
 
 def test_rxr_guide_files_are_filtered_by_language(tmp_path):
-    fx = synth.write_vlnce(tmp_path / "rxr", n_episodes=6, rxr=True, size=SIZE, episode_len=(3, 5))
+    fx = synthetic.write_vlnce(tmp_path / "rxr", n_episodes=6, rxr=True, size=SIZE, episode_len=(3, 5))
     assert fx.episodes_path.endswith("_guide.json.gz")
     english = sorted(k for k, lang in fx.languages.items() if lang in ("en-US", "en-IN"))
     out, manifest = build(tmp_path, source_spec("vlnce", fx.episodes_path, frames=fx.frames_root))
@@ -120,7 +120,7 @@ def test_rxr_guide_files_are_filtered_by_language(tmp_path):
 
 
 def test_rxr_language_option_selects_other_languages(tmp_path):
-    fx = synth.write_vlnce(tmp_path / "rxr", n_episodes=6, rxr=True, size=SIZE, episode_len=(3, 5))
+    fx = synthetic.write_vlnce(tmp_path / "rxr", n_episodes=6, rxr=True, size=SIZE, episode_len=(3, 5))
     out, _ = build(tmp_path, source_spec("vlnce", fx.episodes_path, frames=fx.frames_root, languages="hi-IN"))
     _, eps = episodes_by_id(out)
     assert sorted(eps) == sorted(k for k, lang in fx.languages.items() if lang == "hi-IN")
@@ -134,8 +134,8 @@ def test_rxr_language_option_selects_other_languages(tmp_path):
 
 @pytest.mark.parametrize("start", [0, 1])
 def test_streamvln_frames_are_sorted_whatever_the_first_number(tmp_path, start):
-    fx = synth.write_streamvln(tmp_path / "s", n_videos=2, instructions_per_video=1, numbering_start=start,
-                               size=SIZE, episode_len=(4, 12))
+    fx = synthetic.write_streamvln(tmp_path / "s", n_videos=2, instructions_per_video=1, numbering_start=start,
+                                   size=SIZE, episode_len=(4, 12))
     out, _ = build(tmp_path, streamvln_spec(fx))
     ds = fnav_data.open_dataset(out)
     for e in ds.episodes():
@@ -146,7 +146,7 @@ def test_streamvln_frames_are_sorted_whatever_the_first_number(tmp_path, start):
 
 
 def test_streamvln_each_instruction_is_an_episode_over_frames_stored_once(tmp_path):
-    fx = synth.write_streamvln(tmp_path / "s", n_videos=3, instructions_per_video=3, size=SIZE, episode_len=(4, 8))
+    fx = synthetic.write_streamvln(tmp_path / "s", n_videos=3, instructions_per_video=3, size=SIZE, episode_len=(4, 8))
     out, manifest = build(tmp_path, streamvln_spec(fx))
     c = manifest["counts"]
     assert c["episodes"] == 9
@@ -167,8 +167,8 @@ def test_streamvln_final_stop_is_implied(tmp_path, tiny_streamvln):
     for e in fnav_data.open_dataset(out).episodes():
         video = e["extra"]["video"]
         raw = tiny_streamvln.raw_actions[video]
-        assert raw[0] == -1 and synth.STOP not in raw[1:]
-        assert e["actions"] == raw[1:] + [synth.STOP]
+        assert raw[0] == -1 and _core.STOP not in raw[1:]
+        assert e["actions"] == raw[1:] + [_core.STOP]
         assert len(e["actions"]) == len(raw) == e["num_frames"]
 
 
@@ -191,8 +191,8 @@ def test_streamvln_taken_actions_give_previous_actions_and_cut_next_frames_where
         sample = ds.sample(i, frames=False, record=False)
         entry = next(e for e in entries if ds.episode(sample["episode"])["trajectory_id"] == str(e["id"]))
         t = sample["step"]
-        labels = entry["actions"][1:] + [synth.STOP]
-        taken = entry["taken_actions"][1:] + [synth.STOP]
+        labels = entry["actions"][1:] + [_core.STOP]
+        taken = entry["taken_actions"][1:] + [_core.STOP]
         assert sample["action"] == labels[t]
         assert sample["prev_action"] == (taken[t - 1] if t else -1)
         assert (sample["next_frame_id"] is None) == (t == 1)
@@ -221,8 +221,8 @@ def test_streamvln_accepts_the_annotations_file_itself(tmp_path, tiny_streamvln)
 @pytest.mark.parametrize("jsonl", [False, True])
 @pytest.mark.parametrize("id_style", ["steps", "numbered"])
 def test_chat_records_regroup_into_episodes_with_next_frame_links(tmp_path, jsonl, id_style):
-    fx = synth.write_chat(tmp_path / "c", n_episodes=3, jsonl=jsonl, id_style=id_style, size=SIZE,
-                          episode_len=(4, 12), shuffle=True)
+    fx = synthetic.write_chat(tmp_path / "c", n_episodes=3, jsonl=jsonl, id_style=id_style, size=SIZE,
+                              episode_len=(4, 12), shuffle=True)
     out, manifest = build(tmp_path, chat_spec(fx))
     ds = fnav_data.open_dataset(out)
     eps = {e["episode_id"]: e for e in ds.episodes()}

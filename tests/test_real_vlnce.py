@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import _core, synthetic
 from fnav_data.conventions import derived_rng, source_spec
 from fnav_helpers import build, file_bytes
 
@@ -39,13 +39,13 @@ _BASE = {}
 def write_frames(frames_root: Path, episode_id, actions) -> list[Path]:
     """Steps-layout frames for one episode: one small JPEG, made unique per file by a tag."""
     if "jpeg" not in _BASE:
-        _BASE["jpeg"] = synth.make_frame(0, size=(64, 48))
+        _BASE["jpeg"] = synthetic.make_frame(0, size=(64, 48))
     d = frames_root / str(episode_id)
     d.mkdir(parents=True)
     paths = []
     for t, a in enumerate(actions):
-        p = d / f"step_{t:04d}_{synth.ACTION_NAMES[a]}.jpg"
-        p.write_bytes(synth.tag_image(_BASE["jpeg"], f"real {episode_id} {t}"))
+        p = d / f"step_{t:04d}_{_core.ACTION_NAMES[a]}.jpg"
+        p.write_bytes(synthetic.tag_image(_BASE["jpeg"], f"real {episode_id} {t}"))
         paths.append(p)
     return paths
 
@@ -81,7 +81,7 @@ def test_mini5_test_split_without_gt_loads_actions_from_frame_names(tmp_path):
     frames = tmp_path / "frames"
     actions = {}
     for i, e in enumerate(doc["episodes"]):
-        actions[str(e["episode_id"])] = synth.make_actions(derived_rng(5, i), 10 + i)
+        actions[str(e["episode_id"])] = synthetic.make_actions(derived_rng(5, i), 10 + i)
         write_frames(frames, e["episode_id"], actions[str(e["episode_id"])])
     out, manifest = build(tmp_path, source_spec("vlnce", episodes_path, frames=frames))
     eps = {e["episode_id"]: e for e in fnav_data.open_dataset(out).episodes()}

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 import fnav_data
-from fnav_data import _core, errors, synth
+from fnav_data import _core, errors, synthetic
 from fnav_data.features import encode_features, open_features
 from fnav_data.features.encoders import RandomPatchProjection
 from fnav_data.loader import FutureNavDataset, make_dataloader
@@ -86,8 +86,8 @@ def test_io_errors_are_the_builtin_kind_naming_the_path(tmp_path):
 
 @pytest.fixture
 def built(tmp_path):
-    fx = synth.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=1, size=SIZE, seed=3,
-                               episode_len=(6, 9))
+    fx = synthetic.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=1, size=SIZE, seed=3,
+                                   episode_len=(6, 9))
     out, _ = build(tmp_path, streamvln_spec(fx), shard_bytes=1)  # one shard per trajectory
     return out
 
@@ -207,8 +207,8 @@ def write_undecodable_frame(fx, video_index: int = 0, frame_index: int = 2) -> s
 
 @pytest.fixture
 def undecodable(tmp_path):
-    fx = synth.write_streamvln(tmp_path / "src", n_videos=3, instructions_per_video=1, size=SIZE, seed=5,
-                               episode_len=(5, 7))
+    fx = synthetic.write_streamvln(tmp_path / "src", n_videos=3, instructions_per_video=1, size=SIZE, seed=5,
+                                   episode_len=(5, 7))
     write_undecodable_frame(fx)
     out, _ = build(tmp_path, streamvln_spec(fx))
     return out

@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 import fnav_data
 from fnav_helpers import SIZE, build, file_bytes, vlnce_spec
-from fnav_data import synth
+from fnav_data import _core, synthetic
 
 TOPICS = {"episodes": "/fnav/episodes", "samples": "/fnav/samples", "frames": "/fnav/frames"}
 
@@ -62,8 +62,8 @@ def test_samples_decode_as_released_chat_records(sample, shards):
             human, gpt = rec["conversations"]
             assert human["from"] == "human" and gpt["from"] == "gpt"
             assert human["value"].count("<image>") == len(rec["images"])
-            assert gpt["value"] in synth.ACTION_NAMES
-            assert synth.ACTION_NAMES.index(gpt["value"]) == rec["action"]
+            assert gpt["value"] in _core.ACTION_NAMES
+            assert _core.ACTION_NAMES.index(gpt["value"]) == rec["action"]
             assert len(rec["history"]) == len(rec["images"]) and rec["history"][-1] == rec["step"]
             n += 1
     assert n == sample.manifest["counts"]["samples"]
@@ -152,7 +152,7 @@ def test_episode_records_name_their_samples(sample, shards):
 
 
 def test_small_shard_size_writes_several_shards_of_whole_episodes(tmp_path):
-    fx = synth.write_vlnce(tmp_path / "r2r", n_episodes=6, size=SIZE, seed=7, episode_len=(4, 8))
+    fx = synthetic.write_vlnce(tmp_path / "r2r", n_episodes=6, size=SIZE, seed=7, episode_len=(4, 8))
     out, manifest = build(tmp_path, vlnce_spec(fx), shard_bytes=8_000)
     assert manifest["counts"]["shards"] >= 3
     assert sum(s["episodes"] for s in manifest["shards"]) == 6

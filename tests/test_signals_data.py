@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_helpers import (SIZE, build_shards_cmd, fnav_data_cmd, hidden, run_ok, signal_when, streamvln_spec,
                           svln_and_chat_specs, tree)
 
@@ -157,8 +157,8 @@ CACHE = "random-projection"
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("signal-dataset")
-    s = synth.write_streamvln(root / "svln", n_videos=60, instructions_per_video=1, size=SIZE, seed=31,
-                              episode_len=(20, 40))
+    s = synthetic.write_streamvln(root / "svln", n_videos=60, instructions_per_video=1, size=SIZE, seed=31,
+                                  episode_len=(20, 40))
     out = root / "ds"
     run_ok(build_shards_cmd([streamvln_spec(s)], out, "-q"))
     return out

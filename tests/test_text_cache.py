@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_data.cli import main
 from fnav_data.text import ChatTokenizer, write_text_cache
 from fnav_data.loader import FutureNavDataset, make_dataloader
@@ -22,8 +22,8 @@ pytestmark = needs_qwen_tokenizer
 
 @pytest.fixture
 def dataset(tmp_path):
-    fx = synth.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=3, size=(64, 48), seed=5,
-                               episode_len=(3, 7))
+    fx = synthetic.write_streamvln(tmp_path / "src", n_videos=2, instructions_per_video=3, size=(64, 48), seed=5,
+                                   episode_len=(3, 7))
     out, _ = build(tmp_path, streamvln_spec(fx))
     return out
 

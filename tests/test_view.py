@@ -12,7 +12,7 @@ import pytest
 
 import fnav_data
 from browser import load, screenshot, visible
-from fnav_data import cli, synth
+from fnav_data import cli, synthetic
 from fnav_data.features import encode_features, encoders
 from fnav_data.loader import FutureNavDataset
 from fnav_helpers import SIZE, build, needs_qwen_tokenizer, qwen_tokenizer_json, streamvln_spec, vlnce_spec
@@ -24,9 +24,9 @@ pytestmark = needs_qwen_tokenizer
 def viewed(tmp_path_factory):
     """A dataset of two sources with a 64-d target cache, and its page."""
     root = tmp_path_factory.mktemp("view")
-    r2r = synth.write_vlnce(root / "r2r", n_episodes=2, size=SIZE, seed=11, episode_len=(5, 11))
-    svln = synth.write_streamvln(root / "svln", n_videos=1, instructions_per_video=2, size=SIZE, seed=12,
-                                 episode_len=(5, 11))
+    r2r = synthetic.write_vlnce(root / "r2r", n_episodes=2, size=SIZE, seed=11, episode_len=(5, 11))
+    svln = synthetic.write_streamvln(root / "svln", n_videos=1, instructions_per_video=2, size=SIZE, seed=12,
+                                     episode_len=(5, 11))
     out, _ = build(root, vlnce_spec(r2r, name="r2r"), streamvln_spec(svln, name="svln"))
     encode_features(out, encoders.RandomPatchProjection(dim=64), name="targets")
     page = root / "page"

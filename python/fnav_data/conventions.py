@@ -1,11 +1,11 @@
 """What every writer of the real input layouts shares: VLN-CE's action model and episode limits,
 the R2R files' conventions (float32 positions, Habitat yaw quaternions, instruction tokens and
-``instruction_vocab``, gzip without a time stamp), the ``--source`` spec syntax, and the seeded
-random streams that make the writers deterministic.
+``instruction_vocab``, gzip without a time stamp, text with ``\n`` line ends), the ``--source``
+spec syntax, and the seeded random streams that make the writers deterministic.
 
 Its users: the built-in world (``fnav_data.world``, which writes a VLN-CE and a StreamVLN
-dataset), the synthetic datasets of tests and benchmarks (``fnav_data.synth``), the trainer's
-closed loop and DAgger rollouts (``MAX_EPISODE_STEPS``, ``source_spec``).
+dataset), the synthetic inputs of ``make-sample``, tests and benchmarks (``fnav_data.synthetic``),
+the trainer's closed loop and DAgger rollouts (``MAX_EPISODE_STEPS``, ``source_spec``).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ __all__ = [
     "instruction_vocab",
     "source_spec",
     "write_json_gz",
+    "write_text",
     "yaw_quaternion",
 ]
 
@@ -96,6 +97,12 @@ def write_json_gz(path: str, obj) -> None:
     data = json.dumps(obj).encode("utf-8")
     with open(path, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz:
         gz.write(data)
+
+
+def write_text(path: str, text: str) -> None:
+    """``text`` as a UTF-8 file with ``\\n`` line ends on every platform (JSON, JSONL)."""
+    with open(path, "w", encoding="utf-8", newline="\n") as f:
+        f.write(text)
 
 
 def source_spec(kind: str, path: str, **options) -> str:

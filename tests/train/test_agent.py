@@ -16,7 +16,7 @@ from fnav_train.model.spatial.config import VGGTConfig
 from fnav_train.model.spatial.encoder import VGGTSpatialEncoder
 
 pytest.importorskip("fnav_data")
-from fnav_data import synth  # noqa: E402
+from fnav_data import synthetic  # noqa: E402
 from fnav_helpers import needs_qwen_tokenizer, qwen_tokenizer_json  # noqa: E402
 
 TOKENIZER = qwen_tokenizer_json()
@@ -120,7 +120,7 @@ def test_the_agent_shows_the_released_history_and_acts_like_uncached_decoding(mo
     agent.reset("walk past the sofa and stop at the door", episode_id=7)
     for t, rgb in enumerate(frames(10)):  # t = 9 is the first step past the 8-frame history
         action = agent.act(rgb)
-        assert agent.shown_frames() == synth.history_indices(t), t
+        assert agent.shown_frames() == synthetic.history_indices(t), t
         text = greedy_without_caches(model, agent.prompt(), agent.vocabulary, max_new_tokens=5)
         assert agent.texts[-1] == text and action == parse_action_text(text), t
         assert 0 <= action <= 3

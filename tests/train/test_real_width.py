@@ -93,11 +93,11 @@ def _sample(tensor: torch.Tensor) -> torch.Tensor:
 def _episode_dataset(root):
     """One generated 640x480 R2R-CE episode of 10 steps, sharded, with a 2048-d target cache."""
     import fnav_data
-    from fnav_data import synth
+    from fnav_data import synthetic
     from fnav_data.features import encode_features, encoders
     from fnav_data.conventions import source_spec
 
-    fx = synth.write_vlnce(root / "src", n_episodes=1, size=FRAME, episode_len=(10, 10), seed=3)
+    fx = synthetic.write_vlnce(root / "src", n_episodes=1, size=FRAME, episode_len=(10, 10), seed=3)
     out = root / "ds"
     fnav_data.build_shards([source_spec("vlnce", fx.episodes_path, gt=fx.gt_path, frames=fx.frames_root)], out)
     encode_features(out, encoders.RandomPatchProjection(dim=2048), name="vggt")

@@ -49,7 +49,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from transformers import Qwen3VLConfig
 
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_data.pixels import process_images
 from fnav_data.text import ChatTokenizer, image_token_counts
 from fnav_helpers import needs_qwen_tokenizer, qwen_tokenizer_json
@@ -94,7 +94,7 @@ def frames_batch(images_per_sample, actions, size=(640, 480), vggt_width=644, se
     released prompt through the real Qwen3 tokenizer, right-padded; ``images_per_sample`` says
     which of the ``images_vggt`` frames are a sample's own (the released side cuts them out)."""
     chat = ChatTokenizer(qwen_tokenizer_json())
-    frames = [synth.make_frame(seed + k, size=size) for k in range(sum(images_per_sample))]
+    frames = [synthetic.make_frame(seed + k, size=size) for k in range(sum(images_per_sample))]
     pixels = process_images(frames, return_tensors="pt", vggt_width=vggt_width)
     counts = image_token_counts(pixels["image_grid_thw"])
     samples, start = [], 0

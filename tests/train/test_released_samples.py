@@ -45,7 +45,7 @@ from fnav_helpers import chat_spec, needs_qwen_tokenizer, qwen_tokenizer_json
 from released_stack import needs_release, released_python
 
 import fnav_data
-from fnav_data import synth
+from fnav_data import synthetic
 from fnav_data.features.cache import _vggt_input
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT, IGNORE_INDEX
 
@@ -87,11 +87,11 @@ def processor_directory(path: Path) -> Path:
 
 
 def write_chat_source(root: Path, *, image_format: str, id_style: str = "steps", n_episodes: int = 2,
-                      episode_len=(5, 14)) -> synth.ChatFixture:
+                      episode_len=(5, 14)) -> synthetic.ChatFixture:
     """The chat JSON fixture (640x480 frames), the last episode's instruction edited (see
     ``EDITED_INSTRUCTION``) in every one of its records."""
-    fx = synth.write_chat(root, n_episodes=n_episodes, size=(640, 480), seed=SEED, episode_len=episode_len,
-                          image_format=image_format, id_style=id_style)
+    fx = synthetic.write_chat(root, n_episodes=n_episodes, size=(640, 480), seed=SEED, episode_len=episode_len,
+                              image_format=image_format, id_style=id_style)
     name = list(fx.episodes)[-1]
     old = fx.instructions[name]
     new = EDITED_INSTRUCTION.format(instruction=old)
@@ -108,7 +108,7 @@ def write_chat_source(root: Path, *, image_format: str, id_style: str = "steps",
 class Sides:
     """One chat file through both builders: the released samples (by id) and fnav's dataset."""
 
-    def __init__(self, root: Path, fx: synth.ChatFixture):
+    def __init__(self, root: Path, fx: synthetic.ChatFixture):
         self.fx = fx
         self.shards = root / "shards"
         fnav_data.build_shards([chat_spec(fx)], self.shards)

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 import fnav_data
-from fnav_data import _core, synth
+from fnav_data import _core, synthetic
 from fnav_data.features import feature_stats, open_features
 from fnav_helpers import SIZE, build, streamvln_spec
 from fnav_train import FutureNavModel
@@ -44,8 +44,8 @@ def dataset(tmp_path_factory):
     """A built dataset with two caches written by fnav-data itself: `vggt` with its covariance
     statistics (feature-stats), `plain` with only the first-order ones."""
     root = tmp_path_factory.mktemp("targets")
-    fx = synth.write_streamvln(root / "src", n_videos=4, instructions_per_video=1, size=SIZE, seed=3,
-                               episode_len=(60, 60))
+    fx = synthetic.write_streamvln(root / "src", n_videos=4, instructions_per_video=1, size=SIZE, seed=3,
+                                   episode_len=(60, 60))
     out, _ = build(root, streamvln_spec(fx))
     write_cache(out, "vggt")
     feature_stats(out, "vggt", eps=1e-6)

@@ -15,9 +15,9 @@ def add_make_sample_command(subcommands) -> None:
 
 
 def _cmd_make_sample(args) -> int:
-    from fnav_data import synth
+    from fnav_data.synthetic import write_sample
 
-    specs = synth.write_sample(args.out)
+    specs = write_sample(args.out)
     print(f"wrote the built-in sample sources under {args.out}; build them with:")
     print("  fnav-data build-shards " + " ".join(f"--source {s}" for s in specs) + " --out DIR")
     if args.print_sources:
