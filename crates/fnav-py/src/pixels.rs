@@ -626,7 +626,7 @@ impl ImagePlan {
 
 /// Each 8-bit sample's model input value as float32 bytes: `(qwen_frame, unit)`, the Frame
 /// source's `pixel_values` per channel (`[3, 256]`) and `images_vggt`'s (`[256]`), what
-/// `fnav_data.torch.to_model_inputs` indexes on the device.
+/// `fnav_data.loader.to_model_inputs` indexes on the device.
 #[pyfunction]
 #[pyo3(signature = (image_mean=px::IMAGE_MEAN, image_std=px::IMAGE_STD))]
 fn sample_tables<'py>(

@@ -35,7 +35,7 @@ fn smart_resize_matches_transformers_examples() {
 
 #[test]
 fn vggt_geometry_of_a_640x480_render() {
-    // DESIGN §2: 640x480 becomes 490x644 (a 35x46 patch grid).
+    // docs/design.md, "Model": 640x480 becomes 490x644 (a 35x46 patch grid).
     assert_eq!(vggt_geometry(480, 640, &VggtOptions::default()), (490, 644, 0, 490));
     // Portrait frames are centre-cropped to 644 rows.
     let (h, w, top, ch) = vggt_geometry(1000, 500, &VggtOptions::default());
