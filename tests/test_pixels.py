@@ -90,7 +90,7 @@ def test_png_images_vggt_equal_released_preprocessing(size):
 def test_640x480_render_geometry():
     data = encode(scene(640, 480), "JPEG", quality=90)
     out = process_images([data] * 3)
-    # DESIGN §2: Qwen3-VL keeps 480x640 (300 merged tokens), VGGT gets 490x644.
+    # docs/design.md, "Model": Qwen3-VL keeps 480x640 (300 merged tokens), VGGT gets 490x644.
     assert out["image_grid_thw"].tolist() == [[1, 30, 40]] * 3
     assert out["pixel_values"].shape == (3 * 1200, 3 * 2 * 16 * 16)
     assert out["images_vggt"].shape == (3, 3, 490, 644)

@@ -300,7 +300,8 @@ def test_jpeg_frames_differ_by_the_decoders_alone(jpeg):
 def test_numbered_ids_keep_their_links_where_the_release_loses_them(jpeg):
     """Ids like ``107/003.jpg`` (no ``step_`` in the name): the released builder finds no episode
     step in them, so it has no previous action and no next frame (its STOP sample falls back to
-    the current frame); fnav orders the steps by the number and keeps both (DESIGN §3)."""
+    the current frame); fnav orders the steps by the number and keeps both (docs/design.md,
+    "Where fnav departs from the release")."""
     data = jpeg.dataset(*RELEASED_TRAINING)
     for sample_id, released in jpeg.released.items():
         sample = data.data.sample(data.by_id[sample_id], frames=False)

@@ -15,7 +15,7 @@ EVAL_HELP = """\
 Open-loop evaluation of a checkpoint of RUN over dataset shards: policy accuracy (teacher-forced
 greedy: the exact answer tokens, then the end token), inverse-dynamics accuracy, and the forward /
 generation heads' next-frame feature error (MSE, cosine), each beside its baseline (the set's
-majority class; chance; copying the current frame's cached feature). See fnav_train/open_loop.py.
+majority class; chance; copying the current frame's cached feature). See fnav_train/evaluate/open_loop.py.
 
 The model is rebuilt from RUN/config.yaml and the checkpoint's weights on this one process (GPU
 when there is one). The batches come from a loader built as training builds it (the run's prompt,

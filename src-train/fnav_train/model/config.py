@@ -93,7 +93,7 @@ class FutureNavConfig:
       per-dimension variances differ widely, the MSE on raw features is dominated by the
       high-variance dimensions; normalised targets weight every dimension (whitened: every
       direction) equally. Set the statistics with
-      ``model.set_target_statistics(fnav_data.open_features(dataset, name))``; they are buffers
+      ``model.set_target_statistics(fnav_data.features.open_features(dataset, name))``; they are buffers
       in the state dict.
     train_visual_merger: train Qwen3-VL's multimodal merger (``visual.merger`` and the deepstack
       mergers ``visual.deepstack_merger_list``), as the paper does ("the language model,

@@ -1,7 +1,7 @@
 """Export a :class:`FutureNavModel` as a released-style FutureNav checkpoint directory.
 
 What serves (the agent, the robot server, the released evaluation code) loads this, never the
-training state (DESIGN.md §8, "Checkpoints out"). The directory holds:
+training state (docs/serving.md). The directory holds:
 
 * ``config.json``: the Qwen3-VL config plus the extras the released training script writes
   (``lam``, ``reference_frame``, ``forward/inverse/gen_loss_weight``) and the one its model code

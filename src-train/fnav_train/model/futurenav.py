@@ -242,7 +242,7 @@ class FutureNavModel(nn.Module):
     # ------------------------------------------------------------ trainable / frozen
     def set_target_statistics(self, cache) -> None:
         """Takes the target statistics ``target_norm`` needs from an open feature cache
-        (``fnav_data.open_features(dataset, name)``: mean/std, and the whitening matrix that
+        (``fnav_data.features.open_features(dataset, name)``: mean/std, and the whitening matrix that
         ``fnav-data feature-stats`` computes for ``"whiten"``); nothing for ``"none"``."""
         self.target_norm.set_from_feature_cache(cache)
 

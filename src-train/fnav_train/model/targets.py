@@ -79,7 +79,7 @@ class TargetNormaliser(nn.Module):
         self.loaded.fill_(True)
 
     def set_from_feature_cache(self, cache: Any) -> None:
-        """Takes the statistics of an open feature cache (``fnav_data.open_features(dataset, name)``):
+        """Takes the statistics of an open feature cache (``fnav_data.features.open_features(dataset, name)``):
         ``cache.mean``/``cache.std``, and ``cache.whitening`` for ``whiten``."""
         if self.mode == "none":
             return
@@ -99,7 +99,7 @@ class TargetNormaliser(nn.Module):
         if self.mode != "none" and not bool(self.loaded):
             raise TargetStatisticsError(
                 f"target_norm is {self.mode!r} but no statistics are set: call "
-                "model.set_target_statistics(fnav_data.open_features(DATASET, NAME)) before training"
+                "model.set_target_statistics(fnav_data.features.open_features(DATASET, NAME)) before training"
             )
 
     # ------------------------------------------------------------------------ mapping
