@@ -11,6 +11,10 @@ pub const TURN_LEFT: u8 = 2;
 pub const TURN_RIGHT: u8 = 3;
 /// The previous action of an episode's first step (there is none).
 pub const NO_PREVIOUS_ACTION: i8 = -1;
+/// VLN-CE's step sizes: metres per MOVE_FORWARD and degrees per TURN_LEFT / TURN_RIGHT (the
+/// ros2 reader's defaults, the built-in world's moves).
+pub const FORWARD_STEP_M: f64 = 0.25;
+pub const TURN_ANGLE_DEG: f64 = 15.0;
 
 /// The action id for a name (`MOVE_FORWARD`), if it is one.
 pub fn action_from_name(name: &str) -> Option<u8> {

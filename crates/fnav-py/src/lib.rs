@@ -504,6 +504,8 @@ fn add_constants(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TURN_LEFT", episode::TURN_LEFT)?;
     m.add("TURN_RIGHT", episode::TURN_RIGHT)?;
     m.add("NO_PREVIOUS_ACTION", episode::NO_PREVIOUS_ACTION)?;
+    m.add("FORWARD_STEP_M", episode::FORWARD_STEP_M)?;
+    m.add("TURN_ANGLE_DEG", episode::TURN_ANGLE_DEG)?;
     m.add("DEFAULT_PROMPT", samples::DEFAULT_PROMPT)?;
     m.add("DEFAULT_MAX_HISTORY", samples::DEFAULT_MAX_HISTORY)?;
     m.add("DEFAULT_SHARD_BYTES", build::DEFAULT_SHARD_BYTES)?;

@@ -15,9 +15,10 @@
 //! * the instruction is, first found: the `instructions=FILE.json` entry for the episode id
 //!   (`{"<id>": "<text>"}`), the segment marker's text, the file's `fnav` metadata record's
 //!   `instruction` key (`mcap add metadata FILE --name fnav -k instruction=...`);
-//! * the pose is discretised into `forward=` metres (0.25) and `turn=` degrees (15) steps
-//!   ([`discretise`]), each state's frame is the camera frame nearest in time to it, and the
-//!   episode records how far the discrete path strays from the recorded one.
+//! * the pose is discretised into `forward=` metres and `turn=` degrees steps (VLN-CE's 0.25 and
+//!   15 by default: `episode::FORWARD_STEP_M`, `TURN_ANGLE_DEG`) ([`discretise`]), each state's
+//!   frame is the camera frame nearest in time to it, and the episode records how far the
+//!   discrete path strays from the recorded one.
 //!
 //! Bad recordings are errors naming the file (and the chunk, topic or time): a corrupt chunk
 //! (CRC), a missing camera or pose topic, a gap in the pose longer than `max_pose_gap=` seconds
@@ -43,7 +44,7 @@ use self::bag::Scan;
 use self::cdr::{Picture, Pose2, IMAGE_SCHEMAS, POSE_SCHEMAS, TEXT_SCHEMA};
 use self::discretise::{discretise, StepSizes};
 use super::{check_episode, Collector};
-use crate::episode::{Episode, Extra, FrameFile, Trajectory};
+use crate::episode::{Episode, Extra, FrameFile, Trajectory, FORWARD_STEP_M, TURN_ANGLE_DEG};
 use crate::error::{FnavError, InputProblem, Location, Result};
 use crate::pixels::frame_check::ImageFormat;
 use crate::readers::source::SourceSpec;
@@ -99,7 +100,10 @@ impl Options {
             segments: spec.option("segments").map(str::to_string),
             instructions,
             log_time,
-            sizes: StepSizes { forward: number("forward", 0.25)?, turn: number("turn", 15.0)?.to_radians() },
+            sizes: StepSizes {
+                forward: number("forward", FORWARD_STEP_M)?,
+                turn: number("turn", TURN_ANGLE_DEG)?.to_radians(),
+            },
             max_pose_gap: number("max_pose_gap", 1.0)?,
             max_pose_jump: number("max_pose_jump", 2.0)?,
             max_frame_gap: number("max_frame_gap", 0.5)?,
