@@ -196,10 +196,11 @@ def prepare_big(work: Path) -> dict:
 
 def ensure_text_cache(ds_path: Path) -> None:
     """The dataset's text cache for the default prompt (``fnav-data tokenize``), for the first-batch rows."""
-    from fnav_data.text.chat import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
+    from fnav_data._core import DEFAULT_PROMPT
+    from fnav_data.text import DEFAULT_SYSTEM_PROMPT
     from fnav_data.text import find_text_cache, write_text_cache
 
-    if find_text_cache(ds_path, tokenizer_json(), DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE) is None:
+    if find_text_cache(ds_path, tokenizer_json(), DEFAULT_SYSTEM_PROMPT, DEFAULT_PROMPT) is None:
         write_text_cache(ds_path, tokenizer_json())
 
 

@@ -35,7 +35,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from fnav_data.text.chat import ACTIONS, DEFAULT_SYSTEM_PROMPT, IGNORE_INDEX, ChatTokenizer, collate_text  # noqa: E402
+from fnav_data._core import ACTION_NAMES  # noqa: E402
+from fnav_data.text import DEFAULT_SYSTEM_PROMPT, IGNORE_INDEX, ChatTokenizer, collate_text  # noqa: E402
 
 # The Qwen3-VL-Instruct template's behaviour for these message shapes (see tests/test_text.py).
 TEMPLATE = (
@@ -67,7 +68,7 @@ def episodes(n_episodes: int, steps: int, seed: int = 0):
     out = []
     for e in range(n_episodes):
         instruction = " ".join(rng.choice(WORDS, size=int(rng.integers(20, 60)))).capitalize() + "."
-        acts = [ACTIONS[int(a)] for a in rng.integers(1, 4, size=steps - 1)] + ["STOP"]
+        acts = [ACTION_NAMES[int(a)] for a in rng.integers(1, 4, size=steps - 1)] + ["STOP"]
         out.append((e, instruction, acts))
     return out
 

@@ -88,8 +88,7 @@ def test_actions_and_prompt_are_the_cores():
     assert _core.ACTION_NAMES == ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
     ids = (_core.STOP, _core.MOVE_FORWARD, _core.TURN_LEFT, _core.TURN_RIGHT)
     assert [_core.ACTION_NAMES[i] for i in ids] == list(_core.ACTION_NAMES)
-    assert text.ACTIONS is _core.ACTION_NAMES and _core.ACTION_NAMES is _core.ACTION_NAMES
-    assert text.DEFAULT_USER_TEMPLATE is _core.DEFAULT_PROMPT and _core.DEFAULT_PROMPT is _core.DEFAULT_PROMPT
+    assert not hasattr(text, "ACTIONS") and not hasattr(text, "DEFAULT_USER_TEMPLATE"), "one name per fact: the core's"
     assert fnav_data.ACTION_NAMES is _core.ACTION_NAMES
     assert defaults(text.image_token_counts)["merge_size"] == _core.MERGE_SIZE
     assert defaults(synthetic.history_indices)["max_history"] == _core.DEFAULT_MAX_HISTORY

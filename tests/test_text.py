@@ -13,15 +13,8 @@ import numpy as np
 import pytest
 from fnav_helpers import needs_qwen_tokenizer, qwen_tokenizer_json
 
-from fnav_data.text.chat import (
-    ACTIONS,
-    DEFAULT_SYSTEM_PROMPT,
-    DEFAULT_USER_TEMPLATE,
-    IGNORE_INDEX,
-    ChatTokenizer,
-    collate_text,
-    image_token_counts,
-)
+from fnav_data._core import ACTION_NAMES, DEFAULT_PROMPT
+from fnav_data.text import DEFAULT_SYSTEM_PROMPT, IGNORE_INDEX, ChatTokenizer, collate_text, image_token_counts
 
 tokenizers = pytest.importorskip("tokenizers")
 
@@ -106,9 +99,9 @@ def test_constructs_from_a_path(chat):
 @pytest.mark.parametrize("counts", COUNTS, ids=lambda c: f"{len(c)}img")
 def test_concatenation_equals_tokenising_the_rendered_string(chat, backend, counts):
     for instruction in INSTRUCTIONS:
-        for answer in (*ACTIONS, None):
+        for answer in (*ACTION_NAMES, None):
             got = chat.encode(instruction, counts, answer)
-            user = vision(counts) + DEFAULT_USER_TEMPLATE.replace("{instruction}", instruction)
+            user = vision(counts) + DEFAULT_PROMPT.replace("{instruction}", instruction)
             want, s = reference(DEFAULT_SYSTEM_PROMPT, user, answer, backend, gen=answer is None)
             assert np.array_equal(got["input_ids"], want), (instruction, answer)
             assert s == chat.render(instruction, counts, answer)
@@ -167,7 +160,7 @@ def test_human_text_as_the_released_builder_reads_it(backend):
 # -- labels, image pads, mm_token_type_ids --------------------------------------------------------
 
 
-@pytest.mark.parametrize("action", ACTIONS)
+@pytest.mark.parametrize("action", ACTION_NAMES)
 def test_labels_are_the_action_tokens_and_im_end(chat, backend, action):
     out = chat.encode("walk to the kitchen", [300] * 3, action)
     ids, labels = out["input_ids"], out["labels"]
@@ -240,11 +233,11 @@ def test_instruction_tokenised_once_per_episode(backend):
     episodes = {e: f"episode {e}: walk to room {e}" for e in range(5)}
     for e, instruction in episodes.items():
         for t in range(12):
-            c.encode(instruction, [300] * min(t + 1, 9), ACTIONS[t % 4], instruction_key=e)
+            c.encode(instruction, [300] * min(t + 1, 9), ACTION_NAMES[t % 4], instruction_key=e)
     calls = counting.calls[at_init:]
     with_instruction = [s for s in calls if "walk to room" in s]
     assert len(with_instruction) == len(episodes)       # once per episode
-    assert len(calls) == len(episodes) + len(ACTIONS)     # + each distinct answer once
+    assert len(calls) == len(episodes) + len(ACTION_NAMES)  # + each distinct answer once
     # without a key the instruction string is the key
     n = len(counting.calls)
     for _ in range(3):

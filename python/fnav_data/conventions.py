@@ -33,7 +33,8 @@ __all__ = [
     "yaw_quaternion",
 ]
 
-# VLN-CE's action model and limits (DESIGN.md §2).
+# VLN-CE's action model and limits (docs/design.md, "Actions and samples"). GOAL_RADIUS_M is
+# also the success distance: an episode succeeds when STOP comes closer to the goal than this.
 FORWARD_STEP_M = 0.25
 TURN_ANGLE_DEG = 15.0
 GOAL_RADIUS_M = 3.0

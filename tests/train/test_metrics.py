@@ -17,11 +17,11 @@ import pytest
 from fastdtw.fastdtw import dtw as package_dtw
 from fastdtw.fastdtw import fastdtw as package_fastdtw
 
+from fnav_data.conventions import GOAL_RADIUS_M
 from fnav_train.evaluate.metrics import (
     AVERAGED_METRICS,
     DTW_EXACT,
     DTW_FASTDTW,
-    SUCCESS_DISTANCE_M,
     EpisodeMetrics,
     EpisodeTrajectory,
     MetricsInputError,
@@ -66,7 +66,7 @@ def trajectory(positions, *, goal, stop=True, reference=None, shortest=None, ste
 
 
 def test_stop_at_exactly_three_metres_fails_and_at_2_99_succeeds():
-    assert SUCCESS_DISTANCE_M == 3.0
+    assert GOAL_RADIUS_M == 3.0
     at_three = compute_episode_metrics(trajectory(x_axis(0, 1), goal=[4.0, 0.0, 0.0]))
     assert at_three.distance_to_goal == 3.0
     assert at_three.success == 0.0 and at_three.spl == 0.0 and at_three.sdtw == 0.0

@@ -34,13 +34,14 @@ def add_tokenize_command(subcommands) -> None:
 
 
 def _cmd_tokenize(args) -> int:
-    from fnav_data.text.chat import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
+    from fnav_data._core import DEFAULT_PROMPT
+    from fnav_data.text import DEFAULT_SYSTEM_PROMPT
     from fnav_data.text import write_text_cache
 
     system_prompt = None if args.no_system_prompt else (args.system_prompt or DEFAULT_SYSTEM_PROMPT)
     t0 = time.perf_counter()
     root = write_text_cache(args.path, args.tokenizer, progress=not args.quiet, system_prompt=system_prompt,
-                            user_template=args.user_template or DEFAULT_USER_TEMPLATE)
+                            user_template=args.user_template or DEFAULT_PROMPT)
     meta = json.loads((root / "meta.json").read_text())
     print(f"text cache {root}: {meta['episodes']:,} episodes' prompts, {time.perf_counter() - t0:.1f} s")
     return 0

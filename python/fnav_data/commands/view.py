@@ -9,7 +9,6 @@ from fnav_data import _core
 from fnav_data.pages.dataset_page import DEFAULT_EPISODES, view_dataset
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT
-from fnav_data.text.chat import DEFAULT_USER_TEMPLATE
 
 
 VIEW_HELP = """\
@@ -56,7 +55,7 @@ def _cmd_view(args) -> int:
     system_prompt = None if args.no_system_prompt else (args.system_prompt or DEFAULT_SYSTEM_PROMPT)
     result = view_dataset(args.path, args.out, args.tokenizer, episodes=args.episodes, first=args.first,
                           features=args.features, system_prompt=system_prompt,
-                          user_template=args.user_template or DEFAULT_USER_TEMPLATE, min_pixels=args.min_pixels,
+                          user_template=args.user_template or _core.DEFAULT_PROMPT, min_pixels=args.min_pixels,
                           max_pixels=args.max_pixels, qwen_source=args.qwen_source)
     print(f"wrote {result.page}: {result.episodes} episodes; open it in a browser")
     if result.problems:

@@ -28,7 +28,7 @@ from fnav_data import _core
 from fnav_data.shards import inspect, open_dataset
 from fnav_data.errors import FnavError, NotFoundError
 from fnav_data.pages.writer import Page, card, controls, esc, facts, problem, table
-from fnav_data.text.chat import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE, IGNORE_INDEX
+from fnav_data.text import DEFAULT_SYSTEM_PROMPT, IGNORE_INDEX
 
 #: Episodes shown when none are named.
 DEFAULT_EPISODES = 12
@@ -139,7 +139,7 @@ def _prompt_facts(loader, tokenizer: Any, features: str | None, info: dict) -> s
     items = [("tokenizer", tokenizer if isinstance(tokenizer, str | os.PathLike) else type(tokenizer).__name__),
              ("system turn", "none" if chat.system_prompt is None else
               "the released evaluation prompt" if chat.system_prompt == DEFAULT_SYSTEM_PROMPT else chat.system_prompt),
-             ("user text", "the released evaluation text" if chat.user_template == DEFAULT_USER_TEMPLATE
+             ("user text", "the released evaluation text" if chat.user_template == _core.DEFAULT_PROMPT
               else chat.user_template),
              ("pixels", f"{options['min_pixels']} to {options['max_pixels']} per frame, from the "
                         f"{options['qwen_source']}"),

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from fnav_data.text.chat import ACTIONS, ChatTokenizer
+from fnav_data._core import ACTION_NAMES
+from fnav_data.text.chat import ChatTokenizer
 from fnav_data.text.cache import (
     FORMAT,
     TEXT_DIR,
@@ -58,7 +59,7 @@ def write_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, *
         "format": FORMAT, "tokenizer": digest, "system_prompt": chat.system_prompt,
         "user_template": chat.user_template, "episodes": n, **chat.fixed_pieces(),
         "answers": {a: {"ids": [int(t) for t in chat._answer(a)[0]], "labels_from": chat._answer(a)[1]}
-                    for a in ACTIONS},
+                    for a in ACTION_NAMES},
     }
     meta["checksum"] = meta_checksum(meta)
     root = Path(dataset) / TEXT_DIR / cache_key(digest, chat.system_prompt, chat.user_template)

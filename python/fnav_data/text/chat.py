@@ -61,9 +61,7 @@ import numpy as np
 from fnav_data import _core
 
 __all__ = [
-    "ACTIONS",
     "DEFAULT_SYSTEM_PROMPT",
-    "DEFAULT_USER_TEMPLATE",
     "IGNORE_INDEX",
     "IMAGE_PLACEHOLDER",
     "ChatTokenizer",
@@ -74,9 +72,6 @@ __all__ = [
 
 IGNORE_INDEX = -100
 
-#: The action names, indexed by action id (STOP=0, MOVE_FORWARD=1, TURN_LEFT=2, TURN_RIGHT=3).
-ACTIONS = _core.ACTION_NAMES
-
 #: The released FutureNav evaluation agent's system prompt (its typo "your should" kept).
 DEFAULT_SYSTEM_PROMPT = (
     "You are a visual language navigation model, and your should go to the locations to complete "
@@ -84,11 +79,6 @@ DEFAULT_SYSTEM_PROMPT = (
     "then select the correct direction from the candidates to go to the target location and "
     "finish the task."
 )
-
-#: The released evaluation user text, after the images (the prompt the core stores in every
-#: sample). ``{instruction}`` is the only placeholder; it is replaced literally (other braces are
-#: left alone).
-DEFAULT_USER_TEMPLATE = _core.DEFAULT_PROMPT
 
 #: The image placeholder of chat-source human turns (JanusVLN/FutureNav per-step JSON).
 IMAGE_PLACEHOLDER = "<image>"
@@ -156,7 +146,7 @@ class ChatTokenizer:
         tokenizer: Any,
         *,
         system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
-        user_template: str = DEFAULT_USER_TEMPLATE,
+        user_template: str = _core.DEFAULT_PROMPT,
         use_human_text: bool = False,
         label_im_end: bool = True,
         label_newline: bool = False,

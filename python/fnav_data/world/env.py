@@ -22,11 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from fnav_data._core import STOP
-from fnav_data.conventions import MAX_EPISODE_STEPS
+from fnav_data.conventions import MAX_EPISODE_STEPS, TURN_ANGLE_DEG
 
 from .generate import WORLD_FILE, WORLD_FORMAT, WORLD_VERSION
 from .layout import House
-from .navigation import HEADINGS, TURN_DEG, Navigator, Pose
+from .navigation import HEADINGS, Navigator, Pose
 from .render import Renderer
 
 
@@ -71,9 +71,9 @@ def _yaw_of(rotation, where: str) -> int:
     except (TypeError, ValueError):
         raise WorldError(f"{where}: start_rotation must be [x, y, z, w], got {rotation!r}") from None
     yaw = 2.0 * math.atan2(y, w)
-    heading = yaw / math.radians(TURN_DEG)
+    heading = yaw / math.radians(TURN_ANGLE_DEG)
     if abs(heading - round(heading)) > 1e-3:
-        raise WorldError(f"{where}: start_rotation is not a multiple of {TURN_DEG}° about +y")
+        raise WorldError(f"{where}: start_rotation is not a multiple of {TURN_ANGLE_DEG}° about +y")
     return int(round(heading)) % HEADINGS
 
 

@@ -13,9 +13,10 @@ from __future__ import annotations
 import numpy as np
 
 from fnav_data._core import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
+from fnav_data.conventions import TURN_ANGLE_DEG
 
 from .layout import CELL_M, DOORWAY, WALL, House
-from .navigation import TURN_DEG, Pose
+from .navigation import Pose
 
 PASS_RADIUS_M = 1.0
 STOP_NEAR_M = 1.5
@@ -68,7 +69,7 @@ def describe_route(rng: np.random.Generator, house: House, poses: list[Pose], ac
 
     def flush_turn() -> None:
         nonlocal turn_steps
-        phrase = _turn_phrase(rng, turn_steps * TURN_DEG)
+        phrase = _turn_phrase(rng, turn_steps * TURN_ANGLE_DEG)
         if phrase:
             clauses.append(phrase)
         turn_steps = 0

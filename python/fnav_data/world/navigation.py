@@ -31,8 +31,7 @@ from fnav_data.conventions import FORWARD_STEP_M, TURN_ANGLE_DEG
 
 from .layout import CELL_M, House
 
-TURN_DEG = TURN_ANGLE_DEG
-HEADINGS = int(round(360 / TURN_DEG))
+HEADINGS = int(round(360 / TURN_ANGLE_DEG))
 AGENT_RADIUS_M = 0.1
 EXPERT_CLEARANCE_M = 0.3
 STOP_RADIUS_M = 0.25  # one forward step: the follower passes within half a step of the goal
@@ -65,7 +64,7 @@ class Pose:
 
     @property
     def yaw(self) -> float:
-        return math.radians(TURN_DEG * self.heading)
+        return math.radians(TURN_ANGLE_DEG * self.heading)
 
     def position(self) -> np.ndarray:
         """Habitat's ``[x, y, z]`` (the floor is ``y = 0``)."""
@@ -73,13 +72,13 @@ class Pose:
 
 
 def forward_vector(heading: int) -> tuple[float, float]:
-    yaw = math.radians(TURN_DEG * heading)
+    yaw = math.radians(TURN_ANGLE_DEG * heading)
     return -math.sin(yaw), -math.cos(yaw)
 
 
 def heading_towards(dx: float, dz: float) -> float:
     """The (fractional) heading whose forward vector points along ``(dx, dz)``."""
-    return math.degrees(math.atan2(-dx, -dz)) / TURN_DEG
+    return math.degrees(math.atan2(-dx, -dz)) / TURN_ANGLE_DEG
 
 
 def _shift(array: np.ndarray, dr: int, dc: int, fill) -> np.ndarray:

@@ -12,6 +12,8 @@ from collections.abc import Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
+from fnav_data.conventions import GOAL_RADIUS_M
+
 from .layout import CELL_M, DOOR_FRAME_RGB, DOORWAY, OBJECT_KINDS, WALL, House
 
 _WALL_RGB = (40, 40, 44)
@@ -22,8 +24,8 @@ _GOAL_RGB = (220, 20, 20)
 
 
 def draw_map(house: House, *, reference: Sequence[Sequence[float]] | None = None,
-             agent: Sequence[Sequence[float]] | None = None, start=None, goal=None, success_radius: float = 3.0,
-             pixels_per_cell: int = 8, title: str | None = None) -> Image.Image:
+             agent: Sequence[Sequence[float]] | None = None, start=None, goal=None,
+             success_radius: float = GOAL_RADIUS_M, pixels_per_cell: int = 8, title: str | None = None) -> Image.Image:
     """The map; paths are sequences of ``[x, y, z]`` (or ``[x, z]``) points."""
     rows, columns = house.shape
     scale = pixels_per_cell / CELL_M

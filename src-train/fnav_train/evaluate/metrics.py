@@ -45,10 +45,11 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+
+from fnav_data.conventions import GOAL_RADIUS_M
 from fnav_train.errors import FnavTrainError
 
 #: VLN-CE's SUCCESS_DISTANCE for R2R-CE and RxR-CE (success, oracle success, nDTW scale).
-SUCCESS_DISTANCE_M = 3.0
 #: The ``fastdtw`` package's DTW approximation with its default radius (VLN-CE's choice).
 DTW_FASTDTW = "fastdtw"
 #: Exact DTW by full dynamic programming.
@@ -506,10 +507,10 @@ def compute_episode_metrics(
     positions = trajectory.positions
 
     distance_to_goal = _goal_distance(goal_distance, positions[-1], trajectory.goal, episode_id)
-    success = 1.0 if trajectory.stop_called and distance_to_goal < SUCCESS_DISTANCE_M else 0.0
+    success = 1.0 if trajectory.stop_called and distance_to_goal < GOAL_RADIUS_M else 0.0
     oracle_success = 0.0
     for position in positions:
-        if _goal_distance(goal_distance, position, trajectory.goal, episode_id) < SUCCESS_DISTANCE_M:
+        if _goal_distance(goal_distance, position, trajectory.goal, episode_id) < GOAL_RADIUS_M:
             oracle_success = 1.0
             break
 
@@ -523,7 +524,7 @@ def compute_episode_metrics(
         dtw = dtw_distance(positions, trajectory.reference_path, variant=dtw_variant, point_distance=dtw_point_distance)
     except ValueError as error:
         raise MetricsInputError(episode_id, "dtw_point_distance", str(error)) from None
-    ndtw = float(np.exp(-dtw / (len(trajectory.reference_path) * SUCCESS_DISTANCE_M)))
+    ndtw = float(np.exp(-dtw / (len(trajectory.reference_path) * GOAL_RADIUS_M)))
 
     return EpisodeMetrics(
         episode_id=episode_id,

@@ -32,7 +32,8 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from fnav_data.text.chat import ACTIONS, DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
+from fnav_data._core import ACTION_NAMES, DEFAULT_PROMPT
+from fnav_data.text import DEFAULT_SYSTEM_PROMPT
 
 PAD, UNK = "<|endoftext|>", "[UNK]"
 #: The chat template's added tokens, in id order after the pad token.
@@ -51,15 +52,15 @@ def words_of(text: str) -> list[str]:
 
 
 def prompt_words(system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
-                 user_template: str = DEFAULT_USER_TEMPLATE) -> set[str]:
+                 user_template: str = DEFAULT_PROMPT) -> set[str]:
     """The words of the prompt around the instruction, the chat roles and the action names."""
     text = " ".join([system_prompt or "", user_template.replace("{instruction}", " "), "system user assistant",
-                     *ACTIONS])
+                     *ACTION_NAMES])
     return set(words_of(text))
 
 
 def build_word_tokenizer(instructions: Iterable[str] = (), *, system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
-                         user_template: str = DEFAULT_USER_TEMPLATE):
+                         user_template: str = DEFAULT_PROMPT):
     """A word-level ``tokenizers.Tokenizer`` over the prompt's words and every word of
     ``instructions`` (deterministic: the same words give the same file). Without instructions,
     the prompt's words alone (every instruction word unknown): what tests of random models that

@@ -38,9 +38,9 @@ from typing import Any
 
 import yaml
 
-from fnav_data._core import DEFAULT_QWEN_SOURCE, VGGT_WIDTH
+from fnav_data._core import DEFAULT_PROMPT, DEFAULT_QWEN_SOURCE, VGGT_WIDTH
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS
-from fnav_data.text import DEFAULT_SYSTEM_PROMPT, DEFAULT_USER_TEMPLATE
+from fnav_data.text import DEFAULT_SYSTEM_PROMPT
 
 from fnav_train.atomic import write_text
 from fnav_train.model.config import FUSION_MODES, REFERENCE_FRAMES, SPATIAL_CONTEXTS, TARGET_NORMS, ObjectiveConfig
@@ -168,7 +168,7 @@ class DataConfig:
     ``none`` the statistics come from the first dataset's cache. ``pixel_dtype``: what the loader's
     workers hand over: float32 / bfloat16 image tensors, or the decoded ``uint8`` frames (a twelfth
     of float32's bytes in shared memory, and only the decode on the workers' CPUs) that
-    ``fnav_data.torch.to_model_inputs`` turns into the same float32 tensors on the training device."""
+    ``fnav_data.loader.to_model_inputs`` turns into the same float32 tensors on the training device."""
 
     datasets: list[str] = field(default_factory=list)
     features: str | None = None
@@ -190,7 +190,7 @@ class DataConfig:
     vggt_width: int = VGGT_WIDTH
     #: The training prompt; the defaults are the released evaluation prompt (null: no system turn).
     system_prompt: str | None = DEFAULT_SYSTEM_PROMPT
-    user_template: str = DEFAULT_USER_TEMPLATE
+    user_template: str = DEFAULT_PROMPT
     use_human_text: bool = False
     #: Also train on the "\n" after the answer's <|im_end|>, as the released trainer does.
     label_newline: bool = False
