@@ -8,9 +8,9 @@ What is checked, in the code (comments, docstrings), the READMEs and docs/:
   ``fnav_train/model/batch.py``, ...) names a file that exists; a section named beside a
   Markdown file (``docs/design.md, "Model"``, or a link's ``#anchor``) is one of its headings;
 * a relative link of a Markdown file (``[text](path)``) names a file that exists;
-* a dotted name of either package in backticks or a Sphinx role (```fnav_data.loader.BATCH_KEYS```,
-  ``:func:`fnav_train.model.export.load_exported```) is a module of the package, or a name that
-  module defines or imports (and, below a class, a member of the class).
+* a dotted name of either package (``fnav_data.loader.BATCH_KEYS``, ``:func:`fnav_train.model.export.load_exported```),
+  in Python's comments and strings and anywhere in the other files, is a module of the package, or
+  a name that module defines or imports (and, below a class, a member of the class).
 
 Only forms that resolve without guessing are read; anything else in prose is left alone.
 """
@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import ast
 import functools
+import io
 import re
+import tokenize
 from pathlib import Path
 
 import pytest
@@ -39,7 +41,7 @@ OUTSIDE_DESIGN = re.compile(r"\bDESIGN(?:\.md)?\b|§\s*\d")
 REPO_PATH = re.compile(r"(?<![\w/.$<{-])((?:docs|tests|bench|scripts|src-train|python|crates|fnav_train|fnav_data)"
                        r"/[\w./-]*\w\.(?:md|pyi|py|rs|sh|yaml|toml))\b(?:#([\w-]+)|, \"([^\"]+)\")?")
 MARKDOWN_LINK = re.compile(r"\]\(([^)\s]+)\)")
-DOTTED = re.compile(r"(?::[a-z]+:`~?|``?)((?:fnav_data|fnav_train)(?:\.[A-Za-z_]\w*)+)")
+DOTTED = re.compile(r"(?<![\w.])((?:fnav_data|fnav_train)(?:\.[A-Za-z_]\w*)+)")
 
 
 def _files() -> list[Path]:
@@ -199,13 +201,24 @@ def test_resolver_finds_and_refuses():
     assert not resolves("fnav_train.run_config") and not resolves("fnav_data.torch.BATCH_KEYS")
 
 
+def prose(path: Path) -> list[tuple[int, str]]:
+    """``(line, text)`` of what a reader reads as prose: a Python file's comments and strings (its
+    code is checked by running it), another file whole."""
+    text = _text(path)
+    if path.suffix not in (".py", ".pyi"):
+        return [(1, text)]
+    return [(token.start[0], token.string) for token in tokenize.generate_tokens(io.StringIO(text).readline)
+            if token.type in (tokenize.COMMENT, tokenize.STRING)
+            or token.type == getattr(tokenize, "FSTRING_MIDDLE", None)]
+
+
 @pytest.mark.parametrize("package", sorted(PACKAGE_ROOTS))
 def test_dotted_names_resolve(package):
     wrong = []
     for path in _files():
-        text = _text(path)
-        for hit in DOTTED.finditer(text):
-            name = hit.group(1)
-            if name.split(".")[0] == package and not resolves(name):
-                wrong.append(f"{_where(path, text, hit.start())}: {name}")
+        for line, text in prose(path):
+            for hit in DOTTED.finditer(text):
+                name = hit.group(1)
+                if name.split(".")[0] == package and not resolves(name):
+                    wrong.append(f"{path.relative_to(ROOT)}:{line + text.count(chr(10), 0, hit.start())}: {name}")
     assert not wrong, "names of no module or definition: " + "; ".join(wrong)

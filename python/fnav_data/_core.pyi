@@ -302,7 +302,7 @@ def output_buffer(nbytes: int) -> _OutputBuffer:
 
 @final
 class SharedSlots:
-    """Shared memory for batches made in forked DataLoader workers (see fnav_data.torch)."""
+    """Shared memory for batches made in forked DataLoader workers (see fnav_data.loader.batches)."""
 
     def __new__(cls, slots: int, slot_bytes: int) -> Self: ...
     @property
@@ -354,7 +354,7 @@ def float_resample_taps(in_size: int, out_size: int) -> tuple[list[int], list[in
 
 @final
 class Permutation:
-    """A keyed permutation of range(n) with O(1) memory (see fnav_data.sampler)."""
+    """A keyed permutation of range(n) with O(1) memory (see fnav_data.loader.sampler)."""
 
     def __new__(cls, n: int, seed: int, epoch: int, *, block_size: int = 1, shuffle: bool = True) -> Self: ...
     def __len__(self) -> int: ...

@@ -26,7 +26,7 @@ output says so). The table is printed and the results written to RUN/eval/open_l
 (atomically; --out elsewhere).
 
 With --world DIR (a world from `fnav-data synth-world`) the evaluation is closed loop instead:
-the checkpoint drives the released-style agent (fnav_train.agent) through the world's --split
+the checkpoint drives the released-style agent (fnav_train.serve.agent) through the world's --split
 episodes, scored with the VLN-CE metrics (NE, OS, SR, SPL, nDTW, SDTW; fastdtw's DTW, as VLN-CE),
 beside VLN-CE's random agent and forward-then-stop agent. Per-episode results go to
 RUN/eval/closed_loop/SPLIT/AGENT/ as they finish (a rerun resumes), then table.md, summary.json
@@ -85,7 +85,7 @@ def add_eval_command(subcommands) -> None:
     closed.add_argument("--no-baselines", action="store_true", help="leave out the random and forward-then-stop rows")
     closed.add_argument("--maps", type=int, default=4, metavar="K", help="top-down maps of the first K episodes "
                         "(default %(default)s; 0: none)")
-    # fnav_train.world_eval.DEFAULT_PARALLEL; not imported here, to keep --help fast.
+    # fnav_train.evaluate.world.DEFAULT_PARALLEL; not imported here, to keep --help fast.
     closed.add_argument("--parallel", type=positive_int, default=16, metavar="N",
                         help="episodes run side by side, one batched model call per step (default %(default)s; the "
                              "records do not depend on it)")

@@ -11,7 +11,7 @@ from fnav_train.commands.common import PROG, add_command, device_of, positive_in
 SERVE_HELP = """\
 Serve the exported model MODEL_DIR (fnav-train export: config.json + safetensors + tokenizer.json)
 over HTTP to robots: one FutureNav agent session per robot and episode, each with its own frame
-history and streamed spatial cache, as the released agent keeps them (fnav_train.agent). The
+history and streamed spatial cache, as the released agent keeps them (fnav_train.serve.agent). The
 robot starts an episode with its instruction, posts one camera frame per step and gets the action
 back, then ends the episode. One model answers every session: frames of several robots waiting
 for it are answered together in one batched call (--max-batch, --batch-window), each exactly as
