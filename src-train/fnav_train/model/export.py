@@ -1,7 +1,11 @@
-"""Export a :class:`FutureNavModel` as a released-style FutureNav checkpoint directory.
+"""A :class:`FutureNavModel` as a released-style FutureNav model directory, and back:
+:func:`export_released` writes it (what ``fnav-train export`` runs; the command line is
+``fnav_train.commands.export``), :func:`load_exported` reads it.
 
 What serves (the agent, the robot server, the released evaluation code) loads this, never the
-training state (docs/serving.md). The directory holds:
+training state (docs/serving.md). The data side's export is another thing: ``fnav-data export``
+writes a dataset as the released FutureNav JSON (``fnav_data.shards.export_futurenav_json``).
+The directory holds:
 
 * ``config.json``: the Qwen3-VL config plus the extras the released training script writes
   (``lam``, ``reference_frame``, ``forward/inverse/gen_loss_weight``) and the one its model code
