@@ -1,6 +1,7 @@
 """The packages' layout as the README draws it: no import circles in either package (imports
-inside functions count), the trainer's wings import only the wings below them, and each wing's
-``__init__`` names every module it holds."""
+inside functions count), each package's folders (the trainer's wings, the data package's folders)
+import only the folders the README's Layout drawing points them to, each folder's ``__init__``
+names every module it holds, and no product module imports test scaffolding."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 PACKAGES = {"fnav_data": ROOT / "python" / "fnav_data", "fnav_train": ROOT / "src-train" / "fnav_train"}
 
 #: The trainer's floors, top first: what each wing may import (besides the leaves ``errors``,
@@ -25,6 +27,28 @@ TRAINER_WINGS = {
     "model": set(),
 }
 LEAVES = {"errors", "actions", "atomic"}
+
+#: The data package's folders, top first: what each may import besides its leaves (``errors``,
+#: ``conventions``, ``pixels``: one module each, importing no folder). ``testing`` is test
+#: scaffolding: it may import the product, no product module imports it.
+DATA_FOLDERS = {
+    "cli": {"commands"},
+    "commands": {"pages", "features", "text", "shards", "world", "synthetic"},
+    "pages": {"loader", "text", "shards"},
+    "loader": {"features", "text", "shards"},
+    "features": {"shards"},
+    "text": {"shards"},
+    "world": {"text"},
+    "shards": set(),
+    "synthetic": set(),
+    "testing": {"synthetic"},
+}
+DATA_LEAVES = {"errors", "conventions", "pixels"}
+
+#: Per package: its folders' imports and its leaves, as the README draws them.
+FLOORS = {"fnav_train": (TRAINER_WINGS, LEAVES), "fnav_data": (DATA_FOLDERS, DATA_LEAVES)}
+#: The modules of a package that only launch it: the face re-exports from every folder.
+LAUNCHERS = {"(package)", "__main__"}
 
 
 def modules(package: str) -> dict[str, Path]:
@@ -115,23 +139,57 @@ def wing(module: str) -> str:
     return module.split(".")[1] if "." in module else "(package)"
 
 
-def test_trainer_wings_import_only_the_wings_below_them():
+@pytest.mark.parametrize("package", sorted(FLOORS))
+def test_folders_import_only_the_folders_below_them(package):
+    floors, leaves = FLOORS[package]
     wrong = []
-    for module, targets in imports("fnav_train").items():
+    for module, targets in imports(package).items():
         here = wing(module)
-        if here == "(package)":
-            continue  # the package's face re-exports from every wing
-        allowed = set() if here in LEAVES else TRAINER_WINGS[here]
+        if here in LAUNCHERS:
+            continue
+        allowed = set() if here in leaves else floors[here]
         wrong += [f"{module} -> {target}" for target in sorted(targets)
-                  if wing(target) != here and wing(target) not in allowed | LEAVES]
+                  if wing(target) != here and wing(target) not in allowed | leaves]
     assert not wrong, "imports against the layout (README, Layout): " + "; ".join(wrong)
-    assert set(TRAINER_WINGS) | LEAVES == {wing(module) for module in modules("fnav_train")} - {"(package)"}
+    assert set(floors) | leaves == {wing(module) for module in modules(package)} - LAUNCHERS
 
 
-def test_each_wing_names_its_modules():
-    """A newcomer finds the room from the wing's docstring: every module is named there."""
-    for module, path in modules("fnav_train").items():
-        if path.name != "__init__.py" or module == "fnav_train":
+def readme_drawing(package: str) -> tuple[dict[str, set[str]], set[str]]:
+    """The README's Layout drawing of ``package``: each folder with the folders its arrow points
+    to, and the leaf modules (a line naming ``.py`` files)."""
+    block = README.read_text(encoding="utf-8").split("## Layout", 1)[1].split("```")[1]
+    folders: dict[str, set[str]] = {}
+    leaves: set[str] = set()
+    current = None
+    for line in block.splitlines():
+        if line.startswith(f"  {package}/"):
+            names = line.strip().split("  ")[0].removeprefix(f"{package}/")
+            if "," in names:  # "errors.py, actions.py, atomic.py": the leaves
+                current = None
+                leaves |= {name.strip().removesuffix(".py") for name in names.split(",")}
+            else:  # a folder ("train/") or a module drawn as one ("cli.py")
+                current = names.removesuffix("/").removesuffix(".py")
+                folders[current] = set()
+        elif not line.startswith("    "):
+            current = None  # the next package, or the end of the drawing
+        if current is not None and "->" in line:
+            folders[current] |= {target.rstrip("/") for target in line.split("->", 1)[1].split()}
+    return folders, leaves
+
+
+@pytest.mark.parametrize("package", sorted(FLOORS))
+def test_the_readme_draws_the_folders_and_their_imports(package):
+    floors, leaves = FLOORS[package]
+    folders, drawn_leaves = readme_drawing(package)
+    assert folders == floors, f"the README's Layout drawing of {package}: {folders}"
+    assert drawn_leaves == leaves
+
+
+@pytest.mark.parametrize("package", sorted(FLOORS))
+def test_each_folder_names_its_modules(package):
+    """A newcomer finds the room from the folder's docstring: every module is named there."""
+    for module, path in modules(package).items():
+        if path.name != "__init__.py" or module == package:
             continue
         named = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
         missing = [child.stem for child in sorted(path.parent.glob("*.py"))
@@ -141,18 +199,21 @@ def test_each_wing_names_its_modules():
         assert not missing, f"{path.relative_to(ROOT)}: its docstring does not name {missing}"
 
 
-def test_no_trainer_module_imports_test_scaffolding():
-    """Fixtures apart: the trainer's test and demo scaffolding lives in tests/ (e.g.
-    ``tests/train/tiny_batches.py``, ``tests/train/learning_world.py``), and no module of
-    ``fnav_train`` imports it, pytest, or a ``testing`` module (``fnav_data.testing``)."""
+@pytest.mark.parametrize("package", sorted(PACKAGES))
+def test_no_product_module_imports_test_scaffolding(package):
+    """Fixtures apart: test and demo scaffolding lives in tests/ (e.g. ``tests/train/tiny_batches.py``,
+    ``tests/train/learning_world.py``) or in a ``testing`` folder (``fnav_data.testing``), and no
+    product module of either package imports it, or pytest."""
     scaffolding = {path.stem for path in (ROOT / "tests").rglob("*.py")} | {"tests", "bench", "pytest"}
     wrong = []
-    for module, path in modules("fnav_train").items():
+    for module, path in modules(package).items():
+        if "testing" in module.split("."):
+            continue  # scaffolding itself
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.Import):
                 names = [alias.name for alias in node.names]
             elif isinstance(node, ast.ImportFrom) and not node.level:
-                names = [node.module or ""]
+                names = [node.module or ""] + [f"{node.module}.{alias.name}" for alias in node.names]
             else:
                 continue
             wrong += [f"{module} imports {name}" for name in names
