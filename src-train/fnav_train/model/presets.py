@@ -9,12 +9,16 @@ from __future__ import annotations
 
 from transformers import Qwen3VLConfig
 
+#: Qwen3-VL's vocabulary size (the published configs'; the tiny model takes it with
+#: ``qwen_vocabulary=True``).
+QWEN_VOCAB_SIZE = 151936
+
 
 def _qwen3vl_config(hidden: int, intermediate: int, vision: dict, tie_word_embeddings: bool) -> Qwen3VLConfig:
     """The fields the published 4B and 8B configs share, with their own sizes."""
     return Qwen3VLConfig(
         text_config=dict(
-            vocab_size=151936, hidden_size=hidden, intermediate_size=intermediate, num_hidden_layers=36,
+            vocab_size=QWEN_VOCAB_SIZE, hidden_size=hidden, intermediate_size=intermediate, num_hidden_layers=36,
             num_attention_heads=32, num_key_value_heads=8, head_dim=128, max_position_embeddings=262144,
             rope_parameters={"rope_type": "default", "rope_theta": 5000000.0, "mrope_section": [24, 20, 20],
                              "mrope_interleaved": True},

@@ -8,23 +8,19 @@ from __future__ import annotations
 from transformers import Qwen3VLConfig
 
 from fnav_train.model.config import FutureNavConfig
+from fnav_train.model.presets import QWEN_VOCAB_SIZE
 from fnav_train.model.spatial.config import VGGTConfig
 
 IMAGE_TOKEN, VIDEO_TOKEN, VISION_START, VISION_END, IM_END, PAD = 500, 501, 502, 503, 504, 0
-
-
-#: Qwen3-VL's vocabulary size. With it (``qwen_vocabulary=True``) the config keeps
-#: ``Qwen3VLConfig``'s default special-token ids, the real ones, so a real Qwen3 tokenizer.json
-#: and fnav-data's loader drive the tiny model.
-QWEN_VOCAB_SIZE = 151936
 
 
 def tiny_qwen3vl_config(hidden: int = 64, layers: int = 2, vision_depth: int = 2, *, qwen_vocabulary: bool = False,
                         patch_size: int = 8, max_positions: int = 2048, vocabulary: tuple[int, dict] | None = None,
                         vision_hidden: int = 32) -> Qwen3VLConfig:
     """A tiny random Qwen3-VL: the 512-token test vocabulary of this module by default, the real
-    Qwen3 vocabulary and token ids (``qwen_vocabulary``; use ``patch_size=16``, the loader's), or
-    ``vocabulary = (size, special ids)`` of a tokenizer (:func:`tiny_vocabulary`)."""
+    Qwen3 vocabulary and token ids (``qwen_vocabulary``: ``Qwen3VLConfig``'s default special-token
+    ids, so a real Qwen3 tokenizer.json and fnav-data's loader drive it; use ``patch_size=16``, the
+    loader's), or ``vocabulary = (size, special ids)`` of a tokenizer (:func:`tiny_vocabulary`)."""
     heads = max(2, hidden // 16)
     vocab_size = QWEN_VOCAB_SIZE if qwen_vocabulary else 512
     tokens = {} if qwen_vocabulary else dict(
