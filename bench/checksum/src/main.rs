@@ -9,7 +9,7 @@
 //! Tables: (1) ns per call and GB/s at record sizes with the data in cache, and for 4 KiB rows
 //! picked at random from a 512 MiB buffer; (2) a feature-cache gather of 64 random 4 KiB rows
 //! into a 256 KiB batch: copy only, copy then checksum the copy, checksum the source then copy;
-//! (3) that gather as fnav reads it (`fnav_core::checksum::copy_of`) against unchecked copies.
+//! (3) that gather as fnav reads it (`fnav_core::store::checksum::copy_of`) against unchecked copies.
 //!
 //! The host has 2 cores and may be busy, so every figure is the median over many samples, the
 //! candidates are interleaved (each round runs every kernel once, starting from a different one
@@ -417,7 +417,7 @@ fn main() {
         "\nOverhead = median over the {ROUNDS_GATHER} rounds of the ratio to the copy-only batch of the same round, minus 1."
     );
 
-    // -- Table 3: what fnav ships (fnav_core::checksum::copy_of: copy and xxh3 in one pass, the
+    // -- Table 3: what fnav ships (fnav_core::store::checksum::copy_of: copy and xxh3 in one pass, the
     // next row requested a line per line copied) against unchecked copies prefetching the way
     // fnav's gather does (the first lines of the next row, before the row is copied).
     let mut kernels: Vec<Kernel> = Vec::new();
@@ -476,7 +476,7 @@ fn gather_fnav_style(variant: &str, big: &[u8], idx: &[u32], out: &mut [u8], exp
         }
         if variant == "fnav copy_of" {
             // SAFETY: `src` is a live slice of ROW bytes apart from `dst`.
-            let sum = unsafe { fnav_core::checksum::copy_of(src.as_ptr(), dst, row_ptr(j + 1)) };
+            let sum = unsafe { fnav_core::store::checksum::copy_of(src.as_ptr(), dst, row_ptr(j + 1)) };
             bad += (sum as u64 != expected[r as usize] & 0xFFFF_FFFF) as usize;
         } else {
             dst.copy_from_slice(src);

@@ -29,7 +29,7 @@ fn main() {
         for threads in [1usize, 2] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             let loop_s = time(15, || {
-                std::hint::black_box(fnav_core::features::pool_patches(&pool, &data, n, patches, dim, false));
+                std::hint::black_box(fnav_core::features::cache::pool_patches(&pool, &data, n, patches, dim, false));
             });
             let par = if threads == 1 { faer::Par::Seq } else { faer::Par::rayon(threads) };
             let ones = Mat::<f32>::from_fn(1, patches, |_, _| 1.0 / patches as f32);
