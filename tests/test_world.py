@@ -18,7 +18,8 @@ import fnav_data
 from fnav_data import _core
 from fnav_data.world import WorldEnvironment, WorldError, WorldOptions, load_world, synth_world, world_sources
 from fnav_data.world.layout import CELL_M, DOORWAY, WALL, House, Room, generate_house
-from fnav_data.world.navigation import AGENT_RADIUS_M, FORWARD_STEP_M, Navigator, Pose
+from fnav_data._core import FORWARD_STEP_M
+from fnav_data.world.navigation import AGENT_RADIUS_M, Navigator, Pose
 from fnav_data.world.render import Renderer
 
 SMALL = WorldOptions(seed=3, train_houses=2, unseen_houses=1, episodes={"train": 6, "val_unseen": 3},

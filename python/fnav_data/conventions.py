@@ -18,11 +18,9 @@ from collections.abc import Iterable
 import numpy as np
 
 __all__ = [
-    "FORWARD_STEP_M",
     "GOAL_RADIUS_M",
     "MAX_EPISODE_STEPS",
     "R2R_TOKEN_PAD",
-    "TURN_ANGLE_DEG",
     "derived_rng",
     "float32",
     "instruction_tokens",
@@ -33,10 +31,10 @@ __all__ = [
     "yaw_quaternion",
 ]
 
-# VLN-CE's action model and limits (docs/design.md, "Actions and samples"). GOAL_RADIUS_M is
-# also the success distance: an episode succeeds when STOP comes closer to the goal than this.
-FORWARD_STEP_M = 0.25
-TURN_ANGLE_DEG = 15.0
+# VLN-CE's limits (docs/design.md, "Actions and samples"); its action model's step sizes are the
+# core's (_core.FORWARD_STEP_M, _core.TURN_ANGLE_DEG: the ROS 2 reader discretises with them).
+# GOAL_RADIUS_M is also the success distance: an episode succeeds when STOP comes closer to the
+# goal than this.
 GOAL_RADIUS_M = 3.0
 MAX_EPISODE_STEPS = 500  # VLN-CE ends an episode after 500 actions (MAX_EPISODE_STEPS)
 R2R_TOKEN_PAD = 200  # instruction_tokens are padded to 200 in R2R_VLNCE_v1-3_preprocessed

@@ -12,15 +12,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fnav_data._core import DEFAULT_MAX_HISTORY, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from fnav_data.conventions import (
+from fnav_data._core import (
+    DEFAULT_MAX_HISTORY,
     FORWARD_STEP_M,
+    MOVE_FORWARD,
+    STOP,
     TURN_ANGLE_DEG,
-    derived_rng,
-    float32,
-    instruction_tokens,
-    instruction_vocab,
+    TURN_LEFT,
+    TURN_RIGHT,
 )
+from fnav_data.conventions import derived_rng, float32, instruction_tokens, instruction_vocab
 from fnav_data.synthetic import streams
 
 

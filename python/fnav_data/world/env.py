@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fnav_data._core import STOP
-from fnav_data.conventions import MAX_EPISODE_STEPS, TURN_ANGLE_DEG
+from fnav_data._core import STOP, TURN_ANGLE_DEG
+from fnav_data.conventions import MAX_EPISODE_STEPS
 
 from .generate import WORLD_FILE, WORLD_FORMAT, WORLD_VERSION
 from .layout import House

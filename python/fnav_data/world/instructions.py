@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fnav_data._core import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
-from fnav_data.conventions import TURN_ANGLE_DEG
+from fnav_data._core import MOVE_FORWARD, TURN_ANGLE_DEG, TURN_LEFT, TURN_RIGHT
 
 from .layout import CELL_M, DOORWAY, WALL, House
 from .navigation import Pose

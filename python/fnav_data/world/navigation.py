@@ -26,8 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fnav_data._core import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from fnav_data.conventions import FORWARD_STEP_M, TURN_ANGLE_DEG
+from fnav_data._core import FORWARD_STEP_M, MOVE_FORWARD, STOP, TURN_ANGLE_DEG, TURN_LEFT, TURN_RIGHT
 
 from .layout import CELL_M, House
 
