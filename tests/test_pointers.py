@@ -8,6 +8,8 @@ What is checked, in the code (comments, docstrings), the READMEs and docs/:
   ``fnav_train/model/batch.py``, ...) names a file that exists; a section named beside a
   Markdown file (``docs/design.md, "Model"``, or a link's ``#anchor``) is one of its headings;
 * a relative link of a Markdown file (``[text](path)``) names a file that exists;
+* a test named as ``test_model.py::test_name`` (or ``tests/train/test_model.py::test_name``, and a
+  ``::test_other`` after it in the same list) is a function or class of that test file;
 * a dotted name of either package (``fnav_data.loader.BATCH_KEYS``, ``:func:`fnav_train.model.export.load_exported```),
   in Python's comments and strings and anywhere in the other files, is a module of the package, or
   a name that module defines or imports (and, below a class, a member of the class).
@@ -41,6 +43,7 @@ OUTSIDE_DESIGN = re.compile(r"\bDESIGN(?:\.md)?\b|§\s*\d")
 REPO_PATH = re.compile(r"(?<![\w/.$<{-])((?:docs|tests|bench|scripts|src-train|python|crates|fnav_train|fnav_data)"
                        r"/[\w./-]*\w\.(?:md|pyi|py|rs|sh|yaml|toml))\b(?:#([\w-]+)|, \"([^\"]+)\")?")
 MARKDOWN_LINK = re.compile(r"\]\(([^)\s]+)\)")
+TEST_NAME = re.compile(r"((?:[\w-]+/)*test_\w+\.py)?::(\w+)")
 DOTTED = re.compile(r"(?<![\w.])((?:fnav_data|fnav_train)(?:\.[A-Za-z_]\w*)+)")
 
 
@@ -222,3 +225,32 @@ def test_dotted_names_resolve(package):
                 if name.split(".")[0] == package and not resolves(name):
                     wrong.append(f"{path.relative_to(ROOT)}:{line + text.count(chr(10), 0, hit.start())}: {name}")
     assert not wrong, "names of no module or definition: " + "; ".join(wrong)
+
+
+@functools.cache
+def definitions(path: Path) -> set[str]:
+    """The functions and classes of a file, at any depth."""
+    return {node.name for node in ast.walk(ast.parse(_text(path)))
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
+
+
+def test_named_tests_exist():
+    by_name: dict[str, list[Path]] = {}
+    for test_file in ROOT.glob("tests/**/test_*.py"):
+        by_name.setdefault(test_file.name, []).append(test_file)
+    wrong = []
+    for path in _files():
+        for line, text in prose(path):
+            named = None
+            for hit in TEST_NAME.finditer(text):
+                name, test = hit.groups()
+                if name is None:  # "::test_other" goes on with the file named before it
+                    if named is None:
+                        continue
+                    name = named
+                named = name
+                files = [ROOT / name] if "/" in name else by_name.get(name, [])
+                if not any(test in definitions(file) for file in files if file.is_file()):
+                    at = line + text.count(chr(10), 0, hit.start())
+                    wrong.append(f"{path.relative_to(ROOT)}:{at}: {name}::{test}")
+    assert not wrong, "tests that are not there: " + "; ".join(wrong)
