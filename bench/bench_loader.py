@@ -80,7 +80,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from released_reference import RELEASED_VGGT_WIDTH as VGGT_WIDTH  # noqa: E402
+from fnav_data._core import VGGT_WIDTH  # noqa: E402
 from released_reference import released_load_and_preprocess_images  # noqa: E402
 
 N_FRAMES = 9

@@ -97,7 +97,7 @@ def test_actions_and_prompt_are_the_cores():
 def test_the_trainer_takes_the_cores_facts():
     from fnav_train import actions
     from fnav_train.model import batch, objectives
-    from fnav_train.model.spatial import preprocess
+    from fnav_train.model.spatial.registry import VGGTFeatureEncoder
     from fnav_train.run.config import DataConfig
     from fnav_data.loader import BATCH_KEYS, OPTIONAL_BATCH_KEYS
 
@@ -106,8 +106,8 @@ def test_the_trainer_takes_the_cores_facts():
         _core.STOP, _core.MOVE_FORWARD, _core.TURN_LEFT, _core.TURN_RIGHT)
     assert objectives.NO_PREVIOUS_ACTION is _core.NO_PREVIOUS_ACTION
     assert batch.IGNORE_INDEX is text.IGNORE_INDEX
-    assert set(BATCH_KEYS + OPTIONAL_BATCH_KEYS) <= set(batch.BATCH_KEYS), "every loader key is in the model contract"
-    assert (preprocess.RELEASED_WIDTH, preprocess.PATCH_SIZE) == (_core.VGGT_WIDTH, _core.VGGT_MULTIPLE)
+    assert batch.BATCH_KEYS is BATCH_KEYS and batch.OPTIONAL_BATCH_KEYS is OPTIONAL_BATCH_KEYS, "the loader's keys"
+    assert VGGTFeatureEncoder.vggt_width == _core.VGGT_WIDTH
     data = DataConfig()
     assert (data.vggt_width, data.qwen_source, data.min_pixels, data.max_pixels) == (
         _core.VGGT_WIDTH, _core.DEFAULT_QWEN_SOURCE, _core.QWEN3_VL_MIN_PIXELS, _core.QWEN3_VL_MAX_PIXELS)
