@@ -89,8 +89,8 @@ def main() -> None:
     torch.set_num_threads(torch.get_num_threads())
     args.work.mkdir(parents=True, exist_ok=True)
     run, world = (args.run, args.world) if args.run else prepare(args.work)
-    model, config, step = load_run_model(run, report=None)
-    agent, _ = run_agent(model, config, run, max_steps=args.max_steps + 1)
+    model, resolved, step = load_run_model(run, report=None)
+    agent = run_agent(model, resolved, max_steps=args.max_steps + 1)
     reencoding = make_reencoding(FutureNavAgent)(model, agent.chat, vocabulary=agent.vocabulary,
                                                  max_history=agent.max_history, max_steps=agent.max_steps,
                                                  **agent.image_options)

@@ -279,7 +279,7 @@ def main() -> None:
     parser.add_argument("--table-only", action="store_true", help="write the table and curve of what --work holds")
     args = parser.parse_args()
     from learning_world import prepare_learning_world
-    from fnav_train.run.config import load_run_config
+    from fnav_train.run.loading import load_run_config
 
     args.work.mkdir(parents=True, exist_ok=True)
     prepared = prepare_learning_world(args.work)

@@ -98,29 +98,36 @@ def build_dataset(work: Path, scale: Scale) -> tuple[Path, object]:
 
 
 def recipe_config(name: str, scale: Scale, dataset: Path, device: torch.device, *extra: str):
-    from fnav_train.run.config import load_run_config
+    from fnav_train.run.loading import load_run_config
 
     overrides = [f"data.datasets=[{dataset}]", f"data.tokenizer={tokenizer_json()}", f"train.device={device.type}",
                  "train.grad_accumulation=1", *scale.overrides, *extra]
     return load_run_config(CONFIGS / RECIPES[name], overrides)
 
 
-def random_model(config, chat, device: torch.device, dtype: torch.dtype | None = None):
+def resolved_run(config):
+    """The recipe's run, resolved with the real Qwen3 tokenizer (no run directory)."""
+    from fnav_train.run.resolved import resolve_run
+
+    return resolve_run(config, None, tokenizer_file=str(tokenizer_json()))
+
+
+def random_model(run, device: torch.device, dtype: torch.dtype | None = None):
     """The recipe's model with random weights, held in ``dtype`` (default ``model.dtype``): a tiny
     recipe through ``build_model`` itself; a Qwen3-VL one from the built-in 4B shapes (the plan's),
     made on ``device`` (5.5B parameters initialise in seconds there, minutes on the CPU)."""
     from fnav_train.model.futurenav import FutureNavModel
     from fnav_train.model.presets import qwen3vl_4b_config
-    from fnav_train.run.model import build_model, futurenav_config, weights_dtype
+    from fnav_train.run.model import build_model, weights_dtype
 
+    config = run.config
     dtype = weights_dtype(config) if dtype is None else dtype
     if config.model.kind == "tiny":
-        model = build_model(config, chat)
+        model = build_model(run)
     else:
         torch.manual_seed(config.model.init_seed)
         with torch.device(device):
-            model = FutureNavModel.from_qwen_config(qwen3vl_4b_config(),
-                                                    futurenav_config(config, answer_end_token_ids=(chat.im_end_id,)))
+            model = FutureNavModel.from_qwen_config(qwen3vl_4b_config(), run.futurenav)
     model.hold_weights_in(dtype)
     return model
 
@@ -216,13 +223,12 @@ def loader_alone(stream, config, device: torch.device, batches: int) -> dict:
 def device_inputs(config, dataset: Path, index: int, device: torch.device) -> dict:
     """The uint8 path's inputs made on ``device`` against the CPU float32 path's, for one sample:
     equal bit for bit on the CPU (tests/test_model_inputs.py); what the device's kernels give."""
-    from fnav_data.loader import to_model_inputs
     from fnav_train.train.data import training_dataset
 
-    made = {dtype: training_dataset(config, str(tokenizer_json()), str(dataset), dtype=dtype,
-                                    shared_slots=0).__getitems__([index]) for dtype in ("float32", "uint8")}
-    floats = to_model_inputs(made["float32"], "cpu", qwen_source=config.data.qwen_source)
-    frames = to_model_inputs(made["uint8"], device, qwen_source=config.data.qwen_source)
+    run = resolved_run(config)
+    made = {dtype: training_dataset(run, str(dataset), dtype=dtype, shared_slots=0) for dtype in ("float32", "uint8")}
+    floats = made["float32"].to_model_inputs(made["float32"].__getitems__([index]), "cpu")
+    frames = made["uint8"].to_model_inputs(made["uint8"].__getitems__([index]), device)
     found = {}
     for key in ("pixel_values", "images_vggt"):
         ours, reference = frames[key].cpu().float(), floats[key].float()
@@ -246,8 +252,7 @@ def step_part(name: str, scale: Scale, dataset: Path, context, held: tuple[dict,
         int(t * h * w) // 4 + 2 for t, h, w in batch["image_grid_thw"].tolist())
     release(device)
     start = time.perf_counter()
-    chat = results["chat"]
-    model = random_model(config, chat, device)
+    model = random_model(resolved_run(config), device)
     module = parallelize(model, config, context)
     model.train()
     optimizer = build_optimizer(model, config)
@@ -272,7 +277,7 @@ def step_part(name: str, scale: Scale, dataset: Path, context, held: tuple[dict,
         results["device_inputs"] = device_inputs(config, dataset, index, device)
         for pixel_dtype in PIXEL_DTYPES:
             fed_config = recipe_config(name, scale, dataset, device, f"data.pixel_dtype={pixel_dtype}")
-            stream = DataStream(fed_config, str(tokenizer_json()), context)
+            stream = DataStream(resolved_run(fed_config), context)
             alone = loader_alone(stream, fed_config, device, args.loader_batches)
             state.stream = stream
             fed = timed_steps(state, module, fed_config, context, precision, args.fed_steps)
@@ -293,13 +298,13 @@ def step_part(name: str, scale: Scale, dataset: Path, context, held: tuple[dict,
 def agent_part(scale: Scale, dataset: Path, fx, device: torch.device, args, results: dict) -> None:
     """Part 3: one episode through ``act``, then ``--agent-episodes`` through ``act_batch``."""
     from fnav_data.pixels import decode_rgb
-    from fnav_train.serve.agent import FutureNavAgent, run_image_options
+    from fnav_train.serve.agent import run_agent
 
     config = recipe_config("all four", scale, dataset, device)
     serving = torch.bfloat16 if device.type == "cuda" else torch.float32
-    model = random_model(config, results["chat"], device, dtype=serving).to(device)
-    agent = FutureNavAgent(model, results["chat"], device=device, max_history=config.data.max_history,
-                           **run_image_options(config))
+    run = resolved_run(config)
+    model = random_model(run, device, dtype=serving).to(device)
+    agent = run_agent(model, run, device=device)
     episode_id = fx.episode_ids[0]
     frames = [decode_rgb(Path(path).read_bytes()) for path in fx.frames[episode_id]][: args.agent_steps]
     instruction = fx.instructions[episode_id]
@@ -427,12 +432,12 @@ def main(argv: list[str] | None = None) -> int:
     from fnav_train.train.distributed import init_distributed
 
     config = recipe_config("all four", scale, dataset, device)
-    data = training_dataset(config, str(tokenizer_json()), str(dataset), shared_slots=0)
+    data = training_dataset(resolved_run(config), str(dataset), shared_slots=0)
     index = next(i for i in range(len(data.data))
                  if len(data.data.sample(i, frames=False)["frame_ids"]) == FRAMES_PER_SAMPLE)
     results = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu",
                "torch": torch.__version__, "when": time.strftime("%Y-%m-%d"), "tiny": args.tiny,
-               "frame": list(scale.frame), "chat": data.chat, "step": {}, "loader": {}, "agent": {}}
+               "frame": list(scale.frame), "step": {}, "loader": {}, "agent": {}}
     context = init_distributed(config)
     try:
         for name in RECIPES:
@@ -441,7 +446,6 @@ def main(argv: list[str] | None = None) -> int:
         release(device)
     finally:
         context.close()
-    results.pop("chat")
     results["seconds"] = time.perf_counter() - started
     text = table(results) + f"\n\n({results['seconds']:.0f} s in all)\n"
     (out / "gpu_check.md").write_text(text)

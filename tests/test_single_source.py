@@ -98,7 +98,7 @@ def test_the_trainer_takes_the_cores_facts():
     from fnav_train import actions
     from fnav_train.model import batch, objectives
     from fnav_train.model.spatial.registry import VGGTFeatureEncoder
-    from fnav_train.run.config import DataConfig
+    from fnav_train.run.schema import DataConfig
     from fnav_data.loader import BATCH_KEYS, OPTIONAL_BATCH_KEYS
 
     assert actions.ACTION_NAMES is _core.ACTION_NAMES

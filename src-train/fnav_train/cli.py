@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     (a damaged checkpoint, a run that cannot serve the request, ...) 1, with its message alone."""
     args = build_parser().parse_args(argv)
     from fnav_train.errors import FnavTrainError
-    from fnav_train.run.config import ConfigError
+    from fnav_train.run.schema import ConfigError
 
     try:
         return args.handler(args)

@@ -23,10 +23,11 @@ from fnav_train.commands.export import export_assets_dir
 from fnav_train.run.checkpoints import CheckpointError, CheckpointManager, ModelOptimizerState
 from fnav_train.model.export import load_exported
 from fnav_train.run.model import build_model
-from fnav_train.run.tokenizer import build_tokenizer
+from fnav_train.run.resolved import resolve_run
+from fnav_train.run.tokenizer import build_tokenizer, tokenizer_path
 from fnav_train.train.optim import build_optimizer
 from fnav_train.evaluate.open_loop import evaluate_open_loop
-from fnav_train.run.config import load_run_config
+from fnav_train.run.loading import load_run_config
 from fnav_train.run.model import load_run_model
 
 SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
@@ -51,7 +52,7 @@ def run(dataset, tmp_path_factory):
 def checkpoint_model(run: Path) -> torch.nn.Module:
     """The newest checkpoint's model as training's resume loads it."""
     config = load_run_config(run / "config.yaml")
-    model = build_model(config, build_tokenizer(config, run))
+    model = build_model(resolve_run(config, run))
     state = {"weights": ModelOptimizerState(model, build_optimizer(model, config))}
     loaded = CheckpointManager(run / "checkpoints", keep_last=3, report=lambda message: None).load(state)
     assert loaded is not None
@@ -83,8 +84,8 @@ def assert_same_state(a: torch.nn.Module, b: torch.nn.Module) -> None:
 
 # ------------------------------------------------------------------------------ load_run_model
 def test_load_run_model_is_the_checkpoints_model_on_one_process(run, reference, capsys):
-    model, config, step = load_run_model(run)
-    assert step == 2 and config == load_run_config(run / "config.yaml") and not model.training
+    model, resolved, step = load_run_model(run)
+    assert step == 2 and resolved.config == load_run_config(run / "config.yaml") and not model.training
     assert_same_state(model, reference)
     err = capsys.readouterr().err
     assert "fnav-train: loaded " in err and "step-0000002 (step 2): " in err
@@ -161,16 +162,16 @@ def test_export_loads_back_with_the_checkpoints_tensors_and_predictions(run, dat
 def test_export_copies_the_tokenizer_files_of_a_real_tokenizer(tmp_path):
     config = load_run_config(SMOKE, ["data.datasets=[x]"])
     run = tmp_path / "run"
-    assert export_assets_dir(config, run) == run  # the tiny run's own RUN/tokenizer.json
+    assert export_assets_dir(tokenizer_path(config, run)) == run  # the tiny run's own RUN/tokenizer.json
     model_dir = tmp_path / "Qwen3-VL"
     qwen = dataclasses.replace(config, model=dataclasses.replace(config.model, kind="qwen3vl", path=str(model_dir)),
                                data=dataclasses.replace(config.data, tokenizer=None))
-    assert export_assets_dir(qwen, run) == model_dir  # <model.path>/tokenizer.json
+    assert export_assets_dir(tokenizer_path(qwen, run)) == model_dir  # <model.path>/tokenizer.json
     own = dataclasses.replace(qwen, data=dataclasses.replace(qwen.data,
                                                              tokenizer=str(tmp_path / "t" / "tokenizer.json")))
-    assert export_assets_dir(own, run) == tmp_path / "t"
+    assert export_assets_dir(tokenizer_path(own, run)) == tmp_path / "t"
     other = dataclasses.replace(qwen, data=dataclasses.replace(qwen.data, tokenizer=str(tmp_path / "vocab.json")))
-    assert export_assets_dir(other, run) is None  # the released agent would not find it
+    assert export_assets_dir(tokenizer_path(other, run)) is None  # the released agent would not find it
 
 
 # ------------------------------------------------------------------------------ eval

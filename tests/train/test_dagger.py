@@ -17,7 +17,8 @@ from fnav_helpers import tiny_world_run
 from fnav_train import cli
 from fnav_train.actions import STOP
 from fnav_train.train.dagger import roll_out
-from fnav_train.run.model import load_run_model, read_run_config
+from fnav_train.run.directory import read_run_config
+from fnav_train.run.model import load_run_model
 from fnav_train.serve.agent import run_agent
 
 
@@ -32,8 +33,8 @@ def world_run(tmp_path_factory):
 
 
 def _rollouts(world, run, parallel, beta=0.5, max_steps=6):
-    model, config, _ = load_run_model(run, report=None)
-    agent, _ = run_agent(model, config, run)
+    model, resolved, _ = load_run_model(run, report=None)
+    agent = run_agent(model, resolved)
     env = WorldEnvironment(world, "train", max_steps=500)
     return env, roll_out(agent, env.parallel(parallel), env.episodes(), beta=beta, seed=0, round_index=1,
                          max_steps=max_steps)

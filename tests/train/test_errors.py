@@ -26,7 +26,7 @@ def _error_classes() -> dict[str, type]:
 def test_every_error_derives_from_the_package_base_and_pickles():
     classes = _error_classes()
     # The walk reaches every wing: a missed import would leave errors unchecked.
-    assert {"fnav_train.run.config.ConfigError", "fnav_train.serve.server.BadRequest",
+    assert {"fnav_train.run.schema.ConfigError", "fnav_train.serve.server.BadRequest",
             "fnav_train.evaluate.metrics.MetricsInputError", "fnav_train.train.dagger.DaggerError"} <= set(classes)
     outside = sorted(name for name, cls in classes.items() if not issubclass(cls, FnavTrainError))
     assert not outside, f"errors not derived from FnavTrainError: {outside}"
@@ -40,7 +40,7 @@ def test_every_error_derives_from_the_package_base_and_pickles():
 
 def test_errors_keep_their_builtin_kind():
     from fnav_train.run.checkpoints import CheckpointError
-    from fnav_train.run.config import ConfigError
+    from fnav_train.run.schema import ConfigError
 
     assert issubclass(ConfigError, ValueError) and issubclass(CheckpointError, RuntimeError)
     assert fnav_train.FnavTrainError is FnavTrainError

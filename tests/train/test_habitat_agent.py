@@ -37,7 +37,7 @@ from fnav_train.errors import FnavTrainError, HabitatObservationError, HabitatUn
 from fnav_train.evaluate.closed_loop import run_episodes
 from fnav_train.run.model import load_run_model
 from fnav_train.serve import habitat
-from fnav_train.serve.agent import run_agent, run_image_options
+from fnav_train.serve.agent import run_agent
 from fnav_train.serve.habitat import HabitatAgent, RemoteHabitatAgent, evaluate_vlnce, read_observation
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -62,9 +62,8 @@ def world_run(tmp_path_factory):
 def reference(world_run):
     """The run's own FutureNavAgent (what `fnav-train eval --world` drives) and its config."""
     _, _, run = world_run
-    model, config, _ = load_run_model(run, report=None)
-    agent, _ = run_agent(model, config, run, max_steps=MAX_STEPS)
-    return agent, config
+    model, resolved, _ = load_run_model(run, report=None)
+    return run_agent(model, resolved, max_steps=MAX_STEPS), resolved
 
 
 def vlnce_observations(rgb: np.ndarray, episode, tokens=None) -> dict:
@@ -341,10 +340,10 @@ def served(server):
 def exported(world_run, reference, tmp_path_factory):
     """The run exported, and the agent options it trained with (fnav-train serve's)."""
     _, _, run = world_run
-    _, config = reference
+    _, resolved = reference
     out = tmp_path_factory.mktemp("export") / "model"
     assert cli.main(["export", str(run), str(out)]) == 0
-    options = dict(run_image_options(config), max_history=HISTORY, max_steps=MAX_STEPS, system_prompt=None)
+    options = dict(resolved.image_options, max_history=HISTORY, max_steps=MAX_STEPS, system_prompt=None)
     return out, options
 
 

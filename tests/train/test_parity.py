@@ -14,7 +14,6 @@ from fnav_data import _core
 from fnav_data.world import WorldEnvironment, WorldOptions
 from fnav_helpers import tiny_world_run
 from fnav_train.model.batch import locate_sequence_layout
-from fnav_train.run.tokenizer import build_tokenizer
 from fnav_train.train.data import training_dataset
 from fnav_train.run.model import load_run_model
 from fnav_train.serve.agent import run_agent
@@ -40,11 +39,12 @@ def _samples_by_step(dataset, episode_index: int) -> dict[int, int]:
 
 def test_the_agents_prompt_is_the_training_sample_of_the_same_step(world_run):
     world, shards, run = world_run
-    model, config, _ = load_run_model(run, report=None)
+    model, resolved, _ = load_run_model(run, report=None)
+    config = resolved.config
     assert config.model.spatial_context == "frame" and config.data.qwen_source == "frame"
-    agent, _ = run_agent(model, config, run)
+    agent = run_agent(model, resolved)
     assert agent.max_history == HISTORY
-    dataset = training_dataset(config, build_tokenizer(config, run), str(shards), shared_slots=0)
+    dataset = training_dataset(resolved, str(shards), shared_slots=0)
     env = WorldEnvironment(world, "train")
     checked_spread = 0
     for episode_index, episode in enumerate(env.episodes()):
@@ -96,8 +96,8 @@ def test_the_agent_decides_from_the_kept_encodings_as_from_the_pixels(world_run)
     from fnav_train.serve.inference import predict_action
 
     world, _, run = world_run
-    model, config, _ = load_run_model(run, report=None)
-    agent, _ = run_agent(model, config, run)
+    model, resolved, _ = load_run_model(run, report=None)
+    agent = run_agent(model, resolved)
     env = WorldEnvironment(world, "train")
     episode = env.episodes()[0]
     state = agent.start(episode.instruction, episode_id=episode.episode_id)

@@ -11,8 +11,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from fnav_train import cli
 from fnav_train.model.futurenav import FutureNavModel
-from fnav_train.run.config import ConfigError, load_run_config
-from fnav_train.run.model import futurenav_config
+from fnav_train.run.loading import load_run_config
+from fnav_train.run.schema import ConfigError
+from fnav_train.run.facts import futurenav_config
 from fnav_train.run.plan import (
     decoder_flops,
     language_model_activation_bytes,

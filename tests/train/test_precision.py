@@ -17,10 +17,9 @@ import pytest
 import torch
 
 from fnav_helpers import build_with_targets, run_ranks
-from fnav_train.run.config import load_run_config
+from fnav_train.run.loading import load_run_config
 from fnav_train.run.model import build_model, load_run_model
 from fnav_train.run.plan import plan_run
-from fnav_train.run.tokenizer import build_tokenizer
 
 SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
 RECIPES = Path(__file__).resolve().parents[2] / "src-train" / "configs"
@@ -50,9 +49,9 @@ def _train(dataset, out: Path, *, strategy: str, weights: str) -> Path:
 def _decoder_weight_moves(run: Path) -> tuple[float, float, torch.dtype]:
     """(share of the large decoder-layer weights that changed, their mean |change|, their dtype)
     between the run's initial model (the same build and init seed) and its last checkpoint."""
-    trained, config, step = load_run_model(run, report=None)
+    trained, resolved, step = load_run_model(run, report=None)
     assert step == STEPS
-    initial = build_model(config, build_tokenizer(config, run)).state_dict()
+    initial = build_model(resolved).state_dict()
     changed = total = 0
     moved = 0.0
     dtypes = set()

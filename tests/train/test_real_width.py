@@ -13,7 +13,7 @@ VGGT, the previous action known and the next frame's target cached, so all four 
 loss. About 75 s on 2 cores, 17 GiB at its peak (AdamW's step).
 
 The step is the recipe's: ``init_distributed``, ``parallelize`` (activation checkpointing),
-``build_optimizer``, ``autocast`` (bf16 compute over float32 master weights), ``to_model_inputs``,
+``build_optimizer``, ``autocast`` (bf16 compute over float32 master weights), the dataset's ``to_model_inputs``,
 then clipping and AdamW as ``fnav_train.train.step`` does; the schedule's warmup is set to 0 so
 the step runs at the recipe's peak lr 2e-5, the update bf16 weights would lose.
 """
@@ -28,12 +28,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from fnav_data.loader import to_model_inputs
 from fnav_train.model.futurenav import FutureNavModel
 from fnav_train.model.parameters import param_group_of
 from fnav_train.model.presets import qwen3vl_4b_config
-from fnav_train.run.config import load_run_config
-from fnav_train.run.model import autocast, futurenav_config, weights_dtype
+from fnav_train.run.loading import load_run_config
+from fnav_train.run.model import autocast, weights_dtype
+from fnav_train.run.resolved import resolve_run
 from fnav_train.train.data import training_dataset
 from fnav_train.train.distributed import init_distributed
 from fnav_train.train.optim import build_optimizer
@@ -113,14 +113,14 @@ def step(tmp_path_factory):
                                       "schedule.warmup_steps=0"])
     context = init_distributed(config)
     try:
-        dataset = training_dataset(config, str(qwen_tokenizer_json()), str(dataset_dir))
+        run = resolve_run(config, None, tokenizer_file=str(qwen_tokenizer_json()))
+        dataset = training_dataset(run, str(dataset_dir))
         index = next(i for i in range(len(dataset.data))
                      if len(dataset.data.sample(i, frames=False)["frame_ids"]) == SAMPLE_STEP + 1)
-        batch = to_model_inputs(dataset.__getitems__([index]), context.device, qwen_source=config.data.qwen_source)
+        batch = dataset.to_model_inputs(dataset.__getitems__([index]), context.device)
 
-        spatial = dataclasses.replace(futurenav_config(config).spatial, depth=VGGT_BLOCKS, backbone_depth=VGGT_BLOCKS)
-        futurenav = dataclasses.replace(futurenav_config(config, answer_end_token_ids=(dataset.chat.im_end_id,)),
-                                        spatial=spatial)
+        spatial = dataclasses.replace(run.spatial, depth=VGGT_BLOCKS, backbone_depth=VGGT_BLOCKS)
+        futurenav = dataclasses.replace(run.futurenav, spatial=spatial)
         torch.manual_seed(config.model.init_seed)
         model = FutureNavModel.from_qwen_config(real_width_qwen_config(DECODER_LAYERS), futurenav)
         model.hold_weights_in(weights_dtype(config))  # what build_model does for a model built from shapes

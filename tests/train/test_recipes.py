@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from fnav_train.run.config import ConfigError, load_run_config
+from fnav_train.run.loading import load_run_config
+from fnav_train.run.schema import ConfigError
 
 CONFIGS = Path(__file__).resolve().parents[2] / "src-train" / "configs"
 RECIPES = sorted(p.name for p in CONFIGS.glob("*.yaml"))

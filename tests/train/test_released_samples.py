@@ -121,12 +121,14 @@ class Sides:
         self.pair = torch.load(self.released_dir / "batch-pair.pt")
 
     def dataset(self, *overrides: str):
-        from fnav_train.run.config import load_run_config
+        from fnav_train.run.loading import load_run_config
+        from fnav_train.run.resolved import resolve_run
         from fnav_train.train.data import training_dataset
 
         config = load_run_config(RECIPE, [f"data.datasets=[{self.shards}]", "data.features=null",
                                           "data.pixel_dtype=float32", *overrides])
-        data = training_dataset(config, str(qwen_tokenizer_json()), str(self.shards), shared_slots=0)
+        run = resolve_run(config, None, tokenizer_file=str(qwen_tokenizer_json()))
+        data = training_dataset(run, str(self.shards), shared_slots=0)
         data.by_id = {data.data.sample(i, frames=False)["id"]: i for i in range(len(data))}
         return data
 

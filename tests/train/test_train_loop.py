@@ -28,11 +28,13 @@ from fnav_train.run.checkpoints import (
     checkpoint_damage,
     checkpoint_problem,
 )
+from fnav_train.run.loading import load_run_config, run_config_to_dict, save_run_config
 from fnav_train.run.model import build_model
-from fnav_train.run.tokenizer import build_tokenizer
+from fnav_train.run.resolved import resolve_run
+from fnav_train.run.schema import ConfigError
+from fnav_train.run.tokenizer import RUN_TOKENIZER
 from fnav_train.train.optim import build_optimizer, lr_factor
 from fnav_train.train.parallel import compile_decoder_layers
-from fnav_train.run.config import RUN_TOKENIZER, ConfigError, load_run_config, run_config_to_dict, save_run_config
 from fnav_train.model.word_tokenizer import build_word_tokenizer
 
 SMOKE = Path(__file__).resolve().parents[2] / "src-train" / "configs" / "smoke-cpu.yaml"
@@ -306,16 +308,16 @@ def test_warmup_then_cosine():
     assert factors[-1] > 0.1 and lr_factor(10, config) == pytest.approx(0.1)
 
 
-def prompt_only_tokenizer(config, directory: Path):
-    """The run's chat tokenizer with the prompt-only tiny vocabulary, for tests of model structure
-    that need no dataset (a run writes its own covering one)."""
+def prompt_only_run(config, directory: Path):
+    """The run resolved with the prompt-only tiny vocabulary as its tokenizer, for tests of model
+    structure that need no dataset (a run writes its own covering one)."""
     build_word_tokenizer().save(str(directory / RUN_TOKENIZER))
-    return build_tokenizer(config, directory)
+    return resolve_run(config, directory)
 
 
 def test_parameter_groups_cover_every_trainable_parameter_and_compile_wraps_decoder_layers(tmp_path):
     config = load_run_config(SMOKE, ["data.datasets=[x]"])
-    model = build_model(config, prompt_only_tokenizer(config, tmp_path))
+    model = build_model(prompt_only_run(config, tmp_path))
     optimizer = build_optimizer(model, config)
     names = [group["name"] for group in optimizer.param_groups]
     assert names == ["language_model", "language_model.no_decay", "merger", "merger.no_decay", "heads",
@@ -332,7 +334,7 @@ def test_the_vision_tower_trains_in_its_own_group_only_when_asked(tmp_path):
         config = load_run_config(SMOKE, ["data.datasets=[x]", f"model.train_vision_tower={str(train_tower).lower()}",
                                          f"model.train_visual_merger={str(train_merger).lower()}",
                                          "optim.groups.vision.lr=0.5"])
-        model = build_model(config, prompt_only_tokenizer(config, tmp_path))
+        model = build_model(prompt_only_run(config, tmp_path))
         optimizer = build_optimizer(model, config)
         tower = [p for n, p in model.model.visual.named_parameters() if "merger" not in n]
         assert tower and all(p.requires_grad == train_tower for p in tower)
@@ -421,7 +423,7 @@ def test_mfu_is_logged_against_the_peak_given(dataset, tmp_path):
             "logging.tensorboard=false", "logging.peak_tflops=1.0e-6"]
     assert cli.main(smoke_args(dataset, run, *[part for s in sets for part in ("--set", s)])) == 0
     config = load_run_config(run / "config.yaml")
-    parameters = language_model_parameters(build_model(config, build_tokenizer(config, run)))
+    parameters = language_model_parameters(build_model(resolve_run(config, run)))
     for line in read_log(run):
         assert line["mfu"] == pytest.approx(6 * parameters * line["tokens_per_s"] / (1.0e-6 * 1e12), rel=1e-12)
     assert peak_tflops("NVIDIA H100 80GB HBM3") == 989.4 and peak_tflops("NVIDIA H100 PCIe") == 756.0

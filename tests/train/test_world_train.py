@@ -143,8 +143,8 @@ def test_episodes_side_by_side_give_each_episode_what_it_gets_alone(world_run, t
     from fnav_train.serve.agent import run_agent
 
     world, run = world_run
-    model, config, _ = load_run_model(run, report=None)
-    agent, _ = run_agent(model, config, run, max_steps=12)
+    model, resolved, _ = load_run_model(run, report=None)
+    agent = run_agent(model, resolved, max_steps=12)
     agents = {"model": agent, **reference_agents(world)}
     records = {}
     for parallel in (1, 3):

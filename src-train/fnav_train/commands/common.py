@@ -104,7 +104,7 @@ def device_of(wanted: str):
     """The device for ``--device`` (cpu, cuda or auto: the first GPU if there is one)."""
     import torch
 
-    from fnav_train.run.config import ConfigError
+    from fnav_train.run.schema import ConfigError
 
     if wanted == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda, but no GPU is visible (CUDA_VISIBLE_DEVICES?); use cpu or auto")

@@ -97,16 +97,14 @@ def run_eval(args: argparse.Namespace) -> int:
         return run_closed_loop_eval(args)
     import dataclasses
 
-    import torch
+    from fnav_data.loader import make_dataloader
 
-    from fnav_data.loader import identity, to_model_inputs
-
-    from fnav_train.train.data import ConcatenatedDatasets, training_dataset
-    from fnav_train.run.model import autocast
-    from fnav_train.run.tokenizer import build_tokenizer
     from fnav_train.evaluate.open_loop import evaluate_open_loop, format_open_loop, write_open_loop
-    from fnav_train.run.config import ConfigError, check_run_paths
-    from fnav_train.run.model import load_run_model, read_run_config
+    from fnav_train.run.directory import read_run_config
+    from fnav_train.run.model import autocast, load_run_model
+    from fnav_train.run.paths import check_run_paths
+    from fnav_train.run.schema import ConfigError
+    from fnav_train.train.data import one_dataset, training_dataset
 
     run = Path(args.run)
     config = read_run_config(run)
@@ -122,18 +120,18 @@ def run_eval(args: argparse.Namespace) -> int:
     if workers < 0:
         raise ConfigError(f"--num-workers {workers}: must be >= 0")
 
-    model, config, step = load_run_model(run, args.step)
-    chat = build_tokenizer(config, run)
+    model, resolved, step = load_run_model(run, args.step)
     slots = data.shared_slots if len(datasets) == 1 and workers > 0 else 0
-    parts = [training_dataset(config, chat, directory, features=features, missing_targets="mask",
+    parts = [training_dataset(resolved, directory, features=features, missing_targets="mask",
                               current_targets=features is not None, shared_slots=slots,
                               shuffle_instructions=args.shuffle_instructions)
              for directory in datasets]
-    dataset = parts[0] if len(parts) == 1 else ConcatenatedDatasets(parts, chat.pad_id)
+    dataset = one_dataset(parts, resolved.chat.pad_id)
     batch_size = args.batch_size or data.batch_size
     options = {"prefetch_factor": data.prefetch_factor} if workers > 0 else {}
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers,
-                                         collate_fn=identity, pin_memory=device.type == "cuda", **options)
+    # In dataset order, on this one process.
+    loader = make_dataloader(dataset, batch_size=batch_size, num_workers=workers, shuffle=False, num_replicas=1,
+                             rank=0, pin_memory=device.type == "cuda", **options)
     total = len(loader) if args.max_batches is None else min(len(loader), args.max_batches)
 
     say(f"{PROG} eval: {run}, checkpoint {step_name(step)} (step {step}), on {device}")
@@ -149,7 +147,7 @@ def run_eval(args: argparse.Namespace) -> int:
     for directory, part in zip(datasets, parts):
         say(f"  dataset  {directory} ({len(part)} samples)")
         if not data.use_human_text:  # words the run's tokenizer cannot read count as one unknown token
-            rate = unknown_token_rate(chat.tokenizer, dataset_instructions(directory, RATE_SAMPLE_EPISODES))
+            rate = unknown_token_rate(resolved.chat.tokenizer, dataset_instructions(directory, RATE_SAMPLE_EPISODES))
             say(f"           its instructions: {rate.describe()}")
     if features is None:
         say("  features none: the run trains without targets; forward/gen have nothing to compare")
@@ -160,8 +158,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
     model.to(device)
     with autocast(config, device):
-        batches = (to_model_inputs(batch, device, qwen_source=data.qwen_source)
-                   for batch in _progress_bar(loader, total))
+        batches = (dataset.to_model_inputs(batch, device) for batch in _progress_bar(loader, total))
         results = evaluate_open_loop(model, batches, max_batches=args.max_batches)
     results["evaluated"] = {
         "run": str(run), "step": step, "checkpoint": str(run / "checkpoints" / step_name(step)),
@@ -193,16 +190,16 @@ def run_closed_loop_eval(args: argparse.Namespace) -> int:
     except (WorldError, ValueError) as e:
         raise RunError(f"--world: {e}") from None
     device = device_of(args.device)
-    model, config, step = load_run_model(run, args.step)
+    model, resolved, step = load_run_model(run, args.step)
     # The run's own prompt, pixel settings and history length: the agent's prompts are the ones training saw.
-    agent, history_from = run_agent(model.to(device), config, run, device=device, max_steps=args.max_steps)
+    agent = run_agent(model.to(device), resolved, device=device, max_steps=args.max_steps)
     shuffled = "-shuffled" if args.shuffle_instructions else ""
     out = Path(args.out) if args.out else run / "eval" / "closed_loop" / f"{args.split}{shuffled}"
     rank, world_size, barrier = _closed_loop_ranks()
     if rank == 0:
         say(f"{PROG} eval: {run}, checkpoint {step_name(step)} (step {step}), closed loop in {args.world} "
                f"({args.split}{f', first {args.episodes} episodes' if args.episodes else ''}) on {device}; "
-               f"prompts hold at most {agent.max_history} history frames ({history_from})")
+               f"prompts hold at most {agent.max_history} history frames ({resolved.history_from})")
     try:
         result = evaluate_in_world({f"FutureNav step {step}": agent, **baselines}, args.world, args.split, out,
                                    episodes=args.episodes, max_steps=args.max_steps, maps=args.maps, rank=rank,

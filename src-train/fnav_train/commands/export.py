@@ -63,14 +63,12 @@ def add_export_command(subcommands) -> None:
     parser.set_defaults(handler=run_export)
 
 
-def export_assets_dir(config, run: Path) -> Path | None:
-    """The directory whose tokenizer / processor files an export of ``config``'s model copies:
-    the run's tokenizer file's directory (for ``data.tokenizer: tiny`` the run directory), when it
-    is a ``tokenizer.json`` (None for a tokenizer file of another name, which the released agent
+def export_assets_dir(tokenizer_file: str) -> Path | None:
+    """The directory whose tokenizer / processor files an export of a run's model copies: that of
+    the run's tokenizer file (for ``data.tokenizer: tiny`` the run directory), when it is a
+    ``tokenizer.json`` (None for a tokenizer file of another name, which the released agent
     would not find)."""
-    from fnav_train.run.config import tokenizer_path
-
-    path = Path(tokenizer_path(config, run))
+    path = Path(tokenizer_file)
     return path.parent if path.name == "tokenizer.json" else None
 
 
@@ -78,7 +76,6 @@ def run_export(args: argparse.Namespace) -> int:
     import torch
 
     from fnav_train.model.export import ExportError, export_released
-    from fnav_train.run.config import tokenizer_path
     from fnav_train.run.model import RunError, load_run_model
 
     out = Path(args.out)
@@ -86,8 +83,8 @@ def run_export(args: argparse.Namespace) -> int:
         raise RunError(f"{out} exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not args.overwrite:  # before the model is built
         raise RunError(f"{out} is not empty; pass --overwrite to replace it")
-    model, config, step = load_run_model(args.run, args.step)
-    assets = Path(args.assets_from) if args.assets_from else export_assets_dir(config, Path(args.run))
+    model, run, step = load_run_model(args.run, args.step)
+    assets = Path(args.assets_from) if args.assets_from else export_assets_dir(run.tokenizer_file)
     try:
         report = export_released(model, out, max_shard_size=args.max_shard_size,
                                  dtype=getattr(torch, args.dtype) if args.dtype else None, assets_from=assets,
@@ -103,7 +100,7 @@ def run_export(args: argparse.Namespace) -> int:
     if report.assets:
         say(f"  tokenizer / processor files from {assets}: {', '.join(report.assets)}")
     else:
-        say(f"  no tokenizer files: {tokenizer_path(config, args.run)} is not named tokenizer.json (pass "
+        say(f"  no tokenizer files: {run.tokenizer_file} is not named tokenizer.json (pass "
                "--assets-from DIR)")
     for note in report.notes:
         say(f"  note: {note}")

@@ -57,7 +57,7 @@ def add_plan_command(subcommands) -> None:
 
 
 def run_plan(args: argparse.Namespace) -> int:
-    from fnav_train.run.config import load_run_config
+    from fnav_train.run.loading import load_run_config
     from fnav_train.run.plan import format_plan, plan_run
 
     # A plan reads no data: a recipe that leaves its datasets to --set still plans.

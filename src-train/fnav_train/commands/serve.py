@@ -128,7 +128,7 @@ def add_serve_command(subcommands) -> None:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    from fnav_train.run.config import ConfigError
+    from fnav_train.run.schema import ConfigError
     from fnav_train.run.model import RunError
 
     if not args.session_timeout > 0:

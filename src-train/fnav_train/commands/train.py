@@ -11,7 +11,7 @@ from fnav_train.commands.common import EXAMPLES, PROG, add_command, add_run, add
 
 TRAIN_HELP = """\
 Train from --config (a YAML file of the run-config tree: model, objectives, data, optim, schedule,
-train, distributed, logging, checkpoint; see fnav_train/run_config.py) into --out. The config is
+train, distributed, logging, checkpoint; see fnav_train/run/schema.py) into --out. The config is
 checked completely before any work: an unknown key, a wrong type or a missing file is an error
 naming the key. Run it as one process or under torchrun (one process per GPU). A --out that
 holds a run already is refused (continue it with resume), except under torchrun --max-restarts:
@@ -41,7 +41,7 @@ def add_train_command(subcommands) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from fnav_train.run.config import load_run_config, run_config_to_dict
+    from fnav_train.run.loading import load_run_config, run_config_to_dict
 
     config = load_run_config(args.config, args.overrides, check_paths=True)
     out = Path(args.out)
@@ -73,7 +73,8 @@ def add_resume_command(subcommands) -> None:
 
 
 def run_resume(args: argparse.Namespace) -> int:
-    from fnav_train.run.config import ConfigError, load_run_config
+    from fnav_train.run.loading import load_run_config
+    from fnav_train.run.schema import ConfigError
 
     run = Path(args.run)
     config_path = run / "config.yaml"

@@ -67,7 +67,7 @@ def write_report(runs: Sequence[str | Path], out: str | Path, *, world: str | Pa
     """Writes the report of ``runs`` to ``out/index.html``. ``world``: where the closed loop ran
     (default: each run's ``eval.world``); ``evaluations``: the closed-loop directories to show
     (default: all); ``episodes``: cards for the first N episodes of each (the tables cover all)."""
-    from fnav_train.run.model import read_run_config
+    from fnav_train.run.directory import read_run_config
 
     notes: list[str] = []
     loaded = []
@@ -126,7 +126,7 @@ def _side_by_side(parts: list[tuple[str, str]]) -> str:
 
 def _recipe(run: _Run) -> str:
     from fnav_train.model.config import ObjectiveConfig
-    from fnav_train.run.config import training_history
+    from fnav_train.run.facts import training_history
 
     config = run.config
     model, data, objectives = config.model, config.data, config.objectives

@@ -2,13 +2,13 @@
 inference on one process.
 
 >>> from fnav_train.run.model import load_run_model
->>> model, config, step = load_run_model("runs/r1")              # doctest: +SKIP
->>> model, config, step = load_run_model("runs/r1", step=3000)   # doctest: +SKIP
+>>> model, run, step = load_run_model("runs/r1")              # doctest: +SKIP
+>>> model, run, step = load_run_model("runs/r1", step=3000)   # doctest: +SKIP
 
-:func:`build_model` makes the model of ``config.model`` (the base weights of ``model.path`` /
-``model.spatial_weights``, or the tiny model's ``init_seed``) with the run's tokenizer
-(:func:`fnav_train.run.tokenizer.build_tokenizer`).
-:func:`load_run_model` rebuilds it from ``RUN/config.yaml`` exactly so, then loads every model
+:func:`build_model` makes the model of a resolved run (:class:`fnav_train.run.resolved.ResolvedRun`:
+the base weights of ``model.path`` / ``model.spatial_weights``, or the tiny model's ``init_seed``;
+its model config and its tokenizer). :func:`load_run_model` resolves the run of
+``RUN/config.yaml`` and rebuilds its model exactly so, then loads every model
 tensor the checkpoint holds over it. The frozen weights (vision tower, spatial encoder) are not in
 a checkpoint unless ``checkpoint.include_frozen``; they come from that same build, as on resume.
 The optimizer state is not read.
@@ -25,7 +25,6 @@ directory and the checkpoint.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -33,6 +32,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from fnav_train.errors import FnavTrainError
 from fnav_train.run.checkpoints import (
     CheckpointError,
     CheckpointManager,
@@ -41,19 +41,14 @@ from fnav_train.run.checkpoints import (
     load_failure,
     step_dir_name,
 )
-from fnav_train.run.config import (
-    CONFIG_NAME,
-    ConfigError,
-    RunConfig,
-    check_run_paths,
-    load_run_config,
-    tokenizer_path,
-)
-from fnav_train.errors import FnavTrainError
-from fnav_train.run.tokenizer import build_tokenizer
+from fnav_train.run.directory import CONFIG_NAME, read_run_config
+from fnav_train.run.paths import check_model_paths
+from fnav_train.run.resolved import ResolvedRun, resolve_run
+from fnav_train.run.schema import ConfigError, RunConfig
+from fnav_train.run.tokenizer import tokenizer_path
 
 __all__ = ["LOADER_PATCH_SIZE", "RunError", "autocast", "build_model", "checkpoint_path", "compute_dtype",
-           "futurenav_config", "load_run_model", "low_precision_weights_warning", "read_run_config", "weights_dtype"]
+           "load_run_model", "weights_dtype"]
 
 
 class RunError(FnavTrainError, RuntimeError):
@@ -65,34 +60,17 @@ def _report_to_stderr(message: str) -> None:
     print(f"fnav-train: {message}", file=sys.stderr, flush=True)
 
 
-def read_run_config(run_dir: str | Path) -> RunConfig:
-    """``RUN/config.yaml``, validated (not its paths: see :func:`check_model_paths`)."""
-    run = Path(run_dir)
-    if not run.is_dir():
-        raise ConfigError(f"{run}: no such run directory")
-    path = run / CONFIG_NAME
-    if not path.is_file():
-        raise ConfigError(f"{run}: not a run directory (no {CONFIG_NAME}); start one with `fnav-train train`")
-    return load_run_config(path)
-
-
-def check_model_paths(config: RunConfig, source: str) -> None:
-    """What building the model reads from disk: the base weights, the tokenizer and, for a
-    ``target_norm`` other than none, the first dataset's feature cache (its statistics). The
-    other datasets need not exist any more."""
-    needed = config.data.datasets[:1] if config.model.target_norm != "none" else []
-    check_run_paths(dataclasses.replace(config, data=dataclasses.replace(config.data, datasets=needed)), source)
-
-
 def checkpoint_path(run_dir: str | Path, step: int) -> Path:
     return Path(run_dir) / "checkpoints" / step_dir_name(step)
 
 
 def load_run_model(run_dir: str | Path, step: int | None = None, *,
-                   report: Callable[[str], None] | None = _report_to_stderr) -> tuple[nn.Module, RunConfig, int]:
-    """``(model, config, step)``: the run's model with the weights of checkpoint ``step`` (default:
-    the newest complete one), on the CPU, in eval mode. ``report`` gets a line for each
-    checkpoint skipped and one saying what was loaded (None: silent)."""
+                   report: Callable[[str], None] | None = _report_to_stderr) -> tuple[nn.Module, ResolvedRun, int]:
+    """``(model, run, step)``: the run's model with the weights of checkpoint ``step`` (default:
+    the newest complete one), on the CPU, in eval mode, and the run it belongs to, resolved
+    (:class:`fnav_train.run.resolved.ResolvedRun`: its config, tokenizer, pixel settings, ...).
+    ``report`` gets a line for each checkpoint skipped and one saying what was loaded (None:
+    silent)."""
     run = Path(run_dir)
     say = report or (lambda message: None)
     config = read_run_config(run)
@@ -113,7 +91,8 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
                       "or on stop)")
             raise CheckpointError(f"{run}: no usable checkpoint in {manager.directory}: {detail}")
     check_model_paths(config, str(run / CONFIG_NAME))
-    model = build_model(config, build_tokenizer(config, run))
+    resolved = resolve_run(config, run)
+    model = build_model(resolved)
     skipped = list(notes)
     for found, path in candidates:
         try:
@@ -130,7 +109,7 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
                 if rebuilt else "")
         say(f"loaded {path} (step {found}): {loaded} tensors{kept}")
         model.eval()
-        return model, config, found
+        return model, resolved, found
     raise CheckpointError(f"{run}: no checkpoint in {manager.directory} loads:\n  " + "\n  ".join(skipped))
 
 
@@ -138,33 +117,14 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
 LOADER_PATCH_SIZE = 16
 
 
-def futurenav_config(config: RunConfig, answer_end_token_ids: tuple[int, ...] | None = None):
-    """The :class:`FutureNavConfig` of ``config.model`` and ``config.objectives`` (the answer's
-    end tokens from the run's tokenizer; the default Qwen ``<|im_end|>`` without one)."""
-    from fnav_train.model.config import FutureNavConfig
-    from fnav_train.model.spatial.config import VGGTConfig
-
-    settings = config.model
-    ends = {} if answer_end_token_ids is None else {"answer_end_token_ids": answer_end_token_ids}
-    return FutureNavConfig(
-        fusion_alpha=settings.fusion_alpha, fusion_mode=settings.fusion_mode,
-        reference_frame=settings.reference_frame, spatial_context=settings.spatial_context,
-        target_norm=settings.target_norm,
-        train_visual_merger=settings.train_visual_merger, train_deepstack_mergers=settings.train_deepstack_mergers,
-        train_vision_tower=settings.train_vision_tower,
-        merger_hidden_dim=settings.merger_hidden_dim,
-        spatial=VGGTConfig.tiny() if settings.kind == "tiny" else VGGTConfig.vggt_1b(),
-        objectives=config.objectives, **ends,
-    )
-
-
-def build_model(config: RunConfig, chat) -> nn.Module:
-    """The FutureNav model of ``config.model`` (on the CPU), objectives set, initialised from
-    ``model.init_seed`` (so every rank starts from the same weights)."""
+def build_model(run: ResolvedRun) -> nn.Module:
+    """The FutureNav model of the run's ``model`` settings (on the CPU), of its model config
+    (``run.futurenav``: objectives set) and tokenizer, initialised from ``model.init_seed`` (so
+    every rank starts from the same weights)."""
     from fnav_train.model.futurenav import FutureNavModel
 
-    settings = config.model
-    futurenav = futurenav_config(config, answer_end_token_ids=(chat.im_end_id,))
+    config, chat, futurenav = run.config, run.chat, run.futurenav
+    settings, dtype = config.model, weights_dtype(config)
     torch.manual_seed(settings.init_seed)
     if settings.kind == "tiny":
         from fnav_train.model.tiny import tiny_qwen3vl_config, tiny_vocabulary
@@ -177,12 +137,12 @@ def build_model(config: RunConfig, chat) -> nn.Module:
                                    vocabulary=vocabulary, vision_hidden=settings.tiny.vision_hidden_size)
         qwen.vision_config.patch_size = LOADER_PATCH_SIZE
         model = FutureNavModel.from_qwen_config(qwen, futurenav)
-        model.hold_weights_in(weights_dtype(config))
+        model.hold_weights_in(dtype)
         if settings.spatial_weights is not None:  # e.g. from `fnav-train spatial-weights --size tiny`
             model.vggt.load_weights(settings.spatial_weights)
     else:
         model = FutureNavModel.from_qwen3vl(settings.path, futurenav, spatial_weights=settings.spatial_weights,
-                                            dtype=weights_dtype(config))
+                                            dtype=dtype)
     qwen = model.qwen_config
     mismatched = [f"{name} {getattr(qwen, name)} vs the tokenizer's {ours}"
                   for name, ours in (("image_token_id", chat.image_pad_id),
@@ -208,15 +168,6 @@ def weights_dtype(config: RunConfig) -> torch.dtype:
     """The dtype the model's trained weights are held and updated in (``model.dtype``): float32
     master weights by default, as the release's DeepSpeed optimizer keeps them."""
     return getattr(torch, config.model.dtype)
-
-
-def low_precision_weights_warning(config: RunConfig) -> str | None:
-    """What training in ``model.dtype: bfloat16`` loses, said at the start of such a run."""
-    if config.model.dtype == "float32":
-        return None
-    return (f"warning: model.dtype {config.model.dtype}: the optimizer updates {config.model.dtype} weights, and an "
-            f"update below their spacing is lost (lr {config.optim.lr:g} on a weight near 0.02, whose bfloat16 "
-            "spacing is 1.2e-4); model.dtype float32 keeps float32 master weights (as the release trains)")
 
 
 def compute_dtype(config: RunConfig, device: torch.device) -> torch.dtype | None:

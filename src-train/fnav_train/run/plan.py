@@ -47,7 +47,7 @@ from pathlib import Path
 
 from fnav_data._core import DEFAULT_MAX_HISTORY
 
-from fnav_train.run.config import ConfigError, RunConfig
+from fnav_train.run.schema import ConfigError, RunConfig
 
 #: Frame size (width, height) the activations are planned for: VLN-CE's R2R/RxR renders.
 DEFAULT_FRAME = (640, 480)
@@ -142,7 +142,7 @@ def meta_model(config: RunConfig, qwen):
     import torch
 
     from fnav_train.model.futurenav import FutureNavModel
-    from fnav_train.run.model import futurenav_config
+    from fnav_train.run.facts import futurenav_config
 
     with torch.device("meta"):
         model = FutureNavModel.from_qwen_config(qwen, futurenav_config(config))

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -52,7 +51,7 @@ from fnav_train.serve.inference import MAX_NEW_TOKENS, ActionVocabulary, predict
 from fnav_train.model.futurenav import FutureNavModel
 
 if TYPE_CHECKING:
-    from fnav_train.run.config import RunConfig
+    from fnav_train.run.resolved import ResolvedRun
 
 #: The released agent's spatial cache: the first 8 and the last 48 frames.
 RELEASED_SPATIAL_CACHE = (8, 48)
@@ -459,27 +458,12 @@ def _stack_padded(per_sample: list[torch.Tensor]) -> torch.Tensor:
     return out
 
 
-def run_agent(model: FutureNavModel, config: RunConfig, run_dir: str | Path, *, device=None,
-              max_steps: int | None = None):
-    """The agent of a run's model: the run's tokenizer and prompt, pixel settings and history
-    length, so that its prompts are the ones training saw (``tests/train/test_parity.py``).
-    Returns ``(agent, where the history length came from)``."""
-    from fnav_train.run.config import training_history
-    from fnav_train.run.tokenizer import build_tokenizer
-
-    max_history, history_from = training_history(config)
-    agent = FutureNavAgent(model, build_tokenizer(config, run_dir), device=device,
-                           max_steps=MAX_STEPS if max_steps is None else max_steps, max_history=max_history,
-                           **run_image_options(config))
-    return agent, history_from
+def run_agent(model: FutureNavModel, run: ResolvedRun, *, device=None, max_steps: int | None = None):
+    """The agent of a run's model: the resolved run's tokenizer and prompt, pixel settings and
+    history length (``run.history_from`` says where that came from), so that its prompts are the
+    ones training saw (``tests/train/test_parity.py``)."""
+    return FutureNavAgent(model, run.chat, device=device, max_steps=MAX_STEPS if max_steps is None else max_steps,
+                          max_history=run.history, **run.image_options)
 
 
-def run_image_options(config: RunConfig) -> dict:
-    """The agent's pixel settings of a run (``image_options``): those its training loader used."""
-    data = config.data
-    return dict(qwen_source=data.qwen_source, min_pixels=data.min_pixels, max_pixels=data.max_pixels,
-                vggt_width=data.vggt_width)
-
-
-__all__ = ["AgentEpisode", "FutureNavAgent", "MAX_NEW_TOKENS", "MAX_STEPS", "RELEASED_SPATIAL_CACHE", "run_agent",
-           "run_image_options"]
+__all__ = ["AgentEpisode", "FutureNavAgent", "MAX_NEW_TOKENS", "MAX_STEPS", "RELEASED_SPATIAL_CACHE", "run_agent"]

@@ -168,9 +168,8 @@ class HabitatAgent:
         from fnav_train.run.model import load_run_model
         from fnav_train.serve.agent import run_agent
 
-        model, config, _ = load_run_model(run_dir, step, report=None)
-        model = model.to(_device(device))
-        agent, _ = run_agent(model, config, run_dir, max_steps=max_steps)
+        model, run, _ = load_run_model(run_dir, step, report=None)
+        agent = run_agent(model.to(_device(device)), run, max_steps=max_steps)
         return cls(agent)
 
     @classmethod

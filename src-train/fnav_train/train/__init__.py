@@ -5,8 +5,9 @@
 - :mod:`.distributed`: joining a ``torchrun`` job (and its restarts), the ranks' agreement to stop
   (SIGTERM, SIGINT), and a rank that is gone;
 - :mod:`.parallel`: the model made ready for the job (checkpointing, compile, DDP or FSDP);
-- :mod:`.data`: the run's datasets as one index space (the first opens the run's tokenizer), this
-  rank's micro-batches and their position;
+- :mod:`.data`: the run's datasets as one index space (with the resolved run's tokenizer and
+  pixel settings), this rank's micro-batches through the data package's DataLoader, and their
+  position;
 - :mod:`.optim`: AdamW over the model's parameter groups, and the schedule;
 - :mod:`.state`: what a checkpoint holds (model, optimizer, schedule, progress, RNG states);
 - :mod:`.step`: one optimizer step (gradient accumulation, clipping);

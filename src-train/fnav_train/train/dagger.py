@@ -275,8 +275,8 @@ def run_dagger(run_dir: str | Path, world_dir: str | Path, options: DaggerOption
     checkpoint, and the report says where a rerun continues. See the module doc."""
     from fnav_data.world import WorldEnvironment, WorldError
 
-    from fnav_train.run.config import training_history
-    from fnav_train.run.model import read_run_config
+    from fnav_train.run.facts import training_history
+    from fnav_train.run.directory import read_run_config
     from fnav_train.train.distributed import StopRequest
 
     run = Path(run_dir)
@@ -325,7 +325,8 @@ def _round(base, history: int | None, env, world_dir, options: DaggerOptions, ro
     from tqdm import tqdm
 
     from fnav_train.run.checkpoints import step_dir_name
-    from fnav_train.run.model import load_run_model, read_run_config
+    from fnav_train.run.directory import read_run_config
+    from fnav_train.run.model import load_run_model
     from fnav_train.serve.agent import run_agent
     from fnav_train.train.distributed import signal_name
     from fnav_train.train.loop import train
@@ -345,8 +346,8 @@ def _round(base, history: int | None, env, world_dir, options: DaggerOptions, ro
         records = ended.read(episodes)
         pending = [index for index in range(len(episodes)) if index not in records]
         if pending:
-            model, config, step = load_run_model(previous_run, report=None)
-            agent, _ = run_agent(model, config, previous_run, max_steps=options.max_steps + EXPERT_TAIL_STEPS + 1)
+            model, resolved, step = load_run_model(previous_run, report=None)
+            agent = run_agent(model, resolved, max_steps=options.max_steps + EXPERT_TAIL_STEPS + 1)
             before = f" ({len(records)} ended before)" if records else ""
             report(f"round {round_index}: rolling out {previous_run} (step {step}) on {len(pending)} of "
                    f"{len(episodes)} train episodes of {world_dir}{before}, beta {beta:g}")
@@ -410,8 +411,8 @@ def _round_config(base, datasets: list[str], previous_run: Path, steps: int):
     import dataclasses
 
     from fnav_train.run.checkpoints import CheckpointManager
-    from fnav_train.run.config import tokenizer_path
-    from fnav_train.run.model import read_run_config
+    from fnav_train.run.tokenizer import tokenizer_path
+    from fnav_train.run.directory import read_run_config
 
     candidates, _ = CheckpointManager(previous_run / "checkpoints", keep_last=1, report=None).candidates()
     if not candidates:

@@ -1,5 +1,7 @@
 """The training data of a run: the run's datasets as one index space, and the micro-batches of
-this rank, epoch after epoch, with the position a checkpoint resumes from."""
+this rank, epoch after epoch, with the position a checkpoint resumes from. The DataLoader is the
+data package's (:func:`fnav_data.loader.make_dataloader`); the tokenizer and the pixel settings
+are the resolved run's."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fnav_train.run.config import RunConfig
+from fnav_train.run.resolved import ResolvedRun
 from fnav_train.train.distributed import DistributedContext
 
 
@@ -25,6 +27,10 @@ class ConcatenatedDatasets(torch.utils.data.Dataset):
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
+
+    def to_model_inputs(self, batch: dict, device) -> dict:
+        """The model's inputs of a batch on ``device``; the parts share their image options."""
+        return self.parts[0].to_model_inputs(batch, device)
 
     def __getitems__(self, indices):
         owner = np.searchsorted(self.offsets, np.asarray(indices), side="right") - 1
@@ -63,21 +69,22 @@ def leave_launcher_process_group(worker_id: int) -> None:
     os.setpgrp()
 
 
-def training_dataset(config: RunConfig, tokenizer, directory: str, **overrides):
+def training_dataset(run: ResolvedRun, directory: str, **overrides):
     """The :class:`fnav_data.loader.FutureNavDataset` of one of the run's datasets, made as training
-    makes it (the run's features, pixel settings, pixel dtype and prompt); ``tokenizer`` is a
-    :class:`fnav_data.text.ChatTokenizer` or the run's tokenizer file (opened with the run's
-    prompt and ``directory``'s text cache); ``overrides`` change its other options (evaluation asks
-    for the current frame's targets, say)."""
+    makes it: the run's tokenizer (``run.chat``, with its prompt) and pixel settings
+    (``run.image_options``), its features, pixel dtype and missing-target rule; ``overrides``
+    change its other options (evaluation asks for the current frame's targets, say)."""
     from fnav_data.loader import FutureNavDataset
 
-    data = config.data
-    options = dict(features=data.features, qwen_source=data.qwen_source, min_pixels=data.min_pixels,
-                   max_pixels=data.max_pixels, vggt_width=data.vggt_width, missing_targets=data.missing_targets,
-                   dtype=data.pixel_dtype, shared_slots=data.shared_slots, system_prompt=data.system_prompt,
-                   user_template=data.user_template, use_human_text=data.use_human_text,
-                   label_newline=data.label_newline)
-    return FutureNavDataset(directory, tokenizer, **{**options, **overrides})
+    data = run.config.data
+    options = dict(features=data.features, **run.image_options, missing_targets=data.missing_targets,
+                   dtype=data.pixel_dtype, shared_slots=data.shared_slots)
+    return FutureNavDataset(directory, run.chat, **{**options, **overrides})
+
+
+def one_dataset(parts: list, pad_id: int):
+    """Datasets made by :func:`training_dataset` as one index space (a lone one as it is)."""
+    return parts[0] if len(parts) == 1 else ConcatenatedDatasets(parts, pad_id)
 
 
 class DataStream:
@@ -87,32 +94,26 @@ class DataStream:
     sampler iteration; :meth:`state` turns it into the sampler's (world-size independent)
     ``state_dict``. Batches the DataLoader prefetched past it are simply read again on resume."""
 
-    def __init__(self, config: RunConfig, tokenizer: str, context: DistributedContext):
-        from fnav_data.loader import ElasticSampler, identity
+    def __init__(self, run: ResolvedRun, context: DistributedContext):
+        from fnav_data.loader import make_dataloader
 
-        data = config.data
+        data = run.config.data
         # Joined batches are copies: shared-memory slots would only be claimed and never sent.
         slots = data.shared_slots if len(data.datasets) == 1 else 0
-        # The first dataset opens the run's tokenizer file (its text cache, where it has one, spares
-        # the parse); the others share that ChatTokenizer, which is the run's (``chat``).
-        first = training_dataset(config, tokenizer, data.datasets[0], shared_slots=slots)
-        self.chat = first.chat
-        parts = [first] + [training_dataset(config, self.chat, directory, shared_slots=slots)
-                           for directory in data.datasets[1:]]
-        self.dataset = parts[0] if len(parts) == 1 else ConcatenatedDatasets(parts, self.chat.pad_id)
-        self.sampler = ElasticSampler(len(self.dataset), seed=data.seed, shuffle=data.shuffle,
-                                      num_replicas=context.world_size, rank=context.rank,
-                                      drop_last=data.drop_last, block_size=data.block_size)
+        self.dataset = one_dataset([training_dataset(run, directory, shared_slots=slots)
+                                    for directory in data.datasets], run.chat.pad_id)
         workers = data.num_workers
         options: dict[str, Any] = {}
         if workers > 0:
             options.update(prefetch_factor=data.prefetch_factor, persistent_workers=True,
                            worker_init_fn=leave_launcher_process_group)
-        # Its own generator: creating an iterator must not draw from the global RNG (exact resume).
-        self.loader = torch.utils.data.DataLoader(
-            self.dataset, batch_size=data.batch_size, sampler=self.sampler, num_workers=workers,
-            collate_fn=identity, pin_memory=context.device.type == "cuda",
-            generator=torch.Generator().manual_seed(data.seed), **options)
+        # Its own generator (seeded with data.seed): making an iterator draws nothing from the
+        # global RNG (exact resume).
+        self.loader = make_dataloader(self.dataset, batch_size=data.batch_size, num_workers=workers, seed=data.seed,
+                                      shuffle=data.shuffle, drop_last=data.drop_last, block_size=data.block_size,
+                                      num_replicas=context.world_size, rank=context.rank,
+                                      pin_memory=context.device.type == "cuda", **options)
+        self.sampler = self.loader.sampler
         self.epoch = 0
         self.consumed = 0  # samples this rank took from the current sampler iteration
         self._iteration_start = 0  # the global position the current sampler iteration started at
@@ -146,6 +147,11 @@ class DataStream:
         """This rank's dataset indices of the next ``size`` samples (the DataLoader has read ahead:
         the sampler is asked by the iteration's start, not its own position)."""
         return self.sampler.iteration_indices(self._iteration_start, self.consumed, size)
+
+    def to_model_inputs(self, batch: dict, device) -> dict:
+        """A batch as the model takes it, on ``device``: float batches are moved; 8-bit ones
+        (``data.pixel_dtype: uint8``) become the float inputs there, with the datasets' image options."""
+        return self.dataset.to_model_inputs(batch, device)
 
     def state(self) -> dict:
         return {"epoch": self.epoch, "sampler": self.sampler.state_dict(consumed=self.consumed)}

@@ -25,7 +25,7 @@ import torch
 import torch.distributed as dist
 
 from fnav_train.errors import FnavTrainError, causes
-from fnav_train.run.config import ConfigError, RunConfig
+from fnav_train.run.schema import ConfigError, RunConfig
 
 #: The signals that stop a run at its next safe point (the end of a step, with a checkpoint).
 STOP_SIGNALS = ("SIGTERM", "SIGINT")
@@ -185,7 +185,8 @@ def restart_store_warning(context: DistributedContext) -> str | None:
 
 
 def init_distributed(config: RunConfig) -> DistributedContext:
-    """Joins the torchrun job described by the environment, or runs as a single process."""
+    """Joins the torchrun job described by the environment, or runs as a single process; says so
+    when torchrun may fail to restart it (:func:`restart_store_warning`)."""
     settings = config.distributed
     under_torchrun = "RANK" in os.environ and "WORLD_SIZE" in os.environ
     rank = int(os.environ.get("RANK", 0)) if under_torchrun else 0
@@ -221,6 +222,9 @@ def init_distributed(config: RunConfig) -> DistributedContext:
                                  max_restarts=int(os.environ.get("TORCHELASTIC_MAX_RESTARTS", 0)),
                                  job=torchrun_job(), timeout=timeout)
     context.register()
+    warning = restart_store_warning(context)
+    if warning is not None:
+        context.print(warning)
     return context
 
 

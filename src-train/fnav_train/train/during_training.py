@@ -4,32 +4,28 @@ driven by the agent in the built-in world's held-out episodes; the episodes' rec
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from torch import nn
 
 from fnav_train.evaluate.world import evaluate_in_world
 from fnav_train.run.checkpoints import step_dir_name
-from fnav_train.run.config import RunConfig
-from fnav_train.serve.agent import FutureNavAgent, run_image_options
+from fnav_train.run.resolved import ResolvedRun
+from fnav_train.serve.agent import run_agent
 from fnav_train.train.distributed import DistributedContext
 
 #: Where a run's closed-loop evaluations while training go.
 DURING_TRAINING_DIR = "during_training"
 
 
-def evaluate_during_training(model: nn.Module, chat, history: int | None, config: RunConfig, run_dir: Path,
-                             context: DistributedContext, step: int, precision) -> dict | None:
+def evaluate_during_training(model: nn.Module, run: ResolvedRun, context: DistributedContext, step: int,
+                             precision) -> dict | None:
     """``eval``'s closed-loop figures of ``model`` at ``step`` (rank 0 evaluates, the other ranks
-    wait; None there): the agent has the run's tokenizer ``chat``, its prompts' ``history`` and
-    pixel settings, as :func:`fnav_train.serve.agent.run_agent` gives it; its forward passes run
-    under ``precision``. Uses no random state, so a resumed run is unchanged; the model is back in
-    training mode after it."""
-    settings, figures = config.eval, None
+    wait; None there): the run's agent (:func:`fnav_train.serve.agent.run_agent`: its tokenizer,
+    its prompts' history and pixel settings); its forward passes run under ``precision``. Uses no
+    random state, so a resumed run is unchanged; the model is back in training mode after it."""
+    settings, figures = run.config.eval, None
     if context.is_main:
-        agent = FutureNavAgent(model, chat, device=context.device, max_steps=settings.max_steps, max_history=history,
-                               **run_image_options(config))
-        out = run_dir / "eval" / DURING_TRAINING_DIR / step_dir_name(step)
+        agent = run_agent(model, run, device=context.device, max_steps=settings.max_steps)
+        out = run.directory / "eval" / DURING_TRAINING_DIR / step_dir_name(step)
         with precision:
             result = evaluate_in_world({"model": agent}, settings.world, settings.split, out,
                                        episodes=settings.episodes, max_steps=settings.max_steps, maps=0,

@@ -23,7 +23,7 @@ import torch.distributed as dist
 from torch import nn
 
 from fnav_train.atomic import append_text, write_text
-from fnav_train.run.config import RunConfig
+from fnav_train.run.schema import RunConfig
 from fnav_train.train.distributed import DistributedContext
 
 

@@ -1,14 +1,14 @@
 """The FutureNav training loop on ``torch.distributed`` (no Hugging Face Trainer).
 
 >>> from fnav_train.train.loop import train
->>> from fnav_train.run.config import load_run_config
+>>> from fnav_train.run.loading import load_run_config
 >>> train(load_run_config("src-train/configs/smoke-cpu.yaml"), "runs/smoke")     # doctest: +SKIP
 
 One plain process (no ``torchrun`` environment: world size 1) or one process per rank under
 ``torchrun`` (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``; :mod:`fnav_train.train.distributed`).
 :func:`train` reads as the recipe of a run, each part from the module that owns it: the run
-directory and its tokenizer (:mod:`fnav_train.run`), the data stream (:mod:`.data`, which opens
-the tokenizer), the model
+resolved once (:func:`fnav_train.run.resolved.start_run`: its directory, its tokenizer and every
+fact its config decides), which every part below takes, the data stream (:mod:`.data`), the model
 (:func:`fnav_train.run.model.build_model`) made ready for the job (:mod:`.parallel`), AdamW and the
 schedule (:mod:`.optim`), the checkpointed state (:mod:`.state`), the log (:mod:`.logger`); then
 the optimizer steps (:mod:`.step`: ``train.grad_accumulation`` micro-batches of ``data.batch_size``
@@ -45,9 +45,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fnav_train.run.checkpoints import CheckpointError, CheckpointManager, step_dir_name
-from fnav_train.run.config import RunConfig, RunStart, settings_differences, start_run_directory
-from fnav_train.run.model import autocast, build_model, low_precision_weights_warning
-from fnav_train.run.tokenizer import check_instructions_readable, write_run_tokenizer
+from fnav_train.run.loading import settings_differences
+from fnav_train.run.model import autocast, build_model
+from fnav_train.run.resolved import ResolvedRun, start_run
+from fnav_train.run.schema import RunConfig
 from fnav_train.train.data import DataStream
 from fnav_train.train.distributed import (
     DistributedContext,
@@ -55,7 +56,6 @@ from fnav_train.train.distributed import (
     collective_failure,
     init_distributed,
     rank_lost,
-    restart_store_warning,
     signal_name,
 )
 from fnav_train.train.during_training import evaluate_during_training
@@ -84,7 +84,7 @@ def train(config: RunConfig, run_dir: str | Path, *, resume: bool = False,
 
     ``resume=True`` continues from the newest usable checkpoint in ``run_dir/checkpoints`` (the
     config should be the run's own config.yaml); so does a torchrun restart of the job that
-    started the run (:func:`fnav_train.run.config.start_run_directory`). SIGTERM and SIGINT stop
+    started the run (:func:`fnav_train.run.directory.start_run_directory`). SIGTERM and SIGINT stop
     it after the step, with a checkpoint (``stop``: a :class:`StopRequest` the caller installed,
     say for a whole DAgger round; else one for the call). A collective that fails because another
     rank is gone raises :class:`fnav_train.train.distributed.RankLostError`. Collective: every
@@ -96,24 +96,19 @@ def train(config: RunConfig, run_dir: str | Path, *, resume: bool = False,
         context = init_distributed(config)
         stage = "starting the run"
         try:
-            start = start_run_directory(config, run_dir, context, resume=resume)
-            write_run_tokenizer(config, start.tokenizer, context)
-            stream = DataStream(config, start.tokenizer, context)
-            check_instructions_readable(config, stream.chat, context)
+            run = start_run(config, run_dir, context, resume=resume)
+            stream = DataStream(run, context)
             precision = autocast(config, context.device)
-            for warning in (low_precision_weights_warning(config), restart_store_warning(context)):
-                if warning is not None:
-                    context.print(warning)
-            model = build_model(config, stream.chat)
+            model = build_model(run)
             seed_everything(config.train.seed + context.rank)
             module = parallelize(model, config, context)
             model.train()
             optimizer = build_optimizer(model, config)
             scheduler = build_schedule(optimizer, config)
-            state = TrainingState(config, run_dir, context, start.settings, model, optimizer, scheduler, stream)
-            if start.resume:
+            state = TrainingState(config, run_dir, context, run.settings, model, optimizer, scheduler, stream)
+            if run.resume:
                 stage = "loading the newest checkpoint"
-                _resume(state, config, run_dir, context, start)
+                _resume(state, config, run_dir, context, run)
 
             total_steps = config.schedule.total_steps
             last_step = total_steps if until_step is None else min(total_steps, until_step)
@@ -121,7 +116,7 @@ def train(config: RunConfig, run_dir: str | Path, *, resume: bool = False,
                 context.print(f"already at step {state.step} of {total_steps}: nothing to do")
                 return TrainResult(state.step, stopped_early=state.step < total_steps, run_dir=run_dir)
             stopped_by = None
-            with RunLogger(run_dir, config, context, model, state.step, resumed=start.resume) as logger:
+            with RunLogger(run_dir, config, context, model, state.step, resumed=run.resume) as logger:
                 while state.step < last_step:
                     stage = f"step {state.step + 1}"
                     result = optimizer_step(state, module, config, context, precision)
@@ -131,8 +126,7 @@ def train(config: RunConfig, run_dir: str | Path, *, resume: bool = False,
                     if evaluate:
                         stage = f"the closed-loop evaluation after step {step}"
                         started = time.perf_counter()
-                        closed_loop = evaluate_during_training(model, stream.chat, start.history, config, run_dir,
-                                                               context, step, precision)
+                        closed_loop = evaluate_during_training(model, run, context, step, precision)
                         evaluation_s = time.perf_counter() - started
                     stage = f"logging step {step}"
                     logger.step_done(result, state,
@@ -183,7 +177,7 @@ def _newest_checkpoint(config: RunConfig, run_dir: Path) -> str | None:
 
 
 def _resume(state: TrainingState, config: RunConfig, run_dir: Path, context: DistributedContext,
-            start: RunStart) -> None:
+            run: ResolvedRun) -> None:
     """Loads the newest usable checkpoint into ``state`` (reporting what it skipped), if there is
     one, and says what differs from the run that wrote it: the world size (ranks without RNG
     states of their own get fresh seeds) and the config."""
@@ -204,6 +198,6 @@ def _resume(state: TrainingState, config: RunConfig, run_dir: Path, context: Dis
     elif isinstance(saved_world, int) and saved_world > context.world_size:
         context.print(f"RNG states: those of ranks {context.world_size} to {saved_world - 1} are not used")
     saved = loaded.manifest.get("config")
-    differences = [] if saved is None else settings_differences(saved, start.settings)
+    differences = [] if saved is None else settings_differences(saved, run.settings)
     if differences:
         context.print("the config differs from the one the checkpoint was trained with: " + "; ".join(differences))

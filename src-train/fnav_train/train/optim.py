@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from fnav_train.model.parameters import PARAM_GROUPS, param_group_of
-from fnav_train.run.config import RunConfig
+from fnav_train.run.schema import RunConfig
 
 
 def build_optimizer(model: nn.Module, config: RunConfig) -> torch.optim.AdamW:

@@ -17,7 +17,7 @@ import contextlib
 import torch
 from torch import nn
 
-from fnav_train.run.config import RunConfig
+from fnav_train.run.schema import RunConfig
 from fnav_train.run.model import compute_dtype
 from fnav_train.train.distributed import DistributedContext
 

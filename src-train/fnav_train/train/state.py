@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from fnav_train.run.checkpoints import WEIGHTS_KEY, CheckpointManager, ModelOptimizerState, ObjectState
-from fnav_train.run.config import RunConfig
+from fnav_train.run.schema import RunConfig
 from fnav_train.train.distributed import DistributedContext
 from fnav_train.train.rng import capture_rng, restore_rng
 

@@ -11,8 +11,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from fnav_data.loader import to_model_inputs
-from fnav_train.run.config import RunConfig
+from fnav_train.run.schema import RunConfig
 from fnav_train.train.distributed import DistributedContext
 from fnav_train.train.optim import group_lrs
 from fnav_train.train.parallel import gradient_sync
@@ -43,8 +42,7 @@ def optimizer_step(state: TrainingState, module: nn.Module, config: RunConfig, c
         batch, batch_indices = state.stream.next_batch()
         indices.extend(batch_indices)
         tokens += int(batch["attention_mask"].sum())
-        # Float batches are moved; 8-bit ones (data.pixel_dtype uint8) become the float inputs there.
-        batch = to_model_inputs(batch, context.device, qwen_source=config.data.qwen_source)
+        batch = state.stream.to_model_inputs(batch, context.device)
         with gradient_sync(module, micro == accumulation - 1):
             with precision:
                 output = module(**batch)
