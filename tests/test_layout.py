@@ -6,6 +6,7 @@ names every module it holds, and no product module imports test scaffolding."""
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -166,9 +167,9 @@ def readme_drawing(package: str) -> tuple[dict[str, set[str]], set[str]]:
             names = line.strip().split("  ")[0].removeprefix(f"{package}/")
             if "," in names:  # "errors.py, actions.py, atomic.py": the leaves
                 current = None
-                leaves |= {name.strip().removesuffix(".py") for name in names.split(",")}
+                leaves |= {name.strip().removesuffix(".py").removesuffix(".rs") for name in names.split(",")}
             else:  # a folder ("train/") or a module drawn as one ("cli.py")
-                current = names.removesuffix("/").removesuffix(".py")
+                current = names.removesuffix("/").removesuffix(".py").removesuffix(".rs")
                 folders[current] = set()
         elif not line.startswith("    "):
             current = None  # the next package, or the end of the drawing
@@ -219,3 +220,69 @@ def test_no_product_module_imports_test_scaffolding(package):
             wrong += [f"{module} imports {name}" for name in names
                       if name.split(".")[0] in scaffolding or "testing" in name.split(".")]
     assert not wrong, "product code importing test scaffolding: " + "; ".join(wrong)
+
+
+#: The Rust core's folders (crates/fnav-core/src), top first: which folders each uses besides the
+#: leaves ``error``, ``episode`` and ``progress`` (which use no folder). The README draws this.
+CORE = ROOT / "crates" / "fnav-core" / "src"
+CORE_FOLDERS = {
+    "audit": {"features", "store", "pixels"},
+    "build": {"readers", "store", "pixels"},
+    "features": {"store"},
+    "readers": {"pixels"},
+    "store": set(),
+    "pixels": set(),
+    "loader": set(),
+}
+CORE_LEAVES = {"error", "episode", "progress"}
+
+
+def _crate_paths(code: str) -> set[str]:
+    """The first segment of every ``crate::`` path in ``code``, grouped ones (``crate::{a, b::c}``) too."""
+    names = set(re.findall(r"\bcrate::(\w+)", code))
+    for start in (match.end() for match in re.finditer(r"\bcrate::\{", code)):
+        depth, item, index = 1, "", start
+        while depth and index < len(code):
+            char = code[index]
+            depth += (char == "{") - (char == "}")
+            if depth == 1 and char == ",":
+                names.add(item.strip().split("::")[0])
+                item = ""
+            elif depth >= 1 and not (depth == 1 and char == "{"):
+                item += char if depth == 1 else ""
+            index += 1
+        names.add(item.strip().split("::")[0])
+    return {name for name in names if name}
+
+
+def core_uses() -> dict[str, set[str]]:
+    """Each folder and leaf of fnav-core -> the others its code uses, its tests left out (a
+    ``tests.rs`` file, or the ``#[cfg(test)] mod tests`` that ends a file)."""
+    top = {path.name.removesuffix(".rs") for path in CORE.iterdir() if path.name != "lib.rs"}
+    uses: dict[str, set[str]] = {name: set() for name in top}
+    for path in sorted(CORE.rglob("*.rs")):
+        parts = path.relative_to(CORE).parts
+        if parts == ("lib.rs",) or path.name == "tests.rs":
+            continue
+        owner = parts[0].removesuffix(".rs")
+        code = path.read_text(encoding="utf-8").split("#[cfg(test)]\nmod tests", 1)[0]
+        uses[owner] |= {name for name in _crate_paths(code) if name in top and name != owner}
+    return uses
+
+
+def test_the_readme_draws_the_cores_folders():
+    folders, leaves = readme_drawing("fnav-core")
+    assert folders == CORE_FOLDERS, f"the README's Layout drawing of crates/fnav-core: {folders}"
+    assert leaves == CORE_LEAVES
+    assert set(core_uses()) == set(CORE_FOLDERS) | CORE_LEAVES, "a folder or leaf of fnav-core the README does not draw"
+
+
+def test_core_folders_use_only_the_folders_below_them():
+    wrong = [f"{owner} -> {used}" for owner, used_names in sorted(core_uses().items()) for used in sorted(used_names)
+             if used not in CORE_LEAVES and used not in CORE_FOLDERS.get(owner, set())]
+    assert not wrong, "crates/fnav-core uses against the layout (README, Layout): " + "; ".join(wrong)
+
+
+def test_crate_paths_reads_grouped_uses():
+    code = "use crate::error::{A, B};\nuse crate::{store::{x, y}, pixels::z};"
+    assert _crate_paths(code) == {"error", "store", "pixels"}
