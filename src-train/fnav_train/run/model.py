@@ -30,6 +30,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from fnav_data import _core
 from torch import nn
 
 from fnav_train.errors import FnavTrainError
@@ -47,7 +48,7 @@ from fnav_train.run.resolved import ResolvedRun, resolve_run
 from fnav_train.run.schema import ConfigError, RunConfig
 from fnav_train.run.tokenizer import tokenizer_path
 
-__all__ = ["LOADER_PATCH_SIZE", "RunError", "autocast", "build_model", "checkpoint_path", "compute_dtype",
+__all__ = ["RunError", "autocast", "build_model", "checkpoint_path", "compute_dtype",
            "load_run_model", "weights_dtype"]
 
 
@@ -113,10 +114,6 @@ def load_run_model(run_dir: str | Path, step: int | None = None, *,
     raise CheckpointError(f"{run}: no checkpoint in {manager.directory} loads:\n  " + "\n  ".join(skipped))
 
 
-#: The data loader patchifies at Qwen3-VL's patch size (pixel_values rows are 3 x 2 x 16 x 16).
-LOADER_PATCH_SIZE = 16
-
-
 def build_model(run: ResolvedRun) -> nn.Module:
     """The FutureNav model of the run's ``model`` settings (on the CPU), of its model config
     (``run.futurenav``: objectives set) and tokenizer, initialised from ``model.init_seed`` (so
@@ -135,7 +132,7 @@ def build_model(run: ResolvedRun) -> nn.Module:
             raise ConfigError(f"data.tokenizer: {e}") from None
         qwen = tiny_qwen3vl_config(settings.tiny.hidden_size, settings.tiny.layers, settings.tiny.vision_depth,
                                    vocabulary=vocabulary, vision_hidden=settings.tiny.vision_hidden_size)
-        qwen.vision_config.patch_size = LOADER_PATCH_SIZE
+        qwen.vision_config.patch_size = _core.PATCH_SIZE
         model = FutureNavModel.from_qwen_config(qwen, futurenav)
         model.hold_weights_in(dtype)
         if settings.spatial_weights is not None:  # e.g. from `fnav-train spatial-weights --size tiny`
@@ -152,9 +149,9 @@ def build_model(run: ResolvedRun) -> nn.Module:
     if mismatched:
         raise ConfigError(f"data.tokenizer: {tokenizer_path(config)} does not belong to the model "
                           f"({'; '.join(mismatched)})")
-    if qwen.vision_config.patch_size != LOADER_PATCH_SIZE:
+    if qwen.vision_config.patch_size != _core.PATCH_SIZE:
         raise ConfigError(f"model.path: the vision tower's patch size is {qwen.vision_config.patch_size}; the data "
-                          f"loader makes {LOADER_PATCH_SIZE}-pixel patches (Qwen3-VL)")
+                          f"loader makes {_core.PATCH_SIZE}-pixel patches (Qwen3-VL)")
     if settings.target_norm != "none":
         from fnav_data.features import open_features
 

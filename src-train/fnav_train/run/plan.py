@@ -113,13 +113,13 @@ def qwen_shapes(config: RunConfig, model_config: str | Path | None = None):
     if config.model.kind == "tiny":
         from fnav_train.model.tiny import tiny_qwen3vl_config, tiny_vocabulary
         from fnav_train.model.word_tokenizer import build_word_tokenizer
-        from fnav_train.run.model import LOADER_PATCH_SIZE
+        from fnav_data import _core
 
         tiny = config.model.tiny
         qwen = tiny_qwen3vl_config(tiny.hidden_size, tiny.layers, tiny.vision_depth,
                                    vocabulary=tiny_vocabulary(build_word_tokenizer()),
                                    vision_hidden=tiny.vision_hidden_size)
-        qwen.vision_config.patch_size = LOADER_PATCH_SIZE
+        qwen.vision_config.patch_size = _core.PATCH_SIZE
         return qwen, "the recipe's tiny model (vocabulary: the prompt's words; a run adds its datasets')"
     candidates = [Path(model_config)] if model_config is not None else []
     if config.model.path is not None:
