@@ -117,9 +117,10 @@ def test_the_trainer_takes_the_cores_facts():
 #: function, a class, a tuple of targets) assigns one of these names a literal.
 FACT_NAMES = {"ACTION_NAMES", "ACTIONS", "STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT", "IGNORE_INDEX",
               "NO_PREVIOUS_ACTION", "RELEASED_WIDTH", "VGGT_WIDTH", "VGGT_MULTIPLE", "PATCH_SIZE", "MERGE_SIZE",
-              "DEFAULT_MAX_HISTORY", "MAX_HISTORY", "DEFAULT_PROMPT", "DEFAULT_QWEN_SOURCE"}
+              "DEFAULT_MAX_HISTORY", "MAX_HISTORY", "DEFAULT_PROMPT", "DEFAULT_QWEN_SOURCE", "FORWARD_STEP_M",
+              "TURN_ANGLE_DEG", "TURN_DEG", "GOAL_RADIUS_M", "SUCCESS_DISTANCE_M"}
 #: The facts whose home is a Python module (the core does not know them): that module alone.
-PYTHON_HOMES = {"IGNORE_INDEX": ("text", "chat.py")}
+PYTHON_HOMES = {"IGNORE_INDEX": ("text", "chat.py"), "GOAL_RADIUS_M": ("fnav_data", "conventions.py")}
 
 
 def _package_files():
