@@ -133,13 +133,18 @@ def random_model(run, device: torch.device, dtype: torch.dtype | None = None):
 
 
 class HeldBatch:
-    """A data stream that gives one batch again and again (the step without the loader)."""
+    """A data stream that gives one batch of ``dataset`` (sample ``index``) again and again (the
+    step without the loader); the model's inputs are made as the dataset makes them."""
 
-    def __init__(self, batch: dict, index: int):
-        self.batch, self.index = batch, index
+    def __init__(self, dataset, index: int):
+        self.dataset, self.index = dataset, index
+        self.batch = dataset.__getitems__([index])
 
     def next_batch(self):
         return self.batch, [self.index]
+
+    def to_model_inputs(self, batch: dict, device) -> dict:
+        return self.dataset.to_model_inputs(batch, device)
 
     def state(self) -> dict:
         return {}
@@ -202,18 +207,16 @@ def plan_of(config, device: torch.device, frame: tuple[int, int], text_tokens: i
             "card_gib": card, "shapes": plan.shapes}
 
 
-def loader_alone(stream, config, device: torch.device, batches: int) -> dict:
+def loader_alone(stream, device: torch.device, batches: int) -> dict:
     """Samples/s of the run's data stream, each batch made into the model's inputs on ``device``
     (the uint8 path resamples there); the first batch (workers starting) is not timed."""
-    from fnav_data.loader import to_model_inputs
-
     stream.next_batch()
     samples = images = 0
     start = time.perf_counter()
     for _ in range(batches):
         batch, indices = stream.next_batch()
         images += int(batch["image_grid_thw"].shape[0])
-        to_model_inputs(batch, device, qwen_source=config.data.qwen_source)
+        stream.to_model_inputs(batch, device)
         samples += len(indices)
     sync(device)
     seconds = time.perf_counter() - start
@@ -237,7 +240,7 @@ def device_inputs(config, dataset: Path, index: int, device: torch.device) -> di
     return found
 
 
-def step_part(name: str, scale: Scale, dataset: Path, context, held: tuple[dict, int], args, results: dict) -> None:
+def step_part(name: str, scale: Scale, dataset: Path, context, held: HeldBatch, args, results: dict) -> None:
     """Part 1 for recipe ``name``; for all four, part 2 on the same model."""
     from fnav_train.run.model import autocast
     from fnav_train.train.data import DataStream
@@ -247,7 +250,7 @@ def step_part(name: str, scale: Scale, dataset: Path, context, held: tuple[dict,
 
     device = context.device
     config = recipe_config(name, scale, dataset, device)
-    batch, index = held
+    batch = held.batch
     text_tokens = int(batch["attention_mask"].sum()) - sum(
         int(t * h * w) // 4 + 2 for t, h, w in batch["image_grid_thw"].tolist())
     release(device)
@@ -257,7 +260,7 @@ def step_part(name: str, scale: Scale, dataset: Path, context, held: tuple[dict,
     model.train()
     optimizer = build_optimizer(model, config)
     state = TrainingState(config, Path(args.out) / "run", context, {}, model, optimizer,
-                          build_schedule(optimizer, config), HeldBatch(batch, index))
+                          build_schedule(optimizer, config), held)
     built_s = time.perf_counter() - start
     precision = autocast(config, device)
     measured = timed_steps(state, module, config, context, precision, args.steps)
@@ -274,11 +277,11 @@ def step_part(name: str, scale: Scale, dataset: Path, context, held: tuple[dict,
     print(f"[gpu_check] step, {name}: {measured.get('step_s', math.nan):.3f} s "
           f"{measured.get('out_of_memory', '')}", file=sys.stderr, flush=True)
     if name == "all four":
-        results["device_inputs"] = device_inputs(config, dataset, index, device)
+        results["device_inputs"] = device_inputs(config, dataset, held.index, device)
         for pixel_dtype in PIXEL_DTYPES:
             fed_config = recipe_config(name, scale, dataset, device, f"data.pixel_dtype={pixel_dtype}")
             stream = DataStream(resolved_run(fed_config), context)
-            alone = loader_alone(stream, fed_config, device, args.loader_batches)
+            alone = loader_alone(stream, device, args.loader_batches)
             state.stream = stream
             fed = timed_steps(state, module, fed_config, context, precision, args.fed_steps)
             fed_s = fed.get("step_s", math.nan)
@@ -441,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     context = init_distributed(config)
     try:
         for name in RECIPES:
-            step_part(name, scale, dataset, context, (data.__getitems__([index]), index), args, results)
+            step_part(name, scale, dataset, context, HeldBatch(data, index), args, results)
         agent_part(scale, dataset, fx, device, args, results)
         release(device)
     finally:
