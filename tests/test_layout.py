@@ -240,18 +240,15 @@ CORE_LEAVES = {"error", "episode", "progress"}
 def _crate_paths(code: str) -> set[str]:
     """The first segment of every ``crate::`` path in ``code``, grouped ones (``crate::{a, b::c}``) too."""
     names = set(re.findall(r"\bcrate::(\w+)", code))
-    for start in (match.end() for match in re.finditer(r"\bcrate::\{", code)):
-        depth, item, index = 1, "", start
-        while depth and index < len(code):
-            char = code[index]
-            depth += (char == "{") - (char == "}")
-            if depth == 1 and char == ",":
-                names.add(item.strip().split("::")[0])
-                item = ""
-            elif depth >= 1 and not (depth == 1 and char == "{"):
-                item += char if depth == 1 else ""
-            index += 1
-        names.add(item.strip().split("::")[0])
+    for match in re.finditer(r"\bcrate::\{", code):
+        depth, end = 1, match.end()
+        while depth and end < len(code):
+            depth += {"{": 1, "}": -1}.get(code[end], 0)
+            end += 1
+        group = code[match.end():end - 1]
+        while "{" in group:  # the nested groups' insides name no first segment
+            group = re.sub(r"\{[^{}]*\}", "", group)
+        names |= {item.strip().split("::")[0] for item in group.split(",")}
     return {name for name in names if name}
 
 
