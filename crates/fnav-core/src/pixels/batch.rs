@@ -195,8 +195,31 @@ pub(super) struct Scratch {
     pub(super) float: FloatScratch,
 }
 
+/// The most bytes a thread's [`Scratch`] keeps from one image to the next: a 1080p frame's
+/// buffers (19 MiB with the default options). Those of a larger image are freed after it, so
+/// one huge image (a robot server's client may send a frame up to 4096x4096, 48 MiB of RGB
+/// alone) does not hold its buffers in every decoding thread for the life of the process.
+pub(super) const SCRATCH_KEEP_BYTES: usize = 24 << 20;
+
+impl Scratch {
+    /// The bytes the buffers hold (their capacity).
+    pub(super) fn capacity_bytes(&self) -> usize {
+        let bytes =
+            [&self.rgb, &self.planes, &self.resized, &self.qwen, &self.tmp].iter().map(|v| v.capacity()).sum::<usize>();
+        let f = &self.float;
+        bytes + 4 * [&f.unit, &f.crop, &f.pass, &f.out].iter().map(|v| v.capacity()).sum::<usize>()
+    }
+
+    /// Frees every buffer when together they hold more than [`SCRATCH_KEEP_BYTES`].
+    fn release_if_over_keep(&mut self) {
+        if self.capacity_bytes() > SCRATCH_KEEP_BYTES {
+            *self = Scratch::default();
+        }
+    }
+}
+
 thread_local! {
-    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+    pub(super) static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -460,7 +483,9 @@ impl BatchPlan {
         SCRATCH.with(|s| {
             let mut s = s.borrow_mut();
             let s = &mut *s;
-            self.fill_one_with(bytes, g, qwen_out, vggt_out, s)
+            let filled = self.fill_one_with(bytes, g, qwen_out, vggt_out, s);
+            s.release_if_over_keep();
+            filled
         })
     }
 

@@ -318,3 +318,23 @@ pub fn process_batch(images: &[&[u8]], options: &BatchOptions) -> Result<Batch> 
         vggt_shape: plan.vggt_shape,
     })
 }
+
+#[test]
+fn a_huge_image_leaves_no_buffers_in_its_thread_and_a_camera_frame_keeps_them() {
+    use super::batch::{SCRATCH, SCRATCH_KEEP_BYTES};
+    let opts = BatchOptions { qwen: Some(QwenOptions::default()), vggt: Some(VggtOptions::default()), threads: 1 };
+    let kept = || SCRATCH.with(|s| s.borrow().capacity_bytes());
+    let fill = |w: usize, h: usize| {
+        let bytes = png_bytes(w as u32, h as u32, png::ColorType::Rgb, &vec![90u8; 3 * w * h]);
+        let plan = BatchPlan::new(&[&bytes], &opts).unwrap();
+        let (mut q, mut v) = (vec![0f32; plan.qwen_len()], vec![0f32; plan.vggt_len()]);
+        plan.fill_one(&bytes, &plan.images[0], &mut q, &mut v).unwrap();
+    };
+    // A 1080p camera's buffers stay for the next frame (the reuse the scratch is for).
+    fill(1920, 1080);
+    let camera = kept();
+    assert!(camera > 3 * 1920 * 1080 && camera <= SCRATCH_KEEP_BYTES, "{camera}");
+    // A 4096x3072 frame needs more (its RGB and planes alone are 72 MiB): freed after it.
+    fill(4096, 3072);
+    assert_eq!(kept(), 0);
+}
