@@ -16,10 +16,12 @@ step (the median wait of one robot served one frame at a time).
 ``soak``: ``--soak-robots`` robots for ``--soak-seconds`` with sessions opening and closing
 (episodes of 5 to 30 frames), and hostile clients interleaved (damaged frames and bad session
 bodies from the fuzz suite, bodies trickled slower than the body timeout, frames over the size
-limit). The server's RSS is sampled every ``--rss-every`` seconds: the table gives its slope after
-``--warm-up`` seconds. Every robot episode's answers (actions and raw texts) are checked against
-the same episode run by a ``FutureNavAgent`` alone in this process: the hostile clients and the
-batching must change none. Any 5xx fails the run.
+limit). The server's RSS (all of it, and its anonymous part) and its C heap in use (``GET /health``)
+are sampled every ``--rss-every`` seconds: the table gives their slopes after ``--warm-up``
+seconds (``--heap-trim-interval 0``: the server never gives the heap's free pages back). Every
+robot episode's answers (actions and raw texts) are checked against the same episode run by a
+``FutureNavAgent`` alone in this process: the hostile clients and the batching must change none.
+Any 5xx fails the run.
 
     /root/.cache/fnav/venv/bin/python bench/bench_serve.py load [--robots 1,4,16,64] [--rounds 3]
     /root/.cache/fnav/venv/bin/python bench/bench_serve.py soak [--soak-seconds 600]
@@ -135,11 +137,17 @@ class ServerProcess:
         with urllib.request.urlopen(f"{self.url}/health", timeout=10) as reply:
             return json.loads(reply.read())
 
-    def rss_bytes(self) -> int:
+    def rss_bytes(self) -> tuple[int, int]:
+        """(resident bytes, of which anonymous): the rest is file-backed, mostly shared libraries'
+        code paged in as new code paths first run (libtorch alone maps ~0.5 GB), which no leak makes."""
+        fields = {}
         for line in Path(f"/proc/{self.process.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-        raise RuntimeError("no VmRSS in /proc/PID/status")
+            name, _, value = line.partition(":")
+            if name in ("VmRSS", "RssAnon"):
+                fields[name] = int(value.split()[0]) * 1024
+        if len(fields) != 2:
+            raise RuntimeError(f"no VmRSS or RssAnon in /proc/{self.process.pid}/status")
+        return fields["VmRSS"], fields["RssAnon"]
 
     def stop(self) -> None:
         self.process.terminate()
@@ -329,11 +337,15 @@ async def soak_robot(client: ClientSession, scripts: list[Script], rng: random.R
             counts.mismatched.append(script.instruction)
 
 
+#: What a hostile client sends, one request at a time.
+HOSTILE_KINDS = ("damaged frame", "bad session body", "oversize frame", "slow body")
+
+
 async def hostile_client(client: ClientSession, good: bytes, rng: random.Random, deadline: float,
-                         counts: SoakCounts) -> None:
-    """One hostile request at a time, of a random kind, until the deadline."""
+                         counts: SoakCounts, kinds: tuple[str, ...] = HOSTILE_KINDS) -> None:
+    """One hostile request at a time, of a random kind among ``kinds``, until the deadline."""
     while time.monotonic() < deadline:
-        kind = rng.choice(["damaged frame", "bad session body", "oversize frame", "slow body"])
+        kind = rng.choice(kinds)
         if kind == "bad session body":
             async with client.post("/sessions", json=rng.choice(BAD_SESSION_BODIES)) as reply:
                 counts.saw(kind, reply.status, await reply.text())
@@ -374,54 +386,70 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
     server = ServerProcess.start(model_dir, [*common, "--max-sessions", str(args.soak_robots + 16),
                                              "--max-frame-bytes", str(SOAK_MAX_FRAME_BYTES),
                                              "--body-timeout", str(SOAK_BODY_TIMEOUT_S),
-                                             "--max-encoded-frames", "9"], scratch / "soak-server.log")
+                                             "--max-encoded-frames", "9",
+                                             *([] if args.heap_trim_interval is None else
+                                               ["--heap-trim-interval", str(args.heap_trim_interval)])],
+                           scratch / "soak-server.log")
     counts, waits, rss = SoakCounts(), [], []
 
     async def main():
         deadline = time.monotonic() + args.soak_seconds
         rng = random.Random(11)
 
-        async def sample_rss():
+        async def sample_rss(client: ClientSession):
             begin = time.monotonic()
             while time.monotonic() < deadline:
-                rss.append((time.monotonic() - begin, server.rss_bytes()))
+                async with client.get("/health") as reply:
+                    heap = (await reply.json())["memory"]["heap_in_use_bytes"]
+                rss.append((time.monotonic() - begin, *server.rss_bytes(), heap if heap is not None else float("nan")))
                 await asyncio.sleep(args.rss_every)
 
         async with ClientSession(server.url, timeout=ClientTimeout(total=120)) as client:
             tasks = [soak_robot(client, scripts, random.Random(rng.random()), deadline, counts, waits)
                      for _ in range(args.soak_robots)]
-            tasks += [hostile_client(client, scripts[0].frames[0], random.Random(rng.random()), deadline, counts)
-                      for _ in range(args.hostile_clients)]
-            await asyncio.gather(sample_rss(), *tasks)
+            tasks += [hostile_client(client, scripts[0].frames[0], random.Random(rng.random()), deadline, counts,
+                                     args.hostile_kinds) for _ in range(args.hostile_clients)]
+            await asyncio.gather(sample_rss(client), *tasks)
 
     try:
         asyncio.run(main())
         health = server.health()
     finally:
         server.stop()
-    after = [(t, b) for t, b in rss if t >= args.warm_up]
-    slope = np.polyfit([t / 60 for t, _ in after], [b / 2**20 for _, b in after], 1)[0] if len(after) > 2 else None
+    after = [sample for sample in rss if sample[0] >= args.warm_up]
     calls, answered = model_calls(health)
     print(f"\nsoak: {args.soak_robots} robots + {args.hostile_clients} hostile clients for {args.soak_seconds:g} s")
     print("| episodes | steps | steps/s | wait p50 / p99 / max (ms) | mean batch | split batches | answers unlike "
-          f"alone | 5xx | RSS after {args.warm_up:g} s: first / last / max (MiB) | RSS slope (MiB/min) |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          f"alone | 5xx | RSS after {args.warm_up:g} s: first / last / max (MiB) | RSS slope (MiB/min) | "
+          "anonymous: first / last / max (MiB) | anonymous slope (MiB/min) | heap in use: first / last / max (MiB) "
+          "| heap in use slope (MiB/min) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     p50, p99, longest = np.percentile(np.array(waits) * 1000, [50, 99, 100]) if waits else (float("nan"),) * 3
-    sizes = [b / 2**20 for _, b in after] or [float("nan")]
-    slope_text = "n/a" if slope is None else f"{slope:+.2f}"
     print(f"| {counts.episodes} | {counts.steps} | {counts.steps / args.soak_seconds:.1f} | {p50:.1f} / {p99:.1f} / "
           f"{longest:.1f} | {answered / max(1, calls):.1f} | {health['split_batches']} | {len(counts.mismatched)} | "
-          f"{len(counts.server_errors)} | "
-          f"{sizes[0]:.0f} / {sizes[-1]:.0f} / {max(sizes):.0f} | {slope_text} |")
+          f"{len(counts.server_errors)} | {memory_columns(after, 1)} | {memory_columns(after, 2)} | "
+          f"{memory_columns(after, 3)} |")
     minutes = {}
-    for t, b in rss:
-        minutes.setdefault(int(t // 60), b)
-    print("RSS at each minute (MiB): " + ", ".join(f"{m}: {b / 2**20:.0f}" for m, b in sorted(minutes.items())))
+    for t, *sizes in rss:
+        minutes.setdefault(int(t // 60), sizes)
+    print("at each minute, RSS / anonymous / heap in use (MiB): " + ", ".join(
+        f"{m}: " + " / ".join(f"{size / 2**20:.0f}" for size in sizes) for m, sizes in sorted(minutes.items())))
+    print(f"heap trims: {health['memory']['heap_trims']} (every {health['memory']['heap_trim_interval_s']:g} s)")
     print("hostile requests by kind and status: " + ", ".join(f"{k} x{n}" for k, n in sorted(counts.statuses.items())))
     for problem in (counts.server_errors + [f"answers unlike alone: {m}" for m in counts.mismatched])[:10]:
         print(f"  PROBLEM {problem}")
     if counts.server_errors or counts.mismatched:
         raise SystemExit(1)
+
+
+def memory_columns(samples: list[tuple[float, int, int, float]], column: int) -> str:
+    """"first / last / max | slope" (MiB, MiB per minute) of one column of the RSS samples."""
+    if len(samples) < 3:
+        return "n/a | n/a"
+    minutes = [sample[0] / 60 for sample in samples]
+    sizes = [sample[column] / 2**20 for sample in samples]
+    slope = np.polyfit(minutes, sizes, 1)[0]
+    return f"{sizes[0]:.0f} / {sizes[-1]:.0f} / {max(sizes):.0f} | {slope:+.2f}"
 
 
 def main() -> None:
@@ -444,8 +472,13 @@ def main() -> None:
     parser.add_argument("--soak-seconds", type=float, default=600)
     parser.add_argument("--soak-robots", type=int, default=16)
     parser.add_argument("--hostile-clients", type=int, default=2)
+    parser.add_argument("--hostile-kinds", type=lambda text: tuple(kind.strip() for kind in text.split(",")),
+                        default=HOSTILE_KINDS, help="soak: what the hostile clients send, comma-separated (default: "
+                        + ", ".join(HOSTILE_KINDS) + ")")
     parser.add_argument("--rss-every", type=float, default=5.0)
     parser.add_argument("--warm-up", type=float, default=120.0, help="soak: seconds before the RSS slope counts")
+    parser.add_argument("--heap-trim-interval", type=float,
+                        help="soak: the server's --heap-trim-interval (default: the server's; 0: never trim)")
     args = parser.parse_args()
     options = {k: v for k, v in dict(min_pixels=args.min_pixels, max_pixels=args.max_pixels,
                                      vggt_width=args.vggt_width).items() if v is not None}

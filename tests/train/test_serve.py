@@ -167,6 +167,8 @@ def test_an_episode_over_http_acts_exactly_like_the_agent_run_directly(model_dir
         status, health = await call(client, "GET", "/health")
         assert status == 200 and health["model"] == str(model_dir) and health["device"] == "cpu"
         assert health["sessions"] == 0
+        memory = health["memory"]
+        assert memory["heap_trim_interval_s"] == 30 and memory["heap_trims"] == 0 and memory["rss_bytes"] > 0
         session = await open_session(client, episode_id="ep-7")
         assert (await call(client, "GET", "/health"))[1]["sessions"] == 1
         replies = await post_until_stop(client, session, frames)
@@ -359,15 +361,14 @@ def test_a_batch_the_model_fails_on_is_answered_a_frame_at_a_time_as_alone(make_
 def test_a_frame_the_pixel_path_refuses_is_taken_out_of_its_batch_and_the_others_answered_as_alone(
         make_server, loaded, model_dir):
     server = make_server(max_steps=40, batch_window=0.3)  # every first frame joins one batch
-    flat = io.BytesIO()
-    Image.fromarray(np.zeros((1, 4000, 3), np.uint8)).save(flat, "PNG")  # decodes; the pixel path refuses it
+    broken = corrupt_png_body()  # its header checks on arrival; it fails to decode in the batch
     episodes = [(instruction, jpeg_frames(count, seed=30 + k, size=size))
                 for k, (instruction, count, size) in enumerate(FLEET[:3])]
 
     async def scenario(client):
         sessions = [await open_session(client, instruction) for instruction, _ in episodes]
         bad = await open_session(client, "a robot with a broken camera")
-        first = await asyncio.gather(post_frame(client, bad, flat.getvalue(), "image/png"),
+        first = await asyncio.gather(post_frame(client, bad, broken, "image/png"),
                                      *(post_frame(client, session, frames[0])
                                        for session, (_, frames) in zip(sessions, episodes)))
         rest = []
@@ -377,7 +378,7 @@ def test_a_frame_the_pixel_path_refuses_is_taken_out_of_its_batch_and_the_others
 
     first, rest, bad, health = over_http(server, scenario)
     status, error = first[0]
-    assert status == 400 and "(4000x1) cannot be used" in error["error"], error
+    assert status == 400 and "(64x48) cannot be used" in error["error"] and "CRC" in error["error"], error
     assert all(status == 200 for status, _ in first[1:]), first
     # The four first frames were one batch: the refused one taken out, the other three one call.
     assert health_batches(health)[3] >= 1 and 4 not in health_batches(health), health
@@ -390,6 +391,49 @@ def test_a_frame_the_pixel_path_refuses_is_taken_out_of_its_batch_and_the_others
 
 
 # ----------------------------------------------------------------------------- refusals
+def corrupt_png_body() -> bytes:
+    """A 64x48 PNG whose header is sound and whose image data is damaged (a CRC error)."""
+    data = io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(data, "PNG")
+    data = bytearray(data.getvalue())
+    start = data.index(b"IDAT") + 4
+    data[start + 10: start + 40] = bytes(byte ^ 0xFF for byte in data[start + 10: start + 40])
+    return bytes(data)
+
+
+def test_a_frame_too_flat_for_the_spatial_fusion_is_refused_on_arrival_and_the_session_goes_on(make_server):
+    # The hostile soak found it: a damaged JPEG header claiming 6221x961 decoded, and its VGGT crop
+    # (one patch row at width 56) reached the 2x2 spatial merge, which raised: answered 500.
+    server = make_server(max_steps=40)
+    flat = jpeg_frames(1, seed=5, size=(64, 16))[0]  # 56 wide: 14 rows, one patch row
+    good = jpeg_frames(2, seed=6)
+
+    async def scenario(client):
+        session = await open_session(client)
+        refused = await post_frame(client, session, flat)
+        answered = [await post_frame(client, session, frame) for frame in good]
+        return session, refused, answered
+
+    session, (status, error), answered = over_http(server, scenario)
+    assert status == 400 and "64x16" in error["error"] and "merges 2x2" in error["error"], error
+    assert [status for status, _ in answered] == [200, 200] and server.sessions[session].steps == 2
+    assert server.batch_sizes() == {1: 2}  # the refused frame never reached the model
+
+
+def test_the_agent_refuses_a_frame_too_flat_for_the_spatial_fusion_before_it_changes(loaded, model_dir):
+    from fnav_data import ImageError
+
+    model, chat = loaded
+    agent = FutureNavAgent(model, chat, **AGENT_OPTIONS)
+    episodes = [agent.start(INSTRUCTION), agent.start(INSTRUCTION)]
+    frames = [decode_frame(jpeg_frames(1, seed=7)[0]), np.zeros((16, 64, 3), np.uint8)]
+    with pytest.raises(ImageError, match="merges 2x2") as raised:
+        agent.act_batch(episodes, frames)
+    assert raised.value.image == 1
+    assert [episode.step for episode in episodes] == [0, 0]
+    assert agent.frame_problem(64, 48) is None and agent.frame_problem(64, 32) is None  # two patch rows
+
+
 def test_bad_requests_are_refused_with_json_errors_and_count_no_frame(make_server):
     server = make_server()
     good = jpeg_frames(1, seed=4)[0]
@@ -541,13 +585,12 @@ def test_a_frame_of_another_size_is_refused_and_leaves_the_session_as_it_was(mak
     server = make_server()
     landscape = jpeg_frames(3, seed=8, size=(64, 48))
     portrait = jpeg_frames(1, seed=9, size=(48, 64))[0]
-    flat = io.BytesIO()
-    Image.fromarray(np.zeros((1, 4000, 3), np.uint8)).save(flat, "PNG")
+    broken = corrupt_png_body()
 
     async def scenario(client):
         session = await open_session(client)
-        status, error = await post_frame(client, session, flat.getvalue(), "image/png")
-        assert status == 400 and "(4000x1) cannot be used" in error["error"], error  # the pixel path's refusal
+        status, error = await post_frame(client, session, broken, "image/png")
+        assert status == 400 and "(64x48) cannot be used" in error["error"], error  # the pixel path's refusal
         assert (await post_frame(client, session, landscape[0]))[0] == 200
         status, error = await post_frame(client, session, portrait)
         assert status == 400 and "48x64" in error["error"] and "64x48" in error["error"], error
@@ -743,10 +786,10 @@ def test_serve_command_defaults_are_the_servers():
 
     args = cli.build_parser().parse_args(["serve", "models/m"])
     assert (args.host, args.port, args.max_frame_bytes, args.session_timeout, args.max_sessions,
-            args.queue_timeout, args.max_batch, args.batch_window, args.body_timeout) == (
+            args.queue_timeout, args.max_batch, args.batch_window, args.body_timeout, args.heap_trim_interval) == (
         serve.DEFAULT_HOST, serve.DEFAULT_PORT, serve.DEFAULT_MAX_FRAME_BYTES, serve.DEFAULT_SESSION_TIMEOUT,
         serve.DEFAULT_MAX_SESSIONS, serve.DEFAULT_QUEUE_TIMEOUT, serve.DEFAULT_MAX_BATCH, serve.DEFAULT_BATCH_WINDOW,
-        serve.DEFAULT_BODY_TIMEOUT)
+        serve.DEFAULT_BODY_TIMEOUT, serve.DEFAULT_TRIM_INTERVAL)
 
 
 def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatch, capsys):
@@ -757,14 +800,15 @@ def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatc
     def fake_run_app(app, *, host, port, print):  # records instead of serving forever
         server = app[SERVER_KEY]
         started.update(host=host, port=port, max_steps=server.max_steps, timeout=server.session_timeout,
-                       sessions=server.max_sessions, options=dict(server.agent_options),
+                       sessions=server.max_sessions, options=dict(server.agent_options), trim=server.heap.interval,
                        system_prompt=server.chat.system_prompt, batch=(server.max_batch, server.batch_window))
 
     monkeypatch.setattr(serve.web, "run_app", fake_run_app)
     assert cli.main(["serve", str(model_dir), "--device", "cpu", "--port", "9001", "--max-steps", "3",
                      "--session-timeout", "30", "--max-sessions", "5", "--max-batch", "8", "--batch-window", "0.01",
+                     "--heap-trim-interval", "7",
                      "--pixel-threads", "3", "--min-pixels", "1024", "--max-pixels", "4096", "--vggt-width", "56"]) == 0
-    assert started == dict(host="127.0.0.1", port=9001, max_steps=3, timeout=30.0, sessions=5,
+    assert started == dict(host="127.0.0.1", port=9001, max_steps=3, timeout=30.0, sessions=5, trim=7.0,
                            options=dict(max_encoded_frames=9, threads=3, min_pixels=1024, max_pixels=4096,
                                         vggt_width=56),
                            system_prompt=DEFAULT_SYSTEM_PROMPT, batch=(8, 0.01))

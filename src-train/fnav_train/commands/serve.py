@@ -31,8 +31,9 @@ endpoints (JSON, except the frame bodies):
   actions: {actions} (VLN-CE's: forward 0.25 m, turns 15 deg).
   Past --max-steps frames the agent says STOP. Errors are JSON {"error": "..."}: 400 no instruction
   or one too long (16 KiB, 1536 tokens), an empty or undecodable frame, a frame of another size than
-  the episode's first; 401 no or a wrong bearer token; 404 an unknown session, or one idle longer
-  than --session-timeout (it says it expired); 408 a body slower than 30 s; 409 a frame after STOP,
+  the episode's first or one too flat or narrow for the model's spatial fusion; 401 no or a wrong
+  bearer token; 404 an unknown session, or one idle longer than --session-timeout (it says it
+  expired); 408 a body slower than 30 s; 409 a frame after STOP,
   or a frame or DELETE before the previous frame's answer; 413 a frame over --max-frame-bytes;
   415 a body that is declared as something other than an image; 503 all --max-sessions sessions
   open. A refused request leaves its session as it was.
@@ -109,6 +110,11 @@ def add_serve_command(subcommands) -> None:
     parser.add_argument("--batch-window", type=float, default=0.005, metavar="SECONDS",
                         help="how long a frame waits, the model being free, for other robots' frames to join its "
                              "batch (default %(default)s; 0: never waits)")
+    parser.add_argument("--heap-trim-interval", type=float, default=30.0, metavar="SECONDS",
+                        help="between batches, give the C heap's free pages back to the system every SECONDS "
+                             "(default %(default)s; 0: never). Batches of many shapes fragment the heap, and "
+                             "without it the resident size climbs while the memory in use does not; GET /health "
+                             "reports both")
     parser.add_argument("--max-steps", type=positive_int, metavar="N",
                         help="the agent says STOP past N frames (default: the released agent's 500)")
     parser.add_argument("--max-encoded-frames", type=positive_int, metavar="N",
@@ -139,6 +145,8 @@ def run_serve(args: argparse.Namespace) -> int:
         raise ConfigError(f"--body-timeout must be > 0, got {args.body_timeout}")
     if not args.batch_window >= 0:
         raise ConfigError(f"--batch-window must be >= 0, got {args.batch_window}")
+    if not args.heap_trim_interval >= 0:
+        raise ConfigError(f"--heap-trim-interval must be >= 0, got {args.heap_trim_interval}")
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port must be 0..65535, got {args.port}")
     from fnav_train.model.weights import CheckpointMismatchError
@@ -158,7 +166,8 @@ def run_serve(args: argparse.Namespace) -> int:
               max_frame_bytes=args.max_frame_bytes, session_timeout=args.session_timeout,
               max_sessions=args.max_sessions, token=token, queue_timeout=args.queue_timeout,
               body_timeout=args.body_timeout,
-              max_batch=args.max_batch, batch_window=args.batch_window, report=say,
+              max_batch=args.max_batch, batch_window=args.batch_window,
+              heap_trim_interval=args.heap_trim_interval, report=say,
               **settings)
     except (FileNotFoundError, ValueError, CheckpointMismatchError) as e:
         raise RunError(f"{PROG} serve {args.model_dir}: {e}") from None

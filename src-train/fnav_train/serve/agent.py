@@ -230,7 +230,12 @@ class FutureNavAgent:
         if len({id(episode) for episode in episodes}) != len(episodes):
             raise ValueError("an episode is given twice in one batch")
         shapes = [_frame_shape(rgb, None if encoded is None else encoded[k], k) for k, rgb in enumerate(frames)]
-        for episode, shape in zip(episodes, shapes):  # before anything changes: a refused frame leaves no trace
+        for position, (episode, shape) in enumerate(zip(episodes, shapes)):  # before anything changes: a
+            problem = self.frame_problem(shape[1], shape[0])                   # refused frame leaves no trace
+            if problem is not None:
+                from fnav_data import ImageError
+
+                raise ImageError(f"image {position} of the batch: {problem}", image=position, field="frame")
             if episode.frame_shape is not None and shape != episode.frame_shape:
                 raise ValueError(f"episode {episode.episode_id!r}: a frame of shape {shape} after frames of "
                                  f"{episode.frame_shape}; one episode's frames share one size")
@@ -300,6 +305,24 @@ class FutureNavAgent:
         from fnav_data import _core
 
         return _core.history_frames(episode.step - 1, self.max_history)
+
+    def frame_problem(self, width: int, height: int) -> str | None:
+        """Why the model cannot take a ``width`` x ``height`` frame, or None. The spatial fusion
+        merges ``merge x merge`` patches of the spatial encoder's image (its VGGT crop), so a
+        frame too flat or too narrow to give that many patch rows and columns has no spatial
+        tokens (the pixel path itself refuses one that gives no VGGT rows at all)."""
+        from fnav_data import _core
+        from fnav_data.pixels import vggt_geometry
+
+        vggt_width = self.image_options.get("vggt_width", _core.VGGT_WIDTH)
+        _, resized_width, _, cropped_height = vggt_geometry(height, width, vggt_width)
+        patch, merge = self.model.vggt.config.patch_size, self.model.merge_size
+        rows, columns = cropped_height // patch, resized_width // patch
+        if rows >= merge and columns >= merge:
+            return None
+        return (f"{width}x{height} is too far from the camera's shape for the model: the spatial encoder sees it as "
+                f"{resized_width}x{cropped_height} pixels, {columns}x{rows} patches of {patch}, and the spatial fusion "
+                f"merges {merge}x{merge} of them")
 
     # -- one step's inputs -------------------------------------------------------------------
 

@@ -21,7 +21,8 @@ the server's time from the whole frame received to the action (checking it, wait
 model behind other robots' steps, the batch that answers it); ``text`` is the policy's raw answer. Every error is
 JSON ``{"error": message}``: 400 a bad request (no instruction, one over ``max_instruction_bytes``
 or ``max_instruction_tokens``, JSON nested too deeply, an empty or undecodable frame, a frame of
-another size than the session's first or one the pixel path cannot use), 401 a missing or wrong
+another size than the session's first, one too flat or narrow for the model
+(:meth:`FutureNavAgent.frame_problem`) or one the pixel path cannot use), 401 a missing or wrong
 bearer token (when the server has one), 404 an unknown or expired session, 408 a body not received
 within ``body_timeout`` seconds, 409 a frame after STOP, or a frame or DELETE while the session's
 previous frame is still being answered, 413 a frame over ``max_frame_bytes`` or a JSON body over
@@ -86,6 +87,7 @@ from fnav_data.text import DEFAULT_SYSTEM_PROMPT
 
 from fnav_train.actions import ACTION_NAMES, STOP
 from fnav_train.serve.agent import MAX_STEPS, AgentEpisode, FutureNavAgent
+from fnav_train.serve.memory import DEFAULT_TRIM_INTERVAL, HeapTrimmer, heap_usage
 from fnav_train.errors import FnavTrainError
 
 DEFAULT_HOST = "127.0.0.1"
@@ -272,6 +274,8 @@ class RobotServer:
         batch_window: seconds the first frame waits, the model being free, for others to join it.
         max_steps: the agent's step limit (STOP from that many frames on).
         max_instruction_bytes, max_instruction_tokens: the longest instruction a session takes.
+        heap_trim_interval: seconds between two returns of the C heap's free pages to the system,
+            between batches (0: never; :mod:`fnav_train.serve.memory`).
         system_prompt: the prompt's system turn when ``tokenizer`` is not a ``ChatTokenizer``
             (default: the released one; ``None`` for a model trained without one, as the
             built-in world's recipe is).
@@ -298,6 +302,7 @@ class RobotServer:
         max_steps: int = MAX_STEPS,
         max_instruction_bytes: int = DEFAULT_MAX_INSTRUCTION_BYTES,
         max_instruction_tokens: int = DEFAULT_MAX_INSTRUCTION_TOKENS,
+        heap_trim_interval: float = DEFAULT_TRIM_INTERVAL,
         clock: Callable[[], float] = time.monotonic,
         system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
         **agent_options,
@@ -347,6 +352,8 @@ class RobotServer:
         self._batch_sizes: Counter[int] = Counter()  # model calls by frames answered; written by the model thread
         self._batch_sizes_lock = threading.Lock()
         self.split_batches = 0  # batches the model failed on, answered again a frame at a time
+        # Batches of many shapes fragment the heap: its free pages go back between batches.
+        self.heap = HeapTrimmer(heap_trim_interval)
 
     @classmethod
     def from_model_dir(cls, model_dir: str | Path, *, device="cpu", tokenizer: str | Path | None = None,
@@ -450,7 +457,10 @@ class RobotServer:
 
     def check_frame(self, session: RobotSession, size: tuple[int, int]) -> None:
         """Refuses a frame of another size (``(width, height)``) than the session's first: its
-        prompt could not hold both."""
+        prompt could not hold both; and one the model cannot take (:meth:`FutureNavAgent.frame_problem`)."""
+        problem = self.agent.frame_problem(*size)
+        if problem is not None:
+            raise BadRequest(f"the frame cannot be used: {problem}")
         if session.frame_size is not None and size != session.frame_size:
             raise BadRequest(f"the frame is {size[0]}x{size[1]}, but session {session.id}'s frames are "
                              f"{session.frame_size[0]}x{session.frame_size[1]} (its first frame's size); send every "
@@ -489,6 +499,7 @@ class RobotServer:
                 usable.append(index)
         for index, outcome in zip(usable, self._answer([steps[index] for index in usable])):
             outcomes[index] = outcome
+        self.heap.maybe_trim()
         return outcomes  # type: ignore[return-value]
 
     def _answer(self, steps: list[FrameStep]) -> list[int | Exception]:
@@ -733,8 +744,24 @@ async def _health(request: web.Request) -> web.Response:
         "kept_bytes": sum(session.kept_bytes() for session in list(server.sessions.values())),
         "max_batch": server.max_batch, "batch_window_ms": server.batch_window * 1000,
         "batches": {str(size): calls for size, calls in server.batch_sizes().items()},
-        "split_batches": server.split_batches,
+        "split_batches": server.split_batches, "memory": _memory(server),
     })
+
+
+def _memory(server: RobotServer) -> dict:
+    """The process's resident and C-heap bytes (null where the system does not say) and the trims."""
+    heap = heap_usage()
+    return {"rss_bytes": _resident_bytes(), "heap_in_use_bytes": None if heap is None else heap["in_use"],
+            "heap_free_bytes": None if heap is None else heap["free"], "heap_trims": server.heap.trims,
+            "heap_trim_interval_s": server.heap.interval}
+
+
+def _resident_bytes() -> int | None:
+    try:
+        with open("/proc/self/statm") as statm:
+            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def make_app(server: RobotServer, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
@@ -799,7 +826,7 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
           session_timeout: float = DEFAULT_SESSION_TIMEOUT, max_sessions: int = DEFAULT_MAX_SESSIONS,
           max_steps: int = MAX_STEPS, token: str | None = None, body_timeout: float = DEFAULT_BODY_TIMEOUT,
           queue_timeout: float = DEFAULT_QUEUE_TIMEOUT, max_batch: int = DEFAULT_MAX_BATCH,
-          batch_window: float = DEFAULT_BATCH_WINDOW,
+          batch_window: float = DEFAULT_BATCH_WINDOW, heap_trim_interval: float = DEFAULT_TRIM_INTERVAL,
           report: Callable[[str], None] = print, **agent_options) -> None:
     """Loads ``model_dir`` onto ``device`` and serves it on ``host:port`` until interrupted.
     ``token``: the bearer token (required unless ``host`` is loopback)."""
@@ -814,7 +841,8 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
     server = RobotServer.from_model_dir(model_dir, device=device, tokenizer=tokenizer,
                                         session_timeout=session_timeout, queue_timeout=queue_timeout,
                                         max_sessions=max_sessions, max_steps=max_steps, max_batch=max_batch,
-                                        batch_window=batch_window, **agent_options)
+                                        batch_window=batch_window, heap_trim_interval=heap_trim_interval,
+                                        **agent_options)
     parameters = sum(p.numel() for p in server.model.parameters())
     dtype = next(server.model.parameters()).dtype
     report(f"fnav-train serve: loaded {model_dir} ({parameters / 1e6:.1f}M parameters, {dtype}) on {server.device} "
