@@ -18,8 +18,7 @@ step (the median wait of one robot served one frame at a time).
 bodies from the fuzz suite, bodies trickled slower than the body timeout, frames over the size
 limit). The server's RSS (all of it, and its anonymous part) and its C heap in use (``GET /health``)
 are sampled every ``--rss-every`` seconds: the table gives their slopes after ``--warm-up``
-seconds (``--heap-trim-interval 0``: the server never gives the heap's free pages back). Every
-robot episode's answers (actions and raw texts) are checked against the same episode run by a
+seconds. Every robot episode's answers (actions and raw texts) are checked against the same episode run by a
 ``FutureNavAgent`` alone in this process: the hostile clients and the batching must change none.
 Any 5xx fails the run.
 
@@ -386,10 +385,7 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
     server = ServerProcess.start(model_dir, [*common, "--max-sessions", str(args.soak_robots + 16),
                                              "--max-frame-bytes", str(SOAK_MAX_FRAME_BYTES),
                                              "--body-timeout", str(SOAK_BODY_TIMEOUT_S),
-                                             "--max-encoded-frames", "9",
-                                             *([] if args.heap_trim_interval is None else
-                                               ["--heap-trim-interval", str(args.heap_trim_interval)])],
-                           scratch / "soak-server.log")
+                                             "--max-encoded-frames", "9"], scratch / "soak-server.log")
     counts, waits, rss = SoakCounts(), [], []
 
     async def main():
@@ -434,7 +430,6 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
         minutes.setdefault(int(t // 60), sizes)
     print("at each minute, RSS / anonymous / heap in use (MiB): " + ", ".join(
         f"{m}: " + " / ".join(f"{size / 2**20:.0f}" for size in sizes) for m, sizes in sorted(minutes.items())))
-    print(f"heap trims: {health['memory']['heap_trims']} (every {health['memory']['heap_trim_interval_s']:g} s)")
     print("hostile requests by kind and status: " + ", ".join(f"{k} x{n}" for k, n in sorted(counts.statuses.items())))
     for problem in (counts.server_errors + [f"answers unlike alone: {m}" for m in counts.mismatched])[:10]:
         print(f"  PROBLEM {problem}")
@@ -477,8 +472,6 @@ def main() -> None:
                         + ", ".join(HOSTILE_KINDS) + ")")
     parser.add_argument("--rss-every", type=float, default=5.0)
     parser.add_argument("--warm-up", type=float, default=120.0, help="soak: seconds before the RSS slope counts")
-    parser.add_argument("--heap-trim-interval", type=float,
-                        help="soak: the server's --heap-trim-interval (default: the server's; 0: never trim)")
     args = parser.parse_args()
     options = {k: v for k, v in dict(min_pixels=args.min_pixels, max_pixels=args.max_pixels,
                                      vggt_width=args.vggt_width).items() if v is not None}

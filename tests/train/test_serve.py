@@ -168,7 +168,7 @@ def test_an_episode_over_http_acts_exactly_like_the_agent_run_directly(model_dir
         assert status == 200 and health["model"] == str(model_dir) and health["device"] == "cpu"
         assert health["sessions"] == 0
         memory = health["memory"]
-        assert memory["heap_trim_interval_s"] == 30 and memory["heap_trims"] == 0 and memory["rss_bytes"] > 0
+        assert memory["rss_bytes"] > 0 and (memory["heap_in_use_bytes"] is None or memory["heap_in_use_bytes"] > 0)
         session = await open_session(client, episode_id="ep-7")
         assert (await call(client, "GET", "/health"))[1]["sessions"] == 1
         replies = await post_until_stop(client, session, frames)
@@ -786,10 +786,10 @@ def test_serve_command_defaults_are_the_servers():
 
     args = cli.build_parser().parse_args(["serve", "models/m"])
     assert (args.host, args.port, args.max_frame_bytes, args.session_timeout, args.max_sessions,
-            args.queue_timeout, args.max_batch, args.batch_window, args.body_timeout, args.heap_trim_interval) == (
+            args.queue_timeout, args.max_batch, args.batch_window, args.body_timeout) == (
         serve.DEFAULT_HOST, serve.DEFAULT_PORT, serve.DEFAULT_MAX_FRAME_BYTES, serve.DEFAULT_SESSION_TIMEOUT,
         serve.DEFAULT_MAX_SESSIONS, serve.DEFAULT_QUEUE_TIMEOUT, serve.DEFAULT_MAX_BATCH, serve.DEFAULT_BATCH_WINDOW,
-        serve.DEFAULT_BODY_TIMEOUT, serve.DEFAULT_TRIM_INTERVAL)
+        serve.DEFAULT_BODY_TIMEOUT)
 
 
 def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatch, capsys):
@@ -800,15 +800,14 @@ def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatc
     def fake_run_app(app, *, host, port, print):  # records instead of serving forever
         server = app[SERVER_KEY]
         started.update(host=host, port=port, max_steps=server.max_steps, timeout=server.session_timeout,
-                       sessions=server.max_sessions, options=dict(server.agent_options), trim=server.heap.interval,
+                       sessions=server.max_sessions, options=dict(server.agent_options),
                        system_prompt=server.chat.system_prompt, batch=(server.max_batch, server.batch_window))
 
     monkeypatch.setattr(serve.web, "run_app", fake_run_app)
     assert cli.main(["serve", str(model_dir), "--device", "cpu", "--port", "9001", "--max-steps", "3",
                      "--session-timeout", "30", "--max-sessions", "5", "--max-batch", "8", "--batch-window", "0.01",
-                     "--heap-trim-interval", "7",
                      "--pixel-threads", "3", "--min-pixels", "1024", "--max-pixels", "4096", "--vggt-width", "56"]) == 0
-    assert started == dict(host="127.0.0.1", port=9001, max_steps=3, timeout=30.0, sessions=5, trim=7.0,
+    assert started == dict(host="127.0.0.1", port=9001, max_steps=3, timeout=30.0, sessions=5,
                            options=dict(max_encoded_frames=9, threads=3, min_pixels=1024, max_pixels=4096,
                                         vggt_width=56),
                            system_prompt=DEFAULT_SYSTEM_PROMPT, batch=(8, 0.01))

@@ -110,11 +110,6 @@ def add_serve_command(subcommands) -> None:
     parser.add_argument("--batch-window", type=float, default=0.005, metavar="SECONDS",
                         help="how long a frame waits, the model being free, for other robots' frames to join its "
                              "batch (default %(default)s; 0: never waits)")
-    parser.add_argument("--heap-trim-interval", type=float, default=30.0, metavar="SECONDS",
-                        help="between batches, give the C heap's free pages back to the system every SECONDS "
-                             "(default %(default)s; 0: never). Batches of many shapes fragment the heap, and "
-                             "without it the resident size climbs while the memory in use does not; GET /health "
-                             "reports both")
     parser.add_argument("--max-steps", type=positive_int, metavar="N",
                         help="the agent says STOP past N frames (default: the released agent's 500)")
     parser.add_argument("--max-encoded-frames", type=positive_int, metavar="N",
@@ -145,8 +140,6 @@ def run_serve(args: argparse.Namespace) -> int:
         raise ConfigError(f"--body-timeout must be > 0, got {args.body_timeout}")
     if not args.batch_window >= 0:
         raise ConfigError(f"--batch-window must be >= 0, got {args.batch_window}")
-    if not args.heap_trim_interval >= 0:
-        raise ConfigError(f"--heap-trim-interval must be >= 0, got {args.heap_trim_interval}")
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port must be 0..65535, got {args.port}")
     from fnav_train.model.weights import CheckpointMismatchError
@@ -166,8 +159,7 @@ def run_serve(args: argparse.Namespace) -> int:
               max_frame_bytes=args.max_frame_bytes, session_timeout=args.session_timeout,
               max_sessions=args.max_sessions, token=token, queue_timeout=args.queue_timeout,
               body_timeout=args.body_timeout,
-              max_batch=args.max_batch, batch_window=args.batch_window,
-              heap_trim_interval=args.heap_trim_interval, report=say,
+              max_batch=args.max_batch, batch_window=args.batch_window, report=say,
               **settings)
     except (FileNotFoundError, ValueError, CheckpointMismatchError) as e:
         raise RunError(f"{PROG} serve {args.model_dir}: {e}") from None

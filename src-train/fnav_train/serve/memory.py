@@ -1,25 +1,19 @@
-"""The server process's heap: what the C allocator holds, and giving its free pages back.
+"""The server process's memory as ``GET /health`` reports it: resident bytes, and the C heap's
+bytes in use and free (glibc's ``mallinfo2``).
 
-A server that answers batches of many shapes (batch sizes, prompt lengths, frame sizes) leaves
-the C heap fragmented: glibc keeps the freed memory between live blocks and the resident size
-climbs in steps while the memory in use does not (``bench/bench_serve.py soak`` measured both).
-``malloc_trim(0)`` returns every free page inside the heap to the kernel, so the resident size
-follows the memory in use; the model thread calls it between batches every ``interval`` seconds.
-Without glibc (macOS, musl) both are unavailable and nothing is trimmed.
+The two tell a leak from a heap that only holds memory: ``bench/bench_serve.py soak`` samples
+both, and found a heap in use that grew in steps (the pixel path's per-thread buffers, held after
+damaged frames that claimed huge sizes; fixed in the core). Without glibc (macOS, musl) the heap's
+figures are None.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import threading
-import time
-from collections.abc import Callable
+import os
 
-__all__ = ["DEFAULT_TRIM_INTERVAL", "HeapTrimmer", "heap_usage"]
-
-#: Seconds between two trims of the heap (a trim of ~1 GiB takes a few milliseconds).
-DEFAULT_TRIM_INTERVAL = 30.0
+__all__ = ["heap_usage", "resident_bytes"]
 
 
 class _MallInfo2(ctypes.Structure):
@@ -30,60 +24,35 @@ class _MallInfo2(ctypes.Structure):
                  "keepcost")]
 
 
-def _glibc():
-    """The C library when it is glibc with ``mallinfo2`` and ``malloc_trim``, else None."""
+def _mallinfo2():
+    """glibc's ``mallinfo2``, or None where the C library has none."""
     name = ctypes.util.find_library("c")
     if name is None:
         return None
     try:
-        libc = ctypes.CDLL(name)
-        mallinfo2, trim = libc.mallinfo2, libc.malloc_trim
+        function = ctypes.CDLL(name).mallinfo2
     except (OSError, AttributeError):
         return None
-    mallinfo2.restype, mallinfo2.argtypes = _MallInfo2, []
-    trim.restype, trim.argtypes = ctypes.c_int, [ctypes.c_size_t]
-    return libc
+    function.restype, function.argtypes = _MallInfo2, []
+    return function
 
 
-_LIBC = _glibc()
+_MALLINFO2 = _mallinfo2()
 
 
 def heap_usage() -> dict[str, int] | None:
-    """The C heap in bytes: ``in_use`` (allocated blocks, the main heap's and the other threads'
-    arenas and the blocks mapped apart), ``free`` (freed blocks the allocator keeps, resident or
-    not); None without glibc."""
-    if _LIBC is None:
+    """The C heap in bytes: ``in_use`` (allocated blocks, in every thread's arena and the blocks
+    mapped apart) and ``free`` (freed blocks the allocator keeps); None without glibc."""
+    if _MALLINFO2 is None:
         return None
-    info = _LIBC.mallinfo2()
+    info = _MALLINFO2()
     return {"in_use": int(info.uordblks + info.hblkhd), "free": int(info.fordblks)}
 
 
-class HeapTrimmer:
-    """Gives the heap's free pages back every ``interval`` seconds (0: never), when
-    :meth:`maybe_trim` is called (by the model thread, between batches)."""
-
-    def __init__(self, interval: float = DEFAULT_TRIM_INTERVAL, clock: Callable[[], float] = time.monotonic):
-        if not interval >= 0:
-            raise ValueError(f"the heap trim interval must be >= 0 seconds, got {interval}")
-        self.interval = float(interval)
-        self.clock = clock
-        self.trims = 0
-        self._last = clock()
-        self._lock = threading.Lock()
-
-    @property
-    def available(self) -> bool:
-        return _LIBC is not None
-
-    def maybe_trim(self) -> bool:
-        """Trims if the interval has passed since the last trim; whether it did."""
-        if not self.interval or _LIBC is None:
-            return False
-        now = self.clock()
-        with self._lock:
-            if now - self._last < self.interval:
-                return False
-            self._last = now
-            self.trims += 1
-        _LIBC.malloc_trim(0)
-        return True
+def resident_bytes() -> int | None:
+    """The process's resident set size, or None where ``/proc`` does not say."""
+    try:
+        with open("/proc/self/statm") as statm:
+            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return None

@@ -87,7 +87,7 @@ from fnav_data.text import DEFAULT_SYSTEM_PROMPT
 
 from fnav_train.actions import ACTION_NAMES, STOP
 from fnav_train.serve.agent import MAX_STEPS, AgentEpisode, FutureNavAgent
-from fnav_train.serve.memory import DEFAULT_TRIM_INTERVAL, HeapTrimmer, heap_usage
+from fnav_train.serve.memory import heap_usage, resident_bytes
 from fnav_train.errors import FnavTrainError
 
 DEFAULT_HOST = "127.0.0.1"
@@ -274,8 +274,6 @@ class RobotServer:
         batch_window: seconds the first frame waits, the model being free, for others to join it.
         max_steps: the agent's step limit (STOP from that many frames on).
         max_instruction_bytes, max_instruction_tokens: the longest instruction a session takes.
-        heap_trim_interval: seconds between two returns of the C heap's free pages to the system,
-            between batches (0: never; :mod:`fnav_train.serve.memory`).
         system_prompt: the prompt's system turn when ``tokenizer`` is not a ``ChatTokenizer``
             (default: the released one; ``None`` for a model trained without one, as the
             built-in world's recipe is).
@@ -302,7 +300,6 @@ class RobotServer:
         max_steps: int = MAX_STEPS,
         max_instruction_bytes: int = DEFAULT_MAX_INSTRUCTION_BYTES,
         max_instruction_tokens: int = DEFAULT_MAX_INSTRUCTION_TOKENS,
-        heap_trim_interval: float = DEFAULT_TRIM_INTERVAL,
         clock: Callable[[], float] = time.monotonic,
         system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
         **agent_options,
@@ -352,8 +349,6 @@ class RobotServer:
         self._batch_sizes: Counter[int] = Counter()  # model calls by frames answered; written by the model thread
         self._batch_sizes_lock = threading.Lock()
         self.split_batches = 0  # batches the model failed on, answered again a frame at a time
-        # Batches of many shapes fragment the heap: its free pages go back between batches.
-        self.heap = HeapTrimmer(heap_trim_interval)
 
     @classmethod
     def from_model_dir(cls, model_dir: str | Path, *, device="cpu", tokenizer: str | Path | None = None,
@@ -499,7 +494,6 @@ class RobotServer:
                 usable.append(index)
         for index, outcome in zip(usable, self._answer([steps[index] for index in usable])):
             outcomes[index] = outcome
-        self.heap.maybe_trim()
         return outcomes  # type: ignore[return-value]
 
     def _answer(self, steps: list[FrameStep]) -> list[int | Exception]:
@@ -744,24 +738,15 @@ async def _health(request: web.Request) -> web.Response:
         "kept_bytes": sum(session.kept_bytes() for session in list(server.sessions.values())),
         "max_batch": server.max_batch, "batch_window_ms": server.batch_window * 1000,
         "batches": {str(size): calls for size, calls in server.batch_sizes().items()},
-        "split_batches": server.split_batches, "memory": _memory(server),
+        "split_batches": server.split_batches, "memory": _memory(),
     })
 
 
-def _memory(server: RobotServer) -> dict:
-    """The process's resident and C-heap bytes (null where the system does not say) and the trims."""
+def _memory() -> dict:
+    """The process's resident and C-heap bytes (null where the system does not say)."""
     heap = heap_usage()
-    return {"rss_bytes": _resident_bytes(), "heap_in_use_bytes": None if heap is None else heap["in_use"],
-            "heap_free_bytes": None if heap is None else heap["free"], "heap_trims": server.heap.trims,
-            "heap_trim_interval_s": server.heap.interval}
-
-
-def _resident_bytes() -> int | None:
-    try:
-        with open("/proc/self/statm") as statm:
-            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        return None
+    return {"rss_bytes": resident_bytes(), "heap_in_use_bytes": None if heap is None else heap["in_use"],
+            "heap_free_bytes": None if heap is None else heap["free"]}
 
 
 def make_app(server: RobotServer, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
@@ -826,7 +811,7 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
           session_timeout: float = DEFAULT_SESSION_TIMEOUT, max_sessions: int = DEFAULT_MAX_SESSIONS,
           max_steps: int = MAX_STEPS, token: str | None = None, body_timeout: float = DEFAULT_BODY_TIMEOUT,
           queue_timeout: float = DEFAULT_QUEUE_TIMEOUT, max_batch: int = DEFAULT_MAX_BATCH,
-          batch_window: float = DEFAULT_BATCH_WINDOW, heap_trim_interval: float = DEFAULT_TRIM_INTERVAL,
+          batch_window: float = DEFAULT_BATCH_WINDOW,
           report: Callable[[str], None] = print, **agent_options) -> None:
     """Loads ``model_dir`` onto ``device`` and serves it on ``host:port`` until interrupted.
     ``token``: the bearer token (required unless ``host`` is loopback)."""
@@ -841,8 +826,7 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
     server = RobotServer.from_model_dir(model_dir, device=device, tokenizer=tokenizer,
                                         session_timeout=session_timeout, queue_timeout=queue_timeout,
                                         max_sessions=max_sessions, max_steps=max_steps, max_batch=max_batch,
-                                        batch_window=batch_window, heap_trim_interval=heap_trim_interval,
-                                        **agent_options)
+                                        batch_window=batch_window, **agent_options)
     parameters = sum(p.numel() for p in server.model.parameters())
     dtype = next(server.model.parameters()).dtype
     report(f"fnav-train serve: loaded {model_dir} ({parameters / 1e6:.1f}M parameters, {dtype}) on {server.device} "
