@@ -148,6 +148,24 @@ class ServerProcess:
             raise RuntimeError(f"no VmRSS or RssAnon in /proc/{self.process.pid}/status")
         return fields["VmRSS"], fields["RssAnon"]
 
+    def anonymous_by_mapping(self) -> dict[str, int]:
+        """The resident anonymous bytes by mapping (``/proc/PID/smaps``): the main heap (``brk``),
+        and the other anonymous mappings by size (CPython's object arenas are 1 MiB; glibc's thread
+        arenas and thread stacks are larger)."""
+        kinds: dict[str, int] = {}
+        kind = None
+        for line in Path(f"/proc/{self.process.pid}/smaps").read_text().splitlines():
+            fields = line.split()
+            if not fields[0].endswith(":"):  # a mapping's header: start-end perms offset device inode [path]
+                start, end = (int(address, 16) for address in fields[0].split("-"))
+                size, path = end - start, fields[5] if len(fields) > 5 else ""
+                kind = ("main heap" if path == "[heap]" else None if path else
+                        "mappings of 1 MiB or less" if size <= 2**20 else
+                        "mappings of 1-8 MiB" if size < 8 * 2**20 else "mappings of 8 MiB or more")
+            elif fields[0] == "Anonymous:" and kind is not None:
+                kinds[kind] = kinds.get(kind, 0) + int(fields[1]) * 1024
+        return kinds
+
     def stop(self) -> None:
         self.process.terminate()
         try:
@@ -386,7 +404,7 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
                                              "--max-frame-bytes", str(SOAK_MAX_FRAME_BYTES),
                                              "--body-timeout", str(SOAK_BODY_TIMEOUT_S),
                                              "--max-encoded-frames", "9"], scratch / "soak-server.log")
-    counts, waits, rss = SoakCounts(), [], []
+    counts, waits, rss, mappings = SoakCounts(), [], [], {}
 
     async def main():
         deadline = time.monotonic() + args.soak_seconds
@@ -398,6 +416,8 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
                 async with client.get("/health") as reply:
                     heap = (await reply.json())["memory"]["heap_in_use_bytes"]
                 rss.append((time.monotonic() - begin, *server.rss_bytes(), heap if heap is not None else float("nan")))
+                if "after warm-up" not in mappings and rss[-1][0] >= args.warm_up:
+                    mappings["after warm-up"] = server.anonymous_by_mapping()
                 await asyncio.sleep(args.rss_every)
 
         async with ClientSession(server.url, timeout=ClientTimeout(total=120)) as client:
@@ -410,6 +430,7 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
     try:
         asyncio.run(main())
         health = server.health()
+        mappings["at the end"] = server.anonymous_by_mapping()
     finally:
         server.stop()
     after = [sample for sample in rss if sample[0] >= args.warm_up]
@@ -430,6 +451,11 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
         minutes.setdefault(int(t // 60), sizes)
     print("at each minute, RSS / anonymous / heap in use (MiB): " + ", ".join(
         f"{m}: " + " / ".join(f"{size / 2**20:.0f}" for size in sizes) for m, sizes in sorted(minutes.items())))
+    if len(mappings) == 2:
+        first, last = mappings["after warm-up"], mappings["at the end"]
+        print("anonymous resident MiB by mapping, after warm-up -> at the end: " + ", ".join(
+            f"{kind} {first.get(kind, 0) / 2**20:.1f} -> {last.get(kind, 0) / 2**20:.1f}"
+            for kind in sorted(set(first) | set(last))))
     print("hostile requests by kind and status: " + ", ".join(f"{k} x{n}" for k, n in sorted(counts.statuses.items())))
     for problem in (counts.server_errors + [f"answers unlike alone: {m}" for m in counts.mismatched])[:10]:
         print(f"  PROBLEM {problem}")

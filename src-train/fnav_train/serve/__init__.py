@@ -6,6 +6,7 @@
   one episode or many at once, and ``run_agent`` (the agent of a run's model);
 - :mod:`.server`: ``fnav-train serve``, an exported model to robots over HTTP, one agent per
   episode (``RobotServer``, ``make_app``);
+- :mod:`.memory`: the server process's resident bytes and C heap, as ``GET /health`` reports them;
 - :mod:`.habitat`: the agent as a Habitat VLN-CE agent (``HabitatAgent`` in process,
   ``RemoteHabitatAgent`` through ``fnav-train serve`` from the release's Python 3.9), and the
   release's evaluation loop (``evaluate_vlnce``; ``python -m fnav_train.serve.habitat``).

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import sys
 import types
 from pathlib import Path
@@ -101,6 +102,9 @@ def main(annotations: str, data_path: str, processor_dir: str, out: str) -> None
     model_max_length = json.loads(Path(processor_dir, "tokenizer_config.json").read_text())["model_max_length"]
     tokenizer = transformers.AutoTokenizer.from_pretrained(
         processor_dir, model_max_length=model_max_length, padding_side="right", use_fast=False)
+    # The released dataset shuffles its samples with Python's unseeded RNG: seeded, the first two
+    # (batch-pair.pt) are the same two every run, of different lengths, so the pair has padding.
+    random.seed(0)
     dataset = LazySupervisedDatasetObsHead(tokenizer=tokenizer, data_args=data_args, vggt_features_path=None)
     collator = DataCollatorForObsHead(tokenizer=tokenizer)
     os.makedirs(out, exist_ok=True)
