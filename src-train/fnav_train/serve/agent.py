@@ -230,8 +230,9 @@ class FutureNavAgent:
         if len({id(episode) for episode in episodes}) != len(episodes):
             raise ValueError("an episode is given twice in one batch")
         shapes = [_frame_shape(rgb, None if encoded is None else encoded[k], k) for k, rgb in enumerate(frames)]
-        for position, (episode, shape) in enumerate(zip(episodes, shapes)):  # before anything changes: a
-            problem = self.frame_problem(shape[1], shape[0])                   # refused frame leaves no trace
+        # Before anything changes: a refused frame leaves no trace.
+        for position, (episode, shape) in enumerate(zip(episodes, shapes)):
+            problem = self.frame_problem(shape[1], shape[0])
             if problem is not None:
                 from fnav_data import ImageError
 
