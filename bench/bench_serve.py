@@ -414,8 +414,10 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
             begin = time.monotonic()
             while time.monotonic() < deadline:
                 async with client.get("/health") as reply:
-                    heap = (await reply.json())["memory"]["heap_in_use_bytes"]
-                rss.append((time.monotonic() - begin, *server.rss_bytes(), heap if heap is not None else float("nan")))
+                    memory = (await reply.json())["memory"]
+                heap = [memory[key] if memory[key] is not None else float("nan")
+                        for key in ("heap_in_use_bytes", "heap_free_bytes")]
+                rss.append((time.monotonic() - begin, *server.rss_bytes(), *heap))
                 if "after warm-up" not in mappings and rss[-1][0] >= args.warm_up:
                     mappings["after warm-up"] = server.anonymous_by_mapping()
                 await asyncio.sleep(args.rss_every)
@@ -439,17 +441,17 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
     print("| episodes | steps | steps/s | wait p50 / p99 / max (ms) | mean batch | split batches | answers unlike "
           f"alone | 5xx | RSS after {args.warm_up:g} s: first / last / max (MiB) | RSS slope (MiB/min) | "
           "anonymous: first / last / max (MiB) | anonymous slope (MiB/min) | heap in use: first / last / max (MiB) "
-          "| heap in use slope (MiB/min) |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| heap in use slope (MiB/min) | heap free: first / last / max (MiB) | heap free slope (MiB/min) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     p50, p99, longest = np.percentile(np.array(waits) * 1000, [50, 99, 100]) if waits else (float("nan"),) * 3
     print(f"| {counts.episodes} | {counts.steps} | {counts.steps / args.soak_seconds:.1f} | {p50:.1f} / {p99:.1f} / "
           f"{longest:.1f} | {answered / max(1, calls):.1f} | {health['split_batches']} | {len(counts.mismatched)} | "
           f"{len(counts.server_errors)} | {memory_columns(after, 1)} | {memory_columns(after, 2)} | "
-          f"{memory_columns(after, 3)} |")
+          f"{memory_columns(after, 3)} | {memory_columns(after, 4)} |")
     minutes = {}
     for t, *sizes in rss:
         minutes.setdefault(int(t // 60), sizes)
-    print("at each minute, RSS / anonymous / heap in use (MiB): " + ", ".join(
+    print("at each minute, RSS / anonymous / heap in use / heap free (MiB): " + ", ".join(
         f"{m}: " + " / ".join(f"{size / 2**20:.0f}" for size in sizes) for m, sizes in sorted(minutes.items())))
     if len(mappings) == 2:
         first, last = mappings["after warm-up"], mappings["at the end"]
@@ -463,7 +465,7 @@ def soak(model_dir: Path, common: list[str], options: dict, args, scratch: Path)
         raise SystemExit(1)
 
 
-def memory_columns(samples: list[tuple[float, int, int, float]], column: int) -> str:
+def memory_columns(samples: list[tuple[float, int, int, float, float]], column: int) -> str:
     """"first / last / max | slope" (MiB, MiB per minute) of one column of the RSS samples."""
     if len(samples) < 3:
         return "n/a | n/a"
@@ -488,8 +490,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=12, help="load: frames per robot (default %(default)s)")
     parser.add_argument("--rounds", type=int, default=3, help="load: rounds (default %(default)s)")
     parser.add_argument("--max-batch", type=int, default=16, help="load: the batched servers' (default %(default)s)")
-    parser.add_argument("--windows", type=lambda text: [float(n) for n in text.split(",")], default=[0.005],
-                        help="load: batch windows in seconds, one batched server each (default 0.005)")
+    parser.add_argument("--windows", type=lambda text: [float(n) for n in text.split(",")], default=[0.01],
+                        help="load: batch windows in seconds, one batched server each (default 0.01, the server's)")
     parser.add_argument("--soak-seconds", type=float, default=600)
     parser.add_argument("--soak-robots", type=int, default=16)
     parser.add_argument("--hostile-clients", type=int, default=2)

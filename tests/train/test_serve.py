@@ -289,6 +289,65 @@ def test_concurrent_sessions_are_answered_in_batches_each_exactly_as_alone(make_
     assert health["batch_window_ms"] == 50
 
 
+def test_the_batch_window_waits_only_for_frames_expected_within_it(make_server):
+    """The first frame waits for the frames the server expects within the window (a fleet's,
+    answered together; a body arriving; the next episode of a robot answered STOP) and for
+    nothing else: not for a robot streaming at a camera's rate whose frame is not due yet, nor
+    for one overdue by more than the window or one trickling its body."""
+    from fnav_train.serve.server import FrameStep, StepBatcher
+
+    server = make_server(batch_window=0.010)
+    batcher = StepBatcher(server)
+    now = time.monotonic()
+    deadline = now + server.batch_window
+
+    def session(answered_ago: float, reply_gap: float = 0.0, receiving_for: float | None = None):
+        opened = server.open_session(INSTRUCTION)
+        opened.answered_at, opened.reply_gap = now - answered_ago, reply_gap
+        if receiving_for is not None:
+            opened.busy, opened.frame_started = True, now - receiving_for
+        return opened
+
+    frame = jpeg_frames(1, seed=0)[0]
+    first = session(0.001, receiving_for=0.0005)
+    batcher.waiting.append((FrameStep(first, encoded=frame), None))
+    assert batcher._expected_until(now, deadline) is None  # a lone robot's batch starts at once
+    session(0.100, reply_gap=0.450)  # a camera-rate robot, due in 350 ms
+    session(5.0, reply_gap=0.002)  # answered 5 s ago, silent since
+    session(2.0, receiving_for=1.0)  # trickling its body
+    assert batcher._expected_until(now, deadline) is None
+    arriving = session(0.004, receiving_for=0.003)  # its body is arriving
+    arriving_until = arriving.frame_started + server.batch_window
+    assert batcher._expected_until(now, deadline) == pytest.approx(arriving_until, abs=1e-9)
+    answered = session(0.001, reply_gap=0.002, receiving_for=0.050)  # answered with the first one: due in 1 ms
+    assert answered.busy  # its reply not sent yet: still answered, not arriving
+    assert batcher._expected_until(now, deadline) == pytest.approx(arriving_until, abs=1e-9)
+    batcher.waiting.append((FrameStep(arriving, encoded=frame), None))  # it arrived; the other is due in 1 ms
+    assert batcher._expected_until(now, deadline) == pytest.approx(deadline, abs=1e-9)
+    batcher.waiting.append((FrameStep(answered, encoded=frame), None))
+    assert batcher._expected_until(now, deadline) is None
+    stopped = session(0.002, reply_gap=0.001)  # STOP was its answer: its robot's next episode is due
+    stopped.stopped_at = 3
+    assert batcher._expected_until(now, deadline) == pytest.approx(stopped.next_frame_at() + server.batch_window,
+                                                                   abs=1e-9)
+
+
+def test_a_lone_robot_does_not_wait_for_the_batch_window(make_server):
+    server = make_server(max_steps=40, batch_window=2.0)
+    frames = jpeg_frames(3, seed=3)
+
+    async def scenario(client):
+        session = await open_session(client)
+        replies = [(await post_frame(client, session, frame))[1] for frame in frames]
+        return replies, (await call(client, "GET", "/health"))[1]
+
+    started = time.monotonic()
+    replies, health = over_http(server, scenario)
+    assert time.monotonic() - started < 2.0, replies  # a window's wait would be 2 s a frame
+    assert all(reply["latency_ms"] < 1000 for reply in replies), replies
+    assert health_batches(health) == {1: 3}, health
+
+
 def test_a_batch_that_fails_leaves_every_episode_as_it_was(loaded, model_dir, monkeypatch):
     """The model failing on a batch (here in the language model, after every frame of the batch
     was encoded and streamed) puts each episode back: answered again, alone or batched, each goes

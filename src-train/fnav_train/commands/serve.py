@@ -107,9 +107,10 @@ def add_serve_command(subcommands) -> None:
                         help="sessions open at once; more are refused with 503 (default %(default)s)")
     parser.add_argument("--max-batch", type=positive_int, default=16, metavar="N",
                         help="the most robots' frames answered in one batched model call (default %(default)s)")
-    parser.add_argument("--batch-window", type=float, default=0.005, metavar="SECONDS",
-                        help="how long a frame waits, the model being free, for other robots' frames to join its "
-                             "batch (default %(default)s; 0: never waits)")
+    parser.add_argument("--batch-window", type=float, default=0.01, metavar="SECONDS",
+                        help="the longest a frame waits, the model being free, for the frames expected to join its "
+                             "batch: those of robots answered with it, a body arriving, a new session's first; a lone "
+                             "robot waits for none (default %(default)s; 0: never waits)")
     parser.add_argument("--max-steps", type=positive_int, metavar="N",
                         help="the agent says STOP past N frames (default: the released agent's 500)")
     parser.add_argument("--max-encoded-frames", type=positive_int, metavar="N",

@@ -38,9 +38,13 @@ worker) and answers the sessions' frames together, as inference engines batch co
 requests: frames waiting for the model are answered in one batched model call
 (:meth:`FutureNavAgent.act_batch`, the batched closed loop's: one vision-tower call per frame
 size, one left-padded language-model batch), up to ``max_batch`` frames, first come first
-served. When the model is free, the first frame waits up to ``batch_window`` seconds for others
-to join (a fleet's frames arrive milliseconds apart; a lone robot loses at most the window), and
-frames that arrive while a batch runs make the next one. Each session's answers are those it
+served. When the model is free, the first frame waits at most ``batch_window`` seconds for the
+frames the server expects within it, and for no other: a session's next frame is expected as
+long after its last answer as its last frame came after the answer before (robots answered
+together post their next frames together, milliseconds apart; a robot streaming at a camera's
+rate, a frame period later), a frame whose body is arriving, and a new session's first frame.
+So a lone robot waits for nothing, and a late robot holds a batch back at most the window.
+Frames that arrive while a batch runs make the next one. Each session's answers are those it
 gets served alone; a frame the pixel path refuses (its bytes do not decode, or its geometry
 cannot be used) is answered 400 and the rest of its batch in one call again, and a batch the model fails on is
 answered one frame at a time, so one session's failure is its own and the others are as they
@@ -107,9 +111,10 @@ DEFAULT_BODY_TIMEOUT = 30.0
 DEFAULT_QUEUE_TIMEOUT = 60.0
 #: The most frames one model call answers (bench/bench_serve.py: 16 robots in one batch).
 DEFAULT_MAX_BATCH = 16
-#: Seconds the first frame waits, the model being free, for other robots' frames to join its
-#: batch (robots answered together post their next frames ~1-3 ms apart on a LAN).
-DEFAULT_BATCH_WINDOW = 0.005
+#: The most seconds the first frame waits, the model being free, for frames expected to join its
+#: batch: a fleet answered together posts its next frames a few ms apart (bench/bench_serve.py on
+#: 2 shared cores: 5 ms split 16 robots' frames into two batches in some runs, 10 ms in none).
+DEFAULT_BATCH_WINDOW = 0.010
 #: Threads that decode and resize a batch's frames for the model (the model waits meanwhile).
 DEFAULT_PIXEL_THREADS = min(8, os.cpu_count() or 1)
 #: Where ``fnav-train serve`` reads the bearer token when ``--token`` is not given.
@@ -224,6 +229,24 @@ class RobotSession:
     busy: bool = False  # a frame is being answered
     stopped_at: int | None = None  # the step that returned STOP
     frame_size: tuple[int, int] | None = None  # (width, height) of its first frame, which every frame keeps
+    # When its frames come, for the batch window (time.monotonic): its last answer (or its opening),
+    # the seconds from that to its next frame's request, and when the frame now arriving began.
+    answered_at: float = field(default_factory=time.monotonic)
+    reply_gap: float = 0.0
+    frame_started: float = 0.0
+
+    def frame_begins(self, now: float) -> None:
+        """A frame's request for this session began at ``now``."""
+        self.frame_started, self.reply_gap = now, max(0.0, now - self.answered_at)
+
+    def next_frame_at(self) -> float:
+        """When its next frame began arriving, if it has since its last answer; else when it is
+        expected to: as long after that answer as the last frame came after the answer before
+        (robots answered together send their next frames together; a robot streaming at a
+        camera's rate, a frame period after its answer)."""
+        if self.frame_started > self.answered_at:
+            return self.frame_started
+        return self.answered_at + self.reply_gap
 
     @property
     def steps(self) -> int:
@@ -271,7 +294,8 @@ class RobotServer:
         session_timeout: seconds a session may sit idle before it expires.
         max_sessions: sessions open at once; more are refused (503).
         max_batch: the most frames answered in one model call.
-        batch_window: seconds the first frame waits, the model being free, for others to join it.
+        batch_window: the most seconds the first frame waits, the model being free, for frames
+            expected to join it (:meth:`StepBatcher._expected_until`).
         max_steps: the agent's step limit (STOP from that many frames on).
         max_instruction_bytes, max_instruction_tokens: the longest instruction a session takes.
         system_prompt: the prompt's system turn when ``tokenizer`` is not a ``ChatTokenizer``
@@ -561,7 +585,7 @@ class StepBatcher:
                 while not self.waiting:
                     self.arrived.clear()
                     await self.arrived.wait()
-                await self._gather(loop)
+                await self._gather()
                 count = min(len(self.waiting), self.server.max_batch)
                 batch = [self.waiting.popleft() for _ in range(count)]
                 try:
@@ -570,7 +594,9 @@ class StepBatcher:
                 except Exception as error:  # never the batcher's end: the others keep being answered
                     log.exception("a batch of %d frames failed", len(batch))
                     outcomes = [error] * len(batch)
-                for (_, future), outcome in zip(batch, outcomes):
+                answered_at = time.monotonic()
+                for (step, future), outcome in zip(batch, outcomes):
+                    step.session.answered_at = answered_at
                     if future.done():
                         continue
                     if isinstance(outcome, BaseException):
@@ -583,16 +609,38 @@ class StepBatcher:
                 future.cancel()
             self.waiting.clear()
 
-    async def _gather(self, loop: asyncio.AbstractEventLoop) -> None:
-        """Waits up to the batch window for more frames, until ``max_batch`` are waiting."""
-        deadline = loop.time() + self.server.batch_window
+    async def _gather(self) -> None:
+        """Waits, at most the batch window, for the frames expected within it (:meth:`_expected_until`),
+        until ``max_batch`` are waiting: a batch starts as soon as no other frame is expected (a
+        lone robot waits for nothing), and a robot that is late, or sent no frame, holds it back
+        at most the window."""
+        deadline = time.monotonic() + self.server.batch_window
         while len(self.waiting) < self.server.max_batch:
-            left = deadline - loop.time()
-            if left <= 0:
+            now = time.monotonic()
+            until = self._expected_until(now, deadline)
+            if until is None or until <= now:
                 return
             self.arrived.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.arrived.wait(), left)
+                await asyncio.wait_for(self.arrived.wait(), max(0.0, until - now))
+
+    def _expected_until(self, now: float, deadline: float) -> float | None:
+        """Until when a frame not yet waiting is worth waiting for (None: none is): the next frame
+        of each session not waiting whose :meth:`RobotSession.next_frame_at` lies between a
+        window ago and ``deadline`` (a body arriving for at most a window; a robot answered with
+        the others, due in milliseconds; for a session that ended with STOP, its robot's next
+        episode's first frame), each waited for until a window after it was due. A session
+        answered by the batch just run counts as answered, though its reply is still being sent."""
+        window = self.server.batch_window
+        waiting = {id(step.session) for step, _ in self.waiting}
+        until = None
+        for session in self.server.sessions.values():
+            if id(session) in waiting:
+                continue
+            due = session.next_frame_at()
+            if now - window <= due <= deadline:
+                until = min(deadline, due + window) if until is None else min(until, due + window)
+        return until
 
 
 # ----------------------------------------------------------------------------- HTTP
@@ -696,6 +744,7 @@ async def _post_frame(request: web.Request) -> web.Response:
     if request.content_length is not None and request.content_length > max_bytes:
         raise FrameTooLarge(f"the frame is {request.content_length} bytes, more than the limit of {max_bytes}")
     session.busy = True  # before the first await: a second frame meanwhile is refused, not interleaved
+    session.frame_begins(time.monotonic())
     answered: asyncio.Future | None = None
 
     def release(_=None) -> None:
