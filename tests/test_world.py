@@ -8,6 +8,7 @@ import hashlib
 import io
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -133,6 +134,31 @@ def test_files_have_the_vlnce_and_streamvln_layouts(world):
     info = load_world(world)
     assert {r["scene_id"].split("/")[1] for r in unseen} == set(info["unseen_houses"])
     assert not set(info["unseen_houses"]) & {r["scene_id"].split("/")[1] for r in episodes}
+
+
+def test_the_tuning_split_has_houses_of_its_own_and_changes_no_other_split(world, tmp_path):
+    # The fixture's world has the default tuning houses and no val_tune episodes; this one fewer
+    # tuning houses and some episodes there.
+    tuned = replace(SMALL, tune_houses=1, episodes={**SMALL.episodes, "val_tune": 3})
+    out = tmp_path / "tuned"
+    synth_world(out, tuned, workers=1, progress=False)
+    for path in sorted(p for p in world.rglob("*") if p.is_file() and p.name != "world.json"):
+        assert path.read_bytes() == (out / path.relative_to(world)).read_bytes(), path.relative_to(world)
+    before, after = load_world(world), load_world(out)
+    shared = SMALL.train_houses + SMALL.unseen_houses
+    assert after["houses"][:shared] == before["houses"][:shared]
+    assert (after["train_houses"], after["unseen_houses"]) == (before["train_houses"], before["unseen_houses"])
+    assert len(after["tune_houses"]) == 1
+    assert not set(after["tune_houses"]) & (set(after["train_houses"]) | set(after["unseen_houses"]))
+    tune = json.loads(gzip.decompress((out / "vlnce/val_tune/val_tune.json.gz").read_bytes()))["episodes"]
+    assert {r["scene_id"].split("/")[1] for r in tune} == set(after["tune_houses"])
+    assert [r["episode_id"] for r in tune] == [300001, 300002, 300003]
+    env = WorldEnvironment(out, "val_tune")  # the closed loop replays it like any split
+    episode = env.episodes()[0]
+    first = sorted((out / "frames/val_tune" / str(episode.episode_id)).iterdir())[0]
+    assert np.array_equal(env.reset(episode), np.asarray(Image.open(first)))
+    with pytest.raises(ValueError, match="val_tune has episodes but no houses"):
+        synth_world(tmp_path / "none", replace(tuned, tune_houses=0), workers=1, progress=False)
 
 
 def test_instructions_name_the_goal_room_or_landmark(world):

@@ -49,9 +49,10 @@ logging:
 checkpoint:
   every: 700
   keep_last: 1
-# The learning curve: closed loop on the first 24 held-out episodes every 700 steps (set eval.world
-# to the world; demo.sh does). About 15 s each on 2 cores.
+# The learning curve: closed loop on the first 24 episodes of the tuning split (held-out houses of
+# its own, neither the training houses nor val_unseen's, which is only reported) every 700 steps
+# (set eval.world to the world; demo.sh does). About 15 s each on 2 cores.
 eval:
-  split: val_unseen
+  split: val_tune
   episodes: 24
   every: 700

@@ -59,7 +59,7 @@ def reported(tmp_path_factory):
     other = root / "other" / "run"
     settings = [f"data.datasets=[{shards}]", f"model.spatial_weights={root / 'vggt-tiny.safetensors'}",
                 "schedule.total_steps=2", "schedule.warmup_steps=1", "checkpoint.every=2", "model.init_seed=1",
-                f"eval.world={world}", "eval.episodes=3", "eval.max_steps=12",
+                f"eval.world={world}", "eval.split=val_unseen", "eval.episodes=3", "eval.max_steps=12",
                 "data.num_workers=0", "logging.tensorboard=false", "logging.progress_bar=false"]
     assert cli.main(["train", "--config", str(run / "config.yaml"), "--out", str(other),
                      *[part for setting in settings for part in ("--set", setting)]]) == 0

@@ -50,8 +50,8 @@ def world_run(tmp_path_factory):
     """A world of a few episodes, its shards with tiny-VGGT targets, and a 2-step run on them."""
     world, _, run = tiny_world_run(
         tmp_path_factory.mktemp("world-run"),
-        WorldOptions(seed=5, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 2}, rooms=(1, 2),
-                     path_m=(2.0, 4.0)),
+        WorldOptions(seed=5, train_houses=1, unseen_houses=1, tune_houses=1,
+                     episodes={"train": 3, "val_unseen": 2, "val_tune": 2}, rooms=(1, 2), path_m=(2.0, 4.0)),
         history=TRAIN_HISTORY, config="smoke-cpu.yaml", settings=["data.num_workers=0"])
     return world, run
 
@@ -125,6 +125,20 @@ def test_loader_gives_each_samples_previous_frame_gap(world_run):
     assert "previous_frame_gap" not in plain.__getitems__([0])
 
 
+def test_training_refuses_a_learning_curve_split_the_world_lacks_before_the_first_step(world_run, tmp_path,
+                                                                                        capsys):
+    world, run = world_run
+    settings = [f"data.datasets=[{run.parent / 'train'}]",
+                f"model.spatial_weights={run.parent / 'vggt-tiny.safetensors'}", f"eval.world={world}",
+                "eval.split=val_seen"]
+    args = ["train", "--config", str(SMOKE), "--out", str(tmp_path / "run"),
+            *[part for setting in settings for part in ("--set", setting)]]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert f"eval.split: {world} has no val_seen episodes (its splits: train, val_tune, val_unseen)" in err
+    assert not (tmp_path / "run" / "log.jsonl").exists()
+
+
 def test_open_loop_splits_inverse_dynamics_by_frame_gap(world_run, capsys):
     _, run = world_run
     assert cli.main(["eval", str(run)]) == 0
@@ -159,15 +173,16 @@ def test_episodes_side_by_side_give_each_episode_what_it_gets_alone(world_run, t
 
 
 def test_closed_loop_while_training_logs_the_learning_curve_and_leaves_resume_exact(world_run, tmp_path, capsys):
-    """eval.world: every eval.every steps the model drives the world's episodes and the log line
-    of that step carries SR/SPL/OS/NE; plot draws the curve. The evaluation draws on no random
-    state, so a run stopped after an evaluation and resumed logs the losses of one that was not."""
+    """eval.world: every eval.every steps the model drives the episodes of the world's tuning split
+    (eval.split's default) and the log line of that step carries SR/SPL/OS/NE; plot draws the
+    curve. The evaluation draws on no random state, so a run stopped after an evaluation and
+    resumed logs the losses of one that was not."""
     world, run = world_run
     train = run.parent / "train"
     weights = run.parent / "vggt-tiny.safetensors"
     settings = [f"data.datasets=[{train}]", f"model.spatial_weights={weights}", "schedule.total_steps=4",
                 "schedule.warmup_steps=1", "checkpoint.every=2", "data.num_workers=0", "logging.tensorboard=false",
-                "logging.progress_bar=false", "logging.every=1", f"eval.world={world}", "eval.split=val_unseen",
+                "logging.progress_bar=false", "logging.every=1", f"eval.world={world}",
                 "eval.episodes=2", "eval.every=2", "eval.max_steps=5"]
     flags = [part for setting in settings for part in ("--set", setting)]
     whole, stopped = tmp_path / "whole", tmp_path / "stopped"
@@ -175,8 +190,8 @@ def test_closed_loop_while_training_logs_the_learning_curve_and_leaves_resume_ex
     records = [json.loads(line) for line in (whole / "log.jsonl").read_text().splitlines()]
     curve = {r["step"]: r["closed_loop"] for r in records if "closed_loop" in r}
     assert sorted(curve) == [2, 4] and all(c["episodes"] == 2 and 0 <= c["success"] <= 1 for c in curve.values())
-    assert "step 2: closed loop on 2 val_unseen episodes" in capsys.readouterr().err
-    assert len(list((whole / "eval" / "during_training" / "step-0000004" / "model").glob("2*.json"))) == 2
+    assert "step 2: closed loop on 2 val_tune episodes" in capsys.readouterr().err
+    assert len(list((whole / "eval" / "during_training" / "step-0000004" / "model").glob("3000*.json"))) == 2
     assert cli.main(["plot", str(whole)]) == 0 and (whole / "plots" / "losses.png").read_bytes()[:8] == PNG_MAGIC
 
     assert cli.main(["train", "--config", str(SMOKE), "--out", str(stopped), *flags, "--until-step", "2"]) == 0

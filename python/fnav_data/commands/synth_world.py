@@ -19,7 +19,9 @@ def add_synth_world_command(subcommands) -> None:
             (episodes json.gz, _gt.json.gz, step_NNNN_ACTION frames) and, for the train split, the
             StreamVLN layout; world.json lets fnav_data.world.WorldEnvironment (closed loop) and
             `fnav-train eval --world` replay it. Deterministic by --seed at any --workers.
-            val_unseen episodes are in held-out houses."""),
+            val_unseen episodes are in held-out houses; val_tune episodes in held-out houses of
+            their own, neither the training houses nor val_unseen's: choose recipes and
+            hyper-parameters on val_tune and only report val_unseen."""),
         epilog=textwrap.dedent("""\
             example:
               fnav-data synth-world worlds/w0 --episodes train=160,val_seen=24,val_unseen=40
@@ -31,12 +33,14 @@ def add_synth_world_command(subcommands) -> None:
     world = WorldOptions()  # the defaults' one home
     episodes = ",".join(f"{split}={n}" for split, n in world.episodes.items())
     w.add_argument("--episodes", type=_split_counts, default=dict(world.episodes), metavar="SPLIT=N,...",
-                   help=f"episodes per split: train, val_seen, val_unseen (default {episodes})")
+                   help=f"episodes per split: train, val_seen, val_unseen, val_tune (default {episodes})")
     w.add_argument("--seed", type=int, default=world.seed, help="the world's seed (default %(default)s)")
     w.add_argument("--train-houses", type=int, default=world.train_houses,
                    help="houses of train and val_seen (default %(default)s)")
     w.add_argument("--unseen-houses", type=int, default=world.unseen_houses,
                    help="held-out houses of val_unseen (default %(default)s)")
+    w.add_argument("--tune-houses", type=int, default=world.tune_houses,
+                   help="held-out houses of val_tune, the tuning split (default %(default)s)")
     w.add_argument("--rooms", type=_pair(int), default=world.rooms, metavar="ROWSxCOLUMNS",
                    help="rooms per house: 1 or 2 rows off the hallway (default {}x{})".format(*world.rooms))
     w.add_argument("--size", type=_pair(int), default=(world.width, world.height), metavar="WxH",
@@ -59,7 +63,8 @@ def _cmd_synth_world(args) -> int:
     from fnav_data.world.generate import WorldOptions, synth_world, world_sources
 
     options = WorldOptions(seed=args.seed, train_houses=args.train_houses, unseen_houses=args.unseen_houses,
-                           episodes=args.episodes, rooms=args.rooms, width=args.size[0], height=args.size[1],
+                           tune_houses=args.tune_houses, episodes=args.episodes, rooms=args.rooms,
+                           width=args.size[0], height=args.size[1],
                            image_format=args.image_format, path_m=args.path_m, streamvln=not args.no_streamvln,
                            sliding=not args.no_sliding)
     started = time.perf_counter()

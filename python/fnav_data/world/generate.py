@@ -13,9 +13,12 @@ Output (``OUT``)::
     streamvln/FnavWorld/images/{name}/rgb/NNN.png
 
 Splits: ``train`` and ``val_seen`` draw episodes in the training houses, ``val_unseen`` in
-held-out houses. Episode ids are ints, ``train`` from 1, ``val_seen`` from 100001,
-``val_unseen`` from 200001. Everything is deterministic by seed: the same options write
-byte-identical files.
+held-out houses, ``val_tune`` in held-out houses of its own (neither the training houses nor
+``val_unseen``'s): recipes and hyper-parameters are chosen on ``val_tune`` so that ``val_unseen``
+is only reported. Episode ids are ints, ``train`` from 1, ``val_seen`` from 100001,
+``val_unseen`` from 200001, ``val_tune`` from 300001. Everything is deterministic by seed: the
+same options write byte-identical files, and the tuning houses and episodes change no house or
+episode of the other splits (they come after them and draw from their own streams).
 
 Every expert route is checked: an episode whose follower collides or does not stop is drawn
 again (counted in the summary, never silently dropped).
@@ -56,10 +59,13 @@ from .render import CAMERA_HEIGHT_M, HFOV_DEG, Renderer
 WORLD_FILE = "world.json"
 WORLD_FORMAT = "fnav-world"
 WORLD_VERSION = 1
-SPLITS = ("train", "val_seen", "val_unseen")
-EPISODE_ID_BASE = {"train": 0, "val_seen": 100_000, "val_unseen": 200_000}
+SPLITS = ("train", "val_seen", "val_unseen", "val_tune")
+#: The split every recipe choice and tuned hyper-parameter is measured on (``val_unseen`` is only
+#: reported).
+TUNING_SPLIT = "val_tune"
+EPISODE_ID_BASE = {"train": 0, "val_seen": 100_000, "val_unseen": 200_000, "val_tune": 300_000}
 STREAMVLN_DATASET = "FnavWorld"
-_SPLIT_CODE = {"train": 0, "val_seen": 1, "val_unseen": 2}
+_SPLIT_CODE = {"train": 0, "val_seen": 1, "val_unseen": 2, "val_tune": 3}
 _NS_HOUSE, _NS_EPISODE, _NS_INSTRUCTION = 21, 22, 23
 _DRAWS_PER_EPISODE = 200
 _ROOMY_M = 0.5  # starts and goals keep this far from walls and objects
@@ -73,7 +79,9 @@ class WorldOptions:
     # 3-6 m (about 40k samples) it does within 15 minutes of CPU training.
     train_houses: int = 40
     unseen_houses: int = 4
-    episodes: dict[str, int] = field(default_factory=lambda: {"train": 1600, "val_seen": 40, "val_unseen": 200})
+    tune_houses: int = 4
+    episodes: dict[str, int] = field(default_factory=lambda: {"train": 1600, "val_seen": 40, "val_unseen": 200,
+                                                              "val_tune": 200})
     rooms: tuple[int, int] = (2, 3)
     width: int = 64
     height: int = 64
@@ -91,8 +99,13 @@ class WorldOptions:
             raise ValueError(f"unknown split(s) {sorted(unknown)}; the splits are {', '.join(SPLITS)}")
         if any(n < 0 for n in self.episodes.values()):
             raise ValueError(f"episode counts must be >= 0, got {self.episodes}")
-        if self.train_houses < 1 or (self.episodes.get("val_unseen", 0) and self.unseen_houses < 1):
-            raise ValueError("need at least one training house, and one held-out house for val_unseen")
+        if min(self.train_houses, self.unseen_houses, self.tune_houses) < 0:
+            raise ValueError(f"house counts must be >= 0, got train {self.train_houses}, unseen "
+                             f"{self.unseen_houses}, tune {self.tune_houses}")
+        for split in SPLITS:
+            if self.episodes.get(split, 0) and not len(split_houses(self, split)):
+                raise ValueError(f"{split} has episodes but no houses (see --train-houses, --unseen-houses, "
+                                 "--tune-houses)")
         if not 0 < self.path_m[0] <= self.path_m[1]:
             raise ValueError(f"path_m must be (lo, hi) with 0 < lo <= hi, got {self.path_m}")
         rows, columns = self.rooms
@@ -117,9 +130,19 @@ class Episode:
     geodesic: float
 
 
+def split_houses(options: WorldOptions, split: str) -> range:
+    """The indices (into :func:`houses_for`) of the houses ``split``'s episodes are drawn in."""
+    unseen_end = options.train_houses + options.unseen_houses
+    if split == "val_unseen":
+        return range(options.train_houses, unseen_end)
+    if split == "val_tune":
+        return range(unseen_end, unseen_end + options.tune_houses)
+    return range(options.train_houses)
+
+
 def houses_for(options: WorldOptions) -> list[House]:
-    """Training houses first, then the held-out ones."""
-    total = options.train_houses + options.unseen_houses
+    """Training houses first, then the held-out ones of ``val_unseen``, then ``val_tune``'s."""
+    total = options.train_houses + options.unseen_houses + options.tune_houses
     return [generate_house(derived_rng(options.seed, _NS_HOUSE, k), f"house_{k:03d}", rooms=options.rooms)
             for k in range(total)]
 
@@ -130,13 +153,13 @@ def _roomy_cells(nav: Navigator) -> list[tuple[int, int]]:
     return [cell for cell, good in zip(cells, ok) if good]
 
 
-def plan_episode(options: WorldOptions, split: str, index: int, houses: list[House], navs: list[Navigator],
-                 roomy: list[list[tuple[int, int]]]) -> tuple[Episode, int]:
-    """Episode ``index`` of ``split`` and how many drawn routes were rejected before it."""
-    pool = (list(range(options.train_houses)) if split != "val_unseen"
-            else list(range(options.train_houses, options.train_houses + options.unseen_houses)))
+def plan_episode(options: WorldOptions, split: str, index: int,
+                 site: Callable[[int], tuple[House, Navigator, list[tuple[int, int]]]]) -> tuple[Episode, int]:
+    """Episode ``index`` of ``split`` and how many drawn routes were rejected before it; ``site(k)``
+    gives house ``k``, its navigator and its roomy cells."""
+    pool = split_houses(options, split)
     house_index = pool[index % len(pool)]
-    house, nav, cells = houses[house_index], navs[house_index], roomy[house_index]
+    house, nav, cells = site(house_index)
     rng = derived_rng(options.seed, _NS_EPISODE, _SPLIT_CODE[split], index)
     rejected = 0
     for _ in range(_DRAWS_PER_EPISODE):
@@ -230,17 +253,23 @@ def _episode_record(episode: Episode, house: House, vocab: dict) -> tuple[dict, 
 
 
 class _Builder:
-    """Houses, navigators and renderers of one world (built once per worker process)."""
+    """Houses, navigators and renderers of one world (one per worker process)."""
 
     def __init__(self, options: WorldOptions):
         self.options = options
         self.houses = houses_for(options)
-        self.navs = [Navigator(house, sliding=options.sliding) for house in self.houses]
-        self.roomy = [_roomy_cells(nav) for nav in self.navs]
+        # Built on first use: a worker only pays for the houses of the episodes it draws.
+        self.sites: dict[int, tuple[House, Navigator, list[tuple[int, int]]]] = {}
         self.renderers: dict[int, Renderer] = {}
 
+    def site(self, k: int) -> tuple[House, Navigator, list[tuple[int, int]]]:
+        if k not in self.sites:
+            nav = Navigator(self.houses[k], sliding=self.options.sliding)
+            self.sites[k] = (self.houses[k], nav, _roomy_cells(nav))
+        return self.sites[k]
+
     def episode(self, split: str, index: int) -> tuple[Episode, int, list[bytes]]:
-        episode, rejected = plan_episode(self.options, split, index, self.houses, self.navs, self.roomy)
+        episode, rejected = plan_episode(self.options, split, index, self.site)
         renderer = self.renderers.get(episode.house)
         if renderer is None:
             renderer = self.renderers[episode.house] = Renderer(self.houses[episode.house], self.options.width,
@@ -305,7 +334,8 @@ def synth_world(out: str | os.PathLike, options: WorldOptions | None = None, *, 
                   "camera_height_m": CAMERA_HEIGHT_M},
         "houses": [house.to_dict() for house in houses],
         "train_houses": [h.name for h in houses[:options.train_houses]],
-        "unseen_houses": [h.name for h in houses[options.train_houses:]],
+        "unseen_houses": [houses[k].name for k in split_houses(options, "val_unseen")],
+        "tune_houses": [houses[k].name for k in split_houses(options, "val_tune")],
         "summary": summary,
     }
     with open(os.path.join(out, WORLD_FILE), "w", encoding="utf-8", newline="\n") as f:

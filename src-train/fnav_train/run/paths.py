@@ -7,6 +7,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from fnav_data.world.generate import TUNING_SPLIT
+
 from fnav_train.run.facts import spatial_encoder_config
 from fnav_train.run.schema import TINY_TOKENIZER, ConfigError, RunConfig, problems_message
 from fnav_train.run.tokenizer import tokenizer_path
@@ -38,8 +40,15 @@ def path_problems(config: RunConfig) -> list[tuple[str, str]]:
 
     problems: list[tuple[str, str]] = []
     model = config.model
-    if config.eval.world is not None and not (Path(config.eval.world) / "world.json").is_file():
-        problems.append(("eval.world", f"{config.eval.world}: not a world (no world.json; fnav-data synth-world)"))
+    world, split = config.eval.world, config.eval.split
+    if world is not None and not (Path(world) / "world.json").is_file():
+        problems.append(("eval.world", f"{world}: not a world (no world.json; fnav-data synth-world)"))
+    elif world is not None and not (Path(world) / "vlnce" / split / f"{split}.json.gz").is_file():
+        have = sorted(p.name for p in (Path(world) / "vlnce").glob("*") if p.is_dir())
+        older = ("; a world written before the tuning split existed has none: write it again, or set eval.split"
+                 if split == TUNING_SPLIT else "")
+        problems.append(("eval.split", f"{world} has no {split} episodes (its splits: {', '.join(have) or 'none'})"
+                         f"{older}"))
     if model.init_checkpoint is not None and not (Path(model.init_checkpoint) / ".metadata").is_file():
         problems.append(("model.init_checkpoint", f"{model.init_checkpoint}: not a checkpoint directory (no .metadata; "
                          "a run's RUN/checkpoints/step-NNNNNNN)"))

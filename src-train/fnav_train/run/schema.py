@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from fnav_data._core import DEFAULT_PROMPT, DEFAULT_QWEN_SOURCE, VGGT_WIDTH
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT
+from fnav_data.world.generate import TUNING_SPLIT
 
 from fnav_train.errors import FnavTrainError
 from fnav_train.model.config import FUSION_MODES, REFERENCE_FRAMES, SPATIAL_CONTEXTS, TARGET_NORMS, ObjectiveConfig
@@ -254,10 +255,12 @@ class EvalConfig:
     side by side) and logs their SR, SPL, OS and NE with the step (``closed_loop`` in log.jsonl: the
     learning curve ``fnav-train plot`` draws); the episodes' records go to
     ``RUN/eval/during_training/step-NNNNNNN/``. ``world: null`` (the default): none. Not with
-    FSDP (rank 0 alone holds no whole model there)."""
+    FSDP (rank 0 alone holds no whole model there). The default ``split`` is the world's tuning
+    split (held-out houses that are not ``val_unseen``'s): what the curve is used to choose then
+    leaves ``val_unseen`` a report."""
 
     world: str | None = None
-    split: str = "val_unseen"
+    split: str = TUNING_SPLIT
     episodes: int = 24
     every: int = 500
     max_steps: int = 120

@@ -1,5 +1,6 @@
 """The closed-loop evaluation while training (``eval.world``): the model as it is at a step,
-driven by the agent in the built-in world's held-out episodes; the episodes' records under
+driven by the agent in episodes of the built-in world (``eval.split``, by default its tuning
+split); the episodes' records under
 ``RUN/eval/during_training/step-NNNNNNN/`` and the figures for the run's log."""
 
 from __future__ import annotations
