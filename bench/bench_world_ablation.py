@@ -1,21 +1,33 @@
 """The paper's component ablation, in miniature, in the built-in world (CPU; not CI).
 
     python bench/bench_world_ablation.py --work /tmp/ablation [--seeds 3] [--episodes 100]
-        [--rows all] [--dagger-seeds 1] [--out bench/results/world_ablation] [--table-only]
+        [--lr-scales 0.5,1,2] [--tune-episodes 100] [--lengths 1,2] [--rows all]
+        [--dagger-seeds 3] [--dagger-rounds 3] [--dagger-beta 0.5] [--dagger-episodes N]
+        [--set KEY=VALUE ...]
+        [--out bench/results/world_ablation] [--table-only]
 
 The world, shards and frozen random tiny-VGGT feature cache are the demo's
 (``tests/train/learning_world.py``'s ``prepare_learning_world``: ``fnav-data synth-world``'s defaults), made
 once under --work. The recipe is the demo's, ``src-train/configs/world-cpu.yaml``, with STOP's class
 weight held at 8 (:data:`ABLATION_SETTINGS`), with the
-objectives switched per row and ``model.init_seed`` = ``data.seed`` = the seed:
+objectives switched per row and ``model.init_seed`` = ``data.seed`` = the seed. Every row is run at
+each of --lengths (multiples of the recipe's ``schedule.total_steps``), so that "learns faster" and
+"learns better" are told apart:
 
+* the learning rate of each row and length is its own: seed 0 is trained at each of --lr-scales
+  (multiples of the recipe's ``optim.lr`` and of every ``optim.groups`` lr) and evaluated closed loop
+  on the first --tune-episodes episodes of the world's tuning split (``val_tune``: held-out houses of
+  its own); the best (SR, then SPL; the first listed on a tie) trains the row's seeds. ``val_unseen``
+  is only reported, never chosen on. One value of --lr-scales tunes nothing;
 * ``policy only``, ``all four``: --seeds seeds each, with the training-efficiency curve (the
   closed loop at every checkpoint, ``checkpoint.every`` of the recipe);
 * ``+ inverse``, ``+ forward``, ``+ generation``: one seed each (seed 0);
-* ``all four + DAgger``: one DAgger round (``fnav-train dagger``, the recipe's steps again on the
-  expert data and the rollouts) from the all-four run of each of the first --dagger-seeds seeds,
-  and its control ``all four, same steps``: the same steps from the same checkpoint on the expert
-  data alone, so the two differ only in the DAgger data.
+* ``all four + DAgger``: --dagger-rounds DAgger rounds (``fnav-train dagger``: round R takes the
+  expert's action with probability ``beta**R``, and trains on the expert data and every round's
+  rollouts so far) from the all-four run of each of the first --dagger-seeds seeds, the rounds
+  sharing the row's steps (each round ``steps // rounds``); and its control ``all four, same
+  steps``: as many continuations of as many steps each from the same checkpoint on the expert data
+  alone, so the two differ only in the DAgger data. Both take the all-four run's learning rate.
 
 Each run is evaluated on the first --episodes ``val_unseen`` episodes (held-out houses): closed
 loop (SR, SPL, nDTW, OS, NE) with instructions as given and shuffled across episodes, and open
@@ -24,8 +36,9 @@ forward/gen MSE relative to copying the current frame). A row's figures are the 
 seeds with the 95% bootstrap interval over all its episodes (every seed's episodes pooled).
 The reference agents are evaluated once on the same episodes.
 
-Every run's result is kept in --work (``results/*.json``), so the bench resumes and can be filled
-in over several sittings; ``--table-only`` writes the table and curve from what is there.
+Every run's result is kept in --work (``results/*.json``, the tuning trials in ``tuning/*.json``),
+so the bench resumes and can be filled in over several sittings; ``--table-only`` writes the table
+and curve from what is there.
 Writes ``table.md``, ``results.json`` and ``curve.png`` to --out, and the runs' report
 (``fnav-train report``) to ``--work/report/index.html``.
 """
@@ -59,8 +72,19 @@ ABLATION_SETTINGS = ["objectives.policy_class_weights=[8.0,1.0,1.5,1.5]"]
 REPORT_CARDS = 24
 
 
-def _slug(label: str, seed: int) -> str:
-    return f"{label.replace(' ', '_').replace('+', 'plus').replace(',', '')}-seed{seed}"
+def _slug(label: str, seed: int, length: int = 1, lr_scale: float = 1.0) -> str:
+    """A run's name; the recipe's own length and learning rate keep the older names (a --work
+    filled before lengths and tuning existed resumes)."""
+    name = label.replace(" ", "_").replace("+", "plus").replace(",", "")
+    if length != 1:
+        name += f"-x{length}"
+    if lr_scale != 1.0:
+        name += f"-lr{lr_scale:g}"
+    return f"{name}-seed{seed}"
+
+
+def _row_name(label: str, length: int) -> str:
+    return label if length == 1 else f"{label}, {length}x steps"
 
 
 def _cli(*args: str) -> None:
@@ -72,12 +96,12 @@ def _cli(*args: str) -> None:
 
 
 def _closed_loop(run: Path, prepared, out: Path, episodes: int, max_steps: int, *, step: int,
-                 shuffled: bool = False, baselines: bool = False) -> dict:
+                 shuffled: bool = False, baselines: bool = False, split: str = "val_unseen") -> dict:
     """The run's summary (and the reference agents', when asked) and its per-episode figures."""
     summary_file = out / "summary.json"
     if not summary_file.exists():
         _cli("eval", str(run), "--step", str(step), "--world", str(prepared.world), "--split",
-             "val_unseen", "--episodes", str(episodes), "--max-steps", str(max_steps), "--maps", "0", "--out",
+             split, "--episodes", str(episodes), "--max-steps", str(max_steps), "--maps", "0", "--out",
              str(out), *([] if baselines else ["--no-baselines"]), *(["--shuffle-instructions"] if shuffled else []))
     summaries = json.loads(summary_file.read_text())
     if f"FutureNav step {step}" not in summaries:
@@ -122,40 +146,123 @@ def _objectives(label: str) -> list[str]:
     return [f"objectives.{name}={str(on).lower()}" for name, on in ROWS[label].items()]
 
 
-def run_row(work: Path, prepared, label: str, seed: int, args, recipe) -> dict:
-    """Trains (or reuses) one run and evaluates it; the result is kept in work/results/."""
-    kept = work / "results" / f"{_slug(label, seed)}.json"
-    if kept.exists():
-        return json.loads(kept.read_text())
-    base = [*ABLATION_SETTINGS, f"data.datasets=[{prepared.train}]", f"model.spatial_weights={prepared.weights}",
+def _lr_settings(recipe, scale: float) -> list[str]:
+    """The recipe's learning rates times ``scale``: ``optim.lr`` and every group's own."""
+    if scale == 1.0:
+        return []
+    settings = [f"optim.lr={recipe.optim.lr * scale:.6g}"]
+    for group, config in vars(recipe.optim.groups).items():
+        if config.lr is not None:
+            settings.append(f"optim.groups.{group}.lr={config.lr * scale:.6g}")
+    return settings
+
+
+def _settings(prepared, recipe, seed: int, length: int, lr_scale: float, overrides: list[str]) -> list[str]:
+    """What every objective row's run sets over the recipe (its objectives apart): the bench's
+    settings, then --set's, then the row's seed, length and learning rate."""
+    steps = recipe.schedule.total_steps * length
+    return [*ABLATION_SETTINGS, *overrides, f"data.datasets=[{prepared.train}]",
+            f"model.spatial_weights={prepared.weights}",
             f"model.init_seed={seed}", f"data.seed={seed}", "logging.tensorboard=false", "logging.progress_bar=false",
-            f"checkpoint.keep_last={recipe.schedule.total_steps // recipe.checkpoint.every + 1}"]
-    steps = recipe.schedule.total_steps
+            f"schedule.total_steps={steps}", f"checkpoint.keep_last={steps // recipe.checkpoint.every + 1}",
+            *_lr_settings(recipe, lr_scale)]
+
+
+def tuned_lr_scale(work: Path, prepared, label: str, length: int, args, recipe) -> float:
+    """The learning-rate scale of an objective row at ``length``: the best of --lr-scales for seed
+    0 on the tuning split (SR, then SPL; the first listed on a tie). Each trial is kept in
+    work/tuning/."""
+    from fnav_data.world.generate import TUNING_SPLIT
+
+    if len(args.lr_scales) == 1:
+        return args.lr_scales[0]
+    steps = recipe.schedule.total_steps * length
+    trials = {}
+    for scale in args.lr_scales:
+        kept = work / "tuning" / f"{_slug(label, 0, length, scale)}-{TUNING_SPLIT}{args.tune_episodes}.json"
+        if not kept.exists():
+            run = work / "runs" / _slug(label, 0, length, scale)
+            seconds = _train(run, _settings(prepared, recipe, 0, length, scale, args.set) + _objectives(label))
+            figures = next(iter(_closed_loop(run, prepared, run / "eval" / "closed_loop" /
+                                             f"{TUNING_SPLIT}-{args.tune_episodes}", args.tune_episodes,
+                                             args.max_steps, step=steps, split=TUNING_SPLIT).values()))
+            trial = {"label": label, "length": length, "lr_scale": scale, "settings": args.set,
+                     "split": TUNING_SPLIT, "run": str(run),
+                     "train_seconds": seconds, **{k: figures[k] for k in ("episodes", "success", "spl")}}
+            kept.parent.mkdir(parents=True, exist_ok=True)
+            kept.write_text(json.dumps(trial, indent=1))
+            print(f"[tuning {_row_name(label, length)}, lr x{scale:g}] SR {trial['success']:.3f} "
+                  f"SPL {trial['spl']:.3f} ({trial['episodes']} {TUNING_SPLIT} episodes)", flush=True)
+        trials[scale] = _kept(kept, args)
+    return max(args.lr_scales, key=lambda scale: (trials[scale]["success"], trials[scale]["spl"],
+                                                   -args.lr_scales.index(scale)))
+
+
+def _dagger_rounds(work: Path, prepared, parent: Path, label: str, seed: int, length: int, args, recipe) -> Path:
+    """The DAgger rounds from ``parent``'s last checkpoint, or their control (as many continuations
+    of as many steps on the expert data alone); the newest run."""
+    steps = recipe.schedule.total_steps * length
+    per_round = steps // args.dagger_rounds
+    if label == DAGGER_ROW:
+        _cli("dagger", str(parent), "--world", str(prepared.world), "--rounds", str(args.dagger_rounds),
+             "--steps", str(per_round), "--beta", f"{args.dagger_beta:g}", "--seed", str(seed),
+             *(["--episodes", str(args.dagger_episodes)] if args.dagger_episodes else []))
+        return parent / "dagger" / f"round-{args.dagger_rounds}" / "run"
+    previous = parent / "checkpoints" / f"step-{steps:07d}"
+    run = parent
+    for index in range(1, args.dagger_rounds + 1):
+        run = work / "runs" / f"{_slug(label, seed, length)}-round{index}"
+        _train(run, [f"model.init_checkpoint={previous}", f"data.tokenizer={parent / 'tokenizer.json'}",
+                     f"schedule.total_steps={per_round}",
+                     f"checkpoint.keep_last={per_round // recipe.checkpoint.every + 1}"],
+               config=parent / "config.yaml")
+        previous = run / "checkpoints" / f"step-{per_round:07d}"
+    return run
+
+
+def _kept(path: Path, args) -> dict:
+    """A kept result or trial, refused when it was made with other --set settings than this bench's
+    (its figures would be another recipe's)."""
+    kept = json.loads(path.read_text())
+    if kept.get("settings", []) != args.set:
+        raise SystemExit(f"{path} was made with --set {kept.get('settings', [])}, this bench has --set {args.set}: "
+                         "give it another --work (the world, weights and shards may be linked in from this one)")
+    return kept
+
+
+def run_row(work: Path, prepared, label: str, seed: int, length: int, args, recipe) -> dict:
+    """Trains (or reuses) one run at its row's tuned learning rate and evaluates it; the result is
+    kept in work/results/."""
+    parent_label = label if label in ROWS else "all four"
+    lr_scale = tuned_lr_scale(work, prepared, parent_label, length, args, recipe)
+    dagger = ({"dagger_rounds": args.dagger_rounds, "dagger_beta": args.dagger_beta,
+               "dagger_episodes": args.dagger_episodes} if label not in ROWS else {})
+    suffix = "" if not dagger or args.dagger_rounds == 1 else f"-rounds{args.dagger_rounds}"
+    kept = work / "results" / f"{_slug(label, seed, length, lr_scale)}{suffix}.json"
+    if kept.exists():
+        return _kept(kept, args)
+    steps = recipe.schedule.total_steps * length
     if label in ROWS:
-        run = work / "runs" / _slug(label, seed)
-        seconds = _train(run, base + _objectives(label))
-    else:  # the DAgger round and its control, from the all-four run of this seed
-        parent = work / "runs" / _slug("all four", seed)
-        run_row(work, prepared, "all four", seed, args, recipe)
+        run = work / "runs" / _slug(label, seed, length, lr_scale)
+        seconds = _train(run, _settings(prepared, recipe, seed, length, lr_scale, args.set) + _objectives(label))
+        final_step = steps
+    else:  # the DAgger rounds and their control, from the all-four run of this seed
+        parent_result = run_row(work, prepared, "all four", seed, length, args, recipe)
+        parent = Path(parent_result["run"])
         # A kept result whose run directory is gone (a cleared --work/runs) retrains it: deterministic.
-        _train(parent, base + _objectives("all four"))
+        _train(parent, _settings(prepared, recipe, seed, length, lr_scale, args.set) + _objectives("all four"))
         started = time.perf_counter()
-        if label == DAGGER_ROW:
-            _cli("dagger", str(parent), "--world", str(prepared.world), "--rounds", "1", "--steps", str(steps))
-            run = parent / "dagger" / "round-1" / "run"
-        else:
-            run = work / "runs" / _slug(label, seed)
-            _train(run, [f"model.init_checkpoint={parent / 'checkpoints' / f'step-{steps:07d}'}",
-                         f"data.tokenizer={parent / 'tokenizer.json'}", f"schedule.total_steps={steps}"],
-                   config=parent / "config.yaml")
+        run = _dagger_rounds(work, prepared, parent, label, seed, length, args, recipe)
         seconds = time.perf_counter() - started
-    result = {"label": label, "seed": seed, "run": str(run), "train_seconds": seconds, "steps": steps,
-              "open_loop": _open_loop(run, prepared, steps)}
+        final_step = steps // args.dagger_rounds
+    result = {"label": label, "seed": seed, "length": length, "lr_scale": lr_scale, **dagger,
+              "settings": args.set, "run": str(run),
+              "train_seconds": seconds, "steps": steps, "open_loop": _open_loop(run, prepared, final_step)}
     evaluations = run / "eval" / "closed_loop"
     result["closed_loop"] = _closed_loop(run, prepared, evaluations / f"bench-{args.episodes}", args.episodes,
-                                         args.max_steps, step=steps)
+                                         args.max_steps, step=final_step)
     result["shuffled"] = _closed_loop(run, prepared, evaluations / f"bench-{args.episodes}-shuffled",
-                                      args.episodes, args.max_steps, step=steps, shuffled=True)
+                                      args.episodes, args.max_steps, step=final_step, shuffled=True)
     if label in CURVE_ROWS:
         result["curve"] = {}
         for step in range(recipe.checkpoint.every, steps, recipe.checkpoint.every):
@@ -175,27 +282,35 @@ def _interval(values: list[float]) -> str:
     return f"{100 * low:.1f}-{100 * high:.1f}"
 
 
-def table(results: list[dict], baselines: dict) -> str:
-    header = ["row", "seeds", "SR (%)", "SR 95% CI", "SPL (%)", "SPL 95% CI", "nDTW (%)", "nDTW 95% CI",
-              "SR shuffled (%)", "policy acc", "recall S/F/L/R", "inverse acc", "fwd MSE/copy", "gen MSE/copy"]
+def _length(result: dict) -> int:
+    return result.get("length", 1)
+
+
+def table(results: list[dict], baselines: dict, tuning: list[dict]) -> str:
+    header = ["row", "seeds", "lr (x recipe)", "SR (%)", "SR 95% CI", "SPL (%)", "SPL 95% CI", "nDTW (%)",
+              "nDTW 95% CI", "SR shuffled (%)", "policy acc", "recall S/F/L/R", "inverse acc", "fwd MSE/copy",
+              "gen MSE/copy"]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    groups: dict[str, list[dict]] = {}
+    groups: dict[tuple[int, str], list[dict]] = {}
     for result in results:
-        groups.setdefault(result["label"], []).append(result)
+        groups.setdefault((_length(result), result["label"]), []).append(result)
 
     def mean(values, scale=1.0, digits=1):
         values = [v for v in values if v is not None]
         return "-" if not values else f"{statistics.fmean(values) * scale:.{digits}f}"
 
-    for label in [label for label in ORDER if label in groups]:
-        rows = groups[label]
+    for length, label in sorted(groups, key=lambda key: (key[0], ORDER.index(key[1]))):
+        rows = groups[(length, label)]
         final = [next(iter(r["closed_loop"].values())) for r in rows]
         shuffled = [next(iter(r["shuffled"].values())) for r in rows]
         pooled = {k: [v for f in final for v in f["per_episode"][k]] for k in ("success", "spl", "ndtw")}
         recall = "/".join(mean([r["open_loop"]["recall"][name] for r in rows], digits=2)
                           for name in ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"))
+        scales = sorted({r.get("lr_scale", 1.0) for r in rows})
+        rounds = rows[0].get("dagger_rounds", 1) if label == DAGGER_ROW else 0
         lines.append("| " + " | ".join([
-            label, str(len(rows)),
+            _row_name(label, length) + (f" ({rounds} rounds)" if rounds > 1 else ""), str(len(rows)),
+            ", ".join(f"{scale:g}" for scale in scales),
             mean([f["success"] for f in final], 100), _interval(pooled["success"]),
             mean([f["spl"] for f in final], 100), _interval(pooled["spl"]),
             mean([f["ndtw"] for f in final], 100), _interval(pooled["ndtw"]),
@@ -207,104 +322,176 @@ def table(results: list[dict], baselines: dict) -> str:
     for label, figures in baselines.items():
         per = figures["per_episode"]
         lines.append("| " + " | ".join([
-            f"{label} (reference agent)", "-", f"{100 * figures['success']:.1f}", _interval(per["success"]),
+            f"{label} (reference agent)", "-", "-", f"{100 * figures['success']:.1f}", _interval(per["success"]),
             f"{100 * figures['spl']:.1f}", _interval(per["spl"]), f"{100 * figures['ndtw']:.1f}",
             _interval(per["ndtw"]), *["-"] * 6]) + " |")
     lines += _dagger_difference(groups)
+    lines += _tuning_lines(tuning)
     return "\n".join(lines)
 
 
-def _dagger_difference(groups: dict[str, list[dict]]) -> list[str]:
-    """The DAgger round's effect: its SR minus its control's, paired over the same episodes of
-    the same seeds (the 95% bootstrap interval of the per-episode differences)."""
+def _tuning_lines(tuning: list[dict]) -> list[str]:
+    """Each row's learning-rate trials (seed 0, the tuning split) in one line."""
+    trials: dict[tuple[int, str], list[dict]] = {}
+    for trial in tuning:
+        trials.setdefault((trial["length"], trial["label"]), []).append(trial)
+    if not trials:
+        return []
+    lines = ["", "Learning rates tried (seed 0; SR / SPL % on the tuning split, the chosen one in bold):", ""]
+    for length, label in sorted(trials, key=lambda key: (key[0], ORDER.index(key[1]))):
+        rows = sorted(trials[(length, label)], key=lambda t: t["lr_scale"])
+        best = max(rows, key=lambda t: (t["success"], t["spl"]))
+        cells = [("**{}**" if t is best else "{}").format(
+            f"x{t['lr_scale']:g}: {100 * t['success']:.1f} / {100 * t['spl']:.1f}") for t in rows]
+        lines.append(f"- {_row_name(label, length)} ({rows[0]['episodes']} {rows[0]['split']} episodes): "
+                     + ", ".join(cells))
+    return lines
+
+
+def _dagger_difference(groups: dict[tuple[int, str], list[dict]]) -> list[str]:
+    """The DAgger rounds' effect: their SR minus the control's, paired over the same episodes of
+    the same seeds (the 95% bootstrap interval of the per-episode differences), per length."""
     from fnav_train.evaluate.metrics import bootstrap_interval
 
-    controls = {r["seed"]: r for r in groups.get(CONTROL_ROW, [])}
-    differences, seeds = [], []
-    for dagger in groups.get(DAGGER_ROW, []):
-        control = controls.get(dagger["seed"])
-        if control is None:
+    lines = []
+    for length in sorted({length for length, _ in groups}):
+        controls = {r["seed"]: r for r in groups.get((length, CONTROL_ROW), [])}
+        differences, seeds = [], []
+        for dagger in groups.get((length, DAGGER_ROW), []):
+            control = controls.get(dagger["seed"])
+            if control is None:
+                continue
+            ours, theirs = (next(iter(r["closed_loop"].values()))["per_episode"]["success"] for r in (dagger, control))
+            differences += [a - b for a, b in zip(ours, theirs, strict=True)]
+            seeds.append(dagger["seed"])
+        if not differences:
             continue
-        ours, theirs = (next(iter(r["closed_loop"].values()))["per_episode"]["success"] for r in (dagger, control))
-        differences += [a - b for a, b in zip(ours, theirs, strict=True)]
-        seeds.append(dagger["seed"])
-    if not differences:
-        return []
-    low, high = bootstrap_interval(differences)
-    mean = statistics.fmean(differences)
-    return ["", f"{DAGGER_ROW} minus {CONTROL_ROW}, paired over the same {len(differences)} episodes "
-                f"(seeds {', '.join(map(str, seeds))}): SR {100 * mean:+.1f} points, 95% CI "
-                f"{100 * low:+.1f} to {100 * high:+.1f}"]
+        low, high = bootstrap_interval(differences)
+        mean = statistics.fmean(differences)
+        lines += ["", f"{_row_name(DAGGER_ROW, length)} minus {_row_name(CONTROL_ROW, length)}, paired over the "
+                      f"same {len(differences)} episodes (seeds {', '.join(map(str, seeds))}): SR {100 * mean:+.1f} "
+                      f"points, 95% CI {100 * low:+.1f} to {100 * high:+.1f}"]
+    return lines
 
 
 def plot_curve(results: list[dict], out: Path) -> None:
-    """SR and SPL on the held-out episodes against training steps, policy only vs all four (mean
-    over seeds, the bars their spread)."""
+    """SR and SPL on the held-out episodes against training steps, policy only vs all four at each
+    length (mean over seeds, the bars their spread)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     figure, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for label in CURVE_ROWS:
-        rows = [r for r in results if r["label"] == label and "curve" in r]
-        if not rows:
-            continue
-        steps = sorted({int(s) for r in rows for s in r["curve"]})
-        for axis, (key, name) in zip(axes, (("success", "SR (%)"), ("spl", "SPL (%)"))):
-            values = [[100 * r["curve"][str(s) if str(s) in r["curve"] else s][key] for r in rows] for s in steps]
-            means = [statistics.fmean(v) for v in values]
-            spread = [statistics.stdev(v) if len(v) > 1 else 0.0 for v in values]
-            axis.errorbar(steps, means, yerr=spread, marker="o", capsize=3, label=f"{label} ({len(rows)} seeds)")
-            axis.set_xlabel("training steps")
-            axis.set_ylabel(name)
-            axis.grid(alpha=0.3)
-            axis.legend(fontsize=8)
-    episodes = next(iter(rows[0]["closed_loop"].values()))["episodes"] if rows else 0
+    episodes = 0
+    for length in sorted({_length(r) for r in results}):
+        for label in CURVE_ROWS:
+            rows = [r for r in results if r["label"] == label and _length(r) == length and "curve" in r]
+            if not rows:
+                continue
+            episodes = next(iter(rows[0]["closed_loop"].values()))["episodes"]
+            curves = [{int(step): figures for step, figures in r["curve"].items()} for r in rows]
+            steps = sorted({step for curve in curves for step in curve})
+            for axis, (key, name) in zip(axes, (("success", "SR (%)"), ("spl", "SPL (%)"))):
+                values = [[100 * curve[step][key] for curve in curves if step in curve] for step in steps]
+                means = [statistics.fmean(v) for v in values]
+                spread = [statistics.stdev(v) if len(v) > 1 else 0.0 for v in values]
+                axis.errorbar(steps, means, yerr=spread, marker="o", capsize=3,
+                              label=f"{_row_name(label, length)} ({len(rows)} seeds)")
+                axis.set_xlabel("training steps")
+                axis.set_ylabel(name)
+                axis.grid(alpha=0.3)
+                axis.legend(fontsize=8)
     figure.suptitle(f"closed loop on {episodes} held-out-house episodes (mean ± sd over seeds)")
     figure.tight_layout()
     figure.savefig(out, dpi=120)
+
+
+def _scales(text: str) -> list[float]:
+    scales = [float(part) for part in text.split(",") if part.strip()]
+    if not scales or any(scale <= 0 for scale in scales) or len(set(scales)) != len(scales):
+        raise argparse.ArgumentTypeError(f"{text!r}: distinct positive numbers, comma-separated (e.g. 0.5,1,2)")
+    return scales
+
+
+def _lengths(text: str) -> list[int]:
+    try:
+        lengths = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        lengths = []
+    if not lengths or any(length < 1 for length in lengths):
+        raise argparse.ArgumentTypeError(f"{text!r}: positive whole multiples of the recipe's steps (e.g. 1,2)")
+    return sorted(set(lengths))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "world_ablation")
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--dagger-seeds", type=int, default=1)
-    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seeds", type=int, default=3, help="seeds of policy only and all four (default 3)")
+    parser.add_argument("--episodes", type=int, default=100, help="val_unseen episodes each run reports (default 100)")
     parser.add_argument("--max-steps", type=int, default=120)
+    parser.add_argument("--lr-scales", type=_scales, default=[0.5, 1.0, 2.0],
+                        help="learning rates each row tries, as multiples of the recipe's (default 0.5,1,2; "
+                        "one value: no tuning)")
+    parser.add_argument("--tune-episodes", type=int, default=100,
+                        help="tuning-split (val_tune) episodes a learning rate is chosen on (default 100)")
+    parser.add_argument("--lengths", type=_lengths, default=[1, 2],
+                        help="schedule lengths, multiples of the recipe's steps (default 1,2)")
+    parser.add_argument("--dagger-seeds", type=int, default=3, help="seeds of the DAgger pair (default 3)")
+    parser.add_argument("--dagger-rounds", type=int, default=3, help="DAgger rounds, sharing the row's steps "
+                        "(default 3)")
+    parser.add_argument("--dagger-beta", type=float, default=0.5,
+                        help="round R takes the expert's action with probability beta**R (default 0.5)")
+    parser.add_argument("--dagger-episodes", type=int, default=None,
+                        help="train episodes each DAgger round rolls out (default: all)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a recipe setting for every run, over the bench's own (repeatable; e.g. "
+                        "schedule.total_steps=40 to try the bench out; kept results must have the same)")
     parser.add_argument("--rows", default="all", help="';'-separated rows to run (a label may hold a comma; "
                         "default all): " + "; ".join(ORDER))
     parser.add_argument("--table-only", action="store_true", help="write the table and curve of what --work holds")
     args = parser.parse_args()
+    if args.dagger_rounds < 1:
+        parser.error("--dagger-rounds: at least 1")
     from learning_world import prepare_learning_world
+    from fnav_data.world import load_world
+    from fnav_data.world.generate import TUNING_SPLIT
     from fnav_train.run.loading import load_run_config
 
     args.work.mkdir(parents=True, exist_ok=True)
     prepared = prepare_learning_world(args.work)
-    recipe = load_run_config(WORLD_CPU, [f"data.datasets=[{prepared.train}]"])
+    splits = load_world(prepared.world)["summary"]["splits"]
+    if len(args.lr_scales) > 1 and not splits.get(TUNING_SPLIT, {}).get("episodes"):
+        parser.error(f"{prepared.world} has no {TUNING_SPLIT} episodes to tune on (a world written before the "
+                     "tuning split existed): use a new --work, or --lr-scales 1 to tune nothing")
+    recipe = load_run_config(WORLD_CPU, [*args.set, f"data.datasets=[{prepared.train}]"])
     wanted = ORDER if args.rows == "all" else [row.strip() for row in args.rows.split(";")]
     unknown = [row for row in wanted if row not in ORDER]
     if unknown:
         parser.error(f"--rows: no row {unknown[0]!r}; the rows: " + "; ".join(ORDER))
     jobs = []
-    for label in wanted:
-        seeds = (range(args.seeds) if label in CURVE_ROWS else range(args.dagger_seeds)
-                 if label in (DAGGER_ROW, CONTROL_ROW) else range(1))
-        jobs += [(label, seed) for seed in seeds]
-    # The two rows of the efficiency curve first (seed by seed), so a bench cut short has them.
-    jobs.sort(key=lambda job: (job[0] not in CURVE_ROWS, job[1] if job[0] in CURVE_ROWS else 0, ORDER.index(job[0])))
+    for length in args.lengths:
+        for label in wanted:
+            seeds = (range(args.seeds) if label in CURVE_ROWS else range(args.dagger_seeds)
+                     if label in (DAGGER_ROW, CONTROL_ROW) else range(1))
+            jobs += [(length, label, seed) for seed in seeds]
+    # The recipe's length first, and in it the two rows of the efficiency curve (seed by seed), so a
+    # bench cut short has them.
+    jobs.sort(key=lambda job: (job[0], job[1] not in CURVE_ROWS, job[2] if job[1] in CURVE_ROWS else 0,
+                               ORDER.index(job[1])))
     if not args.table_only:
-        for label, seed in jobs:
-            result = run_row(args.work, prepared, label, seed, args, recipe)
+        for length, label, seed in jobs:
+            result = run_row(args.work, prepared, label, seed, length, args, recipe)
             final = next(iter(result["closed_loop"].values()))
-            print(f"[{label}, seed {seed}] SR {final['success']:.3f} SPL {final['spl']:.3f} "
-                  f"({final['episodes']} episodes), trained in {result['train_seconds']:.0f} s", flush=True)
+            print(f"[{_row_name(label, length)}, seed {seed}, lr x{result['lr_scale']:g}] SR {final['success']:.3f} "
+                  f"SPL {final['spl']:.3f} ({final['episodes']} episodes), trained in {result['train_seconds']:.0f} s",
+                  flush=True)
     results = [json.loads(p.read_text()) for p in sorted((args.work / "results").glob("*.json"))]
+    tuning = [json.loads(p.read_text()) for p in sorted((args.work / "tuning").glob("*.json"))]
     reference = args.work / "reference"
-    # Any all-four run still on disk (the reference agents need only its world settings).
-    baselines_run = next((Path(r["run"]) for r in results if r["label"] == "all four"
+    # Any all-four run of the recipe's length still on disk (the reference agents need only its world settings).
+    baselines_run = next((Path(r["run"]) for r in results if r["label"] == "all four" and _length(r) == 1
                           and (Path(r["run"]) / "config.yaml").exists()), None)
     baselines = {}
     if baselines_run is not None:
@@ -312,9 +499,10 @@ def main() -> None:
                                step=recipe.schedule.total_steps, baselines=True)
         baselines = {label: value for label, value in figures.items() if not label.startswith("FutureNav")}
     args.out.mkdir(parents=True, exist_ok=True)
-    text = table(results, baselines)
+    text = table(results, baselines, tuning)
     (args.out / "table.md").write_text(text + "\n")
-    (args.out / "results.json").write_text(json.dumps({"results": results, "baselines": baselines}, indent=1))
+    (args.out / "results.json").write_text(json.dumps({"results": results, "tuning": tuning,
+                                                       "baselines": baselines}, indent=1))
     plot_curve(results, args.out / "curve.png")
     # The runs' page: their recipes, curves and closed-loop tables side by side, and the first
     # REPORT_CARDS episodes of each as cards saying which rows solved them. In --work: its images
