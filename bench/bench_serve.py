@@ -85,7 +85,8 @@ def tiny_export(directory: Path) -> Path:
 
 
 def camera_frames(count: int, width: int, height: int, seed: int) -> list[bytes]:
-    """Camera-like JPEGs (a gradient, shapes and noise), quality 90: ~40-60 KB at 640x480."""
+    """Camera-like JPEGs (a gradient, shapes and noise), quality 90: ~108 KB at 640x480 (measured;
+    the per-pixel noise is what costs the bytes)."""
     rng = np.random.default_rng(seed)
     frames = []
     for _ in range(count):

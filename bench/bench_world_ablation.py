@@ -36,9 +36,11 @@ forward/gen MSE relative to copying the current frame). A row's figures are the 
 seeds with the 95% bootstrap interval over all its episodes (every seed's episodes pooled).
 The reference agents are evaluated once on the same episodes.
 
-Every run's result is kept in --work (``results/*.json``, the tuning trials in ``tuning/*.json``),
-so the bench resumes and can be filled in over several sittings; ``--table-only`` writes the table
-and curve from what is there.
+Every run's result is kept in --kept (default ``OUT/kept``, in the repository: ``results/*.json``, the
+tuning trials in ``tuning/*.json``, the reference agents' figures), so the bench resumes, from a
+fresh clone too, and can be filled in over several sittings; the runs themselves are in --work (a
+DAgger row whose all-four run is gone trains it again: deterministic). ``--table-only`` writes the
+table and curve from what is kept.
 Writes ``table.md``, ``results.json`` and ``curve.png`` to --out, and the runs' report
 (``fnav-train report``) to ``--work/report/index.html``.
 """
@@ -179,7 +181,7 @@ def tuned_lr_scale(work: Path, prepared, label: str, length: int, args, recipe) 
     steps = recipe.schedule.total_steps * length
     trials = {}
     for scale in args.lr_scales:
-        kept = work / "tuning" / f"{_slug(label, 0, length, scale)}-{TUNING_SPLIT}{args.tune_episodes}.json"
+        kept = args.kept / "tuning" / f"{_slug(label, 0, length, scale)}-{TUNING_SPLIT}{args.tune_episodes}.json"
         if not kept.exists():
             run = work / "runs" / _slug(label, 0, length, scale)
             seconds = _train(run, _settings(prepared, recipe, 0, length, scale, args.set) + _objectives(label))
@@ -187,7 +189,7 @@ def tuned_lr_scale(work: Path, prepared, label: str, length: int, args, recipe) 
                                              f"{TUNING_SPLIT}-{args.tune_episodes}", args.tune_episodes,
                                              args.max_steps, step=steps, split=TUNING_SPLIT).values()))
             trial = {"label": label, "length": length, "lr_scale": scale, "settings": args.set,
-                     "split": TUNING_SPLIT, "run": str(run),
+                     "split": TUNING_SPLIT, "run": str(run.relative_to(work)),
                      "train_seconds": seconds, **{k: figures[k] for k in ("episodes", "success", "spl")}}
             kept.parent.mkdir(parents=True, exist_ok=True)
             kept.write_text(json.dumps(trial, indent=1))
@@ -220,13 +222,31 @@ def _dagger_rounds(work: Path, prepared, parent: Path, label: str, seed: int, le
     return run
 
 
+def _baselines(args, prepared, recipe, results: list[dict]) -> dict:
+    """The reference agents on the reported episodes: kept, or evaluated once with any all-four run
+    of the recipe's length still in --work (they need only its world settings)."""
+    kept = args.kept / f"reference-{args.episodes}.json"
+    if kept.exists():
+        return json.loads(kept.read_text())
+    run = next((args.work / r["run"] for r in results if r["label"] == "all four" and _length(r) == 1
+                and (args.work / r["run"] / "config.yaml").exists()), None)
+    if run is None:
+        return {}
+    figures = _closed_loop(run, prepared, args.work / "reference", args.episodes, args.max_steps,
+                           step=recipe.schedule.total_steps, baselines=True)
+    baselines = {label: value for label, value in figures.items() if not label.startswith("FutureNav")}
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    kept.write_text(json.dumps(baselines, indent=1))
+    return baselines
+
+
 def _kept(path: Path, args) -> dict:
     """A kept result or trial, refused when it was made with other --set settings than this bench's
     (its figures would be another recipe's)."""
     kept = json.loads(path.read_text())
     if kept.get("settings", []) != args.set:
         raise SystemExit(f"{path} was made with --set {kept.get('settings', [])}, this bench has --set {args.set}: "
-                         "give it another --work (the world, weights and shards may be linked in from this one)")
+                         "give it another --kept (default OUT/kept) and --work")
     return kept
 
 
@@ -238,7 +258,7 @@ def run_row(work: Path, prepared, label: str, seed: int, length: int, args, reci
     dagger = ({"dagger_rounds": args.dagger_rounds, "dagger_beta": args.dagger_beta,
                "dagger_episodes": args.dagger_episodes} if label not in ROWS else {})
     suffix = "" if not dagger or args.dagger_rounds == 1 else f"-rounds{args.dagger_rounds}"
-    kept = work / "results" / f"{_slug(label, seed, length, lr_scale)}{suffix}.json"
+    kept = args.kept / "results" / f"{_slug(label, seed, length, lr_scale)}{suffix}.json"
     if kept.exists():
         return _kept(kept, args)
     steps = recipe.schedule.total_steps * length
@@ -247,16 +267,16 @@ def run_row(work: Path, prepared, label: str, seed: int, length: int, args, reci
         seconds = _train(run, _settings(prepared, recipe, seed, length, lr_scale, args.set) + _objectives(label))
         final_step = steps
     else:  # the DAgger rounds and their control, from the all-four run of this seed
-        parent_result = run_row(work, prepared, "all four", seed, length, args, recipe)
-        parent = Path(parent_result["run"])
-        # A kept result whose run directory is gone (a cleared --work/runs) retrains it: deterministic.
+        run_row(work, prepared, "all four", seed, length, args, recipe)
+        parent = work / "runs" / _slug("all four", seed, length, lr_scale)
+        # A kept result whose run directory is gone (a fresh or cleared --work) retrains it: deterministic.
         _train(parent, _settings(prepared, recipe, seed, length, lr_scale, args.set) + _objectives("all four"))
         started = time.perf_counter()
         run = _dagger_rounds(work, prepared, parent, label, seed, length, args, recipe)
         seconds = time.perf_counter() - started
         final_step = steps // args.dagger_rounds
     result = {"label": label, "seed": seed, "length": length, "lr_scale": lr_scale, **dagger,
-              "settings": args.set, "run": str(run),
+              "settings": args.set, "run": str(run.relative_to(work)),
               "train_seconds": seconds, "steps": steps, "open_loop": _open_loop(run, prepared, final_step)}
     evaluations = run / "eval" / "closed_loop"
     result["closed_loop"] = _closed_loop(run, prepared, evaluations / f"bench-{args.episodes}", args.episodes,
@@ -450,10 +470,15 @@ def main() -> None:
                         "schedule.total_steps=40 to try the bench out; kept results must have the same)")
     parser.add_argument("--rows", default="all", help="';'-separated rows to run (a label may hold a comma; "
                         "default all): " + "; ".join(ORDER))
+    parser.add_argument("--kept", type=Path, default=None,
+                        help="where each run's result and each tuning trial is kept, so that the bench resumes "
+                        "(default OUT/kept: in the repository, so a fresh clone resumes; the runs themselves "
+                        "stay in --work)")
     parser.add_argument("--table-only", action="store_true", help="write the table and curve of what --work holds")
     args = parser.parse_args()
     if args.dagger_rounds < 1:
         parser.error("--dagger-rounds: at least 1")
+    args.kept = args.kept or args.out / "kept"
     from learning_world import prepare_learning_world
     from fnav_data.world import load_world
     from fnav_data.world.generate import TUNING_SPLIT
@@ -487,17 +512,12 @@ def main() -> None:
             print(f"[{_row_name(label, length)}, seed {seed}, lr x{result['lr_scale']:g}] SR {final['success']:.3f} "
                   f"SPL {final['spl']:.3f} ({final['episodes']} episodes), trained in {result['train_seconds']:.0f} s",
                   flush=True)
-    results = [json.loads(p.read_text()) for p in sorted((args.work / "results").glob("*.json"))]
-    tuning = [json.loads(p.read_text()) for p in sorted((args.work / "tuning").glob("*.json"))]
-    reference = args.work / "reference"
-    # Any all-four run of the recipe's length still on disk (the reference agents need only its world settings).
-    baselines_run = next((Path(r["run"]) for r in results if r["label"] == "all four" and _length(r) == 1
-                          and (Path(r["run"]) / "config.yaml").exists()), None)
-    baselines = {}
-    if baselines_run is not None:
-        figures = _closed_loop(baselines_run, prepared, reference, args.episodes, args.max_steps,
-                               step=recipe.schedule.total_steps, baselines=True)
-        baselines = {label: value for label, value in figures.items() if not label.startswith("FutureNav")}
+    results = [_kept(p, args) for p in sorted((args.kept / "results").glob("*.json"))]
+    tuning = [_kept(p, args) for p in sorted((args.kept / "tuning").glob("*.json"))]
+    if not results:  # the table and curve already in --out are another sitting's: leave them
+        print(f"no run's result is kept in {args.kept / 'results'} yet: nothing written to {args.out}")
+        return
+    baselines = _baselines(args, prepared, recipe, results)
     args.out.mkdir(parents=True, exist_ok=True)
     text = table(results, baselines, tuning)
     (args.out / "table.md").write_text(text + "\n")
@@ -507,7 +527,7 @@ def main() -> None:
     # The runs' page: their recipes, curves and closed-loop tables side by side, and the first
     # REPORT_CARDS episodes of each as cards saying which rows solved them. In --work: its images
     # are many, and --out is kept in the repository.
-    runs = [result["run"] for result in results if (Path(result["run"]) / "config.yaml").exists()]
+    runs = [str(args.work / r["run"]) for r in results if (args.work / r["run"] / "config.yaml").exists()]
     if runs:
         _cli("report", *runs, "--world", str(prepared.world), "--evaluation", f"bench-{args.episodes}",
              "--episodes", str(REPORT_CARDS), "--out", str(args.work / "report"))

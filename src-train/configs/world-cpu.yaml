@@ -35,6 +35,8 @@ data:
   # against 0.36-0.39 with one worker on the world's history-16 shards); more cores, more workers.
   num_workers: 0
 optim:
+  # Ours: the best of 0.5, 1 and 2 times these rates on the tuning split (val_tune SR 39 / 44 / 37,
+  # seed 0; bench/results/world_tuning/demo-recipe-lr-2026-12-25.md).
   lr: 2.0e-3
   groups:
     heads: {lr: 3.0e-3}

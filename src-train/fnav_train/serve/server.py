@@ -91,7 +91,7 @@ from fnav_data.text import DEFAULT_SYSTEM_PROMPT
 
 from fnav_train.actions import ACTION_NAMES, STOP
 from fnav_train.serve.agent import MAX_STEPS, AgentEpisode, FutureNavAgent
-from fnav_train.serve.memory import heap_usage, resident_bytes
+from fnav_train.serve.memory import heap_usage, hold_mmap_threshold, resident_bytes
 from fnav_train.errors import FnavTrainError
 
 DEFAULT_HOST = "127.0.0.1"
@@ -871,6 +871,7 @@ def serve(model_dir: str | Path, host: str = DEFAULT_HOST, port: int = DEFAULT_P
     if not logging.getLogger().handlers:  # sessions opened, closed and expired; not every frame
         logging.basicConfig(format="%(asctime)s %(levelname)s %(message)s")
         log.setLevel(logging.INFO)
+    hold_mmap_threshold()  # before the model loads: a frame's large blocks are returned when freed
     started = time.perf_counter()
     server = RobotServer.from_model_dir(model_dir, device=device, tokenizer=tokenizer,
                                         session_timeout=session_timeout, queue_timeout=queue_timeout,
