@@ -173,7 +173,7 @@ def _settings(prepared, recipe, seed: int, length: int, lr_scale: float, overrid
 def tuned_lr_scale(work: Path, prepared, label: str, length: int, args, recipe) -> float:
     """The learning-rate scale of an objective row at ``length``: the best of --lr-scales for seed
     0 on the tuning split (SR, then SPL; the first listed on a tie). Each trial is kept in
-    work/tuning/."""
+    --kept/tuning/."""
     from fnav_data.world.generate import TUNING_SPLIT
 
     if len(args.lr_scales) == 1:
@@ -252,7 +252,7 @@ def _kept(path: Path, args) -> dict:
 
 def run_row(work: Path, prepared, label: str, seed: int, length: int, args, recipe) -> dict:
     """Trains (or reuses) one run at its row's tuned learning rate and evaluates it; the result is
-    kept in work/results/."""
+    kept in --kept/results/."""
     parent_label = label if label in ROWS else "all four"
     lr_scale = tuned_lr_scale(work, prepared, parent_label, length, args, recipe)
     dagger = ({"dagger_rounds": args.dagger_rounds, "dagger_beta": args.dagger_beta,
