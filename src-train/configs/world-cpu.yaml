@@ -20,10 +20,15 @@ model:
   spatial_context: frame
 objectives:
   # Ours: STOP is one label in ~36 and decides success; unweighted, the policy never stops (recall
-  # STOP 0/9 in issue 25). Weights of STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT. STOP at 8 stopped
-  # at 0.40-0.52 of the goals on held-out houses (3 seeds); 12 at 0.58 (seed 0), SR 0.40 against 0.44.
+  # STOP 0/9 in issue 25). Weights of STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT. STOP at 8 / 12 / 16
+  # on the tuning split (seed 0): SR 45 / 44 / 32; 8 and 12 tie (paired CI -8 to +10), 12 stays
+  # (bench/results/world_tuning/stops-short-2026-12-25.md).
   policy_class_weights: [12.0, 1.0, 1.5, 1.5]
 data:
+  # History: the shards' own (demo.sh builds them at the released 8). At 12 the agent counts its
+  # first turns in place as the expert does (at 8 it stops counting at the 9th action), but SR on
+  # val_tune was 42 against 44 at 44% more time a step
+  # (bench/results/world_tuning/failures-history-length-2026-12-25.md).
   # Ours: no system turn. The released one is ~55 tokens of constant text (a third of a world
   # sample's ~175) that a model trained from scratch has no use for; without it a step is ~15%
   # faster. Eval and the agent read it from the run's config; serve its export with

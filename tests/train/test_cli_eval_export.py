@@ -25,6 +25,7 @@ from fnav_train.model.export import load_exported
 from fnav_train.run.model import build_model
 from fnav_train.run.resolved import resolve_run
 from fnav_train.run.tokenizer import build_tokenizer, tokenizer_path
+from fnav_train.serve.inference import ActionVocabulary
 from fnav_train.train.optim import build_optimizer
 from fnav_train.evaluate.open_loop import evaluate_open_loop
 from fnav_train.run.loading import load_run_config
@@ -190,8 +191,11 @@ def test_eval_on_the_runs_data_prints_the_table_and_writes_open_loop_json(run, d
     assert evaluated["step"] == 2 and evaluated["datasets"] == [str(dataset)] and evaluated["features"] == "targets"
     assert results["forward"]["copy_current"] is not None  # the baseline's current targets were read
     # The same numbers as the checkpoint's model over the first batches in dataset order.
-    expected = evaluate_open_loop(reference, eval_batches(run, dataset, batch_size=2, count=3))
+    actions = ActionVocabulary.from_chat(build_tokenizer(load_run_config(run / "config.yaml"), run)).token_ids
+    expected = evaluate_open_loop(reference, eval_batches(run, dataset, batch_size=2, count=3),
+                                  action_token_ids=actions)
     assert results == json.loads(json.dumps(expected))
+    assert sum(sum(row.values()) for row in results["policy"]["confusion"].values()) == 6
 
 
 def test_eval_of_a_given_step_on_a_given_dataset(run, dataset, tmp_path, capsys):

@@ -16,7 +16,7 @@ from fnav_train.evaluate.open_loop import (
     write_open_loop,
 )
 from fnav_train.model.tiny import IM_END
-from tiny_batches import synthetic_batch
+from tiny_batches import TINY_ACTION_TOKENS, synthetic_batch
 
 # Tiny answer tokens (tests/train/tiny_batches.py, TINY_ACTION_TOKENS): STOP [10], MOVE_FORWARD [11, 12],
 # TURN_LEFT [13, 14], TURN_RIGHT [13, 15]; one LM-head slot each, so a hidden state picks its argmax.
@@ -82,9 +82,15 @@ def test_policy_accuracy_per_class_and_majority_baseline(make_model, qwen_config
          [13, 14, 11]],  # TURN_LEFT without the end token: wrong (greedy would go on)
         [[11, 12, IM_END], [11, 12, IM_END], [13, 15, IM_END]],
     ])
-    results = evaluate_open_loop(model, [first, second])
+    results = evaluate_open_loop(model, [first, second], action_token_ids=TINY_ACTION_TOKENS)
     policy = results["policy"]
     assert (policy["samples"], policy["correct"], policy["excluded"]) == (6, 4, 1)
+    # The diagonal is the correct samples; the wrong TURN_RIGHT text is named by its second token
+    # (the first is both turns'); the answer without its end token is nobody's.
+    nothing = dict.fromkeys(("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT", "other"), 0)
+    assert policy["confusion"] == {"STOP": nothing | {"STOP": 1}, "MOVE_FORWARD": nothing | {"MOVE_FORWARD": 3},
+                                   "TURN_LEFT": nothing | {"TURN_RIGHT": 1, "other": 1}, "TURN_RIGHT": nothing}
+    assert "predicted (share of each true class's samples)" in format_open_loop(results)
     assert policy["accuracy"] == pytest.approx(4 / 6)
     assert {name: (row["samples"], row["correct"]) for name, row in policy["per_class"].items()} == {
         "STOP": (1, 1), "MOVE_FORWARD": (3, 3), "TURN_LEFT": (2, 0), "TURN_RIGHT": (0, 0)
@@ -106,6 +112,8 @@ def test_inverse_accuracy_skips_episode_starts(make_model, qwen_config, monkeypa
     assert (inverse["samples"], inverse["correct"], inverse["excluded"]) == (3, 2, 1)
     assert inverse["chance"] == 0.25
     assert inverse["per_class"]["STOP"] == {"samples": 1, "correct": 0, "accuracy": 0.0}
+    assert inverse["confusion"]["STOP"] == {"STOP": 0, "MOVE_FORWARD": 1, "TURN_LEFT": 0, "TURN_RIGHT": 0}
+    assert inverse["confusion"]["TURN_RIGHT"]["TURN_RIGHT"] == 1 and inverse["confusion"]["TURN_LEFT"]["TURN_LEFT"] == 1
     # Every class once: the first of the tied classes.
     assert inverse["majority_baseline"] == {"class": "STOP", "accuracy": pytest.approx(1 / 3)}
 
@@ -225,10 +233,12 @@ def test_merging_parts_equals_evaluating_all(make_model, qwen_config):
     batches = [synthetic_batch(qwen_config, seed=seed) for seed in range(2)]
     for batch in batches:
         batch["current_targets"] = torch.randn(2, DIM)
-    whole = evaluate_open_loop(model, batches)
-    parts = [evaluate_open_loop(model, [batch]) for batch in batches]
+    whole = evaluate_open_loop(model, batches, action_token_ids=TINY_ACTION_TOKENS)
+    parts = [evaluate_open_loop(model, [batch], action_token_ids=TINY_ACTION_TOKENS) for batch in batches]
     merged = merge_open_loop(parts)
     assert merged["policy"]["per_class"] == whole["policy"]["per_class"]
+    assert merged["policy"]["confusion"] == whole["policy"]["confusion"]
+    assert sum(map(sum, whole["policy"]["raw"]["confusion"])) == whole["policy"]["samples"]
     assert merged["inverse"]["raw"] == whole["inverse"]["raw"]
     for name in ("forward", "gen"):
         for key in ("samples", "mse", "cosine"):

@@ -104,6 +104,7 @@ def run_eval(args: argparse.Namespace) -> int:
     from fnav_train.run.model import autocast, load_run_model
     from fnav_train.run.paths import check_run_paths
     from fnav_train.run.schema import ConfigError
+    from fnav_train.serve.inference import ActionVocabulary
     from fnav_train.train.data import one_dataset, training_dataset
 
     run = Path(args.run)
@@ -159,7 +160,8 @@ def run_eval(args: argparse.Namespace) -> int:
     model.to(device)
     with autocast(config, device):
         batches = (dataset.to_model_inputs(batch, device) for batch in _progress_bar(loader, total))
-        results = evaluate_open_loop(model, batches, max_batches=args.max_batches)
+        results = evaluate_open_loop(model, batches, max_batches=args.max_batches,
+                                     action_token_ids=ActionVocabulary.from_chat(resolved.chat).token_ids)
     results["evaluated"] = {
         "run": str(run), "step": step, "checkpoint": str(run / "checkpoints" / step_name(step)),
         "datasets": datasets, "datasets_from": "--dataset" if args.datasets else "run config",

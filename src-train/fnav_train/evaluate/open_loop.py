@@ -14,8 +14,14 @@ name and then an end-of-answer token (``answer_end_token_ids``, Qwen's ``<|im_en
 text parses to the true action, so the sample is correct. Any other greedy text counts as wrong,
 even one the released parser would still map to the right action (e.g. ``"TURN_LEFT."``), so
 this is a lower bound on the parsed accuracy and equals it for a model that answers in the
-trained format. The same argument says why no predicted class is reported for wrong samples:
-after the paths part, decoding would need more forwards. Per class means per *true* class.
+trained format. Per class means per *true* class.
+
+**What a wrong sample predicted** (the confusion matrix, given the actions' answer tokens). The
+same argument names it: greedy decoding follows the true answer up to the first position whose
+argmax differs, and emits that argmax there. When exactly one action's answer starts with that
+path, greedy is on its way to that action (``TURN_RIGHT`` for a ``TURN_LEFT`` whose second token
+went wrong); otherwise, or when every answer token matched and no end token followed, the sample
+counts as ``other``: knowing more would need more forwards. Correct samples are the diagonal.
 
 **Baselines.** The majority-class baseline is the share of the most frequent true class in the
 evaluated set (not in the training data). Inverse dynamics: chance is 0.25, and the majority
@@ -37,7 +43,7 @@ heads were trained in, what the training loss reports (the same for ``target_nor
 The result is a JSON-serialisable dict; it keeps the raw sums, so :func:`merge_open_loop`
 combines the results of several ranks or shards exactly.
 
-Why one module of ~530 lines: the one pass and its report share every intermediate (per-class
+Why one module of ~590 lines: the one pass and its report share every intermediate (per-class
 counts, paired feature rows, the baselines of the same batches); most of its length is the policy
 accuracy's teacher-forcing argument below and the table's formatting.
 """
@@ -47,7 +53,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -72,21 +78,29 @@ WORLD_HEADS = ("forward", "gen")
 
 # ------------------------------------------------------------------------- accumulation
 class _ClassCounts:
-    """Per-true-class sample and correct counts."""
+    """Per-true-class sample and correct counts, and with ``predicted_columns`` the confusion
+    matrix (rows: true class; columns: predicted class, the policy's last one ``other``)."""
 
-    def __init__(self, classes: int):
+    def __init__(self, classes: int, predicted_columns: int | None = None):
         self.samples = [0] * classes
         self.correct = [0] * classes
+        self.confusion = None if predicted_columns is None else [[0] * predicted_columns for _ in range(classes)]
         self.excluded = 0
 
-    def add(self, truth: torch.Tensor, correct: torch.Tensor) -> None:
+    def add(self, truth: torch.Tensor, correct: torch.Tensor, predicted: list[int] | None = None) -> None:
         for label, ok in zip(truth.tolist(), correct.tolist()):
             self.samples[label] += 1
             self.correct[label] += int(ok)
+        if self.confusion is not None and predicted is not None:
+            for label, column in zip(truth.tolist(), predicted, strict=True):
+                self.confusion[label][column] += 1
 
     def raw(self) -> dict[str, Any]:
-        return {"samples_per_class": list(self.samples), "correct_per_class": list(self.correct),
-                "excluded": self.excluded}
+        raw = {"samples_per_class": list(self.samples), "correct_per_class": list(self.correct),
+               "excluded": self.excluded}
+        if self.confusion is not None:
+            raw["confusion"] = [list(row) for row in self.confusion]
+        return raw
 
 
 class _FeatureError:
@@ -116,7 +130,8 @@ class OpenLoopAccumulator:
     """Adds batches one at a time (:meth:`add_batch`); :meth:`results` gives the dict. Put the
     model in eval mode first (:func:`evaluate_open_loop` does)."""
 
-    def __init__(self, model: FutureNavModel, end_token_ids: Iterable[int] | None = None):
+    def __init__(self, model: FutureNavModel, end_token_ids: Iterable[int] | None = None,
+                 action_token_ids: Mapping[str, Sequence[int]] | None = None):
         self.model = model
         ends = model.config.answer_end_token_ids if end_token_ids is None else tuple(end_token_ids)
         if not ends:
@@ -126,10 +141,14 @@ class OpenLoopAccumulator:
         self.evaluate_inverse = model.config.objectives.enabled("inverse")
         self.batches = 0
         self.samples = 0
-        self.policy = _ClassCounts(len(ACTION_NAMES))
-        self.inverse = _ClassCounts(len(ACTION_NAMES))
+        # Each action's answer tokens, in ACTION_NAMES order: what names a wrong sample's prediction.
+        self.action_token_ids = (None if action_token_ids is None
+                                 else [[int(t) for t in action_token_ids[name]] for name in ACTION_NAMES])
+        classes = len(ACTION_NAMES)
+        self.policy = _ClassCounts(classes, None if action_token_ids is None else classes + 1)
+        self.inverse = _ClassCounts(classes, classes)
         # The samples whose previous shown frame is frame t-1 (the label's own pair of frames).
-        self.inverse_adjacent = _ClassCounts(len(ACTION_NAMES))
+        self.inverse_adjacent = _ClassCounts(classes, classes)
         self.frame_gaps_given = False
         self.world: dict[str, dict[str, Any]] = {
             name: {"model": _FeatureError(), "head_space": _FeatureError(), "paired_model": _FeatureError(),
@@ -201,28 +220,58 @@ class OpenLoopAccumulator:
         read_rows = torch.cat((rows, answer_rows))
         read_positions = torch.cat((positions - 1, last[answer_rows]))
         predicted = model_argmax(self.model, hidden, read_rows, read_positions)
-        tokens_match = predicted[: rows.numel()] == labels[rows, positions]
+        answer_tokens = labels[rows, positions]
+        tokens_match = predicted[: rows.numel()] == answer_tokens
         ends_match = torch.isin(predicted[rows.numel():], ends)
         # A sample is right when every answer token matches and the end follows.
         correct = torch.ones(labels.shape[0], dtype=torch.bool, device=labels.device)
         correct[rows[~tokens_match]] = False
         correct[answer_rows[~ends_match]] = False
         truth = action_labels.to(labels.device)
-        self.policy.add(truth[has_answer].cpu(), correct[has_answer].cpu())
+        guessed = None
+        if self.action_token_ids is not None:
+            guessed = self._predicted_actions(rows.tolist(), answer_tokens.tolist(),
+                                              predicted[: rows.numel()].tolist(), answer_rows.tolist(),
+                                              correct[answer_rows].tolist(), truth[answer_rows].tolist())
+        self.policy.add(truth[has_answer].cpu(), correct[has_answer].cpu(), guessed)
         self.policy.excluded += int((~has_answer).sum())
+
+    def _predicted_actions(self, rows: list[int], answer: list[int], emitted: list[int], answer_rows: list[int],
+                           correct: list[bool], truth: list[int]) -> list[int]:
+        """Per answer row, the action greedy decoding is on its way to (the module doc), or
+        ``other`` (the column after the actions)."""
+        other = len(ACTION_NAMES)
+        paths: dict[int, list[int]] = {row: [] for row in answer_rows}
+        diverged: set[int] = set()
+        for row, true_token, token in zip(rows, answer, emitted):  # in row, then position order
+            if row in diverged:
+                continue
+            paths[row].append(token)
+            if token != true_token:
+                diverged.add(row)
+        guessed = []
+        for row, ok, label in zip(answer_rows, correct, truth):
+            if ok:
+                guessed.append(label)
+                continue
+            path = paths[row]
+            matches = [index for index, ids in enumerate(self.action_token_ids) if ids[: len(path)] == path]
+            guessed.append(matches[0] if row in diverged and len(matches) == 1 else other)
+        return guessed
 
     def _add_inverse(self, summary: HeadSummaries, prev_action_labels: torch.Tensor,
                      frame_gaps: torch.Tensor | None) -> None:
         logits = self.model.inverse_head(summary.inverse_input())
         previous = prev_action_labels.to(logits.device)
         known = previous != NO_PREVIOUS_ACTION
-        correct = logits.argmax(dim=-1) == previous
-        self.inverse.add(previous[known].cpu(), correct[known].cpu())
+        guessed = logits.argmax(dim=-1)
+        correct = guessed == previous
+        self.inverse.add(previous[known].cpu(), correct[known].cpu(), guessed[known].tolist())
         self.inverse.excluded += int((~known).sum())
         if frame_gaps is not None:
             self.frame_gaps_given = True
             adjacent = known & (frame_gaps.to(logits.device) == 1)
-            self.inverse_adjacent.add(previous[adjacent].cpu(), correct[adjacent].cpu())
+            self.inverse_adjacent.add(previous[adjacent].cpu(), correct[adjacent].cpu(), guessed[adjacent].tolist())
             self.inverse_adjacent.excluded += int((known & ~adjacent).sum())
 
     def _add_world(self, summary, has_action, batch, current_targets, current_mask) -> None:
@@ -323,6 +372,9 @@ def _accuracy(raw: Mapping[str, Any], chance: float | None = None) -> dict[str, 
         },
         "raw": dict(raw),
     }
+    if raw.get("confusion") is not None:
+        columns = list(ACTION_NAMES) + ["other"] * (len(raw["confusion"][0]) - len(ACTION_NAMES))
+        result["confusion"] = {name: dict(zip(columns, row)) for name, row in zip(ACTION_NAMES, raw["confusion"])}
     if chance is not None:
         result["chance"] = chance
     return result
@@ -398,7 +450,7 @@ def _add_raw(a: Any, b: Any) -> Any:
             raise ValueError(f"open-loop results to merge disagree on keys: {sorted(set(a) ^ set(b))}")
         return {key: _merge_dims(a[key], b[key]) if key == "dims" else _add_raw(a[key], b[key]) for key in a}
     if isinstance(a, list):
-        return [x + y for x, y in zip(a, b, strict=True)]
+        return [_add_raw(x, y) for x, y in zip(a, b, strict=True)]
     if isinstance(a, bool):
         return a or b
     return a + b
@@ -432,13 +484,16 @@ def evaluate_open_loop(
     *,
     max_batches: int | None = None,
     end_token_ids: Iterable[int] | None = None,
+    action_token_ids: Mapping[str, Sequence[int]] | None = None,
 ) -> dict[str, Any]:
     """Evaluates ``model`` over loader batches (keys of ``fnav_data.loader.BATCH_KEYS``, plus
     optional ``current_targets`` / ``current_target_mask`` for the copy-current baseline).
     Returns a JSON-serialisable dict (see the module doc; :func:`format_open_loop` prints it).
     The heads of disabled objectives are untrained and not evaluated (their entries are None).
-    ``end_token_ids``: tokens that end the answer (default ``answer_end_token_ids``)."""
-    accumulator = OpenLoopAccumulator(model, end_token_ids)
+    ``end_token_ids``: tokens that end the answer (default ``answer_end_token_ids``);
+    ``action_token_ids``: each action name's answer tokens, for the policy's confusion matrix
+    (absent without them)."""
+    accumulator = OpenLoopAccumulator(model, end_token_ids, action_token_ids)
     was_training = model.training
     model.eval()
     try:
@@ -466,6 +521,15 @@ def _accuracy_table(title: str, section: Mapping[str, Any], baseline_lines: list
     majority = section["majority_baseline"]
     lines.append(f"  baseline: majority class of this set ({majority['class'] or '-'}) "
                  f"{_number(majority['accuracy'])}" + "".join(baseline_lines))
+    confusion = section.get("confusion")
+    if confusion:
+        columns = list(next(iter(confusion.values())))
+        lines.append("  predicted (share of each true class's samples)")
+        lines.append(f"  {'true':<14}" + "".join(f"{name:>14}" for name in columns))
+        for name, row in confusion.items():
+            total = sum(row.values())
+            lines.append(f"  {name:<14}" + "".join(f"{_number(row[c] / total if total else None, 3):>14}"
+                                                    for c in columns))
     return lines
 
 

@@ -147,9 +147,7 @@ class FutureNavAgent:
         self.model = model.eval()
         self.chat = tokenizer if isinstance(tokenizer, ChatTokenizer) else ChatTokenizer(tokenizer)
         if vocabulary is None:
-            from transformers import PreTrainedTokenizerFast
-
-            vocabulary = ActionVocabulary.from_tokenizer(PreTrainedTokenizerFast(tokenizer_object=self.chat.tokenizer))
+            vocabulary = ActionVocabulary.from_chat(self.chat)
         self.vocabulary = vocabulary
         self.max_history = _core.DEFAULT_MAX_HISTORY if max_history is None else int(max_history)
         self.max_steps = int(max_steps)

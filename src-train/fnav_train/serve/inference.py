@@ -50,6 +50,13 @@ class ActionVocabulary:
         end = tuple(i for i in {tokenizer.convert_tokens_to_ids("<|im_end|>"), tokenizer.eos_token_id} if i is not None)
         return cls(ids, end, lambda tokens: tokenizer.decode(tokens, skip_special_tokens=True))
 
+    @classmethod
+    def from_chat(cls, chat) -> ActionVocabulary:
+        """From a :class:`fnav_data.text.ChatTokenizer` (its ``tokenizers.Tokenizer``)."""
+        from transformers import PreTrainedTokenizerFast
+
+        return cls.from_tokenizer(PreTrainedTokenizerFast(tokenizer_object=chat.tokenizer))
+
     def text_of(self, tokens: list[int]) -> str:
         if self.decode is not None:
             return self.decode(tokens)

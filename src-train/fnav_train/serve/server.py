@@ -346,9 +346,7 @@ class RobotServer:
         self.chat = (tokenizer if isinstance(tokenizer, ChatTokenizer)
                      else ChatTokenizer(tokenizer, system_prompt=system_prompt))
         if vocabulary is None:
-            from transformers import PreTrainedTokenizerFast
-
-            vocabulary = ActionVocabulary.from_tokenizer(PreTrainedTokenizerFast(tokenizer_object=self.chat.tokenizer))
+            vocabulary = ActionVocabulary.from_chat(self.chat)
         self.vocabulary = vocabulary
         self.model_dir = None if model_dir is None else str(model_dir)
         self.device = next(model.parameters()).device
