@@ -119,6 +119,25 @@ def test_custom_prompts_and_no_system_turn(backend):
                     assert np.array_equal(got, want), (system, template, instruction)
 
 
+def test_a_template_showing_the_step_gives_each_step_its_number(backend):
+    template = "At step {step}: {instruction}\nAction?"
+    c = ChatTokenizer(backend, system_prompt=None, user_template=template)
+    assert c.shows_step and not ChatTokenizer(backend).shows_step
+    for instruction in ("go to {step} now", *INSTRUCTIONS[:4]):  # an instruction's "{step}" stays literal
+        for step in (0, 7, 123):
+            for counts in ([300, 300], []):
+                got = c.encode(instruction, counts, "STOP", instruction_key=3, step=step)["input_ids"]
+                user = template.replace("{step}", str(step)).replace("{instruction}", instruction)
+                want, s = reference(None, vision(counts) + user, "STOP", backend)
+                assert np.array_equal(got, want), (instruction, step)
+                assert s == c.render(instruction, counts, "STOP", step=step)
+    # The same episode at two steps: two prompts (the per-episode cache keys on the step too).
+    first, later = (c.encode("walk on", [4], None, instruction_key=0, step=step)["input_ids"] for step in (1, 2))
+    assert not np.array_equal(first, later)
+    with pytest.raises(ValueError, match=r"shows \{step\}: give the sample's step"):
+        c.encode("walk on", [4], None, instruction_key=0)
+
+
 def test_odd_answers_still_match_and_label_only_the_answer(chat, backend):
     for answer in ("\nSTOP", " STOP", "STOP\n", "", "move forward 0.25 m", "<think>\n\n</think>\n\nSTOP"):
         out = chat.encode("go", [4], answer)

@@ -73,6 +73,21 @@ def test_a_cache_for_other_options_a_changed_instruction_or_another_tokenizer_fi
     assert ChatTokenizer(str(changed), dataset=dataset)._text_cache is None
 
 
+def test_a_template_showing_the_step_has_no_text_cache_and_each_sample_names_its_step(dataset):
+    template = "Step {step}. {instruction}"
+    with pytest.raises(ValueError, match=r"one prompt per episode; a user template showing \{step\}"):
+        write_text_cache(dataset, TOKENIZER, user_template=template)
+    write_text_cache(dataset, TOKENIZER)  # the default template's cache is not this template's
+    data = FutureNavDataset(dataset, str(TOKENIZER), vggt_width=56, user_template=template)
+    assert data.chat._text_cache is None
+    plain = ChatTokenizer(str(TOKENIZER))
+    assert len({data.data.sample(index, frames=False)["step"] for index in range(len(data))}) > 3
+    for index in range(len(data)):
+        sample = data.data.sample(index, frames=False)
+        text = plain.tokenizer.decode(data.__getitems__([index])["input_ids"][0].tolist())
+        assert f"Step {sample['step']}. " in text, index
+
+
 def test_fnav_data_tokenize_writes_the_cache_the_loader_finds(dataset, capsys):
     assert main(["tokenize", str(dataset), "--tokenizer", str(TOKENIZER), "--quiet"]) == 0
     assert "6 episodes' prompts" in capsys.readouterr().out

@@ -21,7 +21,7 @@ from fnav_helpers import build_with_targets
 from fnav_train import cli
 from fnav_train.commands.export import export_assets_dir
 from fnav_train.run.checkpoints import CheckpointError, CheckpointManager, ModelOptimizerState
-from fnav_train.model.export import load_exported
+from fnav_train.model.export import exported_prompt, load_exported
 from fnav_train.run.model import build_model
 from fnav_train.run.resolved import resolve_run
 from fnav_train.run.tokenizer import build_tokenizer, tokenizer_path
@@ -128,6 +128,9 @@ def test_export_loads_back_with_the_checkpoints_tensors_and_predictions(run, dat
     assert "model.safetensors" in printed and f"tokenizer / processor files from {run}: tokenizer.json" in printed
     # The run's own word vocabulary travels with the model: serve and the released agent read it.
     assert (out / "tokenizer.json").read_bytes() == (run / "tokenizer.json").read_bytes()
+    # So does its prompt, which serve and the Habitat agent then prompt with.
+    data = load_run_config(run / "config.yaml").data
+    assert exported_prompt(out) == {"system_prompt": data.system_prompt, "user_template": data.user_template}
 
     exported, _ = load_exported(out)
     exported.eval()

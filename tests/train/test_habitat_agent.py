@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import torch
 
+from fnav_data._core import DEFAULT_PROMPT
 from fnav_data.world import WorldEnvironment, WorldOptions
 from fnav_helpers import tiny_world_run
 from fnav_train import cli
@@ -51,11 +52,13 @@ NO_EARLY_STOP = dict(early_stop_rotation=10_000, early_stop_steps=10_000)
 
 @pytest.fixture(scope="module")
 def world_run(tmp_path_factory):
+    # The released user text (world-cpu.yaml's shows the step): with it the 2-step model starts an
+    # episode by turning in place, which the release loop's rotation rule needs to be seen.
     return tiny_world_run(
         tmp_path_factory.mktemp("habitat"),
         WorldOptions(seed=3, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 3}, rooms=(1, 2),
                      path_m=(2.0, 4.0)),
-        history=HISTORY)
+        history=HISTORY, settings=(f"data.user_template={json.dumps(DEFAULT_PROMPT)}",))
 
 
 @pytest.fixture(scope="module")
@@ -354,6 +357,23 @@ def _episode_frames(world, count: int):
     for action in episode.expert_actions[:count - 1]:
         frames.append(env.step(action)[0])
     return episode, frames
+
+
+def test_an_export_loads_as_a_habitat_agent_with_the_prompt_it_trained_with(exported):
+    from fnav_train.model.export import exported_prompt
+
+    out, options = exported
+    # Not told: the export's, the run's prompt (no system turn, as world-cpu.yaml; the released text).
+    assert exported_prompt(out) == {"system_prompt": None, "user_template": DEFAULT_PROMPT}
+    agent = habitat.HabitatAgent.from_export(out, **options)
+    assert agent.agent.chat.system_prompt is None and agent.agent.chat.user_template == DEFAULT_PROMPT
+    assert agent.agent.max_history == HISTORY
+    assert habitat.HabitatAgent.from_export(out).agent.chat.system_prompt is None
+    template = "Step {step}: {instruction}"
+    told = habitat.HabitatAgent.from_export(out, user_template=template, system_prompt="Be brief.", **{
+        key: value for key, value in options.items() if key != "system_prompt"})
+    assert (told.agent.chat.system_prompt, told.agent.chat.user_template) == ("Be brief.", template)
+    assert told.agent.chat.shows_step
 
 
 def test_the_remote_agent_acts_as_the_agent_fnav_train_serve_runs(world_run, exported):

@@ -7,10 +7,13 @@ and `fnav-train dagger` drive) and the loader training builds (`fnav_train.train
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
 from fnav_data import _core
+from fnav_data._core import DEFAULT_PROMPT
 from fnav_data.world import WorldEnvironment, WorldOptions
 from fnav_helpers import tiny_world_run
 from fnav_train.model.batch import locate_sequence_layout
@@ -20,15 +23,19 @@ from fnav_train.serve.agent import run_agent
 
 #: Short, so that steps past it show the linspace-spread history.
 HISTORY = 4
+#: Ours, beside the released prompt: a user template that shows the current frame's step.
+STEP_TEMPLATE = "Step {step} of the way. Your task is to {instruction}"
 
 
-@pytest.fixture(scope="module")
-def world_run(tmp_path_factory):
+@pytest.fixture(scope="module", params=["released prompt", "prompt showing the step"])
+def world_run(request, tmp_path_factory):
+    template = DEFAULT_PROMPT if request.param == "released prompt" else STEP_TEMPLATE
+    settings = (f"data.user_template={json.dumps(template)}",)  # a YAML string with its escapes
     return tiny_world_run(
         tmp_path_factory.mktemp("parity"),
         WorldOptions(seed=3, train_houses=1, unseen_houses=1, episodes={"train": 3, "val_unseen": 1}, rooms=(1, 2),
                      path_m=(2.0, 4.0)),
-        history=HISTORY)
+        history=HISTORY, settings=settings)
 
 
 def _samples_by_step(dataset, episode_index: int) -> dict[int, int]:
@@ -68,6 +75,8 @@ def test_the_agents_prompt_is_the_training_sample_of_the_same_step(world_run):
             # The tokens up to the answer; the sample's labels start right after them.
             ids = prompt["input_ids"][0]
             assert torch.equal(batch["input_ids"][0, : len(ids)], ids), where
+            if agent.chat.shows_step:  # the step's number is a word of the prompt
+                assert agent.chat.tokenizer.token_to_id(str(t)) in ids.tolist(), where
             assert (batch["labels"][0, : len(ids)] == -100).all() and batch["labels"][0, len(ids)] != -100, where
             # The pixels of every shown frame.
             assert torch.equal(prompt["image_grid_thw"], batch["image_grid_thw"]), where

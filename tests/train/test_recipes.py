@@ -94,3 +94,12 @@ def test_base_loops_and_missing_bases_are_refused(tmp_path):
     (tmp_path / "d.yaml").write_text("base: [x]\n")
     with pytest.raises(ConfigError, match="base: expected the path of a recipe"):
         load_run_config(tmp_path / "d.yaml")
+
+
+def test_a_template_showing_the_step_is_refused_with_the_stored_human_turns(tmp_path):
+    recipe = tmp_path / "step.yaml"
+    recipe.write_text("model: {kind: tiny}\ndata: {datasets: [d], tokenizer: tiny, user_template: 'Step {step}: "
+                      "{instruction}'}\nschedule: {total_steps: 10}\n")
+    assert load_run_config(recipe).data.user_template == "Step {step}: {instruction}"
+    with pytest.raises(ConfigError, match=r"data\.user_template.*shows \{step\}, but with data\.use_human_text"):
+        load_run_config(recipe, ["data.use_human_text=true"])

@@ -18,11 +18,12 @@ from aiohttp import web  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from fnav_data.pixels import decode_rgb  # noqa: E402
+from fnav_data._core import DEFAULT_PROMPT  # noqa: E402
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT  # noqa: E402
 from fnav_train import FutureNavModel, cli  # noqa: E402
 from fnav_train.actions import ACTION_NAMES, STOP  # noqa: E402
 from fnav_train.serve.agent import FutureNavAgent  # noqa: E402
-from fnav_train.model.export import export_released, load_exported  # noqa: E402
+from fnav_train.model.export import export_released, exported_prompt, load_exported  # noqa: E402
 from fnav_train.serve.server import SERVER_KEY, RobotServer, decode_frame, make_app  # noqa: E402
 from fnav_train.model.tiny import tiny_futurenav_config, tiny_qwen3vl_config  # noqa: E402
 from fnav_train.model.word_tokenizer import build_word_tokenizer  # noqa: E402
@@ -860,7 +861,8 @@ def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatc
         server = app[SERVER_KEY]
         started.update(host=host, port=port, max_steps=server.max_steps, timeout=server.session_timeout,
                        sessions=server.max_sessions, options=dict(server.agent_options),
-                       system_prompt=server.chat.system_prompt, batch=(server.max_batch, server.batch_window))
+                       system_prompt=server.chat.system_prompt, batch=(server.max_batch, server.batch_window),
+                       user_template=server.chat.user_template)
 
     monkeypatch.setattr(serve.web, "run_app", fake_run_app)
     assert cli.main(["serve", str(model_dir), "--device", "cpu", "--port", "9001", "--max-steps", "3",
@@ -869,12 +871,40 @@ def test_serve_command_builds_the_server_its_flags_ask_for(model_dir, monkeypatc
     assert started == dict(host="127.0.0.1", port=9001, max_steps=3, timeout=30.0, sessions=5,
                            options=dict(max_encoded_frames=9, threads=3, min_pixels=1024, max_pixels=4096,
                                         vggt_width=56),
-                           system_prompt=DEFAULT_SYSTEM_PROMPT, batch=(8, 0.01))
+                           system_prompt=DEFAULT_SYSTEM_PROMPT, batch=(8, 0.01), user_template=DEFAULT_PROMPT)
     printed = capsys.readouterr().out
     assert f"loaded {model_dir}" in printed and "/sessions" in printed
     # A model trained without a system turn (world-cpu.yaml) is served without one.
     assert cli.main(["serve", str(model_dir), "--device", "cpu", "--no-system-prompt"]) == 0
     assert started["system_prompt"] is None
+    # A model whose prompt showed the step is served with its user template.
+    template = "Step {step}: {instruction}"
+    assert cli.main(["serve", str(model_dir), "--device", "cpu", "--user-template", template]) == 0
+    assert started["user_template"] == template
+    assert cli.main(["serve", str(model_dir), "--device", "cpu", "--user-template", "Step {step}"]) == 2
+    assert "--user-template has no {instruction} placeholder" in capsys.readouterr().err
+
+
+def test_an_export_that_keeps_its_runs_prompt_is_served_with_it_unless_told(model_dir, tmp_path):
+    model, _ = load_exported(model_dir)
+    template = "Step {step}: {instruction}"
+    out = tmp_path / "prompted"
+    export_released(model, out, prompt={"system_prompt": None, "user_template": template})
+    build_word_tokenizer(user_template=template).save(str(out / "tokenizer.json"))
+    assert exported_prompt(out) == {"system_prompt": None, "user_template": template}
+    assert exported_prompt(model_dir) == {}  # none kept: the released prompt
+    server = RobotServer.from_model_dir(out)
+    told = RobotServer.from_model_dir(out, system_prompt="Be brief.", user_template="{instruction}")
+    try:
+        assert (server.chat.system_prompt, server.chat.user_template, server.chat.shows_step) == (None, template, True)
+        assert (told.chat.system_prompt, told.chat.user_template) == ("Be brief.", "{instruction}")
+    finally:
+        server.close()
+        told.close()
+    config = out / "config.json"
+    config.write_text(config.read_text().replace('"user_template": "Step {step}: {instruction}"', '"user_template": 3'))
+    with pytest.raises(ValueError, match=r"config\.json: fnav_prompt must be"):
+        exported_prompt(out)
 
 
 def test_serve_command_names_a_missing_model_or_tokenizer(tmp_path, capsys):

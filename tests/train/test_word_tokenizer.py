@@ -46,6 +46,16 @@ def test_a_vocabulary_larger_than_the_tiny_default_moves_the_special_tokens_afte
     assert size == first_special + len(SPECIAL_TOKENS) and ids["vision_end_token_id"] < size
 
 
+def test_a_template_showing_the_step_gives_every_step_of_a_vlnce_episode_a_word():
+    template = "Step {step}. Your task is to {instruction}"
+    tokenizer = build_word_tokenizer(["walk on"], user_template=template)
+    assert unknown_token_id(tokenizer) not in tokenizer.encode("Step 0. Step 499. Step 511.",
+                                                                add_special_tokens=False).ids
+    assert unknown_token_id(tokenizer) in tokenizer.encode("512", add_special_tokens=False).ids
+    assert tokenizer.token_to_id("step") is None  # the placeholder's name is no word of the prompt
+    assert build_word_tokenizer(["walk on"]).token_to_id("7") is None  # the released prompt shows no step
+
+
 def test_the_unknown_rate_names_the_words_the_prompt_only_vocabulary_misses():
     rate = unknown_token_rate(build_word_tokenizer(), ["Turn left into the kitchen", "turn right"])
     assert rate.texts == 2 and rate.tokens == 7

@@ -220,7 +220,7 @@ class FutureNavDataset(torch.utils.data.Dataset):
             source = s["episode"] if self._donors is None else self._donors[s["episode"]]
             encoded.append(self.chat.encode(
                 self._instruction(source), counts[start:start + n], s["label"],
-                instruction_key=source, human_text=human_text,
+                instruction_key=source, human_text=human_text, step=s["step"],
             ))
             start += n
         batch = self.chat.collate(encoded)

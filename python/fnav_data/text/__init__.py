@@ -11,11 +11,12 @@ from fnav_data.text.chat import (
     DEFAULT_SYSTEM_PROMPT,
     IGNORE_INDEX,
     IMAGE_PLACEHOLDER,
+    STEP_FIELD,
     ChatTokenizer,
     collate_text,
     image_token_counts,
     instruction_donors,
 )
 
-__all__ = ["DEFAULT_SYSTEM_PROMPT", "IGNORE_INDEX", "IMAGE_PLACEHOLDER", "ChatTokenizer", "TextCache", "collate_text",
-           "find_text_cache", "image_token_counts", "instruction_donors", "write_text_cache"]
+__all__ = ["DEFAULT_SYSTEM_PROMPT", "IGNORE_INDEX", "IMAGE_PLACEHOLDER", "STEP_FIELD", "ChatTokenizer", "TextCache",
+           "collate_text", "find_text_cache", "image_token_counts", "instruction_donors", "write_text_cache"]

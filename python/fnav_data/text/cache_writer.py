@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from fnav_data._core import ACTION_NAMES
-from fnav_data.text.chat import ChatTokenizer
+from fnav_data.text.chat import STEP_FIELD, ChatTokenizer
 from fnav_data.text.cache import (
     FORMAT,
     TEXT_DIR,
@@ -37,6 +37,9 @@ def write_text_cache(dataset: str | os.PathLike, tokenizer: str | os.PathLike, *
     chat = ChatTokenizer(os.fspath(tokenizer), **prompt_options)
     if chat.use_human_text:
         raise ValueError("a text cache holds prompts made from instructions; use_human_text prompts are per sample")
+    if chat.shows_step:
+        raise ValueError(f"a text cache holds one prompt per episode; a user template showing {STEP_FIELD} "
+                         "gives one per step")
     digest = tokenizer_digest(tokenizer)
     ds = open_dataset(dataset)
     n = ds.num_episodes

@@ -64,6 +64,7 @@ __all__ = [
     "DEFAULT_SYSTEM_PROMPT",
     "IGNORE_INDEX",
     "IMAGE_PLACEHOLDER",
+    "STEP_FIELD",
     "ChatTokenizer",
     "collate_text",
     "image_token_counts",
@@ -79,6 +80,11 @@ DEFAULT_SYSTEM_PROMPT = (
     "then select the correct direction from the candidates to go to the target location and "
     "finish the task."
 )
+
+#: In a user template: the current frame's step in its episode (0 at the first frame), as a
+#: number. Ours, not the released prompt's: once the history is spread by linspace (t > 8) the
+#: frames alone no longer say how far the episode has come.
+STEP_FIELD = "{step}"
 
 #: The image placeholder of chat-source human turns (JanusVLN/FutureNav per-step JSON).
 IMAGE_PLACEHOLDER = "<image>"
@@ -126,7 +132,8 @@ class ChatTokenizer:
         system_prompt: the system turn's text; ``None`` for no system turn. Default: the
             released evaluation prompt.
         user_template: the user text after the images; ``{instruction}`` is replaced by the
-            instruction. Default: the released evaluation text.
+            instruction and ``{step}`` (:data:`STEP_FIELD`, optional) by the current frame's
+            step in the episode. Default: the released evaluation text.
         use_human_text: build the user turn from the sample's stored human turn (``human_text``
             of :meth:`encode`), each ``<image>`` placeholder becoming that image's vision block,
             instead of images + ``user_template``. As the released builder does, a ``\n`` right
@@ -161,6 +168,8 @@ class ChatTokenizer:
         self._tokenizer = None if is_path else _backend(tokenizer)  # a path is parsed on first use
         self.system_prompt = system_prompt
         self.user_template = user_template
+        #: Whether a prompt depends on its step as well as its instruction (no text cache then).
+        self.shows_step = STEP_FIELD in user_template and not use_human_text
         self.use_human_text = use_human_text
         self.label_im_end = label_im_end
         self.label_newline = label_newline
@@ -175,7 +184,7 @@ class ChatTokenizer:
         self.cache_misses = 0
         texts = self._piece_texts()
         self._text_cache = None
-        if dataset is not None and self._source is not None and not use_human_text:
+        if dataset is not None and self._source is not None and not use_human_text and not self.shows_step:
             found = find_text_cache(dataset, self._source, system_prompt, user_template)
             self._text_cache = TextCache(found) if found is not None else None
         if self._text_cache is not None:
@@ -243,9 +252,14 @@ class ChatTokenizer:
             cache.popitem(last=False)
         return ids
 
-    def user_text(self, instruction: str) -> str:
-        """The template's user text for ``instruction``."""
-        return self.user_template.replace("{instruction}", instruction)
+    def user_text(self, instruction: str, step: int | None = None) -> str:
+        """The template's user text for ``instruction`` at ``step`` (needed when the template
+        shows :data:`STEP_FIELD`; an instruction holding either field's text is kept as it is)."""
+        parts = self.user_template.split(STEP_FIELD) if self.shows_step else [self.user_template]
+        if len(parts) > 1 and step is None:
+            raise ValueError(f"the user template shows {STEP_FIELD}: give the sample's step")
+        filled = [part.replace("{instruction}", instruction) for part in parts]
+        return str(int(step)).join(filled) if len(parts) > 1 else filled[0]
 
     def _answer(self, answer: str) -> tuple[np.ndarray, int]:
         hit = self._answer_cache.get(answer)
@@ -270,7 +284,8 @@ class ChatTokenizer:
         return human_text.replace(placeholder + "\n", placeholder).split(placeholder)
 
     def _user_runs(
-        self, instruction: str, counts: Sequence[int], key: Hashable | None, human_text: str | None
+        self, instruction: str, counts: Sequence[int], key: Hashable | None, human_text: str | None,
+        step: int | None = None,
     ) -> list[np.ndarray]:
         """Token runs between the images: ``len(counts) + 1`` arrays (run i precedes image i)."""
         n = len(counts)
@@ -288,12 +303,15 @@ class ChatTokenizer:
             for t in texts:
                 runs.append(self._lru(self._run_cache, t, t))
             return runs
-        text = self.user_text(instruction)
+        text = self.user_text(instruction, step)
+        key = instruction if key is None else key
+        if self.shows_step:
+            key = (key, int(step))  # type: ignore[arg-type]  # user_text refused a missing step
         if n == 0:
-            return [self._lru(self._user_cache, ("u", instruction if key is None else key), "user\n" + text)]
+            return [self._lru(self._user_cache, ("u", key), "user\n" + text)]
         last = self._text_cache.user_ids(key, instruction) if self._text_cache is not None else None
         if last is None:
-            last = self._lru(self._user_cache, instruction if key is None else key, text)
+            last = self._lru(self._user_cache, key, text)
         empty = np.empty(0, dtype=np.int64)
         return [self._user_nl] + [empty] * (n - 1) + [last]
 
@@ -305,6 +323,7 @@ class ChatTokenizer:
         *,
         instruction_key: Hashable | None = None,
         human_text: str | None = None,
+        step: int | None = None,
     ) -> dict[str, np.ndarray]:
         """One sample: 1-D int64 ``input_ids``, ``labels``, ``mm_token_type_ids``, ``attention_mask``.
 
@@ -318,11 +337,13 @@ class ChatTokenizer:
                 text is checked against ``instruction``, so a reused key never gives stale ids.
             human_text: the stored human turn with ``<image>`` placeholders; used only when
                 the tokenizer was built with ``use_human_text=True``.
+            step: the current frame's step in its episode; needed when the user template shows
+                :data:`STEP_FIELD`.
         """
         counts = [int(c) for c in image_token_counts]
         if any(c < 1 for c in counts):
             raise ValueError(f"image token counts must be >= 1, got {counts}")
-        runs = self._user_runs(instruction, counts, instruction_key, human_text)
+        runs = self._user_runs(instruction, counts, instruction_key, human_text, step)
         if answer is None:
             tail, n_skip, n_ans = self._gen, 0, 0
         else:
@@ -378,6 +399,7 @@ class ChatTokenizer:
         *,
         human_text: str | None = None,
         expand: bool = True,
+        step: int | None = None,
     ) -> str:
         """The prompt as text (for inspection): the chat template's output, with the
         ``<|image_pad|>`` expansion when ``expand`` (else one pad per image, as the template
@@ -392,7 +414,7 @@ class ChatTokenizer:
                 raise ValueError("placeholder count does not match the image count")
             user = texts[0] + "".join(b + t for b, t in zip(blocks, texts[1:]))
         else:
-            user = "".join(blocks) + self.user_text(instruction)
+            user = "".join(blocks) + self.user_text(instruction, step)
         head = "" if self.system_prompt is None else f"{IM_START}system\n{self.system_prompt}{IM_END}\n"
         s = f"{head}{IM_START}user\n{user}{IM_END}\n{IM_START}assistant\n"
         return s if answer is None else f"{s}{answer}{IM_END}\n"

@@ -18,7 +18,9 @@ processor files are copied along from the directory of the run's tokenizer (data
 model.path's tokenizer.json; --assets-from to choose), except for the tiny model's built-in one.
 
 The model is rebuilt from RUN/config.yaml and the checkpoint on this one process (CPU). OUT is
-written under a temporary name and renamed into place: a reader never sees half an export."""
+written under a temporary name and renamed into place: a reader never sees half an export.
+config.json also keeps the run's prompt (data.system_prompt, data.user_template): fnav-train
+serve and the Habitat agent prompt with it unless told otherwise."""
 
 
 EXPORT_EXAMPLES = """\
@@ -72,6 +74,12 @@ def export_assets_dir(tokenizer_file: str) -> Path | None:
     return path.parent if path.name == "tokenizer.json" else None
 
 
+def run_prompt(run) -> dict[str, str | None]:
+    """The prompt a resolved run trained with, as an export keeps it."""
+    data = run.config.data
+    return {"system_prompt": data.system_prompt, "user_template": data.user_template}
+
+
 def run_export(args: argparse.Namespace) -> int:
     import torch
 
@@ -88,7 +96,7 @@ def run_export(args: argparse.Namespace) -> int:
     try:
         report = export_released(model, out, max_shard_size=args.max_shard_size,
                                  dtype=getattr(torch, args.dtype) if args.dtype else None, assets_from=assets,
-                                 overwrite=args.overwrite)
+                                 overwrite=args.overwrite, prompt=run_prompt(run))
     except (ExportError, FileExistsError, FileNotFoundError) as e:
         raise RunError(f"{PROG} export {args.run} {out}: {e}") from None
     say(f"exported {args.run}, checkpoint {step_name(step)} (step {step}), to {out}")
@@ -96,7 +104,8 @@ def run_export(args: argparse.Namespace) -> int:
            + (" + model.safetensors.index.json" if len(report.weight_files) > 1 else ""))
     say(f"  {report.tensors} tensors, {report.total_size / 1e6:.1f} MB; backbone, merger and heads in "
            f"{report.dtype}" + ("; lm_head tied to the embeddings" if report.tied_lm_head else ""))
-    say("  config.json" + (f", {report.target_norm_file}" if report.target_norm_file else ""))
+    say("  config.json" + (f", {report.target_norm_file}" if report.target_norm_file else "")
+        + " (with the run's prompt, which serve and the Habitat agent use)")
     if report.assets:
         say(f"  tokenizer / processor files from {assets}: {', '.join(report.assets)}")
     else:

@@ -118,14 +118,19 @@ def add_serve_command(subcommands) -> None:
                              "1); others keep only their JPEG bytes and are encoded again when shown")
     parser.add_argument("--pixel-threads", type=positive_int, metavar="N",
                         help="threads decoding and resizing a batch's frames (default: the cores, at most 8)")
-    prompt = parser.add_argument_group("the agent's prompt (default: the released agent's; set them as the model "
-                                       "trained, e.g. a tiny run's data.min_pixels)")
+    prompt = parser.add_argument_group("the agent's prompt (default: the released agent's, its text the export's; "
+                                       "set them as the model trained, e.g. a tiny run's data.min_pixels)")
     prompt.add_argument("--max-history", type=positive_int, metavar="N", help="history frames shown per step")
     prompt.add_argument("--min-pixels", type=positive_int, metavar="N", help="Qwen image pixels, at least")
     prompt.add_argument("--max-pixels", type=positive_int, metavar="N", help="Qwen image pixels, at most")
     prompt.add_argument("--vggt-width", type=positive_int, metavar="N", help="the spatial encoder's image width")
     prompt.add_argument("--no-system-prompt", action="store_true",
-                        help="no system turn (for a model trained with data.system_prompt: null, as world-cpu.yaml is)")
+                        help="no system turn, whatever the export keeps (an fnav export keeps its run's prompt: a "
+                             "run with data.system_prompt: null, as world-cpu.yaml's, is served without one anyway)")
+    prompt.add_argument("--user-template", metavar="TEXT",
+                        help="the user text after the images, as the run's data.user_template ({instruction}, and "
+                             "{step} for a model whose prompt shows the step); default: the export's, else the "
+                             "released text")
     parser.set_defaults(handler=run_serve)
 
 
@@ -154,6 +159,11 @@ def run_serve(args: argparse.Namespace) -> int:
         settings["threads"] = args.pixel_threads
     if args.no_system_prompt:
         settings["system_prompt"] = None
+    if args.user_template is not None:
+        if "{instruction}" not in args.user_template:
+            raise ConfigError("--user-template has no {instruction} placeholder: the instruction would never "
+                              "reach the model")
+        settings["user_template"] = args.user_template
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENVIRONMENT) or None
     try:
         serve(args.model_dir, args.host, args.port, device, tokenizer=args.tokenizer,

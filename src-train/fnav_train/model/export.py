@@ -32,6 +32,7 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -50,6 +51,11 @@ SHARD_NAME = "model-{index:05d}-of-{count:05d}.safetensors"
 TARGET_NORM_NAME = "fnav_target_norm.safetensors"
 #: The key in config.json holding the full FutureNavConfig (ignored by the released code).
 FNAV_CONFIG_KEY = "fnav_config"
+#: The key in config.json holding the prompt the model trained with (``system_prompt``,
+#: ``user_template``, as a run's ``data`` section holds them): what serve and the Habitat agent
+#: prompt with unless told otherwise. Absent from released checkpoints and from exports of a
+#: model without a run.
+FNAV_PROMPT_KEY = "fnav_prompt"
 #: What the released training script saves (``Qwen3VLForFutureNav``; its loaders name the class
 #: explicitly, so this only informs ``AutoModel`` users).
 RELEASED_ARCHITECTURE = "Qwen3VLForFutureNav"
@@ -124,6 +130,7 @@ def export_released(
     dtype: torch.dtype | None = None,
     assets_from: str | os.PathLike | None = None,
     overwrite: bool = False,
+    prompt: Mapping[str, str | None] | None = None,
 ) -> ExportReport:
     """Writes ``model`` to ``out_dir`` as a released-style checkpoint (see the module doc).
 
@@ -133,6 +140,8 @@ def export_released(
     them in one (``from_qwen3vl`` casts merger and heads to the backbone's).
     ``assets_from``: a directory (e.g. the base Qwen3-VL checkpoint) whose tokenizer and
     processor files are copied along. ``out_dir`` must be absent or empty unless ``overwrite``.
+    ``prompt``: the prompt the model trained with (``system_prompt``, ``user_template``), kept in
+    config.json for whoever serves it (:func:`exported_prompt`).
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -146,6 +155,8 @@ def export_released(
     # Cast while writing, a shard at a time: never a second copy of the whole model.
     dtypes = {key: _written_dtype(key, value, dtype) for key, value in state.items()}
     config = released_config_dict(model, weights_dtype, tied)
+    if prompt is not None:
+        config[FNAV_PROMPT_KEY] = {"system_prompt": prompt["system_prompt"], "user_template": prompt["user_template"]}
     shards = _plan_shards(state, dtypes, parse_size(max_shard_size))
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -416,6 +427,25 @@ def exported_config(path: str | os.PathLike) -> FutureNavConfig | None:
         raise ValueError(f"{file}: {FNAV_CONFIG_KEY} is not a valid FutureNavConfig: {error}") from error
 
 
+def exported_prompt(path: str | os.PathLike) -> dict[str, str | None]:
+    """The prompt settings an fnav export of a run carries (``system_prompt``, ``user_template``),
+    as keyword arguments of ``ChatTokenizer``; empty for an export without them (a released
+    checkpoint): the released prompt then."""
+    file = Path(path) / CONFIG_NAME
+    try:
+        prompt = json.loads(file.read_text(encoding="utf-8")).get(FNAV_PROMPT_KEY)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"no {CONFIG_NAME} in {path}") from None
+    if prompt is None:
+        return {}
+    if (not isinstance(prompt, dict) or set(prompt) != {"system_prompt", "user_template"}
+            or not isinstance(prompt["user_template"], str)
+            or not isinstance(prompt["system_prompt"], str | None)):
+        raise ValueError(f"{file}: {FNAV_PROMPT_KEY} must be {{\"system_prompt\": text or null, "
+                         f"\"user_template\": text}}, got {prompt!r}")
+    return dict(prompt)
+
+
 def load_exported(
     path: str | os.PathLike, config: FutureNavConfig | None = None, **from_pretrained_kwargs
 ) -> tuple[FutureNavModel, LoadReport]:
@@ -467,6 +497,7 @@ __all__ = [
     "TARGET_NORM_NAME",
     "export_released",
     "exported_config",
+    "exported_prompt",
     "load_exported",
     "parse_size",
     "released_config_dict",

@@ -33,7 +33,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from fnav_data._core import ACTION_NAMES, DEFAULT_PROMPT
-from fnav_data.text import DEFAULT_SYSTEM_PROMPT
+from fnav_data.text import DEFAULT_SYSTEM_PROMPT, STEP_FIELD
 
 PAD, UNK = "<|endoftext|>", "[UNK]"
 #: The chat template's added tokens, in id order after the pad token.
@@ -45,6 +45,9 @@ FIRST_SPECIAL_ID = 500
 WORD_PATTERN = re.compile(r"\w+|[^\w\s]+")
 #: Instructions read per dataset for the unknown-token rate (spread evenly over its episodes).
 RATE_SAMPLE_EPISODES = 2000
+#: Steps a prompt showing ``{step}`` can name with a word of its own: every step of a VLN-CE
+#: episode (its step limit is 500); a later one is unknown.
+STEP_WORDS = 512
 
 
 def words_of(text: str) -> list[str]:
@@ -53,10 +56,12 @@ def words_of(text: str) -> list[str]:
 
 def prompt_words(system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
                  user_template: str = DEFAULT_PROMPT) -> set[str]:
-    """The words of the prompt around the instruction, the chat roles and the action names."""
-    text = " ".join([system_prompt or "", user_template.replace("{instruction}", " "), "system user assistant",
-                     *ACTION_NAMES])
-    return set(words_of(text))
+    """The words of the prompt around the instruction, the chat roles and the action names (and
+    the step numbers, where the template shows the step)."""
+    template = user_template.replace("{instruction}", " ").replace(STEP_FIELD, " ")
+    text = " ".join([system_prompt or "", template, "system user assistant", *ACTION_NAMES])
+    steps = {str(step) for step in range(STEP_WORDS)} if STEP_FIELD in user_template else set()
+    return set(words_of(text)) | steps
 
 
 def build_word_tokenizer(instructions: Iterable[str] = (), *, system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from fnav_data._core import DEFAULT_PROMPT, DEFAULT_QWEN_SOURCE, VGGT_WIDTH
 from fnav_data.pixels import QWEN3_VL_MAX_PIXELS, QWEN3_VL_MIN_PIXELS
-from fnav_data.text import DEFAULT_SYSTEM_PROMPT
+from fnav_data.text import DEFAULT_SYSTEM_PROMPT, STEP_FIELD
 from fnav_data.world.generate import TUNING_SPLIT
 
 from fnav_train.errors import FnavTrainError
@@ -137,6 +137,7 @@ class DataConfig:
     max_pixels: int = QWEN3_VL_MAX_PIXELS
     vggt_width: int = VGGT_WIDTH
     #: The training prompt; the defaults are the released evaluation prompt (null: no system turn).
+    #: The user template may show the current frame's step as ``{step}`` (ours, not released).
     system_prompt: str | None = DEFAULT_SYSTEM_PROMPT
     user_template: str = DEFAULT_PROMPT
     use_human_text: bool = False
@@ -318,6 +319,8 @@ def check_run_config(config: RunConfig) -> list[tuple[str, str]]:
     need(0 <= data.max_unknown_rate <= 1, "data.max_unknown_rate", "must be in [0, 1] (1: no check)")
     need("{instruction}" in data.user_template or data.use_human_text, "data.user_template",
          "has no {instruction} placeholder: the instruction would never reach the model")
+    need(not (data.use_human_text and STEP_FIELD in data.user_template), "data.user_template",
+         f"shows {STEP_FIELD}, but with data.use_human_text the prompt is the stored human turn")
     need(optim.lr >= 0, "optim.lr", "must be >= 0")
     need(optim.weight_decay >= 0, "optim.weight_decay", "must be >= 0")
     need(all(0 <= b < 1 for b in optim.betas), "optim.betas", "each must be in [0, 1)")

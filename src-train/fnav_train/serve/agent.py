@@ -376,7 +376,7 @@ class FutureNavAgent:
         for episode in episodes:
             grid = torch.stack([episode.frames[k].grid_thw for k in self.shown_frames_of(episode)])
             encoded.append(self.chat.encode(episode.instruction, image_token_counts(grid.numpy()), None,
-                                            instruction_key=episode.episode_id))
+                                            instruction_key=episode.episode_id, step=episode.step - 1))
         batch = self.chat.collate(encoded, padding_side="left")
         batch.pop("labels", None)
         return {key: value.to(self.device) for key, value in batch.items()}

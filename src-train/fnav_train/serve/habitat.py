@@ -174,14 +174,16 @@ class HabitatAgent:
 
     @classmethod
     def from_export(cls, model_dir: str | os.PathLike, *, device=None, tokenizer: str | os.PathLike | None = None,
-                    system_prompt: str | None | object = RELEASED_SYSTEM_PROMPT, **agent_options) -> HabitatAgent:
+                    system_prompt: str | None | object = RELEASED_SYSTEM_PROMPT, user_template: str | None = None,
+                    **agent_options) -> HabitatAgent:
         """An exported model with ``tokenizer`` (default: its ``tokenizer.json``) and the agent
         options the model trained with (``max_history``, ``min_pixels``, ``max_pixels``,
-        ``vggt_width``, ``max_steps``; ``system_prompt=None`` for a run without a system turn),
-        as ``fnav-train serve`` takes them; the defaults are the released agent's."""
+        ``vggt_width``, ``max_steps``; ``system_prompt=None`` for a run without a system turn,
+        ``user_template`` the run's ``data.user_template``), as ``fnav-train serve`` takes them;
+        the defaults are the released agent's, but the prompt's are the export's (the run's)."""
         from fnav_data.text import DEFAULT_SYSTEM_PROMPT, ChatTokenizer
 
-        from fnav_train.model.export import load_exported
+        from fnav_train.model.export import exported_prompt, load_exported
         from fnav_train.serve.agent import FutureNavAgent
 
         model_dir = Path(model_dir)
@@ -190,8 +192,12 @@ class HabitatAgent:
             raise FileNotFoundError(f"no tokenizer {tokenizer}: export with --assets-from DIR, or pass tokenizer=FILE")
         model, _ = load_exported(model_dir)
         model = model.to(_device(device))
-        chat = ChatTokenizer(str(tokenizer), system_prompt=DEFAULT_SYSTEM_PROMPT
-                             if system_prompt is RELEASED_SYSTEM_PROMPT else system_prompt)
+        prompt = {"system_prompt": DEFAULT_SYSTEM_PROMPT, **exported_prompt(model_dir)}
+        if system_prompt is not RELEASED_SYSTEM_PROMPT:
+            prompt["system_prompt"] = system_prompt
+        if user_template is not None:
+            prompt["user_template"] = user_template
+        chat = ChatTokenizer(str(tokenizer), **prompt)
         return cls(FutureNavAgent(model, chat, **agent_options))
 
     def reset(self) -> None:

@@ -87,6 +87,7 @@ from pathlib import Path
 
 import numpy as np
 from aiohttp import web
+from fnav_data._core import DEFAULT_PROMPT
 from fnav_data.text import DEFAULT_SYSTEM_PROMPT
 
 from fnav_train.actions import ACTION_NAMES, STOP
@@ -301,6 +302,8 @@ class RobotServer:
         system_prompt: the prompt's system turn when ``tokenizer`` is not a ``ChatTokenizer``
             (default: the released one; ``None`` for a model trained without one, as the
             built-in world's recipe is).
+        user_template: the user text after the images, as the run's ``data.user_template``
+            (default: the released one; ``{step}`` for a model whose prompt shows the step).
         agent_options: more :class:`FutureNavAgent` settings (``max_history``, ``min_pixels``,
             ``max_pixels``, ``vggt_width``, ``max_new_tokens``, ``threads``, ...).
             ``max_encoded_frames`` defaults to ``max_history + 1`` here: a session keeps its
@@ -326,6 +329,7 @@ class RobotServer:
         max_instruction_tokens: int = DEFAULT_MAX_INSTRUCTION_TOKENS,
         clock: Callable[[], float] = time.monotonic,
         system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
+        user_template: str = DEFAULT_PROMPT,
         **agent_options,
     ) -> None:
         from fnav_data.text import ChatTokenizer
@@ -344,7 +348,7 @@ class RobotServer:
         self.max_instruction_tokens = int(max_instruction_tokens)
         self.model = model.eval()
         self.chat = (tokenizer if isinstance(tokenizer, ChatTokenizer)
-                     else ChatTokenizer(tokenizer, system_prompt=system_prompt))
+                     else ChatTokenizer(tokenizer, system_prompt=system_prompt, user_template=user_template))
         if vocabulary is None:
             vocabulary = ActionVocabulary.from_chat(self.chat)
         self.vocabulary = vocabulary
@@ -376,10 +380,12 @@ class RobotServer:
     def from_model_dir(cls, model_dir: str | Path, *, device="cpu", tokenizer: str | Path | None = None,
                        **settings) -> RobotServer:
         """Loads an exported model directory onto ``device``. ``tokenizer``: a ``tokenizer.json``
-        (default: the one in ``model_dir``, which ``fnav-train export`` writes)."""
+        (default: the one in ``model_dir``, which ``fnav-train export`` writes). The prompt is the
+        one the export keeps (the run's), unless ``settings`` name ``system_prompt`` or
+        ``user_template``; a released checkpoint's is the released one."""
         import torch
 
-        from fnav_train.model.export import load_exported
+        from fnav_train.model.export import exported_prompt, load_exported
 
         model_dir = Path(model_dir)
         if not model_dir.is_dir():
@@ -393,6 +399,7 @@ class RobotServer:
             raise FileNotFoundError(f"tokenizer {tokenizer} does not exist")
         model, _ = load_exported(model_dir)
         model = model.to(torch.device(device))
+        settings = {**exported_prompt(model_dir), **settings}  # the prompt it trained with, unless told
         return cls(model, tokenizer if not isinstance(tokenizer, Path) else str(tokenizer), model_dir=model_dir,
                    **settings)
 
