@@ -29,10 +29,17 @@ data:
   # first turns in place as the expert does (at 8 it stops counting at the 9th action), but SR on
   # val_tune was 42 against 44 at 44% more time a step
   # (bench/results/world_tuning/failures-history-length-2026-12-25.md).
+  # Ours: the prompt shows the current frame's step ({step}). From the 9th action the released rule
+  # spreads the 8 history frames over the episode, and the frames alone no longer say how far it
+  # has come: without the step most failures stopped short (31 of 56 on val_tune, a median 0.20 of
+  # the route; 13 of 55 with it). val_tune SR, 200 episodes, seeds 0 / 1: 43.5 / 19.5 without,
+  # 49.5 / 46.0 with (paired +6, CI -2 to +14; +26.5, CI +18.5 to +34.5)
+  # (bench/results/world_tuning/step-prompt-2026-12-25.md). Serve its export as it is: the export
+  # keeps this prompt.
+  user_template: "These images are your historical observations and your current observation, at step {step}.\n Your task is to {instruction} \n You should take one of the following actions:\n MOVE_FORWARD\n TURN_LEFT\n TURN_RIGHT\n STOP."
   # Ours: no system turn. The released one is ~55 tokens of constant text (a third of a world
   # sample's ~175) that a model trained from scratch has no use for; without it a step is ~15%
-  # faster. Eval and the agent read it from the run's config; serve its export with
-  # --no-system-prompt.
+  # faster. Eval, the agent and the export read it from the run's config.
   system_prompt: null
   # Ours: 32 samples a step run at ~95 samples/s against ~80 at 8 (the step's fixed costs shared).
   batch_size: 32

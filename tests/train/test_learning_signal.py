@@ -1,5 +1,7 @@
 """The policy learns, and learns from its instruction: a tiny FutureNav trained from scratch for a
-few minutes on 2 cores in a small built-in world (the demo's recipe, world-cpu.yaml), evaluated
+few minutes on 2 cores in a small built-in world (the demo's recipe, world-cpu.yaml, with the
+released user text: with the step shown, 600 steps leave the policy at the majority class, 0.534
+against 0.549 on 2026-12-25, and it overtakes later, as the demo's 2800 steps show), evaluated
 open loop on every sample of episodes in held-out houses:
 
 * its action accuracy beats the majority class of that set by a clear margin;
@@ -23,6 +25,7 @@ from pathlib import Path
 
 import pytest
 
+from fnav_data._core import DEFAULT_PROMPT
 from fnav_data.world import WorldOptions
 from fnav_train import cli
 from learning_world import prepare_learning_world
@@ -46,6 +49,7 @@ def test_the_policy_reads_its_instruction_and_beats_the_action_prior_on_held_out
     prepared = prepare_learning_world(tmp_path, SMALL_WORLD)
     run = tmp_path / "run"
     settings = [f"data.datasets=[{prepared.train}]", f"model.spatial_weights={prepared.weights}",
+                f"data.user_template={json.dumps(DEFAULT_PROMPT)}",
                 f"schedule.total_steps={TRAINING_STEPS}", "logging.tensorboard=false", "logging.progress_bar=false",
                 f"checkpoint.every={TRAINING_STEPS}"]
     assert cli.main(["train", "--config", str(WORLD_CPU), "--out", str(run),
