@@ -135,7 +135,7 @@ def add_serve_command(subcommands) -> None:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    from fnav_train.run.schema import ConfigError
+    from fnav_train.run.schema import NO_INSTRUCTION, ConfigError
     from fnav_train.run.model import RunError
 
     if not args.session_timeout > 0:
@@ -161,8 +161,7 @@ def run_serve(args: argparse.Namespace) -> int:
         settings["system_prompt"] = None
     if args.user_template is not None:
         if "{instruction}" not in args.user_template:
-            raise ConfigError("--user-template has no {instruction} placeholder: the instruction would never "
-                              "reach the model")
+            raise ConfigError(f"--user-template {NO_INSTRUCTION}")
         settings["user_template"] = args.user_template
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENVIRONMENT) or None
     try:

@@ -284,6 +284,11 @@ class RunConfig:
 
 
 # ------------------------------------------------------------------------------ semantic checks
+#: Why a user template without ``{instruction}`` is refused (a run's ``data.user_template``, serve's
+#: ``--user-template``).
+NO_INSTRUCTION = "has no {instruction} placeholder: the instruction would never reach the model"
+
+
 def check_run_config(config: RunConfig) -> list[tuple[str, str]]:
     """Problems types cannot catch, as ``(key, message)``; empty when the config is usable."""
     problems: list[tuple[str, str]] = []
@@ -317,8 +322,7 @@ def check_run_config(config: RunConfig) -> list[tuple[str, str]]:
     need(data.max_pixels >= data.min_pixels, "data.max_pixels", f"must be >= data.min_pixels ({data.min_pixels})")
     need(data.max_history is None or data.max_history >= 0, "data.max_history", "must be >= 0")
     need(0 <= data.max_unknown_rate <= 1, "data.max_unknown_rate", "must be in [0, 1] (1: no check)")
-    need("{instruction}" in data.user_template or data.use_human_text, "data.user_template",
-         "has no {instruction} placeholder: the instruction would never reach the model")
+    need("{instruction}" in data.user_template or data.use_human_text, "data.user_template", NO_INSTRUCTION)
     need(not (data.use_human_text and STEP_FIELD in data.user_template), "data.user_template",
          f"shows {STEP_FIELD}, but with data.use_human_text the prompt is the stored human turn")
     need(optim.lr >= 0, "optim.lr", "must be >= 0")

@@ -61,9 +61,9 @@ DEFAULT_MAX_STEPS = 400
 TOKEN_ENVIRONMENT = "FNAV_SERVE_TOKEN"
 DEFAULT_SERVER = "http://127.0.0.1:8765"
 SETUP_PAGE = "docs/habitat.md"
-#: ``HabitatAgent.from_export``'s default prompt: the released system prompt (fnav_data.text.chat's, which
-#: this module does not import at import time).
-RELEASED_SYSTEM_PROMPT = object()
+#: ``HabitatAgent.from_export``'s ``system_prompt`` when none is given: the export's, else the
+#: released one (``None`` means no system turn, so it cannot mark "not given").
+EXPORTS_SYSTEM_PROMPT = object()
 
 
 # ----------------------------------------------------------------------------- observations
@@ -174,14 +174,14 @@ class HabitatAgent:
 
     @classmethod
     def from_export(cls, model_dir: str | os.PathLike, *, device=None, tokenizer: str | os.PathLike | None = None,
-                    system_prompt: str | None | object = RELEASED_SYSTEM_PROMPT, user_template: str | None = None,
+                    system_prompt: str | None | object = EXPORTS_SYSTEM_PROMPT, user_template: str | None = None,
                     **agent_options) -> HabitatAgent:
         """An exported model with ``tokenizer`` (default: its ``tokenizer.json``) and the agent
         options the model trained with (``max_history``, ``min_pixels``, ``max_pixels``,
         ``vggt_width``, ``max_steps``; ``system_prompt=None`` for a run without a system turn,
         ``user_template`` the run's ``data.user_template``), as ``fnav-train serve`` takes them;
         the defaults are the released agent's, but the prompt's are the export's (the run's)."""
-        from fnav_data.text import DEFAULT_SYSTEM_PROMPT, ChatTokenizer
+        from fnav_data.text import ChatTokenizer
 
         from fnav_train.model.export import exported_prompt, load_exported
         from fnav_train.serve.agent import FutureNavAgent
@@ -192,8 +192,8 @@ class HabitatAgent:
             raise FileNotFoundError(f"no tokenizer {tokenizer}: export with --assets-from DIR, or pass tokenizer=FILE")
         model, _ = load_exported(model_dir)
         model = model.to(_device(device))
-        prompt = {"system_prompt": DEFAULT_SYSTEM_PROMPT, **exported_prompt(model_dir)}
-        if system_prompt is not RELEASED_SYSTEM_PROMPT:
+        prompt = exported_prompt(model_dir)  # empty for a released checkpoint: ChatTokenizer's released defaults
+        if system_prompt is not EXPORTS_SYSTEM_PROMPT:
             prompt["system_prompt"] = system_prompt
         if user_template is not None:
             prompt["user_template"] = user_template
