@@ -174,3 +174,24 @@ def test_episode_ids_that_share_a_file_are_refused(tmp_path):
     episodes = [straight_episode("a/b", 1.0), straight_episode("a_b", 1.0)]
     with pytest.raises(ClosedLoopError, match="share the result file"):
         evaluate_closed_loop(ScriptedAgent(scripts()), PlaneWorld(episodes), tmp_path)
+
+
+def test_results_of_another_evaluation_are_refused_not_mixed_in_or_overwritten(tmp_path):
+    episodes = [straight_episode(f"ep-{i}", 4.0, "forward") for i in range(3)]
+    evaluate_closed_loop(ScriptedAgent(scripts()), PlaneWorld(episodes), tmp_path, max_steps=20)
+    written = {path.name: path.read_text() for path in tmp_path.glob("ep-*.json")}
+    assert all(json.loads(text)["max_steps"] == 20 for text in written.values())
+    # The same ids in another world (goals elsewhere), or with another instruction, or another step limit.
+    elsewhere = [straight_episode(f"ep-{i}", 3.0, "forward") for i in range(3)]
+    reworded = [straight_episode(f"ep-{i}", 4.0, "short") for i in range(3)]
+    for other, limit, named in ((elsewhere, 20, "goal"), (reworded, 20, "instruction 'forward' against 'short'"),
+                                (episodes, 30, "max_steps 20 against 30")):
+        agent = ScriptedAgent(scripts())
+        with pytest.raises(ClosedLoopError, match="a result of another evaluation") as error:
+            evaluate_closed_loop(agent, PlaneWorld(other), tmp_path, max_steps=limit)
+        assert "ep-0.json" in str(error.value) and named in str(error.value) and "--out" in str(error.value)
+        assert agent.episodes == []
+    assert {path.name: path.read_text() for path in tmp_path.glob("ep-*.json")} == written
+    # The same evaluation still resumes.
+    summary = evaluate_closed_loop(ScriptedAgent(scripts()), PlaneWorld(episodes), tmp_path, max_steps=20)
+    assert (summary["ran"], summary["skipped"]) == (0, 3)

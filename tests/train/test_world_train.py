@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fnav_data import _core
-from fnav_data.world import WorldOptions
+from fnav_data.world import WorldOptions, synth_world
 from fnav_helpers import tiny_world_run
 from fnav_train import cli
 from fnav_train.evaluate.baselines import ForwardThenStopAgent, RandomAgent
@@ -77,6 +77,20 @@ def test_closed_loop_eval_from_the_command_line(world_run, capsys):
     assert cli.main(args) == 0
     again = json.loads((out / "FutureNav-step-2" / "summary.json").read_text())
     assert (again["ran"], again["skipped"]) == (0, 2)
+    # Another step limit, or a world of another seed (the same episode ids), into the same directory:
+    # refused, naming the file and what differs, the results kept.
+    kept = {path: path.read_text() for path in records}
+    other_world = world.parent / "world-seed-6"
+    synth_world(other_world, WorldOptions(
+        seed=6, train_houses=1, unseen_houses=1, tune_houses=1, episodes={"train": 3, "val_unseen": 2},
+        rooms=(1, 2), path_m=(2.0, 4.0)), workers=1, progress=False)
+    for changed, named in ((["--max-steps", "7"], "max_steps 6 against 7"),
+                           (["--world", str(other_world)], "instruction")):
+        capsys.readouterr()
+        assert cli.main([*args, *changed]) == 1
+        error = capsys.readouterr().err
+        assert "a result of another evaluation" in error and named in error and "--out" in error, error
+    assert {path: path.read_text() for path in records} == kept
 
 
 def test_closed_loop_eval_refuses_open_loop_options_and_bad_worlds(world_run, tmp_path, capsys):

@@ -30,8 +30,9 @@ the checkpoint drives the released-style agent (fnav_train.serve.agent) through 
 episodes, scored with the VLN-CE metrics (NE, OS, SR, SPL, nDTW, SDTW; fastdtw's DTW, as VLN-CE),
 beside VLN-CE's random agent and forward-then-stop agent. Per-episode results go to
 RUN/eval/closed_loop/SPLIT/AGENT/ as they finish (a rerun resumes), then table.md, summary.json
-and maps.png (top-down maps of the first --maps episodes). Under torchrun the episodes are
-shared among the ranks."""
+and maps.png (top-down maps of the first --maps episodes). A directory holds one evaluation: results
+there from another world, split or --max-steps are refused, not mixed in (--out another directory).
+Under torchrun the episodes are shared among the ranks."""
 
 
 EVAL_EXAMPLES = """\

@@ -9,6 +9,9 @@ episode_id=None)`` and ``act(rgb) -> action``.
 Episodes are dealt to ranks round-robin (``episodes[rank::world_size]``). Each finished episode is
 written at once to ``OUT/{episode_id}.json`` (through a temporary file and a rename), so an
 interrupted evaluation, rerun, skips what is done; an unreadable file is run again, with a message.
+A record also says what it was run under (the episode's instruction, goal and reference path, the
+step limit, the DTW variant): a directory holding results of another evaluation (another world,
+split or ``max_steps``) is refused, naming the file and what differs, never mixed in.
 Once every rank is done, rank 0 reads every episode's file, writes ``OUT/summary.json`` and
 returns it with a printed table.
 
@@ -149,7 +152,7 @@ def run_episodes(agent: Agent, envs: Sequence[Environment], episodes: Sequence[N
             running.positions.append(np.asarray(running.env.position(), dtype=np.float64))
             running.stopped = action == STOP
             if running.stopped or env_done or len(running.actions) >= max_steps:
-                record = _episode_record(running, dtw_variant)
+                record = _episode_record(running, dtw_variant, max_steps)
                 records[index] = record
                 if done is not None:
                     done(record)
@@ -157,7 +160,7 @@ def run_episodes(agent: Agent, envs: Sequence[Environment], episodes: Sequence[N
     return [records[index] for index in range(len(episodes))]
 
 
-def _episode_record(running: _Running, dtw_variant: str) -> dict:
+def _episode_record(running: _Running, dtw_variant: str, max_steps: int) -> dict:
     episode, env = running.episode, running.env
     trajectory = EpisodeTrajectory.from_step_positions(
         episode.episode_id, np.stack(running.positions), stop_called=running.stopped, goal=episode.goal,
@@ -165,8 +168,8 @@ def _episode_record(running: _Running, dtw_variant: str) -> dict:
     )
     metrics = compute_episode_metrics(trajectory, distance=env.geodesic, dtw_variant=dtw_variant)
     return {"episode_id": episode.episode_id, "instruction": episode.instruction,
-            "actions": [ACTION_NAMES[a] for a in running.actions], "trajectory": trajectory.to_dict(),
-            "metrics": metrics.to_dict()}
+            "actions": [ACTION_NAMES[a] for a in running.actions], "max_steps": max_steps,
+            "trajectory": trajectory.to_dict(), "metrics": metrics.to_dict()}
 
 
 def run_episode(agent: Agent, env: Environment, episode: NavigationEpisode, *,
@@ -181,15 +184,58 @@ def episode_file(out_dir: Path, episode_id: str | int) -> Path:
     return out_dir / f"{re.sub(r'[^A-Za-z0-9._-]', '_', str(episode_id))}.json"
 
 
-def _read_record(path: Path, episode_id: str | int) -> dict | str:
-    """The finished record, or why it cannot be used."""
+def _read_record(path: Path, episode: NavigationEpisode, max_steps: int, dtw_variant: str) -> dict | str:
+    """The finished record of ``episode``, or why it cannot be read (it is run again). A record
+    of another evaluation is an error (:func:`_other_evaluation`): rerunning over it would lose it,
+    and using it would mix two evaluations into one summary."""
     try:
         record = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as e:
         return f"{path}: unreadable ({e})"
-    if not isinstance(record, dict) or record.get("episode_id") != episode_id or "metrics" not in record:
-        return f"{path}: not the record of episode {episode_id!r}"
+    if not isinstance(record, dict) or record.get("episode_id") != episode.episode_id or "metrics" not in record:
+        return f"{path}: not the record of episode {episode.episode_id!r}"
+    differences = _other_evaluation(record, episode, max_steps, dtw_variant)
+    if differences:
+        raise ClosedLoopError(
+            f"{path}: a result of another evaluation ({'; '.join(differences)}); a directory holds one "
+            f"evaluation's results: write this one to another directory (fnav-train eval --out) or remove "
+            f"{path.parent}")
     return record
+
+
+def _other_evaluation(record: dict, episode: NavigationEpisode, max_steps: int, dtw_variant: str) -> list[str]:
+    """What a finished record was run under that this evaluation is not: the episode (another
+    world's or split's episode of the same id has another instruction, goal or reference path),
+    the step limit or the DTW variant."""
+    differences = []
+    if record.get("instruction") != episode.instruction:
+        differences.append(f"instruction {_short(record.get('instruction'))} against {_short(episode.instruction)}")
+    trajectory = record.get("trajectory") if isinstance(record.get("trajectory"), dict) else {}
+    for name, value in (("goal", episode.goal), ("reference_path", episode.reference_path),
+                        ("shortest_path_length", episode.shortest_path_length)):
+        if not _same_numbers(trajectory.get(name), value):
+            differences.append(f"{name} {trajectory.get(name)!r:.60} against {value!r:.60}")
+    if record.get("max_steps") != max_steps:
+        limit = record.get("max_steps", "not recorded (a record written before fnav kept it)")
+        differences.append(f"max_steps {limit} against {max_steps}")
+    metrics = record.get("metrics") if isinstance(record.get("metrics"), dict) else {}
+    if metrics.get("dtw_variant") != dtw_variant:
+        differences.append(f"DTW {metrics.get('dtw_variant')!r} against {dtw_variant!r}")
+    return differences
+
+
+def _same_numbers(recorded: Any, expected: Any) -> bool:
+    """Whether a record's numbers (through JSON) are the episode's (float32 positions included)."""
+    try:
+        a, b = np.asarray(recorded, dtype=np.float64), np.asarray(expected, dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=0.0, atol=1e-6))
+
+
+def _short(text: Any) -> str:
+    text = repr(text)
+    return text if len(text) <= 50 else text[:47] + "...'"
 
 
 def _unique_episodes(env: Environment) -> list[NavigationEpisode]:
@@ -237,7 +283,7 @@ def evaluate_closed_loop(
     for episode in episodes[rank::world_size]:
         path = episode_file(out, episode.episode_id)
         if path.exists():
-            record = _read_record(path, episode.episode_id)
+            record = _read_record(path, episode, max_steps, dtw_variant)
             if isinstance(record, dict):
                 skipped += 1
                 continue
@@ -257,7 +303,7 @@ def evaluate_closed_loop(
         return None
     results, missing = [], []
     for episode in episodes:
-        record = _read_record(episode_file(out, episode.episode_id), episode.episode_id)
+        record = _read_record(episode_file(out, episode.episode_id), episode, max_steps, dtw_variant)
         if isinstance(record, dict):
             results.append(_EpisodeMetrics(**record["metrics"]))
         else:
