@@ -214,7 +214,7 @@ def _other_evaluation(record: dict, episode: NavigationEpisode, max_steps: int, 
     for name, value in (("goal", episode.goal), ("reference_path", episode.reference_path),
                         ("shortest_path_length", episode.shortest_path_length)):
         if not _same_numbers(trajectory.get(name), value):
-            differences.append(f"{name} {trajectory.get(name)!r:.60} against {value!r:.60}")
+            differences.append(f"{name} {_short(trajectory.get(name))} against {_short(value)}")
     if record.get("max_steps") != max_steps:
         limit = record.get("max_steps", "not recorded (a record written before fnav kept it)")
         differences.append(f"max_steps {limit} against {max_steps}")
@@ -233,9 +233,10 @@ def _same_numbers(recorded: Any, expected: Any) -> bool:
     return a.shape == b.shape and bool(np.allclose(a, b, rtol=0.0, atol=1e-6))
 
 
-def _short(text: Any) -> str:
-    text = repr(text)
-    return text if len(text) <= 50 else text[:47] + "...'"
+def _short(value: Any) -> str:
+    """``value``'s repr, cut to 50 characters for a message."""
+    text = repr(value)
+    return text if len(text) <= 50 else text[:47] + "..."
 
 
 def _unique_episodes(env: Environment) -> list[NavigationEpisode]:
