@@ -103,6 +103,14 @@ def test_a_round_writes_the_streamvln_layout_builds_it_and_trains_on_the_union(w
     assert cli.main(args) == 0
     assert "(done before)" in capsys.readouterr().out
     assert (round_dir / "round.json").stat().st_mtime_ns == stamp
+    # Under other --steps the kept round is refused (its weights are another length's), not reused.
+    other = list(args)
+    other[other.index("--steps") + 1] = "3"
+    assert cli.main(other) == 1
+    err = capsys.readouterr().err
+    assert str(round_dir) in err and "training is 2 steps long" in err and "--steps 3" in err
+    assert (round_dir / "round.json").stat().st_mtime_ns == stamp
+    assert not (round_dir / "run" / "checkpoints" / "step-0000003").exists()
 
 
 def test_a_run_starts_from_an_earlier_checkpoint_and_a_misfit_one_is_named(world_run, tmp_path, capsys):

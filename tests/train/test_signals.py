@@ -164,6 +164,12 @@ def test_a_dagger_round_stopped_while_rolling_out_and_while_training_continues_t
     step = int(trained.group(1))
     assert 1 <= step < 4 and not (round_dir / "round.json").exists()
     assert checkpoint_problem(round_dir / "run" / "checkpoints" / f"step-{step:07d}") is None
+    # A half-trained round is not trained on to another --steps than it started with.
+    other = list(DAGGER)
+    other[other.index("--steps") + 1] = "5"
+    assert cli.main(["dagger", str(run), "--world", str(world), *other]) == 1
+    assert "this round's training is 4 steps long, this run asks for --steps 5" in capsys.readouterr().err
+    assert not (round_dir / "run" / "checkpoints" / "step-0000005").exists()
 
     # 3. The last rerun trains on from there; the round ends where the uninterrupted one did.
     assert cli.main(["dagger", str(run), "--world", str(world), *DAGGER]) == 0

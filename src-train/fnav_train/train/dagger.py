@@ -300,6 +300,7 @@ def run_dagger(run_dir: str | Path, world_dir: str | Path, options: DaggerOption
             marker = directory / ROUND_FILE
             if marker.exists():
                 summary = RoundSummary(**json.loads(marker.read_text(encoding="utf-8")))
+                _check_round_steps(directory, read_run_config(Path(summary.run)).schedule.total_steps, options)
                 report(f"{summary.line()} (done before)")
             else:
                 summary = _round(base, history, env, world_dir, options, round_index, directory, previous_run,
@@ -393,7 +394,9 @@ def _round(base, history: int | None, env, world_dir, options: DaggerOptions, ro
     checkpoint = round_run / "checkpoints" / step_dir_name(options.steps)
     if not checkpoint.exists():
         if (round_run / "config.yaml").exists():
-            result = train(read_run_config(round_run), round_run, resume=True, stop=stop)
+            resumed = read_run_config(round_run)
+            _check_round_steps(directory, resumed.schedule.total_steps, options)
+            result = train(resumed, round_run, resume=True, stop=stop)
         else:
             result = train(_round_config(base, datasets, previous_run, options.steps), round_run, stop=stop)
         if result.stopped_by:
@@ -403,6 +406,15 @@ def _round(base, history: int | None, env, world_dir, options: DaggerOptions, ro
     return RoundSummary(round=round_index, beta=beta, rollouts=counts["rollouts"], left_out=counts["left_out"],
                         steps=counts["steps"], disagreements=counts["disagreements"], shards=str(shards),
                         run=str(round_run), checkpoint=str(checkpoint))
+
+
+def _check_round_steps(directory: Path, steps: int, options: DaggerOptions) -> None:
+    """A round kept from an earlier run (done, or stopped while training) is reused only under the
+    --steps its training was made for: its checkpoint and the next round's weights depend on them."""
+    if steps != options.steps:
+        raise DaggerError(f"{directory}: this round's training is {steps} steps long, this run asks for --steps "
+                          f"{options.steps}; rerun with --steps {steps}, or remove {directory} (and the rounds after "
+                          "it) to make the round anew")
 
 
 def _round_config(base, datasets: list[str], previous_run: Path, steps: int):
